@@ -1,0 +1,202 @@
+//! `roadpred._core`: the PyO3 binding of `roadpred-core`.
+//!
+//! This crate only converts types and errors. Opaque handles (`Network`) cross the boundary;
+//! bulk data crosses as numpy arrays; the GIL is released while Rust works.
+
+use std::sync::Arc;
+
+use numpy::ndarray::ArrayView1;
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::{PyOSError, PyValueError};
+use pyo3::prelude::*;
+
+use roadpred_core::graph::{Graph, GraphInput};
+use roadpred_core::spatial::SegmentIndex;
+use roadpred_core::{Error, ErrorKind};
+
+/// The one conversion of core errors into Python exceptions.
+struct CoreError(Error);
+
+impl From<Error> for CoreError {
+    fn from(e: Error) -> Self {
+        CoreError(e)
+    }
+}
+
+impl From<CoreError> for PyErr {
+    fn from(e: CoreError) -> Self {
+        match e.0.kind {
+            ErrorKind::Io => PyOSError::new_err(e.0.message),
+            _ => PyValueError::new_err(e.0.message),
+        }
+    }
+}
+
+/// A road-segment graph with its spatial index (metric coordinates).
+#[pyclass(frozen, module = "roadpred._core")]
+pub struct Network {
+    graph: Arc<Graph>,
+    index: Arc<SegmentIndex>,
+}
+
+impl Network {
+    pub fn graph(&self) -> &Arc<Graph> {
+        &self.graph
+    }
+    pub fn index(&self) -> &Arc<SegmentIndex> {
+        &self.index
+    }
+}
+
+/// A numpy view of a slice owned by `owner` (no copy). Safe because the graph behind `owner`
+/// is immutable and lives at least as long as the returned array holds a reference to `owner`.
+fn view<'py>(owner: &Bound<'py, Network>, data: &[u32]) -> Bound<'py, PyArray1<u32>> {
+    let a = ArrayView1::from(data);
+    unsafe { PyArray1::borrow_from_array(&a, owner.clone().into_any()) }
+}
+
+#[pymethods]
+impl Network {
+    #[new]
+    #[pyo3(signature = (n_nodes, u, v, length_m, geom_offsets, xy, *, drop_uturns = false))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        n_nodes: u32,
+        u: PyReadonlyArray1<'_, u32>,
+        v: PyReadonlyArray1<'_, u32>,
+        length_m: PyReadonlyArray1<'_, f64>,
+        geom_offsets: PyReadonlyArray1<'_, u32>,
+        xy: PyReadonlyArray2<'_, f64>,
+        drop_uturns: bool,
+    ) -> PyResult<Self> {
+        let xy = xy.as_array();
+        if xy.ncols() != 2 {
+            return Err(PyValueError::new_err(format!(
+                "xy must have shape (n_vertices, 2), got {:?}",
+                xy.shape()
+            )));
+        }
+        let input = GraphInput {
+            n_nodes,
+            u: u.as_array().to_vec(),
+            v: v.as_array().to_vec(),
+            length_m: length_m.as_array().to_vec(),
+            geom_offsets: geom_offsets.as_array().to_vec(),
+            xy: xy.rows().into_iter().map(|r| [r[0], r[1]]).collect(),
+            drop_uturns,
+        };
+        let (graph, index) = py.allow_threads(|| -> Result<_, Error> {
+            let g = Graph::new(input)?;
+            let idx = SegmentIndex::new(&g);
+            Ok((g, idx))
+        })
+        .map_err(CoreError)?;
+        Ok(Self {
+            graph: Arc::new(graph),
+            index: Arc::new(index),
+        })
+    }
+
+    #[getter]
+    fn n_segments(&self) -> usize {
+        self.graph.n_segments()
+    }
+
+    #[getter]
+    fn n_nodes(&self) -> usize {
+        self.graph.n_nodes()
+    }
+
+    /// Successor CSR `(offsets, targets)` as read-only numpy views of Rust memory.
+    fn successors_csr<'py>(
+        slf: &Bound<'py, Self>,
+    ) -> (Bound<'py, PyArray1<u32>>, Bound<'py, PyArray1<u32>>) {
+        let (o, t) = slf.get().graph.succ_csr();
+        (view(slf, o), view(slf, t))
+    }
+
+    /// Predecessor CSR `(offsets, targets)` as read-only numpy views of Rust memory.
+    fn predecessors_csr<'py>(
+        slf: &Bound<'py, Self>,
+    ) -> (Bound<'py, PyArray1<u32>>, Bound<'py, PyArray1<u32>>) {
+        let (o, t) = slf.get().graph.pred_csr();
+        (view(slf, o), view(slf, t))
+    }
+
+    /// Batch k-nearest-segment query.
+    ///
+    /// Returns flat arrays `(point, edge, dist, offset, px, py)`: one row per candidate,
+    /// grouped by query point in input order, nearest first within a point.
+    #[pyo3(signature = (x, y, *, k = 8, radius = 300.0))]
+    #[allow(clippy::type_complexity)]
+    fn nearest<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+        y: PyReadonlyArray1<'py, f64>,
+        k: usize,
+        radius: f64,
+    ) -> PyResult<(
+        Bound<'py, PyArray1<u32>>,
+        Bound<'py, PyArray1<u32>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+    )> {
+        let x = x.as_array().to_vec();
+        let y = y.as_array().to_vec();
+        if x.len() != y.len() {
+            return Err(PyValueError::new_err(format!(
+                "x and y must have the same length (got {} and {})",
+                x.len(),
+                y.len()
+            )));
+        }
+        if !(radius >= 0.0) {
+            return Err(PyValueError::new_err(format!(
+                "radius must be a non-negative number, got {radius}"
+            )));
+        }
+        let (g, idx) = (self.graph.clone(), self.index.clone());
+        let cols = py.allow_threads(move || {
+            let mut cols: (Vec<u32>, Vec<u32>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) =
+                Default::default();
+            for (i, (&px, &py_)) in x.iter().zip(&y).enumerate() {
+                for c in idx.nearest(&g, [px, py_], k, radius) {
+                    cols.0.push(i as u32);
+                    cols.1.push(c.edge);
+                    cols.2.push(c.dist);
+                    cols.3.push(c.offset);
+                    cols.4.push(c.point[0]);
+                    cols.5.push(c.point[1]);
+                }
+            }
+            cols
+        });
+        Ok((
+            cols.0.into_pyarray(py),
+            cols.1.into_pyarray(py),
+            cols.2.into_pyarray(py),
+            cols.3.into_pyarray(py),
+            cols.4.into_pyarray(py),
+            cols.5.into_pyarray(py),
+        ))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Network(n_segments={}, n_nodes={})",
+            self.graph.n_segments(),
+            self.graph.n_nodes()
+        )
+    }
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_class::<Network>()?;
+    Ok(())
+}

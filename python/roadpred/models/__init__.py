@@ -1,0 +1,1 @@
+"""Next-segment prediction models: STATVTPred and the paper's baselines."""

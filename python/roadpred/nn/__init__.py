@@ -1,0 +1,1 @@
+"""Neural-network building blocks shared by the models (the connectivity Filter, graph blocks)."""
