@@ -27,5 +27,6 @@
 pub mod error;
 pub mod graph;
 pub mod spatial;
+pub mod ubodt;
 
 pub use error::{Error, ErrorKind, Result};
