@@ -25,6 +25,7 @@
 //! ```
 
 pub mod error;
+pub mod fmm;
 pub mod graph;
 pub mod spatial;
 pub mod ubodt;

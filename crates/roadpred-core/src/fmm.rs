@@ -1,0 +1,945 @@
+//! Fast Map Matching (Yang & Gidofalvi 2018): an HMM over candidate road positions, with
+//! network distances taken from a precomputed [`Ubodt`].
+//!
+//! For each GPS point the `k` nearest segments within `radius` are candidates. Emission is a
+//! Gaussian of the point-to-segment distance, `exp(-0.5 (d / gps_error)^2)`; transition between
+//! consecutive candidates is `min(1, euclid / network)`, the network distance being the rest of
+//! the first segment, the UBODT distance between the two intersections and the start of the
+//! second segment (or the offset difference for a forward move on one segment). Viterbi runs in
+//! log space; `cpath` is rebuilt through the UBODT's shortest-path links.
+//!
+//! Beyond FMM: a point without candidates (or with bad coordinates or times) is skipped and
+//! reported; a break (no finite transition into a point) ends the current piece and starts a
+//! new one instead of failing the trajectory; an optional bounded on-the-fly Dijkstra fills pairs
+//! that the UBODT lacks when a break would happen otherwise; an optional speed bound rejects
+//! transitions faster than `max_speed` given timestamps. A batch of trajectories runs in parallel
+//! (rayon) and the result does not depend on the number of threads.
+
+use std::collections::HashMap;
+
+use rayon::prelude::*;
+
+use crate::error::{Error, ErrorKind, Result};
+use crate::graph::Graph;
+use crate::spatial::{Candidate, SegmentIndex};
+use crate::ubodt::{Dijkstra, Settled, Ubodt};
+
+/// Matching parameters, in the network's metric units (metres) and seconds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MatchConfig {
+    /// Number of candidate segments per point.
+    pub k: usize,
+    /// Search radius around each point.
+    pub radius: f64,
+    /// Standard deviation of the GPS error (emission).
+    pub gps_error: f64,
+    /// Backward move allowed on one segment (distance along it) at no cost.
+    pub reverse_tolerance: f64,
+    /// Reject transitions implying a network speed above this (m/s); 0 disables the bound.
+    /// Used only when timestamps are given.
+    pub max_speed: f64,
+    /// Bound of the on-the-fly Dijkstra used for pairs missing from the UBODT when a break
+    /// would happen otherwise; 0 disables it.
+    pub fallback_delta: f64,
+}
+
+impl Default for MatchConfig {
+    fn default() -> Self {
+        Self {
+            k: 8,
+            radius: 300.0,
+            gps_error: 50.0,
+            reverse_tolerance: 0.0,
+            max_speed: 0.0,
+            fallback_delta: 0.0,
+        }
+    }
+}
+
+impl MatchConfig {
+    /// Check every field; the error names the field and its value.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |name: &str, v: f64, rule: &str| {
+            Err(Error::new(
+                ErrorKind::InvalidValue,
+                format!("{name} = {v} is invalid: {rule}"),
+            ))
+        };
+        if self.k == 0 || self.k > 1024 {
+            return bad("k", self.k as f64, "must be between 1 and 1024");
+        }
+        if !(self.radius.is_finite() && self.radius > 0.0) {
+            return bad("radius", self.radius, "must be a positive distance");
+        }
+        if !(self.gps_error.is_finite() && self.gps_error > 0.0) {
+            return bad("gps_error", self.gps_error, "must be a positive distance");
+        }
+        if !(self.reverse_tolerance.is_finite() && self.reverse_tolerance >= 0.0) {
+            return bad("reverse_tolerance", self.reverse_tolerance, "must be >= 0");
+        }
+        if !(self.max_speed.is_finite() && self.max_speed >= 0.0) {
+            return bad("max_speed", self.max_speed, "must be >= 0 (0 = off)");
+        }
+        if !(self.fallback_delta.is_finite() && self.fallback_delta >= 0.0) {
+            return bad(
+                "fallback_delta",
+                self.fallback_delta,
+                "must be >= 0 (0 = off)",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// What happened to one input point.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointStatus {
+    /// The point is part of a matched piece.
+    Matched = 0,
+    /// No segment within the radius.
+    NoCandidate = 1,
+    /// A coordinate is NaN or infinite.
+    BadCoordinate = 2,
+    /// The timestamp is NaN or earlier than the previous point's.
+    BadTime = 3,
+    /// The timestamp equals the previous point's.
+    DuplicateTime = 4,
+}
+
+/// Why a matched piece ended.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PieceEnd {
+    /// The trajectory ended.
+    End = 0,
+    /// No candidate of the next kept point is reachable within the bound(s).
+    Unreachable = 1,
+    /// Reachable, but only faster than `max_speed`.
+    TooFast = 2,
+}
+
+/// A connected matched piece of one trajectory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Piece {
+    /// Index (in the trajectory) of each matched point.
+    pub points: Vec<u32>,
+    /// Matched segment of each point.
+    pub opath: Vec<u32>,
+    /// Position of each point's projection along its segment.
+    pub offset: Vec<f64>,
+    /// Distance from each point to its segment.
+    pub dist: Vec<f64>,
+    /// Emission probability of each matched candidate.
+    pub ep: Vec<f64>,
+    /// Transition probability into each point (NaN for the first point).
+    pub tp: Vec<f64>,
+    /// The connected segment sequence driven.
+    pub cpath: Vec<u32>,
+    /// Index in `cpath` of each point's segment.
+    pub cpath_index: Vec<u32>,
+    /// Why the piece ended.
+    pub end: PieceEnd,
+}
+
+/// The result for one trajectory.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MatchResult {
+    /// The matched pieces in trajectory order.
+    pub pieces: Vec<Piece>,
+    /// One status per input point.
+    pub status: Vec<PointStatus>,
+}
+
+/// One trajectory: coordinates in the network's metric CRS, optional timestamps (seconds).
+#[derive(Debug, Clone, Copy)]
+pub struct Trajectory<'a> {
+    pub x: &'a [f64],
+    pub y: &'a [f64],
+    pub t: Option<&'a [f64]>,
+}
+
+#[derive(Clone, Copy)]
+struct State {
+    c: Candidate,
+    log_ep: f64,
+    score: f64,
+    prev: u32,
+    tp: f64,
+}
+
+/// Per-thread scratch space, reused across trajectories.
+#[derive(Default)]
+pub struct Workspace {
+    states: Vec<State>,
+    layer_off: Vec<usize>,
+    kept: Vec<u32>,
+    dijkstra: Option<Dijkstra>,
+    fallback: HashMap<u32, Settled>,
+}
+
+/// The matcher: a graph, its spatial index, a UBODT and a validated config.
+pub struct Matcher<'a> {
+    g: &'a Graph,
+    index: &'a SegmentIndex,
+    ubodt: &'a Ubodt,
+    cfg: MatchConfig,
+}
+
+const NO_PREV: u32 = u32::MAX;
+
+impl<'a> Matcher<'a> {
+    pub fn new(
+        g: &'a Graph,
+        index: &'a SegmentIndex,
+        ubodt: &'a Ubodt,
+        cfg: MatchConfig,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        if !ubodt.fits(g) {
+            return Err(Error::new(
+                ErrorKind::Mismatch,
+                format!(
+                    "the UBODT has {} nodes, the network {}: it belongs to another network",
+                    ubodt.n_nodes(),
+                    g.n_nodes()
+                ),
+            ));
+        }
+        Ok(Self {
+            g,
+            index,
+            ubodt,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &MatchConfig {
+        &self.cfg
+    }
+
+    /// Network distance from node `s` to node `t` through the UBODT, or (when `fallback`) an
+    /// on-the-fly bounded Dijkstra cached per source in `ws`.
+    fn node_dist(&self, s: u32, t: u32, fallback: bool, ws: &mut Workspace) -> Option<f64> {
+        if s == t {
+            return Some(0.0);
+        }
+        if let Some(r) = self.ubodt.get(s, t) {
+            return Some(r.dist);
+        }
+        if !fallback {
+            return None;
+        }
+        let settled = self.fallback_row(s, ws);
+        settled
+            .binary_search_by_key(&t, |r| r.0)
+            .ok()
+            .map(|i| settled[i].1)
+    }
+
+    fn fallback_row<'w>(&self, s: u32, ws: &'w mut Workspace) -> &'w Settled {
+        let g = self.g;
+        let bound = self.cfg.fallback_delta;
+        let Workspace {
+            dijkstra, fallback, ..
+        } = ws;
+        fallback.entry(s).or_insert_with(|| {
+            let dj = dijkstra.get_or_insert_with(|| Dijkstra::new(g.n_nodes()));
+            let mut out = Settled::new();
+            dj.run(g, s, bound, &mut out);
+            out.sort_unstable_by_key(|r| r.0);
+            out
+        })
+    }
+
+    /// Shortest-path distance between two candidates (infinite when not connected).
+    fn sp_dist(&self, a: &Candidate, b: &Candidate, fallback: bool, ws: &mut Workspace) -> f64 {
+        let g = self.g;
+        if a.edge == b.edge {
+            if a.offset <= b.offset {
+                return b.offset - a.offset;
+            }
+            if a.offset - b.offset <= self.cfg.reverse_tolerance {
+                return 0.0;
+            }
+        }
+        let rest = g.length_m()[a.edge as usize] - a.offset + b.offset;
+        match self.node_dist(g.v()[a.edge as usize], g.u()[b.edge as usize], fallback, ws) {
+            Some(d) => d + rest,
+            None => f64::INFINITY,
+        }
+    }
+
+    fn stays(&self, a: &Candidate, b: &Candidate) -> bool {
+        a.edge == b.edge
+            && (a.offset <= b.offset || a.offset - b.offset <= self.cfg.reverse_tolerance)
+    }
+
+    /// Append the path from the end of `a` to `b` (excluding `a`, including `b`). Returns
+    /// `false`, appending nothing, when no path is known.
+    fn connect(
+        &self,
+        a: &Candidate,
+        b: &Candidate,
+        ws: &mut Workspace,
+        out: &mut Vec<u32>,
+    ) -> bool {
+        let g = self.g;
+        let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
+        if self.ubodt.path(g, s, t, out) {
+            out.push(b.edge);
+            return true;
+        }
+        if self.cfg.fallback_delta <= 0.0 {
+            return false;
+        }
+        let row = self.fallback_row(s, ws);
+        let start = out.len();
+        let mut cur = t;
+        let us = g.u();
+        for _ in 0..=row.len() {
+            if cur == s {
+                out[start..].reverse();
+                out.push(b.edge);
+                return true;
+            }
+            match row.binary_search_by_key(&cur, |r| r.0) {
+                Ok(i) => {
+                    out.push(row[i].2);
+                    cur = us[row[i].2 as usize];
+                }
+                Err(_) => break,
+            }
+        }
+        out.truncate(start);
+        false
+    }
+
+    /// Match one trajectory. Never panics on bad input: such points are reported in `status`.
+    pub fn match_one(&self, traj: Trajectory<'_>, ws: &mut Workspace) -> MatchResult {
+        let n = traj.x.len().min(traj.y.len());
+        let n = traj.t.map_or(n, |t| n.min(t.len()));
+        let mut status = vec![PointStatus::Matched; n];
+        ws.states.clear();
+        ws.layer_off.clear();
+        ws.kept.clear();
+        ws.fallback.clear();
+        ws.layer_off.push(0);
+        let ln_norm = -0.5 / (self.cfg.gps_error * self.cfg.gps_error);
+        let mut last_t = f64::NEG_INFINITY;
+        for i in 0..n {
+            let p = [traj.x[i], traj.y[i]];
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                status[i] = PointStatus::BadCoordinate;
+                continue;
+            }
+            if let Some(t) = traj.t {
+                let ti = t[i];
+                if !ti.is_finite() || ti < last_t {
+                    status[i] = PointStatus::BadTime;
+                    continue;
+                }
+                if ti == last_t {
+                    status[i] = PointStatus::DuplicateTime;
+                    continue;
+                }
+                last_t = ti;
+            }
+            let cands = self.index.nearest(self.g, p, self.cfg.k, self.cfg.radius);
+            if cands.is_empty() {
+                status[i] = PointStatus::NoCandidate;
+                continue;
+            }
+            for c in cands {
+                let log_ep = ln_norm * c.dist * c.dist;
+                ws.states.push(State {
+                    c,
+                    log_ep,
+                    score: f64::NEG_INFINITY,
+                    prev: NO_PREV,
+                    tp: f64::NAN,
+                });
+            }
+            ws.layer_off.push(ws.states.len());
+            ws.kept.push(i as u32);
+        }
+
+        let mut pieces = Vec::new();
+        let n_layers = ws.kept.len();
+        if n_layers == 0 {
+            return MatchResult { pieces, status };
+        }
+        let mut piece_start = 0usize;
+        for s in ws.layer_off[0]..ws.layer_off[1] {
+            ws.states[s].score = ws.states[s].log_ep;
+        }
+        for j in 1..n_layers {
+            let end = self.update_layer(traj, j, ws);
+            if let Some(reason) = end {
+                pieces.extend(self.backtrack(piece_start, j - 1, reason, ws));
+                piece_start = j;
+                for s in ws.layer_off[j]..ws.layer_off[j + 1] {
+                    let st = &mut ws.states[s];
+                    st.score = st.log_ep;
+                    st.prev = NO_PREV;
+                    st.tp = f64::NAN;
+                }
+            }
+        }
+        pieces.extend(self.backtrack(piece_start, n_layers - 1, PieceEnd::End, ws));
+        MatchResult { pieces, status }
+    }
+
+    /// Viterbi step into layer `j`. Returns why the piece must end before `j`, if it must.
+    fn update_layer(&self, traj: Trajectory<'_>, j: usize, ws: &mut Workspace) -> Option<PieceEnd> {
+        let (ia, ib) = (ws.kept[j - 1] as usize, ws.kept[j] as usize);
+        let eu = ((traj.x[ib] - traj.x[ia]).powi(2) + (traj.y[ib] - traj.y[ia]).powi(2)).sqrt();
+        let max_sp = match traj.t {
+            Some(t) if self.cfg.max_speed > 0.0 => self.cfg.max_speed * (t[ib] - t[ia]),
+            _ => f64::INFINITY,
+        };
+        let (a0, a1) = (ws.layer_off[j - 1], ws.layer_off[j]);
+        let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
+        let mut reachable = false;
+        let mut connected = false;
+        for pass in 0..2 {
+            let fallback = pass == 1;
+            if fallback && (connected || self.cfg.fallback_delta <= self.ubodt.delta()) {
+                break;
+            }
+            for b in b0..b1 {
+                let cb = ws.states[b].c;
+                let log_ep = ws.states[b].log_ep;
+                let mut best = (f64::NEG_INFINITY, NO_PREV, f64::NAN);
+                for a in a0..a1 {
+                    let sa = ws.states[a];
+                    if sa.score == f64::NEG_INFINITY {
+                        continue;
+                    }
+                    let sp = self.sp_dist(&sa.c, &cb, fallback, ws);
+                    if !sp.is_finite() {
+                        continue;
+                    }
+                    reachable = true;
+                    if sp > max_sp {
+                        continue;
+                    }
+                    let tp = if eu >= sp { 1.0 } else { eu / sp };
+                    let score = sa.score + tp.ln() + log_ep;
+                    // `>=` as FMM: among equal scores the later predecessor wins.
+                    if score >= best.0 && score > f64::NEG_INFINITY {
+                        best = (score, a as u32, tp);
+                    }
+                }
+                let st = &mut ws.states[b];
+                st.score = best.0;
+                st.prev = best.1;
+                st.tp = best.2;
+                connected |= best.1 != NO_PREV;
+            }
+        }
+        if connected {
+            None
+        } else if reachable {
+            Some(PieceEnd::TooFast)
+        } else {
+            Some(PieceEnd::Unreachable)
+        }
+    }
+
+    /// The best state path through layers `first..=last`, cut into pieces with their `cpath`s.
+    fn backtrack(
+        &self,
+        first: usize,
+        last: usize,
+        end: PieceEnd,
+        ws: &mut Workspace,
+    ) -> Vec<Piece> {
+        let (l0, l1) = (ws.layer_off[last], ws.layer_off[last + 1]);
+        let mut best = l0;
+        for s in l0..l1 {
+            if ws.states[s].score > ws.states[best].score {
+                best = s;
+            }
+        }
+        let m = last - first + 1;
+        let mut chain = Vec::with_capacity(m);
+        let mut cur = best as u32;
+        for _ in 0..m {
+            chain.push(cur);
+            let p = ws.states[cur as usize].prev;
+            if p == NO_PREV {
+                break;
+            }
+            cur = p;
+        }
+        chain.reverse();
+        let first = last + 1 - chain.len();
+        let new_piece = || Piece {
+            points: Vec::new(),
+            opath: Vec::new(),
+            offset: Vec::new(),
+            dist: Vec::new(),
+            ep: Vec::new(),
+            tp: Vec::new(),
+            cpath: Vec::new(),
+            cpath_index: Vec::new(),
+            end,
+        };
+        let mut pieces = Vec::new();
+        let mut piece = new_piece();
+        let mut prev: Option<Candidate> = None;
+        for (i, &s) in chain.iter().enumerate() {
+            let st = ws.states[s as usize];
+            let mut tp = if i == 0 { f64::NAN } else { st.tp };
+            match prev {
+                None => piece.cpath.push(st.c.edge),
+                Some(a) if self.stays(&a, &st.c) => {}
+                Some(a) => {
+                    let mut seg = std::mem::take(&mut piece.cpath);
+                    let ok = self.connect(&a, &st.c, ws, &mut seg);
+                    piece.cpath = seg;
+                    if !ok {
+                        // Only a table inconsistent with its own distances gets here; a wrong
+                        // path is never emitted, the piece is cut instead.
+                        piece.end = PieceEnd::Unreachable;
+                        pieces.push(std::mem::replace(&mut piece, new_piece()));
+                        piece.cpath.push(st.c.edge);
+                        tp = f64::NAN;
+                    }
+                }
+            }
+            piece.points.push(ws.kept[first + i]);
+            piece.opath.push(st.c.edge);
+            piece.offset.push(st.c.offset);
+            piece.dist.push(st.c.dist);
+            piece.ep.push(st.log_ep.exp());
+            piece.tp.push(tp);
+            piece.cpath_index.push(piece.cpath.len() as u32 - 1);
+            prev = Some(st.c);
+        }
+        pieces.push(piece);
+        pieces
+    }
+
+    /// Match many trajectories: trajectory `i` is `offsets[i]..offsets[i + 1]` of the columns.
+    /// Runs on the current rayon pool; the result does not depend on the number of threads.
+    pub fn match_batch(
+        &self,
+        x: &[f64],
+        y: &[f64],
+        t: Option<&[f64]>,
+        offsets: &[usize],
+    ) -> Result<Vec<MatchResult>> {
+        let n = x.len();
+        if y.len() != n || t.is_some_and(|t| t.len() != n) {
+            return Err(Error::new(
+                ErrorKind::InvalidInput,
+                format!(
+                    "x, y and t must have the same length (got {}, {}, {})",
+                    n,
+                    y.len(),
+                    t.map_or(n, |t| t.len())
+                ),
+            ));
+        }
+        if offsets.first().is_some_and(|&o| o != 0)
+            || offsets.last().is_some_and(|&o| o != n)
+            || offsets.windows(2).any(|w| w[0] > w[1])
+        {
+            return Err(Error::new(
+                ErrorKind::InvalidInput,
+                "trajectory offsets must rise from 0 to the number of points",
+            ));
+        }
+        let n_traj = offsets.len().saturating_sub(1);
+        Ok((0..n_traj)
+            .into_par_iter()
+            .with_max_len(16)
+            .map_init(Workspace::default, |ws, i| {
+                let (a, b) = (offsets[i], offsets[i + 1]);
+                let traj = Trajectory {
+                    x: &x[a..b],
+                    y: &y[a..b],
+                    t: t.map(|t| &t[a..b]),
+                };
+                self.match_one(traj, ws)
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::GraphInput;
+
+    fn lattice(w: u32, h: u32, step: f64) -> Graph {
+        let mut u = Vec::new();
+        let mut v = Vec::new();
+        let mut xy = Vec::new();
+        let mut off = vec![0u32];
+        let mut len = Vec::new();
+        let pos = |n: u32| [(n % w) as f64 * step, (n / w) as f64 * step];
+        for i in 0..h {
+            for j in 0..w {
+                let a = i * w + j;
+                let mut add = |a: u32, b: u32| {
+                    for (s, t) in [(a, b), (b, a)] {
+                        u.push(s);
+                        v.push(t);
+                        xy.push(pos(s));
+                        xy.push(pos(t));
+                        off.push(xy.len() as u32);
+                        len.push(step);
+                    }
+                };
+                if j + 1 < w {
+                    add(a, a + 1);
+                }
+                if i + 1 < h {
+                    add(a, a + w);
+                }
+            }
+        }
+        Graph::new(GraphInput {
+            n_nodes: w * h,
+            u,
+            v,
+            length_m: len,
+            geom_offsets: off,
+            xy,
+            drop_uturns: false,
+        })
+        .unwrap()
+    }
+
+    struct Fix {
+        g: Graph,
+        idx: SegmentIndex,
+        ub: Ubodt,
+    }
+
+    fn fix(delta: f64) -> Fix {
+        let g = lattice(8, 8, 100.0);
+        let idx = SegmentIndex::new(&g);
+        let ub = Ubodt::build(&g, delta, "lattice").unwrap();
+        Fix { g, idx, ub }
+    }
+
+    fn cfg() -> MatchConfig {
+        MatchConfig {
+            k: 4,
+            radius: 40.0,
+            gps_error: 10.0,
+            ..Default::default()
+        }
+    }
+
+    fn edge(g: &Graph, a: u32, b: u32) -> u32 {
+        *g.out_segments(a)
+            .iter()
+            .find(|&&e| g.v()[e as usize] == b)
+            .unwrap()
+    }
+
+    fn assert_connected(g: &Graph, r: &MatchResult) {
+        for p in &r.pieces {
+            for w in p.cpath.windows(2) {
+                assert!(g.is_successor(w[0], w[1]), "{:?} not connected", p.cpath);
+            }
+            for (i, &ci) in p.cpath_index.iter().enumerate() {
+                assert_eq!(p.cpath[ci as usize], p.opath[i]);
+            }
+            assert!(p.cpath_index.windows(2).all(|w| w[0] <= w[1]));
+        }
+    }
+
+    #[test]
+    fn straight_drive_along_a_street() {
+        let f = fix(1000.0);
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        // Drive east along y = 103 (3 m off the row y=100) from x=15 to x=330. (A point right at
+        // an intersection ties 8 segments at 3 m, and k=4 may then leave the true ones out.)
+        let x: Vec<f64> = (0..10).map(|i| 15.0 + 35.0 * i as f64).collect();
+        let y = vec![103.0; 10];
+        let mut ws = Workspace::default();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces.len(), 1);
+        let want: Vec<u32> = (8..12).map(|a| edge(&f.g, a, a + 1)).collect();
+        assert_eq!(r.pieces[0].cpath, want);
+        assert!(r.status.iter().all(|&s| s == PointStatus::Matched));
+        assert_connected(&f.g, &r);
+    }
+
+    #[test]
+    fn turn_through_unobserved_segments() {
+        let f = fix(1000.0);
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        // From segment 0->1 to segment 17->25 (two corners apart): path 0->1->9->17->25.
+        let x = [50.0, 100.0 + 2.0, 103.0];
+        let y = [2.0, 150.0, 250.0];
+        let mut ws = Workspace::default();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        let want = vec![
+            edge(&f.g, 0, 1),
+            edge(&f.g, 1, 9),
+            edge(&f.g, 9, 17),
+            edge(&f.g, 17, 25),
+        ];
+        assert_eq!(r.pieces[0].cpath, want);
+        assert_eq!(r.pieces[0].cpath_index, vec![0, 2, 3]);
+        assert_connected(&f.g, &r);
+    }
+
+    #[test]
+    fn bad_points_are_skipped_and_reported() {
+        let f = fix(1000.0);
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let x = [20.0, f64::NAN, 60.0, 5000.0, 100.0, 140.0, 180.0];
+        let y = [1.0, 1.0, 1.0, 5000.0, 1.0, 1.0, 1.0];
+        let t = [0.0, 1.0, 2.0, 3.0, 4.0, 3.5, 4.0];
+        let mut ws = Workspace::default();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: Some(&t),
+            },
+            &mut ws,
+        );
+        use PointStatus::*;
+        assert_eq!(
+            r.status,
+            vec![
+                Matched,
+                BadCoordinate,
+                Matched,
+                NoCandidate,
+                Matched,
+                BadTime,
+                DuplicateTime
+            ]
+        );
+        assert_eq!(r.pieces.len(), 1);
+        assert_eq!(r.pieces[0].points, vec![0, 2, 4]);
+        assert_connected(&f.g, &r);
+        // Empty, one point, mismatched lengths: no panic.
+        assert!(m
+            .match_one(
+                Trajectory {
+                    x: &[],
+                    y: &[],
+                    t: None
+                },
+                &mut ws
+            )
+            .pieces
+            .is_empty());
+        let r = m.match_one(
+            Trajectory {
+                x: &[20.0],
+                y: &[1.0],
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
+        let r = m.match_one(
+            Trajectory {
+                x: &[20.0, 30.0],
+                y: &[1.0],
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.status.len(), 1);
+    }
+
+    #[test]
+    fn a_gap_beyond_delta_splits_and_fallback_joins() {
+        let f = fix(250.0);
+        let x = [20.0, 60.0, 650.0, 690.0];
+        let y = [1.0, 1.0, 1.0, 1.0];
+        let mut ws = Workspace::default();
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces.len(), 2);
+        assert_eq!(r.pieces[0].end, PieceEnd::Unreachable);
+        assert_eq!(r.pieces[0].points, vec![0, 1]);
+        assert_eq!(r.pieces[1].points, vec![2, 3]);
+        assert_connected(&f.g, &r);
+
+        let c = MatchConfig {
+            fallback_delta: 2000.0,
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces.len(), 1);
+        let want: Vec<u32> = (0..7).map(|a| edge(&f.g, a, a + 1)).collect();
+        assert_eq!(r.pieces[0].cpath, want);
+        assert_connected(&f.g, &r);
+    }
+
+    #[test]
+    fn speed_bound_splits() {
+        let f = fix(1000.0);
+        let x = [20.0, 60.0, 450.0, 490.0];
+        let y = [1.0, 1.0, 1.0, 1.0];
+        let t = [0.0, 1.0, 2.0, 3.0];
+        let c = MatchConfig {
+            max_speed: 50.0,
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+        let mut ws = Workspace::default();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: Some(&t),
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces.len(), 2);
+        assert_eq!(r.pieces[0].end, PieceEnd::TooFast);
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces.len(), 1);
+    }
+
+    #[test]
+    fn reverse_tolerance_keeps_a_small_backward_jitter_on_the_segment() {
+        let f = fix(1000.0);
+        let x = [20.0, 60.0, 55.0, 90.0];
+        let y = [1.0, 1.0, 1.0, 1.0];
+        let tol = MatchConfig {
+            reverse_tolerance: 10.0,
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, tol).unwrap();
+        let mut ws = Workspace::default();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_eq!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let r = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        assert_ne!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
+        assert_connected(&f.g, &r);
+    }
+
+    #[test]
+    fn batch_is_thread_count_invariant() {
+        let f = fix(600.0);
+        let mut s = 7u64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 100_000) as f64 / 100_000.0
+        };
+        let (mut x, mut y, mut off) = (Vec::new(), Vec::new(), vec![0usize]);
+        for _ in 0..60 {
+            let n = (rnd() * 12.0) as usize;
+            let (mut px, mut py) = (rnd() * 700.0, rnd() * 700.0);
+            for _ in 0..n {
+                px += rnd() * 60.0 - 30.0;
+                py += rnd() * 60.0 - 30.0;
+                x.push(px);
+                y.push(py);
+            }
+            off.push(x.len());
+        }
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let p1 = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let p3 = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let a = p1.install(|| m.match_batch(&x, &y, None, &off).unwrap());
+        let b = p3.install(|| m.match_batch(&x, &y, None, &off).unwrap());
+        assert_eq!(format!("{a:?}"), format!("{b:?}"));
+        for r in &a {
+            assert_connected(&f.g, r);
+        }
+        assert!(m.match_batch(&x, &y[1..], None, &off).is_err());
+        assert!(m.match_batch(&x, &y, None, &[0, 5]).is_err());
+    }
+
+    #[test]
+    fn config_and_mismatch_errors() {
+        let f = fix(100.0);
+        for c in [
+            MatchConfig { k: 0, ..cfg() },
+            MatchConfig {
+                radius: f64::NAN,
+                ..cfg()
+            },
+            MatchConfig {
+                gps_error: 0.0,
+                ..cfg()
+            },
+            MatchConfig {
+                reverse_tolerance: -1.0,
+                ..cfg()
+            },
+        ] {
+            assert!(Matcher::new(&f.g, &f.idx, &f.ub, c).is_err());
+        }
+        let other = lattice(3, 3, 10.0);
+        let ub = Ubodt::build(&other, 10.0, "o").unwrap();
+        let e = Matcher::new(&f.g, &f.idx, &ub, cfg()).err().unwrap();
+        assert_eq!(e.kind, ErrorKind::Mismatch);
+    }
+}
