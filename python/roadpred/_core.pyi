@@ -1,5 +1,9 @@
 """Type stub of the Rust extension module (checked with mypy.stubtest in the test command)."""
 
+import os
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -40,3 +44,49 @@ class Network:
         npt.NDArray[np.float64],
         npt.NDArray[np.float64],
     ]: ...
+
+class Ubodt:
+    """Upper-bounded origin-destination table: shortest paths between intersections."""
+
+    @staticmethod
+    def build(network: Network, *, delta: float, fingerprint: str, threads: int = 0) -> Ubodt: ...
+    @staticmethod
+    def load(
+        network: Network,
+        path: str | os.PathLike[str],
+        *,
+        fingerprint: str | None = None,
+        delta: float | None = None,
+    ) -> Ubodt: ...
+    def save(self, path: str | os.PathLike[str]) -> None: ...
+    @property
+    def delta(self) -> float: ...
+    @property
+    def fingerprint(self) -> str: ...
+    @property
+    def n_rows(self) -> int: ...
+    @property
+    def n_nodes(self) -> int: ...
+    @property
+    def memory_bytes(self) -> int: ...
+    def get(self, source: int, target: int) -> tuple[float, int] | None: ...
+    def path(self, network: Network, source: int, target: int) -> list[int] | None: ...
+
+def match_batch(
+    network: Network,
+    ubodt: Ubodt,
+    x: npt.NDArray[np.float64],
+    y: npt.NDArray[np.float64],
+    offsets: npt.NDArray[np.uint64],
+    t: npt.NDArray[np.float64] | None = None,
+    *,
+    k: int = 8,
+    radius: float = 300.0,
+    gps_error: float = 50.0,
+    reverse_tolerance: float = 0.0,
+    max_speed: float = 0.0,
+    fallback_delta: float = 0.0,
+    threads: int = 0,
+    progress: Callable[[int], object] | None = None,
+    chunk: int = 4096,
+) -> dict[str, npt.NDArray[Any]]: ...

@@ -14,6 +14,8 @@ use roadpred_core::graph::{Graph, GraphInput};
 use roadpred_core::spatial::SegmentIndex;
 use roadpred_core::{Error, ErrorKind};
 
+mod matching;
+
 /// The one conversion of core errors into Python exceptions.
 struct CoreError(Error);
 
@@ -155,7 +157,7 @@ impl Network {
                 y.len()
             )));
         }
-        if !(radius >= 0.0) {
+        if radius.is_nan() || radius < 0.0 {
             return Err(PyValueError::new_err(format!(
                 "radius must be a non-negative number, got {radius}"
             )));
@@ -199,5 +201,6 @@ impl Network {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<Network>()?;
+    matching::register(m)?;
     Ok(())
 }

@@ -1,0 +1,281 @@
+//! Binding of the UBODT and the FMM matcher: an opaque `Ubodt` handle and one batch call that
+//! takes flat numpy columns and returns flat numpy columns (CSR offsets for ragged data).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use numpy::{IntoPyArray, PyReadonlyArray1};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use roadpred_core::fmm::{MatchConfig, MatchResult, Matcher};
+use roadpred_core::ubodt::Ubodt as CoreUbodt;
+use roadpred_core::{Error, ErrorKind};
+
+use crate::{CoreError, Network};
+
+fn pool(threads: usize) -> PyResult<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| PyValueError::new_err(format!("cannot start {threads} threads: {e}")))
+}
+
+/// An upper-bounded origin-destination table of shortest paths between intersections.
+#[pyclass(frozen, module = "roadpred._core")]
+pub struct Ubodt {
+    inner: Arc<CoreUbodt>,
+}
+
+#[pymethods]
+impl Ubodt {
+    /// Build the table for `network` with a bounded Dijkstra from every node.
+    #[staticmethod]
+    #[pyo3(signature = (network, *, delta, fingerprint, threads = 0))]
+    fn build(
+        py: Python<'_>,
+        network: &Network,
+        delta: f64,
+        fingerprint: &str,
+        threads: usize,
+    ) -> PyResult<Self> {
+        let g = network.graph().clone();
+        let fp = fingerprint.to_owned();
+        let pool = pool(threads)?;
+        let ub = py
+            .allow_threads(move || pool.install(|| CoreUbodt::build(&g, delta, &fp)))
+            .map_err(CoreError)?;
+        Ok(Self {
+            inner: Arc::new(ub),
+        })
+    }
+
+    /// Read a table saved by `save`, checked against `network` (and the fingerprint and delta
+    /// when given).
+    #[staticmethod]
+    #[pyo3(signature = (network, path, *, fingerprint = None, delta = None))]
+    fn load(
+        py: Python<'_>,
+        network: &Network,
+        path: PathBuf,
+        fingerprint: Option<String>,
+        delta: Option<f64>,
+    ) -> PyResult<Self> {
+        let g = network.graph().clone();
+        let ub = py
+            .allow_threads(move || CoreUbodt::load(&path, &g, fingerprint.as_deref(), delta))
+            .map_err(CoreError)?;
+        Ok(Self {
+            inner: Arc::new(ub),
+        })
+    }
+
+    /// Write the table to `path` (not atomic by itself: write to a temporary path and rename).
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        let ub = self.inner.clone();
+        py.allow_threads(move || ub.save(&path)).map_err(CoreError)?;
+        Ok(())
+    }
+
+    #[getter]
+    fn delta(&self) -> f64 {
+        self.inner.delta()
+    }
+    #[getter]
+    fn fingerprint(&self) -> String {
+        self.inner.fingerprint().to_owned()
+    }
+    #[getter]
+    fn n_rows(&self) -> usize {
+        self.inner.n_rows()
+    }
+    #[getter]
+    fn n_nodes(&self) -> usize {
+        self.inner.n_nodes()
+    }
+    #[getter]
+    fn memory_bytes(&self) -> usize {
+        self.inner.memory_bytes()
+    }
+
+    /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta.
+    fn get(&self, source: u32, target: u32) -> Option<(f64, u32)> {
+        self.inner.get(source, target).map(|r| (r.dist, r.prev_edge))
+    }
+
+    /// Dense segment indices of the shortest path from node `source` to node `target`, or None.
+    fn path(&self, network: &Network, source: u32, target: u32) -> PyResult<Option<Vec<u32>>> {
+        let g = network.graph();
+        if !self.inner.fits(g) {
+            return Err(CoreError(Error::new(
+                ErrorKind::Mismatch,
+                "this UBODT belongs to another network",
+            ))
+            .into());
+        }
+        let mut out = Vec::new();
+        Ok(self.inner.path(g, source, target, &mut out).then_some(out))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Ubodt(n_nodes={}, n_rows={}, delta={}, fingerprint={:?})",
+            self.inner.n_nodes(),
+            self.inner.n_rows(),
+            self.inner.delta(),
+            self.inner.fingerprint()
+        )
+    }
+}
+
+#[derive(Default)]
+struct Columns {
+    piece_trip: Vec<u32>,
+    piece_end: Vec<u8>,
+    piece_point_offsets: Vec<u64>,
+    piece_cpath_offsets: Vec<u64>,
+    point_index: Vec<u32>,
+    opath: Vec<u32>,
+    offset: Vec<f64>,
+    dist: Vec<f64>,
+    ep: Vec<f64>,
+    tp: Vec<f64>,
+    cpath_index: Vec<u32>,
+    cpath: Vec<u32>,
+    status: Vec<u8>,
+}
+
+impl Columns {
+    fn push(&mut self, trip: u32, r: MatchResult) {
+        self.status.extend(r.status.iter().map(|&s| s as u8));
+        for p in r.pieces {
+            self.piece_trip.push(trip);
+            self.piece_end.push(p.end as u8);
+            self.point_index.extend_from_slice(&p.points);
+            self.opath.extend_from_slice(&p.opath);
+            self.offset.extend_from_slice(&p.offset);
+            self.dist.extend_from_slice(&p.dist);
+            self.ep.extend_from_slice(&p.ep);
+            self.tp.extend_from_slice(&p.tp);
+            self.cpath_index.extend_from_slice(&p.cpath_index);
+            self.cpath.extend_from_slice(&p.cpath);
+            self.piece_point_offsets.push(self.opath.len() as u64);
+            self.piece_cpath_offsets.push(self.cpath.len() as u64);
+        }
+    }
+}
+
+/// Match a batch of trajectories (trajectory `i` is `offsets[i]:offsets[i + 1]` of the
+/// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
+#[pyfunction]
+#[pyo3(signature = (
+    network, ubodt, x, y, offsets, t = None, *, k = 8, radius = 300.0, gps_error = 50.0,
+    reverse_tolerance = 0.0, max_speed = 0.0, fallback_delta = 0.0, threads = 0,
+    progress = None, chunk = 4096
+))]
+#[allow(clippy::too_many_arguments)]
+fn match_batch<'py>(
+    py: Python<'py>,
+    network: &Network,
+    ubodt: &Ubodt,
+    x: PyReadonlyArray1<'py, f64>,
+    y: PyReadonlyArray1<'py, f64>,
+    offsets: PyReadonlyArray1<'py, u64>,
+    t: Option<PyReadonlyArray1<'py, f64>>,
+    k: usize,
+    radius: f64,
+    gps_error: f64,
+    reverse_tolerance: f64,
+    max_speed: f64,
+    fallback_delta: f64,
+    threads: usize,
+    progress: Option<Bound<'py, PyAny>>,
+    chunk: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let cfg = MatchConfig {
+        k,
+        radius,
+        gps_error,
+        reverse_tolerance,
+        max_speed,
+        fallback_delta,
+    };
+    let (g, idx, ub) = (
+        network.graph().clone(),
+        network.index().clone(),
+        ubodt.inner.clone(),
+    );
+    let matcher = Matcher::new(&g, &idx, &ub, cfg).map_err(CoreError)?;
+    let x = x.as_slice()?;
+    let y = y.as_slice()?;
+    let t = match &t {
+        Some(t) => Some(t.as_slice()?),
+        None => None,
+    };
+    let offsets: Vec<usize> = offsets.as_slice()?.iter().map(|&o| o as usize).collect();
+    // Validate the whole batch once, before the first chunk runs.
+    if y.len() != x.len() || t.is_some_and(|t| t.len() != x.len()) {
+        return Err(PyValueError::new_err(format!(
+            "x, y and t must have the same length (got {}, {}, {})",
+            x.len(),
+            y.len(),
+            t.map_or(x.len(), |t| t.len())
+        )));
+    }
+    if offsets.first().is_some_and(|&o| o != 0)
+        || offsets.last().is_some_and(|&o| o != x.len())
+        || offsets.windows(2).any(|w| w[0] > w[1])
+    {
+        return Err(PyValueError::new_err(
+            "offsets must rise from 0 to the number of points (one entry per trip + 1)",
+        ));
+    }
+    let pool = pool(threads)?;
+    let n_traj = offsets.len().saturating_sub(1);
+    let chunk = chunk.max(1);
+    let mut cols = Columns {
+        piece_point_offsets: vec![0],
+        piece_cpath_offsets: vec![0],
+        ..Default::default()
+    };
+    let mut start = 0;
+    while start < n_traj {
+        let end = (start + chunk).min(n_traj);
+        let (a, b) = (offsets[start], offsets[end]);
+        let sub: Vec<usize> = offsets[start..=end].iter().map(|&o| o - a).collect();
+        let (xs, ys, ts) = (&x[a..b], &y[a..b], t.map(|t| &t[a..b]));
+        let results = py
+            .allow_threads(|| pool.install(|| matcher.match_batch(xs, ys, ts, &sub)))
+            .map_err(CoreError)?;
+        for (i, r) in results.into_iter().enumerate() {
+            cols.push((start + i) as u32, r);
+        }
+        start = end;
+        if let Some(cb) = &progress {
+            cb.call1((end,))?;
+        }
+        py.check_signals()?;
+    }
+    let d = PyDict::new(py);
+    d.set_item("piece_trip", cols.piece_trip.into_pyarray(py))?;
+    d.set_item("piece_end", cols.piece_end.into_pyarray(py))?;
+    d.set_item("piece_point_offsets", cols.piece_point_offsets.into_pyarray(py))?;
+    d.set_item("piece_cpath_offsets", cols.piece_cpath_offsets.into_pyarray(py))?;
+    d.set_item("point_index", cols.point_index.into_pyarray(py))?;
+    d.set_item("opath", cols.opath.into_pyarray(py))?;
+    d.set_item("offset", cols.offset.into_pyarray(py))?;
+    d.set_item("dist", cols.dist.into_pyarray(py))?;
+    d.set_item("ep", cols.ep.into_pyarray(py))?;
+    d.set_item("tp", cols.tp.into_pyarray(py))?;
+    d.set_item("cpath_index", cols.cpath_index.into_pyarray(py))?;
+    d.set_item("cpath", cols.cpath.into_pyarray(py))?;
+    d.set_item("status", cols.status.into_pyarray(py))?;
+    Ok(d)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Ubodt>()?;
+    m.add_function(wrap_pyfunction!(match_batch, m)?)?;
+    Ok(())
+}
