@@ -77,5 +77,7 @@ def lattice(w: int, h: int, step: float) -> TableNet:
                 for s, t in ((a, b), (b, a)):
                     src.append(s)
                     dst.append(t)
-                    lines.append([[(s % w) * step, (s // w) * step], [(t % w) * step, (t // w) * step]])
+                    lines.append(
+                        [[(s % w) * step, (s // w) * step], [(t % w) * step, (t // w) * step]]
+                    )
     return TableNet(np.arange(1, len(src) + 1), src, dst, lines)

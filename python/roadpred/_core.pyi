@@ -2,7 +2,7 @@
 
 import os
 from collections.abc import Callable
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 import numpy.typing as npt
@@ -45,6 +45,7 @@ class Network:
         npt.NDArray[np.float64],
     ]: ...
 
+@final
 class Ubodt:
     """Upper-bounded origin-destination table: shortest paths between intersections."""
 

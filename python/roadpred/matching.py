@@ -129,7 +129,9 @@ class MatchConfig:
 def build_ubodt(net: NetworkLike, *, delta_m: float, threads: int = 0) -> _core.Ubodt:
     """Build the UBODT of ``net`` (bounded Dijkstra from every intersection)."""
     check(delta_m > 0 and np.isfinite(delta_m), "delta_m", delta_m, "> 0")
-    return _core.Ubodt.build(net.core, delta=float(delta_m), fingerprint=net.fingerprint, threads=threads)
+    return _core.Ubodt.build(
+        net.core, delta=float(delta_m), fingerprint=net.fingerprint, threads=threads
+    )
 
 
 def save_ubodt(ubodt: _core.Ubodt, path: str | Path) -> Path:
@@ -244,7 +246,7 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
     ts = pd.to_datetime(col, utc=True, errors="coerce")
     secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
-    return secs.to_numpy(dtype=np.float64, na_value=np.nan)
+    return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
 
 
 @dataclasses.dataclass
@@ -261,7 +263,9 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
     df = trips if isinstance(trips, pd.DataFrame) else pd.DataFrame(dict(trips))
     idc = _pick(df, _ID_COLS)
     if idc is None:
-        raise MatchError(f"trips need a trip id column ({'/'.join(_ID_COLS)}); got {list(df.columns)}")
+        raise MatchError(
+            f"trips need a trip id column ({'/'.join(_ID_COLS)}); got {list(df.columns)}"
+        )
     lon, lat = _pick(df, ("lon", "longitude", "lng")), _pick(df, ("lat", "latitude"))
     xc, yc = _pick(df, ("x",)), _pick(df, ("y",))
     if lon and lat:

@@ -1,0 +1,347 @@
+"""Map matching: FMM's toy example, connectivity, property tests, bad input, UBODT files."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from roadpred._errors import ConfigError, MatchError
+from roadpred.matching import (
+    POINT_STATUS,
+    MatchConfig,
+    MatchResult,
+    build_ubodt,
+    load_ubodt,
+    match_trips,
+    read_trips,
+    save_ubodt,
+    ubodt_cached,
+)
+from tests._matchnet import SHARED, TableNet, lattice, toy_network
+
+TOY = SHARED / "fmm_example_data" / "toy_network"
+TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3)
+TOY_EXPECTED = {1: [2, 5, 13, 14, 23], 2: [25, 4, 3, 5, 17, 19], 3: [8, 11, 13, 18, 20, 24]}
+
+
+def needs_toy() -> None:
+    if not (TOY / "edges.shp").exists():
+        pytest.skip("shared FMM toy data not available")
+
+
+@functools.cache
+def toy() -> TableNet:
+    needs_toy()
+    return toy_network()
+
+
+@functools.cache
+def grid() -> TableNet:
+    return lattice(7, 7, 100.0)
+
+
+def assert_connected(net: TableNet, res: MatchResult) -> None:
+    for p in res:
+        idx = net.index_of(p.cpath)
+        for a, b in itertools.pairwise(idx):
+            assert b in net.successors(int(a)), f"trip {p.trip_id}: {p.cpath} is not connected"
+        # Each point's segment sits at its cpath index, in order.
+        assert (p.cpath[p.cpath_index] == p.opath).all()
+        assert (np.diff(p.cpath_index.astype(np.int64)) >= 0).all()
+
+
+# ------------------------------------------------------------------------- FMM's toy example
+
+
+@pytest.mark.parametrize("name", ["trips.csv", "gps.csv", "gps_timestamps.csv"])
+def test_toy_example_reproduces_fmm(name: str) -> None:
+    net = toy()
+    res = match_trips(net, read_trips(TOY / name), TOY_CFG)
+    got = {int(p.trip_id): p.cpath.tolist() for p in res}
+    assert got == TOY_EXPECTED
+    assert all(p.status == "end" for p in res)
+    assert_connected(net, res)
+    s = res.summary()
+    assert (s["points"], s["matched"], s["skipped"], s["splits"]) == (17, 17, 0, 0)
+
+
+def test_toy_expected_file_agrees() -> None:
+    needs_toy()
+    mr = pd.read_csv(TOY / "mr.txt", sep=";")
+    want = {int(r.id): [int(x) for x in r.cpath.split(",")] for r in mr.itertuples()}
+    assert want == TOY_EXPECTED
+
+
+def test_toy_parquet_output(tmp_path: Path) -> None:
+    net = toy()
+    res = match_trips(net, read_trips(TOY / "gps.csv"), TOY_CFG)
+    out = res.to_parquet(tmp_path / "m.parquet")
+    tab = pq.read_table(out).to_pandas()
+    assert list(tab.columns[:7]) == [
+        "trip_id",
+        "piece",
+        "cpath",
+        "opath",
+        "point_index",
+        "cpath_index",
+        "offsets",
+    ]
+    assert {int(r.trip_id): list(r.cpath) for r in tab.itertuples()} == TOY_EXPECTED
+    assert (tab["piece"] == 0).all()
+    assert tab["distances"].map(len).sum() == 17
+
+
+# ------------------------------------------------------------------------- property tests
+
+
+@st.composite
+def paths(draw: Any) -> list[int]:
+    """A random drive of 1..8 segments on the lattice without immediate U-turns (dense idx)."""
+    net = grid()
+    cur = draw(st.integers(0, net.n_segments - 1))
+    out = [cur]
+    for _ in range(draw(st.integers(0, 7))):
+        nxt = [int(b) for b in net.successors(cur) if net.v_idx[b] != net.u_idx[cur]]
+        cur = draw(st.sampled_from(nxt))
+        out.append(cur)
+    return out
+
+
+def sample(net: TableNet, path: list[int], fracs: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    xs, ys = [], []
+    for e in path:
+        a, b = net.xy[net.geom_offsets[e]], net.xy[net.geom_offsets[e + 1] - 1]
+        for f in fracs:
+            xs.append(a[0] + f * (b[0] - a[0]))
+            ys.append(a[1] + f * (b[1] - a[1]))
+    return np.array(xs), np.array(ys)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(path=paths(), fracs=st.sampled_from([[0.25, 0.75], [0.2, 0.5, 0.8], [0.4, 0.6]]))
+def test_zero_noise_trace_matches_back_to_its_path(path: list[int], fracs: list[float]) -> None:
+    net = grid()
+    x, y = sample(net, path, fracs)
+    trips = {"trip_id": np.zeros(len(x), dtype=np.int64), "x": x, "y": y}
+    res = match_trips(
+        net, trips, MatchConfig(k=8, radius_m=30, gps_error_m=5, delta_m=1500), ubodt=grid_ubodt()
+    )
+    assert len(res) == 1
+    (p,) = res
+    assert p.cpath.tolist() == net.edge_id[path].tolist()
+    assert_connected(net, res)
+
+
+@functools.cache
+def grid_ubodt() -> Any:
+    return build_ubodt(grid(), delta_m=1500)
+
+
+def noisy_trips(n: int, seed: int) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    net = grid()
+    rows = []
+    for trip in range(n):
+        cur = int(rng.integers(net.n_segments))
+        path = [cur]
+        for _ in range(int(rng.integers(1, 10))):
+            cur = int(rng.choice(net.successors(cur)))
+            path.append(cur)
+        x, y = sample(net, path, [0.3, 0.7])
+        x = x + rng.normal(0, 8, len(x))
+        y = y + rng.normal(0, 8, len(y))
+        rows.append(pd.DataFrame({"trip_id": trip, "x": x, "y": y, "t": np.arange(len(x)) * 5.0}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def test_every_cpath_is_connected_on_noisy_traces() -> None:
+    net = grid()
+    res = match_trips(net, noisy_trips(80, 1), MatchConfig(radius_m=60, gps_error_m=10))
+    assert res.summary()["matched"] == res.summary()["points"]
+    assert_connected(net, res)
+
+
+def test_results_do_not_depend_on_thread_count() -> None:
+    net = grid()
+    trips = noisy_trips(120, 2)
+    cfg1 = MatchConfig(radius_m=60, gps_error_m=10, threads=1)
+    cfg2 = MatchConfig(radius_m=60, gps_error_m=10, threads=2)
+    a = match_trips(net, trips, cfg1, ubodt=grid_ubodt())
+    b = match_trips(net, trips, cfg2, ubodt=grid_ubodt())
+    assert a.raw.keys() == b.raw.keys()
+    for k in a.raw:
+        np.testing.assert_array_equal(a.raw[k], b.raw[k], err_msg=k)
+    u1 = build_ubodt(net, delta_m=800, threads=1)
+    u2 = build_ubodt(net, delta_m=800, threads=2)
+    for s in range(0, 49, 7):
+        for t in range(49):
+            assert u1.get(s, t) == u2.get(s, t)
+
+
+# ------------------------------------------------------------------------- bad input
+
+
+def test_bad_points_are_skipped_and_reported() -> None:
+    net = grid()
+    trips = pd.DataFrame(
+        {
+            "trip_id": ["a"] * 7 + ["one"] + ["far"] * 2,
+            "x": [20, np.nan, 60, 80, 90, 95, 1e9, 150, 5e4, 5e4],
+            "y": [1, 1, 1, 1, np.inf, 1, 1, 1, 5e4, 5e4],
+            "t": [0, 1, 2, 2, 3, 1, 5, 0, 0, 1],
+        }
+    )
+    res = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5))
+    names = [POINT_STATUS[s] for s in res.status]
+    assert names == [
+        "matched",
+        "bad_coordinate",
+        "matched",
+        "duplicate_time",
+        "bad_coordinate",
+        "bad_time",
+        "no_candidate",
+        "matched",
+        "no_candidate",
+        "no_candidate",
+    ]
+    s = res.summary()
+    assert (s["points"], s["matched"], s["skipped"], s["trips_matched"]) == (10, 3, 7, 2)
+    a, one = list(res)
+    assert (a.trip_id, a.points.tolist()) == ("a", [0, 2])
+    assert (one.trip_id, len(one.cpath)) == ("one", 1)
+
+
+def test_empty_input_and_missing_columns() -> None:
+    net = grid()
+    empty = pd.DataFrame({"trip_id": [], "x": [], "y": []})
+    res = match_trips(net, empty)
+    assert len(res) == 0 and res.summary()["points"] == 0
+    assert res.to_arrow().num_rows == 0
+    with pytest.raises(MatchError, match="trip id"):
+        match_trips(net, pd.DataFrame({"x": [1.0], "y": [2.0]}))
+    with pytest.raises(MatchError, match="lon/lat or x/y"):
+        match_trips(net, pd.DataFrame({"trip_id": [1], "a": [1.0]}))
+    with pytest.raises(MatchError, match="planar"):
+        match_trips(net, pd.DataFrame({"trip_id": [1], "lon": [1.0], "lat": [2.0]}))
+
+
+def test_unsorted_trips_and_datetimes() -> None:
+    net = grid()
+    t0 = pd.Timestamp("2024-01-01 08:00:00")
+    trips = pd.DataFrame(
+        {
+            "trip_id": [7, 8, 7, 8, 7],
+            "x": [20.0, 400.0, 50.0, 440.0, 80.0],
+            "y": [1.0, 301.0, 1.0, 301.0, 1.0],
+            "timestamp": [t0 + pd.Timedelta(seconds=s) for s in (0, 0, 5, 5, 10)],
+        }
+    )
+    res = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5))
+    assert res.trip_ids.tolist() == [7, 8]
+    assert res.input_row.tolist() == [0, 2, 4, 1, 3]
+    assert res.summary()["matched"] == 5
+    assert [p.points.tolist() for p in res] == [[0, 1, 2], [0, 1]]
+
+
+def test_a_gap_splits_into_pieces_and_fallback_joins() -> None:
+    net = grid()
+    trips = {"trip_id": [1] * 4, "x": [20.0, 60.0, 550.0, 590.0], "y": [1.0] * 4}
+    cfg = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200)
+    res = match_trips(net, trips, cfg)
+    assert [p.status for p in res] == ["unreachable", "end"]
+    assert [p.piece for p in res] == [0, 1]
+    assert res.summary()["splits"] == 1
+    joined = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fallback_delta_m=2000)
+    res = match_trips(net, trips, joined)
+    assert len(res) == 1
+    assert len(next(iter(res)).cpath) == 6
+    assert_connected(net, res)
+
+
+def test_speed_bound_splits() -> None:
+    net = grid()
+    trips = {"trip_id": [1] * 3, "x": [20.0, 60.0, 560.0], "y": [1.0] * 3, "t": [0.0, 1.0, 2.0]}
+    res = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5, max_speed_kmh=200))
+    assert [p.status for p in res] == ["too_fast", "end"]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("k", 0),
+        ("radius_m", -1.0),
+        ("gps_error_m", 0.0),
+        ("delta_m", float("nan")),
+        ("reverse_tolerance", -1.0),
+        ("threads", -1),
+        ("fallback_delta_m", 100.0),
+    ],
+)
+def test_config_validation(field: str, value: Any) -> None:
+    cfg = MatchConfig(**{field: value})
+    with pytest.raises(ConfigError, match=field):
+        cfg.validate()
+
+
+# ------------------------------------------------------------------------- UBODT files
+
+
+def test_ubodt_round_trip_and_errors(tmp_path: Path) -> None:
+    net = grid()
+    ub = build_ubodt(net, delta_m=500)
+    assert ub.fingerprint == net.fingerprint and ub.delta == 500
+    f = save_ubodt(ub, tmp_path / "u.bin")
+    back = load_ubodt(net, f, delta_m=500)
+    assert back.n_rows == ub.n_rows
+    for s in range(0, 49, 5):
+        for t in range(49):
+            assert back.get(s, t) == ub.get(s, t)
+    path = back.path(net.core, 0, 3)
+    assert path is not None and len(path) == 3
+
+    with pytest.raises(MatchError, match="delta"):
+        load_ubodt(net, f, delta_m=400)
+    other = lattice(7, 7, 90.0)
+    with pytest.raises(MatchError, match="built for network"):
+        load_ubodt(other, f)
+    data = f.read_bytes()
+    (tmp_path / "cut.bin").write_bytes(data[: len(data) // 2])
+    with pytest.raises(MatchError, match="truncated"):
+        load_ubodt(net, tmp_path / "cut.bin")
+    bad = bytearray(data)
+    bad[-30] ^= 0xFF
+    (tmp_path / "bad.bin").write_bytes(bytes(bad))
+    with pytest.raises(MatchError, match="corrupt"):
+        load_ubodt(net, tmp_path / "bad.bin")
+    (tmp_path / "junk.bin").write_bytes(b"hello")
+    with pytest.raises(MatchError, match="not a roadpred UBODT"):
+        load_ubodt(net, tmp_path / "junk.bin")
+    with pytest.raises(FileNotFoundError):
+        load_ubodt(net, tmp_path / "missing.bin")
+    with pytest.raises(MatchError, match="built for network"):
+        match_trips(other, {"trip_id": [1], "x": [1.0], "y": [1.0]}, ubodt=ub)
+
+
+def test_ubodt_cache_reuses_and_rebuilds(tmp_path: Path) -> None:
+    net = grid()
+    a = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
+    (f,) = tmp_path.glob("ubodt-*.bin")
+    stamp = f.stat().st_mtime_ns
+    b = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
+    assert f.stat().st_mtime_ns == stamp and b.n_rows == a.n_rows
+    ubodt_cached(net, delta_m=400, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("ubodt-*.bin"))) == 2
+    f.write_bytes(f.read_bytes()[:100])
+    c = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
+    assert c.n_rows == a.n_rows
+    assert load_ubodt(net, f, delta_m=300).n_rows == a.n_rows
