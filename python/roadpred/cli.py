@@ -50,6 +50,46 @@ network_app = typer.Typer(help="Build, inspect and export road networks.", no_ar
 app.add_typer(network_app, name="network")
 
 
+# --------------------------------------------------------------------------- match
+# (owned by the matching work: roadpred.matching; keep this block thin)
+from roadpred.config import cli_options  # noqa: E402
+from roadpred.matching import MatchConfig  # noqa: E402
+
+
+@app.command("match")
+@cli_options(MatchConfig)
+def _match(
+    network_dir: Annotated[Path, typer.Argument(help="Network directory (from `network build`).")],
+    trips: Annotated[
+        Path,
+        typer.Argument(
+            help="Trips: Parquet or CSV with trip_id, lon/lat (or x/y, see --crs) and t; "
+            "FMM's `id;x;y;timestamp` point file is read as it is."
+        ),
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Output Parquet, one row per matched piece.")
+    ] = Path("matched.parquet"),
+    config: MatchConfig | None = None,
+) -> None:
+    """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
+    from roadpred.matching import match_trips, read_trips
+    from roadpred.network import network_load
+
+    assert config is not None  # filled in by cli_options
+    net = network_load(network_dir)
+    res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
+    res.to_parquet(output)
+    s = res.summary()
+    reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
+    print(
+        f"points {s['points']}, matched {s['matched']}, skipped {s['skipped']}"
+        + (f" ({reasons})" if reasons else "")
+        + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
+        f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
+    )
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
