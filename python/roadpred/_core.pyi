@@ -1,10 +1,15 @@
 """Type stub of the Rust extension module (checked with mypy.stubtest in the test command)."""
 
+from typing import final
+
 import numpy as np
 import numpy.typing as npt
 
+__all__ = ["Network", "__version__"]
+
 __version__: str
 
+@final
 class Network:
     """A road-segment graph with its spatial index, in metric coordinates."""
 

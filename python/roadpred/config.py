@@ -26,7 +26,9 @@ T = TypeVar("T")
 def option(default: Any, help: str, **kw: Any) -> Any:
     """A dataclass field with a help text (shown by ``--help``)."""
     if isinstance(default, list | dict | set):
-        return dataclasses.field(default_factory=lambda: type(default)(default), metadata={"help": help}, **kw)
+        return dataclasses.field(
+            default_factory=lambda: type(default)(default), metadata={"help": help}, **kw
+        )
     return dataclasses.field(default=default, metadata={"help": help}, **kw)
 
 
@@ -61,7 +63,9 @@ def _parse_value(tp: Any, raw: Any) -> Any:
     return raw
 
 
-def cli_options(cls: type[T], *, param: str = "config") -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+def cli_options(
+    cls: type[T], *, param: str = "config"
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Decorate a typer command so that each field of ``cls`` becomes a ``--option``.
 
     The decorated function receives one argument ``param`` holding a validated ``cls`` instance.
@@ -74,7 +78,9 @@ def cli_options(cls: type[T], *, param: str = "config") -> Callable[[Callable[..
         params = [p for p in sig.parameters.values() if p.name != param]
         extra = []
         for f in fields:
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            default: Any = f.default
+            if default is dataclasses.MISSING:
+                default = f.default_factory()  # type: ignore[operator]
             tp = hints[f.name]
             shown = default
             if isinstance(default, list | tuple):
@@ -90,7 +96,7 @@ def cli_options(cls: type[T], *, param: str = "config") -> Callable[[Callable[..
                 )
             extra.append(
                 inspect.Parameter(
-                    f"_cfg_{f.name}",
+                    f"_{param}__{f.name}",
                     inspect.Parameter.KEYWORD_ONLY,
                     default=opt,
                     annotation=_cli_type(tp) if _cli_type(tp) is not Path else Path,
@@ -100,7 +106,8 @@ def cli_options(cls: type[T], *, param: str = "config") -> Callable[[Callable[..
         @functools.wraps(fn)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             values = {
-                f.name: _parse_value(hints[f.name], kwargs.pop(f"_cfg_{f.name}")) for f in fields
+                f.name: _parse_value(hints[f.name], kwargs.pop(f"_{param}__{f.name}"))
+                for f in fields
             }
             cfg = cls(**values)
             validate = getattr(cfg, "validate", None)
@@ -109,7 +116,13 @@ def cli_options(cls: type[T], *, param: str = "config") -> Callable[[Callable[..
             kwargs[param] = cfg
             return fn(*args, **kwargs)
 
-        wrapper.__signature__ = sig.replace(parameters=params + extra)  # type: ignore[attr-defined]
+        # Resolve the command's own (string) annotations so typer sees Annotated[...] options.
+        fn_hints = typing.get_type_hints(fn, include_extras=True)
+        params = [p.replace(annotation=fn_hints.get(p.name, p.annotation)) for p in params]
+        all_params = params + extra
+        wrapper.__signature__ = sig.replace(parameters=all_params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in all_params}
+        del wrapper.__wrapped__
         return wrapper
 
     return deco

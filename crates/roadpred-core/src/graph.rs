@@ -130,7 +130,11 @@ impl Graph {
                 ));
             }
         }
-        if let Some(p) = input.xy.iter().position(|p| !p[0].is_finite() || !p[1].is_finite()) {
+        if let Some(p) = input
+            .xy
+            .iter()
+            .position(|p| !p[0].is_finite() || !p[1].is_finite())
+        {
             return Err(Error::new(
                 ErrorKind::InvalidValue,
                 format!("vertex {p}: coordinates are not finite"),

@@ -86,12 +86,13 @@ impl Network {
             xy: xy.rows().into_iter().map(|r| [r[0], r[1]]).collect(),
             drop_uturns,
         };
-        let (graph, index) = py.allow_threads(|| -> Result<_, Error> {
-            let g = Graph::new(input)?;
-            let idx = SegmentIndex::new(&g);
-            Ok((g, idx))
-        })
-        .map_err(CoreError)?;
+        let (graph, index) = py
+            .allow_threads(|| -> Result<_, Error> {
+                let g = Graph::new(input)?;
+                let idx = SegmentIndex::new(&g);
+                Ok((g, idx))
+            })
+            .map_err(CoreError)?;
         Ok(Self {
             graph: Arc::new(graph),
             index: Arc::new(index),
@@ -154,7 +155,7 @@ impl Network {
                 y.len()
             )));
         }
-        if !(radius >= 0.0) {
+        if radius.is_nan() || radius < 0.0 {
             return Err(PyValueError::new_err(format!(
                 "radius must be a non-negative number, got {radius}"
             )));

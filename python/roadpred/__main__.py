@@ -1,0 +1,5 @@
+"""``python -m roadpred`` runs the CLI."""
+
+from roadpred.cli import main
+
+main()

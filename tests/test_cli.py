@@ -1,0 +1,56 @@
+"""The command line: version, help, errors in one line with a non-zero exit code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.conftest import shared
+
+ROADPRED = [sys.executable, "-m", "roadpred"]
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*ROADPRED, *args], capture_output=True, text=True, timeout=120)
+
+
+def test_version_and_help() -> None:
+    r = run("--version")
+    assert r.returncode == 0 and r.stdout.startswith("roadpred ")
+    r = run("--help")
+    assert r.returncode == 0 and "network" in r.stdout
+
+
+def test_network_build_info_export(tmp_path: Path) -> None:
+    edges = shared("fmm_example_data", "toy_network", "edges.shp")
+    r = run(
+        "network",
+        "build",
+        str(edges),
+        "-o",
+        str(tmp_path / "toy"),
+        "--planar",
+        "--no-keep-largest-scc",
+    )
+    assert r.returncode == 0, r.stderr
+    r = run("network", "info", str(tmp_path / "toy"), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["n_segments"] == 30 and info["n_successor_pairs"] == 65
+    assert info["crs_metric"] == "planar" and info["largest_scc_fraction"] == 26 / 30
+    for key in ("n_nodes", "total_length_km", "bbox"):
+        assert key in info
+    r = run("network", "export", str(tmp_path / "toy"), "--geojson", str(tmp_path / "t.geojson"))
+    assert r.returncode == 0 and (tmp_path / "t.geojson").is_file()
+
+
+def test_errors_are_one_line_and_nonzero(tmp_path: Path) -> None:
+    r = run("network", "build", str(tmp_path / "missing.csv"), "-o", str(tmp_path / "x"))
+    assert r.returncode == 1
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "missing.csv" in lines[0] and "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
+    r = run("network", "info", str(tmp_path))
+    assert r.returncode == 1 and "not a saved roadpred network" in r.stderr
