@@ -7,8 +7,11 @@ from typing import Any, final
 import numpy as np
 import numpy.typing as npt
 
+__all__ = ["Network", "Ubodt", "__version__", "match_batch"]
+
 __version__: str
 
+@final
 class Network:
     """A road-segment graph with its spatial index, in metric coordinates."""
 
