@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import itertools
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,8 @@ from roadpred.matching import (
     save_ubodt,
     ubodt_cached,
 )
-from tests._matchnet import SHARED, TableNet, lattice, toy_network
+from roadpred.network import RoadNetwork
+from tests._matchnet import SHARED, lattice, toy_network
 
 TOY = SHARED / "fmm_example_data" / "toy_network"
 TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3)
@@ -39,17 +42,17 @@ def needs_toy() -> None:
 
 
 @functools.cache
-def toy() -> TableNet:
+def toy() -> RoadNetwork:
     needs_toy()
     return toy_network()
 
 
 @functools.cache
-def grid() -> TableNet:
+def grid() -> RoadNetwork:
     return lattice(7, 7, 100.0)
 
 
-def assert_connected(net: TableNet, res: MatchResult) -> None:
+def assert_connected(net: RoadNetwork, res: MatchResult) -> None:
     for p in res:
         idx = net.index_of(p.cpath)
         for a, b in itertools.pairwise(idx):
@@ -65,6 +68,7 @@ def assert_connected(net: TableNet, res: MatchResult) -> None:
 @pytest.mark.parametrize("name", ["trips.csv", "gps.csv", "gps_timestamps.csv"])
 def test_toy_example_reproduces_fmm(name: str) -> None:
     net = toy()
+    assert net.n_segments == 30
     res = match_trips(net, read_trips(TOY / name), TOY_CFG)
     got = {int(p.trip_id): p.cpath.tolist() for p in res}
     assert got == TOY_EXPECTED
@@ -116,7 +120,7 @@ def paths(draw: Any) -> list[int]:
     return out
 
 
-def sample(net: TableNet, path: list[int], fracs: list[float]) -> tuple[np.ndarray, np.ndarray]:
+def sample(net: RoadNetwork, path: list[int], fracs: list[float]) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = [], []
     for e in path:
         a, b = net.xy[net.geom_offsets[e]], net.xy[net.geom_offsets[e + 1] - 1]
@@ -345,3 +349,34 @@ def test_ubodt_cache_reuses_and_rebuilds(tmp_path: Path) -> None:
     c = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
     assert c.n_rows == a.n_rows
     assert load_ubodt(net, f, delta_m=300).n_rows == a.n_rows
+
+
+# ------------------------------------------------------------------------- command line
+
+
+def roadpred_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "roadpred", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+def test_cli_match_toy(tmp_path: Path) -> None:
+    net = toy()
+    net.save(tmp_path / "toy")
+    out = tmp_path / "m.parquet"
+    toy_opts = ["--k", "4", "--radius-m", "0.4", "--gps-error-m", "0.5", "--delta-m", "3"]
+    r = roadpred_cli(
+        "match", str(tmp_path / "toy"), str(TOY / "gps_timestamps.csv"), "-o", str(out), *toy_opts
+    )
+    assert r.returncode == 0, r.stderr
+    assert "points 17, matched 17, skipped 0" in r.stdout and "splits 0" in r.stdout
+    tab = pq.read_table(out).to_pandas()
+    assert {int(row.trip_id): list(row.cpath) for row in tab.itertuples()} == TOY_EXPECTED
+    assert len(list((tmp_path / "toy").glob("ubodt-*.bin"))) == 1
+
+    r = roadpred_cli(
+        "match", str(tmp_path / "toy"), str(TOY / "gps.csv"), "-o", str(out), "--k", "0"
+    )
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and "k = 0" in lines[0]
+    r = roadpred_cli("match", str(tmp_path / "toy"), str(tmp_path / "nope.csv"), "-o", str(out))
+    assert r.returncode == 1 and "nope.csv" in r.stderr and "Traceback" not in r.stderr

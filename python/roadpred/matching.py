@@ -15,18 +15,19 @@ import logging
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
-import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from roadpred import _core
 from roadpred._errors import MatchError
 from roadpred._io import atomic_path
 from roadpred.config import check, option
+
+if TYPE_CHECKING:  # pandas and pyarrow are imported where used: the CLI starts faster
+    import pandas as pd
+    import pyarrow as pa
 
 log = logging.getLogger(__name__)
 
@@ -211,6 +212,9 @@ def read_trips(path: str | Path) -> pd.DataFrame:
     time (``t``/``time``/``timestamp``, optional), or a WKT ``geom`` column of LineStrings (FMM's
     ``trips.csv``: one row per trip, one point per vertex).
     """
+    import pandas as pd
+    import pyarrow as pa
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"trips file {path} does not exist")
@@ -242,6 +246,8 @@ def read_trips(path: str | Path) -> pd.DataFrame:
 
 def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
     """Timestamps as float seconds (numbers as they are; datetimes and ISO strings since 1970)."""
+    import pandas as pd
+
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
     ts = pd.to_datetime(col, utc=True, errors="coerce")
@@ -260,6 +266,8 @@ class _Batch:
 
 
 def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str | None) -> _Batch:
+    import pandas as pd
+
     df = trips if isinstance(trips, pd.DataFrame) else pd.DataFrame(dict(trips))
     idc = _pick(df, _ID_COLS)
     if idc is None:
@@ -406,6 +414,8 @@ class MatchResult:
 
     def to_arrow(self) -> pa.Table:
         """One row per matched piece: trip_id, piece, cpath, opath, offsets, distances, ..."""
+        import pyarrow as pa
+
         r = self.raw
         trip = r["piece_trip"].astype(np.int64)
         first = np.searchsorted(trip, trip, side="left")
@@ -439,6 +449,8 @@ class MatchResult:
 
     def to_parquet(self, path: str | Path) -> Path:
         """Write :meth:`to_arrow` to ``path`` atomically."""
+        import pyarrow.parquet as pq
+
         path = Path(path)
         with atomic_path(path) as tmp:
             pq.write_table(self.to_arrow(), tmp)
