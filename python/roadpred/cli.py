@@ -139,6 +139,8 @@ def demo_cmd(
         net.save(out / "network")
     _network_summary(net.info())
     console.print(f"network saved to {out / 'network'}")
+
+
 # --------------------------------------------------------------------------- match
 # (owned by the matching work: roadpred.matching; keep this block thin)
 from roadpred.matching import MatchConfig  # noqa: E402

@@ -74,7 +74,8 @@ impl Ubodt {
     /// Write the table to `path` (not atomic by itself: write to a temporary path and rename).
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         let ub = self.inner.clone();
-        py.allow_threads(move || ub.save(&path)).map_err(CoreError)?;
+        py.allow_threads(move || ub.save(&path))
+            .map_err(CoreError)?;
         Ok(())
     }
 
@@ -101,7 +102,9 @@ impl Ubodt {
 
     /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta.
     fn get(&self, source: u32, target: u32) -> Option<(f64, u32)> {
-        self.inner.get(source, target).map(|r| (r.dist, r.prev_edge))
+        self.inner
+            .get(source, target)
+            .map(|r| (r.dist, r.prev_edge))
     }
 
     /// Dense segment indices of the shortest path from node `source` to node `target`, or None.
@@ -260,8 +263,14 @@ fn match_batch<'py>(
     let d = PyDict::new(py);
     d.set_item("piece_trip", cols.piece_trip.into_pyarray(py))?;
     d.set_item("piece_end", cols.piece_end.into_pyarray(py))?;
-    d.set_item("piece_point_offsets", cols.piece_point_offsets.into_pyarray(py))?;
-    d.set_item("piece_cpath_offsets", cols.piece_cpath_offsets.into_pyarray(py))?;
+    d.set_item(
+        "piece_point_offsets",
+        cols.piece_point_offsets.into_pyarray(py),
+    )?;
+    d.set_item(
+        "piece_cpath_offsets",
+        cols.piece_cpath_offsets.into_pyarray(py),
+    )?;
     d.set_item("point_index", cols.point_index.into_pyarray(py))?;
     d.set_item("opath", cols.opath.into_pyarray(py))?;
     d.set_item("offset", cols.offset.into_pyarray(py))?;
