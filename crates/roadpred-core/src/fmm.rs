@@ -174,6 +174,7 @@ pub struct Workspace {
     states: Vec<State>,
     layer_off: Vec<usize>,
     kept: Vec<u32>,
+    best: Vec<(f64, u32, f64)>,
     dijkstra: Option<Dijkstra>,
     fallback: HashMap<u32, Settled>,
 }
@@ -402,11 +403,61 @@ impl<'a> Matcher<'a> {
         let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
         let mut reachable = false;
         let mut connected = false;
-        for pass in 0..2 {
-            let fallback = pass == 1;
-            if fallback && (connected || self.cfg.fallback_delta <= self.ubodt.delta()) {
-                break;
+        // Table pass, source row outermost: the row of `v(a)` stays hot for every `b`.
+        let (lengths, us, vs) = (self.g.length_m(), self.g.u(), self.g.v());
+        ws.best.clear();
+        ws.best
+            .resize(b1 - b0, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        for a in a0..a1 {
+            let sa = ws.states[a];
+            if sa.score == f64::NEG_INFINITY {
+                continue;
             }
+            let src = vs[sa.c.edge as usize];
+            let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
+            let (row_t, row_d, _) = self.ubodt.row(src);
+            for b in b0..b1 {
+                let cb = ws.states[b].c;
+                let sp = if sa.c.edge == cb.edge
+                    && (sa.c.offset <= cb.offset
+                        || sa.c.offset - cb.offset <= self.cfg.reverse_tolerance)
+                {
+                    (cb.offset - sa.c.offset).max(0.0)
+                } else {
+                    let t = us[cb.edge as usize];
+                    let d = if t == src {
+                        0.0
+                    } else {
+                        match row_t.binary_search(&t) {
+                            Ok(i) => row_d[i] as f64,
+                            Err(_) => continue,
+                        }
+                    };
+                    d + rest_a + cb.offset
+                };
+                reachable = true;
+                if sp > max_sp {
+                    continue;
+                }
+                let tp = if eu >= sp { 1.0 } else { eu / sp };
+                let score = sa.score + tp.ln() + ws.states[b].log_ep;
+                let best = &mut ws.best[b - b0];
+                // `>=` as FMM: among equal scores the later predecessor wins.
+                if score >= best.0 && score > f64::NEG_INFINITY {
+                    *best = (score, a as u32, tp);
+                }
+            }
+        }
+        for b in b0..b1 {
+            let best = ws.best[b - b0];
+            let st = &mut ws.states[b];
+            st.score = best.0;
+            st.prev = best.1;
+            st.tp = best.2;
+            connected |= best.1 != NO_PREV;
+        }
+        // Fallback pass: only when the table left the layer unreachable.
+        if !connected && self.cfg.fallback_delta > self.ubodt.delta() {
             for b in b0..b1 {
                 let cb = ws.states[b].c;
                 let log_ep = ws.states[b].log_ep;
@@ -416,7 +467,7 @@ impl<'a> Matcher<'a> {
                     if sa.score == f64::NEG_INFINITY {
                         continue;
                     }
-                    let sp = self.sp_dist(&sa.c, &cb, fallback, ws);
+                    let sp = self.sp_dist(&sa.c, &cb, true, ws);
                     if !sp.is_finite() {
                         continue;
                     }
@@ -426,7 +477,6 @@ impl<'a> Matcher<'a> {
                     }
                     let tp = if eu >= sp { 1.0 } else { eu / sp };
                     let score = sa.score + tp.ln() + log_ep;
-                    // `>=` as FMM: among equal scores the later predecessor wins.
                     if score >= best.0 && score > f64::NEG_INFINITY {
                         best = (score, a as u32, tp);
                     }

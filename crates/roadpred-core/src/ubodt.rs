@@ -161,7 +161,7 @@ impl Dijkstra {
 }
 
 /// Sources per parallel batch: bounds the extra memory held while rows are gathered.
-const BATCH: usize = 2048;
+const BATCH: usize = 512;
 
 impl Ubodt {
     /// Run a bounded Dijkstra (up to `delta`) from every node, in parallel over sources on the
@@ -192,6 +192,12 @@ impl Ubodt {
                     },
                 )
                 .collect();
+            // Exact growth: a large buffer is then resized in place (mremap) instead of being
+            // doubled, so the table never holds much more memory than its rows.
+            let add: usize = rows.iter().map(Vec::len).sum();
+            target.reserve_exact(add);
+            dist.reserve_exact(add);
+            prev_edge.reserve_exact(add);
             for row in rows {
                 for (t, d, e) in row {
                     target.push(t);
