@@ -19,8 +19,9 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
-import resource
+import os
 import subprocess
 import sys
 import tempfile
@@ -37,12 +38,16 @@ PARAMS = {"k": 8, "radius": 300.0, "gps_error": 50.0, "delta": 3000.0, "reverse_
 
 def rss_mb() -> float:
     """Current resident set size (MB) from /proc."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """Peak RSS of this process image (VmHWM; ``ru_maxrss`` would carry the parent's across
+    fork + exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 # ------------------------------------------------------------------------------ data
@@ -89,7 +94,7 @@ def make_traces(net: Any, n: int, seed: int) -> dict[str, np.ndarray]:
         while nodes[-1] != s:
             nodes.append(int(pred[nodes[-1]]))
         nodes.reverse()
-        path = [edge_of[(a, b)] for a, b in zip(nodes[:-1], nodes[1:], strict=True)]
+        path = [edge_of[(a, b)] for a, b in itertools.pairwise(nodes)]
         pts = []
         for e in path:
             a, b = int(net.geom_offsets[e]), int(net.geom_offsets[e + 1])
@@ -128,7 +133,7 @@ def make_traces(net: Any, n: int, seed: int) -> dict[str, np.ndarray]:
 # ------------------------------------------------------------------------------ engines
 
 
-def run_roadpred(d: dict[str, np.ndarray], threads: int) -> dict[str, Any]:
+def run_roadpred(d: dict[str, np.ndarray], threads: int, repeat: int) -> dict[str, Any]:
     from roadpred import _core
 
     base = rss_mb()
@@ -138,20 +143,23 @@ def run_roadpred(d: dict[str, np.ndarray], threads: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     ub = _core.Ubodt.build(net, delta=PARAMS["delta"], fingerprint="bench", threads=threads)
     t_ubodt = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    raw = _core.match_batch(
-        net,
-        ub,
-        d["x"],
-        d["y"],
-        d["offsets"],
-        k=PARAMS["k"],
-        radius=PARAMS["radius"],
-        gps_error=PARAMS["gps_error"],
-        reverse_tolerance=PARAMS["reverse_tolerance"],
-        threads=threads,
-    )
-    t_match = time.perf_counter() - t0
+    t_match = cpu_match = float("inf")
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        raw = _core.match_batch(
+            net,
+            ub,
+            d["x"],
+            d["y"],
+            d["offsets"],
+            k=PARAMS["k"],
+            radius=PARAMS["radius"],
+            gps_error=PARAMS["gps_error"],
+            reverse_tolerance=PARAMS["reverse_tolerance"],
+            threads=threads,
+        )
+        t_match = min(t_match, time.perf_counter() - t0)
+        cpu_match = min(cpu_match, time.process_time() - c0)
     n_traj = len(d["offsets"]) - 1
     paths: list[list[int]] = [[] for _ in range(n_traj)]
     co = raw["piece_cpath_offsets"]
@@ -162,19 +170,25 @@ def run_roadpred(d: dict[str, np.ndarray], threads: int) -> dict[str, Any]:
         "ubodt_rows": ub.n_rows,
         "ubodt_mb": ub.memory_bytes / 2**20,
         "match_s": t_match,
+        "match_cpu_s": cpu_match,
         "paths": paths,
         "base_mb": base,
     }
 
 
-def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path) -> dict[str, Any]:
+def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path, repeat: int) -> dict[str, Any]:
     import fastmm
 
     base = rss_mb()
     net = fastmm.Network()
     go, xy = d["geom_offsets"], d["xy"]
     for i, (eid, a, b) in enumerate(zip(d["edge_id"], d["u"], d["v"], strict=True)):
-        net.add_edge(int(eid), source=int(a), target=int(b), geom=[(float(p[0]), float(p[1])) for p in xy[go[i] : go[i + 1]]])
+        net.add_edge(
+            int(eid),
+            source=int(a),
+            target=int(b),
+            geom=[(float(p[0]), float(p[1])) for p in xy[go[i] : go[i + 1]]],
+        )
     net.finalize()
     t0 = time.perf_counter()
     matcher = fastmm.FastMapMatch(
@@ -188,7 +202,13 @@ def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path) -> dict[str,
     off = d["offsets"]
     trajs = [
         fastmm.Trajectory.from_xy_tuples(
-            list(zip(d["x"][off[i] : off[i + 1]].tolist(), d["y"][off[i] : off[i + 1]].tolist()))
+            list(
+                zip(
+                    d["x"][off[i] : off[i + 1]].tolist(),
+                    d["y"][off[i] : off[i + 1]].tolist(),
+                    strict=True,
+                )
+            )
         )
         for i in range(len(off) - 1)
     ]
@@ -212,25 +232,34 @@ def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path) -> dict[str,
                         out.append(idx)
         return out
 
-    t0 = time.perf_counter()
-    if threads == 1:
-        paths = [one(tr) for tr in trajs]
-    else:
-        from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(threads) as ex:
-            paths = list(ex.map(one, trajs, chunksize=16))
-    t_match = time.perf_counter() - t0
-    return {"ubodt_s": t_ubodt, "match_s": t_match, "paths": paths, "base_mb": base}
+    t_match = cpu_match = float("inf")
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        if threads == 1:
+            paths = [one(tr) for tr in trajs]
+        else:
+            with ThreadPoolExecutor(threads) as ex:
+                paths = list(ex.map(one, trajs, chunksize=16))
+        t_match = min(t_match, time.perf_counter() - t0)
+        cpu_match = min(cpu_match, time.process_time() - c0)
+    return {
+        "ubodt_s": t_ubodt,
+        "match_s": t_match,
+        "match_cpu_s": cpu_match,
+        "paths": paths,
+        "base_mb": base,
+    }
 
 
 def worker(args: argparse.Namespace) -> None:
     d = dict(np.load(args.data))
     if args.engine == "roadpred":
-        r = run_roadpred(d, args.threads)
+        r = run_roadpred(d, args.threads, args.repeat)
     else:
         with tempfile.TemporaryDirectory() as cache:
-            r = run_fastmm(d, args.threads, Path(cache))
+            r = run_fastmm(d, args.threads, Path(cache), args.repeat)
     r["peak_mb"] = peak_rss_mb()
     Path(args.out).write_text(json.dumps(r))
 
@@ -258,6 +287,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--engines", default="roadpred,fastmm")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=3, help="matching runs per engine (best kept)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--_worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--engine", help=argparse.SUPPRESS)
@@ -287,6 +317,7 @@ def main() -> None:
                 out = Path(tmp) / f"{engine}-{threads}.json"
                 cmd = [sys.executable, __file__, "--_worker", "--engine", engine]
                 cmd += ["--threads", str(threads), "--data", str(data), "--out", str(out)]
+                cmd += ["--repeat", str(args.repeat)]
                 subprocess.run(cmd, check=True)
                 r = json.loads(out.read_text())
                 prec, rec = score(r.pop("paths"), d)
@@ -294,20 +325,31 @@ def main() -> None:
                     "engine": engine,
                     "threads": threads,
                     "points_per_s": n_points / r["match_s"],
+                    "points_per_cpu_s": n_points / r["match_cpu_s"],
                     "precision": prec,
                     "recall": rec,
                     **r,
                     "peak_above_base_mb": r["peak_mb"] - r["base_mb"],
                 }
                 rows.append(row)
-                print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+                print(
+                    json.dumps(
+                        {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}
+                    ),
+                    flush=True,
+                )
     print()
-    print("| engine | threads | points/s | precision | recall | UBODT build s | peak RSS MB | peak above base MB |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(
+        "| engine | threads | points/s (wall) | points per CPU-s | precision | recall "
+        "| UBODT build s | peak RSS MB | peak above base MB |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['engine']} | {r['threads']} | {r['points_per_s']:,.0f} | {r['precision']:.4f} | "
-            f"{r['recall']:.4f} | {r['ubodt_s']:.2f} | {r['peak_mb']:.0f} | {r['peak_above_base_mb']:.0f} |"
+            f"| {r['engine']} | {r['threads']} | {r['points_per_s']:,.0f} | "
+            f"{r['points_per_cpu_s']:,.0f} | {r['precision']:.4f} | {r['recall']:.4f} | "
+            f"{r['ubodt_s']:.2f} | {r['peak_mb']:.0f} | {r['peak_above_base_mb']:.0f} |"
         )
     by = {(r["engine"], r["threads"]): r for r in rows}
     for threads in sorted({r["threads"] for r in rows}):
@@ -315,8 +357,9 @@ def main() -> None:
         if a and b:
             print(
                 f"threads={threads}: speed ratio roadpred/fastmm = "
-                f"{a['points_per_s'] / b['points_per_s']:.2f}x; UBODT build ratio fastmm/roadpred = "
-                f"{b['ubodt_s'] / a['ubodt_s']:.2f}x"
+                f"{a['points_per_s'] / b['points_per_s']:.2f}x (wall), "
+                f"{a['points_per_cpu_s'] / b['points_per_cpu_s']:.2f}x (per CPU-s); "
+                f"UBODT build ratio fastmm/roadpred = {b['ubodt_s'] / a['ubodt_s']:.2f}x"
             )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
