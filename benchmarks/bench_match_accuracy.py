@@ -1,0 +1,307 @@
+"""Map-matching accuracy against hand-corrected ground truth.
+
+* Kubicka et al. (``../shared/data/kubicka_mapmatching_worldwide``): 50 tracks worldwide, each
+  with its own map and a true route (arc ids). Matched at the full ~1 Hz rate and subsampled to
+  30 s and 60 s. The maps have a node at every shape point, so chains of pass-through nodes are
+  first merged into segments (matching works on intersections; the UBODT would otherwise hold
+  every shape point); matched segments are expanded back to arcs for scoring.
+* Beijing sparse taxi (``../shared/data/beijing_sparsetaxi_mapmatching_groundtruth``): 34 sparse
+  trajectories (10-28 points, hundreds of metres apart) with their true edge paths.
+
+Scores are length-weighted route precision (true length of the matched arcs / matched length)
+and recall (matched length of the true arcs / true length), per track and overall.
+
+Usage::
+
+    python benchmarks/bench_match_accuracy.py kubicka [--tracks 0-49] [--rates 1,30,60]
+    python benchmarks/bench_match_accuracy.py beijing
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roadpred.matching import MatchConfig, build_ubodt, match_trips
+from roadpred.network import NetworkConfig, TableConfig, network_from_arrays, network_from_table
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+KUBICKA = SHARED / "kubicka_mapmatching_worldwide"
+BEIJING = SHARED / "beijing_sparsetaxi_mapmatching_groundtruth" / "derived_lonlat"
+ALL = NetworkConfig(keep_largest_scc=False)
+
+
+def _read(path: Path) -> list[list[str]]:
+    with gzip.open(path, "rt") as f:
+        return [ln.split() for ln in f if ln.strip()]
+
+
+def contract_chains(
+    n_nodes: int, src: np.ndarray, dst: np.ndarray
+) -> tuple[list[list[int]], list[list[int]]]:
+    """Merge arcs through pass-through nodes into segments.
+
+    A node passes through when it has one arc in and one out (to another node), or two in and
+    two out that are the two directions of one street. Returns, per segment, its arcs and its
+    node sequence.
+    """
+    outs: list[list[int]] = [[] for _ in range(n_nodes)]
+    ins: list[list[int]] = [[] for _ in range(n_nodes)]
+    for e, (a, b) in enumerate(zip(src.tolist(), dst.tolist(), strict=True)):
+        outs[a].append(e)
+        ins[b].append(e)
+
+    def passes(n: int) -> bool:
+        o, i = outs[n], ins[n]
+        if len(o) == 1 and len(i) == 1:
+            return bool(src[i[0]] != dst[o[0]])
+        if len(o) == 2 and len(i) == 2:
+            fr = {int(src[e]) for e in i}
+            to = {int(dst[e]) for e in o}
+            return len(fr) == 2 and fr == to and n not in fr
+        return False
+
+    through = np.array([passes(n) for n in range(n_nodes)])
+    seen = np.zeros(len(src), bool)
+    chains: list[list[int]] = []
+    nodes: list[list[int]] = []
+
+    def follow(e: int) -> None:
+        arcs, ns = [e], [int(src[e]), int(dst[e])]
+        seen[e] = True
+        while through[ns[-1]]:
+            n = ns[-1]
+            nxt = [x for x in outs[n] if dst[x] != src[arcs[-1]]]
+            if len(nxt) != 1 or seen[nxt[0]]:
+                break
+            arcs.append(nxt[0])
+            ns.append(int(dst[nxt[0]]))
+            seen[nxt[0]] = True
+        chains.append(arcs)
+        nodes.append(ns)
+
+    for e in range(len(src)):
+        if not seen[e] and not through[src[e]]:
+            follow(e)
+    for e in range(len(src)):  # rings made only of pass-through nodes
+        if not seen[e]:
+            follow(e)
+    return chains, nodes
+
+
+def _haversine(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+    lo, la = np.radians(lon), np.radians(lat)
+    a = (
+        np.sin(np.diff(la) / 2) ** 2
+        + np.cos(la[:-1]) * np.cos(la[1:]) * np.sin(np.diff(lo) / 2) ** 2
+    )
+    return 2 * 6371008.8 * np.arcsin(np.sqrt(a))
+
+
+def score(matched: set[int], truth: set[int], length: np.ndarray) -> tuple[float, float]:
+    inter = sum(length[e] for e in matched & truth)
+    m = sum(length[e] for e in matched)
+    t = sum(length[e] for e in truth)
+    return (inter / m if m else 0.0), (inter / t if t else 0.0)
+
+
+def kubicka_track(tid: str, rates: list[int], cfgs: dict[int, MatchConfig]) -> list[dict[str, Any]]:
+    d = KUBICKA / tid
+    nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
+    arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
+    track = np.array(_read(d / f"{tid}.track.gz"), dtype=np.float64)
+    route = [int(r[0]) for r in _read(d / f"{tid}.route.gz")]
+    src, dst = arcs[:, 0], arcs[:, 1]
+    arc_len = _haversine(
+        np.stack([nodes[src, 0], nodes[dst, 0]], 1).ravel(),
+        np.stack([nodes[src, 1], nodes[dst, 1]], 1).ravel(),
+    )[::2]
+    chains, chain_nodes = contract_chains(len(nodes), src, dst)
+    coords = np.concatenate([nodes[ns] for ns in chain_nodes])
+    offsets = np.concatenate([[0], np.cumsum([len(ns) for ns in chain_nodes])])
+    net = network_from_arrays(
+        edge_id=np.arange(len(chains)),
+        u=np.array([ns[0] for ns in chain_nodes]),
+        v=np.array([ns[-1] for ns in chain_nodes]),
+        geom_offsets=offsets,
+        coords=coords,
+        config=ALL,
+        source=f"kubicka/{tid}",
+    )
+    truth = set(route)
+    out = []
+    ubodts: dict[float, Any] = {}
+    for rate in rates:
+        cfg = cfgs[rate]
+        t = track[:, 2]
+        if rate > 1:
+            bins = np.floor((t - t[0]) / rate)
+            keep = np.concatenate([[True], bins[1:] != bins[:-1]])
+        else:
+            keep = np.ones(len(t), bool)
+        pts = track[keep]
+        if cfg.delta_m not in ubodts:
+            ubodts[cfg.delta_m] = build_ubodt(net, delta_m=cfg.delta_m)
+        t0 = time.perf_counter()
+        res = match_trips(
+            net,
+            {
+                "trip_id": np.zeros(len(pts), np.int64),
+                "lon": pts[:, 0],
+                "lat": pts[:, 1],
+                "t": pts[:, 2],
+            },
+            cfg,
+            ubodt=ubodts[cfg.delta_m],
+        )
+        secs = time.perf_counter() - t0
+        matched: set[int] = set()
+        for p in res:
+            cp = p.cpath.tolist()
+            for j, seg in enumerate(cp):
+                # The trip starts and ends inside its first and last segment: keep only the
+                # arcs of those chains that the matched positions cover.
+                lo = p.offset[0] if j == 0 else -np.inf
+                hi = p.offset[-1] if j == len(cp) - 1 else np.inf
+                cum = np.concatenate([[0], np.cumsum(arc_len[chains[seg]])])
+                for a, arc in enumerate(chains[seg]):
+                    if cum[a + 1] >= lo and cum[a] <= hi:
+                        matched.add(arc)
+        prec, rec = score(matched, truth, arc_len)
+        s = res.summary()
+        out.append(
+            {
+                "track": tid,
+                "rate_s": rate,
+                "points": len(pts),
+                "segments": net.n_segments,
+                "arcs": len(src),
+                "precision": prec,
+                "recall": rec,
+                "pieces": s["pieces"],
+                "skipped": s["skipped"],
+                "seconds": secs,
+                "true_m": float(sum(arc_len[e] for e in truth)),
+            }
+        )
+    return out
+
+
+def run_kubicka(args: argparse.Namespace) -> None:
+    lo, hi = (int(x) for x in args.tracks.split("-"))
+    rates = [int(r) for r in args.rates.split(",")]
+    base = dict(k=args.k, radius_m=args.radius_m, gps_error_m=args.gps_error_m)
+    cfgs = {
+        r: MatchConfig(
+            **base,
+            delta_m=1000.0 if r == 1 else 3000.0,
+            reverse_tolerance=args.reverse_tolerance,
+            fallback_delta_m=args.fallback_delta_m if args.fallback_delta_m else 0.0,
+        )
+        for r in rates
+    }
+    rows = []
+    for i in range(lo, hi + 1):
+        for row in kubicka_track(f"{i:08d}", rates, cfgs):
+            rows.append(row)
+            print(
+                json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}),
+                flush=True,
+            )
+    print(f"\nconfigs: {[(r, c.__dict__) for r, c in cfgs.items()]}")
+    print(
+        "| rate | tracks | precision (mean) | recall (mean) | precision (length-weighted) | recall (length-weighted) | splits |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for r in rates:
+        sel = [x for x in rows if x["rate_s"] == r]
+        w = np.array([x["true_m"] for x in sel])
+        p = np.array([x["precision"] for x in sel])
+        c = np.array([x["recall"] for x in sel])
+        splits = sum(x["pieces"] - 1 for x in sel)
+        print(
+            f"| {r} s | {len(sel)} | {p.mean():.4f} | {c.mean():.4f} | {np.average(p, weights=w):.4f} | "
+            f"{np.average(c, weights=w):.4f} | {splits} |"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+
+
+def run_beijing(args: argparse.Namespace) -> None:
+    net = network_from_table(
+        BEIJING / "edges.csv.gz",
+        table=TableConfig(id="edge_id", source="src_node_id", target="dst_node_id", geometry="wkt"),
+        config=ALL,
+    )
+    cases = [
+        json.loads(ln) for ln in (BEIJING / "groundtruth_benchmark.jsonl").read_text().splitlines()
+    ]
+    cfg = MatchConfig(
+        k=args.k,
+        radius_m=args.radius_m,
+        gps_error_m=args.gps_error_m,
+        delta_m=args.delta_m,
+        fallback_delta_m=args.fallback_delta_m,
+    )
+    t0 = time.perf_counter()
+    ub = build_ubodt(net, delta_m=cfg.delta_m)
+    print(
+        f"beijing: {net.n_segments} segments; UBODT {ub.n_rows} rows in {time.perf_counter() - t0:.1f} s"
+    )
+    ids, lon, lat = [], [], []
+    for i, c in enumerate(cases):
+        pts = np.array(c["sparse_points_lonlat"])
+        ids += [i] * len(pts)
+        lon += pts[:, 0].tolist()
+        lat += pts[:, 1].tolist()
+    res = match_trips(net, {"trip_id": ids, "lon": lon, "lat": lat}, cfg, ubodt=ub)
+    matched: dict[int, set[int]] = {i: set() for i in range(len(cases))}
+    for p in res:
+        matched[int(p.trip_id)].update(p.cpath.tolist())
+    length = dict(zip(net.edge_id.tolist(), net.length_m.tolist(), strict=True))
+    tp = mm = tt = 0.0
+    per = []
+    for i, c in enumerate(cases):
+        truth = {e for e in c["true_path_edge_ids"] if e is not None}
+        got = matched[i]
+        inter = sum(length.get(e, 0.0) for e in got & truth)
+        m = sum(length.get(e, 0.0) for e in got)
+        t = sum(length.get(e, 0.0) for e in truth)
+        tp, mm, tt = tp + inter, mm + m, tt + t
+        per.append((inter / m if m else 0.0, inter / t if t else 0.0))
+    p = np.array(per)
+    print(f"config: {cfg}")
+    print(f"summary: {res.summary()}")
+    print(
+        f"beijing {len(cases)} cases: precision {p[:, 0].mean():.4f} / recall {p[:, 1].mean():.4f} "
+        f"(mean per case); length-weighted precision {tp / mm:.4f} / recall {tp / tt:.4f}"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("dataset", choices=["kubicka", "beijing"])
+    ap.add_argument("--tracks", default="0-49")
+    ap.add_argument("--rates", default="1,30,60")
+    ap.add_argument("--k", type=int, default=8)
+    ap.add_argument("--radius-m", type=float, default=300.0)
+    ap.add_argument("--gps-error-m", type=float, default=50.0)
+    ap.add_argument("--delta-m", type=float, default=3000.0, help="Beijing only")
+    ap.add_argument("--reverse-tolerance", type=float, default=0.0)
+    ap.add_argument("--fallback-delta-m", type=float, default=0.0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if args.dataset == "kubicka":
+        run_kubicka(args)
+    else:
+        run_beijing(args)
+
+
+if __name__ == "__main__":
+    main()
