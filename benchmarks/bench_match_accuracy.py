@@ -216,7 +216,8 @@ def run_kubicka(args: argparse.Namespace) -> None:
             )
     print(f"\nconfigs: {[(r, c.__dict__) for r, c in cfgs.items()]}")
     print(
-        "| rate | tracks | precision (mean) | recall (mean) | precision (length-weighted) | recall (length-weighted) | splits |"
+        "| rate | tracks | precision (mean) | recall (mean) | precision (length-weighted) "
+        "| recall (length-weighted) | splits |"
     )
     print("|---|---|---|---|---|---|---|")
     for r in rates:
@@ -226,8 +227,8 @@ def run_kubicka(args: argparse.Namespace) -> None:
         c = np.array([x["recall"] for x in sel])
         splits = sum(x["pieces"] - 1 for x in sel)
         print(
-            f"| {r} s | {len(sel)} | {p.mean():.4f} | {c.mean():.4f} | {np.average(p, weights=w):.4f} | "
-            f"{np.average(c, weights=w):.4f} | {splits} |"
+            f"| {r} s | {len(sel)} | {p.mean():.4f} | {c.mean():.4f} | "
+            f"{np.average(p, weights=w):.4f} | {np.average(c, weights=w):.4f} | {splits} |"
         )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
@@ -252,7 +253,8 @@ def run_beijing(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     ub = build_ubodt(net, delta_m=cfg.delta_m)
     print(
-        f"beijing: {net.n_segments} segments; UBODT {ub.n_rows} rows in {time.perf_counter() - t0:.1f} s"
+        f"beijing: {net.n_segments} segments; UBODT {ub.n_rows} rows "
+        f"in {time.perf_counter() - t0:.1f} s"
     )
     ids, lon, lat = [], [], []
     for i, c in enumerate(cases):
