@@ -175,6 +175,10 @@ pub struct Workspace {
     layer_off: Vec<usize>,
     kept: Vec<u32>,
     best: Vec<(f64, u32, f64)>,
+    lane_t: Vec<u32>,
+    lane_q: Vec<u32>,
+    lane_sel: Vec<u32>,
+    lane_i: Vec<u32>,
     dijkstra: Option<Dijkstra>,
     fallback: HashMap<u32, Settled>,
 }
@@ -188,6 +192,33 @@ pub struct Matcher<'a> {
 }
 
 const NO_PREV: u32 = u32::MAX;
+const NO_ROW: u32 = u32::MAX;
+
+/// Find each of `targets` in the sorted `row`: `out[l]` is its position, or `NO_ROW`.
+/// All lanes step through the same halving sequence with branch-free updates, so the loads
+/// of different lanes are independent and the CPU overlaps their cache misses.
+fn batch_search(row: &[u32], targets: &[u32], out: &mut Vec<u32>) {
+    out.clear();
+    if row.is_empty() {
+        out.resize(targets.len(), NO_ROW);
+        return;
+    }
+    out.resize(targets.len(), 0);
+    let mut len = row.len();
+    while len > 1 {
+        let half = len / 2;
+        for (o, &t) in out.iter_mut().zip(targets) {
+            let probe = *o as usize + half;
+            *o = if row[probe] <= t { probe as u32 } else { *o };
+        }
+        len -= half;
+    }
+    for (o, &t) in out.iter_mut().zip(targets) {
+        if row[*o as usize] != t {
+            *o = NO_ROW;
+        }
+    }
+}
 
 impl<'a> Matcher<'a> {
     pub fn new(
@@ -403,11 +434,16 @@ impl<'a> Matcher<'a> {
         let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
         let mut reachable = false;
         let mut connected = false;
-        // Table pass, source row outermost: the row of `v(a)` stays hot for every `b`.
+        // Table pass, source row outermost: the targets `u(b)` of all candidates of the layer
+        // are looked up in the row of `v(a)` together, one binary-search step for every lane at
+        // a time, so that their cache misses overlap instead of queueing.
         let (lengths, us, vs) = (self.g.length_m(), self.g.u(), self.g.v());
+        let nb = b1 - b0;
         ws.best.clear();
-        ws.best
-            .resize(b1 - b0, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        ws.best.resize(nb, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        ws.lane_t.clear();
+        ws.lane_t
+            .extend((b0..b1).map(|b| us[ws.states[b].c.edge as usize]));
         for a in a0..a1 {
             let sa = ws.states[a];
             if sa.score == f64::NEG_INFINITY {
@@ -416,7 +452,19 @@ impl<'a> Matcher<'a> {
             let src = vs[sa.c.edge as usize];
             let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
             let (row_t, row_d, _) = self.ubodt.row(src);
-            for b in b0..b1 {
+            // Prune: tp <= 1, so `b` cannot reach (or tie) its best score through `a` when even
+            // tp = 1 falls short; those lookups are skipped (the result is unchanged).
+            ws.lane_sel.clear();
+            ws.lane_q.clear();
+            for l in 0..nb {
+                if sa.score + ws.states[b0 + l].log_ep >= ws.best[l].0 {
+                    ws.lane_sel.push(l as u32);
+                    ws.lane_q.push(ws.lane_t[l]);
+                }
+            }
+            batch_search(row_t, &ws.lane_q, &mut ws.lane_i);
+            for j in 0..ws.lane_sel.len() {
+                let b = b0 + ws.lane_sel[j] as usize;
                 let cb = ws.states[b].c;
                 let sp = if sa.c.edge == cb.edge
                     && (sa.c.offset <= cb.offset
@@ -424,13 +472,12 @@ impl<'a> Matcher<'a> {
                 {
                     (cb.offset - sa.c.offset).max(0.0)
                 } else {
-                    let t = us[cb.edge as usize];
-                    let d = if t == src {
+                    let d = if ws.lane_q[j] == src {
                         0.0
                     } else {
-                        match row_t.binary_search(&t) {
-                            Ok(i) => row_d[i] as f64,
-                            Err(_) => continue,
+                        match ws.lane_i[j] {
+                            NO_ROW => continue,
+                            i => row_d[i as usize] as f64,
                         }
                     };
                     d + rest_a + cb.offset
@@ -439,8 +486,13 @@ impl<'a> Matcher<'a> {
                 if sp > max_sp {
                     continue;
                 }
-                let tp = if eu >= sp { 1.0 } else { eu / sp };
-                let score = sa.score + tp.ln() + ws.states[b].log_ep;
+                // ln(1) = 0: skip the logarithm for the common case sp <= eu.
+                let (tp, log_tp) = if eu >= sp {
+                    (1.0, 0.0)
+                } else {
+                    (eu / sp, (eu / sp).ln())
+                };
+                let score = sa.score + log_tp + ws.states[b].log_ep;
                 let best = &mut ws.best[b - b0];
                 // `>=` as FMM: among equal scores the later predecessor wins.
                 if score >= best.0 && score > f64::NEG_INFINITY {
@@ -702,6 +754,23 @@ mod tests {
                 assert_eq!(p.cpath[ci as usize], p.opath[i]);
             }
             assert!(p.cpath_index.windows(2).all(|w| w[0] <= w[1]));
+        }
+    }
+
+    #[test]
+    fn batch_search_finds_exactly_the_present_targets() {
+        let row: Vec<u32> = (0..300).map(|i| i * 3 + 1).collect();
+        for n in [0usize, 1, 2, 7, 300] {
+            let r = &row[..n];
+            let targets: Vec<u32> = (0..920).collect();
+            let mut out = Vec::new();
+            batch_search(r, &targets, &mut out);
+            for (&t, &o) in targets.iter().zip(&out) {
+                match r.binary_search(&t) {
+                    Ok(i) => assert_eq!(o as usize, i),
+                    Err(_) => assert_eq!(o, NO_ROW),
+                }
+            }
         }
     }
 
