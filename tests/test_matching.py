@@ -380,3 +380,30 @@ def test_cli_match_toy(tmp_path: Path) -> None:
     assert r.returncode == 1 and len(lines) == 1 and "k = 0" in lines[0]
     r = roadpred_cli("match", str(tmp_path / "toy"), str(tmp_path / "nope.csv"), "-o", str(out))
     assert r.returncode == 1 and "nope.csv" in r.stderr and "Traceback" not in r.stderr
+
+
+# ------------------------------------------------------------------------- real ground truth
+
+KUBICKA_PINNED = [
+    # track, rate (s), min precision, min recall (measured 0.9994/0.9998, 1.0/0.9998, 0.991/0.990,
+    # 0.980/1.0, 0.988/1.0 with FMM's defaults; see docs/benchmarks.md)
+    ("00000000", 1, 0.99, 0.99),
+    ("00000000", 30, 0.99, 0.99),
+    ("00000000", 60, 0.98, 0.98),
+    ("00000003", 30, 0.97, 0.99),
+    ("00000003", 60, 0.97, 0.99),
+]
+
+
+@pytest.mark.parametrize("track", sorted({t for t, *_ in KUBICKA_PINNED}))
+def test_kubicka_tracks_match_their_true_routes(track: str) -> None:
+    from benchmarks.bench_match_accuracy import KUBICKA, kubicka_track
+
+    if not (KUBICKA / track).exists():
+        pytest.skip("shared Kubicka data not available")
+    pins = [(r, p, c) for t, r, p, c in KUBICKA_PINNED if t == track]
+    cfgs = {r: MatchConfig(delta_m=1000.0 if r == 1 else 3000.0) for r, _, _ in pins}
+    rows = {row["rate_s"]: row for row in kubicka_track(track, list(cfgs), cfgs)}
+    for rate, min_p, min_r in pins:
+        row = rows[rate]
+        assert row["precision"] >= min_p and row["recall"] >= min_r, row
