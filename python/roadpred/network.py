@@ -391,7 +391,8 @@ def network_load(path: str | Path) -> RoadNetwork:
             f"roadpred-network version {FORMAT_VERSION}; rebuild it with `roadpred network build`"
         )
     try:
-        table = pq.read_table(path / "segments.parquet", columns=_ATTR_COLUMNS)
+        # ParquetFile, unlike read_table, does not import pyarrow.dataset (and pandas): 1 s less.
+        table = pq.ParquetFile(path / "segments.parquet").read(columns=_ATTR_COLUMNS)
         arrays = np.load(path / "arrays.npz")
     except (OSError, ValueError, pa.ArrowException) as e:
         raise NetworkError(f"{path}: cannot read the saved network ({e})") from e
