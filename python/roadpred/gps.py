@@ -1,0 +1,1432 @@
+"""GPS input: readers for the public taxi datasets and cleaning of raw fixes into trips.
+
+Readers (:func:`gps_import`, :func:`read_gps`) turn a dataset *as it is distributed* into one
+Parquet table of fixes, the **trips schema**:
+
+==========  ============================  ==================================================
+column      type                          meaning
+==========  ============================  ==================================================
+trip_id     int64                         trip (after import: one per vehicle, or per source
+                                          trip where the format has trips; after cleaning:
+                                          one per cleaned trip, dense 0..n-1)
+vehicle_id  string                        vehicle / taxi / driver id as in the source
+t           timestamp[ms, tz=UTC]         fix time in UTC (naive source times are local to
+                                          ``ImportConfig.tz`` and converted)
+lon, lat    float64                       WGS-84 degrees (GCJ-02 converted with ``gcj02``)
+occupied    int8 (only where the source   taxi occupied flag (Chengdu, DeepTTE, or a mapped
+            has it)                       CSV column)
+==========  ============================  ==================================================
+
+Formats: ``tdrive`` (folder / .tar.gz / .zip of per-taxi text files, header optional),
+``chengdu`` (2014 competition CSV ``id, latitude, longitude, occupied, time``, header optional),
+``deeptte`` (DeepTTE JSON lines of Chengdu trips), ``porto`` (ECML/PKDD 2015 CSV with POLYLINE at
+15 s), ``csv`` and ``parquet`` (generic, with a column mapping).
+
+Reading streams: inputs are cut into blocks of whole lines, each block is parsed with pyarrow's
+CSV reader (fast path); a block that has any bad line is parsed again line by line (exact path),
+which counts every malformed line and remembers file and line number of the first few. Chunks are
+written incrementally with a :class:`pyarrow.parquet.ParquetWriter` to a temporary file that is
+renamed onto the output when complete, so memory stays a small multiple of one chunk.
+
+Cleaning (:func:`clean_trips`) applies the rules of :class:`CleanConfig` in a fixed order, fully
+vectorised, and returns a report with a count per rule.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import gzip
+import io
+import json
+import math
+import re
+import tarfile
+import time
+import zipfile
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import numpy.typing as npt
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from roadpred._errors import GPSError
+from roadpred._io import atomic_path, write_json
+from roadpred.config import check, option
+
+__all__ = [
+    "BBOX_PRESETS",
+    "FORMATS",
+    "CleanConfig",
+    "CleanReport",
+    "ImportConfig",
+    "ImportReport",
+    "clean_trips",
+    "gcj02_to_wgs84",
+    "gps_clean",
+    "gps_import",
+    "read_gps",
+    "read_trips",
+    "trips_schema",
+    "wgs84_to_gcj02",
+]
+
+FORMATS = ("tdrive", "chengdu", "deeptte", "porto", "csv", "parquet")
+
+#: Named bounding boxes ``(lon_min, lat_min, lon_max, lat_max)``; ``tdrive`` is the paper's box.
+BBOX_PRESETS: dict[str, tuple[float, float, float, float]] = {
+    "tdrive": (116.14, 39.74, 116.80, 40.10),
+    "chengdu": (103.26, 30.29, 104.61, 31.04),
+}
+
+# Default time zone of naive timestamps per format (T-Drive and Chengdu log Beijing time).
+_DEFAULT_TZ = {"tdrive": "Asia/Shanghai", "chengdu": "Asia/Shanghai", "deeptte": "Asia/Shanghai"}
+
+_NULLS = ["", "nan", "NaN", "NAN", "null", "NULL", "NA", "None"]
+_BLOCK_BYTES = 8 << 20
+
+
+def trips_schema(*, occupied: bool = False) -> pa.Schema:
+    """The Arrow schema of a trips table (see the module docstring)."""
+    fields = [
+        pa.field("trip_id", pa.int64(), nullable=False),
+        pa.field("vehicle_id", pa.string(), nullable=False),
+        pa.field("t", pa.timestamp("ms", tz="UTC"), nullable=False),
+        pa.field("lon", pa.float64()),
+        pa.field("lat", pa.float64()),
+    ]
+    if occupied:
+        fields.append(pa.field("occupied", pa.int8()))
+    return pa.schema(fields)
+
+
+# --------------------------------------------------------------------------- configs
+
+
+@dataclass
+class ImportConfig:
+    """Options of ``roadpred gps import``."""
+
+    format: str = option("tdrive", f"input format: {'|'.join(FORMATS)}")
+    id_col: str = option("id", "csv/parquet: column with the vehicle id")
+    lon_col: str = option("lon", "csv/parquet: column with the longitude")
+    lat_col: str = option("lat", "csv/parquet: column with the latitude")
+    time_col: str = option("time", "csv/parquet: column with the time (epoch s/ms or ISO text)")
+    trip_col: str = option("", "csv/parquet: column with a trip id ('' = one trip per vehicle)")
+    occupied_col: str = option("", "csv/parquet: column with an occupied flag ('' = none)")
+    delimiter: str = option(",", "csv: field delimiter")
+    time_unit: str = option("auto", "unit of numeric times: auto|s|ms (auto: ms when > 1e11)")
+    tz: str = option(
+        "",
+        "time zone of naive timestamps ('' = format default: Asia/Shanghai for "
+        "tdrive/chengdu/deeptte, UTC otherwise)",
+    )
+    deeptte_month: str = option("2014-08", "deeptte: year-month that dateID (day) refers to")
+    gcj02: bool = option(False, "convert coordinates from GCJ-02 to WGS-84")
+    strict: bool = option(False, "stop at the first malformed line instead of skipping it")
+    chunk_rows: int = option(1_000_000, "approximate rows per chunk held in memory and written")
+    max_listed_errors: int = option(20, "malformed lines listed in the report (all are counted)")
+
+    def validate(self) -> None:
+        check(self.format in FORMATS, "format", self.format, f"one of {', '.join(FORMATS)}")
+        check(self.time_unit in ("auto", "s", "ms"), "time_unit", self.time_unit, "auto, s or ms")
+        check(len(self.delimiter) == 1, "delimiter", self.delimiter, "a single character")
+        check(self.chunk_rows >= 1000, "chunk_rows", self.chunk_rows, ">= 1000")
+        check(self.max_listed_errors >= 0, "max_listed_errors", self.max_listed_errors, ">= 0")
+        check(
+            re.fullmatch(r"\d{4}-\d{2}", self.deeptte_month) is not None,
+            "deeptte_month",
+            self.deeptte_month,
+            "YYYY-MM",
+        )
+        if self.tz:
+            try:
+                pd.Timestamp("2000-01-01").tz_localize(self.tz)
+            except Exception:
+                check(False, "tz", self.tz, "an IANA time zone such as UTC or Asia/Shanghai")
+        for name in ("id_col", "lon_col", "lat_col", "time_col"):
+            check(bool(getattr(self, name)), name, getattr(self, name), "a column name")
+
+    @property
+    def time_zone(self) -> str:
+        return self.tz or _DEFAULT_TZ.get(self.format, "UTC")
+
+
+@dataclass
+class ImportReport:
+    """What an import read: counts, and the first malformed lines as ``file:line: reason``."""
+
+    format: str
+    input: str
+    output: str
+    files: int = 0
+    points: int = 0
+    vehicles: int = 0
+    trips: int = 0
+    malformed: int = 0
+    malformed_examples: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------- problems
+
+
+class _Problems:
+    """Counts malformed lines, keeps the first few, raises at the first one when strict."""
+
+    def __init__(self, *, strict: bool, keep: int) -> None:
+        self.strict = strict
+        self.keep = keep
+        self.count = 0
+        self.examples: list[str] = []
+
+    def add(self, source: str, line: int | str, reason: str) -> None:
+        msg = f"{source}:{line}: {reason}"
+        if self.strict:
+            raise GPSError(f"{msg} (fix or drop the line, or import without --strict to skip it)")
+        self.count += 1
+        if len(self.examples) < self.keep:
+            self.examples.append(msg)
+
+
+# --------------------------------------------------------------------------- coordinates
+
+_GCJ_A = 6378245.0
+_GCJ_EE = 0.00669342162296594323
+
+
+def _gcj_delta(
+    lon: npt.NDArray[np.float64], lat: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    x, y = lon - 105.0, lat - 35.0
+    dlat = (
+        -100.0
+        + 2.0 * x
+        + 3.0 * y
+        + 0.2 * y * y
+        + 0.1 * x * y
+        + 0.2 * np.sqrt(np.abs(x))
+        + (20.0 * np.sin(6.0 * x * np.pi) + 20.0 * np.sin(2.0 * x * np.pi)) * 2.0 / 3.0
+        + (20.0 * np.sin(y * np.pi) + 40.0 * np.sin(y / 3.0 * np.pi)) * 2.0 / 3.0
+        + (160.0 * np.sin(y / 12.0 * np.pi) + 320.0 * np.sin(y * np.pi / 30.0)) * 2.0 / 3.0
+    )
+    dlon = (
+        300.0
+        + x
+        + 2.0 * y
+        + 0.1 * x * x
+        + 0.1 * x * y
+        + 0.1 * np.sqrt(np.abs(x))
+        + (20.0 * np.sin(6.0 * x * np.pi) + 20.0 * np.sin(2.0 * x * np.pi)) * 2.0 / 3.0
+        + (20.0 * np.sin(x * np.pi) + 40.0 * np.sin(x / 3.0 * np.pi)) * 2.0 / 3.0
+        + (150.0 * np.sin(x / 12.0 * np.pi) + 300.0 * np.sin(x / 30.0 * np.pi)) * 2.0 / 3.0
+    )
+    rad = lat / 180.0 * np.pi
+    magic = 1.0 - _GCJ_EE * np.sin(rad) ** 2
+    sq = np.sqrt(magic)
+    dlat = (dlat * 180.0) / ((_GCJ_A * (1.0 - _GCJ_EE)) / (magic * sq) * np.pi)
+    dlon = (dlon * 180.0) / (_GCJ_A / sq * np.cos(rad) * np.pi)
+    inside = (lon > 73.66) & (lon < 135.05) & (lat > 3.86) & (lat < 53.55)
+    return np.where(inside, dlon, 0.0), np.where(inside, dlat, 0.0)
+
+
+def wgs84_to_gcj02(
+    lon: npt.ArrayLike, lat: npt.ArrayLike
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """WGS-84 -> GCJ-02 (the published "Mars coordinates" formula; identity outside China).
+
+    Written here, vectorised in numpy, because the PyPI packages for it (``coord-convert``, last
+    release 2019; ``eviltransform``, 2018) are unmaintained and convert one point per Python call,
+    which is far too slow for millions of fixes; newer ones are not established enough to add a
+    dependency for thirty lines of arithmetic.
+    """
+    lon = np.asarray(lon, dtype=np.float64)
+    lat = np.asarray(lat, dtype=np.float64)
+    dlon, dlat = _gcj_delta(lon, lat)
+    return lon + dlon, lat + dlat
+
+
+def gcj02_to_wgs84(
+    lon: npt.ArrayLike, lat: npt.ArrayLike, *, iterations: int = 3
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """GCJ-02 -> WGS-84 by fixed-point inversion of :func:`wgs84_to_gcj02` (error < 1 mm).
+
+    The one-step inverse usually quoted is off by up to ~2 m; a few iterations remove that.
+    """
+    glon = np.asarray(lon, dtype=np.float64)
+    glat = np.asarray(lat, dtype=np.float64)
+    wlon, wlat = glon.copy(), glat.copy()
+    for _ in range(iterations + 1):
+        flon, flat = wgs84_to_gcj02(wlon, wlat)
+        wlon = wlon - (flon - glon)
+        wlat = wlat - (flat - glat)
+    return wlon, wlat
+
+
+# --------------------------------------------------------------------------- value parsing
+
+
+def _strings(arr: pa.Array | pa.ChunkedArray) -> pa.Array:
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks()
+    if not pa.types.is_string(arr.type):
+        arr = pc.cast(arr, pa.string())
+    return pc.utf8_trim_whitespace(arr)
+
+
+def _parse_numbers(arr: pa.Array) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """Strings -> float64; null-like text becomes NaN. Returns (values, unparsable mask)."""
+    s = _strings(arr)
+    is_null = pc.fill_null(pc.or_(pc.is_null(s), pc.is_in(s, pa.array(_NULLS))), True)
+    s = pc.if_else(is_null, pa.scalar(None, pa.string()), s)
+    try:
+        values = pc.cast(s, pa.float64()).to_numpy(zero_copy_only=False)
+        return values.astype(np.float64, copy=False), np.zeros(len(s), dtype=bool)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        ser = pd.Series(s.to_pylist(), dtype=object)
+        values = pd.to_numeric(ser, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+        bad = np.isnan(values) & ~is_null.to_numpy(zero_copy_only=False)
+        return values, bad
+
+
+_OFFSET = re.compile(r"(?:Z|[+-]\d{2}:?\d{2})$")
+
+
+def _localize(naive: pd.Series, tz: str) -> npt.NDArray[np.int64]:
+    """Naive datetimes (local to ``tz``) -> int64 ms since the epoch, UTC; NaT -> INT64 min."""
+    ser = pd.Series(pd.to_datetime(naive, errors="coerce"))
+    if tz != "UTC":
+        ser = ser.dt.tz_localize(tz, ambiguous="NaT", nonexistent="NaT").dt.tz_convert("UTC")
+        ser = ser.dt.tz_localize(None)
+    # pandas 3 parses at microsecond (or second) resolution: convert the unit explicitly instead
+    # of assuming nanoseconds (see NOTES.md: astype("int64") // 10**9 silently merges fixes).
+    return ser.to_numpy(dtype="datetime64[ms]").astype(np.int64)
+
+
+_NAT = np.iinfo(np.int64).min
+
+
+def _parse_times(
+    arr: pa.Array, *, tz: str, unit: str = "auto"
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Time text (``YYYY-MM-DD HH:MM:SS``, other ISO 8601 forms, ``/`` dates, epoch s or ms,
+    mixed in one column) -> int64 ms UTC. Returns (values, unparsable mask).
+
+    Naive date-times are local to ``tz``; epoch numbers and texts with an offset are absolute.
+    """
+    s = _strings(arr)
+    n = len(s)
+    out = np.full(n, _NAT, dtype=np.int64)
+    # 1. the common case, in C: "2008-02-02 16:06:08"
+    fast = pc.strptime(s, format="%Y-%m-%d %H:%M:%S", unit="ms", error_is_null=True)
+    ok = pc.fill_null(pc.is_valid(fast), False).to_numpy(zero_copy_only=False)
+    if ok.any():
+        naive_ms = pc.cast(fast, pa.int64()).to_numpy(zero_copy_only=False)
+        if tz == "UTC":
+            out[ok] = naive_ms[ok]
+        else:
+            out[ok] = _localize(pd.Series(naive_ms[ok].astype("datetime64[ms]")), tz)
+    rest = np.flatnonzero(~ok)
+    if len(rest) == 0:
+        return out, np.zeros(n, dtype=bool)
+    text = np.asarray(s.take(pa.array(rest)).to_pylist(), dtype=object)
+    text = np.where(pd.isna(text), "", text)
+    # 2. epoch numbers
+    num = pd.to_numeric(pd.Series(text, dtype=object), errors="coerce").to_numpy(
+        dtype=np.float64, na_value=np.nan
+    )
+    is_num = np.isfinite(num)
+    if is_num.any():
+        v = num[is_num]
+        scale = np.where(np.abs(v) > 1e11, 1.0, 1000.0) if unit == "auto" else None
+        if unit == "s":
+            scale = np.full(len(v), 1000.0)
+        elif unit == "ms":
+            scale = np.ones(len(v))
+        assert scale is not None
+        ms = v * scale
+        good = np.abs(ms) < 4e15  # within about +-125,000 years of 1970
+        idx = rest[is_num]
+        out[idx[good]] = np.round(ms[good]).astype(np.int64)
+    # 3. other ISO 8601 forms ("2014/8/3 21:18:46", "T", fractions, offsets)
+    others = np.flatnonzero(~is_num & (text != ""))
+    if len(others):
+        sub = pd.Series(text[others], dtype=object)
+        has_off = sub.str.contains(_OFFSET).to_numpy(dtype=bool, na_value=False)
+        if has_off.any():
+            aware = pd.to_datetime(sub[has_off], format="ISO8601", errors="coerce", utc=True)
+            vals = aware.dt.tz_localize(None).to_numpy(dtype="datetime64[ms]").astype(np.int64)
+            out[rest[others[has_off]]] = vals
+        if (~has_off).any():
+            naive = pd.to_datetime(sub[~has_off], format="ISO8601", errors="coerce")
+            out[rest[others[~has_off]]] = _localize(naive, tz)
+    bad = out == _NAT
+    return out, bad
+
+
+# --------------------------------------------------------------------------- input members
+
+
+def _natural_key(name: str) -> tuple[Any, ...]:
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name))
+
+
+_SUFFIXES: dict[str, tuple[str, ...]] = {
+    "tdrive": (".txt", ".csv"),
+    "chengdu": (".txt", ".csv"),
+    "deeptte": (".json", ".jsonl", ".txt", ""),
+    "porto": (".csv",),
+    "csv": (".csv", ".txt", ".tsv"),
+    "parquet": (".parquet", ".pq"),
+}
+
+
+def _wanted(name: str, fmt: str) -> bool:
+    base = name.rsplit("/", 1)[-1]
+    if not base or base.startswith(".") or "__MACOSX" in name:
+        return False
+    if base.endswith(".gz"):
+        base = base[:-3]
+    suffix = Path(base).suffix.lower()
+    allowed = _SUFFIXES[fmt]
+    return suffix in allowed or ("" in allowed and suffix not in (".md", ".gz", ".zip", ".tar"))
+
+
+def _is_archive(path: Path) -> str:
+    name = path.name.lower()
+    if name.endswith((".tar.gz", ".tgz", ".tar", ".tar.bz2", ".tar.xz")):
+        return "tar"
+    if name.endswith(".zip"):
+        return "zip"
+    return ""
+
+
+def _open_maybe_gz(name: str, raw: IO[bytes]) -> IO[bytes]:
+    if name.lower().endswith(".gz"):
+        return gzip.GzipFile(fileobj=raw)  # type: ignore[return-value]
+    return raw
+
+
+def _members(path: Path, fmt: str) -> tuple[int | None, Iterator[tuple[str, IO[bytes]]]]:
+    """(number of members if known, iterator of (display name, binary stream))."""
+    if not path.exists():
+        raise FileNotFoundError(f"GPS input {path} does not exist")
+    kind = _is_archive(path)
+    if path.is_dir():
+        files = sorted(
+            (p for p in path.rglob("*") if p.is_file() and _wanted(p.name, fmt)),
+            key=lambda p: _natural_key(str(p.relative_to(path))),
+        )
+
+        def it_dir() -> Iterator[tuple[str, IO[bytes]]]:
+            for p in files:
+                with p.open("rb") as raw:
+                    yield str(p), _open_maybe_gz(p.name, raw)
+
+        return len(files), it_dir()
+    if kind == "zip":
+        zf = zipfile.ZipFile(path)
+        names = sorted(
+            (i.filename for i in zf.infolist() if not i.is_dir() and _wanted(i.filename, fmt)),
+            key=_natural_key,
+        )
+
+        def it_zip() -> Iterator[tuple[str, IO[bytes]]]:
+            with zf:
+                for n in names:
+                    with zf.open(n) as raw:
+                        yield f"{path}!{n}", _open_maybe_gz(n, raw)
+
+        return len(names), it_zip()
+    if kind == "tar":
+
+        def it_tar() -> Iterator[tuple[str, IO[bytes]]]:
+            # Stream mode: members are read in archive order without an index (bounded memory).
+            with tarfile.open(path, mode="r|*") as tf:
+                for m in tf:
+                    if not m.isfile() or not _wanted(m.name, fmt):
+                        continue
+                    raw = tf.extractfile(m)
+                    if raw is not None:
+                        yield f"{path}!{m.name}", _open_maybe_gz(m.name, raw)
+
+        return None, it_tar()
+
+    def it_one() -> Iterator[tuple[str, IO[bytes]]]:
+        with path.open("rb") as raw:
+            yield str(path), _open_maybe_gz(path.name, raw)
+
+    return 1, it_one()
+
+
+def _blocks(stream: IO[bytes], size: int) -> Iterator[tuple[int, bytes]]:
+    """Whole-line blocks of a stream as (number of the first line, bytes ending in a newline)."""
+    line_no = 1
+    rest = b""
+    while True:
+        buf = stream.read(size)
+        if not buf:
+            break
+        data = rest + buf
+        cut = data.rfind(b"\n")
+        if cut < 0:
+            rest = data
+            continue
+        block, rest = data[: cut + 1], data[cut + 1 :]
+        yield line_no, block
+        line_no += block.count(b"\n")
+    if rest:
+        yield line_no, rest + b"\n"
+
+
+# --------------------------------------------------------------------------- delimited formats
+
+# Column roles of a delimited layout.
+_ROLES = ("id", "trip", "time", "lon", "lat", "occupied", "polyline")
+
+_SYNONYMS = {
+    "id": ("id", "vehicle_id", "taxi_id", "taxiid", "driverid", "driver_id", "car_id", "carid"),
+    "lat": ("lat", "latitude"),
+    "lon": ("lon", "lng", "long", "longitude", "longitudes"),
+    "occupied": ("occupied", "status", "state", "situation", "passenger", "carrying", "load"),
+    "time": ("time", "timestamp", "datetime", "gps_time", "date_time", "t"),
+}
+
+
+@dataclass
+class _Layout:
+    """Which field index holds which role, and how many fields a line has."""
+
+    ncols: int
+    roles: dict[str, int]
+    names: list[str]
+
+    def key(self) -> tuple[Any, ...]:
+        return (self.ncols, tuple(sorted(self.roles.items())))
+
+
+def _split_header(line: str, delim: str) -> list[str]:
+    return [f.strip().strip('"').strip("'").lstrip("\ufeff").strip() for f in line.split(delim)]
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _looks_like_header(fields: list[str]) -> bool:
+    return not any(_is_number(f) for f in fields if f) and any(
+        c.isalpha() for f in fields for c in f
+    )
+
+
+def _default_layout(fmt: str) -> _Layout | None:
+    if fmt == "tdrive":
+        return _Layout(4, {"id": 0, "time": 1, "lon": 2, "lat": 3}, ["id", "time", "lon", "lat"])
+    if fmt == "chengdu":
+        names = ["id", "lat", "lon", "occupied", "time"]
+        return _Layout(5, {r: i for i, r in enumerate(names)}, names)
+    return None
+
+
+def _layout_from_header(fmt: str, fields: list[str], cfg: ImportConfig, source: str) -> _Layout:
+    low = [f.lower() for f in fields]
+    roles: dict[str, int] = {}
+    if fmt == "tdrive":
+        base = _default_layout("tdrive")
+        assert base is not None
+        if len(fields) != base.ncols:
+            raise GPSError(f"{source}:1: T-Drive header {fields} should have 4 fields")
+        return base
+    if fmt == "chengdu":
+        for role, names in _SYNONYMS.items():
+            for i, f in enumerate(low):
+                if f in names and role not in roles:
+                    roles[role] = i
+        missing = [r for r in ("id", "lat", "lon", "time") if r not in roles]
+        if missing:
+            raise GPSError(
+                f"{source}:1: Chengdu header {fields} has no column for {missing}; expected "
+                "id, latitude, longitude, occupied, time (or no header in that order)"
+            )
+    elif fmt == "porto":
+        want = {"trip": "trip_id", "id": "taxi_id", "time": "timestamp", "polyline": "polyline"}
+        for role, name in want.items():
+            if name not in low:
+                raise GPSError(
+                    f"{source}:1: Porto header {fields} has no {name.upper()} column; the "
+                    "ECML/PKDD 2015 train.csv header is TRIP_ID,...,TIMESTAMP,...,POLYLINE"
+                )
+            roles[role] = low.index(name)
+    else:
+        want = {"id": cfg.id_col, "lon": cfg.lon_col, "lat": cfg.lat_col, "time": cfg.time_col}
+        if cfg.trip_col:
+            want["trip"] = cfg.trip_col
+        if cfg.occupied_col:
+            want["occupied"] = cfg.occupied_col
+        for role, name in want.items():
+            if name in fields:
+                roles[role] = fields.index(name)
+            elif name.lower() in low:
+                roles[role] = low.index(name.lower())
+            else:
+                raise GPSError(
+                    f"{source}:1: no column {name!r} (for {role}) in the header {fields}; a "
+                    "generic CSV needs a header line; map columns with --id-col / --lon-col / "
+                    "--lat-col / --time-col / --trip-col / --occupied-col"
+                )
+    return _Layout(len(fields), roles, fields)
+
+
+@dataclass
+class _Block:
+    source: str
+    first_line: int
+    data: bytes
+    layout: _Layout
+
+
+class _Converter:
+    """Turns string columns of one block into a trips table (rows with bad fields dropped)."""
+
+    def __init__(self, cfg: ImportConfig, problems: _Problems) -> None:
+        self.cfg = cfg
+        self.problems = problems
+        self.tz = cfg.time_zone
+        self.trip_ids: dict[str, int] = {}
+        self.vehicles: set[str] = set()
+        self.occupied = cfg.format in ("chengdu", "deeptte") or bool(cfg.occupied_col)
+        self.schema = trips_schema(occupied=self.occupied)
+
+    def dense_trips(self, keys: npt.NDArray[Any]) -> npt.NDArray[np.int64]:
+        """Dense trip ids in order of first appearance across the whole import."""
+        if len(keys) == 0:
+            return np.zeros(0, dtype=np.int64)
+        uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+        ids = np.empty(len(uniq), dtype=np.int64)
+        for j in np.argsort(first, kind="stable"):
+            k = uniq[j]
+            tid = self.trip_ids.get(k)
+            if tid is None:
+                tid = self.trip_ids[k] = len(self.trip_ids)
+            ids[j] = tid
+        return ids[inv]
+
+    def next_trip_ids(self, n: int) -> npt.NDArray[np.int64]:
+        start = len(self.trip_ids)
+        for i in range(n):
+            self.trip_ids[f"\x00{start + i}"] = start + i
+        return np.arange(start, start + n, dtype=np.int64)
+
+    def table(
+        self,
+        trip: npt.NDArray[np.int64],
+        vehicle: pa.Array,
+        t_ms: npt.NDArray[np.int64],
+        lon: npt.NDArray[np.float64],
+        lat: npt.NDArray[np.float64],
+        occupied: npt.NDArray[np.int8] | None,
+    ) -> pa.Table:
+        if self.cfg.gcj02 and len(lon):
+            lon, lat = gcj02_to_wgs84(lon, lat)
+        self.vehicles.update(pc.unique(vehicle).to_pylist())
+        cols: list[pa.Array] = [
+            pa.array(trip, pa.int64()),
+            vehicle,
+            pa.array(t_ms, pa.int64()).cast(pa.timestamp("ms", tz="UTC")),
+            pa.array(lon, pa.float64()),
+            pa.array(lat, pa.float64()),
+        ]
+        if self.occupied:
+            occ = occupied if occupied is not None else np.zeros(len(lon), np.int8)
+            cols.append(pa.array(occ, pa.int8()))
+        return pa.Table.from_arrays(cols, schema=self.schema)
+
+    def convert(
+        self, cols: dict[str, pa.Array], layout: _Layout, where: Callable[[int], str] | None
+    ) -> pa.Table | None:
+        """Convert string columns. ``where(i)`` names row i for error messages; when ``where``
+        is None (fast path) any bad row makes this return None so the block is redone exactly."""
+        n = len(next(iter(cols.values())))
+        bad = np.zeros(n, dtype=bool)
+        reasons: list[tuple[npt.NDArray[np.bool_], str]] = []
+
+        def flag(mask: npt.NDArray[np.bool_], reason: str) -> bool:
+            if mask.any():
+                if where is None:
+                    return False
+                reasons.append((mask & ~bad, reason))
+                bad[mask] = True
+            return True
+
+        vid = _strings(cols["id"])
+        empty_id = pc.fill_null(pc.equal(vid, ""), True).to_numpy(zero_copy_only=False)
+        if not flag(empty_id, "empty vehicle id"):
+            return None
+        t_ms, bad_t = _parse_times(cols["time"], tz=self.tz, unit=self.cfg.time_unit)
+        if not flag(bad_t, "time is not a date/time or epoch number"):
+            return None
+        if "polyline" in cols:
+            return self._porto(cols, vid, t_ms, bad, reasons, where)
+        lon, bad_lon = _parse_numbers(cols["lon"])
+        if not flag(bad_lon, "longitude is not a number"):
+            return None
+        lat, bad_lat = _parse_numbers(cols["lat"])
+        if not flag(bad_lat, "latitude is not a number"):
+            return None
+        occ: npt.NDArray[np.int8] | None = None
+        if "occupied" in cols:
+            o, bad_o = _parse_numbers(cols["occupied"])
+            with np.errstate(invalid="ignore"):
+                bad_o |= ~np.isfinite(o) | (o != np.round(o)) | (np.abs(o) > 127)
+            if not flag(bad_o, "occupied flag is not an integer"):
+                return None
+            occ = np.where(np.isfinite(o), o, 0).astype(np.int8)
+        self._report(reasons, where)
+        keep = ~bad
+        vid_k = vid.filter(pa.array(keep)) if bad.any() else vid
+        if "trip" in cols:
+            trip_keys = _strings(cols["trip"]).to_numpy(zero_copy_only=False)
+            keys = np.char.add(vid.to_numpy(zero_copy_only=False).astype(str), "\x1f")
+            keys = np.char.add(keys, np.asarray(trip_keys, dtype=str))
+        else:
+            keys = np.asarray(vid.to_numpy(zero_copy_only=False), dtype=object)
+        trip = self.dense_trips(keys[keep])
+        return self.table(
+            trip,
+            vid_k,
+            t_ms[keep],
+            lon[keep],
+            lat[keep],
+            None if occ is None else occ[keep],
+        )
+
+    def _report(
+        self, reasons: list[tuple[npt.NDArray[np.bool_], str]], where: Callable[[int], str] | None
+    ) -> None:
+        if where is None or not reasons:
+            return
+        first: list[tuple[int, str]] = []
+        for mask, reason in reasons:
+            first.extend((int(i), reason) for i in np.flatnonzero(mask))
+        for i, reason in sorted(first):
+            src, _, line = where(i).rpartition(":")
+            self.problems.add(src, line, reason)
+
+    def _porto(
+        self,
+        cols: dict[str, pa.Array],
+        vid: pa.Array,
+        t0_ms: npt.NDArray[np.int64],
+        bad: npt.NDArray[np.bool_],
+        reasons: list[tuple[npt.NDArray[np.bool_], str]],
+        where: Callable[[int], str] | None,
+    ) -> pa.Table | None:
+        poly = _strings(cols["polyline"])
+        n = len(poly)
+        text = poly.to_numpy(zero_copy_only=False)
+        shaped = np.array([p.startswith("[") and p.endswith("]") for p in text], dtype=bool)
+        flat = pc.replace_substring_regex(poly, r"[\[\]\s]", "")
+        empty = pc.equal(flat, "").to_numpy(zero_copy_only=False)
+        # "[]" (a trip without fixes) -> null -> no values
+        flat = pc.if_else(pa.array(empty), pa.scalar(None, pa.string()), flat)
+        parts = pc.split_pattern(flat, ",")
+        lengths = pc.fill_null(pc.list_value_length(parts), 0).to_numpy(zero_copy_only=False)
+        lengths = lengths.astype(np.int64)
+        odd = (lengths % 2 == 1) | ~shaped
+        if odd.any():
+            if where is None:
+                return None
+            reasons.append((odd & ~bad, "POLYLINE is not a list of [lon, lat] pairs"))
+            bad |= odd
+        nums, bad_num = _parse_numbers(pc.list_flatten(parts))
+        bad_num |= np.isnan(nums)
+        value_row = np.repeat(np.arange(n), lengths)
+        if bad_num.any():
+            if where is None:
+                return None
+            row_bad = np.zeros(n, dtype=bool)
+            row_bad[value_row[bad_num]] = True
+            reasons.append((row_bad & ~bad, "POLYLINE has a value that is not a number"))
+            bad |= row_bad
+        self._report(reasons, where)
+        pts = nums[~bad[value_row]].reshape(-1, 2)
+        npts = np.where(bad, 0, lengths // 2)
+        trip_of_row = np.zeros(n, dtype=np.int64)
+        trip_of_row[~bad] = self.next_trip_ids(int((~bad).sum()))
+        point_row = np.repeat(np.arange(n), npts)
+        # fix k of a trip is 15 s after fix k-1 (the Porto data's sampling)
+        k = np.arange(len(point_row)) - np.repeat(np.cumsum(npts) - npts, npts)
+        t_ms = t0_ms[point_row] + k * 15_000
+        return self.table(
+            trip_of_row[point_row],
+            vid.take(pa.array(point_row, pa.int64())),
+            t_ms,
+            pts[:, 0],
+            pts[:, 1],
+            None,
+        )
+
+
+class _DelimitedReader:
+    """Reads T-Drive / Chengdu / Porto / generic CSV members as blocks, fast path first."""
+
+    def __init__(self, cfg: ImportConfig, conv: _Converter, problems: _Problems) -> None:
+        self.cfg = cfg
+        self.conv = conv
+        self.problems = problems
+        self.delim = "\t" if cfg.format == "csv" and cfg.delimiter == "\\t" else cfg.delimiter
+
+    def member_blocks(self, source: str, stream: IO[bytes]) -> Iterator[_Block]:
+        layout: _Layout | None = None
+        for first_line, data in _blocks(stream, _BLOCK_BYTES):
+            if layout is None:
+                # header: the first non-empty line (skipped for T-Drive / Chengdu if it is one)
+                text_start = data[:4096].decode("utf-8", errors="replace")
+                lines = text_start.split("\n")
+                skip = 0
+                while skip < len(lines) - 1 and not lines[skip].strip():
+                    skip += 1
+                head = lines[skip].rstrip("\r") if lines else ""
+                fields = _split_header(head, self.delim)
+                default = _default_layout(self.cfg.format)
+                if default is not None and not _looks_like_header(fields):
+                    layout = default
+                else:
+                    layout = _layout_from_header(self.cfg.format, fields, self.cfg, source)
+                    cut = 0
+                    for _ in range(skip + 1):
+                        cut = data.index(b"\n", cut) + 1
+                    first_line += skip + 1
+                    data = data[cut:]
+                if not data:
+                    continue
+            yield _Block(source, first_line, data, layout)
+
+    def read_batch(self, blocks: Sequence[_Block]) -> list[pa.Table]:
+        """Parse blocks that share one layout: all at once (fast), or one by one exactly."""
+        if not blocks:
+            return []
+        layout = blocks[0].layout
+        data = b"".join(b.data for b in blocks)
+        table = None
+        if b"\r" not in data.replace(b"\r\n", b"\n"):
+            table = self._fast(data, layout)
+        if table is not None:
+            return [table]
+        out = []
+        for b in blocks:
+            t = self._exact(b)
+            if t is not None and t.num_rows:
+                out.append(t)
+        return out
+
+    def _fast(self, data: bytes, layout: _Layout) -> pa.Table | None:
+        names = [f"c{i}" for i in range(layout.ncols)]
+        try:
+            tab = pacsv.read_csv(
+                io.BytesIO(data),
+                read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 24),
+                parse_options=pacsv.ParseOptions(delimiter=self.delim),
+                convert_options=pacsv.ConvertOptions(
+                    column_types={n: pa.string() for n in names},
+                    include_columns=[f"c{i}" for i in layout.roles.values()],
+                    strings_can_be_null=False,
+                    quoted_strings_can_be_null=False,
+                ),
+            )
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, UnicodeDecodeError):
+            return None
+        cols = {r: tab.column(f"c{i}").combine_chunks() for r, i in layout.roles.items()}
+        if tab.num_rows == 0:
+            return None
+        return self.conv.convert(cols, layout, None)
+
+    def _exact(self, block: _Block) -> pa.Table | None:
+        layout = block.layout
+        text = block.data.decode("utf-8", errors="replace")
+        lines = text.split("\n")
+        if lines and lines[-1] == "":
+            lines.pop()
+        rows: list[list[str]] = []
+        line_nos: list[int] = []
+        for k, line in enumerate(lines):
+            line = line.removesuffix("\r")
+            if not line.strip():
+                continue
+            ln = block.first_line + k
+            try:
+                fields = next(csv.reader([line], delimiter=self.delim, strict=False))
+            except (csv.Error, StopIteration) as e:
+                self.problems.add(block.source, ln, f"unreadable line ({e})")
+                continue
+            if len(fields) != layout.ncols:
+                self.problems.add(
+                    block.source, ln, f"expected {layout.ncols} fields, got {len(fields)}"
+                )
+                continue
+            rows.append(fields)
+            line_nos.append(ln)
+        if not rows:
+            return None
+        cols = {r: pa.array([row[i] for row in rows], pa.string()) for r, i in layout.roles.items()}
+        src = block.source
+        return self.conv.convert(cols, layout, lambda i: f"{src}:{line_nos[i]}")
+
+
+# --------------------------------------------------------------------------- DeepTTE, Parquet
+
+
+def _deeptte_tables(
+    source: str,
+    stream: IO[bytes],
+    cfg: ImportConfig,
+    conv: _Converter,
+    problems: _Problems,
+) -> Iterator[pa.Table]:
+    """DeepTTE JSON lines: one trip per line with ``driverID, dateID, timeID, time_gap, lngs, lats,
+    states``; the fix time is ``deeptte_month``-``dateID`` 00:00 local + timeID min + time_gap s."""
+    y, m = (int(x) for x in cfg.deeptte_month.split("-"))
+    month0 = np.datetime64(f"{y:04d}-{m:02d}-01", "D")
+    buf: dict[str, list[Any]] = {k: [] for k in ("trip", "vid", "t", "lon", "lat", "occ")}
+
+    def flush() -> pa.Table:
+        n = len(buf["lon"])
+        t_local = np.asarray(buf["t"], dtype=np.int64)
+        t_ms = _localize(pd.Series(t_local.astype("datetime64[ms]")), conv.tz)
+        tab = conv.table(
+            np.asarray(buf["trip"], dtype=np.int64),
+            pa.array(buf["vid"], pa.string()),
+            t_ms,
+            np.asarray(buf["lon"], dtype=np.float64),
+            np.asarray(buf["lat"], dtype=np.float64),
+            np.asarray(buf["occ"], dtype=np.int8),
+        )
+        for v in buf.values():
+            v.clear()
+        del n
+        return tab
+
+    text = io.TextIOWrapper(stream, encoding="utf-8", errors="replace")
+    for ln, line in enumerate(text, start=1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict):
+                raise ValueError("not a JSON object")
+            lngs, lats = rec["lngs"], rec["lats"]
+            gaps = rec["time_gap"]
+            states = rec.get("states") or [0] * len(lngs)
+            if not (len(lngs) == len(lats) == len(gaps) == len(states)):
+                raise ValueError(
+                    f"lngs/lats/time_gap/states lengths differ ({len(lngs)}, {len(lats)}, "
+                    f"{len(gaps)}, {len(states)})"
+                )
+            day = int(rec["dateID"])
+            minute = float(rec["timeID"])
+            t0 = (month0 + np.timedelta64(day - 1, "D")).astype("datetime64[ms]").astype(np.int64)
+            lon = np.asarray(lngs, dtype=np.float64)
+            lat = np.asarray(lats, dtype=np.float64)
+            gap = np.asarray(gaps, dtype=np.float64)
+            occ = np.asarray(states, dtype=np.float64)
+            if not (np.isfinite(gap).all() and np.isfinite(occ).all() and math.isfinite(minute)):
+                raise ValueError("time_gap/states/timeID must be finite numbers")
+            t = t0 + np.round((minute * 60.0 + gap) * 1000.0).astype(np.int64)
+            vid = str(rec["driverID"])
+        except (ValueError, TypeError, KeyError, OverflowError) as e:
+            reason = f"missing key {e}" if isinstance(e, KeyError) else str(e)
+            problems.add(source, ln, f"bad DeepTTE record: {reason}"[:200])
+            continue
+        (tid,) = conv.next_trip_ids(1)
+        buf["trip"].extend([tid] * len(lon))
+        buf["vid"].extend([vid] * len(lon))
+        buf["t"].extend(t.tolist())
+        buf["lon"].extend(lon.tolist())
+        buf["lat"].extend(lat.tolist())
+        buf["occ"].extend(occ.astype(np.int8).tolist())
+        if len(buf["lon"]) >= cfg.chunk_rows:
+            yield flush()
+    if buf["lon"]:
+        yield flush()
+
+
+def _parquet_tables(
+    path: Path, cfg: ImportConfig, conv: _Converter, problems: _Problems
+) -> Iterator[pa.Table]:
+    pf = pq.ParquetFile(path)
+    names = pf.schema_arrow.names
+    want = {"id": cfg.id_col, "lon": cfg.lon_col, "lat": cfg.lat_col, "time": cfg.time_col}
+    if cfg.trip_col:
+        want["trip"] = cfg.trip_col
+    if cfg.occupied_col:
+        want["occupied"] = cfg.occupied_col
+    for role, name in want.items():
+        if name not in names:
+            raise GPSError(
+                f"{path}: no column {name!r} (for {role}); columns are {names}; map them with "
+                "--id-col / --lon-col / --lat-col / --time-col"
+            )
+    layout = _Layout(len(names), {r: names.index(c) for r, c in want.items()}, names)
+    row0 = 0
+    for batch in pf.iter_batches(
+        batch_size=cfg.chunk_rows, columns=list(dict.fromkeys(want.values()))
+    ):
+        cols: dict[str, pa.Array] = {}
+        for role, name in want.items():
+            col = batch.column(name)
+            if role == "time" and pa.types.is_timestamp(col.type):
+                # already a timestamp: render naive ones as ISO text local to tz, aware as UTC
+                if col.type.tz is None:
+                    col = pc.strftime(col, format="%Y-%m-%dT%H:%M:%S.%f")
+                else:
+                    col = pc.cast(pc.cast(col, pa.timestamp("ms", tz="UTC")), pa.int64())
+            cols[role] = col
+        start = row0
+        tab = conv.convert(cols, layout, lambda i, s=start: f"{path}:row {s + i + 1}")  # type: ignore[misc]
+        row0 += batch.num_rows
+        if tab is not None and tab.num_rows:
+            yield tab
+
+
+# --------------------------------------------------------------------------- import
+
+
+def _iter_tables(
+    path: Path, cfg: ImportConfig, conv: _Converter, problems: _Problems, report: ImportReport
+) -> Iterator[pa.Table]:
+    from tqdm import tqdm
+
+    if cfg.format == "parquet":
+        report.files = 1
+        yield from _parquet_tables(path, cfg, conv, problems)
+        return
+    total, members = _members(path, cfg.format)
+    bar = tqdm(total=total, unit="file", desc=f"import {cfg.format}", disable=None, leave=False)
+    try:
+        if cfg.format == "deeptte":
+            for source, stream in members:
+                report.files += 1
+                bar.update(1)
+                yield from _deeptte_tables(source, stream, cfg, conv, problems)
+            return
+        reader = _DelimitedReader(cfg, conv, problems)
+        # ~40 bytes per text line: gather about chunk_rows lines before parsing
+        budget = cfg.chunk_rows * 40
+        pending: list[_Block] = []
+        size = 0
+        for source, stream in members:
+            report.files += 1
+            for block in reader.member_blocks(source, stream):
+                if pending and (
+                    size + len(block.data) > budget or block.layout.key() != pending[0].layout.key()
+                ):
+                    yield from reader.read_batch(pending)
+                    pending, size = [], 0
+                pending.append(block)
+                size += len(block.data)
+            bar.update(1)
+            bar.set_postfix(points=report.points, refresh=False)
+        yield from reader.read_batch(pending)
+    finally:
+        bar.close()
+
+
+def gps_import(
+    input: str | Path, output: str | Path, *, config: ImportConfig | None = None
+) -> ImportReport:
+    """Read a GPS dataset and write it as a trips table (Parquet), chunk by chunk.
+
+    Parameters
+    ----------
+    input
+        A file, a folder of files, or a ``.tar.gz`` / ``.zip`` of them (T-Drive, Chengdu, Porto,
+        DeepTTE, generic CSV; ``.gz`` members are decompressed), or one Parquet file.
+    output
+        The trips Parquet to write (atomically); a report ``<output>.report.json`` is written
+        beside it.
+    config
+        Reader options (format, column mapping, time zone, ``gcj02``, ``strict``).
+
+    Returns
+    -------
+    ImportReport
+        Counts of files, points, vehicles, trips and malformed lines (first few listed).
+    """
+    cfg = config or ImportConfig()
+    cfg.validate()
+    path = Path(input)
+    out = Path(output)
+    problems = _Problems(strict=cfg.strict, keep=cfg.max_listed_errors)
+    conv = _Converter(cfg, problems)
+    report = ImportReport(format=cfg.format, input=str(path), output=str(out))
+    t0 = time.perf_counter()
+    with atomic_path(out) as tmp:
+        writer = pq.ParquetWriter(tmp, conv.schema, compression="zstd")
+        try:
+            for tab in _iter_tables(path, cfg, conv, problems, report):
+                writer.write_table(tab)
+                report.points += tab.num_rows
+        finally:
+            writer.close()
+        if report.points == 0:
+            first = f"; first: {problems.examples[0]}" if problems.examples else ""
+            raise GPSError(
+                f"no GPS points could be read from {path} as {cfg.format} "
+                f"({report.files} file(s), {problems.count} malformed line(s){first}); "
+                "check --format and the column mapping"
+            )
+    report.vehicles = len(conv.vehicles)
+    report.trips = len(conv.trip_ids)
+    report.malformed = problems.count
+    report.malformed_examples = problems.examples
+    report.seconds = round(time.perf_counter() - t0, 3)
+    write_json(_report_path(out), report.to_dict())
+    return report
+
+
+def _report_path(out: Path) -> Path:
+    return out.with_name(out.name.removesuffix(".parquet") + ".report.json")
+
+
+def read_gps(
+    input: str | Path, *, config: ImportConfig | None = None
+) -> tuple[pd.DataFrame, ImportReport]:
+    """Read a GPS dataset into memory (small inputs; see :func:`gps_import` for large ones)."""
+    cfg = config or ImportConfig()
+    cfg.validate()
+    path = Path(input)
+    problems = _Problems(strict=cfg.strict, keep=cfg.max_listed_errors)
+    conv = _Converter(cfg, problems)
+    report = ImportReport(format=cfg.format, input=str(path), output="")
+    tables = list(_iter_tables(path, cfg, conv, problems, report))
+    tab = pa.concat_tables(tables) if tables else conv.schema.empty_table()
+    report.points = tab.num_rows
+    report.vehicles = len(conv.vehicles)
+    report.trips = len(conv.trip_ids)
+    report.malformed = problems.count
+    report.malformed_examples = problems.examples
+    return tab.to_pandas(), report
+
+
+def read_trips(path: str | Path) -> pd.DataFrame:
+    """Read a trips Parquet (the schema above) into a DataFrame, checking its columns."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"trips file {path} does not exist")
+    df = pq.read_table(path).to_pandas()
+    missing = [c for c in ("trip_id", "vehicle_id", "t", "lon", "lat") if c not in df.columns]
+    if missing:
+        raise GPSError(
+            f"{path} is not a trips table: columns {missing} are missing "
+            f"(have {list(df.columns)}); "
+            "make one with `roadpred gps import`"
+        )
+    return df
+
+
+# --------------------------------------------------------------------------- cleaning
+
+_EARTH_R = 6_371_008.8
+
+
+def haversine_m(
+    lon1: npt.NDArray[np.float64],
+    lat1: npt.NDArray[np.float64],
+    lon2: npt.NDArray[np.float64],
+    lat2: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """Great-circle distance in metres between arrays of lon/lat points (vectorised)."""
+    p1, p2 = np.radians(lat1), np.radians(lat2)
+    dp = p2 - p1
+    dl = np.radians(lon2 - lon1)
+    h = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    return 2 * _EARTH_R * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0)))
+
+
+@dataclass
+class CleanConfig:
+    """Options of ``roadpred gps clean``: each rule with its threshold (0 switches a rule off)."""
+
+    bbox: str = option(
+        "",
+        "keep fixes inside a box: a preset (tdrive = the paper's lat 39.74..40.10, lon "
+        "116.14..116.80; chengdu) or lon_min,lat_min,lon_max,lat_max; '' = no box",
+    )
+    sort_by_time: bool = option(
+        True,
+        "sort each trip's fixes by time (off: drop fixes not later than an earlier fix)",
+    )
+    max_speed_kmh: float = option(150.0, "drop fixes implying a speed above this (0 = off)")
+    jump_m: float = option(
+        2000.0,
+        "drop isolated jumps: a fix farther than this from both neighbours while they are "
+        "closer than this to each other (0 = off)",
+    )
+    stationary_m: float = option(
+        10.0,
+        "compress stationary runs (consecutive fixes closer than this) to their first and "
+        "last fix (0 = off)",
+    )
+    max_gap_s: float = option(600.0, "cut a trip where two fixes are more than this apart in time")
+    split_on_occupied: bool = option(True, "cut a trip where the occupied flag changes")
+    min_points: int = option(3, "drop trips with fewer fixes than this")
+    min_duration_s: float = option(60.0, "drop trips shorter than this (seconds)")
+
+    def validate(self) -> None:
+        self.box()
+        check(self.max_speed_kmh >= 0, "max_speed_kmh", self.max_speed_kmh, ">= 0")
+        check(self.jump_m >= 0, "jump_m", self.jump_m, ">= 0")
+        check(self.stationary_m >= 0, "stationary_m", self.stationary_m, ">= 0")
+        check(self.max_gap_s > 0, "max_gap_s", self.max_gap_s, "> 0")
+        check(self.min_points >= 1, "min_points", self.min_points, ">= 1")
+        check(self.min_duration_s >= 0, "min_duration_s", self.min_duration_s, ">= 0")
+
+    def box(self) -> tuple[float, float, float, float] | None:
+        """The bounding box ``(lon_min, lat_min, lon_max, lat_max)``, or None."""
+        if not self.bbox:
+            return None
+        if self.bbox in BBOX_PRESETS:
+            return BBOX_PRESETS[self.bbox]
+        try:
+            vals = tuple(float(x) for x in self.bbox.split(","))
+        except ValueError:
+            vals = ()
+        check(
+            len(vals) == 4 and vals[0] < vals[2] and vals[1] < vals[3],
+            "bbox",
+            self.bbox,
+            f"a preset ({', '.join(BBOX_PRESETS)}) or lon_min,lat_min,lon_max,lat_max",
+        )
+        return vals  # type: ignore[return-value]
+
+
+@dataclass
+class CleanReport:
+    """Counts of a cleaning run, one per rule, in the order the rules apply."""
+
+    counts: dict[str, int]
+    config: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"counts": self.counts, "config": self.config}
+
+    def rows(self) -> list[tuple[str, int, str]]:
+        return [(k, v, _RULE_HELP.get(k, "")) for k, v in self.counts.items()]
+
+
+_RULE_HELP = {
+    "input_points": "fixes read",
+    "input_trips": "trips (or vehicles) read",
+    "invalid_coords": "fixes with NaN, 0/0 or out-of-range coordinates, or no time",
+    "outside_bbox": "fixes outside the bounding box",
+    "non_increasing_time": "fixes not later than an earlier fix of the trip",
+    "duplicate_time": "fixes with the same time as the previous fix",
+    "isolated_jump": "fixes far from both neighbours",
+    "speed_outlier": "fixes implying a speed above max_speed_kmh",
+    "stationary_compressed": "fixes inside stationary runs",
+    "cut_at_gap": "trip cuts at time gaps above max_gap_s",
+    "cut_at_occupied": "trip cuts at changes of the occupied flag",
+    "cut_at_speed": "trip cuts at a remaining jump above max_speed_kmh",
+    "short_trips": "trips dropped (too few fixes or too short)",
+    "short_trip_points": "fixes of the dropped trips",
+    "output_points": "fixes kept",
+    "output_trips": "trips kept",
+}
+
+
+def clean_trips(
+    df: pd.DataFrame, config: CleanConfig | None = None
+) -> tuple[pd.DataFrame, CleanReport]:
+    """Clean raw fixes into trips (vectorised over all trips at once).
+
+    Rules, in order: invalid coordinates; bounding box; non-increasing / duplicate times;
+    isolated jumps; speed outliers (a fix whose speed from the previous *and* to the next fix is
+    above ``max_speed_kmh``, or an end fix with one such leg; repeated until stable); stationary
+    runs compressed; trips cut at time gaps, changes of the occupied flag and remaining
+    impossible jumps; short trips dropped.
+
+    Parameters
+    ----------
+    df
+        Fixes in the trips schema (``trip_id, vehicle_id, t, lon, lat`` [, ``occupied``]).
+    config
+        The rules' thresholds.
+
+    Returns
+    -------
+    (DataFrame, CleanReport)
+        Cleaned fixes sorted by ``trip_id, t`` with new dense ``trip_id`` (0..n-1) and the input
+        trip in ``source_trip_id``; and the counts per rule.
+    """
+    cfg = config or CleanConfig()
+    cfg.validate()
+    missing = [c for c in ("trip_id", "vehicle_id", "t", "lon", "lat") if c not in df.columns]
+    if missing:
+        raise GPSError(f"clean_trips: columns {missing} missing from the input")
+    counts: dict[str, int] = {"input_points": len(df), "input_trips": int(df["trip_id"].nunique())}
+
+    trip = df["trip_id"].to_numpy(dtype=np.int64)
+    t_col = pd.to_datetime(df["t"], utc=True)
+    t = t_col.dt.tz_localize(None).to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    lon = df["lon"].to_numpy(dtype=np.float64)
+    lat = df["lat"].to_numpy(dtype=np.float64)
+    has_occ = "occupied" in df.columns
+    occ = df["occupied"].to_numpy(dtype=np.int64) if has_occ else np.zeros(len(df), np.int64)
+    idx = np.arange(len(df))  # rows of df still kept
+
+    def keep(mask: npt.NDArray[np.bool_], name: str) -> None:
+        nonlocal idx, trip, t, lon, lat, occ
+        counts[name] = counts.get(name, 0) + int((~mask).sum())
+        idx, trip, t, lon, lat, occ = (a[mask] for a in (idx, trip, t, lon, lat, occ))
+
+    # 1. invalid coordinates (and missing times)
+    with np.errstate(invalid="ignore"):
+        valid = (
+            np.isfinite(lon)
+            & np.isfinite(lat)
+            & (np.abs(lon) <= 180)
+            & (np.abs(lat) <= 90)
+            & ~((np.abs(lon) < 1e-9) & (np.abs(lat) < 1e-9))
+            & (t != _NAT)
+        )
+    keep(valid, "invalid_coords")
+    # 2. bounding box
+    box = cfg.box()
+    if box is not None:
+        keep((lon >= box[0]) & (lon <= box[2]) & (lat >= box[1]) & (lat <= box[3]), "outside_bbox")
+    else:
+        counts["outside_bbox"] = 0
+    # 3. order, non-increasing and duplicate times
+    order = np.lexsort((t, trip)) if cfg.sort_by_time else np.argsort(trip, kind="stable")
+    idx, trip, t, lon, lat, occ = (a[order] for a in (idx, trip, t, lon, lat, occ))
+    same = np.r_[False, trip[1:] == trip[:-1]]
+    if cfg.sort_by_time:
+        counts["non_increasing_time"] = 0
+    else:
+        prev_max = pd.Series(t).groupby(trip).cummax().groupby(trip).shift(1).to_numpy()
+        with np.errstate(invalid="ignore"):
+            keep(~(same & (t < np.nan_to_num(prev_max, nan=-np.inf))), "non_increasing_time")
+        same = np.r_[False, trip[1:] == trip[:-1]]
+    keep(~(same & np.r_[False, t[1:] == t[:-1]]), "duplicate_time")
+
+    def legs() -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """(same trip as previous, distance to previous (m), time since previous (s))."""
+        s = np.r_[False, trip[1:] == trip[:-1]]
+        d = np.r_[np.inf, haversine_m(lon[:-1], lat[:-1], lon[1:], lat[1:])]
+        dt = np.r_[np.inf, (t[1:] - t[:-1]) / 1000.0]
+        return s, d, dt
+
+    # 4. isolated jumps: far from both neighbours, neighbours close to each other
+    if cfg.jump_m > 0 and len(t) > 2:
+        s, d, _ = legs()
+        inner = s & np.r_[s[1:], False]
+        d_next = np.r_[d[1:], np.inf]
+        d_skip = np.r_[np.inf, haversine_m(lon[:-2], lat[:-2], lon[2:], lat[2:]), np.inf]
+        keep(
+            ~(inner & (d > cfg.jump_m) & (d_next > cfg.jump_m) & (d_skip < cfg.jump_m)),
+            "isolated_jump",
+        )
+    else:
+        counts["isolated_jump"] = 0
+    # 5. speed outliers
+    counts["speed_outlier"] = 0
+    if cfg.max_speed_kmh > 0:
+        vmax = cfg.max_speed_kmh / 3.6
+        for _ in range(8):
+            s, d, dt = legs()
+            fast_in = s & (d > vmax * dt)
+            fast_out = np.r_[fast_in[1:], False]
+            first = ~s
+            last = ~np.r_[s[1:], False]
+            drop = (fast_in & fast_out) | (fast_in & last) | (fast_out & first)
+            if not drop.any():
+                break
+            keep(~drop, "speed_outlier")
+    # 6. stationary runs: keep the first and last fix of each run
+    if cfg.stationary_m > 0 and len(t) > 2:
+        s, d, _ = legs()
+        still = s & (d < cfg.stationary_m)
+        keep(~(still & np.r_[still[1:], False]), "stationary_compressed")
+    else:
+        counts["stationary_compressed"] = 0
+    # 7. cut into trips
+    s, d, dt = legs()
+    gap = s & (dt > cfg.max_gap_s)
+    occ_cut = (
+        s & ~gap & np.r_[False, occ[1:] != occ[:-1]]
+        if has_occ and cfg.split_on_occupied
+        else np.zeros(len(s), bool)
+    )
+    speed_cut = (
+        s & ~gap & ~occ_cut & (d > cfg.max_speed_kmh / 3.6 * dt)
+        if cfg.max_speed_kmh > 0
+        else np.zeros(len(s), bool)
+    )
+    counts["cut_at_gap"] = int(gap.sum())
+    counts["cut_at_occupied"] = int(occ_cut.sum())
+    counts["cut_at_speed"] = int(speed_cut.sum())
+    new_trip = np.cumsum(~s | gap | occ_cut | speed_cut) - 1
+    # 8. short trips
+    if len(new_trip):
+        sizes = np.bincount(new_trip)
+        starts = np.r_[0, np.cumsum(sizes)[:-1]]
+        dur = (t[starts + sizes - 1] - t[starts]) / 1000.0
+        ok_trip = (sizes >= cfg.min_points) & (dur >= cfg.min_duration_s)
+        ok = ok_trip[new_trip]
+    else:
+        ok_trip = np.zeros(0, bool)
+        ok = np.zeros(0, bool)
+    counts["short_trips"] = int((~ok_trip).sum())
+    counts["short_trip_points"] = int((~ok).sum())
+    src_trip = trip[ok]
+    new_trip = new_trip[ok]
+    idx = idx[ok]
+    dense = (
+        np.unique(new_trip, return_inverse=True)[1].astype(np.int64) if len(new_trip) else new_trip
+    )
+    out = df.iloc[idx].reset_index(drop=True).copy()
+    out.insert(0, "trip_id_new", dense)
+    out = out.drop(columns=["trip_id"]).rename(columns={"trip_id_new": "trip_id"})
+    out["source_trip_id"] = src_trip
+    cols = ["trip_id", "vehicle_id", "t", "lon", "lat"] + (["occupied"] if has_occ else [])
+    cols += ["source_trip_id"]
+    out = out[cols]
+    counts["output_points"] = len(out)
+    counts["output_trips"] = int(len(ok_trip) - counts["short_trips"])
+    return out, CleanReport(counts=counts, config=dataclasses.asdict(cfg))
+
+
+def gps_clean(
+    input: str | Path, output: str | Path, *, config: CleanConfig | None = None
+) -> CleanReport:
+    """Clean a trips Parquet into trips (see :func:`clean_trips`); writes ``output`` and
+    ``<output>.report.json`` atomically and returns the report."""
+    cfg = config or CleanConfig()
+    cfg.validate()
+    df = read_trips(input)
+    out, report = clean_trips(df, cfg)
+    out_path = Path(output)
+    schema = trips_schema(occupied="occupied" in out.columns).append(
+        pa.field("source_trip_id", pa.int64())
+    )
+    table = pa.Table.from_pandas(out, schema=schema, preserve_index=False)
+    with atomic_path(out_path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    d = report.to_dict()
+    d["input"], d["output"] = str(input), str(out_path)
+    write_json(_report_path(out_path), d)
+    return report
