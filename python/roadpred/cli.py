@@ -15,6 +15,7 @@ from rich.console import Console
 
 from roadpred import __version__
 from roadpred._errors import RoadpredError
+from roadpred.config import cli_options
 
 console = Console(stderr=True)
 app = typer.Typer(
@@ -48,6 +49,75 @@ def _print_json(obj: object) -> None:
 # --------------------------------------------------------------------------- network
 network_app = typer.Typer(help="Build, inspect and export road networks.", no_args_is_help=True)
 app.add_typer(network_app, name="network")
+
+
+# --------------------------------------------------------------------------- gps
+gps_app = typer.Typer(
+    help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
+)
+app.add_typer(gps_app, name="gps")
+
+
+def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("item")
+    table.add_column("count", justify="right")
+    table.add_column("meaning")
+    for name, value, meaning in rows:
+        table.add_row(name, f"{value:,}" if isinstance(value, int) else str(value), meaning)
+    Console().print(table)
+
+
+from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+
+# Module-level parameter objects: cli_options re-creates the signature with string annotations,
+# which hides typer metadata inside Annotated[...], so these commands pass it as defaults.
+_GPS_IMPORT_IN = typer.Argument(..., help="file, folder, .tar.gz or .zip of GPS files")
+_GPS_IMPORT_OUT = typer.Option(..., "-o", "--output", help="trips Parquet to write")
+_GPS_CLEAN_IN = typer.Argument(..., help="trips Parquet (from `roadpred gps import`)")
+_GPS_CLEAN_OUT = typer.Option(..., "-o", "--output", help="cleaned trips Parquet to write")
+
+
+@gps_app.command("import")
+@cli_options(ImportConfig)
+def gps_import_cmd(
+    input: Path = _GPS_IMPORT_IN,
+    output: Path = _GPS_IMPORT_OUT,
+    *,
+    config: ImportConfig,
+) -> None:
+    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
+    from roadpred.gps import gps_import
+
+    r = gps_import(input, output, config=config)
+    rows: list[tuple[str, object, str]] = [
+        ("files", r.files, "input files read"),
+        ("points", r.points, "fixes written"),
+        ("vehicles", r.vehicles, "distinct vehicle ids"),
+        ("trips", r.trips, "source trips (one per vehicle where the format has none)"),
+        ("malformed", r.malformed, "lines skipped (see the report for the first ones)"),
+        ("seconds", r.seconds, f"{r.points / max(r.seconds, 1e-9):,.0f} points/s"),
+    ]
+    _gps_table(f"gps import ({r.format}) -> {output}", rows)
+    for msg in r.malformed_examples[:5]:
+        console.print(f"[yellow]malformed:[/] {msg}", highlight=False, soft_wrap=True)
+
+
+@gps_app.command("clean")
+@cli_options(CleanConfig)
+def gps_clean_cmd(
+    input: Path = _GPS_CLEAN_IN,
+    output: Path = _GPS_CLEAN_OUT,
+    *,
+    config: CleanConfig,
+) -> None:
+    """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
+    from roadpred.gps import gps_clean
+
+    report = gps_clean(input, output, config=config)
+    _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
 def main() -> None:
