@@ -303,14 +303,38 @@ _OFFSET = re.compile(r"(?:Z|[+-]\d{2}:?\d{2})$")
 
 
 def _localize(naive: pd.Series, tz: str) -> npt.NDArray[np.int64]:
-    """Naive datetimes (local to ``tz``) -> int64 ms since the epoch, UTC; NaT -> INT64 min."""
+    """Naive datetimes (local to ``tz``) -> int64 ms since the epoch, UTC; NaT (also for local
+    times that do not exist or are ambiguous at a clock change) -> INT64 min."""
     ser = pd.Series(pd.to_datetime(naive, errors="coerce"))
-    if tz != "UTC":
-        ser = ser.dt.tz_localize(tz, ambiguous="NaT", nonexistent="NaT").dt.tz_convert("UTC")
-        ser = ser.dt.tz_localize(None)
     # pandas 3 parses at microsecond (or second) resolution: convert the unit explicitly instead
     # of assuming nanoseconds (see NOTES.md: astype("int64") // 10**9 silently merges fixes).
-    return ser.to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    ms = ser.to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    if tz == "UTC" or len(ms) == 0:
+        return ms
+    valid = np.flatnonzero(ms != _NAT)
+    # The UTC offset is looked up once per local hour (clock changes fall on whole hours in
+    # practice; an hour whose start and end offsets differ is converted value by value).
+    hours, inv = np.unique(ms[valid] // 3_600_000, return_inverse=True)
+    starts = pd.DatetimeIndex((hours * 3_600_000).astype("datetime64[ms]"))
+    off0 = _utc_offset_ms(starts, tz)
+    off1 = _utc_offset_ms(starts + pd.Timedelta(milliseconds=3_599_999), tz)
+    off = np.where(off0 == off1, off0, _NAT)[inv]
+    out = np.full(len(ms), _NAT, dtype=np.int64)
+    exact = off == _NAT
+    out[valid[~exact]] = ms[valid[~exact]] - off[~exact]
+    if exact.any():
+        sub = pd.DatetimeIndex(ms[valid[exact]].astype("datetime64[ms]"))
+        loc = sub.tz_localize(tz, ambiguous="NaT", nonexistent="NaT").tz_convert("UTC")
+        out[valid[exact]] = loc.tz_localize(None).to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    return out
+
+
+def _utc_offset_ms(local: pd.DatetimeIndex, tz: str) -> npt.NDArray[np.int64]:
+    loc = local.tz_localize(tz, ambiguous="NaT", nonexistent="NaT")
+    utc = loc.tz_convert("UTC").tz_localize(None)
+    naive = local.to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    u = utc.to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    return np.where(u == _NAT, _NAT, naive - u)
 
 
 _NAT = np.iinfo(np.int64).min
@@ -324,14 +348,34 @@ def _parse_times(
 
     Naive date-times are local to ``tz``; epoch numbers and texts with an offset are absolute.
     """
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks()
+    if pa.types.is_timestamp(arr.type) or pa.types.is_date(arr.type):
+        if pa.types.is_date(arr.type) or arr.type.tz is None:
+            naive = pc.cast(arr, pa.timestamp("ms")).to_numpy(zero_copy_only=False)
+            vals = _localize(pd.Series(naive), tz)
+        else:
+            ms = pc.cast(pc.cast(arr, pa.timestamp("ms", tz="UTC")), pa.int64())
+            vals = pc.fill_null(ms, _NAT).to_numpy(zero_copy_only=False).astype(np.int64)
+        return vals, vals == _NAT
     s = _strings(arr)
     n = len(s)
     out = np.full(n, _NAT, dtype=np.int64)
     # 1. the common case, in C: "2008-02-02 16:06:08"
-    fast = pc.strptime(s, format="%Y-%m-%d %H:%M:%S", unit="ms", error_is_null=True)
-    ok = pc.fill_null(pc.is_valid(fast), False).to_numpy(zero_copy_only=False)
+    fmt = "%Y-%m-%d %H:%M:%S"
+    fast = pc.strptime(s, format=fmt, unit="s", error_is_null=True)
+    # Arrow's strptime rolls impossible dates over (Feb 31 -> Mar 2, second 61): keep a value
+    # only where its fields equal the digits of the text (pc.strftime would be ~10x slower).
+    same = pc.equal(pc.utf8_length(s), 19)
+    for start, part in ((8, pc.day), (17, pc.second)):
+        digits = pc.utf8_slice_codeunits(s, start, start + 2)
+        num = pc.cast(
+            pc.if_else(pc.match_substring_regex(digits, r"^\d\d$"), digits, "0"), pa.int64()
+        )
+        same = pc.and_kleene(same, pc.equal(part(fast), num))
+    ok = pc.fill_null(same, False).to_numpy(zero_copy_only=False)
     if ok.any():
-        naive_ms = pc.cast(fast, pa.int64()).to_numpy(zero_copy_only=False)
+        naive_ms = pc.cast(fast, pa.int64()).to_numpy(zero_copy_only=False) * 1000
         if tz == "UTC":
             out[ok] = naive_ms[ok]
         else:
@@ -430,8 +474,8 @@ def _members(path: Path, fmt: str) -> tuple[int | None, Iterator[tuple[str, IO[b
 
         def it_dir() -> Iterator[tuple[str, IO[bytes]]]:
             for p in files:
-                with p.open("rb") as raw:
-                    yield str(p), _open_maybe_gz(p.name, raw)
+                with p.open("rb") as raw, _open_maybe_gz(p.name, raw) as stream:
+                    yield str(p), stream
 
         return len(files), it_dir()
     if kind == "zip":
@@ -444,8 +488,8 @@ def _members(path: Path, fmt: str) -> tuple[int | None, Iterator[tuple[str, IO[b
         def it_zip() -> Iterator[tuple[str, IO[bytes]]]:
             with zf:
                 for n in names:
-                    with zf.open(n) as raw:
-                        yield f"{path}!{n}", _open_maybe_gz(n, raw)
+                    with zf.open(n) as raw, _open_maybe_gz(n, raw) as stream:
+                        yield f"{path}!{n}", stream
 
         return len(names), it_zip()
     if kind == "tar":
@@ -458,13 +502,14 @@ def _members(path: Path, fmt: str) -> tuple[int | None, Iterator[tuple[str, IO[b
                         continue
                     raw = tf.extractfile(m)
                     if raw is not None:
-                        yield f"{path}!{m.name}", _open_maybe_gz(m.name, raw)
+                        with raw, _open_maybe_gz(m.name, raw) as stream:
+                            yield f"{path}!{m.name}", stream
 
         return None, it_tar()
 
     def it_one() -> Iterator[tuple[str, IO[bytes]]]:
-        with path.open("rb") as raw:
-            yield str(path), _open_maybe_gz(path.name, raw)
+        with path.open("rb") as raw, _open_maybe_gz(path.name, raw) as stream:
+            yield str(path), stream
 
     return 1, it_one()
 
@@ -803,8 +848,12 @@ class _DelimitedReader:
                 head = lines[skip].rstrip("\r") if lines else ""
                 fields = _split_header(head, self.delim)
                 default = _default_layout(self.cfg.format)
-                if default is not None and not _looks_like_header(fields):
-                    layout = default
+                # a first line that is not data is a header when it has the fields of one
+                # (T-Drive: 4; Chengdu, mapped by names: 4 or more), else a malformed line
+                need = 4 if self.cfg.format in ("tdrive", "chengdu") else 0
+                wide = len(fields) == 4 if self.cfg.format == "tdrive" else len(fields) >= need
+                if default is not None and not (_looks_like_header(fields) and wide):
+                    layout = default  # no header: the format's column order
                 else:
                     layout = _layout_from_header(self.cfg.format, fields, self.cfg, source)
                     cut = 0
@@ -920,8 +969,8 @@ def _deeptte_tables(
         del n
         return tab
 
-    text = io.TextIOWrapper(stream, encoding="utf-8", errors="replace")
-    for ln, line in enumerate(text, start=1):
+    for ln, raw_line in enumerate(stream, start=1):
+        line = raw_line.decode("utf-8", errors="replace")
         if not line.strip():
             continue
         try:
@@ -987,14 +1036,7 @@ def _parquet_tables(
     ):
         cols: dict[str, pa.Array] = {}
         for role, name in want.items():
-            col = batch.column(name)
-            if role == "time" and pa.types.is_timestamp(col.type):
-                # already a timestamp: render naive ones as ISO text local to tz, aware as UTC
-                if col.type.tz is None:
-                    col = pc.strftime(col, format="%Y-%m-%dT%H:%M:%S.%f")
-                else:
-                    col = pc.cast(pc.cast(col, pa.timestamp("ms", tz="UTC")), pa.int64())
-            cols[role] = col
+            cols[role] = batch.column(name)
         start = row0
         tab = conv.convert(cols, layout, lambda i, s=start: f"{path}:row {s + i + 1}")  # type: ignore[misc]
         row0 += batch.num_rows
