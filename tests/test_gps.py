@@ -161,7 +161,8 @@ def test_fast_path_equals_exact_path(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
     lines = [
         f"{rng.integers(1, 9)},2008-02-0{rng.integers(2, 8)} 1{rng.integers(0, 9)}:"
-        f"{rng.integers(10, 59)}:{rng.integers(10, 59)},{116 + rng.random():.5f},{39 + rng.random():.5f}"
+        f"{rng.integers(10, 59)}:{rng.integers(10, 59)},"
+        f"{116 + rng.random():.5f},{39 + rng.random():.5f}"
         for _ in range(300)
     ]
     data = ("\n".join(lines) + "\n").encode()
@@ -215,7 +216,7 @@ def test_no_line_crashes_csv_porto_deeptte(
     (d / "g.csv").write_text("id,lon,lat,time\n" + "\n".join(["a,1,2,1700000000", *junk]) + "\n")
     _, rep = read_gps(d / "g.csv", config=ImportConfig(format="csv"))
     assert rep.points >= 1
-    porto_hdr = '"TRIP_ID","CALL_TYPE","ORIGIN_CALL","ORIGIN_STAND","TAXI_ID","TIMESTAMP","DAY_TYPE","MISSING_DATA","POLYLINE"'
+    porto_hdr = PORTO_HEADER
     good = '"1","C","","","20000589","1372636858","A","False","[[-8.61,41.14],[-8.62,41.15]]"'
     (d / "p.csv").write_text("\n".join([porto_hdr, good, *junk]) + "\n")
     _, rep = read_gps(d / "p.csv", config=ImportConfig(format="porto"))
@@ -343,12 +344,19 @@ def test_deeptte_real_sample() -> None:
 
 # --------------------------------------------------------------------------- Porto
 
-PORTO = """"TRIP_ID","CALL_TYPE","ORIGIN_CALL","ORIGIN_STAND","TAXI_ID","TIMESTAMP","DAY_TYPE","MISSING_DATA","POLYLINE"
+PORTO_HEADER = (
+    '"TRIP_ID","CALL_TYPE","ORIGIN_CALL","ORIGIN_STAND","TAXI_ID","TIMESTAMP","DAY_TYPE",'
+    '"MISSING_DATA","POLYLINE"'
+)
+PORTO = (
+    PORTO_HEADER
+    + """
 "1372636858620000589","C","","","20000589","1372636858","A","False","[[-8.618643,41.141412],[-8.618499,41.141376],[-8.620326,41.14251]]"
 "1372637303620000596","B","","7","20000596","1372637303","A","False","[]"
 "1372636951620000320","C","","","20000320","1372636951","A","False","[[-8.612964,41.140359],[-8.613378]]"
 "1372636854620000520","C","","","20000520","1372636854","A","False","[[-8.574678,41.151951],[-8.574705,41.151942]]"
 """
+)
 
 
 def test_porto_polyline_15s(tmp_path: Path) -> None:
