@@ -201,6 +201,44 @@ def gps_clean_cmd(
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
+# --------------------------------------------------------------------------- simulate
+from roadpred.simulate import SimConfig  # noqa: E402
+
+
+@app.command("simulate")
+@cli_options(SimConfig)
+def simulate_cmd(
+    network_dir: Annotated[
+        Path | None,
+        typer.Argument(help="A saved network directory (default: the built-in Helsinki network)."),
+    ] = None,
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Directory to write trips/truth/config to.")
+    ] = Path("sim"),
+    *,
+    config: SimConfig,
+) -> None:
+    """Simulate a taxi fleet on a road network: noisy GPS trips plus their true segment paths."""
+    from roadpred.network import default_network, network_load
+    from roadpred.simulate import simulate
+
+    net = default_network() if network_dir is None else network_load(network_dir)
+    res = simulate(net, output, config=config)
+    i = res.info
+    _gps_table(
+        f"simulate -> {output}",
+        [
+            ("vehicles", i["vehicles"], "one shift each"),
+            ("trips", i["trips"], "periods of continuous driving"),
+            ("fixes", i["fixes"], f"GPS fixes every {config.interval_s:g} s"),
+            ("outliers", i["outliers"], "injected far outliers"),
+            ("duplicates", i["duplicates"], "fixes reported twice"),
+            ("path_segments", i["path_segments"], "true segments driven, all trips"),
+            ("seconds", i["seconds"], "simulation time"),
+        ],
+    )
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
