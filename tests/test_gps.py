@@ -33,13 +33,7 @@ from roadpred.gps import (
     read_gps,
     wgs84_to_gcj02,
 )
-
-
-def shared_data() -> Path:
-    d = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-    if not d.is_dir():
-        pytest.skip("shared data not available")
-    return d
+from tests.conftest import shared
 
 
 def utc(s: str) -> pd.Timestamp:
@@ -334,7 +328,7 @@ def test_deeptte_lines(tmp_path: Path) -> None:
 
 
 def test_deeptte_real_sample() -> None:
-    p = shared_data() / "chengdu_taxi_deeptte_sample" / "deeptte_chengdu_test.jsonl.gz"
+    p = shared("chengdu_taxi_deeptte_sample", "deeptte_chengdu_test.jsonl.gz")
     df, rep = read_gps(p, config=ImportConfig(format="deeptte"))
     assert (rep.points, rep.trips, rep.vehicles, rep.malformed) == (50_037, 1_400, 396, 0)
     assert df.lon.between(103.808, 104.306).all() and df.lat.between(30.416, 30.950).all()
@@ -590,7 +584,7 @@ def test_gps_clean_writes_output_and_report(tmp_path: Path) -> None:
 
 
 def test_tdrive_subset_counts_and_cleaning(tmp_path: Path) -> None:
-    tgz = shared_data() / "tdrive_beijing_taxi_1hour_subset" / "taxi_log_2008_by_id_subset.tar.gz"
+    tgz = shared("tdrive_beijing_taxi_1hour_subset", "taxi_log_2008_by_id_subset.tar.gz")
     out = tmp_path / "trips.parquet"
     rep = gps_import(tgz, out, config=ImportConfig(format="tdrive", chunk_rows=50_000))
     assert (rep.points, rep.vehicles, rep.files, rep.malformed) == (151_007, 8_643, 8_643, 0)
