@@ -276,16 +276,21 @@ def gcj02_to_wgs84(
 # --------------------------------------------------------------------------- value parsing
 
 
-def _strings(arr: pa.Array | pa.ChunkedArray) -> pa.Array:
+def _strings(arr: pa.Array | pa.ChunkedArray, *, trim: bool = True) -> pa.Array:
     if isinstance(arr, pa.ChunkedArray):
         arr = arr.combine_chunks()
     if not pa.types.is_string(arr.type):
         arr = pc.cast(arr, pa.string())
-    return pc.utf8_trim_whitespace(arr)
+    return pc.utf8_trim_whitespace(arr) if trim else arr
 
 
 def _parse_numbers(arr: pa.Array) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
     """Strings -> float64; null-like text becomes NaN. Returns (values, unparsable mask)."""
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks()
+    if pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type):
+        values = pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False)
+        return np.asarray(values, dtype=np.float64), np.zeros(len(arr), dtype=bool)
     s = _strings(arr)
     is_null = pc.fill_null(pc.or_(pc.is_null(s), pc.is_in(s, pa.array(_NULLS))), True)
     s = pc.if_else(is_null, pa.scalar(None, pa.string()), s)
@@ -309,12 +314,20 @@ def _localize(naive: pd.Series, tz: str) -> npt.NDArray[np.int64]:
     # pandas 3 parses at microsecond (or second) resolution: convert the unit explicitly instead
     # of assuming nanoseconds (see NOTES.md: astype("int64") // 10**9 silently merges fixes).
     ms = ser.to_numpy(dtype="datetime64[ms]").astype(np.int64)
-    if tz == "UTC" or len(ms) == 0:
-        return ms
     valid = np.flatnonzero(ms != _NAT)
+    if tz == "UTC" or len(valid) == 0:
+        return ms
     # The UTC offset is looked up once per local hour (clock changes fall on whole hours in
     # practice; an hour whose start and end offsets differ is converted value by value).
-    hours, inv = np.unique(ms[valid] // 3_600_000, return_inverse=True)
+    h = ms[valid] // 3_600_000
+    lo, hi = int(h.min()), int(h.max())
+    if hi - lo < 4_000_000:  # < 450 years: a lookup table instead of a sort
+        present = np.zeros(hi - lo + 1, dtype=bool)
+        present[h - lo] = True
+        hours = np.flatnonzero(present) + lo
+        inv = np.cumsum(present)[h - lo] - 1
+    else:
+        hours, inv = np.unique(h, return_inverse=True)
     starts = pd.DatetimeIndex((hours * 3_600_000).astype("datetime64[ms]"))
     off0 = _utc_offset_ms(starts, tz)
     off1 = _utc_offset_ms(starts + pd.Timedelta(milliseconds=3_599_999), tz)
@@ -366,13 +379,11 @@ def _parse_times(
     fast = pc.strptime(s, format=fmt, unit="s", error_is_null=True)
     # Arrow's strptime rolls impossible dates over (Feb 31 -> Mar 2, second 61): keep a value
     # only where its fields equal the digits of the text (pc.strftime would be ~10x slower).
-    same = pc.equal(pc.utf8_length(s), 19)
+    same = pc.and_kleene(pc.is_valid(fast), pc.equal(pc.utf8_length(s), 19))
     for start, part in ((8, pc.day), (17, pc.second)):
-        digits = pc.utf8_slice_codeunits(s, start, start + 2)
-        num = pc.cast(
-            pc.if_else(pc.match_substring_regex(digits, r"^\d\d$"), digits, "0"), pa.int64()
-        )
-        same = pc.and_kleene(same, pc.equal(part(fast), num))
+        # where the text matched the format, these two characters are digits
+        digits = pc.if_else(same, pc.utf8_slice_codeunits(s, start, start + 2), "0")
+        same = pc.and_kleene(same, pc.equal(part(fast), pc.cast(digits, pa.int64())))
     ok = pc.fill_null(same, False).to_numpy(zero_copy_only=False)
     if ok.any():
         naive_ms = pc.cast(fast, pa.int64()).to_numpy(zero_copy_only=False) * 1000
@@ -656,19 +667,18 @@ class _Converter:
         self.occupied = cfg.format in ("chengdu", "deeptte") or bool(cfg.occupied_col)
         self.schema = trips_schema(occupied=self.occupied)
 
-    def dense_trips(self, keys: npt.NDArray[Any]) -> npt.NDArray[np.int64]:
-        """Dense trip ids in order of first appearance across the whole import."""
+    def dense_trips(self, keys: pa.Array) -> npt.NDArray[np.int64]:
+        """Dense trip ids (keys: strings) in order of first appearance across the import."""
         if len(keys) == 0:
             return np.zeros(0, dtype=np.int64)
-        uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-        ids = np.empty(len(uniq), dtype=np.int64)
-        for j in np.argsort(first, kind="stable"):
-            k = uniq[j]
+        enc = pc.dictionary_encode(keys)  # dictionary in order of first appearance
+        ids = np.empty(len(enc.dictionary), dtype=np.int64)
+        for j, k in enumerate(enc.dictionary.to_pylist()):
             tid = self.trip_ids.get(k)
             if tid is None:
                 tid = self.trip_ids[k] = len(self.trip_ids)
             ids[j] = tid
-        return ids[inv]
+        return ids[enc.indices.to_numpy(zero_copy_only=False)]
 
     def next_trip_ids(self, n: int) -> npt.NDArray[np.int64]:
         start = len(self.trip_ids)
@@ -687,7 +697,7 @@ class _Converter:
     ) -> pa.Table:
         if self.cfg.gcj02 and len(lon):
             lon, lat = gcj02_to_wgs84(lon, lat)
-        self.vehicles.update(pc.unique(vehicle).to_pylist())
+        self.vehicles.update(pc.unique(vehicle).to_pylist())  # few per chunk
         cols: list[pa.Array] = [
             pa.array(trip, pa.int64()),
             vehicle,
@@ -744,12 +754,12 @@ class _Converter:
         keep = ~bad
         vid_k = vid.filter(pa.array(keep)) if bad.any() else vid
         if "trip" in cols:
-            trip_keys = _strings(cols["trip"]).to_numpy(zero_copy_only=False)
-            keys = np.char.add(vid.to_numpy(zero_copy_only=False).astype(str), "\x1f")
-            keys = np.char.add(keys, np.asarray(trip_keys, dtype=str))
+            keys = pc.binary_join_element_wise(vid, _strings(cols["trip"]), "\x1f")
         else:
-            keys = np.asarray(vid.to_numpy(zero_copy_only=False), dtype=object)
-        trip = self.dense_trips(keys[keep])
+            keys = vid
+        if bad.any():
+            keys = keys.filter(pa.array(keep))
+        trip = self.dense_trips(keys)
         return self.table(
             trip,
             vid_k,
@@ -878,7 +888,10 @@ class _DelimitedReader:
             return [table]
         out = []
         for b in blocks:
-            t = self._exact(b)
+            # one bad line sends only its own block (file) down the line-by-line path
+            t = self._fast(b.data, layout) if len(blocks) > 1 and b"\r" not in b.data else None
+            if t is None:
+                t = self._exact(b)
             if t is not None and t.num_rows:
                 out.append(t)
         return out
@@ -891,8 +904,18 @@ class _DelimitedReader:
                 read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 24),
                 parse_options=pacsv.ParseOptions(delimiter=self.delim),
                 convert_options=pacsv.ConvertOptions(
-                    column_types={n: pa.string() for n in names},
+                    # numbers parsed by Arrow directly (a bad one fails the whole call, and the
+                    # block is redone line by line); ids and times as text
+                    column_types={
+                        n: pa.float64()
+                        if layout.roles.get("lon") == i
+                        or layout.roles.get("lat") == i
+                        or layout.roles.get("occupied") == i
+                        else pa.string()
+                        for i, n in enumerate(names)
+                    },
                     include_columns=[f"c{i}" for i in layout.roles.values()],
+                    null_values=_NULLS,
                     strings_can_be_null=False,
                     quoted_strings_can_be_null=False,
                 ),
