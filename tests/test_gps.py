@@ -162,15 +162,19 @@ def test_fast_path_equals_exact_path(tmp_path: Path) -> None:
     data = ("\n".join(lines) + "\n").encode()
     cfg = ImportConfig(format="tdrive")
     res = []
-    for exact in (False, True):
+    for mode in ("exact", "fast_text", "fast_typed"):
         probs = _Problems(strict=False, keep=5)
         conv = _Converter(cfg, probs)
         reader = _DelimitedReader(cfg, conv, probs)
         (block,) = list(reader.member_blocks("f.txt", io.BytesIO(data)))
-        tab = reader._exact(block) if exact else reader._fast(block.data, block.layout)
+        if mode == "exact":
+            tab = reader._exact(block)
+        else:
+            tab = reader._fast(block.data, block.layout, typed_time=mode == "fast_typed")
         assert tab is not None
         res.append(tab.to_pandas())
     pd.testing.assert_frame_equal(res[0], res[1])
+    pd.testing.assert_frame_equal(res[0], res[2])
 
 
 _line = st.text(

@@ -131,7 +131,9 @@ class ImportConfig:
     deeptte_month: str = option("2014-08", "deeptte: year-month that dateID (day) refers to")
     gcj02: bool = option(False, "convert coordinates from GCJ-02 to WGS-84")
     strict: bool = option(False, "stop at the first malformed line instead of skipping it")
-    chunk_rows: int = option(1_000_000, "approximate rows per chunk held in memory and written")
+    chunk_rows: int = option(
+        250_000, "approximate rows per chunk held in memory and written (peak ~300 B per row)"
+    )
     max_listed_errors: int = option(20, "malformed lines listed in the report (all are counted)")
 
     def validate(self) -> None:
@@ -844,6 +846,10 @@ class _DelimitedReader:
         self.conv = conv
         self.problems = problems
         self.delim = "\t" if cfg.format == "csv" and cfg.delimiter == "\\t" else cfg.delimiter
+        # Times are first handed to Arrow's ISO 8601 parser (validating, in C); once an input's
+        # times turn out to be other text (slashes, epoch numbers, offsets), they are read as
+        # text and parsed by _parse_times for the rest of the import.
+        self.typed_time = cfg.format in ("tdrive", "chengdu", "csv")
 
     def member_blocks(self, source: str, stream: IO[bytes]) -> Iterator[_Block]:
         layout: _Layout | None = None
@@ -881,23 +887,40 @@ class _DelimitedReader:
             return []
         layout = blocks[0].layout
         data = b"".join(b.data for b in blocks)
-        table = None
-        if b"\r" not in data.replace(b"\r\n", b"\n"):
-            table = self._fast(data, layout)
+        table = self._fast_any(data, layout)
         if table is not None:
             return [table]
         out = []
         for b in blocks:
             # one bad line sends only its own block (file) down the line-by-line path
-            t = self._fast(b.data, layout) if len(blocks) > 1 and b"\r" not in b.data else None
+            t = self._fast_any(b.data, layout) if len(blocks) > 1 else None
             if t is None:
                 t = self._exact(b)
             if t is not None and t.num_rows:
                 out.append(t)
         return out
 
-    def _fast(self, data: bytes, layout: _Layout) -> pa.Table | None:
+    def _fast_any(self, data: bytes, layout: _Layout) -> pa.Table | None:
+        if b"\r" in data and b"\r" in data.replace(b"\r\n", b""):
+            return None  # a lone CR: Arrow would see a line break the exact path does not
+        if self.typed_time:
+            tab = self._fast(data, layout, typed_time=True)
+            if tab is not None:
+                return tab
+        tab = self._fast(data, layout, typed_time=False)
+        if tab is not None:
+            self.typed_time = False
+        return tab
+
+    def _fast(self, data: bytes, layout: _Layout, *, typed_time: bool = False) -> pa.Table | None:
         names = [f"c{i}" for i in range(layout.ncols)]
+        roles = layout.roles
+        types = {
+            **{n: pa.string() for n in names},
+            **{names[roles[r]]: pa.float64() for r in ("lon", "lat", "occupied") if r in roles},
+        }
+        if typed_time:
+            types[names[roles["time"]]] = pa.timestamp("ms")
         try:
             tab = pacsv.read_csv(
                 io.BytesIO(data),
@@ -906,14 +929,7 @@ class _DelimitedReader:
                 convert_options=pacsv.ConvertOptions(
                     # numbers parsed by Arrow directly (a bad one fails the whole call, and the
                     # block is redone line by line); ids and times as text
-                    column_types={
-                        n: pa.float64()
-                        if layout.roles.get("lon") == i
-                        or layout.roles.get("lat") == i
-                        or layout.roles.get("occupied") == i
-                        else pa.string()
-                        for i, n in enumerate(names)
-                    },
+                    column_types=types,
                     include_columns=[f"c{i}" for i in layout.roles.values()],
                     null_values=_NULLS,
                     strings_can_be_null=False,
@@ -1140,7 +1156,7 @@ def gps_import(
     report = ImportReport(format=cfg.format, input=str(path), output=str(out))
     t0 = time.perf_counter()
     with atomic_path(out) as tmp:
-        writer = pq.ParquetWriter(tmp, conv.schema, compression="zstd")
+        writer = pq.ParquetWriter(tmp, conv.schema, compression="zstd", compression_level=1)
         try:
             for tab in _iter_tables(path, cfg, conv, problems, report):
                 writer.write_table(tab)
