@@ -47,11 +47,10 @@ import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
@@ -59,7 +58,13 @@ import pyarrow.parquet as pq
 
 from roadpred._errors import GPSError
 from roadpred._io import atomic_path, write_json
+from roadpred._lazy import LazyModule
 from roadpred.config import check, option
+
+if TYPE_CHECKING:
+    import pandas as pd
+else:
+    pd = LazyModule("pandas")
 
 __all__ = [
     "BBOX_PRESETS",

@@ -28,21 +28,24 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
 
 from roadpred._errors import ConfigError, NetworkError
 from roadpred._io import atomic_path, write_json
+from roadpred._lazy import LazyModule
 from roadpred.config import check, option
 from roadpred.gps import trips_schema
 from roadpred.network import RoadNetwork
+
+if TYPE_CHECKING:
+    import pandas as pd
+else:
+    pd = LazyModule("pandas")
 
 __all__ = ["SimConfig", "SimResult", "read_truth", "simulate", "simulate_fleet"]
 
@@ -249,6 +252,9 @@ class _Vehicle:
         cost_node = travel * g.class_cost**cfg.class_preference * noise
         w = cost_node[g.succ] + np.where(g.uturn, cfg.uturn_penalty_s, 0.0) + 1e-6
         n = g.net.n_segments
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import dijkstra
+
         mat = sp.csr_matrix((w, g.succ, g.succ_offsets), shape=(n, n))
         dist, pred = dijkstra(mat, directed=True, indices=a, return_predecessors=True)
         if not np.isfinite(dist[b]):
