@@ -1265,7 +1265,7 @@ class CleanConfig:
     stationary_m: float = option(
         10.0,
         "compress stationary runs (consecutive fixes closer than this) to their first and "
-        "last fix (0 = off)",
+        "last fix; a stop longer than max_gap_s then ends the trip (0 = off)",
     )
     max_gap_s: float = option(600.0, "cut a trip where two fixes are more than this apart in time")
     split_on_occupied: bool = option(True, "cut a trip where the occupied flag changes")
