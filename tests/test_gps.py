@@ -207,7 +207,7 @@ def test_no_line_crashes_the_tdrive_reader(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(junk=st.lists(st.one_of(_line, _fieldy), max_size=8))
-def test_no_line_crashes_csv_porto_deeptte(
+def test_no_line_crashes_csv_porto_chengdu_deeptte(
     tmp_path_factory: pytest.TempPathFactory, junk: list[str]
 ) -> None:
     d = tmp_path_factory.mktemp("h")
@@ -219,6 +219,9 @@ def test_no_line_crashes_csv_porto_deeptte(
     (d / "p.csv").write_text("\n".join([porto_hdr, good, *junk]) + "\n")
     _, rep = read_gps(d / "p.csv", config=ImportConfig(format="porto"))
     assert rep.points >= 2
+    (d / "c.txt").write_text("\n".join(["1,30.6,104.0,1,2014/8/3 21:18:46", *junk]) + "\n")
+    _, rep = read_gps(d / "c.txt", config=ImportConfig(format="chengdu"))
+    assert rep.points >= 1
     rec = {
         "driverID": 1,
         "dateID": 24,
