@@ -604,3 +604,23 @@ def test_tdrive_subset_counts_and_cleaning(tmp_path: Path) -> None:
     assert crep.counts["invalid_coords"] == 219
     assert 8_800 <= crep.counts["output_trips"] <= 9_800
     assert 133_000 <= crep.counts["output_points"] <= 143_000
+
+
+def test_tdrive_subset_merged_csv_equals_the_per_taxi_files() -> None:
+    merged = shared("tdrive_beijing_taxi_1hour_subset", "tdrive_subset_all_points.csv.gz")
+    tgz = shared("tdrive_beijing_taxi_1hour_subset", "taxi_log_2008_by_id_subset.tar.gz")
+    cfg = ImportConfig(
+        format="csv",
+        id_col="taxi_id",
+        time_col="datetime",
+        lon_col="longitude",
+        lat_col="latitude",
+        tz="Asia/Shanghai",
+    )
+    a, ra = read_gps(merged, config=cfg)
+    b, _ = read_gps(tgz, config=ImportConfig(format="tdrive"))
+    assert (ra.points, ra.vehicles, ra.malformed) == (151_007, 8_643, 0)
+    k = ["vehicle_id", "t", "lon", "lat"]
+    pd.testing.assert_frame_equal(
+        a[k].sort_values(k).reset_index(drop=True), b[k].sort_values(k).reset_index(drop=True)
+    )
