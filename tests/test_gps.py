@@ -624,3 +624,55 @@ def test_tdrive_subset_merged_csv_equals_the_per_taxi_files() -> None:
     pd.testing.assert_frame_equal(
         a[k].sort_values(k).reset_index(drop=True), b[k].sort_values(k).reset_index(drop=True)
     )
+
+
+_fix = st.tuples(
+    st.integers(0, 3),  # trip
+    st.integers(0, 4000),  # seconds
+    st.one_of(st.floats(-3000, 3000), st.just(float("nan"))),  # east metres
+    st.floats(-3000, 3000),  # north metres
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(rows=st.lists(_fix, max_size=40), sort=st.booleans(), occ=st.booleans())
+def test_clean_invariants(
+    rows: list[tuple[int, float, float, float]], sort: bool, occ: bool
+) -> None:
+    df = trips(rows) if rows else trips([(0, 0.0, 0.0, 0.0)]).iloc[:0]
+    if occ:
+        df["occupied"] = (np.arange(len(df)) // 5 % 2).astype(np.int8)
+    cfg = CleanConfig(sort_by_time=sort, max_gap_s=600.0, min_points=2, min_duration_s=10.0)
+    out, rep = clean_trips(df, cfg)
+    c = rep.counts
+    removed = sum(
+        c[k]
+        for k in (
+            "invalid_coords",
+            "outside_bbox",
+            "non_increasing_time",
+            "duplicate_time",
+            "isolated_jump",
+            "speed_outlier",
+            "stationary_compressed",
+            "short_trip_points",
+        )
+    )
+    assert c["input_points"] - removed == c["output_points"] == len(out)
+    assert c["output_trips"] == out.trip_id.nunique()
+    if len(out):
+        assert sorted(out.trip_id.unique()) == list(range(c["output_trips"]))
+        for _, g in out.groupby("trip_id"):
+            dt = g.t.diff().dt.total_seconds().to_numpy()[1:]
+            assert (dt > 0).all() and (dt <= cfg.max_gap_s).all()
+            assert len(g) >= cfg.min_points and g.t.iloc[-1] - g.t.iloc[0] >= pd.Timedelta(10, "s")
+            d = haversine_m(
+                g.lon.to_numpy()[:-1],
+                g.lat.to_numpy()[:-1],
+                g.lon.to_numpy()[1:],
+                g.lat.to_numpy()[1:],
+            )
+            assert (d <= cfg.max_speed_kmh / 3.6 * dt + 1e-6).all()
+            assert g.source_trip_id.nunique() == 1
+            if occ:
+                assert g.occupied.nunique() == 1

@@ -1371,7 +1371,12 @@ def clean_trips(
     lon = df["lon"].to_numpy(dtype=np.float64)
     lat = df["lat"].to_numpy(dtype=np.float64)
     has_occ = "occupied" in df.columns
-    occ = df["occupied"].to_numpy(dtype=np.int64) if has_occ else np.zeros(len(df), np.int64)
+    # a missing flag (-1) differs from both 0 and 1, so the trip is cut around it
+    occ = (
+        pd.to_numeric(df["occupied"], errors="coerce").fillna(-1).to_numpy(dtype=np.int64)
+        if has_occ
+        else np.zeros(len(df), np.int64)
+    )
     idx = np.arange(len(df))  # rows of df still kept
 
     def keep(mask: npt.NDArray[np.bool_], name: str) -> None:
@@ -1399,21 +1404,21 @@ def clean_trips(
     # 3. order, non-increasing and duplicate times
     order = np.lexsort((t, trip)) if cfg.sort_by_time else np.argsort(trip, kind="stable")
     idx, trip, t, lon, lat, occ = (a[order] for a in (idx, trip, t, lon, lat, occ))
-    same = np.r_[False, trip[1:] == trip[:-1]]
+    same = np.r_[False, trip[1:] == trip[:-1]][: len(trip)]
     if cfg.sort_by_time:
         counts["non_increasing_time"] = 0
     else:
         prev_max = pd.Series(t).groupby(trip).cummax().groupby(trip).shift(1).to_numpy()
         with np.errstate(invalid="ignore"):
             keep(~(same & (t < np.nan_to_num(prev_max, nan=-np.inf))), "non_increasing_time")
-        same = np.r_[False, trip[1:] == trip[:-1]]
-    keep(~(same & np.r_[False, t[1:] == t[:-1]]), "duplicate_time")
+        same = np.r_[False, trip[1:] == trip[:-1]][: len(trip)]
+    keep(~(same & np.r_[False, t[1:] == t[:-1]][: len(t)]), "duplicate_time")
 
     def legs() -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """(same trip as previous, distance to previous (m), time since previous (s))."""
-        s = np.r_[False, trip[1:] == trip[:-1]]
-        d = np.r_[np.inf, haversine_m(lon[:-1], lat[:-1], lon[1:], lat[1:])]
-        dt = np.r_[np.inf, (t[1:] - t[:-1]) / 1000.0]
+        s = np.r_[False, trip[1:] == trip[:-1]][: len(trip)]
+        d = np.r_[np.inf, haversine_m(lon[:-1], lat[:-1], lon[1:], lat[1:])][: len(lon)]
+        dt = np.r_[np.inf, (t[1:] - t[:-1]) / 1000.0][: len(t)]
         return s, d, dt
 
     # 4. isolated jumps: far from both neighbours, neighbours close to each other
@@ -1435,9 +1440,9 @@ def clean_trips(
         for _ in range(8):
             s, d, dt = legs()
             fast_in = s & (d > vmax * dt)
-            fast_out = np.r_[fast_in[1:], False]
+            fast_out = np.r_[fast_in[1:], False][: len(s)]
             first = ~s
-            last = ~np.r_[s[1:], False]
+            last = ~np.r_[s[1:], False][: len(s)]
             drop = (fast_in & fast_out) | (fast_in & last) | (fast_out & first)
             if not drop.any():
                 break
@@ -1453,7 +1458,7 @@ def clean_trips(
     s, d, dt = legs()
     gap = s & (dt > cfg.max_gap_s)
     occ_cut = (
-        s & ~gap & np.r_[False, occ[1:] != occ[:-1]]
+        s & ~gap & np.r_[False, occ[1:] != occ[:-1]][: len(occ)]
         if has_occ and cfg.split_on_occupied
         else np.zeros(len(s), bool)
     )
