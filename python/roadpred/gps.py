@@ -1243,6 +1243,19 @@ def haversine_m(
     return 2 * _EARTH_R * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0)))
 
 
+def _near_m(
+    lon1: npt.NDArray[np.float64],
+    lat1: npt.NDArray[np.float64],
+    lon2: npt.NDArray[np.float64],
+    lat2: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """Equirectangular distance in metres: within 0.1 % of :func:`haversine_m` below ~100 km
+    (consecutive fixes) and about 3x cheaper; cleaning thresholds need no more."""
+    k = np.pi / 180.0
+    x = (lon2 - lon1) * np.cos((lat1 + lat2) * (k / 2))
+    return _EARTH_R * k * np.hypot(x, lat2 - lat1)
+
+
 @dataclass
 class CleanConfig:
     """Options of ``roadpred gps clean``: each rule with its threshold (0 switches a rule off)."""
@@ -1381,8 +1394,10 @@ def clean_trips(
 
     def keep(mask: npt.NDArray[np.bool_], name: str) -> None:
         nonlocal idx, trip, t, lon, lat, occ
-        counts[name] = counts.get(name, 0) + int((~mask).sum())
-        idx, trip, t, lon, lat, occ = (a[mask] for a in (idx, trip, t, lon, lat, occ))
+        dropped = len(mask) - int(np.count_nonzero(mask))
+        counts[name] = counts.get(name, 0) + dropped
+        if dropped:
+            idx, trip, t, lon, lat, occ = (a[mask] for a in (idx, trip, t, lon, lat, occ))
 
     # 1. invalid coordinates (and missing times)
     with np.errstate(invalid="ignore"):
@@ -1417,7 +1432,7 @@ def clean_trips(
     def legs() -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """(same trip as previous, distance to previous (m), time since previous (s))."""
         s = np.r_[False, trip[1:] == trip[:-1]][: len(trip)]
-        d = np.r_[np.inf, haversine_m(lon[:-1], lat[:-1], lon[1:], lat[1:])][: len(lon)]
+        d = np.r_[np.inf, _near_m(lon[:-1], lat[:-1], lon[1:], lat[1:])][: len(lon)]
         dt = np.r_[np.inf, (t[1:] - t[:-1]) / 1000.0][: len(t)]
         return s, d, dt
 
@@ -1426,7 +1441,7 @@ def clean_trips(
         s, d, _ = legs()
         inner = s & np.r_[s[1:], False]
         d_next = np.r_[d[1:], np.inf]
-        d_skip = np.r_[np.inf, haversine_m(lon[:-2], lat[:-2], lon[2:], lat[2:]), np.inf]
+        d_skip = np.r_[np.inf, _near_m(lon[:-2], lat[:-2], lon[2:], lat[2:]), np.inf]
         keep(
             ~(inner & (d > cfg.jump_m) & (d_next > cfg.jump_m) & (d_skip < cfg.jump_m)),
             "isolated_jump",
