@@ -95,6 +95,16 @@ def test_tdrive_broken_lines_counted_with_file_and_line(tmp_path: Path) -> None:
     assert sorted(df[df.vehicle_id == "3"].lon) == pytest.approx([116.35743, 116.359])
 
 
+def test_tdrive_crlf_and_byte_order_mark(tmp_path: Path) -> None:
+    d = tmp_path / "taxi"
+    d.mkdir()
+    (d / "1.txt").write_bytes(b"\xef\xbb\xbf" + TDRIVE_1.replace("\n", "\r\n").encode())
+    (d / "2.txt").write_bytes(b"\xef\xbb\xbf" + TDRIVE_2.replace("\n", "\r\n").encode())
+    df, rep = read_gps(d, config=ImportConfig(format="tdrive"))
+    assert rep.points == 5 and rep.malformed == 0
+    assert sorted(df.vehicle_id.unique()) == ["1", "2"]
+
+
 def test_tdrive_strict_stops_at_first_bad_line(tmp_path: Path) -> None:
     d = write_tdrive(tmp_path / "taxi", {"3.txt": TDRIVE_BROKEN})
     with pytest.raises(GPSError, match=r"3\.txt:2: expected 4 fields"):

@@ -860,6 +860,7 @@ class _DelimitedReader:
         layout: _Layout | None = None
         for first_line, data in _blocks(stream, _BLOCK_BYTES):
             if layout is None:
+                data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark
                 # header: the first non-empty line (skipped for T-Drive / Chengdu if it is one)
                 text_start = data[:4096].decode("utf-8", errors="replace")
                 lines = text_start.split("\n")
