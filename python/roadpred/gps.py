@@ -669,7 +669,8 @@ class _Converter:
         self.cfg = cfg
         self.problems = problems
         self.tz = cfg.time_zone
-        self.trip_ids: dict[str, int] = {}
+        self.trip_ids: dict[str, int] = {}  # trip key -> id, for formats whose trips have keys
+        self.n_trips = 0
         self.vehicles: set[str] = set()
         self.occupied = cfg.format in ("chengdu", "deeptte") or bool(cfg.occupied_col)
         self.schema = trips_schema(occupied=self.occupied)
@@ -683,14 +684,15 @@ class _Converter:
         for j, k in enumerate(enc.dictionary.to_pylist()):
             tid = self.trip_ids.get(k)
             if tid is None:
-                tid = self.trip_ids[k] = len(self.trip_ids)
+                tid = self.trip_ids[k] = self.n_trips
+                self.n_trips += 1
             ids[j] = tid
         return ids[enc.indices.to_numpy(zero_copy_only=False)]
 
     def next_trip_ids(self, n: int) -> npt.NDArray[np.int64]:
-        start = len(self.trip_ids)
-        for i in range(n):
-            self.trip_ids[f"\x00{start + i}"] = start + i
+        """Ids for ``n`` new trips without keys (one per Porto row / DeepTTE line)."""
+        start = self.n_trips
+        self.n_trips += n
         return np.arange(start, start + n, dtype=np.int64)
 
     def table(
@@ -1177,7 +1179,7 @@ def gps_import(
                 "check --format and the column mapping"
             )
     report.vehicles = len(conv.vehicles)
-    report.trips = len(conv.trip_ids)
+    report.trips = conv.n_trips
     report.malformed = problems.count
     report.malformed_examples = problems.examples
     report.seconds = round(time.perf_counter() - t0, 3)
@@ -1203,7 +1205,7 @@ def read_gps(
     tab = pa.concat_tables(tables) if tables else conv.schema.empty_table()
     report.points = tab.num_rows
     report.vehicles = len(conv.vehicles)
-    report.trips = len(conv.trip_ids)
+    report.trips = conv.n_trips
     report.malformed = problems.count
     report.malformed_examples = problems.examples
     return tab.to_pandas(), report
