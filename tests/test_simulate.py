@@ -19,6 +19,7 @@ from roadpred.simulate import (
     _Graph,
     _Vehicle,
     _zones,
+    attach_truth,
     read_truth,
     simulate,
     simulate_fleet,
@@ -120,7 +121,11 @@ def test_routes_are_plausible_but_not_all_shortest(helsinki) -> None:  # type: i
 
 
 def test_cleaning_finds_the_injected_errors(sim) -> None:  # type: ignore[no-untyped-def]
-    _, rep = clean_trips(sim.trips, CleanConfig())
+    clean, rep = clean_trips(sim.trips, CleanConfig())
+    scored = attach_truth(clean, sim.fixes)
+    assert len(scored) == len(clean) and scored.true_segment.notna().all()
+    assert (scored.kind != 2).all()  # every duplicated fix was dropped
+    assert (scored.kind == 1).sum() <= 0.2 * sim.info["outliers"]
     c = rep.counts
     assert c["duplicate_time"] == sim.info["duplicates"]
     caught = c["isolated_jump"] + c["speed_outlier"]

@@ -47,7 +47,7 @@ if TYPE_CHECKING:
 else:
     pd = LazyModule("pandas")
 
-__all__ = ["SimConfig", "SimResult", "read_truth", "simulate", "simulate_fleet"]
+__all__ = ["SimConfig", "SimResult", "attach_truth", "read_truth", "simulate", "simulate_fleet"]
 
 Float64 = npt.NDArray[np.float64]
 Int64 = npt.NDArray[np.int64]
@@ -539,3 +539,28 @@ def read_truth(path: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
         }
     )
     return paths, fixes
+
+
+def attach_truth(trips: pd.DataFrame, fixes: pd.DataFrame) -> pd.DataFrame:
+    """Add the true segment of each fix to (cleaned) trips of a simulation.
+
+    Parameters
+    ----------
+    trips
+        Fixes of the simulation, raw (``trip_id``) or cleaned (``source_trip_id`` names the
+        simulated trip, as :func:`roadpred.gps.clean_trips` writes it).
+    fixes
+        Per-fix truth, as the second table of :func:`read_truth` (or ``SimResult.fixes``).
+
+    Returns
+    -------
+    DataFrame
+        ``trips`` with ``true_segment``, ``true_offset_m`` and ``kind`` (0 fix, 1 outlier,
+        2 duplicate), joined on the simulated trip and the fix time.
+    """
+    key = "source_trip_id" if "source_trip_id" in trips.columns else "trip_id"
+    truth = fixes[fixes["kind"] != _KIND_DUPLICATE].rename(
+        columns={"trip_id": key, "segment": "true_segment", "offset_m": "true_offset_m"}
+    )[[key, "t", "true_segment", "true_offset_m", "kind"]]
+    out = trips.merge(truth, on=[key, "t"], how="left", validate="many_to_one")
+    return out
