@@ -6,6 +6,7 @@ from __future__ import annotations
 import gzip
 import io
 import json
+import math
 import tarfile
 import zipfile
 from pathlib import Path
@@ -686,3 +687,36 @@ def test_clean_invariants(
             assert g.source_trip_id.nunique() == 1
             if occ:
                 assert g.occupied.nunique() == 1
+
+
+def test_gps_clean_in_parts_equals_in_memory(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    rows = []
+    for trip in range(60):
+        n = int(rng.integers(2, 80))
+        t0 = float(rng.integers(0, 5000))
+        rows += [
+            (trip, t0 + 20 * i + rng.integers(0, 3) * 400, 120.0 * i, rng.normal(0, 30))
+            for i in range(n)
+        ]
+    df = trips(rows)
+    src = tmp_path / "trips.parquet"
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), src, row_group_size=500)
+    whole = gps_clean(src, tmp_path / "a.parquet", config=CleanConfig())
+    parts = gps_clean(src, tmp_path / "b.parquet", config=CleanConfig(memory_rows=1000))
+    assert json.loads((tmp_path / "b.report.json").read_text())["parts"] == math.ceil(
+        len(df) / 1000
+    )
+    assert whole.counts == parts.counts and whole.counts["cut_at_gap"] > 0
+    a = pq.read_table(tmp_path / "a.parquet").to_pandas()
+    b = pq.read_table(tmp_path / "b.parquet").to_pandas()
+    assert sorted(b.trip_id.unique()) == list(range(whole.counts["output_trips"]))
+    key = ["source_trip_id", "t"]
+    cols = ["source_trip_id", "t", "lon", "lat"]
+    pd.testing.assert_frame_equal(
+        a[cols].sort_values(key).reset_index(drop=True),
+        b[cols].sort_values(key).reset_index(drop=True),
+    )
+    # the same cuts: each cleaned trip of one is a cleaned trip of the other
+    sig = lambda d: sorted(tuple(g.t) for _, g in d.groupby("trip_id"))  # noqa: E731
+    assert sig(a) == sig(b)

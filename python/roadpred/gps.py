@@ -1287,9 +1287,15 @@ class CleanConfig:
     split_on_occupied: bool = option(True, "cut a trip where the occupied flag changes")
     min_points: int = option(3, "drop trips with fewer fixes than this")
     min_duration_s: float = option(60.0, "drop trips shorter than this (seconds)")
+    memory_rows: int = option(
+        4_000_000,
+        "gps clean: clean at most about this many fixes at once; a larger input is split by "
+        "trip into parts cleaned one after another (same result, bounded memory)",
+    )
 
     def validate(self) -> None:
         self.box()
+        check(self.memory_rows >= 1000, "memory_rows", self.memory_rows, ">= 1000")
         check(self.max_speed_kmh >= 0, "max_speed_kmh", self.max_speed_kmh, ">= 0")
         check(self.jump_m >= 0, "jump_m", self.jump_m, ">= 0")
         check(self.stationary_m >= 0, "stationary_m", self.stationary_m, ">= 0")
@@ -1523,19 +1529,71 @@ def gps_clean(
     input: str | Path, output: str | Path, *, config: CleanConfig | None = None
 ) -> CleanReport:
     """Clean a trips Parquet into trips (see :func:`clean_trips`); writes ``output`` and
-    ``<output>.report.json`` atomically and returns the report."""
+    ``<output>.report.json`` atomically and returns the report.
+
+    An input of more than ``config.memory_rows`` fixes is first split by trip into parts (each
+    trip whole in one part), which are cleaned one after another; trip ids stay dense overall.
+    """
     cfg = config or CleanConfig()
     cfg.validate()
-    df = read_trips(input)
-    out, report = clean_trips(df, cfg)
+    in_path = Path(input)
+    if not in_path.exists():
+        raise FileNotFoundError(f"trips file {in_path} does not exist")
+    n_rows = pq.ParquetFile(in_path).metadata.num_rows
+    parts = max(1, math.ceil(n_rows / cfg.memory_rows))
     out_path = Path(output)
-    schema = trips_schema(occupied="occupied" in out.columns).append(
-        pa.field("source_trip_id", pa.int64())
-    )
-    table = pa.Table.from_pandas(out, schema=schema, preserve_index=False)
+    report: CleanReport | None = None
     with atomic_path(out_path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        writer: pq.ParquetWriter | None = None
+        offset = 0
+        try:
+            for df in _trip_parts(in_path, parts, tmp.parent):
+                out, rep_k = clean_trips(df, cfg)
+                out["trip_id"] += offset
+                offset += rep_k.counts["output_trips"]
+                schema = trips_schema(occupied="occupied" in out.columns).append(
+                    pa.field("source_trip_id", pa.int64())
+                )
+                table = pa.Table.from_pandas(out, schema=schema, preserve_index=False)
+                if writer is None:
+                    writer = pq.ParquetWriter(tmp, schema, compression="zstd")
+                writer.write_table(table)
+                if report is None:
+                    report = rep_k
+                else:
+                    for k, v in rep_k.counts.items():
+                        report.counts[k] += v
+        finally:
+            if writer is not None:
+                writer.close()
+    assert report is not None
     d = report.to_dict()
-    d["input"], d["output"] = str(input), str(out_path)
+    d["input"], d["output"], d["parts"] = str(input), str(out_path), parts
     write_json(_report_path(out_path), d)
     return report
+
+
+def _trip_parts(path: Path, parts: int, scratch: Path) -> Iterator[pd.DataFrame]:
+    """The trips of ``path`` as ``parts`` DataFrames, each trip whole in one of them."""
+    if parts == 1:
+        yield read_trips(path)
+        return
+    pf = pq.ParquetFile(path)
+    names = [scratch / f"part-{k}.parquet" for k in range(parts)]
+    writers = [pq.ParquetWriter(n, pf.schema_arrow) for n in names]
+    try:
+        for batch in pf.iter_batches(batch_size=1 << 20):
+            trip = batch.column("trip_id").to_numpy(zero_copy_only=False).astype(np.uint64)
+            # Fibonacci hashing spreads consecutive trip ids over the parts
+            with np.errstate(over="ignore"):
+                bucket = (trip * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
+            bucket = (bucket % np.uint64(parts)).astype(np.int64)
+            for k in range(parts):
+                writers[k].write_table(pa.Table.from_batches([batch.filter(pa.array(bucket == k))]))
+    finally:
+        for w in writers:
+            w.close()
+    for n in names:
+        df = read_trips(n)
+        n.unlink()
+        yield df
