@@ -180,6 +180,104 @@ def _match(
     )
 
 
+# --------------------------------------------------------------------------- gps
+gps_app = typer.Typer(
+    help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
+)
+app.add_typer(gps_app, name="gps")
+
+
+def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("item")
+    table.add_column("count", justify="right")
+    table.add_column("meaning")
+    for name, value, meaning in rows:
+        table.add_row(name, f"{value:,}" if isinstance(value, int) else str(value), meaning)
+    Console().print(table)
+
+
+from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+
+
+@gps_app.command("import")
+@cli_options(ImportConfig)
+def gps_import_cmd(
+    input: Annotated[Path, typer.Argument(help="File, folder, .tar.gz or .zip of GPS files.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
+    config: ImportConfig,
+) -> None:
+    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
+    from roadpred.gps import gps_import
+
+    r = gps_import(input, output, config=config)
+    rows: list[tuple[str, object, str]] = [
+        ("files", r.files, "input files read"),
+        ("points", r.points, "fixes written"),
+        ("vehicles", r.vehicles, "distinct vehicle ids"),
+        ("trips", r.trips, "source trips (one per vehicle where the format has none)"),
+        ("malformed", r.malformed, "lines skipped (see the report for the first ones)"),
+        ("seconds", r.seconds, f"{r.points / max(r.seconds, 1e-9):,.0f} points/s"),
+    ]
+    _gps_table(f"gps import ({r.format}) -> {output}", rows)
+    for msg in r.malformed_examples[:5]:
+        console.print(f"[yellow]malformed:[/] {msg}", highlight=False, soft_wrap=True)
+
+
+@gps_app.command("clean")
+@cli_options(CleanConfig)
+def gps_clean_cmd(
+    input: Annotated[Path, typer.Argument(help="Trips Parquet (from `roadpred gps import`).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
+    config: CleanConfig,
+) -> None:
+    """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
+    from roadpred.gps import gps_clean
+
+    report = gps_clean(input, output, config=config)
+    _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- simulate
+from roadpred.simulate import SimConfig  # noqa: E402
+
+
+@app.command("simulate")
+@cli_options(SimConfig)
+def simulate_cmd(
+    network_dir: Annotated[
+        Path | None,
+        typer.Argument(help="A saved network directory (default: the built-in Helsinki network)."),
+    ] = None,
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Directory to write trips/truth/config to.")
+    ] = Path("sim"),
+    *,
+    config: SimConfig,
+) -> None:
+    """Simulate a taxi fleet on a road network: noisy GPS trips plus their true segment paths."""
+    from roadpred.network import default_network, network_load
+    from roadpred.simulate import simulate
+
+    net = default_network() if network_dir is None else network_load(network_dir)
+    res = simulate(net, output, config=config)
+    i = res.info
+    _gps_table(
+        f"simulate -> {output}",
+        [
+            ("vehicles", i["vehicles"], "one shift each"),
+            ("trips", i["trips"], "periods of continuous driving"),
+            ("fixes", i["fixes"], f"GPS fixes every {config.interval_s:g} s"),
+            ("outliers", i["outliers"], "injected far outliers"),
+            ("duplicates", i["duplicates"], "fixes reported twice"),
+            ("path_segments", i["path_segments"], "true segments driven, all trips"),
+            ("seconds", i["seconds"], "simulation time"),
+        ],
+    )
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
