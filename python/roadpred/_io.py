@@ -33,7 +33,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             target.rename(path)
             shutil.rmtree(old, ignore_errors=True)
         else:
-            os.replace(target, path)
+            target.replace(path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -1,0 +1,457 @@
+"""Segment-sequence windows for training and evaluation (paper section IV-B).
+
+Each matched path (``cpath``, one row of the matcher's output per matched piece) is cleaned
+(consecutive duplicate segments collapsed, cut where two consecutive segments are not
+successors in the network) and cut into windows of ``L_in`` input segments followed by the next
+``L_out`` targets, every ``stride`` segments. Windows never cross pieces.
+
+Splits
+------
+``random``
+    The paper's protocol: windows shuffled (seeded) and cut 80/10/10. Overlapping windows of
+    one trip then land in train and test alike, which inflates every score.
+``trip``
+    Trip-disjoint: all windows of one ``trip_id`` go to the same split.
+``vehicle``
+    Vehicle-disjoint: all windows of one ``vehicle_id`` go to the same split.
+
+For every split the manifest records the share of validation / test windows whose whole
+sequence (input + target) also occurs in the training split — the leakage the ``random``
+protocol lets in — so every table can state it.
+
+Storage (``out_dir``): ``windows.npz`` (``windows [N, L_in + L_out]``, ``split [N]`` with
+0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``), ``graph.npz`` (the segment graph: successor
+CSR + external ids; dense index = network index = model vocabulary) and ``manifest.json``
+(config, network fingerprint, input hash, cache key, sizes, overlap shares), written last, so a
+directory with a manifest is complete. :func:`dataset_build` reuses the directory when the cache
+key (input file hash + config + network fingerprint) is unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from roadpred._errors import DatasetError
+from roadpred._io import atomic_path, read_json, write_json
+from roadpred.config import check, option
+from roadpred.models.base import SegmentGraph
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+SPLIT_KINDS = ("random", "trip", "vehicle")
+
+
+@dataclass
+class DatasetConfig:
+    """How windows are cut from matched paths and split."""
+
+    l_in: int = option(8, "input length L_in (paper: 8)")
+    l_out: int = option(4, "output length L_out (paper: 4)")
+    stride: int = option(1, "step between window starts, in segments")
+    split: str = option("random", "random (paper, over windows) | trip | vehicle (disjoint)")
+    seed: int = option(0, "seed of the split")
+    train_frac: float = option(0.8, "share of windows for training")
+    val_frac: float = option(0.1, "share of windows for validation")
+    test_frac: float = option(0.1, "share of windows for testing")
+
+    def validate(self) -> None:
+        check(self.l_in >= 1, "l_in", self.l_in, "must be >= 1")
+        check(self.l_out >= 1, "l_out", self.l_out, "must be >= 1")
+        check(self.stride >= 1, "stride", self.stride, "must be >= 1")
+        check(self.split in SPLIT_KINDS, "split", self.split, f"must be one of {SPLIT_KINDS}")
+        for name in ("train_frac", "val_frac", "test_frac"):
+            value = getattr(self, name)
+            check(0.0 <= value <= 1.0, name, value, "must be in [0, 1]")
+        total = self.train_frac + self.val_frac + self.test_frac
+        check(abs(total - 1.0) < 1e-9, "train_frac", self.train_frac, "fractions must sum to 1")
+        check(self.train_frac > 0, "train_frac", self.train_frac, "must be > 0")
+
+
+@dataclass
+class WindowDataset:
+    """Windows, their split and the segment graph they live on.
+
+    Attributes
+    ----------
+    windows
+        ``int64 [N, L_in + L_out]`` dense segment indices.
+    split
+        ``uint8 [N]``: 0 train, 1 val, 2 test.
+    trip, piece
+        ``int64 [N]``: trip number (in the order of first appearance) and piece (input row).
+    graph
+        The network's segment graph (successors, external ids, fingerprint).
+    manifest
+        Everything recorded about the build (config, sizes, overlap shares, ...).
+    """
+
+    windows: npt.NDArray[np.int64]
+    split: npt.NDArray[np.uint8]
+    trip: npt.NDArray[np.int64]
+    piece: npt.NDArray[np.int64]
+    graph: SegmentGraph
+    config: DatasetConfig
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def l_in(self) -> int:
+        return self.config.l_in
+
+    @property
+    def l_out(self) -> int:
+        return self.config.l_out
+
+    @property
+    def n_segments(self) -> int:
+        return self.graph.n_segments
+
+    def part(self, name: str) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """``(src [n, L_in], tgt [n, L_out])`` of split ``name`` (train / val / test)."""
+        if name not in SPLITS:
+            raise DatasetError(f"split = {name!r} is invalid: must be one of {SPLITS}")
+        rows = self.windows[self.split == SPLITS.index(name)]
+        return rows[:, : self.l_in], rows[:, self.l_in :]
+
+    def sizes(self) -> dict[str, int]:
+        return {s: int((self.split == i).sum()) for i, s in enumerate(SPLITS)}
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass
+class _Pieces:
+    trip: npt.NDArray[np.int64]  # trip code per piece
+    vehicle: npt.NDArray[np.int64] | None  # vehicle code per piece
+    offsets: npt.NDArray[np.int64]  # [P + 1] into values
+    values: npt.NDArray[np.int64]  # external segment ids
+    trip_ids: npt.NDArray[Any]
+
+
+def _read_cpaths(path: Path) -> _Pieces:
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file (expected the matcher's Parquet output)")
+    try:
+        schema = pq.read_schema(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise DatasetError(f"{path}: not a readable Parquet file ({e})") from e
+    missing = [c for c in ("trip_id", "cpath") if c not in schema.names]
+    if missing:
+        raise DatasetError(
+            f"{path}: missing column(s) {missing}; expected trip_id, cpath (list of segment ids) "
+            f"and optionally vehicle_id, as written by `roadpred match` (found {schema.names})"
+        )
+    cols = ["trip_id", "cpath"] + (["vehicle_id"] if "vehicle_id" in schema.names else [])
+    table = pq.read_table(path, columns=cols)
+    cp = table.column("cpath").combine_chunks()
+    if not (pa.types.is_list(cp.type) or pa.types.is_large_list(cp.type)):
+        raise DatasetError(f"{path}: column cpath has type {cp.type}, expected a list of integers")
+    if not pa.types.is_integer(cp.type.value_type):
+        raise DatasetError(
+            f"{path}: column cpath holds {cp.type.value_type}, expected integer segment ids"
+        )
+    if cp.null_count:
+        cp = cp.fill_null(pa.scalar([], type=cp.type))
+    offsets = np.asarray(cp.offsets.to_numpy(), dtype=np.int64)
+    flat = cp.values.slice(int(offsets[0]), int(offsets[-1] - offsets[0]))
+    if flat.null_count:
+        bad = int(np.nonzero(np.asarray(flat.is_null().to_numpy(zero_copy_only=False)))[0][0])
+        row = int(np.searchsorted(offsets, bad + offsets[0], side="right") - 1)
+        raise DatasetError(f"{path}: row {row}: cpath contains a null segment id")
+    values = np.asarray(flat.to_numpy(), dtype=np.int64)
+    offsets = offsets - offsets[0]
+    trip_raw = table.column("trip_id").to_numpy()
+    trip_codes, trip_ids = pd.factorize(trip_raw, use_na_sentinel=False)
+    vehicle = None
+    if "vehicle_id" in cols:
+        vehicle, _ = pd.factorize(table.column("vehicle_id").to_numpy(), use_na_sentinel=False)
+        vehicle = np.asarray(vehicle, dtype=np.int64)
+    return _Pieces(
+        np.asarray(trip_codes, dtype=np.int64), vehicle, offsets, values, np.asarray(trip_ids)
+    )
+
+
+# --------------------------------------------------------------------------- windows
+
+
+def cut_windows(
+    values: npt.NDArray[np.int64],
+    offsets: npt.NDArray[np.int64],
+    graph: SegmentGraph,
+    *,
+    l_in: int,
+    l_out: int,
+    stride: int = 1,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int]]:
+    """Windows of ``l_in + l_out`` dense segments from pieces ``values[offsets[p]:offsets[p+1]]``.
+
+    Consecutive duplicates are collapsed and a piece is cut where two consecutive segments are
+    not successors, so every window is a connected path.
+
+    Returns
+    -------
+    windows, piece, stats
+        ``[N, L]`` windows, the piece each came from, and counts (collapsed duplicates,
+        connectivity cuts, pieces too short for one window).
+    """
+    length = l_in + l_out
+    n_pieces = len(offsets) - 1
+    piece_of = np.repeat(np.arange(n_pieces, dtype=np.int64), np.diff(offsets))
+    same_piece = np.zeros(len(values), dtype=bool)
+    same_piece[1:] = piece_of[1:] == piece_of[:-1]
+    dup = same_piece.copy()
+    dup[1:] &= values[1:] == values[:-1]
+    keep = ~dup
+    vals, piece_of, same_piece = values[keep], piece_of[keep], same_piece[keep]
+    same_piece[1:] = piece_of[1:] == piece_of[:-1]
+    if len(vals):
+        same_piece[0] = False
+    linked = np.zeros(len(vals), dtype=bool)
+    if len(vals) > 1:
+        linked[1:] = graph.is_successor(vals[:-1], vals[1:])
+    breaks = same_piece & ~linked
+    run_start = ~same_piece | breaks  # a new connected run starts here
+    starts = np.nonzero(run_start)[0]
+    run_len = np.diff(np.append(starts, len(vals)))
+    n_win = np.where(run_len >= length, (run_len - length) // stride + 1, 0)
+    total = int(n_win.sum())
+    first = np.repeat(starts, n_win)
+    k = np.arange(total) - np.repeat(np.cumsum(n_win) - n_win, n_win)
+    win_start = first + k * stride
+    windows = (
+        vals[win_start[:, None] + np.arange(length)[None, :]]
+        if total
+        else np.zeros((0, length), dtype=np.int64)
+    )
+    stats = {
+        "n_pieces": n_pieces,
+        "n_segments_in": len(values),
+        "n_duplicates_collapsed": int(dup.sum()),
+        "n_connectivity_cuts": int(breaks.sum()),
+        "n_runs": len(starts),
+        "n_runs_too_short": int((run_len < length).sum()),
+        "n_windows": total,
+    }
+    return windows.astype(np.int64), piece_of[win_start].astype(np.int64), stats
+
+
+def split_windows(
+    n: int, *, groups: npt.NDArray[np.int64] | None, config: DatasetConfig
+) -> npt.NDArray[np.uint8]:
+    """Split codes ``[n]`` (0/1/2): over windows when ``groups`` is None, else group-disjoint.
+
+    Groups (trips or vehicles) are shuffled and given to train until it holds ``train_frac`` of
+    the windows, then to val, then to test.
+    """
+    rng = np.random.default_rng(config.seed)
+    out = np.empty(n, dtype=np.uint8)
+    if groups is None:
+        perm = rng.permutation(n)
+        n_train = round(config.train_frac * n)
+        n_val = round(config.val_frac * n)
+        out[perm[:n_train]] = 0
+        out[perm[n_train : n_train + n_val]] = 1
+        out[perm[n_train + n_val :]] = 2
+        return out
+    uniq, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
+    order = rng.permutation(len(uniq))
+    before = np.cumsum(counts[order]) - counts[order]
+    code = np.where(
+        before < config.train_frac * n,
+        0,
+        np.where(before < (config.train_frac + config.val_frac) * n, 1, 2),
+    ).astype(np.uint8)
+    group_code = np.empty(len(uniq), dtype=np.uint8)
+    group_code[order] = code
+    return group_code[inverse]
+
+
+def overlap_share(windows: npt.NDArray[np.int64], split: npt.NDArray[np.uint8]) -> dict[str, float]:
+    """Share (in %) of val / test windows whose whole sequence also occurs in the training split."""
+    rows = np.ascontiguousarray(windows.astype(np.int64))
+    key = rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
+    train = set(key[split == 0].tolist())
+    out = {}
+    for code, name in ((1, "val"), (2, "test")):
+        part = key[split == code]
+        hits = sum(1 for k in part.tolist() if k in train)
+        out[name] = 100.0 * hits / len(part) if len(part) else float("nan")
+    return out
+
+
+# --------------------------------------------------------------------------- build / load
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _cache_key(input_sha: str, config: DatasetConfig, fingerprint: str) -> str:
+    blob = json.dumps(
+        {
+            "format": FORMAT_VERSION,
+            "input": input_sha,
+            "config": dataclasses.asdict(config),
+            "fp": fingerprint,
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _as_graph(network: Any) -> SegmentGraph:
+    if isinstance(network, SegmentGraph):
+        return network
+    for attr in ("succ_offsets", "succ", "edge_id", "fingerprint"):
+        if not hasattr(network, attr):
+            raise DatasetError(f"network object {type(network).__name__} has no {attr!r}")
+    return SegmentGraph.from_network(network)
+
+
+def dataset_build(
+    matched: str | Path,
+    network: Any,
+    *,
+    out_dir: str | Path,
+    config: DatasetConfig | None = None,
+    force: bool = False,
+) -> WindowDataset:
+    """Cut and split windows from the matcher's output ``matched`` and store them in ``out_dir``.
+
+    Parameters
+    ----------
+    matched
+        Parquet with ``trip_id``, ``cpath`` (list of external segment ids) and optionally
+        ``vehicle_id``; one row per matched piece.
+    network
+        A :class:`roadpred.network.RoadNetwork` (or a :class:`SegmentGraph`) the paths were
+        matched on.
+    out_dir
+        Output directory; reused as a cache when its key matches (unless ``force``).
+    config
+        Window and split options (defaults: the paper's 8 -> 4, random 80/10/10).
+    """
+    config = config or DatasetConfig()
+    config.validate()
+    matched, out_dir = Path(matched), Path(out_dir)
+    graph = _as_graph(network)
+    if not matched.exists():
+        raise DatasetError(f"{matched}: no such file (expected the matcher's Parquet output)")
+    input_sha = _file_sha256(matched)
+    key = _cache_key(input_sha, config, graph.fingerprint)
+    manifest_path = out_dir / "manifest.json"
+    if not force and manifest_path.exists():
+        try:
+            old = read_json(manifest_path)
+        except (OSError, ValueError):
+            old = {}
+        if old.get("key") == key:
+            return dataset_load(out_dir)
+
+    t0 = time.perf_counter()
+    pieces = _read_cpaths(matched)
+    dense = graph.index_of(pieces.values)
+    if (dense < 0).any():
+        bad = int(np.nonzero(dense < 0)[0][0])
+        row = int(np.searchsorted(pieces.offsets, bad, side="right") - 1)
+        n_bad = int((dense < 0).sum())
+        raise DatasetError(
+            f"{matched}: row {row} (trip_id {pieces.trip_ids[pieces.trip[row]]!r}): segment id "
+            f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
+            "build the dataset with the network the paths were matched on"
+        )
+    windows, piece, stats = cut_windows(
+        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+    )
+    if len(windows) == 0:
+        raise DatasetError(
+            f"{matched}: no window of {config.l_in}+{config.l_out} connected segments "
+            f"({stats['n_runs']} connected runs, all shorter); lower --l-in / --l-out"
+        )
+    trip = pieces.trip[piece]
+    if config.split == "random":
+        groups = None
+    elif config.split == "trip":
+        groups = trip
+    else:
+        if pieces.vehicle is None:
+            raise DatasetError(
+                f"{matched}: split = 'vehicle' needs a vehicle_id column; use --split trip"
+            )
+        groups = pieces.vehicle[piece]
+    split = split_windows(len(windows), groups=groups, config=config)
+    overlap = overlap_share(windows, split)
+    sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out_dir / "windows.npz") as tmp, tmp.open("wb") as f:
+        np.savez_compressed(
+            f, windows=windows.astype(np.int32), split=split, trip=trip, piece=piece
+        )
+    with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
+        np.savez_compressed(
+            f, succ_offsets=graph.succ_offsets, succ=graph.succ, edge_id=graph.edge_id
+        )
+    manifest = {
+        "format": FORMAT_VERSION,
+        "key": key,
+        "config": dataclasses.asdict(config),
+        "network_fingerprint": graph.fingerprint,
+        "n_segments": graph.n_segments,
+        "input": str(matched.resolve()),
+        "input_sha256": input_sha,
+        "n_trips": len(pieces.trip_ids),
+        "sizes": sizes,
+        "overlap_with_train_pct": overlap,
+        "stats": stats,
+        "build_seconds": round(time.perf_counter() - t0, 3),
+    }
+    write_json(manifest_path, manifest)
+    return WindowDataset(windows, split, trip, piece, graph, config, manifest)
+
+
+def dataset_load(path: str | Path) -> WindowDataset:
+    """Load a dataset directory written by :func:`dataset_build`."""
+    path = Path(path)
+    manifest_path = path / "manifest.json"
+    if not manifest_path.exists():
+        raise DatasetError(
+            f"{path}: not a dataset directory (no manifest.json); build one with "
+            "`roadpred dataset build`"
+        )
+    manifest = read_json(manifest_path)
+    if manifest.get("format") != FORMAT_VERSION:
+        raise DatasetError(
+            f"{manifest_path}: format {manifest.get('format')} is not {FORMAT_VERSION}; rebuild it"
+        )
+    config = DatasetConfig(**manifest["config"])
+    with np.load(path / "graph.npz") as g:
+        graph = SegmentGraph(
+            g["succ_offsets"].astype(np.int64),
+            g["succ"].astype(np.int64),
+            g["edge_id"].astype(np.int64),
+            manifest["network_fingerprint"],
+        )
+    with np.load(path / "windows.npz") as w:
+        windows = w["windows"].astype(np.int64)
+        split = w["split"].astype(np.uint8)
+        trip = w["trip"].astype(np.int64)
+        piece = w["piece"].astype(np.int64)
+    return WindowDataset(windows, split, trip, piece, graph, config, manifest)

@@ -1,0 +1,125 @@
+"""Order-``k`` Markov chain baseline with back-off (the paper's "Markov", Tables IV and V).
+
+Counts ``c(context, next)`` of every order ``1..k`` are taken from the training windows (input
+and target together). The score of the next segment ``w`` after the sequence so far is the
+"stupid back-off" of Brants et al. (2007)::
+
+    S_k(w) = c(ctx_k, w) / c(ctx_k)      if c(ctx_k, w) > 0
+           = alpha * S_{k-1}(w)          otherwise
+    S_0(w) = (c(w) + 1) / (N + V)        (add-one unigram, so every segment keeps a score)
+
+with ``ctx_k`` the last ``k`` segments. An order whose context was never seen is skipped.
+``decode_step`` returns ``log S`` as logits, so the Filter and the decoders treat the chain like
+any other model. The counts travel in ``state_dict`` (as extra state), so checkpoints work as for
+the neural models; the chain has no parameters and is not trained by gradient
+(``trainable = False``; the training loop calls :meth:`MarkovChain.fit`).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from roadpred.models.base import ModelConfig, SegmentGraph, register_model
+
+
+@register_model("markov")
+class MarkovChain(nn.Module):
+    """Back-off Markov chain over dense segment indices (see the module docstring)."""
+
+    trainable = False
+
+    def __init__(self, config: ModelConfig, graph: SegmentGraph | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.order = config.markov_order
+        self.alpha = config.markov_backoff
+        self._tables: dict[int, dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]]] = {}
+        self._unigram = np.full(config.n_segments, 1.0 / max(config.n_segments, 1))
+        self._state: dict[str, torch.Tensor] = {}
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> MarkovChain:
+        """Count transitions of every order in the training windows (src + tgt)."""
+        seq = np.concatenate([np.asarray(src), np.asarray(tgt)], axis=1).astype(np.int64)
+        length = seq.shape[1]
+        v = self.config.n_segments
+        state: dict[str, torch.Tensor] = {}
+        counts = np.bincount(seq.ravel(), minlength=v).astype(np.float64)
+        state["unigram"] = torch.from_numpy(counts)
+        for k in range(1, self.order + 1):
+            if k >= length:
+                break
+            grams = np.concatenate([seq[:, p - k : p + 1] for p in range(k, length)], axis=0)
+            uniq, cnt = np.unique(grams, axis=0, return_counts=True)
+            state[f"grams{k}"] = torch.from_numpy(uniq.astype(np.int64))
+            state[f"counts{k}"] = torch.from_numpy(cnt.astype(np.int64))
+        self.set_extra_state(state)
+        return self
+
+    def get_extra_state(self) -> dict[str, torch.Tensor]:
+        return dict(self._state)
+
+    def set_extra_state(self, state: Any) -> None:
+        self._state = dict(state)
+        v = self.config.n_segments
+        uni = self._state.get("unigram")
+        if uni is not None:
+            c = uni.numpy().astype(np.float64)
+            self._unigram = (c + 1.0) / (c.sum() + v)
+        self._tables = {}
+        for k in range(1, self.order + 1):
+            if f"grams{k}" not in self._state:
+                continue
+            grams = self._state[f"grams{k}"].numpy()
+            cnt = self._state[f"counts{k}"].numpy().astype(np.float64)
+            table: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+            if len(grams):
+                ctx = grams[:, :k]
+                # rows are sorted, so equal contexts are contiguous
+                change = np.any(ctx[1:] != ctx[:-1], axis=1)
+                starts = np.concatenate([[0], np.nonzero(change)[0] + 1, [len(grams)]])
+                for a, b in itertools.pairwise(starts):
+                    c = cnt[a:b]
+                    table[tuple(int(x) for x in ctx[a])] = (grams[a:b, k].copy(), c / c.sum())
+            self._tables[k] = table
+
+    @property
+    def n_contexts(self) -> dict[int, int]:
+        """Number of distinct contexts per order (for reports)."""
+        return {k: len(t) for k, t in self._tables.items()}
+
+    # ------------------------------------------------------------------ SequenceModel
+    def encode(self, src: torch.Tensor) -> torch.Tensor:
+        return src
+
+    def select(self, memory: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        return memory.index_select(0, index)
+
+    def decode_step(
+        self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
+    ) -> torch.Tensor:
+        seq = torch.cat([src, prefix], dim=1).cpu().numpy()
+        b = seq.shape[0]
+        scores = np.broadcast_to(self._unigram, (b, len(self._unigram))).copy()
+        for r in range(b):
+            row = scores[r]
+            for k in range(1, self.order + 1):
+                table = self._tables.get(k)
+                if table is None or k > seq.shape[1]:
+                    break
+                hit = table.get(tuple(int(x) for x in seq[r, -k:]))
+                if hit is None:
+                    continue
+                nxt, prob = hit
+                row *= self.alpha
+                row[nxt] = prob
+        return torch.from_numpy(np.log(scores)).to(device=src.device, dtype=torch.float32)
+
+    def extra_repr(self) -> str:
+        return f"order={self.order}, alpha={self.alpha}, n_segments={self.config.n_segments}"

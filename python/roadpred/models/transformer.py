@@ -1,0 +1,85 @@
+"""Transformer encoder–decoder baseline (the paper's "Transformer", Tables IV, V and VII).
+
+Segment embeddings (scaled by ``sqrt(d_model)``) plus sinusoidal positional encoding, a
+Transformer encoder over the ``L_in`` inputs and a decoder with a causal mask over
+``[last input segment, outputs so far]``; ReLU feed-forward layers, a linear head over every
+segment. Decoder positions continue the encoder's (the decoder's first input sits at position
+``L_in - 1``, the segment it repeats).
+
+Shapes
+------
+* ``src [B, L_in]`` -> memory ``[B, L_in, d_model]``
+* ``decode_hidden(memory, src, prefix [B, t]) -> [B, t + 1, d_model]``
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, register_model
+
+
+class PositionalEncoding(nn.Module):
+    """Sinusoidal positional encoding (Vaswani et al. 2017): ``PE[p, 2i] = sin(p / 10000^(2i/d))``.
+
+    Shapes: ``x [B, T, d]`` and ``start`` -> ``x + PE[start : start + T]``.
+    """
+
+    pe: torch.Tensor
+
+    def __init__(self, d_model: int, max_len: int) -> None:
+        super().__init__()
+        pos = torch.arange(max_len, dtype=torch.float32).unsqueeze(1)
+        div = torch.exp(
+            torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(1e4) / d_model)
+        )
+        pe = torch.zeros(max_len, d_model)
+        pe[:, 0::2] = torch.sin(pos * div)
+        pe[:, 1::2] = torch.cos(pos * div)[:, : d_model // 2]
+        self.register_buffer("pe", pe, persistent=False)
+
+    def forward(self, x: torch.Tensor, start: int = 0) -> torch.Tensor:
+        return x + self.pe[start : start + x.shape[1]].unsqueeze(0)
+
+    def extra_repr(self) -> str:
+        return f"d_model={self.pe.shape[1]}, max_len={self.pe.shape[0]}"
+
+
+@register_model("transformer")
+class TransformerSeq2Seq(Seq2SeqModel):
+    """Transformer encoder–decoder over dense segment indices."""
+
+    def __init__(self, config: ModelConfig, graph: SegmentGraph | None = None) -> None:
+        super().__init__(config)
+        d = config.d_model
+        self.embed = nn.Embedding(config.n_segments, d)
+        self.pos = PositionalEncoding(d, config.l_in + config.l_out)
+        self.drop = nn.Dropout(config.dropout)
+        enc_layer = nn.TransformerEncoderLayer(
+            d, config.n_heads, config.d_ff, config.dropout, activation="relu", batch_first=True
+        )
+        dec_layer = nn.TransformerDecoderLayer(
+            d, config.n_heads, config.d_ff, config.dropout, activation="relu", batch_first=True
+        )
+        self.encoder = nn.TransformerEncoder(enc_layer, config.n_layers, enable_nested_tensor=False)
+        self.decoder = nn.TransformerDecoder(dec_layer, config.n_layers)
+        self.head = nn.Linear(d, config.n_segments)
+        self._scale = math.sqrt(d)
+
+    def encode(self, src: torch.Tensor) -> torch.Tensor:
+        x = self.drop(self.pos(self.embed(src) * self._scale))
+        out: torch.Tensor = self.encoder(x)
+        return out
+
+    def decode_hidden(
+        self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
+    ) -> torch.Tensor:
+        inp = torch.cat([src[:, -1:], prefix], dim=1)
+        t = inp.shape[1]
+        x = self.drop(self.pos(self.embed(inp) * self._scale, start=self.config.l_in - 1))
+        mask = nn.Transformer.generate_square_subsequent_mask(t, device=src.device, dtype=x.dtype)
+        out: torch.Tensor = self.decoder(x, memory, tgt_mask=mask, tgt_is_causal=True)
+        return out
