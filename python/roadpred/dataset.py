@@ -43,7 +43,7 @@ import numpy.typing as npt
 from roadpred._errors import DatasetError
 from roadpred._io import atomic_path, read_json, write_json
 from roadpred.config import check, option
-from roadpred.models.base import SegmentGraph
+from roadpred.segment_graph import SegmentGraph
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -253,8 +253,9 @@ def split_windows(
 ) -> npt.NDArray[np.uint8]:
     """Split codes ``[n]`` (0/1/2): over windows when ``groups`` is None, else group-disjoint.
 
-    Groups (trips or vehicles) are shuffled and given to train until it holds ``train_frac`` of
-    the windows, then to val, then to test.
+    Groups (trips or vehicles) are shuffled and laid end to end by window count; a group goes to
+    the split its middle window falls into (so splits of few large groups stay near the
+    fractions and none is starved by a greedy fill).
     """
     rng = np.random.default_rng(config.seed)
     out = np.empty(n, dtype=np.uint8)
@@ -268,11 +269,11 @@ def split_windows(
         return out
     uniq, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
     order = rng.permutation(len(uniq))
-    before = np.cumsum(counts[order]) - counts[order]
+    middle = np.cumsum(counts[order]) - counts[order] / 2.0
     code = np.where(
-        before < config.train_frac * n,
+        middle < config.train_frac * n,
         0,
-        np.where(before < (config.train_frac + config.val_frac) * n, 1, 2),
+        np.where(middle < (config.train_frac + config.val_frac) * n, 1, 2),
     ).astype(np.uint8)
     group_code = np.empty(len(uniq), dtype=np.uint8)
     group_code[order] = code

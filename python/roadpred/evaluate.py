@@ -14,20 +14,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-import torch
 from rapidfuzz import process
 from rapidfuzz.distance import Levenshtein
 
 from roadpred._errors import ConfigError
 from roadpred._io import write_json
 from roadpred.config import check, option
-from roadpred.models.base import SegmentGraph, SequenceModel
-from roadpred.nn.decode import decode
-from roadpred.nn.filter import SuccessorFilter
+from roadpred.segment_graph import SegmentGraph
+
+# torch is imported where it is used: the metrics and EvalConfig stay light for the CLI
+if TYPE_CHECKING:
+    import torch
+
+    from roadpred.models.base import SequenceModel
+    from roadpred.nn.filter import SuccessorFilter
 
 
 def _check_shapes(pred: npt.ArrayLike, true: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -113,7 +117,6 @@ def sequence_metrics(
     return out
 
 
-@torch.no_grad()
 def predict(
     model: SequenceModel,
     src: npt.NDArray[np.int64],
@@ -126,6 +129,10 @@ def predict(
     top_k: int = 5,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``."""
+    import torch
+
+    from roadpred.nn.decode import decode
+
     if isinstance(model, torch.nn.Module):
         model.eval()
     preds, tops = [], []
@@ -171,6 +178,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     dict
         ``{"model", "filter", "split", "split_kind", "amr", "de", ...}`` (AMR, DE in %).
     """
+    from roadpred.nn.filter import SuccessorFilter
     from roadpred.train import load_run, resolve_device
 
     config = config or EvalConfig()

@@ -35,20 +35,24 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-import torch.nn.functional as F
-from torch import nn
 
 from roadpred._errors import ConfigError, DatasetError
 from roadpred._io import atomic_path, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
 from roadpred.evaluate import amr, de, predict
-from roadpred.models.base import ModelConfig, build_model, model_names
-from roadpred.nn.filter import SuccessorFilter, restricted_loss
+from roadpred.models.config import ModelConfig
+
+# torch is imported inside the functions: this module's configs build CLI options, and the CLI
+# should not pay torch's import time for commands that do not train
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+    from roadpred.nn.filter import SuccessorFilter
 
 CHECKPOINT_FORMAT = 1
 
@@ -80,6 +84,8 @@ class TrainConfig:
     progress: bool = option(True, "show progress bars")
 
     def validate(self) -> None:
+        from roadpred.models.base import model_names
+
         names = model_names()
         check(self.model in names, "model", self.model, f"must be one of {names}")
         check(self.loss in ("full", "restricted"), "loss", self.loss, "full | restricted")
@@ -132,6 +138,8 @@ class LoadedRun:
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` -> CUDA when available, else CPU; other names checked."""
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -163,11 +171,15 @@ def _warmup(config: TrainConfig, total_steps: int) -> int:
 
 
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    import torch
+
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
 
 def _load_checkpoint(path: Path, device: torch.device) -> dict[str, Any]:
+    import torch
+
     if not path.exists():
         raise ConfigError(f"{path}: no checkpoint here (train a run with `roadpred train` first)")
     state: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
@@ -188,6 +200,8 @@ def _write_logs(run_dir: Path, history: list[dict[str, Any]]) -> None:
 
 
 def _rng_state(device: torch.device) -> dict[str, Any]:
+    import torch
+
     st: dict[str, Any] = {"torch": torch.get_rng_state()}
     if device.type == "cuda":
         st["cuda"] = torch.cuda.get_rng_state_all()
@@ -195,6 +209,8 @@ def _rng_state(device: torch.device) -> dict[str, Any]:
 
 
 def _set_rng_state(st: dict[str, Any], device: torch.device) -> None:
+    import torch
+
     torch.set_rng_state(st["torch"].cpu())
     if device.type == "cuda" and "cuda" in st:
         torch.cuda.set_rng_state_all([s.cpu() for s in st["cuda"]])
@@ -265,6 +281,13 @@ def train(
     on_epoch_end
         Called with ``(epoch, log_row)`` after each epoch's checkpoint is written.
     """
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    from roadpred.models.base import build_model
+    from roadpred.nn.filter import SuccessorFilter, restricted_loss
+
     config = config or TrainConfig()
     config.validate()
     model_config = model_config or ModelConfig()
@@ -462,6 +485,10 @@ def load_run(
     run_dir: str | Path, *, checkpoint: str = "best", device: torch.device | None = None
 ) -> LoadedRun:
     """Load a run's model (``best.pt`` or ``last.pt``), configs and dataset."""
+    import torch
+
+    from roadpred.models.base import build_model
+
     run_dir = Path(run_dir)
     device = device or torch.device("cpu")
     meta_path = run_dir / "config.json"

@@ -1,29 +1,6 @@
 """Next-segment prediction models: STATVTPred and the paper's baselines.
 
-Importing this package registers the built-in models with
-:func:`roadpred.models.base.build_model` (``markov``, ``lstm``, ``transformer``).
+The built-in models (``markov``, ``lstm``, ``transformer`` and ``statvtpred`` when present) are
+registered with :func:`roadpred.models.base.build_model` the first time a model is looked up by
+name; this package itself imports nothing heavy (no torch), so configs load fast.
 """
-
-from roadpred.models import lstm, markov, transformer
-from roadpred.models.base import (
-    ModelConfig,
-    SegmentGraph,
-    Seq2SeqModel,
-    SequenceModel,
-    build_model,
-    model_names,
-    register_model,
-)
-
-__all__ = [
-    "ModelConfig",
-    "SegmentGraph",
-    "Seq2SeqModel",
-    "SequenceModel",
-    "build_model",
-    "lstm",
-    "markov",
-    "model_names",
-    "register_model",
-    "transformer",
-]

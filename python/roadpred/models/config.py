@@ -1,0 +1,62 @@
+"""The one typed config of every model (torch-free, so the CLI builds its options fast).
+
+Re-exported by :mod:`roadpred.models.base`; see there for how models use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from roadpred._errors import ConfigError
+from roadpred.config import check, option
+
+__all__ = ["ModelConfig"]
+
+
+@dataclass
+class ModelConfig:
+    """Hyperparameters of every model (one config; a model ignores the fields it does not use).
+
+    Defaults are the paper's Table I (feature dimension 256, dropout 0.1, ReLU, ``L_in = 8``,
+    ``L_out = 4``). ``n_segments``, ``l_in`` and ``l_out`` are taken from the dataset when 0.
+    """
+
+    n_segments: int = option(0, "vocabulary size = network segments (0: from the dataset)")
+    l_in: int = option(0, "input length L_in (0: from the dataset)")
+    l_out: int = option(0, "output length L_out (0: from the dataset)")
+    d_model: int = option(256, "feature dimension (paper: 256)")
+    dropout: float = option(0.1, "dropout probability (paper: 0.1)")
+    n_heads: int = option(8, "attention heads (Transformer / STATVTPred)")
+    n_layers: int = option(2, "encoder and decoder layers (LSTM / Transformer / STATVTPred)")
+    d_ff: int = option(1024, "feed-forward width of the Transformer layers (ReLU)")
+    markov_order: int = option(3, "Markov chain order k (backs off to k-1 .. 1, then unigram)")
+    markov_backoff: float = option(
+        0.4, "Markov back-off weight per dropped order (stupid back-off)"
+    )
+
+    def validate(self) -> None:
+        check(self.n_segments >= 0, "n_segments", self.n_segments, "must be >= 0")
+        check(self.l_in >= 0, "l_in", self.l_in, "must be >= 0")
+        check(self.l_out >= 0, "l_out", self.l_out, "must be >= 0")
+        check(self.d_model > 0, "d_model", self.d_model, "must be > 0")
+        check(0.0 <= self.dropout < 1.0, "dropout", self.dropout, "must be in [0, 1)")
+        check(self.n_heads > 0, "n_heads", self.n_heads, "must be > 0")
+        check(
+            self.d_model % self.n_heads == 0,
+            "n_heads",
+            self.n_heads,
+            f"must divide d_model = {self.d_model}",
+        )
+        check(self.n_layers > 0, "n_layers", self.n_layers, "must be > 0")
+        check(self.d_ff > 0, "d_ff", self.d_ff, "must be > 0")
+        check(self.markov_order >= 1, "markov_order", self.markov_order, "must be >= 1")
+        check(0 < self.markov_backoff <= 1, "markov_backoff", self.markov_backoff, "in (0, 1]")
+
+    def resolved(self, *, n_segments: int, l_in: int, l_out: int) -> ModelConfig:
+        """A copy with the dataset's sizes filled in (a non-zero value that disagrees: error)."""
+        for name, value in (("n_segments", n_segments), ("l_in", l_in), ("l_out", l_out)):
+            mine = getattr(self, name)
+            if mine not in (0, value):
+                raise ConfigError(f"{name} = {mine} does not match the dataset's {name} = {value}")
+        return dataclasses.replace(self, n_segments=n_segments, l_in=l_in, l_out=l_out)

@@ -1,0 +1,159 @@
+"""Windows, splits, overlap shares and the dataset cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from roadpred._errors import ConfigError, DatasetError
+from roadpred.dataset import (
+    DatasetConfig,
+    cut_windows,
+    dataset_build,
+    dataset_load,
+    overlap_share,
+    split_windows,
+)
+from roadpred.models.base import SegmentGraph
+from synth import FakeNetwork, random_walks, write_matched
+
+
+def _ring(n: int = 6) -> SegmentGraph:
+    """0 -> 1 -> ... -> n-1 -> 0, plus 0 -> 3; external ids 100 + i."""
+    succ = [[(i + 1) % n] for i in range(n)]
+    succ[0].append(3)
+    off = np.cumsum([0] + [len(s) for s in succ])
+    return SegmentGraph.from_csr(off, [x for s in succ for x in s], edge_id=100 + np.arange(n))
+
+
+def test_cut_windows_collapses_duplicates_and_cuts_disconnections() -> None:
+    g = _ring()
+    # piece 0: 0 0 1 2 2 3 4 5  -> collapsed 0 1 2 3 4 5 (6 long)
+    # piece 1: 1 2 | 5 0 1 2    -> 2 -> 5 is not a link: runs [1 2] and [5 0 1 2]
+    values = np.array([0, 0, 1, 2, 2, 3, 4, 5, 1, 2, 5, 0, 1, 2])
+    offsets = np.array([0, 8, 14])
+    w, piece, stats = cut_windows(values, offsets, g, l_in=2, l_out=2, stride=1)
+    assert w.tolist() == [[0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5], [5, 0, 1, 2]]
+    assert piece.tolist() == [0, 0, 0, 1]
+    assert stats["n_duplicates_collapsed"] == 2
+    assert stats["n_connectivity_cuts"] == 1
+    assert stats["n_runs_too_short"] == 1
+    w2, _, _ = cut_windows(values, offsets, g, l_in=2, l_out=2, stride=2)
+    assert w2.tolist() == [[0, 1, 2, 3], [2, 3, 4, 5], [5, 0, 1, 2]]
+
+
+def test_windows_never_cross_pieces() -> None:
+    g = _ring()
+    # 0 1 2 | 3 4 5: connected across the boundary (2 -> 3) but two pieces
+    w, _, _ = cut_windows(np.array([0, 1, 2, 3, 4, 5]), np.array([0, 3, 6]), g, l_in=2, l_out=1)
+    assert w.tolist() == [[0, 1, 2], [3, 4, 5]]
+
+
+def test_random_split_fractions_and_seed() -> None:
+    cfg = DatasetConfig(seed=3)
+    s = split_windows(1000, groups=None, config=cfg)
+    assert np.bincount(s).tolist() == [800, 100, 100]
+    assert np.array_equal(s, split_windows(1000, groups=None, config=cfg))
+    assert not np.array_equal(s, split_windows(1000, groups=None, config=DatasetConfig(seed=4)))
+
+
+def test_group_split_is_disjoint() -> None:
+    groups = np.repeat(np.arange(50), 7)
+    s = split_windows(len(groups), groups=groups, config=DatasetConfig(split="trip"))
+    for gid in range(50):
+        assert len(set(s[groups == gid].tolist())) == 1
+    counts = np.bincount(s, minlength=3)
+    assert counts[0] > 0.7 * len(groups) and counts[1] > 0 and counts[2] > 0
+
+
+def test_overlap_share_hand_case() -> None:
+    w = np.array([[1, 2, 3], [2, 3, 4], [1, 2, 3], [5, 6, 7], [2, 3, 4], [9, 9, 9]])
+    split = np.array([0, 0, 1, 1, 2, 2], dtype=np.uint8)
+    assert overlap_share(w, split) == {"val": 50.0, "test": 50.0}
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="split"):
+        DatasetConfig(split="nope").validate()
+    with pytest.raises(ConfigError, match="sum to 1"):
+        DatasetConfig(val_frac=0.3).validate()
+
+
+def _matched(tmp_path: Path, grid: FakeNetwork, *, seed: int = 0, name: str = "m.parquet") -> Path:
+    df = random_walks(grid, n_trips=40, length=20, seed=seed, n_vehicles=8)
+    return write_matched(df, tmp_path / name)
+
+
+@pytest.mark.parametrize("split", ["random", "trip", "vehicle"])
+def test_build_splits_and_round_trip(tmp_path: Path, grid: FakeNetwork, split: str) -> None:
+    m = _matched(tmp_path, grid)
+    ds = dataset_build(m, grid, out_dir=tmp_path / "d", config=DatasetConfig(split=split))
+    assert ds.windows.shape == (40 * (20 - 12 + 1), 12)
+    sizes = ds.sizes()
+    assert sum(sizes.values()) == len(ds.windows) and min(sizes.values()) > 0
+    df = pd.read_parquet(m)
+    if split != "random":
+        col = ds.trip if split == "trip" else df["vehicle_id"].to_numpy()[ds.piece]
+        for g in np.unique(col):
+            assert len(np.unique(ds.split[col == g])) == 1
+    # windows hold dense indices of the external ids of the input
+    first = grid.edge_id[ds.windows[ds.piece == 0][0]].tolist()
+    assert first == df["cpath"].iloc[0][:12].tolist()
+    # every window is connected
+    g = ds.graph
+    assert g.is_successor(ds.windows[:, :-1].ravel(), ds.windows[:, 1:].ravel()).all()
+    back = dataset_load(tmp_path / "d")
+    assert np.array_equal(back.windows, ds.windows) and np.array_equal(back.split, ds.split)
+    assert back.graph.fingerprint == grid.fingerprint
+    assert back.manifest["config"]["split"] == split
+    src, tgt = back.part("test")
+    assert src.shape[1] == 8 and tgt.shape[1] == 4
+    ov = back.manifest["overlap_with_train_pct"]
+    assert 0.0 <= ov["test"] <= 100.0
+
+
+def test_random_split_leaks_more_than_trip_split(tmp_path: Path, grid: FakeNetwork) -> None:
+    # on a 4x4 grid walks repeat, but the trip split still cannot share a trip's own windows
+    m = _matched(tmp_path, grid)
+    r = dataset_build(m, grid, out_dir=tmp_path / "r", config=DatasetConfig(stride=1))
+    t = dataset_build(m, grid, out_dir=tmp_path / "t", config=DatasetConfig(split="trip"))
+    assert (
+        r.manifest["overlap_with_train_pct"]["test"] >= t.manifest["overlap_with_train_pct"]["test"]
+    )
+
+
+def test_cache_reused_and_rebuilt(tmp_path: Path, grid: FakeNetwork) -> None:
+    m = _matched(tmp_path, grid)
+    out = tmp_path / "d"
+    dataset_build(m, grid, out_dir=out)
+    stamp = (out / "windows.npz").stat().st_mtime_ns
+    key = dataset_load(out).manifest["key"]
+    dataset_build(m, grid, out_dir=out)  # same input + config: cached
+    assert (out / "windows.npz").stat().st_mtime_ns == stamp
+    d2 = dataset_build(m, grid, out_dir=out, config=DatasetConfig(l_in=6))  # config changed
+    assert d2.manifest["key"] != key and d2.windows.shape[1] == 10
+    _matched(tmp_path, grid, seed=5)  # input file changed in place
+    d3 = dataset_build(m, grid, out_dir=out, config=DatasetConfig(l_in=6))
+    assert d3.manifest["key"] != d2.manifest["key"]
+    assert d3.manifest["input_sha256"] != d2.manifest["input_sha256"]
+
+
+def test_bad_inputs_name_the_problem(tmp_path: Path, grid: FakeNetwork) -> None:
+    p = tmp_path / "bad.parquet"
+    pd.DataFrame({"trip": [1], "cpath": [[1000]]}).to_parquet(p)
+    with pytest.raises(DatasetError, match="missing column"):
+        dataset_build(p, grid, out_dir=tmp_path / "x")
+    pd.DataFrame({"trip_id": ["a", "b"], "cpath": [[1000, 1007], [1000, 5]]}).to_parquet(p)
+    with pytest.raises(DatasetError, match=r"row 1 \(trip_id 'b'\): segment id 5"):
+        dataset_build(p, grid, out_dir=tmp_path / "x")
+    m = _matched(tmp_path, grid)
+    with pytest.raises(DatasetError, match="vehicle_id"):
+        pd.read_parquet(m).drop(columns="vehicle_id").to_parquet(p)
+        dataset_build(p, grid, out_dir=tmp_path / "x", config=DatasetConfig(split="vehicle"))
+    with pytest.raises(DatasetError, match="no window"):
+        dataset_build(m, grid, out_dir=tmp_path / "x", config=DatasetConfig(l_in=30))
+    with pytest.raises(DatasetError, match="not a dataset directory"):
+        dataset_load(tmp_path / "nothing")
