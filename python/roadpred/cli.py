@@ -50,6 +50,105 @@ network_app = typer.Typer(help="Build, inspect and export road networks.", no_ar
 app.add_typer(network_app, name="network")
 
 
+# --------------------------------------------------------------------------- ml: datasets, training, evaluation
+# (issue 5) Thin wrappers: the configs live in dataset.py / models/config.py / train.py / evaluate.py.
+from roadpred.config import cli_options  # noqa: E402
+from roadpred.dataset import DatasetConfig  # noqa: E402
+from roadpred.evaluate import EvalConfig  # noqa: E402
+from roadpred.models.config import ModelConfig  # noqa: E402
+from roadpred.train import TrainConfig  # noqa: E402
+
+dataset_app = typer.Typer(
+    help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
+)
+app.add_typer(dataset_app, name="dataset")
+
+
+def _load_network(path: Path) -> object:
+    from roadpred.dataset import load_network_graph
+
+    return load_network_graph(path)
+
+
+@dataset_app.command("build")
+@cli_options(DatasetConfig)
+def _dataset_build(
+    matched: Annotated[
+        Path, typer.Argument(help="matched paths (Parquet: trip_id, cpath[, vehicle_id])")
+    ],
+    network: Annotated[
+        Path, typer.Option("--network", help="network directory (`roadpred network build`)")
+    ],
+    out: Annotated[Path, typer.Option("-o", "--out", help="output dataset directory")],
+    force: Annotated[
+        bool, typer.Option("--force", help="rebuild even when the cache is valid")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the manifest as JSON")] = False,
+    *,
+    config: DatasetConfig,
+) -> None:
+    """Cut L_in -> L_out windows from matched cpaths, split them and store them (cached)."""
+    from roadpred.dataset import dataset_build
+
+    ds = dataset_build(matched, _load_network(network), out_dir=out, config=config, force=force)
+    m = ds.manifest
+    if as_json:
+        _print_json(m)
+        return
+    ov = m["overlap_with_train_pct"]
+    console.print(
+        f"{m['stats']['n_windows']} windows of {config.l_in}+{config.l_out} from "
+        f"{m['n_trips']} trips -> {out}  split={config.split} {m['sizes']}  "
+        f"test windows also in train: {ov['test']:.1f} %"
+    )
+
+
+@app.command("train")
+@cli_options(ModelConfig, param="model_config")
+@cli_options(TrainConfig)
+def _train(
+    data: Annotated[Path, typer.Argument(help="dataset directory (`roadpred dataset build`)")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="run directory")],
+    resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out")] = False,
+    *,
+    config: TrainConfig,
+    model_config: ModelConfig,
+) -> None:
+    """Train a model (markov | lstm | transformer | statvtpred) on a dataset."""
+    from roadpred.train import train
+
+    res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
+    console.print(
+        f"best val AMR {res.best_val_amr:.2f} % at epoch {res.best_epoch} "
+        f"({len(res.history)} epochs{', stopped early' if res.stopped_early else ''}) -> {out}"
+    )
+
+
+@app.command("evaluate")
+@cli_options(EvalConfig)
+def _evaluate(
+    run: Annotated[Path, typer.Argument(help="run directory (`roadpred train`)")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    *,
+    config: EvalConfig,
+) -> None:
+    """Evaluate a trained run: AMR and DE (percent, paper IV-C) and more; writes eval_*.json."""
+    from roadpred.evaluate import evaluate_run
+
+    res = evaluate_run(run, config=config)
+    if as_json:
+        _print_json(res)
+        return
+    print(
+        f"{res['model']}{'+filter' if res['filter'] else ''}  split={res['split']} "
+        f"({res['split_kind']}, {res['n_windows']} windows)  AMR {res['amr']:.2f} %  "
+        f"DE {res['de']:.2f} %  connected {res['connected_pct']:.1f} %"
+    )
+
+
+# --------------------------------------------------------------------------- end ml
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:

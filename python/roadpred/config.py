@@ -75,7 +75,14 @@ def cli_options(
 
     def deco(fn: Callable[..., Any]) -> Callable[..., Any]:
         sig = inspect.signature(fn)
-        params = [p for p in sig.parameters.values() if p.name != param]
+        # resolve string annotations (``from __future__ import annotations`` in the command's
+        # module) here: typer would otherwise evaluate them in this module and lose Annotated
+        fn_hints = typing.get_type_hints(fn, include_extras=True)
+        params = [
+            p.replace(annotation=fn_hints.get(p.name, p.annotation))
+            for p in sig.parameters.values()
+            if p.name != param
+        ]
         extra = []
         for f in fields:
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
@@ -113,7 +120,9 @@ def cli_options(
             kwargs[param] = cfg
             return fn(*args, **kwargs)
 
-        wrapper.__signature__ = sig.replace(parameters=params + extra)  # type: ignore[attr-defined]
+        new_sig = sig.replace(parameters=params + extra)
+        wrapper.__signature__ = new_sig  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in new_sig.parameters.values()}
         return wrapper
 
     return deco

@@ -326,6 +326,22 @@ def _as_graph(network: Any) -> SegmentGraph:
     return SegmentGraph.from_network(network)
 
 
+def load_network_graph(path: str | Path) -> SegmentGraph:
+    """The segment graph of a saved network directory (``roadpred network build -o DIR``).
+
+    A dataset directory (holding ``graph.npz`` and ``manifest.json``) works too, so a second
+    dataset can be cut over the same network without the network files.
+    """
+    path = Path(path)
+    if (path / "graph.npz").exists() and (path / "manifest.json").exists():
+        return dataset_load(path).graph
+    try:
+        from roadpred.network import network_load  # type: ignore[attr-defined,unused-ignore]
+    except ImportError as e:  # pragma: no cover - only before network.py is merged
+        raise DatasetError(f"{path}: cannot load networks in this build ({e})") from e
+    return SegmentGraph.from_network(network_load(path))
+
+
 def dataset_build(
     matched: str | Path,
     network: Any,
