@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from synth import FakeNetwork, grid_network, random_walks, write_matched
 from typer.testing import CliRunner
 
 from roadpred._errors import ConfigError
@@ -18,6 +17,7 @@ from roadpred.evaluate import EvalConfig, evaluate_run
 from roadpred.models.base import ModelConfig, SegmentGraph, build_model
 from roadpred.models.markov import MarkovChain
 from roadpred.train import TrainConfig, lr_lambda, train
+from synth import FakeNetwork, grid_network, random_walks, write_matched
 
 TINY = ModelConfig(d_model=32, n_heads=4, n_layers=1, d_ff=64, dropout=0.0)
 

@@ -50,8 +50,8 @@ network_app = typer.Typer(help="Build, inspect and export road networks.", no_ar
 app.add_typer(network_app, name="network")
 
 
-# --------------------------------------------------------------------------- ml: datasets, training, evaluation
-# (issue 5) Thin wrappers: the configs live in dataset.py / models/config.py / train.py / evaluate.py.
+# ---- ml: datasets, training, evaluation (issue 5)
+# Thin wrappers; the configs live in dataset.py, models/config.py, train.py, evaluate.py.
 from roadpred.config import cli_options  # noqa: E402
 from roadpred.dataset import DatasetConfig  # noqa: E402
 from roadpred.evaluate import EvalConfig  # noqa: E402
@@ -146,7 +146,7 @@ def _evaluate(
     )
 
 
-# --------------------------------------------------------------------------- end ml
+# ---- end ml
 
 
 def main() -> None:
