@@ -335,10 +335,8 @@ def load_network_graph(path: str | Path) -> SegmentGraph:
     path = Path(path)
     if (path / "graph.npz").exists() and (path / "manifest.json").exists():
         return dataset_load(path).graph
-    try:
-        from roadpred.network import network_load  # type: ignore[attr-defined,unused-ignore]
-    except ImportError as e:  # pragma: no cover - only before network.py is merged
-        raise DatasetError(f"{path}: cannot load networks in this build ({e})") from e
+    from roadpred.network import network_load
+
     return SegmentGraph.from_network(network_load(path))
 
 
