@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -18,6 +19,8 @@ class FakeNetwork:
     """The attributes of a RoadNetwork the ML stack reads."""
 
     core: Network
+    u: npt.NDArray[np.int64]
+    v: npt.NDArray[np.int64]
     edge_id: npt.NDArray[np.int64]
     succ_offsets: npt.NDArray[np.uint32]
     succ: npt.NDArray[np.uint32]
@@ -53,11 +56,11 @@ def grid_network(
     off, succ = core.successors_csr()
     edge_id = id_base + 7 * np.arange(n, dtype=np.int64)  # external ids differ from indices
     fp = hashlib.sha256(np.concatenate([u, v]).tobytes()).hexdigest()
-    return FakeNetwork(core, edge_id, off, succ, fp)
+    return FakeNetwork(core, u.astype(np.int64), v.astype(np.int64), edge_id, off, succ, fp)
 
 
 def random_walks(
-    net: FakeNetwork,
+    net: Any,
     *,
     n_trips: int,
     length: int,
@@ -65,7 +68,12 @@ def random_walks(
     no_uturn: bool = True,
     n_vehicles: int | None = None,
 ) -> pd.DataFrame:
-    """Random walks as matcher output: ``trip_id``, ``vehicle_id``, ``cpath`` (external ids)."""
+    """Random walks as matcher output: ``trip_id``, ``vehicle_id``, ``cpath`` (external ids).
+
+    ``net`` is a :class:`FakeNetwork` or a :class:`roadpred.network.RoadNetwork` (anything with
+    ``u``, ``v``, ``succ_offsets``, ``succ``, ``edge_id``). U-turns are avoided where another
+    successor exists; a walk ends early at a dead end.
+    """
     rng = np.random.default_rng(seed)
     off, succ = net.succ_offsets.astype(np.int64), net.succ.astype(np.int64)
     rows = []
@@ -74,8 +82,12 @@ def random_walks(
         path = [s]
         while len(path) < length:
             nxt = succ[off[s] : off[s + 1]]
+            if len(nxt) == 0:
+                break
             if no_uturn and len(nxt) > 1:
-                nxt = nxt[nxt != (s ^ 1)]  # segments 2k and 2k + 1 are the two directions
+                back = nxt[net.v[nxt] == net.u[s]]
+                if len(back) < len(nxt):
+                    nxt = nxt[net.v[nxt] != net.u[s]]
             s = int(rng.choice(nxt))
             path.append(s)
         veh = t % n_vehicles if n_vehicles else t
