@@ -151,6 +151,17 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
+def make_optimizer(params: list[nn.Parameter], config: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW, fused where torch has the kernel: on CPU its step over the ``V x d`` embedding and
+    output layer (most of the parameters) is ~5x faster than the default (docs/benchmarks.md)."""
+    import torch
+
+    try:
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
+    except (RuntimeError, TypeError):  # a device / dtype without a fused kernel
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+
+
 def lr_lambda(step: int, *, total_steps: int, warmup: int, schedule: str) -> float:
     """Multiplier of the peak rate at optimizer step ``step`` (0-based)."""
     s = step + 1
@@ -330,11 +341,7 @@ def train(
     trainable = bool(getattr(model, "trainable", True))
 
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = (
-        torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-        if (trainable and params)
-        else None
-    )
+    optimizer = make_optimizer(params, config) if trainable and params else None
     scheduler = (
         torch.optim.lr_scheduler.LambdaLR(
             optimizer,
@@ -410,7 +417,7 @@ def train(
             bar = tqdm(
                 range(steps_per_epoch),
                 desc=f"epoch {epoch + 1}/{config.epochs}",
-                disable=not config.progress,
+                disable=None if config.progress else True,  # None: off when not a TTY
                 leave=False,
             )
             assert optimizer is not None and scheduler is not None

@@ -41,6 +41,7 @@ class MarkovChain(nn.Module):
         self.alpha = config.markov_backoff
         self._tables: dict[int, dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]]] = {}
         self._unigram = np.full(config.n_segments, 1.0 / max(config.n_segments, 1))
+        self._unigram32 = self._unigram.astype(np.float32)
         self._state: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ fitting
@@ -72,6 +73,7 @@ class MarkovChain(nn.Module):
         if uni is not None:
             c = uni.numpy().astype(np.float64)
             self._unigram = (c + 1.0) / (c.sum() + v)
+            self._unigram32 = self._unigram.astype(np.float32)
         self._tables = {}
         for k in range(1, self.order + 1):
             if f"grams{k}" not in self._state:
@@ -106,7 +108,7 @@ class MarkovChain(nn.Module):
     ) -> torch.Tensor:
         seq = torch.cat([src, prefix], dim=1).cpu().numpy()
         b = seq.shape[0]
-        scores = np.broadcast_to(self._unigram, (b, len(self._unigram))).copy()
+        scores = np.broadcast_to(self._unigram32, (b, len(self._unigram32))).copy()
         for r in range(b):
             row = scores[r]
             for k in range(1, self.order + 1):
@@ -119,7 +121,7 @@ class MarkovChain(nn.Module):
                 nxt, prob = hit
                 row *= self.alpha
                 row[nxt] = prob
-        return torch.from_numpy(np.log(scores)).to(device=src.device, dtype=torch.float32)
+        return torch.from_numpy(np.log(scores)).to(device=src.device)
 
     def extra_repr(self) -> str:
         return f"order={self.order}, alpha={self.alpha}, n_segments={self.config.n_segments}"

@@ -1,0 +1,158 @@
+"""The baselines table of issue 5: Markov, LSTM-ED (+Filter), Transformer (+Filter), on the
+paper's random split and on the trip-disjoint split, AMR and DE (paper IV-C, %).
+
+Input: matched paths (the matcher's Parquet: ``trip_id``, ``cpath``[, ``vehicle_id``]) and the
+network directory they were matched on. For T-Drive (``../shared/data``), the sequence is::
+
+    roadpred network build <Beijing edges> -o runs/beijing           # network layer
+    roadpred gps clean <T-Drive txt> -o runs/trips.parquet           # GPS branch
+    roadpred match runs/trips.parquet --network runs/beijing/network -o runs/matched.parquet
+    nice .venv/bin/python benchmarks/tdrive_table.py runs/matched.parquet \\
+        --network runs/beijing/network -o runs/table --epochs 40
+
+(the ``gps`` and ``match`` commands come from the other branches; their exact options may
+differ). Without ``matched`` paths at hand, ``--demo`` runs the same table on random walks over
+the built-in Helsinki network, which only shows that the pipeline works (random walks are not
+predictable beyond the network's structure).
+
+The Filter is a decoding-time mask (paper III-C); with the paper's full-softmax loss it does
+not change training, so each model is trained once per split (early stopping on the val AMR of
+the filtered decoder when ``--filter-train``, else unfiltered) and evaluated with and without the
+Filter. Writes ``table.md`` and ``table.json`` into ``-o`` and prints the Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+
+def demo_input(out: Path) -> tuple[Path, Path]:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from roadpred.network import default_network
+    from synth import random_walks  # type: ignore[import-not-found]
+
+    net = default_network()
+    net.save(out / "network")
+    df = random_walks(net, n_trips=400, length=40, seed=0, n_vehicles=60)
+    df.to_parquet(out / "matched.parquet", index=False)
+    return out / "matched.parquet", out / "network"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("matched", nargs="?", type=Path)
+    ap.add_argument("--network", type=Path)
+    ap.add_argument("-o", "--out", type=Path, required=True)
+    ap.add_argument("--demo", action="store_true", help="random walks over Helsinki")
+    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--max-train-windows", type=int, default=0)
+    ap.add_argument("--max-val-windows", type=int, default=5000)
+    ap.add_argument("--max-test-windows", type=int, default=0)
+    ap.add_argument("--splits", default="random,trip")
+    ap.add_argument("--models", default="markov,lstm,transformer")
+    ap.add_argument("--loss", default="full", choices=["full", "restricted"])
+    ap.add_argument("--d-model", type=int, default=256)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--filter-train", action="store_true")
+    args = ap.parse_args()
+
+    from roadpred.dataset import DatasetConfig, dataset_build, load_network_graph
+    from roadpred.evaluate import EvalConfig, evaluate_run
+    from roadpred.models.config import ModelConfig
+    from roadpred.train import TrainConfig, train
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.demo:
+        matched, network = demo_input(args.out)
+    else:
+        if args.matched is None or args.network is None:
+            ap.error("give matched paths and --network, or --demo")
+        matched, network = args.matched, args.network
+    graph = load_network_graph(network)
+
+    rows: list[dict[str, Any]] = []
+    for split in args.splits.split(","):
+        data_dir = args.out / f"data_{split}"
+        ds = dataset_build(matched, graph, out_dir=data_dir, config=DatasetConfig(split=split))
+        for model in args.models.split(","):
+            run = args.out / f"run_{split}_{model}"
+            cfg = TrainConfig(
+                model=model,
+                filter=args.filter_train,
+                loss=args.loss,
+                epochs=args.epochs,
+                max_train_windows=args.max_train_windows,
+                max_val_windows=args.max_val_windows,
+                threads=args.threads,
+                device=args.device,
+            )
+            t0 = time.perf_counter()
+            if (run / "last.pt").exists():
+                res = train(
+                    data_dir,
+                    out_dir=run,
+                    config=cfg,
+                    resume=True,
+                    model_config=ModelConfig(d_model=args.d_model),
+                )
+            else:
+                res = train(
+                    data_dir,
+                    out_dir=run,
+                    config=cfg,
+                    model_config=ModelConfig(d_model=args.d_model),
+                )
+            wall = time.perf_counter() - t0
+            for f in ("off", "on"):
+                ev = evaluate_run(
+                    run,
+                    config=EvalConfig(
+                        filter=f, max_windows=args.max_test_windows, device=args.device
+                    ),
+                )
+                rows.append(
+                    {
+                        "split": split,
+                        "model": model,
+                        "filter": ev["filter"],
+                        "amr": ev["amr"],
+                        "de": ev["de"],
+                        "connected_pct": ev["connected_pct"],
+                        "test_windows": ev["n_windows"],
+                        "train_windows": ds.sizes()["train"]
+                        if not args.max_train_windows
+                        else min(args.max_train_windows, ds.sizes()["train"]),
+                        "epochs": len(res.history),
+                        "best_epoch": res.best_epoch,
+                        "train_wall_s": round(wall, 1),
+                        "test_overlap_pct": ds.manifest["overlap_with_train_pct"]["test"],
+                    }
+                )
+
+    lines = [
+        "| split | model | Filter | AMR % | DE % | connected % | train / test windows | "
+        "epochs (best) | train wall s | test windows also in train % |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['split']} | {r['model']} | {'yes' if r['filter'] else 'no'} | {r['amr']:.2f} | "
+            f"{r['de']:.2f} | {r['connected_pct']:.1f} | {r['train_windows']:,} / "
+            f"{r['test_windows']:,} | {r['epochs']} ({r['best_epoch']}) | {r['train_wall_s']} | "
+            f"{r['test_overlap_pct']:.1f} |"
+        )
+    table = "\n".join(lines)
+    (args.out / "table.md").write_text(table + "\n")
+    (args.out / "table.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
