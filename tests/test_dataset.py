@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from roadpred._errors import ConfigError, DatasetError
 from roadpred.dataset import (
@@ -182,3 +184,36 @@ def test_dataset_on_the_default_network(tmp_path: Path, helsinki) -> None:  # ty
     )
     out = evaluate_run(tmp_path / "run", config=EvalConfig())
     assert out["connected_pct"] == 100.0 and out["split_kind"] == "trip"
+
+
+def test_manifest_reports_overlap_under_every_split(tmp_path: Path, grid: FakeNetwork) -> None:
+    m = _matched(tmp_path, grid)
+    ds = dataset_build(m, grid, out_dir=tmp_path / "d", config=DatasetConfig(split="trip"))
+    by = ds.manifest["overlap_with_train_pct_by_split"]
+    assert set(by) == {"random", "trip", "vehicle"}
+    assert by["trip"] == ds.manifest["overlap_with_train_pct"]
+    # trips overlap in themselves: the random split leaks at least as much as the trip split
+    assert by["random"]["test"] >= by["trip"]["test"]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.lists(st.integers(0, 5), max_size=30), max_size=6),
+    st.integers(1, 4),
+    st.integers(1, 3),
+    st.integers(1, 3),
+)
+def test_windows_are_connected_paths(
+    pieces: list[list[int]], l_in: int, l_out: int, stride: int
+) -> None:
+    g = _ring()
+    values = np.array([x for p in pieces for x in p], dtype=np.int64)
+    offsets = np.cumsum([0] + [len(p) for p in pieces]).astype(np.int64)
+    w, piece, _ = cut_windows(values, offsets, g, l_in=l_in, l_out=l_out, stride=stride)
+    assert w.shape[1] == l_in + l_out
+    if len(w):
+        assert g.is_successor(w[:, :-1].ravel(), w[:, 1:].ravel()).all()
+        # every window is a contiguous slice of its own piece (duplicates collapsed)
+        for row, p in zip(w.tolist(), piece.tolist(), strict=True):
+            src = [x for i, x in enumerate(pieces[p]) if i == 0 or x != pieces[p][i - 1]]
+            assert any(src[i : i + len(row)] == row for i in range(len(src)))

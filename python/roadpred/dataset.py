@@ -17,7 +17,8 @@ Splits
 
 For every split the manifest records the share of validation / test windows whose whole
 sequence (input + target) also occurs in the training split — the leakage the ``random``
-protocol lets in — so every table can state it.
+protocol lets in — so every table can state it (``overlap_with_train_pct``; and, under
+``overlap_with_train_pct_by_split``, the same figure for every split kind the input allows).
 
 Storage (``out_dir``): ``windows.npz`` (``windows [N, L_in + L_out]``, ``split [N]`` with
 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``), ``graph.npz`` (the segment graph: successor
@@ -413,6 +414,19 @@ def dataset_build(
         groups = pieces.vehicle[piece]
     split = split_windows(len(windows), groups=groups, config=config)
     overlap = overlap_share(windows, split)
+    # the same leakage figure under every split kind this input allows, for the report
+    overlap_by_kind = {}
+    for kind in SPLIT_KINDS:
+        if kind == config.split:
+            overlap_by_kind[kind] = overlap
+        elif kind == "random" or kind == "trip" or pieces.vehicle is not None:
+            g = None if kind == "random" else trip
+            if kind == "vehicle" and pieces.vehicle is not None:
+                g = pieces.vehicle[piece]
+            alt = split_windows(
+                len(windows), groups=g, config=dataclasses.replace(config, split=kind)
+            )
+            overlap_by_kind[kind] = overlap_share(windows, alt)
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -435,6 +449,7 @@ def dataset_build(
         "n_trips": len(pieces.trip_ids),
         "sizes": sizes,
         "overlap_with_train_pct": overlap,
+        "overlap_with_train_pct_by_split": overlap_by_kind,
         "stats": stats,
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
