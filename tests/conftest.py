@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from synth import FakeNetwork, grid_network
 
 #: ``../shared/data`` beside the repository (present on the project's machines, absent on a
 #: user's): tests that need it skip when it is missing.
@@ -37,3 +42,9 @@ def toy_network():  # type: ignore[no-untyped-def]
         table=TableConfig(planar=True),
         config=NetworkConfig(keep_largest_scc=False),
     )
+
+
+@pytest.fixture(scope="session")
+def grid() -> FakeNetwork:
+    """A two-way 4 x 4 grid (48 segments) built with the Rust core; external ids != indices."""
+    return grid_network(4, 4)
