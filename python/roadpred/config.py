@@ -26,7 +26,9 @@ T = TypeVar("T")
 def option(default: Any, help: str, **kw: Any) -> Any:
     """A dataclass field with a help text (shown by ``--help``)."""
     if isinstance(default, list | dict | set):
-        return dataclasses.field(default_factory=lambda: type(default)(default), metadata={"help": help}, **kw)
+        return dataclasses.field(
+            default_factory=lambda: type(default)(default), metadata={"help": help}, **kw
+        )
     return dataclasses.field(default=default, metadata={"help": help}, **kw)
 
 
@@ -61,7 +63,9 @@ def _parse_value(tp: Any, raw: Any) -> Any:
     return raw
 
 
-def cli_options(cls: type[T], *, param: str = "config") -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+def cli_options(
+    cls: type[T], *, param: str = "config"
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Decorate a typer command so that each field of ``cls`` becomes a ``--option``.
 
     The decorated function receives one argument ``param`` holding a validated ``cls`` instance.

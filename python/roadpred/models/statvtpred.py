@@ -1,0 +1,290 @@
+"""STATVTPred: spatio-temporal attention over road-segment sequences (paper section III).
+
+Segment embeddings feed two branches: a spatial one (graph attention over each input segment's
+local directed graph in the road network) and a temporal one (a Transformer encoder over the
+input sequence).  Their aggregate goes through a further Transformer encoder; a Transformer
+decoder with a causal mask emits the ``L_out`` next segments one at a time, and a Linear layer
+scores every segment of the network.  Softmax lives in the loss, and the connectivity Filter is a
+decoding option of the shared decoding code, so "STATVTPred" and "STATVTPred without Filter"
+(Table VII) are the same module.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from roadpred._errors import NetworkError
+from roadpred.config import check, option
+from roadpred.nn.graph import LocalGraphAttention, csr_to_tensors, local_graph
+
+__all__ = ["STATVTPred", "SegmentGraph", "StatvtpredConfig"]
+
+
+class SegmentGraph(Protocol):
+    """What STATVTPred needs of a road network: its successor / predecessor CSR.
+
+    :class:`roadpred.network.RoadNetwork` satisfies it.
+    """
+
+    @property
+    def succ_offsets(self) -> npt.NDArray[np.uint32]: ...
+    @property
+    def succ(self) -> npt.NDArray[np.uint32]: ...
+    @property
+    def pred_offsets(self) -> npt.NDArray[np.uint32]: ...
+    @property
+    def pred(self) -> npt.NDArray[np.uint32]: ...
+
+
+@dataclass
+class StatvtpredConfig:
+    """Architecture of STATVTPred (the training schedule lives in the training config)."""
+
+    n_segments: int = option(0, "number of road segments in the network (the vocabulary size V)")
+    d_model: int = option(256, "segment feature dimension M (embedding and every layer)")
+    heads: int = option(8, "attention heads of the Transformer encoders and decoder")
+    gat_heads: int = option(4, "attention heads of each graph attention layer")
+    gat_layers: int = option(2, "graph attention layers in the spatial branch (paper: 2)")
+    edge_dim: int = option(16, "width of the learned edge-type embedding in graph attention")
+    temporal_layers: int = option(2, "Transformer encoder layers of the temporal branch")
+    fusion_layers: int = option(2, "Transformer encoder layers after aggregating both branches")
+    decoder_layers: int = option(2, "Transformer decoder layers")
+    d_ff: int = option(1024, "hidden width of the Transformer feed-forward sublayers")
+    dropout: float = option(0.1, "dropout probability (paper Table I: 0.1)")
+    l_in: int = option(8, "input length L_in the model is trained for (paper: 8)")
+    l_out: int = option(4, "output length L_out the model is trained for (paper: 4)")
+
+    def validate(self) -> None:
+        check(self.n_segments >= 1, "n_segments", self.n_segments, "must be >= 1")
+        check(self.d_model >= 1, "d_model", self.d_model, "must be >= 1")
+        for name in ("heads", "gat_heads"):
+            h = getattr(self, name)
+            check(
+                h >= 1 and self.d_model % h == 0,
+                name,
+                h,
+                f"must be >= 1 and divide d_model = {self.d_model}",
+            )
+        for name in ("gat_layers", "temporal_layers", "fusion_layers", "decoder_layers"):
+            check(getattr(self, name) >= 1, name, getattr(self, name), "must be >= 1")
+        check(self.edge_dim >= 1, "edge_dim", self.edge_dim, "must be >= 1")
+        check(self.d_ff >= 1, "d_ff", self.d_ff, "must be >= 1")
+        check(0.0 <= self.dropout < 1.0, "dropout", self.dropout, "must be in [0, 1)")
+        check(self.l_in >= 1, "l_in", self.l_in, "must be >= 1")
+        check(self.l_out >= 1, "l_out", self.l_out, "must be >= 1")
+
+
+def sinusoidal_positions(length: int, d_model: int, *, device: torch.device) -> torch.Tensor:
+    """The Transformer's fixed sinusoidal positional encoding, ``[length, d_model]``."""
+    pos = torch.arange(length, device=device, dtype=torch.float32)[:, None]
+    i = torch.arange(0, d_model, 2, device=device, dtype=torch.float32)
+    angle = pos * torch.exp(-math.log(10000.0) * i / d_model)
+    pe = torch.zeros(length, d_model, device=device)
+    pe[:, 0::2] = torch.sin(angle)
+    pe[:, 1::2] = torch.cos(angle[:, : d_model // 2])
+    return pe
+
+
+def _encoder(cfg: StatvtpredConfig, n_layers: int) -> nn.TransformerEncoder:
+    layer = nn.TransformerEncoderLayer(
+        cfg.d_model,
+        cfg.heads,
+        cfg.d_ff,
+        cfg.dropout,
+        activation="relu",
+        batch_first=True,
+        norm_first=True,
+    )
+    return nn.TransformerEncoder(
+        layer, n_layers, norm=nn.LayerNorm(cfg.d_model), enable_nested_tensor=False
+    )
+
+
+class STATVTPred(nn.Module):
+    r"""STATVTPred (paper section III): GAT spatial branch + Transformer temporal branch,
+    fused, Transformer encoder-decoder, Linear over all segments.
+
+    .. math::
+        E = \mathrm{Emb}(v_{1..L_{in}}), \quad
+        S = \mathrm{GAT}_2(\mathrm{local\ graph}(v_i))\big|_{v_i}, \quad
+        T = \mathrm{Enc}_t(\sqrt{M}E + \mathrm{PE}), \\
+        H = \mathrm{Enc}_f(W_a [T \Vert \mathrm{LN}(S)] + b_a), \quad
+        \hat y_{t+1} = W_o \, \mathrm{Dec}(\sqrt{M}\,[\mathrm{BOS}, \mathrm{Emb}(y_{1..t})]
+        + \mathrm{PE}, H)_{t}
+
+    Choices the paper leaves open, and what this implementation does:
+
+    * **Embedding** — one table over *every* segment of the network (not only those seen in
+      training), so a rarely driven segment still gets a spatial feature from its neighbours.
+      The temporal branch and the decoder scale it by :math:`\sqrt{M}` (as Vaswani et al.);
+      the graph branch takes it unscaled.
+    * **Local graph** — for each input segment: the segment, its *network* predecessors and
+      successors (from the CSR, not only segments present in the window), as a star with edges
+      both ways plus self loops, each edge typed by direction (see :mod:`roadpred.nn.graph`).
+      Two-way messages let the centre hear its successors; the edge types keep the driving
+      direction.
+    * **Batching** — the spatial feature of a segment depends only on the segment (the network
+      is static), so each batch builds the local graphs of its *distinct* input segments once,
+      as one disjoint-union graph with one ``edge_index`` (vectorised from the CSR), runs one
+      GAT call, and gathers the centre rows back to ``[B, L_in, M]``.
+    * **GAT** — ``gat_layers = 2`` layers of ``GATConv`` with ``gat_heads = 4`` concatenated
+      heads of width ``M / gat_heads``, ELU between layers; its output is layer-normalised.
+    * **Aggregation** ("simple aggregation" in the paper) — concatenation of the temporal and
+      spatial features followed by a Linear :math:`2M \to M` (a learned mix; a plain sum would
+      force both branches onto one scale).
+    * **Transformers** — pre-norm layers (more stable to train than post-norm) with ReLU
+      (Table I), ``heads = 8``, ``d_ff = 4M``; 2 temporal, 2 fusion and 2 decoder layers.
+      The decoder starts from a learned BOS vector and feeds back the embeddings of the
+      decoded (or, in training, the true) previous segments, with sinusoidal positions.
+    * **Output** — a Linear :math:`M \to V` (not tied to the embedding); the Softmax is in the
+      cross-entropy loss, and the Filter is applied by the shared decoding code.
+    * **Lengths** — any ``L_in`` and any number of decoding steps work; ``config.l_in`` /
+      ``l_out`` record what the model was trained for.
+
+    Parameters
+    ----------
+    config
+        The architecture (validated here).
+    graph
+        The road network's successor / predecessor CSR (``uint32``, as :class:`RoadNetwork`
+        exposes it); it must have ``config.n_segments`` segments.
+
+    Shapes
+    ------
+    - **encode:** ``src`` :math:`(B, L_{in})` int64 :math:`\to` memory :math:`(B, L_{in}, M)`
+    - **decode_step:** memory, ``src``, ``prefix`` :math:`(B, t)` :math:`\to` logits
+      :math:`(B, V)` of output position :math:`t`
+    - **forward** (teacher forcing): ``src`` :math:`(B, L_{in})`, ``tgt``
+      :math:`(B, L_{out})` :math:`\to` logits :math:`(B, L_{out}, V)`
+    """
+
+    succ_offsets: torch.Tensor
+    succ: torch.Tensor
+    pred_offsets: torch.Tensor
+    pred: torch.Tensor
+
+    def __init__(self, config: StatvtpredConfig, graph: SegmentGraph) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        succ_offsets, succ = csr_to_tensors(graph.succ_offsets, graph.succ)
+        pred_offsets, pred = csr_to_tensors(graph.pred_offsets, graph.pred)
+        for name, off in (("successor", succ_offsets), ("predecessor", pred_offsets)):
+            if off.numel() - 1 != config.n_segments:
+                raise NetworkError(
+                    f"the network's {name} CSR has {off.numel() - 1} segments but the model "
+                    f"config has n_segments = {config.n_segments}; build the config from the "
+                    "same network"
+                )
+        for name, tgt in (("successor", succ), ("predecessor", pred)):
+            if tgt.numel() and int(tgt.max()) >= config.n_segments:
+                raise NetworkError(
+                    f"the network's {name} CSR names segment {int(tgt.max())} >= n_segments = "
+                    f"{config.n_segments}"
+                )
+        # The graph is an input of the model, not a learned weight: kept out of the state_dict
+        # (checkpoints tie themselves to the network by its fingerprint instead).
+        self.register_buffer("succ_offsets", succ_offsets, persistent=False)
+        self.register_buffer("succ", succ, persistent=False)
+        self.register_buffer("pred_offsets", pred_offsets, persistent=False)
+        self.register_buffer("pred", pred, persistent=False)
+
+        m = config.d_model
+        self.embedding = nn.Embedding(config.n_segments, m)
+        self.gat = LocalGraphAttention(
+            m,
+            heads=config.gat_heads,
+            layers=config.gat_layers,
+            edge_dim=config.edge_dim,
+            dropout=config.dropout,
+        )
+        self.spatial_norm = nn.LayerNorm(m)
+        self.temporal = _encoder(config, config.temporal_layers)
+        self.aggregate = nn.Linear(2 * m, m)
+        self.fusion = _encoder(config, config.fusion_layers)
+        self.bos = nn.Parameter(torch.zeros(m))
+        layer = nn.TransformerDecoderLayer(
+            m,
+            config.heads,
+            config.d_ff,
+            config.dropout,
+            activation="relu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.decoder = nn.TransformerDecoder(layer, config.decoder_layers, norm=nn.LayerNorm(m))
+        self.dropout = nn.Dropout(config.dropout)
+        self.out = nn.Linear(m, config.n_segments)
+        nn.init.normal_(self.embedding.weight, std=m**-0.5)
+        nn.init.normal_(self.bos, std=m**-0.5)
+
+    # ---- spatial / temporal branches -------------------------------------------------------
+
+    def spatial(self, src: torch.Tensor) -> torch.Tensor:
+        """Spatial feature of every input position, ``[B, L_in] -> [B, L_in, M]``."""
+        uniq, inverse = torch.unique(src, return_inverse=True)
+        g = local_graph(uniq, self.succ_offsets, self.succ, self.pred_offsets, self.pred)
+        h = self.gat(self.embedding(g.segment), g)[g.center]
+        return self.spatial_norm(h)[inverse]
+
+    def _positions(self, x: torch.Tensor) -> torch.Tensor:
+        return x + sinusoidal_positions(x.shape[1], x.shape[2], device=x.device)
+
+    def encode(self, src: torch.Tensor) -> torch.Tensor:
+        """Memory ``[B, L_in, M]`` of the input segments ``src [B, L_in]``."""
+        self._check_src(src)
+        scale = math.sqrt(self.config.d_model)
+        temporal = self.temporal(self.dropout(self._positions(self.embedding(src) * scale)))
+        fused = self.aggregate(torch.cat([temporal, self.spatial(src)], dim=-1))
+        return self.fusion(self.dropout(fused))
+
+    # ---- decoder ---------------------------------------------------------------------------
+
+    def decode(self, memory: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        """Logits ``[B, t + 1, V]`` of output positions ``0..t`` given ``prefix [B, t]``."""
+        b, t = prefix.shape
+        bos = self.bos.expand(b, 1, -1)
+        tgt = torch.cat([bos, self.embedding(prefix)], dim=1) * math.sqrt(self.config.d_model)
+        tgt = self.dropout(self._positions(tgt))
+        mask = nn.Transformer.generate_square_subsequent_mask(t + 1, device=tgt.device)
+        h = self.decoder(tgt, memory, tgt_mask=mask, tgt_is_causal=True)
+        return self.out(h)
+
+    def decode_step(
+        self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
+    ) -> torch.Tensor:
+        """Logits ``[B, V]`` of the next output position (see :class:`SequenceModel`)."""
+        return self.decode(memory, prefix)[:, -1]
+
+    def select(self, memory: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """Reorder / repeat the batch rows of ``memory`` (beam search)."""
+        return memory.index_select(0, index)
+
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced logits ``[B, L_out, V]`` for the true outputs ``tgt [B, L_out]``."""
+        return self.decode(self.encode(src), tgt[:, :-1])
+
+    # ---- helpers ---------------------------------------------------------------------------
+
+    def _check_src(self, src: torch.Tensor) -> None:
+        if src.ndim != 2 or src.dtype != torch.int64:
+            raise ValueError(
+                "src must be an int64 tensor [B, L_in]; "
+                f"got {src.dtype} of shape {tuple(src.shape)}"
+            )
+
+    def __repr__(self) -> str:
+        c = self.config
+        return (
+            f"{type(self).__name__}(n_segments={c.n_segments}, d_model={c.d_model}, "
+            f"heads={c.heads}, gat_heads={c.gat_heads}, gat_layers={c.gat_layers}, "
+            f"layers=({c.temporal_layers}, {c.fusion_layers}, {c.decoder_layers}), "
+            f"l_in={c.l_in}, l_out={c.l_out})"
+        )
