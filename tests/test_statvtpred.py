@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +25,18 @@ from roadpred.nn.graph import (
     LocalGraphAttention,
     csr_to_tensors,
     local_graph,
+    predecessors_from_successors,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """Tiny models run fastest on one thread; on a shared machine two threads mostly spin."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 
 # ---- small graphs ------------------------------------------------------------------------------
 
@@ -216,6 +228,15 @@ def test_local_graph_attention_shapes_and_repr() -> None:
         LocalGraphAttention(10, heads=4)
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 25), max_deg=st.integers(0, 5))
+def test_predecessors_from_successors(seed: int, n: int, max_deg: int) -> None:
+    g = random_graph(np.random.default_rng(seed), n, max_deg)
+    off, pred = predecessors_from_successors(g.succ_offsets, g.succ)
+    assert off.tolist() == g.pred_offsets.tolist()
+    assert pred.tolist() == g.pred.tolist()
+
+
 # ---- the model ---------------------------------------------------------------------------------
 
 
@@ -240,14 +261,33 @@ def test_shapes(grid: Graph, b: int, l_in: int, l_out: int) -> None:
     assert memory.shape == (b, l_in, 32)
     for t in range(l_out):
         assert model.decode_step(memory, src, tgt[:, :t]).shape == (b, g.n_segments)
-    assert model(src, tgt).shape == (b, l_out, g.n_segments)
+    assert model(src, tgt).shape == (b, l_out, 32)
+    assert model.project(model(src, tgt)).shape == (b, l_out, g.n_segments)
     idx = torch.tensor([0, 0, b - 1])
     assert torch.equal(model.select(memory, idx), memory[idx])
     # Teacher forcing and step-by-step decoding agree position by position.
     with torch.no_grad():
-        full = model(src, tgt)
+        full = model.project(model(src, tgt))
         steps = torch.stack([model.decode_step(memory, src, tgt[:, :t]) for t in range(l_out)], 1)
     torch.testing.assert_close(full, steps, rtol=1e-5, atol=1e-5)
+
+
+@dataclass
+class SuccessorsOnly:
+    succ_offsets: npt.NDArray[np.int64]
+    succ: npt.NDArray[np.int64]
+
+
+def test_graph_with_successors_only_gives_the_same_model(grid: Graph) -> None:
+    g = grid
+    src = torch.randint(0, g.n_segments, (5, 4), generator=torch.Generator().manual_seed(0))
+    outs = []
+    for graph in (g, SuccessorsOnly(g.succ_offsets.astype(np.int64), g.succ.astype(np.int64))):
+        torch.manual_seed(0)
+        model = STATVTPred(tiny_config(g.n_segments), graph).eval()  # type: ignore[arg-type]
+        with torch.no_grad():
+            outs.append(model.encode(src))
+    assert torch.equal(outs[0], outs[1])
 
 
 def test_batch_rows_are_independent(grid: Graph) -> None:
@@ -291,7 +331,7 @@ def _train(
     model.train()
     for _ in range(steps):
         opt.zero_grad()
-        logits = model(src, tgt)
+        logits = model.project(model(src, tgt))
         loss = torch.nn.functional.cross_entropy(
             logits.reshape(-1, logits.shape[-1]), tgt.reshape(-1)
         )
@@ -328,7 +368,7 @@ def test_checkpoint_round_trip(grid: Graph, tmp_path: Path) -> None:
     model.eval()
     loaded.eval()
     with torch.no_grad():
-        assert torch.equal(model(src, tgt), loaded(src, tgt))
+        assert torch.equal(model.project(model(src, tgt)), loaded.project(loaded(src, tgt)))
         assert torch.equal(greedy(model, src, 3), greedy(loaded, src, 3))
     assert not any("succ" in k or "pred" in k for k in model.state_dict())
 

@@ -22,25 +22,27 @@ from torch import nn
 
 from roadpred._errors import NetworkError
 from roadpred.config import check, option
-from roadpred.nn.graph import LocalGraphAttention, csr_to_tensors, local_graph
+from roadpred.nn.graph import (
+    LocalGraphAttention,
+    csr_to_tensors,
+    local_graph,
+    predecessors_from_successors,
+)
 
 __all__ = ["STATVTPred", "SegmentGraph", "StatvtpredConfig"]
 
 
 class SegmentGraph(Protocol):
-    """What STATVTPred needs of a road network: its successor / predecessor CSR.
+    """What STATVTPred needs of a road network: its successor CSR (and, when it has one, its
+    predecessor CSR ``pred_offsets``, ``pred``; otherwise that is derived from the successors).
 
     :class:`roadpred.network.RoadNetwork` satisfies it.
     """
 
     @property
-    def succ_offsets(self) -> npt.NDArray[np.uint32]: ...
+    def succ_offsets(self) -> npt.NDArray[np.integer]: ...
     @property
-    def succ(self) -> npt.NDArray[np.uint32]: ...
-    @property
-    def pred_offsets(self) -> npt.NDArray[np.uint32]: ...
-    @property
-    def pred(self) -> npt.NDArray[np.uint32]: ...
+    def succ(self) -> npt.NDArray[np.integer]: ...
 
 
 @dataclass
@@ -94,17 +96,9 @@ def sinusoidal_positions(length: int, d_model: int, *, device: torch.device) -> 
 
 def _encoder(cfg: StatvtpredConfig, n_layers: int) -> nn.TransformerEncoder:
     layer = nn.TransformerEncoderLayer(
-        cfg.d_model,
-        cfg.heads,
-        cfg.d_ff,
-        cfg.dropout,
-        activation="relu",
-        batch_first=True,
-        norm_first=True,
+        cfg.d_model, cfg.heads, cfg.d_ff, cfg.dropout, activation="relu", batch_first=True
     )
-    return nn.TransformerEncoder(
-        layer, n_layers, norm=nn.LayerNorm(cfg.d_model), enable_nested_tensor=False
-    )
+    return nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
 
 
 class STATVTPred(nn.Module):
@@ -116,7 +110,7 @@ class STATVTPred(nn.Module):
         S = \mathrm{GAT}_2(\mathrm{local\ graph}(v_i))\big|_{v_i}, \quad
         T = \mathrm{Enc}_t(\sqrt{M}E + \mathrm{PE}), \\
         H = \mathrm{Enc}_f(W_a [T \Vert \mathrm{LN}(S)] + b_a), \quad
-        \hat y_{t+1} = W_o \, \mathrm{Dec}(\sqrt{M}\,[\mathrm{BOS}, \mathrm{Emb}(y_{1..t})]
+        \hat y_{t+1} = W_o \, \mathrm{Dec}(\sqrt{M}\,\mathrm{Emb}([v_{L_{in}}, y_{1..t}])
         + \mathrm{PE}, H)_{t}
 
     Choices the paper leaves open, and what this implementation does:
@@ -139,10 +133,12 @@ class STATVTPred(nn.Module):
     * **Aggregation** ("simple aggregation" in the paper) — concatenation of the temporal and
       spatial features followed by a Linear :math:`2M \to M` (a learned mix; a plain sum would
       force both branches onto one scale).
-    * **Transformers** — pre-norm layers (more stable to train than post-norm) with ReLU
-      (Table I), ``heads = 8``, ``d_ff = 4M``; 2 temporal, 2 fusion and 2 decoder layers.
-      The decoder starts from a learned BOS vector and feeds back the embeddings of the
-      decoded (or, in training, the true) previous segments, with sinusoidal positions.
+    * **Transformers** — PyTorch's post-norm layers with ReLU (Table I), ``heads = 8``,
+      ``d_ff = 4M``; 2 temporal, 2 fusion and 2 decoder layers: the same layers as the
+      Transformer baseline, so the ablation differs by the graph branch and the fusion only.
+      The decoder reads the last input segment (in place of a start token) and then the
+      embeddings of the decoded (in training: the true) previous segments, with sinusoidal
+      positions continuing the encoder's.
     * **Output** — a Linear :math:`M \to V` (not tied to the embedding); the Softmax is in the
       cross-entropy loss, and the Filter is applied by the shared decoding code.
     * **Lengths** — any ``L_in`` and any number of decoding steps work; ``config.l_in`` /
@@ -161,8 +157,10 @@ class STATVTPred(nn.Module):
     - **encode:** ``src`` :math:`(B, L_{in})` int64 :math:`\to` memory :math:`(B, L_{in}, M)`
     - **decode_step:** memory, ``src``, ``prefix`` :math:`(B, t)` :math:`\to` logits
       :math:`(B, V)` of output position :math:`t`
+    - **decode_hidden:** memory, ``src``, ``prefix`` :math:`(B, t)` :math:`\to`
+      :math:`(B, t + 1, M)`; **project:** :math:`(\ldots, M) \to (\ldots, V)`
     - **forward** (teacher forcing): ``src`` :math:`(B, L_{in})`, ``tgt``
-      :math:`(B, L_{out})` :math:`\to` logits :math:`(B, L_{out}, V)`
+      :math:`(B, L_{out})` :math:`\to` hidden states :math:`(B, L_{out}, M)`
     """
 
     succ_offsets: torch.Tensor
@@ -175,7 +173,12 @@ class STATVTPred(nn.Module):
         config.validate()
         self.config = config
         succ_offsets, succ = csr_to_tensors(graph.succ_offsets, graph.succ)
-        pred_offsets, pred = csr_to_tensors(graph.pred_offsets, graph.pred)
+        if hasattr(graph, "pred_offsets") and hasattr(graph, "pred"):
+            pred_offsets, pred = csr_to_tensors(graph.pred_offsets, graph.pred)
+        else:
+            pred_offsets, pred = csr_to_tensors(
+                *predecessors_from_successors(graph.succ_offsets, graph.succ)
+            )
         for name, off in (("successor", succ_offsets), ("predecessor", pred_offsets)):
             if off.numel() - 1 != config.n_segments:
                 raise NetworkError(
@@ -209,21 +212,13 @@ class STATVTPred(nn.Module):
         self.temporal = _encoder(config, config.temporal_layers)
         self.aggregate = nn.Linear(2 * m, m)
         self.fusion = _encoder(config, config.fusion_layers)
-        self.bos = nn.Parameter(torch.zeros(m))
         layer = nn.TransformerDecoderLayer(
-            m,
-            config.heads,
-            config.d_ff,
-            config.dropout,
-            activation="relu",
-            batch_first=True,
-            norm_first=True,
+            m, config.heads, config.d_ff, config.dropout, activation="relu", batch_first=True
         )
-        self.decoder = nn.TransformerDecoder(layer, config.decoder_layers, norm=nn.LayerNorm(m))
+        self.decoder = nn.TransformerDecoder(layer, config.decoder_layers)
         self.dropout = nn.Dropout(config.dropout)
-        self.out = nn.Linear(m, config.n_segments)
+        self.head = nn.Linear(m, config.n_segments)
         nn.init.normal_(self.embedding.weight, std=m**-0.5)
-        nn.init.normal_(self.bos, std=m**-0.5)
 
     # ---- spatial / temporal branches -------------------------------------------------------
 
@@ -234,8 +229,9 @@ class STATVTPred(nn.Module):
         h = self.gat(self.embedding(g.segment), g)[g.center]
         return self.spatial_norm(h)[inverse]
 
-    def _positions(self, x: torch.Tensor) -> torch.Tensor:
-        return x + sinusoidal_positions(x.shape[1], x.shape[2], device=x.device)
+    def _positions(self, x: torch.Tensor, start: int = 0) -> torch.Tensor:
+        pe = sinusoidal_positions(start + x.shape[1], x.shape[2], device=x.device)
+        return x + pe[start:]
 
     def encode(self, src: torch.Tensor) -> torch.Tensor:
         """Memory ``[B, L_in, M]`` of the input segments ``src [B, L_in]``."""
@@ -243,33 +239,48 @@ class STATVTPred(nn.Module):
         scale = math.sqrt(self.config.d_model)
         temporal = self.temporal(self.dropout(self._positions(self.embedding(src) * scale)))
         fused = self.aggregate(torch.cat([temporal, self.spatial(src)], dim=-1))
-        return self.fusion(self.dropout(fused))
+        out: torch.Tensor = self.fusion(self.dropout(fused))
+        return out
 
     # ---- decoder ---------------------------------------------------------------------------
 
-    def decode(self, memory: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
-        """Logits ``[B, t + 1, V]`` of output positions ``0..t`` given ``prefix [B, t]``."""
-        b, t = prefix.shape
-        bos = self.bos.expand(b, 1, -1)
-        tgt = torch.cat([bos, self.embedding(prefix)], dim=1) * math.sqrt(self.config.d_model)
-        tgt = self.dropout(self._positions(tgt))
-        mask = nn.Transformer.generate_square_subsequent_mask(t + 1, device=tgt.device)
-        h = self.decoder(tgt, memory, tgt_mask=mask, tgt_is_causal=True)
-        return self.out(h)
+    def decode_hidden(
+        self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
+    ) -> torch.Tensor:
+        """Hidden states ``[B, t + 1, M]``; position ``j`` predicts output ``j`` from ``src``
+        and ``prefix[:, :j]``.
+
+        The decoder reads ``[src[:, -1], prefix]`` (the last input segment stands in for a
+        start token), at positions continuing the encoder's (``L_in - 1, L_in, ...``).
+        """
+        inp = torch.cat([src[:, -1:], prefix], dim=1)
+        t = inp.shape[1]
+        x = self.embedding(inp) * math.sqrt(self.config.d_model)
+        x = self.dropout(self._positions(x, start=src.shape[1] - 1))
+        mask = nn.Transformer.generate_square_subsequent_mask(t, device=x.device, dtype=x.dtype)
+        out: torch.Tensor = self.decoder(x, memory, tgt_mask=mask, tgt_is_causal=True)
+        return out
+
+    def project(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Logits over every segment: ``[..., M] -> [..., V]``."""
+        out: torch.Tensor = self.head(hidden)
+        return out
 
     def decode_step(
         self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
     ) -> torch.Tensor:
         """Logits ``[B, V]`` of the next output position (see :class:`SequenceModel`)."""
-        return self.decode(memory, prefix)[:, -1]
+        return self.project(self.decode_hidden(memory, src, prefix)[:, -1])
 
     def select(self, memory: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """Reorder / repeat the batch rows of ``memory`` (beam search)."""
         return memory.index_select(0, index)
 
     def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced logits ``[B, L_out, V]`` for the true outputs ``tgt [B, L_out]``."""
-        return self.decode(self.encode(src), tgt[:, :-1])
+        """Teacher forcing: hidden states ``[B, L_out, M]`` for the true outputs
+        ``tgt [B, L_out]`` (:meth:`project` turns them into logits; keeping the two apart lets
+        a loss score only some segments)."""
+        return self.decode_hidden(self.encode(src), src, tgt[:, :-1])
 
     # ---- helpers ---------------------------------------------------------------------------
 
