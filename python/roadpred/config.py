@@ -78,7 +78,7 @@ def cli_options(
         params = [p for p in sig.parameters.values() if p.name != param]
         extra = []
         for f in fields:
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
             tp = hints[f.name]
             shown = default
             if isinstance(default, list | tuple):
