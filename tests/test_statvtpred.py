@@ -409,3 +409,57 @@ def test_bad_config_and_graph_are_rejected(grid: Graph) -> None:
         STATVTPred(tiny_config(5), g)
     with pytest.raises(ValueError, match="int64"):
         STATVTPred(tiny_config(g.n_segments), g).encode(torch.zeros(2, 3))
+
+
+# ---- through the shared registry and training loop ---------------------------------------------
+
+
+def test_built_by_the_registry_from_the_shared_config() -> None:
+    from roadpred.models.base import ModelConfig, SegmentGraph, build_model
+    from synth import grid_network
+
+    graph = SegmentGraph.from_network(grid_network(3, 3))
+    mc = ModelConfig(d_model=32, n_heads=2, n_layers=1, d_ff=64).resolved(
+        n_segments=graph.n_segments, l_in=4, l_out=2
+    )
+    model = build_model("statvtpred", mc, graph)
+    assert isinstance(model, STATVTPred)
+    assert model.config is mc  # checkpoints rebuild the model from the shared config
+    assert repr(model) == (
+        f"STATVTPred(n_segments={graph.n_segments}, d_model=32, heads=2, gat_heads=4, "
+        "gat_layers=2, layers=(1, 1, 1), l_in=4, l_out=2)"
+    )
+    src = torch.randint(0, graph.n_segments, (3, 4))
+    assert model.decode_step(model.encode(src), src, src[:, :1]).shape == (3, graph.n_segments)
+
+
+def test_trains_end_to_end_through_train_py(tmp_path: Path) -> None:
+    from roadpred.dataset import DatasetConfig, dataset_build
+    from roadpred.evaluate import amr, predict
+    from roadpred.models.base import ModelConfig
+    from roadpred.nn.filter import SuccessorFilter
+    from roadpred.train import TrainConfig, load_run, train
+    from synth import grid_network, random_walks, write_matched
+
+    net = grid_network(3, 3)
+    matched = write_matched(
+        random_walks(net, n_trips=60, length=10, seed=0), tmp_path / "m.parquet"
+    )
+    dataset_build(matched, net, out_dir=tmp_path / "ds", config=DatasetConfig(l_in=4, l_out=2))
+    result = train(
+        tmp_path / "ds",
+        out_dir=tmp_path / "run",
+        config=TrainConfig(
+            model="statvtpred", epochs=4, batch_size=64, lr=3e-3, patience=0, progress=False
+        ),
+        model_config=ModelConfig(d_model=32, n_heads=2, n_layers=1, d_ff=64, dropout=0.0),
+    )
+    losses = [h["loss"] for h in result.history]
+    assert losses[-1] < losses[0]
+    run = load_run(tmp_path / "run")
+    assert isinstance(run.model, STATVTPred)
+    src, tgt = run.dataset.part("test")
+    pred, _ = predict(run.model, src, l_out=2, filt=SuccessorFilter(run.dataset.graph))  # type: ignore[arg-type]
+    # Random walks without U-turns on a 3x3 grid: 1 to 3 choices per step, chance over all
+    # 24 segments ~4 %; a model that learned the connectivity does far better.
+    assert amr(pred, tgt) > 25.0

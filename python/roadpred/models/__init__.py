@@ -1,10 +1,10 @@
 """Next-segment prediction models: STATVTPred and the paper's baselines.
 
 Importing this package registers the built-in models with
-:func:`roadpred.models.base.build_model` (``markov``, ``lstm``, ``transformer``).
+:func:`roadpred.models.base.build_model` (``markov``, ``lstm``, ``transformer``, ``statvtpred``).
 """
 
-from roadpred.models import lstm, markov, transformer
+from roadpred.models import lstm, markov, statvtpred, transformer
 from roadpred.models.base import (
     ModelConfig,
     SegmentGraph,
@@ -25,5 +25,6 @@ __all__ = [
     "markov",
     "model_names",
     "register_model",
+    "statvtpred",
     "transformer",
 ]

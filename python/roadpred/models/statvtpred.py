@@ -22,6 +22,7 @@ from torch import nn
 
 from roadpred._errors import NetworkError
 from roadpred.config import check, option
+from roadpred.models.base import ModelConfig, Seq2SeqModel, register_model
 from roadpred.nn.graph import (
     LocalGraphAttention,
     csr_to_tensors,
@@ -29,10 +30,10 @@ from roadpred.nn.graph import (
     predecessors_from_successors,
 )
 
-__all__ = ["STATVTPred", "SegmentGraph", "StatvtpredConfig"]
+__all__ = ["GraphCSR", "STATVTPred", "StatvtpredConfig"]
 
 
-class SegmentGraph(Protocol):
+class GraphCSR(Protocol):
     """What STATVTPred needs of a road network: its successor CSR (and, when it has one, its
     predecessor CSR ``pred_offsets``, ``pred``; otherwise that is derived from the successors).
 
@@ -82,6 +83,32 @@ class StatvtpredConfig:
         check(self.l_in >= 1, "l_in", self.l_in, "must be >= 1")
         check(self.l_out >= 1, "l_out", self.l_out, "must be >= 1")
 
+    @classmethod
+    def from_model_config(cls, mc: ModelConfig) -> StatvtpredConfig:
+        """The architecture for the shared :class:`ModelConfig` of ``roadpred train``.
+
+        ``n_heads`` and ``d_ff`` go to every Transformer stack, ``n_layers`` to each of the
+        temporal encoder, the fusion encoder and the decoder; options the shared config does
+        not carry (``gat_heads``, ``gat_layers``, ``edge_dim``) are read from it when it has
+        them and take this class's defaults otherwise.
+        """
+        defaults = cls()
+        return cls(
+            n_segments=mc.n_segments,
+            d_model=mc.d_model,
+            heads=mc.n_heads,
+            gat_heads=getattr(mc, "gat_heads", defaults.gat_heads),
+            gat_layers=getattr(mc, "gat_layers", defaults.gat_layers),
+            edge_dim=getattr(mc, "edge_dim", defaults.edge_dim),
+            temporal_layers=mc.n_layers,
+            fusion_layers=mc.n_layers,
+            decoder_layers=mc.n_layers,
+            d_ff=mc.d_ff,
+            dropout=mc.dropout,
+            l_in=mc.l_in,
+            l_out=mc.l_out,
+        )
+
 
 def sinusoidal_positions(length: int, d_model: int, *, device: torch.device) -> torch.Tensor:
     """The Transformer's fixed sinusoidal positional encoding, ``[length, d_model]``."""
@@ -101,7 +128,8 @@ def _encoder(cfg: StatvtpredConfig, n_layers: int) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
 
 
-class STATVTPred(nn.Module):
+@register_model("statvtpred")
+class STATVTPred(Seq2SeqModel):
     r"""STATVTPred (paper section III): GAT spatial branch + Transformer temporal branch,
     fused, Transformer encoder-decoder, Linear over all segments.
 
@@ -147,7 +175,10 @@ class STATVTPred(nn.Module):
     Parameters
     ----------
     config
-        The architecture (validated here).
+        The architecture (validated here), or the shared :class:`ModelConfig` that
+        ``roadpred train`` builds models from (mapped by
+        :meth:`StatvtpredConfig.from_model_config`; ``self.config`` keeps what was given, so
+        checkpoints rebuild the model from it, and ``self.arch`` holds the architecture).
     graph
         The road network's successor / predecessor CSR (``uint32``, as :class:`RoadNetwork`
         exposes it); it must have ``config.n_segments`` segments.
@@ -168,10 +199,15 @@ class STATVTPred(nn.Module):
     pred_offsets: torch.Tensor
     pred: torch.Tensor
 
-    def __init__(self, config: StatvtpredConfig, graph: SegmentGraph) -> None:
-        super().__init__()
-        config.validate()
-        self.config = config
+    def __init__(self, config: StatvtpredConfig | ModelConfig, graph: GraphCSR) -> None:
+        super().__init__(config)  # type: ignore[arg-type]
+        arch = (
+            config
+            if isinstance(config, StatvtpredConfig)
+            else StatvtpredConfig.from_model_config(config)
+        )
+        arch.validate()
+        self.arch = arch
         succ_offsets, succ = csr_to_tensors(graph.succ_offsets, graph.succ)
         if hasattr(graph, "pred_offsets") and hasattr(graph, "pred"):
             pred_offsets, pred = csr_to_tensors(graph.pred_offsets, graph.pred)
@@ -180,17 +216,17 @@ class STATVTPred(nn.Module):
                 *predecessors_from_successors(graph.succ_offsets, graph.succ)
             )
         for name, off in (("successor", succ_offsets), ("predecessor", pred_offsets)):
-            if off.numel() - 1 != config.n_segments:
+            if off.numel() - 1 != arch.n_segments:
                 raise NetworkError(
                     f"the network's {name} CSR has {off.numel() - 1} segments but the model "
-                    f"config has n_segments = {config.n_segments}; build the config from the "
+                    f"config has n_segments = {arch.n_segments}; build the config from the "
                     "same network"
                 )
         for name, tgt in (("successor", succ), ("predecessor", pred)):
-            if tgt.numel() and int(tgt.max()) >= config.n_segments:
+            if tgt.numel() and int(tgt.max()) >= arch.n_segments:
                 raise NetworkError(
                     f"the network's {name} CSR names segment {int(tgt.max())} >= n_segments = "
-                    f"{config.n_segments}"
+                    f"{arch.n_segments}"
                 )
         # The graph is an input of the model, not a learned weight: kept out of the state_dict
         # (checkpoints tie themselves to the network by its fingerprint instead).
@@ -199,25 +235,25 @@ class STATVTPred(nn.Module):
         self.register_buffer("pred_offsets", pred_offsets, persistent=False)
         self.register_buffer("pred", pred, persistent=False)
 
-        m = config.d_model
-        self.embedding = nn.Embedding(config.n_segments, m)
+        m = arch.d_model
+        self.embedding = nn.Embedding(arch.n_segments, m)
         self.gat = LocalGraphAttention(
             m,
-            heads=config.gat_heads,
-            layers=config.gat_layers,
-            edge_dim=config.edge_dim,
-            dropout=config.dropout,
+            heads=arch.gat_heads,
+            layers=arch.gat_layers,
+            edge_dim=arch.edge_dim,
+            dropout=arch.dropout,
         )
         self.spatial_norm = nn.LayerNorm(m)
-        self.temporal = _encoder(config, config.temporal_layers)
+        self.temporal = _encoder(arch, arch.temporal_layers)
         self.aggregate = nn.Linear(2 * m, m)
-        self.fusion = _encoder(config, config.fusion_layers)
+        self.fusion = _encoder(arch, arch.fusion_layers)
         layer = nn.TransformerDecoderLayer(
-            m, config.heads, config.d_ff, config.dropout, activation="relu", batch_first=True
+            m, arch.heads, arch.d_ff, arch.dropout, activation="relu", batch_first=True
         )
-        self.decoder = nn.TransformerDecoder(layer, config.decoder_layers)
-        self.dropout = nn.Dropout(config.dropout)
-        self.head = nn.Linear(m, config.n_segments)
+        self.decoder = nn.TransformerDecoder(layer, arch.decoder_layers)
+        self.dropout = nn.Dropout(arch.dropout)
+        self.head = nn.Linear(m, arch.n_segments)
         nn.init.normal_(self.embedding.weight, std=m**-0.5)
 
     # ---- spatial / temporal branches -------------------------------------------------------
@@ -236,7 +272,7 @@ class STATVTPred(nn.Module):
     def encode(self, src: torch.Tensor) -> torch.Tensor:
         """Memory ``[B, L_in, M]`` of the input segments ``src [B, L_in]``."""
         self._check_src(src)
-        scale = math.sqrt(self.config.d_model)
+        scale = math.sqrt(self.arch.d_model)
         temporal = self.temporal(self.dropout(self._positions(self.embedding(src) * scale)))
         fused = self.aggregate(torch.cat([temporal, self.spatial(src)], dim=-1))
         out: torch.Tensor = self.fusion(self.dropout(fused))
@@ -255,32 +291,11 @@ class STATVTPred(nn.Module):
         """
         inp = torch.cat([src[:, -1:], prefix], dim=1)
         t = inp.shape[1]
-        x = self.embedding(inp) * math.sqrt(self.config.d_model)
+        x = self.embedding(inp) * math.sqrt(self.arch.d_model)
         x = self.dropout(self._positions(x, start=src.shape[1] - 1))
         mask = nn.Transformer.generate_square_subsequent_mask(t, device=x.device, dtype=x.dtype)
         out: torch.Tensor = self.decoder(x, memory, tgt_mask=mask, tgt_is_causal=True)
         return out
-
-    def project(self, hidden: torch.Tensor) -> torch.Tensor:
-        """Logits over every segment: ``[..., M] -> [..., V]``."""
-        out: torch.Tensor = self.head(hidden)
-        return out
-
-    def decode_step(
-        self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
-    ) -> torch.Tensor:
-        """Logits ``[B, V]`` of the next output position (see :class:`SequenceModel`)."""
-        return self.project(self.decode_hidden(memory, src, prefix)[:, -1])
-
-    def select(self, memory: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        """Reorder / repeat the batch rows of ``memory`` (beam search)."""
-        return memory.index_select(0, index)
-
-    def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
-        """Teacher forcing: hidden states ``[B, L_out, M]`` for the true outputs
-        ``tgt [B, L_out]`` (:meth:`project` turns them into logits; keeping the two apart lets
-        a loss score only some segments)."""
-        return self.decode_hidden(self.encode(src), src, tgt[:, :-1])
 
     # ---- helpers ---------------------------------------------------------------------------
 
@@ -292,7 +307,7 @@ class STATVTPred(nn.Module):
             )
 
     def __repr__(self) -> str:
-        c = self.config
+        c = self.arch
         return (
             f"{type(self).__name__}(n_segments={c.n_segments}, d_model={c.d_model}, "
             f"heads={c.heads}, gat_heads={c.gat_heads}, gat_layers={c.gat_layers}, "
