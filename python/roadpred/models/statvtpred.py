@@ -56,8 +56,8 @@ class StatvtpredConfig:
     gat_heads: int = option(4, "attention heads of each graph attention layer")
     gat_layers: int = option(2, "graph attention layers in the spatial branch (paper: 2)")
     edge_dim: int = option(16, "width of the learned edge-type embedding in graph attention")
-    temporal_layers: int = option(2, "Transformer encoder layers of the temporal branch")
-    fusion_layers: int = option(2, "Transformer encoder layers after aggregating both branches")
+    temporal_layers: int = option(1, "Transformer encoder layers of the temporal branch")
+    fusion_layers: int = option(1, "Transformer encoder layers after aggregating both branches")
     decoder_layers: int = option(2, "Transformer decoder layers")
     d_ff: int = option(1024, "hidden width of the Transformer feed-forward sublayers")
     dropout: float = option(0.1, "dropout probability (paper Table I: 0.1)")
@@ -87,10 +87,13 @@ class StatvtpredConfig:
     def from_model_config(cls, mc: ModelConfig) -> StatvtpredConfig:
         """The architecture for the shared :class:`ModelConfig` of ``roadpred train``.
 
-        ``n_heads`` and ``d_ff`` go to every Transformer stack, ``n_layers`` to each of the
-        temporal encoder, the fusion encoder and the decoder; options the shared config does
-        not carry (``gat_heads``, ``gat_layers``, ``edge_dim``) are read from it when it has
-        them and take this class's defaults otherwise.
+        ``n_heads`` and ``d_ff`` go to every Transformer stack.  ``n_layers`` is the
+        Transformer baseline's encoder depth and decoder depth: the decoder gets ``n_layers``
+        and the encoder side is split into ``n_layers // 2`` temporal and the rest fusion
+        layers (at least one each), so STATVTPred and the Transformer have the same depth and
+        differ by the graph branch.  Options the shared config does not carry (``gat_heads``,
+        ``gat_layers``, ``edge_dim``) are read from it when it has them and take this class's
+        defaults otherwise.
         """
         defaults = cls()
         return cls(
@@ -100,8 +103,8 @@ class StatvtpredConfig:
             gat_heads=getattr(mc, "gat_heads", defaults.gat_heads),
             gat_layers=getattr(mc, "gat_layers", defaults.gat_layers),
             edge_dim=getattr(mc, "edge_dim", defaults.edge_dim),
-            temporal_layers=mc.n_layers,
-            fusion_layers=mc.n_layers,
+            temporal_layers=max(1, mc.n_layers // 2),
+            fusion_layers=max(1, mc.n_layers - mc.n_layers // 2),
             decoder_layers=mc.n_layers,
             d_ff=mc.d_ff,
             dropout=mc.dropout,
@@ -162,8 +165,10 @@ class STATVTPred(Seq2SeqModel):
       spatial features followed by a Linear :math:`2M \to M` (a learned mix; a plain sum would
       force both branches onto one scale).
     * **Transformers** — PyTorch's post-norm layers with ReLU (Table I), ``heads = 8``,
-      ``d_ff = 4M``; 2 temporal, 2 fusion and 2 decoder layers: the same layers as the
-      Transformer baseline, so the ablation differs by the graph branch and the fusion only.
+      ``d_ff = 4M``; 1 temporal + 1 fusion encoder layer and 2 decoder layers: the same layers
+      and the same depth as the Transformer baseline (2 + 2), so that the ablation differs by
+      the graph branch and the aggregation only (``temporal_layers`` / ``fusion_layers`` make
+      each stack deeper).
       The decoder reads the last input segment (in place of a start token) and then the
       embeddings of the decoded (in training: the true) previous segments, with sinusoidal
       positions continuing the encoder's.
