@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -416,7 +417,7 @@ def test_bad_config_and_graph_are_rejected(grid: Graph) -> None:
 
 def test_built_by_the_registry_from_the_shared_config() -> None:
     from roadpred.models.base import ModelConfig, SegmentGraph, build_model
-    from synth import grid_network
+    from tests.synth import grid_network
 
     graph = SegmentGraph.from_network(grid_network(3, 3))
     mc = ModelConfig(d_model=32, n_heads=2, n_layers=1, d_ff=64).resolved(
@@ -439,7 +440,7 @@ def test_trains_end_to_end_through_train_py(tmp_path: Path) -> None:
     from roadpred.models.base import ModelConfig
     from roadpred.nn.filter import SuccessorFilter
     from roadpred.train import TrainConfig, load_run, train
-    from synth import grid_network, random_walks, write_matched
+    from tests.synth import grid_network, random_walks, write_matched
 
     net = grid_network(3, 3)
     matched = write_matched(
@@ -463,3 +464,18 @@ def test_trains_end_to_end_through_train_py(tmp_path: Path) -> None:
     # Random walks without U-turns on a 3x3 grid: 1 to 3 choices per step, chance over all
     # 24 segments ~4 %; a model that learned the connectivity does far better.
     assert amr(pred, tgt) > 25.0
+
+
+def test_on_the_default_network(helsinki: Any) -> None:
+    """A real RoadNetwork (uint32 CSR with predecessors): local graphs and a forward pass."""
+    g = Graph(helsinki.succ_offsets, helsinki.succ, helsinki.pred_offsets, helsinki.pred)
+    centers = np.random.default_rng(0).integers(0, helsinki.n_segments, size=50).tolist()
+    lg = local_graph(torch.tensor(centers), *_tensors(g))
+    segment, center_rows, edges = reference_local_graph(centers, g)
+    assert lg.segment.tolist() == segment
+    assert lg.center.tolist() == center_rows
+    assert set(zip(*lg.edge_index.tolist(), lg.edge_type.tolist(), strict=True)) == edges
+    torch.manual_seed(0)
+    model = STATVTPred(tiny_config(helsinki.n_segments), helsinki).eval()
+    src = torch.tensor(centers[:32]).reshape(8, 4)
+    assert model.decode_step(model.encode(src), src, src[:, :2]).shape == (8, helsinki.n_segments)
