@@ -4,7 +4,8 @@ Both models are built by the shared registry (``build_model``) from the same
 :class:`ModelConfig` (paper defaults: M = 256, 8 heads, 2 layers, d_ff 1024, dropout 0.1) over
 the same network and trained on the same batches (windows 8 -> 4 cut from random walks without
 U-turns, so that a batch holds as many distinct segments as real trips do).  Timings alternate
-between the models, repeat, and report the median, so load from other processes hits both alike.
+between the models and repeat; the median and the best repeat are reported, so load from other
+processes hits both alike.
 
 Reported:
 
@@ -166,6 +167,7 @@ def main() -> None:
         spatial_s.append(_time(spatial_steps, 1))
     n_train = args.steps * args.batch_size
     wps = {n: n_train / statistics.median(s) for n, s in train_s.items()}
+    wps_best = {n: n_train / min(s) for n, s in train_s.items()}
 
     filt = SuccessorFilter(graph)
     latency: dict[str, dict[int, float]] = {n: {} for n in models}
@@ -202,8 +204,14 @@ def main() -> None:
         "torch": torch.__version__,
         "params": params,
         "train_windows_per_s": {n: round(v, 1) for n, v in wps.items()},
+        "train_windows_per_s_best": {n: round(v, 1) for n, v in wps_best.items()},
         "train_time_per_window_over_transformer": {
             n: round(wps["transformer"] / v, 3) for n, v in wps.items() if n != "transformer"
+        },
+        "train_time_per_window_over_transformer_best": {
+            n: round(wps_best["transformer"] / v, 3)
+            for n, v in wps_best.items()
+            if n != "transformer"
         },
         "spatial_branch_share_of_statvtpred_step": round(
             statistics.median(spatial_s) / statistics.median(train_s["statvtpred"]), 3
