@@ -17,7 +17,8 @@ Splits
 
 For every split the manifest records the share of validation / test windows whose whole
 sequence (input + target) also occurs in the training split — the leakage the ``random``
-protocol lets in — so every table can state it.
+protocol lets in — so every table can state it (``overlap_with_train_pct``; and, under
+``overlap_with_train_pct_by_split``, the same figure for every split kind the input allows).
 
 Storage (``out_dir``): ``windows.npz`` (``windows [N, L_in + L_out]``, ``split [N]`` with
 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``), ``graph.npz`` (the segment graph: successor
@@ -43,7 +44,7 @@ import numpy.typing as npt
 from roadpred._errors import DatasetError
 from roadpred._io import atomic_path, read_json, write_json
 from roadpred.config import check, option
-from roadpred.models.base import SegmentGraph
+from roadpred.segment_graph import SegmentGraph
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -253,8 +254,9 @@ def split_windows(
 ) -> npt.NDArray[np.uint8]:
     """Split codes ``[n]`` (0/1/2): over windows when ``groups`` is None, else group-disjoint.
 
-    Groups (trips or vehicles) are shuffled and given to train until it holds ``train_frac`` of
-    the windows, then to val, then to test.
+    Groups (trips or vehicles) are shuffled and laid end to end by window count; a group goes to
+    the split its middle window falls into (so splits of few large groups stay near the
+    fractions and none is starved by a greedy fill).
     """
     rng = np.random.default_rng(config.seed)
     out = np.empty(n, dtype=np.uint8)
@@ -268,11 +270,11 @@ def split_windows(
         return out
     uniq, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
     order = rng.permutation(len(uniq))
-    before = np.cumsum(counts[order]) - counts[order]
+    middle = np.cumsum(counts[order]) - counts[order] / 2.0
     code = np.where(
-        before < config.train_frac * n,
+        middle < config.train_frac * n,
         0,
-        np.where(before < (config.train_frac + config.val_frac) * n, 1, 2),
+        np.where(middle < (config.train_frac + config.val_frac) * n, 1, 2),
     ).astype(np.uint8)
     group_code = np.empty(len(uniq), dtype=np.uint8)
     group_code[order] = code
@@ -323,6 +325,20 @@ def _as_graph(network: Any) -> SegmentGraph:
         if not hasattr(network, attr):
             raise DatasetError(f"network object {type(network).__name__} has no {attr!r}")
     return SegmentGraph.from_network(network)
+
+
+def load_network_graph(path: str | Path) -> SegmentGraph:
+    """The segment graph of a saved network directory (``roadpred network build -o DIR``).
+
+    A dataset directory (holding ``graph.npz`` and ``manifest.json``) works too, so a second
+    dataset can be cut over the same network without the network files.
+    """
+    path = Path(path)
+    if (path / "graph.npz").exists() and (path / "manifest.json").exists():
+        return dataset_load(path).graph
+    from roadpred.network import network_load
+
+    return SegmentGraph.from_network(network_load(path))
 
 
 def dataset_build(
@@ -398,6 +414,19 @@ def dataset_build(
         groups = pieces.vehicle[piece]
     split = split_windows(len(windows), groups=groups, config=config)
     overlap = overlap_share(windows, split)
+    # the same leakage figure under every split kind this input allows, for the report
+    overlap_by_kind = {}
+    for kind in SPLIT_KINDS:
+        if kind == config.split:
+            overlap_by_kind[kind] = overlap
+        elif kind == "random" or kind == "trip" or pieces.vehicle is not None:
+            g = None if kind == "random" else trip
+            if kind == "vehicle" and pieces.vehicle is not None:
+                g = pieces.vehicle[piece]
+            alt = split_windows(
+                len(windows), groups=g, config=dataclasses.replace(config, split=kind)
+            )
+            overlap_by_kind[kind] = overlap_share(windows, alt)
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -420,6 +449,7 @@ def dataset_build(
         "n_trips": len(pieces.trip_ids),
         "sizes": sizes,
         "overlap_with_train_pct": overlap,
+        "overlap_with_train_pct_by_split": overlap_by_kind,
         "stats": stats,
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
