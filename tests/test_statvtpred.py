@@ -434,7 +434,8 @@ def test_built_by_the_registry_from_the_shared_config() -> None:
     assert model.decode_step(model.encode(src), src, src[:, :1]).shape == (3, graph.n_segments)
 
 
-def test_trains_end_to_end_through_train_py(tmp_path: Path) -> None:
+@pytest.mark.parametrize("loss", ["full", "restricted"])
+def test_trains_end_to_end_through_train_py(tmp_path: Path, loss: str) -> None:
     from roadpred.dataset import DatasetConfig, dataset_build
     from roadpred.evaluate import amr, predict
     from roadpred.models.base import ModelConfig
@@ -451,7 +452,13 @@ def test_trains_end_to_end_through_train_py(tmp_path: Path) -> None:
         tmp_path / "ds",
         out_dir=tmp_path / "run",
         config=TrainConfig(
-            model="statvtpred", epochs=4, batch_size=64, lr=3e-3, patience=0, progress=False
+            model="statvtpred",
+            loss=loss,
+            epochs=4,
+            batch_size=64,
+            lr=3e-3,
+            patience=0,
+            progress=False,
         ),
         model_config=ModelConfig(d_model=32, n_heads=2, n_layers=1, d_ff=64, dropout=0.0),
     )
