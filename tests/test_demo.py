@@ -1,0 +1,63 @@
+"""roadpred demo end to end through the CLI (a reduced run: --quick)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from roadpred.demo import DemoConfig
+
+LABELS = [
+    "Markov chain",
+    "LSTM-ED",
+    "LSTM-ED+Filter",
+    "Transformer",
+    "Transformer+Filter",
+    "STATVTPred-Filter",
+    "STATVTPred",
+]
+
+
+def test_quick_config_is_small() -> None:
+    q = DemoConfig(quick=True, seed=3).resolved()
+    assert q.epochs == 1 and q.vehicles < DemoConfig().vehicles and q.seed == 3
+    assert DemoConfig().resolved() == DemoConfig()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_demo_quick_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    r = subprocess.run(
+        [sys.executable, "-m", "roadpred", "demo", "--quick", "--out", str(out), "--seed", "1"],
+        capture_output=True,
+        text=True,
+        timeout=230,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics["models"]) == LABELS
+    for name, m in metrics["models"].items():
+        for key in ("amr", "de"):
+            assert math.isfinite(m[key]) and 0.0 <= m[key] <= 100.0, (name, key, m[key])
+        assert m["split"] == "trip" and m["epochs"] == 1 and m["train_s"] >= 0
+    # the Filter only removes disconnected predictions
+    assert metrics["models"]["STATVTPred"]["connected_pct"] == 100.0
+    match = metrics["matching"]
+    assert 50.0 < match["route_precision_pct"]["overall"] <= 100.0
+    assert 50.0 < match["route_recall_pct"]["overall"] <= 100.0
+    for png in ("convergence.png", "predictions.png"):
+        data = (out / png).read_bytes()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000, png
+        import matplotlib.image
+
+        assert matplotlib.image.imread(out / png).ndim == 3
+    report = (out / "report.md").read_text()
+    for name in LABELS:
+        assert f"| {name} |" in report
+    assert "trip split" in report and "route precision" in report

@@ -1,0 +1,123 @@
+"""roadpred experiments: configs, the shared train/evaluate function, tables and plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from roadpred._errors import ConfigError
+from roadpred.cli import app
+from roadpred.dataset import DatasetConfig, dataset_build
+from roadpred.experiments import (
+    PAPER,
+    ExperimentConfig,
+    label,
+    load_experiment_config,
+    markdown_table,
+)
+from synth import grid_network, random_walks, write_matched
+
+PNG = b"\x89PNG\r\n\x1a\n"
+TINY = "epochs = 1\nd_model = 16\nn_heads = 2\nd_ff = 32\nbatch_size = 32\nthreads = 1\n"
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("exp")
+    net = grid_network(5, 5)
+    write_matched(random_walks(net, n_trips=30, length=14, seed=1), d / "m.parquet")
+    # a dataset directory doubles as the network (its graph.npz)
+    dataset_build(d / "m.parquet", net, out_dir=d / "data", config=DatasetConfig(l_in=4, l_out=2))
+    return d
+
+
+def test_labels_follow_the_paper() -> None:
+    assert label("lstm", True) == "LSTM-ED+Filter" and label("lstm", False) == "LSTM-ED"
+    assert label("statvtpred", True) == "STATVTPred"
+    assert label("statvtpred", False) == "STATVTPred-Filter"
+    assert {r["method"] for r in PAPER["tab:duibi"]["rows"]} == {
+        "LSTM-ED",
+        "LSTM-ED+Filter",
+        "Transformer",
+        "STATVTPred-Filter",
+        "STATVTPred",
+    }
+    # Table VI as in the .tex: 16 cells, DE + AMR = 100 except where the paper's do not add up
+    cells = PAPER["tab:tab22"]["rows"]
+    assert len(cells) == 16 and cells[-1] == {"l_in": 8, "l_out": 4, "de": 26.93, "amr": 73.07}
+    table = markdown_table([{"a": 1.0, "b": None}], [("a", "A"), ("b", "B")])
+    assert table.splitlines()[2] == "| 1.00 | – |"
+
+
+def test_config_errors_name_the_field(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "compare"\ndataset = "x"\nepoch = 3\n')
+    with pytest.raises(ConfigError, match=r"unknown option.*epoch"):
+        load_experiment_config(bad)
+    bad.write_text('kind = "tables"\ndataset = "x"\n')
+    with pytest.raises(ConfigError, match="kind = 'tables'"):
+        load_experiment_config(bad)
+    with pytest.raises(ConfigError, match="matched"):
+        ExperimentConfig(kind="compare").validate()
+    with pytest.raises(ConfigError, match="lengths"):
+        ExperimentConfig(kind="lengths", dataset="d").validate()
+
+
+def test_ablation_experiment_end_to_end(inputs: Path, tmp_path: Path) -> None:
+    cfg = inputs / "ablation.toml"  # relative paths are taken from the config's folder
+    cfg.write_text('kind = "ablation"\ndataset = "data"\n' + TINY)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    labels = [row["label"] for row in res["rows"]]
+    assert labels == [
+        "LSTM-ED",
+        "LSTM-ED+Filter",
+        "Transformer",
+        "STATVTPred-Filter",
+        "STATVTPred",
+    ]
+    for row in res["rows"]:
+        assert 0.0 <= row["amr"] <= 100.0 and 0.0 <= row["de"] <= 100.0
+        assert row["split"] == "random" and row["epochs"] == 1
+    # the Filter is decoding only: one training, two evaluations with the same training time
+    assert res["rows"][0]["train_s"] == res["rows"][1]["train_s"]
+    assert res["rows"][1]["connected_pct"] == 100.0
+    md = (out / "results.md").read_text()
+    assert "The paper's numbers" in md and "35.84" in md and "random" in md
+    assert (out / "paper.csv").read_text().startswith("method,de,amr")
+    assert (out / "results.csv").read_text().count("\n") == 6
+    assert (out / "convergence.png").read_bytes().startswith(PNG)
+
+
+def test_lengths_grid_cuts_windows_per_cell(inputs: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "lengths.json"
+    cfg.write_text(
+        json.dumps(
+            {
+                "kind": "lengths",
+                "matched": str(inputs / "m.parquet"),
+                "network": str(inputs / "data"),
+                "split": "trip",
+                "grid_l_in": [2, 3],
+                "grid_l_out": [1],
+                "epochs": 1,
+                "d_model": 16,
+                "n_heads": 2,
+                "d_ff": 32,
+                "threads": 1,
+            }
+        )
+    )
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    assert [(row["l_in"], row["l_out"]) for row in res["rows"]] == [(2, 1), (3, 1)]
+    assert res["split"] == "trip" and res["overlap_with_train_pct"] is not None
+    assert (out / "lengths.png").read_bytes().startswith(PNG)
+    assert "87.44" in (out / "results.md").read_text()  # the paper's Table VI beside ours
