@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -33,14 +34,21 @@ def test_quick_config_is_small() -> None:
 @pytest.mark.timeout(240)
 def test_demo_quick_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    r = subprocess.run(
-        [sys.executable, "-m", "roadpred", "demo", "--quick", "--out", str(out), "--seed", "1"],
-        capture_output=True,
-        text=True,
-        timeout=230,
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    metrics = json.loads((out / "metrics.json").read_text())
+
+    def demo(out: Path) -> dict[str, Any]:
+        r = subprocess.run(
+            [sys.executable, "-m", "roadpred", "demo", "--quick", "--out", str(out), "--seed", "1"],
+            capture_output=True,
+            text=True,
+            timeout=110,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        return dict(json.loads((out / "metrics.json").read_text()))
+
+    metrics = demo(out)
+    again = demo(tmp_path / "again")  # deterministic with a seed
+    for name, m in metrics["models"].items():
+        assert (m["amr"], m["de"]) == (again["models"][name]["amr"], again["models"][name]["de"])
     assert list(metrics["models"]) == LABELS
     for name, m in metrics["models"].items():
         for key in ("amr", "de"):

@@ -334,7 +334,9 @@ def plot_convergence(runs: Sequence[ModelRun], path: str | Path, *, title: str =
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     for run in runs:
-        if run.model == "markov":
+        if run.model == "markov":  # counted, not trained: one validation value
+            if run.history:
+                ax1.axhline(run.history[-1]["val_amr"], color="0.4", ls="--", label="Markov chain")
             continue
         ep = [h["epoch"] for h in run.history]
         name = MODEL_LABELS.get(run.model, run.model)
