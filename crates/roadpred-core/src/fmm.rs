@@ -443,13 +443,14 @@ impl<'a> Matcher<'a> {
         ws.best.resize(nb, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         ws.lane_t.clear();
         ws.lane_t
-            .extend((b0..b1).map(|b| us[ws.states[b].c.edge as usize]));
+            .extend((b0..b1).map(|b| self.ubodt.key_of(us[ws.states[b].c.edge as usize])));
         for a in a0..a1 {
             let sa = ws.states[a];
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
             let src = vs[sa.c.edge as usize];
+            let src_key = self.ubodt.key_of(src);
             let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
             let (row_t, row_d, _) = self.ubodt.row(src);
             // Prune: tp <= 1, so `b` cannot reach (or tie) its best score through `a` when even
@@ -472,7 +473,7 @@ impl<'a> Matcher<'a> {
                 {
                     (cb.offset - sa.c.offset).max(0.0)
                 } else {
-                    let d = if ws.lane_q[j] == src {
+                    let d = if ws.lane_q[j] == src_key {
                         0.0
                     } else {
                         match ws.lane_i[j] {
