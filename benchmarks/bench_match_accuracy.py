@@ -22,6 +22,8 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
+import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -111,7 +113,63 @@ def score(matched: set[int], truth: set[int], length: np.ndarray) -> tuple[float
     return (inter / m if m else 0.0), (inter / t if t else 0.0)
 
 
-def kubicka_track(tid: str, rates: list[int], cfgs: dict[int, MatchConfig]) -> list[dict[str, Any]]:
+def _arcs_of(
+    cpath: list[int], lo: float, hi: float, chains: list[list[int]], arc_len: np.ndarray
+) -> set[int]:
+    """Arcs of a matched segment sequence; the trip starts at offset ``lo`` of the first segment
+    and ends at ``hi`` on the last, so only the arcs of those chains that are covered count."""
+    out: set[int] = set()
+    for j, seg in enumerate(cpath):
+        a_lo = lo if j == 0 else -np.inf
+        a_hi = hi if j == len(cpath) - 1 else np.inf
+        cum = np.concatenate([[0], np.cumsum(arc_len[chains[seg]])])
+        for a, arc in enumerate(chains[seg]):
+            if cum[a + 1] >= a_lo and cum[a] <= a_hi:
+                out.add(arc)
+    return out
+
+
+def _fastmm_arcs(
+    net: Any, pts: np.ndarray, cfg: MatchConfig, matcher: Any, chains: list[list[int]], arc_len: Any
+) -> set[int]:
+    import fastmm
+
+    x, y = net.to_metric(pts[:, 0], pts[:, 1])
+    traj = fastmm.Trajectory.from_xy_tuples(list(zip(x.tolist(), y.tolist(), strict=True)))
+    res = matcher.match(
+        traj,
+        max_candidates=cfg.k,
+        candidate_search_radius=cfg.radius_m,
+        gps_error=cfg.gps_error_m,
+        reverse_tolerance=cfg.reverse_tolerance,
+    )
+    matched: set[int] = set()
+    for sub in res.subtrajectories:
+        if sub.error_code != fastmm.MatchErrorCode.SUCCESS or not sub.segments:
+            continue
+        cp: list[int] = []
+        for seg in sub.segments:
+            for e in seg.edges:
+                if not cp or cp[-1] != e.edge_id:
+                    cp.append(int(e.edge_id))
+        lo = sub.segments[0].p0.offset_from_start_of_edge
+        hi = sub.segments[-1].p1.offset_from_start_of_edge
+        # fastmm's offsets are along the metric polyline; scale to the geodesic arc lengths.
+        first, last = cp[0], cp[-1]
+        lo *= net.length_m[first] / max(_planar(net, first), 1e-9)
+        hi *= net.length_m[last] / max(_planar(net, last), 1e-9)
+        matched |= _arcs_of(cp, lo, hi, chains, arc_len)
+    return matched
+
+
+def _planar(net: Any, e: int) -> float:
+    xy = net.xy[net.geom_offsets[e] : net.geom_offsets[e + 1]]
+    return float(np.hypot(*np.diff(xy, axis=0).T).sum())
+
+
+def kubicka_track(
+    tid: str, rates: list[int], cfgs: dict[int, MatchConfig], *, with_fastmm: bool = False
+) -> list[dict[str, Any]]:
     d = KUBICKA / tid
     nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
     arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
@@ -137,6 +195,22 @@ def kubicka_track(tid: str, rates: list[int], cfgs: dict[int, MatchConfig]) -> l
     truth = set(route)
     out = []
     ubodts: dict[float, Any] = {}
+    fmm_matchers: dict[float, Any] = {}
+    fmm_net: Any = None
+    fmm_cache = Path(tempfile.mkdtemp(prefix="fastmm-"))
+    if with_fastmm:
+        import fastmm
+
+        fmm_net = fastmm.Network()
+        for e in range(net.n_segments):
+            xy = net.xy[net.geom_offsets[e] : net.geom_offsets[e + 1]]
+            fmm_net.add_edge(
+                e,
+                source=int(net.u[e]),
+                target=int(net.v[e]),
+                geom=[(float(a), float(b)) for a, b in xy],
+            )
+        fmm_net.finalize()
     for rate in rates:
         cfg = cfgs[rate]
         t = track[:, 2]
@@ -163,20 +237,26 @@ def kubicka_track(tid: str, rates: list[int], cfgs: dict[int, MatchConfig]) -> l
         secs = time.perf_counter() - t0
         matched: set[int] = set()
         for p in res:
-            cp = p.cpath.tolist()
-            for j, seg in enumerate(cp):
-                # The trip starts and ends inside its first and last segment: keep only the
-                # arcs of those chains that the matched positions cover.
-                lo = p.offset[0] if j == 0 else -np.inf
-                hi = p.offset[-1] if j == len(cp) - 1 else np.inf
-                cum = np.concatenate([[0], np.cumsum(arc_len[chains[seg]])])
-                for a, arc in enumerate(chains[seg]):
-                    if cum[a + 1] >= lo and cum[a] <= hi:
-                        matched.add(arc)
+            matched |= _arcs_of(p.cpath.tolist(), p.offset[0], p.offset[-1], chains, arc_len)
         prec, rec = score(matched, truth, arc_len)
         s = res.summary()
+        extra: dict[str, Any] = {}
+        if with_fastmm:
+            import fastmm
+
+            if cfg.delta_m not in fmm_matchers:
+                fmm_matchers[cfg.delta_m] = fastmm.FastMapMatch(
+                    fmm_net,
+                    fastmm.TransitionMode.SHORTEST,
+                    max_distance_between_candidates=cfg.delta_m,
+                    cache_dir=str(fmm_cache),
+                )
+            got = _fastmm_arcs(net, pts, cfg, fmm_matchers[cfg.delta_m], chains, arc_len)
+            fp, fr = score(got, truth, arc_len)
+            extra = {"fastmm_precision": fp, "fastmm_recall": fr}
         out.append(
             {
+                **extra,
                 "track": tid,
                 "rate_s": rate,
                 "points": len(pts),
@@ -190,6 +270,7 @@ def kubicka_track(tid: str, rates: list[int], cfgs: dict[int, MatchConfig]) -> l
                 "true_m": float(sum(arc_len[e] for e in truth)),
             }
         )
+    shutil.rmtree(fmm_cache, ignore_errors=True)
     return out
 
 
@@ -208,7 +289,7 @@ def run_kubicka(args: argparse.Namespace) -> None:
     }
     rows = []
     for i in range(lo, hi + 1):
-        for row in kubicka_track(f"{i:08d}", rates, cfgs):
+        for row in kubicka_track(f"{i:08d}", rates, cfgs, with_fastmm=args.fastmm):
             rows.append(row)
             print(
                 json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}),
@@ -230,6 +311,13 @@ def run_kubicka(args: argparse.Namespace) -> None:
             f"| {r} s | {len(sel)} | {p.mean():.4f} | {c.mean():.4f} | "
             f"{np.average(p, weights=w):.4f} | {np.average(c, weights=w):.4f} | {splits} |"
         )
+        if args.fastmm:
+            fp = np.array([x["fastmm_precision"] for x in sel])
+            fc = np.array([x["fastmm_recall"] for x in sel])
+            print(
+                f"| {r} s fastmm | {len(sel)} | {fp.mean():.4f} | {fc.mean():.4f} | "
+                f"{np.average(fp, weights=w):.4f} | {np.average(fc, weights=w):.4f} | |"
+            )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
@@ -298,6 +386,9 @@ def main() -> None:
     ap.add_argument("--reverse-tolerance", type=float, default=0.0)
     ap.add_argument("--fallback-delta-m", type=float, default=0.0)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--fastmm", action="store_true", help="Kubicka: also score fastmm, same options"
+    )
     args = ap.parse_args()
     if args.dataset == "kubicka":
         run_kubicka(args)
