@@ -288,7 +288,13 @@ def run_kubicka(args: argparse.Namespace) -> None:
         for r in rates
     }
     rows = []
+    import csv
+
+    with (KUBICKA / "index.csv").open() as f:
+        n_nodes = {r["track_id"]: int(r["n_nodes"]) for r in csv.DictReader(f)}
     for i in range(lo, hi + 1):
+        if args.max_nodes and n_nodes.get(f"{i:08d}", 0) > args.max_nodes:
+            continue
         for row in kubicka_track(f"{i:08d}", rates, cfgs, with_fastmm=args.fastmm):
             rows.append(row)
             print(
@@ -386,6 +392,7 @@ def main() -> None:
     ap.add_argument("--reverse-tolerance", type=float, default=0.0)
     ap.add_argument("--fallback-delta-m", type=float, default=0.0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(
         "--fastmm", action="store_true", help="Kubicka: also score fastmm, same options"
     )
