@@ -180,6 +180,202 @@ def _match(
     )
 
 
+# --------------------------------------------------------------------------- gps
+gps_app = typer.Typer(
+    help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
+)
+app.add_typer(gps_app, name="gps")
+
+
+def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("item")
+    table.add_column("count", justify="right")
+    table.add_column("meaning")
+    for name, value, meaning in rows:
+        table.add_row(name, f"{value:,}" if isinstance(value, int) else str(value), meaning)
+    Console().print(table)
+
+
+from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+
+
+@gps_app.command("import")
+@cli_options(ImportConfig)
+def gps_import_cmd(
+    input: Annotated[Path, typer.Argument(help="File, folder, .tar.gz or .zip of GPS files.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
+    config: ImportConfig,
+) -> None:
+    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
+    from roadpred.gps import gps_import
+
+    r = gps_import(input, output, config=config)
+    rows: list[tuple[str, object, str]] = [
+        ("files", r.files, "input files read"),
+        ("points", r.points, "fixes written"),
+        ("vehicles", r.vehicles, "distinct vehicle ids"),
+        ("trips", r.trips, "source trips (one per vehicle where the format has none)"),
+        ("malformed", r.malformed, "lines skipped (see the report for the first ones)"),
+        ("seconds", r.seconds, f"{r.points / max(r.seconds, 1e-9):,.0f} points/s"),
+    ]
+    _gps_table(f"gps import ({r.format}) -> {output}", rows)
+    for msg in r.malformed_examples[:5]:
+        console.print(f"[yellow]malformed:[/] {msg}", highlight=False, soft_wrap=True)
+
+
+@gps_app.command("clean")
+@cli_options(CleanConfig)
+def gps_clean_cmd(
+    input: Annotated[Path, typer.Argument(help="Trips Parquet (from `roadpred gps import`).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
+    config: CleanConfig,
+) -> None:
+    """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
+    from roadpred.gps import gps_clean
+
+    report = gps_clean(input, output, config=config)
+    _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- simulate
+from roadpred.simulate import SimConfig  # noqa: E402
+
+
+@app.command("simulate")
+@cli_options(SimConfig)
+def simulate_cmd(
+    network_dir: Annotated[
+        Path | None,
+        typer.Argument(help="A saved network directory (default: the built-in Helsinki network)."),
+    ] = None,
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Directory to write trips/truth/config to.")
+    ] = Path("sim"),
+    *,
+    config: SimConfig,
+) -> None:
+    """Simulate a taxi fleet on a road network: noisy GPS trips plus their true segment paths."""
+    from roadpred.network import default_network, network_load
+    from roadpred.simulate import simulate
+
+    net = default_network() if network_dir is None else network_load(network_dir)
+    res = simulate(net, output, config=config)
+    i = res.info
+    _gps_table(
+        f"simulate -> {output}",
+        [
+            ("vehicles", i["vehicles"], "one shift each"),
+            ("trips", i["trips"], "periods of continuous driving"),
+            ("fixes", i["fixes"], f"GPS fixes every {config.interval_s:g} s"),
+            ("outliers", i["outliers"], "injected far outliers"),
+            ("duplicates", i["duplicates"], "fixes reported twice"),
+            ("path_segments", i["path_segments"], "true segments driven, all trips"),
+            ("seconds", i["seconds"], "simulation time"),
+        ],
+    )
+
+
+# ---- ml: datasets, training, evaluation (issue 5)
+# Thin wrappers; the configs live in dataset.py, models/config.py, train.py, evaluate.py.
+from roadpred.dataset import DatasetConfig  # noqa: E402
+from roadpred.evaluate import EvalConfig  # noqa: E402
+from roadpred.models.config import ModelConfig  # noqa: E402
+from roadpred.train import TrainConfig  # noqa: E402
+
+dataset_app = typer.Typer(
+    help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
+)
+app.add_typer(dataset_app, name="dataset")
+
+
+def _load_network(path: Path) -> object:
+    from roadpred.dataset import load_network_graph
+
+    return load_network_graph(path)
+
+
+@dataset_app.command("build")
+@cli_options(DatasetConfig)
+def _dataset_build(
+    matched: Annotated[
+        Path, typer.Argument(help="matched paths (Parquet: trip_id, cpath[, vehicle_id])")
+    ],
+    network: Annotated[
+        Path, typer.Option("--network", help="network directory (`roadpred network build`)")
+    ],
+    out: Annotated[Path, typer.Option("-o", "--out", help="output dataset directory")],
+    force: Annotated[
+        bool, typer.Option("--force", help="rebuild even when the cache is valid")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the manifest as JSON")] = False,
+    *,
+    config: DatasetConfig,
+) -> None:
+    """Cut L_in -> L_out windows from matched cpaths, split them and store them (cached)."""
+    from roadpred.dataset import dataset_build
+
+    ds = dataset_build(matched, _load_network(network), out_dir=out, config=config, force=force)
+    m = ds.manifest
+    if as_json:
+        _print_json(m)
+        return
+    ov = m["overlap_with_train_pct"]
+    console.print(
+        f"{m['stats']['n_windows']} windows of {config.l_in}+{config.l_out} from "
+        f"{m['n_trips']} trips -> {out}  split={config.split} {m['sizes']}  "
+        f"test windows also in train: {ov['test']:.1f} %"
+    )
+
+
+@app.command("train")
+@cli_options(ModelConfig, param="model_config")
+@cli_options(TrainConfig)
+def _train(
+    data: Annotated[Path, typer.Argument(help="dataset directory (`roadpred dataset build`)")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="run directory")],
+    resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out")] = False,
+    *,
+    config: TrainConfig,
+    model_config: ModelConfig,
+) -> None:
+    """Train a model (markov | lstm | transformer | statvtpred) on a dataset."""
+    from roadpred.train import train
+
+    res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
+    console.print(
+        f"best val AMR {res.best_val_amr:.2f} % at epoch {res.best_epoch} "
+        f"({len(res.history)} epochs{', stopped early' if res.stopped_early else ''}) -> {out}"
+    )
+
+
+@app.command("evaluate")
+@cli_options(EvalConfig)
+def _evaluate(
+    run: Annotated[Path, typer.Argument(help="run directory (`roadpred train`)")],
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    *,
+    config: EvalConfig,
+) -> None:
+    """Evaluate a trained run: AMR and DE (percent, paper IV-C) and more; writes eval_*.json."""
+    from roadpred.evaluate import evaluate_run
+
+    res = evaluate_run(run, config=config)
+    if as_json:
+        _print_json(res)
+        return
+    print(
+        f"{res['model']}{'+filter' if res['filter'] else ''}  split={res['split']} "
+        f"({res['split_kind']}, {res['n_windows']} windows)  AMR {res['amr']:.2f} %  "
+        f"DE {res['de']:.2f} %  connected {res['connected_pct']:.1f} %"
+    )
+
+
+# ---- end ml
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:

@@ -6,13 +6,63 @@ time (autoregressive, as the paper's Transformer decoder).
 
 Shapes: ``src`` is ``[B, L_in]`` (dense segment indices, ``int64``), ``prefix`` is ``[B, t]``
 (the already decoded outputs, ``t = 0 .. L_out - 1``), logits are over all ``V = n_segments``.
+
+Three layers of the interface, from the loosest to the most convenient:
+
+* :class:`SequenceModel` — the protocol decoding needs (``encode`` / ``decode_step`` /
+  ``select``). Anything that implements it can be decoded greedily or by beam search, with or
+  without the Filter (:mod:`roadpred.nn.decode`).
+* :class:`Seq2SeqModel` — an ``nn.Module`` base class for the neural models. A subclass writes
+  ``encode(src)`` and ``decode_hidden(memory, src, prefix) -> [B, t + 1, d_model]`` and keeps
+  its output layer in ``self.head`` (``nn.Linear(d_model, n_segments)``); the base class gives
+  ``decode_step``, ``select``, ``project`` and the teacher-forcing ``forward`` the training loop
+  calls. Having the hidden states and ``self.head`` apart is what lets the successor-restricted
+  loss (:func:`roadpred.nn.filter.restricted_loss`) compute logits only over successors.
+* :class:`ModelConfig` + :func:`register_model` / :func:`build_model` — one typed config shared
+  by every model (a model ignores the fields it has no use for) and a registry, so that
+  ``roadpred train --model NAME`` works for every registered model.
+
+To add a model (STATVTPred does it this way)::
+
+    @register_model("statvtpred")
+    class STATVTPred(Seq2SeqModel):
+        def __init__(self, config: ModelConfig, graph: SegmentGraph) -> None:
+            super().__init__(config)
+            ...                                   # graph.edge_index() gives torch_geometric edges
+            self.head = nn.Linear(config.d_model, config.n_segments)
+
+        def encode(self, src): ...                # memory, batch dimension first
+        def decode_hidden(self, memory, src, prefix): ...   # [B, t + 1, d_model]
+
+The decoder's first input is the last input segment ``src[:, -1]`` (there is no separate BOS
+token): position ``j`` of ``decode_hidden`` predicts output ``j`` from ``src`` and
+``prefix[:, :j]``. Extra hyperparameters go into :class:`ModelConfig` as new fields with
+defaults (they become ``roadpred train`` options automatically).
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+import importlib
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import torch
+from torch import nn
+
+from roadpred._errors import ConfigError
+from roadpred.models.config import ModelConfig
+from roadpred.segment_graph import SegmentGraph
+
+__all__ = [
+    "ModelConfig",
+    "SegmentGraph",
+    "Seq2SeqModel",
+    "SequenceModel",
+    "build_model",
+    "model_names",
+    "register_model",
+    "select_batch",
+]
 
 
 @runtime_checkable
@@ -30,3 +80,113 @@ class SequenceModel(Protocol):
     def select(self, memory: Any, index: torch.Tensor) -> Any:
         """Reorder / repeat the batch dimension of ``memory`` (used by beam search)."""
         ...
+
+
+# --------------------------------------------------------------------------- registry
+
+
+M = TypeVar("M", bound=type)
+_REGISTRY: dict[str, type] = {}
+
+
+def register_model(name: str) -> Callable[[M], M]:
+    """Class decorator: make a model buildable by name (``roadpred train --model NAME``).
+
+    The class is called as ``cls(config: ModelConfig, graph: SegmentGraph)``.
+    """
+
+    def deco(cls: M) -> M:
+        _REGISTRY[name] = cls
+        return cls
+
+    return deco
+
+
+#: modules of roadpred.models imported (and so registered) before a model is looked up by name;
+#: a missing one is skipped, so a branch without statvtpred.py still works
+BUILTIN_MODELS = ("markov", "lstm", "transformer", "statvtpred")
+
+
+def model_names() -> list[str]:
+    """Names of the registered models (imports the built-in model modules first)."""
+    for mod in BUILTIN_MODELS:
+        try:
+            importlib.import_module(f"roadpred.models.{mod}")
+        except ModuleNotFoundError as e:
+            if e.name != f"roadpred.models.{mod}":
+                raise
+    return sorted(_REGISTRY)
+
+
+def build_model(name: str, config: ModelConfig, graph: SegmentGraph) -> nn.Module:
+    """Build the registered model ``name`` from a resolved ``config`` over ``graph``."""
+    names = model_names()
+    if name not in _REGISTRY:
+        raise ConfigError(f"model = {name!r} is invalid: known models are {names}")
+    config.validate()
+    if config.n_segments != graph.n_segments:
+        raise ConfigError(
+            f"n_segments = {config.n_segments} does not match the graph's {graph.n_segments}"
+        )
+    if config.l_in <= 0 or config.l_out <= 0:
+        raise ConfigError("l_in and l_out must be resolved (> 0) before building a model")
+    model: nn.Module = _REGISTRY[name](config, graph)
+    return model
+
+
+# --------------------------------------------------------------------------- the neural base class
+
+
+def select_batch(memory: Any, index: torch.Tensor) -> Any:
+    """``index_select`` along dim 0 of every tensor in a (nested) tuple / list / dict."""
+    if isinstance(memory, torch.Tensor):
+        return memory.index_select(0, index)
+    if isinstance(memory, tuple | list):
+        return type(memory)(select_batch(m, index) for m in memory)
+    if isinstance(memory, dict):
+        return {k: select_batch(v, index) for k, v in memory.items()}
+    if memory is None:
+        return None
+    raise TypeError(f"cannot select the batch of a {type(memory).__name__} memory")
+
+
+class Seq2SeqModel(nn.Module):
+    """Base class of the neural encoder–decoder models (see the module docstring).
+
+    Subclasses set ``self.head = nn.Linear(d_model, n_segments)`` and implement
+    :meth:`encode` and :meth:`decode_hidden`. ``memory`` must hold its batch dimension first
+    (so the default :meth:`select` works); override :meth:`select` otherwise.
+    """
+
+    #: trained by gradient descent (the Markov chain sets this to False and is fitted by counts)
+    trainable: bool = True
+    head: nn.Linear
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+
+    def encode(self, src: torch.Tensor) -> Any:
+        raise NotImplementedError
+
+    def decode_hidden(self, memory: Any, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        """Hidden states ``[B, t + 1, d_model]``; position ``j`` predicts output ``j``."""
+        raise NotImplementedError
+
+    def project(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Logits over every segment: ``[..., d_model] -> [..., V]``."""
+        return self.head(hidden)
+
+    def decode_step(self, memory: Any, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        return self.project(self.decode_hidden(memory, src, prefix)[:, -1])
+
+    def select(self, memory: Any, index: torch.Tensor) -> Any:
+        return select_batch(memory, index)
+
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
+        """Teacher forcing: hidden states ``[B, L_out, d_model]`` for targets ``tgt [B, L_out]``."""
+        return self.decode_hidden(self.encode(src), src, tgt[:, :-1])
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return f"n_segments={c.n_segments}, d_model={c.d_model}, l_in={c.l_in}, l_out={c.l_out}"
