@@ -253,6 +253,11 @@ def test_unsorted_trips_and_datetimes() -> None:
     res = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5))
     assert res.trip_ids.tolist() == [7, 8]
     assert res.input_row.tolist() == [0, 2, 4, 1, 3]
+    assert res.vehicle_ids is None
+    with_vehicle = trips.assign(vehicle_id=["car-a", "car-b", "car-a", "car-b", "car-a"])
+    tab = match_trips(net, with_vehicle, MatchConfig(radius_m=30, gps_error_m=5)).to_arrow()
+    assert tab.column_names[:2] == ["trip_id", "vehicle_id"]
+    assert tab.column("vehicle_id").to_pylist() == ["car-a", "car-b"]
     assert res.summary()["matched"] == 5
     assert [p.points.tolist() for p in res] == [[0, 1, 2], [0, 1]]
 

@@ -263,6 +263,7 @@ class _Batch:
     y: npt.NDArray[np.float64]
     t: npt.NDArray[np.float64] | None
     row: npt.NDArray[np.int64]  # input row of each point
+    vehicle_ids: npt.NDArray[Any] | None  # per trip, when the input has a vehicle_id column
 
 
 def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str | None) -> _Batch:
@@ -307,7 +308,13 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
     order = np.argsort(codes, kind="stable")
     counts = np.bincount(codes, minlength=len(uniq))
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint64)
+    vc = _pick(df, ("vehicle_id",))
+    vehicle_ids = None
+    if vc is not None and len(order):
+        # One vehicle per trip (the first fix's), carried to the output for vehicle-wise splits.
+        vehicle_ids = df[vc].to_numpy()[order][offsets[:-1].astype(np.int64)]
     return _Batch(
+        vehicle_ids=vehicle_ids,
         trip_ids=np.asarray(uniq),
         offsets=offsets,
         x=np.ascontiguousarray(x[order]),
@@ -357,6 +364,7 @@ class MatchResult:
     point_offsets: npt.NDArray[np.uint64]
     input_row: npt.NDArray[np.int64]
     seconds: float
+    vehicle_ids: npt.NDArray[Any] | None = None
 
     @property
     def n_pieces(self) -> int:
@@ -413,7 +421,7 @@ class MatchResult:
         }
 
     def to_arrow(self) -> pa.Table:
-        """One row per matched piece: trip_id, piece, cpath, opath, offsets, distances, ..."""
+        """One row per matched piece: trip_id[, vehicle_id], piece, cpath, opath, offsets, ..."""
         import pyarrow as pa
 
         r = self.raw
@@ -428,9 +436,14 @@ class MatchResult:
             off = offsets if cls is pa.LargeListArray else offsets.astype(np.int32)
             return cls.from_arrays(pa.array(off), pa.array(values))
 
+        cols: dict[str, pa.Array] = {
+            "trip_id": pa.array(self.trip_ids[trip]) if len(trip) else pa.array([], pa.int64()),
+        }
+        if self.vehicle_ids is not None:
+            cols["vehicle_id"] = pa.array(self.vehicle_ids[trip])
         return pa.table(
             {
-                "trip_id": pa.array(self.trip_ids[trip]) if len(trip) else pa.array([], pa.int64()),
+                **cols,
                 "piece": pa.array(piece_no, pa.int32()),
                 "cpath": lists(co, self.edge_id[r["cpath"]]),
                 "opath": lists(po, self.edge_id[r["opath"]]),
@@ -549,4 +562,5 @@ def match_trips(
         point_offsets=batch.offsets,
         input_row=batch.row,
         seconds=seconds,
+        vehicle_ids=batch.vehicle_ids,
     )
