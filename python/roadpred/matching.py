@@ -501,6 +501,12 @@ def match_trips(
         network fingerprint and ``delta_m``) or built in memory.
     progress
         ``True`` for a progress bar, or a callable ``(done_trips, n_trips)``.
+
+    Notes
+    -----
+    Shortest paths run over intersections, so consecutive ``cpath`` segments always share a
+    node; on a network built with ``drop_uturns=True`` a route may still contain a U-turn that
+    the network's successor lists leave out. Results do not depend on ``config.threads``.
     """
     cfg = config or MatchConfig()
     cfg.validate()
