@@ -141,6 +141,143 @@ def demo_cmd(
     console.print(f"network saved to {out / 'network'}")
 
 
+# --------------------------------------------------------------------------- match
+# (owned by the matching work: roadpred.matching; keep this block thin)
+from roadpred.matching import MatchConfig  # noqa: E402
+
+
+@app.command("match")
+@cli_options(MatchConfig)
+def _match(
+    network_dir: Annotated[Path, typer.Argument(help="Network directory (from `network build`).")],
+    trips: Annotated[
+        Path,
+        typer.Argument(
+            help="Trips: Parquet or CSV with trip_id, lon/lat (or x/y, see --crs) and t; "
+            "FMM's `id;x;y;timestamp` point file is read as it is."
+        ),
+    ],
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Output Parquet, one row per matched piece.")
+    ] = Path("matched.parquet"),
+    config: MatchConfig | None = None,
+) -> None:
+    """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
+    from roadpred.matching import match_trips, read_trips
+    from roadpred.network import network_load
+
+    assert config is not None  # filled in by cli_options
+    net = network_load(network_dir)
+    res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
+    res.to_parquet(output)
+    s = res.summary()
+    reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
+    print(
+        f"points {s['points']}, matched {s['matched']}, skipped {s['skipped']}"
+        + (f" ({reasons})" if reasons else "")
+        + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
+        f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
+    )
+
+
+# --------------------------------------------------------------------------- gps
+gps_app = typer.Typer(
+    help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
+)
+app.add_typer(gps_app, name="gps")
+
+
+def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("item")
+    table.add_column("count", justify="right")
+    table.add_column("meaning")
+    for name, value, meaning in rows:
+        table.add_row(name, f"{value:,}" if isinstance(value, int) else str(value), meaning)
+    Console().print(table)
+
+
+from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+
+
+@gps_app.command("import")
+@cli_options(ImportConfig)
+def gps_import_cmd(
+    input: Annotated[Path, typer.Argument(help="File, folder, .tar.gz or .zip of GPS files.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
+    config: ImportConfig,
+) -> None:
+    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
+    from roadpred.gps import gps_import
+
+    r = gps_import(input, output, config=config)
+    rows: list[tuple[str, object, str]] = [
+        ("files", r.files, "input files read"),
+        ("points", r.points, "fixes written"),
+        ("vehicles", r.vehicles, "distinct vehicle ids"),
+        ("trips", r.trips, "source trips (one per vehicle where the format has none)"),
+        ("malformed", r.malformed, "lines skipped (see the report for the first ones)"),
+        ("seconds", r.seconds, f"{r.points / max(r.seconds, 1e-9):,.0f} points/s"),
+    ]
+    _gps_table(f"gps import ({r.format}) -> {output}", rows)
+    for msg in r.malformed_examples[:5]:
+        console.print(f"[yellow]malformed:[/] {msg}", highlight=False, soft_wrap=True)
+
+
+@gps_app.command("clean")
+@cli_options(CleanConfig)
+def gps_clean_cmd(
+    input: Annotated[Path, typer.Argument(help="Trips Parquet (from `roadpred gps import`).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
+    config: CleanConfig,
+) -> None:
+    """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
+    from roadpred.gps import gps_clean
+
+    report = gps_clean(input, output, config=config)
+    _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- simulate
+from roadpred.simulate import SimConfig  # noqa: E402
+
+
+@app.command("simulate")
+@cli_options(SimConfig)
+def simulate_cmd(
+    network_dir: Annotated[
+        Path | None,
+        typer.Argument(help="A saved network directory (default: the built-in Helsinki network)."),
+    ] = None,
+    output: Annotated[
+        Path, typer.Option("-o", "--output", help="Directory to write trips/truth/config to.")
+    ] = Path("sim"),
+    *,
+    config: SimConfig,
+) -> None:
+    """Simulate a taxi fleet on a road network: noisy GPS trips plus their true segment paths."""
+    from roadpred.network import default_network, network_load
+    from roadpred.simulate import simulate
+
+    net = default_network() if network_dir is None else network_load(network_dir)
+    res = simulate(net, output, config=config)
+    i = res.info
+    _gps_table(
+        f"simulate -> {output}",
+        [
+            ("vehicles", i["vehicles"], "one shift each"),
+            ("trips", i["trips"], "periods of continuous driving"),
+            ("fixes", i["fixes"], f"GPS fixes every {config.interval_s:g} s"),
+            ("outliers", i["outliers"], "injected far outliers"),
+            ("duplicates", i["duplicates"], "fixes reported twice"),
+            ("path_segments", i["path_segments"], "true segments driven, all trips"),
+            ("seconds", i["seconds"], "simulation time"),
+        ],
+    )
+
+
 # ---- ml: datasets, training, evaluation (issue 5)
 # Thin wrappers; the configs live in dataset.py, models/config.py, train.py, evaluate.py.
 from roadpred.dataset import DatasetConfig  # noqa: E402

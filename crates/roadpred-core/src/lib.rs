@@ -25,7 +25,9 @@
 //! ```
 
 pub mod error;
+pub mod fmm;
 pub mod graph;
 pub mod spatial;
+pub mod ubodt;
 
 pub use error::{Error, ErrorKind, Result};
