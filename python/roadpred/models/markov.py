@@ -41,7 +41,7 @@ class MarkovChain(nn.Module):
         self.alpha = config.markov_backoff
         self._tables: dict[int, dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]]] = {}
         self._unigram = np.full(config.n_segments, 1.0 / max(config.n_segments, 1))
-        self._unigram32 = self._unigram.astype(np.float32)
+        self._log_unigram32 = np.log(self._unigram).astype(np.float32)
         self._state: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ fitting
@@ -73,7 +73,7 @@ class MarkovChain(nn.Module):
         if uni is not None:
             c = uni.numpy().astype(np.float64)
             self._unigram = (c + 1.0) / (c.sum() + v)
-            self._unigram32 = self._unigram.astype(np.float32)
+            self._log_unigram32 = np.log(self._unigram).astype(np.float32)
         self._tables = {}
         for k in range(1, self.order + 1):
             if f"grams{k}" not in self._state:
@@ -88,7 +88,8 @@ class MarkovChain(nn.Module):
                 starts = np.concatenate([[0], np.nonzero(change)[0] + 1, [len(grams)]])
                 for a, b in itertools.pairwise(starts):
                     c = cnt[a:b]
-                    table[tuple(int(x) for x in ctx[a])] = (grams[a:b, k].copy(), c / c.sum())
+                    logp = np.log(c / c.sum()).astype(np.float32)
+                    table[tuple(int(x) for x in ctx[a])] = (grams[a:b, k].copy(), logp)
             self._tables[k] = table
 
     @property
@@ -108,20 +109,28 @@ class MarkovChain(nn.Module):
     ) -> torch.Tensor:
         seq = torch.cat([src, prefix], dim=1).cpu().numpy()
         b = seq.shape[0]
-        scores = np.broadcast_to(self._unigram32, (b, len(self._unigram32))).copy()
+        log_alpha = float(np.log(self.alpha))
+        # In log space every seen order adds log(alpha) to the whole row and then overrides its
+        # successors, so a row is log_unigram + (seen orders) * log(alpha) everywhere except the
+        # overrides, each shifted by the orders seen above it: one [B, V] pass instead of one per
+        # order (the Markov chain decodes a 45k-window test split in seconds, not minutes).
+        hits: list[list[tuple[np.ndarray, np.ndarray]]] = []
         for r in range(b):
-            row = scores[r]
+            row_hits = []
             for k in range(1, self.order + 1):
                 table = self._tables.get(k)
                 if table is None or k > seq.shape[1]:
                     break
                 hit = table.get(tuple(int(x) for x in seq[r, -k:]))
-                if hit is None:
-                    continue
-                nxt, prob = hit
-                row *= self.alpha
-                row[nxt] = prob
-        return torch.from_numpy(np.log(scores)).to(device=src.device)
+                if hit is not None:
+                    row_hits.append(hit)
+            hits.append(row_hits)
+        n_seen = np.array([len(h) for h in hits], dtype=np.float32)
+        scores = self._log_unigram32[None, :] + (n_seen * log_alpha)[:, None]
+        for r, row_hits in enumerate(hits):
+            for j, (nxt, logp) in enumerate(row_hits):
+                scores[r, nxt] = logp + (len(row_hits) - 1 - j) * log_alpha
+        return torch.from_numpy(scores).to(device=src.device)
 
     def extra_repr(self) -> str:
         return f"order={self.order}, alpha={self.alpha}, n_segments={self.config.n_segments}"
