@@ -653,12 +653,19 @@ def render_report(metrics: dict[str, Any], *, label: Any = None) -> str:
         f"feed-forward {cfg['d_ff']}, batch {cfg['batch_size']}, peak LR {cfg['lr']:g} "
         f"(AdamW, warm-up + cosine), {cfg['epochs']} epochs, Markov order "
         f"{cfg['markov_order']}. The paper's M = 256 and 40 epochs do not fit 10 minutes on 2 "
-        "cores for three neural models; M = 64 keeps each epoch a few seconds and the curves "
-        "show where training stands after these epochs.",
+        "cores for three neural models (a STATVTPred training step at M = 256, "
+        "d_ff 1024 took 5.5x the time of one at M = 64, d_ff 256, measured on this machine); "
+        "with M = 64 an epoch takes 5-25 s on one thread (one torch thread: "
+        "faster than two at these sizes, and far faster on shared cores), the validation AMR "
+        "levels off within these epochs (convergence plot) and the whole demo stays near half "
+        "of the 10-minute budget.",
         f"- Validation (early stopping off, best epoch kept) decodes with the Filter on at most "
         f"{cfg['max_val_windows']} windows per epoch.",
         "- Split: trip-disjoint by default, because the paper's random split over overlapping "
-        "sliding windows puts near copies of test windows into training (the overlap above).",
+        "sliding windows puts near copies of test windows into training. On this small network "
+        "the overlap stays high even so (the figure above): many trips share the same main "
+        "roads, so whole 12-segment sequences recur across trips; on such data a counted Markov "
+        "chain is a strong baseline and differences between the models are small.",
         "",
         "Reproduce: `roadpred demo --out DIR` (options: `roadpred demo --help`).",
         "",
