@@ -430,6 +430,8 @@ def dataset_build(
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    # the manifest marks a complete directory: drop a stale one before replacing the arrays
+    manifest_path.unlink(missing_ok=True)
     with atomic_path(out_dir / "windows.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
             f, windows=windows.astype(np.int32), split=split, trip=trip, piece=piece
