@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -93,7 +92,6 @@ def main() -> None:
                 threads=args.threads,
                 device=args.device,
             )
-            t0 = time.perf_counter()
             if (run / "last.pt").exists():
                 res = train(
                     data_dir,
@@ -109,7 +107,7 @@ def main() -> None:
                     config=cfg,
                     model_config=ModelConfig(d_model=args.d_model),
                 )
-            wall = time.perf_counter() - t0
+            wall = sum(float(h["seconds"]) for h in res.history)  # a resumed run counts whole
             for f in ("off", "on"):
                 ev = evaluate_run(
                     run,
