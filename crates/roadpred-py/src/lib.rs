@@ -14,6 +14,8 @@ use roadpred_core::graph::{Graph, GraphInput};
 use roadpred_core::spatial::SegmentIndex;
 use roadpred_core::{Error, ErrorKind};
 
+mod matching;
+
 /// The one conversion of core errors into Python exceptions.
 struct CoreError(Error);
 
@@ -199,5 +201,6 @@ impl Network {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<Network>()?;
+    matching::register(m)?;
     Ok(())
 }
