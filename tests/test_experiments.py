@@ -121,3 +121,22 @@ def test_lengths_grid_cuts_windows_per_cell(inputs: Path, tmp_path: Path) -> Non
     assert res["split"] == "trip" and res["overlap_with_train_pct"] is not None
     assert (out / "lengths.png").read_bytes().startswith(PNG)
     assert "87.44" in (out / "results.md").read_text()  # the paper's Table VI beside ours
+
+
+def test_dimension_sweep_reports_seconds_per_epoch(inputs: Path, tmp_path: Path) -> None:
+    from roadpred.experiments import run_experiment
+
+    cfg = ExperimentConfig(
+        kind="dimension",
+        dataset=str(inputs / "data"),
+        dims=[8, 16],
+        epochs=1,
+        n_heads=2,
+        batch_size=32,
+        threads=1,
+    )
+    res = run_experiment(cfg, tmp_path, log=lambda s: None)
+    assert [r["d_model"] for r in res["rows"]] == [8, 16]
+    assert all(r["seconds_per_epoch"] > 0 and r["label"] == "STATVTPred" for r in res["rows"])
+    assert (tmp_path / "dimension.png").read_bytes().startswith(PNG)
+    assert "s / epoch" in (tmp_path / "results.md").read_text()
