@@ -231,9 +231,11 @@ def _write_matched(result: Any, cleaned: pd.DataFrame, path: Path) -> None:
         "trip_id",
         pa.array(first.loc[tid, "source_trip_id"].to_numpy(dtype=np.int64)),
     )
-    tab = tab.append_column(
-        "vehicle_id", pa.array(first.loc[tid, "vehicle_id"].astype(str).tolist())
-    )
+    vehicles = pa.array(first.loc[tid, "vehicle_id"].astype(str).tolist())
+    if "vehicle_id" in tab.column_names:  # the matcher carries it when the input has one
+        tab = tab.set_column(tab.schema.get_field_index("vehicle_id"), "vehicle_id", vehicles)
+    else:
+        tab = tab.append_column("vehicle_id", vehicles)
     tab = tab.append_column("clean_trip_id", pa.array(tid.astype(np.int64)))
     with atomic_path(path) as tmp:
         pq.write_table(tab, tmp)
