@@ -461,9 +461,8 @@ class ExperimentConfig:
         for name in ("grid_l_in", "grid_l_out", "dims"):
             vals = getattr(self, name)
             check(bool(vals) and min(vals) >= 1, name, vals, "a non-empty list of values >= 1")
-        for name in ("models",):
-            for m in getattr(self, name):
-                check(m in MODEL_LABELS, name, m, f"models from {list(MODEL_LABELS)}")
+        for m in self.models:
+            check(m in MODEL_LABELS, "models", m, f"models from {list(MODEL_LABELS)}")
         check(self.epochs >= 1, "epochs", self.epochs, ">= 1")
         for d in self.dims:
             check(
