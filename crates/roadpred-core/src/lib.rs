@@ -28,6 +28,8 @@ pub mod error;
 pub mod fmm;
 pub mod graph;
 pub mod spatial;
+#[cfg(test)]
+mod testutil;
 pub mod ubodt;
 
 pub use error::{Error, ErrorKind, Result};

@@ -145,47 +145,10 @@ impl SegmentIndex {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::GraphInput;
 
     fn grid() -> Graph {
         // A 4x4 lattice of 10 m blocks with two-way streets.
-        let mut u = Vec::new();
-        let mut v = Vec::new();
-        let mut xy = Vec::new();
-        let mut off = vec![0u32];
-        let mut len = Vec::new();
-        let id = |i: u32, j: u32| i * 4 + j;
-        let pos = |n: u32| [(n % 4) as f64 * 10.0, (n / 4) as f64 * 10.0];
-        for i in 0..4 {
-            for j in 0..4 {
-                let mut add = |a: u32, b: u32| {
-                    for (s, t) in [(a, b), (b, a)] {
-                        u.push(s);
-                        v.push(t);
-                        xy.push(pos(s));
-                        xy.push(pos(t));
-                        off.push(xy.len() as u32);
-                        len.push(10.0);
-                    }
-                };
-                if j < 3 {
-                    add(id(i, j), id(i, j + 1));
-                }
-                if i < 3 {
-                    add(id(i, j), id(i + 1, j));
-                }
-            }
-        }
-        Graph::new(GraphInput {
-            n_nodes: 16,
-            u,
-            v,
-            length_m: len,
-            geom_offsets: off,
-            xy,
-            drop_uturns: false,
-        })
-        .unwrap()
+        crate::testutil::lattice(4, 4, 10.0)
     }
 
     fn brute(g: &Graph, idx: &SegmentIndex, p: [f64; 2], k: usize, r: f64) -> Vec<(u32, f64)> {
