@@ -463,12 +463,19 @@ def run_demo(config: DemoConfig | None = None, *, console: Console | None = None
             epochs = 1 if model == "markov" else cfg.epochs
             task = prog.add_task(f"train {model:<11}", total=epochs, info="")
 
-            def on_epoch(epoch: int, row: dict[str, Any], task: Any = task) -> None:
-                prog.update(
-                    task,
-                    completed=epoch,
-                    info=f"loss {row['loss']:.3f}  val AMR {row['val_amr']:.1f} %",
-                )
+            def on_epoch(
+                epoch: int,
+                row: dict[str, Any],
+                task: Any = task,
+                model: str = model,
+                epochs: int = epochs,
+            ) -> None:
+                info = f"loss {row['loss']:.3f}  val AMR {row['val_amr']:.1f} %"
+                prog.update(task, completed=epoch, info=info)
+                if not console.is_terminal:  # no live bar in a log file: one line per epoch
+                    console.print(
+                        f"  {model} epoch {epoch}/{epochs}: {info} ({row['seconds']:.1f} s)"
+                    )
 
             run_dir = out / "runs" / model
             shutil.rmtree(run_dir, ignore_errors=True)
