@@ -140,3 +140,11 @@ def test_dimension_sweep_reports_seconds_per_epoch(inputs: Path, tmp_path: Path)
     assert all(r["seconds_per_epoch"] > 0 and r["label"] == "STATVTPred" for r in res["rows"])
     assert (tmp_path / "dimension.png").read_bytes().startswith(PNG)
     assert "s / epoch" in (tmp_path / "results.md").read_text()
+
+
+def test_example_configs_parse() -> None:
+    from roadpred.experiments import KINDS
+
+    folder = Path(__file__).resolve().parents[1] / "experiments"
+    kinds = {load_experiment_config(p).kind for p in sorted(folder.glob("*.toml"))}
+    assert kinds == set(KINDS)  # one example per experiment of the paper
