@@ -169,6 +169,16 @@ def matching_accuracy(
     fix_acc = (
         100.0 * float((opath[keep] == true_seg[rows][keep]).mean()) if keep.any() else math.nan
     )
+    # where a fix is off its true segment: on a neighbour of it (successor, predecessor or the
+    # same street in the other direction), i.e. near a junction, or farther away
+    from roadpred.segment_graph import SegmentGraph
+
+    wrong = keep & (opath != true_seg[rows])
+    o, t = net.index_of(opath[wrong]), net.index_of(true_seg[rows][wrong].astype(np.int64))
+    g = SegmentGraph.from_network(net)
+    u, v = np.asarray(net.u), np.asarray(net.v)
+    near = g.is_successor(o, t) | g.is_successor(t, o) | ((u[o] == v[t]) & (v[o] == u[t]))
+    near_pct = 100.0 * float(near.mean()) if len(near) else math.nan
 
     # routes: cleaned trip -> simulated trip
     src_of = dict(
@@ -197,6 +207,7 @@ def matching_accuracy(
         "fixes_matched": summary["matched"],
         "fixes_matched_pct": 100.0 * summary["matched"] / max(summary["points"], 1),
         "fix_segment_accuracy_pct": fix_acc,
+        "wrong_fixes_on_neighbour_pct": near_pct,
         "route_precision_pct": {
             "overall": 100.0 * inter / max(n_m, 1),
             "mean": float(np.mean(prec)) if prec else math.nan,
@@ -641,6 +652,8 @@ def render_report(metrics: dict[str, Any], *, label: Any = None) -> str:
         "|---|---:|",
         f"| fixes matched | {m['fixes_matched_pct']:.1f} % |",
         f"| matched fixes on their true segment (opath) | {m['fix_segment_accuracy_pct']:.1f} % |",
+        f"| of the others: on a neighbour of the true segment (successor, predecessor, "
+        f"other direction) | {m.get('wrong_fixes_on_neighbour_pct', float('nan')):.1f} % |",
         f"| route precision, all trips pooled / per-trip mean / median | "
         f"{m['route_precision_pct']['overall']:.1f} / {m['route_precision_pct']['mean']:.1f} / "
         f"{m['route_precision_pct']['median']:.1f} % |",
