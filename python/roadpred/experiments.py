@@ -587,57 +587,50 @@ def run_experiment(
 
         return cb
 
+    # One loop over (input/output lengths) x (feature dimension) x (model): the grid experiments
+    # vary the first two, the others use the config's single values.
     if config.kind == "lengths":
-        for li in config.grid_l_in:
-            for lo in config.grid_l_out:
-                data_dir = _prepare(config, out, l_in=li, l_out=lo)
-                for model, filters in config.plan():
-                    log(f"{label(model, True)}  L_in {li}, L_out {lo}")
-                    run = train_and_evaluate(
-                        data_dir,
-                        out / f"run_{model}_{li}x{lo}",
-                        model=model,
-                        train_config=tcfg,
-                        model_config=config.model_config(),
-                        filters=filters,
-                        max_test_windows=config.max_test_windows,
-                        on_epoch_end=progress(model),
-                    )
-                    runs.append(run)
-                    rows += run.results
-    elif config.kind == "dimension":
-        data_dir = _prepare(config, out, l_in=config.l_in, l_out=config.l_out)
-        for d in config.dims:
+        shapes = [(li, lo) for li in config.grid_l_in for lo in config.grid_l_out]
+    else:
+        shapes = [(config.l_in, config.l_out)]
+    dims: list[int | None] = list(config.dims) if config.kind == "dimension" else [None]
+    data_dirs: dict[tuple[int, int], Path] = {}
+    for li, lo in shapes:
+        for d in dims:
             for model, filters in config.plan():
-                log(f"{label(model, True)}  M = {d}")
+                if config.kind == "lengths":
+                    name, msg, tag = (
+                        f"run_{model}_{li}x{lo}",
+                        f"{label(model, True)}  L_in {li}, L_out {lo}",
+                        model,
+                    )
+                elif d is not None:
+                    name, msg, tag = (
+                        f"run_{model}_d{d}",
+                        f"{label(model, True)}  M = {d}",
+                        f"{model} M={d}",
+                    )
+                else:
+                    name, msg, tag = f"run_{model}", MODEL_LABELS[model], model
+                if (li, lo) not in data_dirs:
+                    data_dirs[(li, lo)] = _prepare(config, out, l_in=li, l_out=lo)
+                log(msg)
                 run = train_and_evaluate(
-                    data_dir,
-                    out / f"run_{model}_d{d}",
+                    data_dirs[(li, lo)],
+                    out / name,
                     model=model,
                     train_config=tcfg,
-                    model_config=config.model_config(d_model=d, d_ff=4 * d),
+                    model_config=(
+                        config.model_config()
+                        if d is None
+                        else config.model_config(d_model=d, d_ff=4 * d)
+                    ),
                     filters=filters,
                     max_test_windows=config.max_test_windows,
-                    on_epoch_end=progress(f"{model} M={d}"),
+                    on_epoch_end=progress(tag),
                 )
                 runs.append(run)
                 rows += run.results
-    else:
-        data_dir = _prepare(config, out, l_in=config.l_in, l_out=config.l_out)
-        for model, filters in config.plan():
-            log(MODEL_LABELS[model])
-            run = train_and_evaluate(
-                data_dir,
-                out / f"run_{model}",
-                model=model,
-                train_config=tcfg,
-                model_config=config.model_config(),
-                filters=filters,
-                max_test_windows=config.max_test_windows,
-                on_epoch_end=progress(model),
-            )
-            runs.append(run)
-            rows += run.results
 
     split = rows[0]["split"] if rows else config.split
     overlap = rows[0]["overlap_with_train_pct"] if rows else None
