@@ -84,6 +84,10 @@ def test_ablation_experiment_end_to_end(inputs: Path, tmp_path: Path) -> None:
     for row in res["rows"]:
         assert 0.0 <= row["amr"] <= 100.0 and 0.0 <= row["de"] <= 100.0
         assert row["split"] == "random" and row["epochs"] == 1
+        # the seen / unseen-input parts recombine into the whole (an empty part is None)
+        w = row["seen_input_pct"] / 100
+        parts = [(w, row["amr_seen_input"]), (1 - w, row["amr_unseen_input"])]
+        assert sum(f * a for f, a in parts if a is not None) == pytest.approx(row["amr"])
     # the Filter is decoding only: one training, two evaluations with the same training time
     assert res["rows"][0]["train_s"] == res["rows"][1]["train_s"]
     assert res["rows"][1]["connected_pct"] == 100.0

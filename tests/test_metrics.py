@@ -10,6 +10,7 @@ import pytest
 from roadpred.evaluate import (
     amr,
     connected_share,
+    context_breakdown,
     de,
     edit_distances,
     per_position_accuracy,
@@ -70,3 +71,29 @@ def test_connected_share() -> None:
     assert connected_share(pred_bad, src, g) == 0.0
     m = sequence_metrics(pred, pred, src=src, graph=g, topk_first=pred[:, :1])
     assert m["amr"] == 100.0 and m["connected_pct"] == 100.0 and m["n_windows"] == 3
+
+
+def test_context_breakdown_hand_case() -> None:
+    true = [[1, 2], [3, 4], [5, 6]]
+    pred = [[1, 2], [3, 9], [0, 0]]
+    b = context_breakdown(pred, true, [True, False, False])
+    assert b["seen"] == {
+        "n_windows": 1,
+        "share_pct": pytest.approx(100 / 3),
+        "amr": 100.0,
+        "de": 0.0,
+    }
+    assert b["unseen"]["n_windows"] == 2 and b["unseen"]["amr"] == pytest.approx(25.0)
+    assert b["unseen"]["de"] == pytest.approx(75.0)  # edit distances 1 + 2 over 4 positions
+    with pytest.raises(ValueError, match="seen"):
+        context_breakdown(pred, true, [True])
+
+
+def test_rows_in_is_exact_row_membership() -> None:
+    from roadpred.dataset import rows_in
+
+    ref = np.array([[1, 2, 3], [4, 5, 6]])
+    rows = np.array([[1, 2, 3], [3, 2, 1], [4, 5, 6], [4, 5, 7]], dtype=np.int32)
+    assert rows_in(rows, ref).tolist() == [True, False, True, False]
+    assert rows_in(rows, ref[:0]).tolist() == [False] * 4
+    assert rows_in(rows[:0], ref).tolist() == []

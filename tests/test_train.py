@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -125,6 +126,58 @@ def test_markov_counts_and_backoff() -> None:
     assert torch.equal(
         m2.decode_step(None, torch.tensor([[3, 0]]), torch.zeros(1, 0).long()), logp[:1]
     )
+
+
+def test_evaluate_breaks_down_by_seen_input_and_writes_predictions(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from roadpred.dataset import dataset_load
+
+    # every walk driven twice (as taxis repeat routes), so test inputs recur in training
+    net = grid_network(5, 5)
+    walks = random_walks(net, n_trips=8, length=12, seed=3)
+    again = walks.assign(trip_id=walks.trip_id + "b")
+    m = write_matched(pd.concat([walks, again]), tmp_path / "m.parquet")
+    data = tmp_path / "data"
+    dataset_build(m, net, out_dir=data, config=DatasetConfig(l_in=4, l_out=2))
+    n_train = 60
+    train(
+        data,
+        out_dir=tmp_path / "mk",
+        config=_cfg(model="markov", filter=True, max_train_windows=n_train),
+    )
+    preds = tmp_path / "out" / "pred.parquet"
+    out = evaluate_run(tmp_path / "mk", config=EvalConfig(split="test", predictions=str(preds)))
+    ds = dataset_load(data)
+    src, tgt = ds.part("test")
+    # reference: the inputs among the first n_train training windows only (what the model saw)
+    trained = {r.tobytes() for r in ds.part("train")[0][:n_train]}
+    seen_ref = np.array([r.tobytes() in trained for r in src])
+    assert 0 < seen_ref.sum() < len(src)  # both parts present, so the check below means something
+    b = out["by_context"]
+    assert (
+        b["seen"]["n_windows"] == seen_ref.sum() and b["unseen"]["n_windows"] == (~seen_ref).sum()
+    )
+    t = pq.read_table(preds).to_pydict()
+    assert t["window"] == list(range(len(src)))
+    assert t["input_seen_in_training"] == seen_ref.tolist()
+    eid = ds.graph.edge_id
+    assert t["input"] == eid[src].tolist() and t["truth"] == eid[tgt].tolist()
+    pred_ids = np.array(t["prediction"])
+    truth_ids = eid[tgt]
+    assert 100 * (pred_ids == truth_ids).mean() == pytest.approx(out["amr"])
+    hit = (pred_ids == truth_ids).mean(axis=1)
+    assert 100 * hit[seen_ref].mean() == pytest.approx(b["seen"]["amr"])
+    assert 100 * hit[~seen_ref].mean() == pytest.approx(b["unseen"]["amr"])
+    # on its own training windows every input is seen
+    own = evaluate_run(tmp_path / "mk", config=EvalConfig(split="train", max_windows=n_train))
+    assert own["by_context"]["seen"]["share_pct"] == 100.0
+    assert own["by_context"]["unseen"] == {
+        "n_windows": 0,
+        "share_pct": 0.0,
+        "amr": None,
+        "de": None,
+    }
 
 
 def test_markov_run_and_registry_errors(data: Path, tmp_path: Path) -> None:

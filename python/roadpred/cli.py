@@ -395,6 +395,13 @@ def _evaluate(
         f"({res['split_kind']}, {res['n_windows']} windows)  AMR {res['amr']:.2f} %  "
         f"DE {res['de']:.2f} %  connected {res['connected_pct']:.1f} %"
     )
+    for part in ("seen", "unseen"):
+        b = res["by_context"][part]
+        if b["n_windows"]:
+            print(
+                f"  input {part} in training: {b['n_windows']} windows ({b['share_pct']:.1f} %)  "
+                f"AMR {b['amr']:.2f} %  DE {b['de']:.2f} %"
+            )
 
 
 # ---- end ml

@@ -281,10 +281,25 @@ def split_windows(
     return group_code[inverse]
 
 
+def row_keys(rows: npt.NDArray[np.integer]) -> npt.NDArray[np.void]:
+    """One hashable, exactly comparable key per row of a 2-d integer array (bytes of the row)."""
+    r = np.ascontiguousarray(np.asarray(rows).astype(np.int64))
+    return r.view(np.dtype((np.void, r.dtype.itemsize * r.shape[1]))).ravel()
+
+
+def rows_in(
+    rows: npt.NDArray[np.integer], reference: npt.NDArray[np.integer]
+) -> npt.NDArray[np.bool_]:
+    """``[N]`` bool: whether each row of ``rows`` occurs (exactly) as a row of ``reference``."""
+    if len(rows) == 0:
+        return np.zeros(0, bool)
+    ref = set(row_keys(reference).tolist()) if len(reference) else set()
+    return np.fromiter((k in ref for k in row_keys(rows).tolist()), bool, len(rows))
+
+
 def overlap_share(windows: npt.NDArray[np.int64], split: npt.NDArray[np.uint8]) -> dict[str, float]:
     """Share (in %) of val / test windows whose whole sequence also occurs in the training split."""
-    rows = np.ascontiguousarray(windows.astype(np.int64))
-    key = rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
+    key = row_keys(windows)
     train = set(key[split == 0].tolist())
     out = {}
     for code, name in ((1, "val"), (2, "test")):

@@ -607,6 +607,8 @@ def render_report(metrics: dict[str, Any], *, label: Any = None) -> str:
             ("name", "model"),
             ("amr", "AMR %"),
             ("de", "DE %"),
+            ("amr_seen_input", "AMR % input seen"),
+            ("amr_unseen_input", "AMR % input unseen"),
             ("connected_pct", "connected %"),
             ("epochs", "epochs"),
             ("best_epoch", "best epoch"),
@@ -632,7 +634,9 @@ def render_report(metrics: dict[str, Any], *, label: Any = None) -> str:
         f"Test windows: {d['sizes']['test']:,} (train {d['sizes']['train']:,}, val "
         f"{d['sizes']['val']:,}) from {d['n_trips']} matched trips. Split **{d['split']}**: "
         f"test windows whose whole sequence also occurs in training **{ov['test']:.1f} %** "
-        f"(under the paper's random split it would be {rnd:.1f} %). "
+        f"(under the paper's random split it would be {rnd:.1f} %); test windows whose input "
+        f"sequence occurs in training {rows[0]['seen_input_pct']:.1f} % ('input seen' / 'unseen': "
+        "the AMR of each part; the unseen part is where models generalise or not). "
         f"Best: {best['name']} (AMR {best['amr']:.2f} %). AMR and DE as the paper's IV-C, in %; "
         "'connected' = share of predictions that are connected paths continuing the input; "
         "'+Filter' / STATVTPred = decoded with the connectivity Filter, "

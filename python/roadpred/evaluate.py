@@ -5,8 +5,11 @@
   distance between predicted and true segment sequences (rapidfuzz, on integer sequences).
 
 Both in percent, as the paper reports them. Also: per-position accuracy, top-k accuracy of the
-first output step, and the share of predicted sequences that are connected paths (each segment a
-successor of the one before, the first of the last input segment).
+first output step, the share of predicted sequences that are connected paths (each segment a
+successor of the one before, the first of the last input segment), and AMR / DE apart for the
+windows whose input sequence the model saw in training and those it did not
+(:func:`context_breakdown`): on dense taxi data most test inputs recur verbatim in training, where a
+lookup table (the Markov chain) is hard to beat, so the unseen part is where models differ.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from rapidfuzz import process
 from rapidfuzz.distance import Levenshtein
 
 from roadpred._errors import ConfigError
-from roadpred._io import write_json
+from roadpred._io import atomic_path, write_json
 from roadpred.config import check, option
+from roadpred.dataset import rows_in
 from roadpred.segment_graph import SegmentGraph
 
 # torch is imported where it is used: the metrics and EvalConfig stay light for the CLI
@@ -117,6 +121,60 @@ def sequence_metrics(
     return out
 
 
+def context_breakdown(
+    pred: npt.ArrayLike, true: npt.ArrayLike, seen: npt.ArrayLike
+) -> dict[str, dict[str, Any]]:
+    """AMR / DE (%) over the windows whose input was ``seen`` in training and over the rest.
+
+    Returns ``{"seen": {...}, "unseen": {...}}``, each with ``n_windows``, ``share_pct``, ``amr``
+    and ``de`` (``None`` for an empty part).
+    """
+    p, t = _check_shapes(pred, true)
+    mask = np.asarray(seen, dtype=bool)
+    if mask.shape != (len(p),):
+        raise ValueError(f"seen {mask.shape} must be [N] = [{len(p)}]")
+    out = {}
+    for name, part in (("seen", mask), ("unseen", ~mask)):
+        n = int(part.sum())
+        out[name] = {
+            "n_windows": n,
+            "share_pct": 100.0 * n / len(p) if len(p) else None,
+            "amr": amr(p[part], t[part]) if n else None,
+            "de": de(p[part], t[part]) if n else None,
+        }
+    return out
+
+
+def write_predictions(
+    path: str | Path,
+    src: npt.NDArray[np.int64],
+    true: npt.NDArray[np.int64],
+    pred: npt.NDArray[np.int64],
+    seen: npt.NDArray[np.bool_],
+    graph: SegmentGraph,
+) -> None:
+    """One Parquet row per window: ``window`` (its row in the split), ``input``, ``truth``,
+    ``prediction`` (lists of external segment ids), ``input_seen_in_training``; atomic."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    def lists(a: npt.NDArray[np.int64]) -> pa.Array:
+        ids = graph.edge_id[a]
+        return pa.FixedSizeListArray.from_arrays(pa.array(ids.ravel(), pa.int64()), a.shape[1])
+
+    table = pa.table(
+        {
+            "window": pa.array(np.arange(len(src)), pa.int64()),
+            "input": lists(src),
+            "truth": lists(true),
+            "prediction": lists(pred),
+            "input_seen_in_training": pa.array(np.asarray(seen, bool)),
+        }
+    )
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+
+
 def predict(
     model: SequenceModel,
     src: npt.NDArray[np.int64],
@@ -160,6 +218,9 @@ class EvalConfig:
     device: str = option("auto", "auto | cpu | cuda | cuda:N")
     max_windows: int = option(0, "evaluate at most this many windows (0: all), the first ones")
     checkpoint: str = option("best", "best (highest val AMR) | last")
+    predictions: str = option(
+        "", "also write every window's input, truth and prediction to this Parquet file"
+    )
 
     def validate(self) -> None:
         check(self.split in ("train", "val", "test"), "split", self.split, "train | val | test")
@@ -206,6 +267,12 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     )
     seconds = time.perf_counter() - t0
     metrics = sequence_metrics(pred, tgt, src=src, graph=run.dataset.graph, topk_first=top)
+    train_src, _ = run.dataset.part("train")
+    if run.train_config.max_train_windows:  # the windows this model was trained on
+        train_src = train_src[: run.train_config.max_train_windows]
+    seen = rows_in(src, train_src)
+    if config.predictions:
+        write_predictions(config.predictions, src, tgt, pred, seen, run.dataset.graph)
     manifest = run.dataset.manifest
     overlap = manifest.get("overlap_with_train_pct", {}).get(config.split)
     result: dict[str, Any] = {
@@ -218,6 +285,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         "beam": config.beam,
         **{k: v for k, v in metrics.items() if k not in ("amr", "de")},
         "overlap_with_train_pct": None if overlap is None or math.isnan(overlap) else overlap,
+        "by_context": context_breakdown(pred, tgt, seen),
         "l_in": run.dataset.l_in,
         "l_out": run.dataset.l_out,
         "dataset_sizes": run.dataset.sizes(),

@@ -264,6 +264,9 @@ def train_and_evaluate(
                 "eval_split": ev["split"],
                 "test_windows": ev["n_windows"],
                 "overlap_with_train_pct": ev["overlap_with_train_pct"],
+                "seen_input_pct": ev["by_context"]["seen"]["share_pct"],
+                "amr_seen_input": ev["by_context"]["seen"]["amr"],
+                "amr_unseen_input": ev["by_context"]["unseen"]["amr"],
                 "l_in": ev["l_in"],
                 "l_out": ev["l_out"],
                 "d_model": model_config.d_model,
@@ -686,8 +689,15 @@ def _markdown(config: ExperimentConfig, result: dict[str, Any], plots: list[str]
         ]
     else:
         cols = [("label", "method"), ("de", "DE %"), ("amr", "AMR %")]
-    cols += [("connected_pct", "connected %"), ("epochs", "epochs"), ("train_s", "train s")]
+    cols += [
+        ("amr_seen_input", "AMR % input seen"),
+        ("amr_unseen_input", "AMR % input unseen"),
+        ("connected_pct", "connected %"),
+        ("epochs", "epochs"),
+        ("train_s", "train s"),
+    ]
     overlap = result["overlap_with_train_pct"]
+    seen = rows[0]["seen_input_pct"] if rows else None
     lines = [
         f"# Experiment `{config.kind}` ({paper['caption'].split(':')[0]})",
         "",
@@ -698,7 +708,9 @@ def _markdown(config: ExperimentConfig, result: dict[str, Any], plots: list[str]
             else " (disjoint)"
         )
         + f"; test windows whose whole sequence also occurs in training: "
-        f"**{_fmt(overlap)} %**. L_in {config.l_in}, L_out {config.l_out} (unless varied), "
+        f"**{_fmt(overlap)} %**; test windows whose input sequence the model saw in training "
+        f"(the AMR of both parts is in the table): **{_fmt(seen)} %**. "
+        f"L_in {config.l_in}, L_out {config.l_out} (unless varied), "
         f"M {config.d_model}, up to {config.epochs} epochs (patience {config.patience}), "
         f"validation {'with' if config.val_filter else 'without'} the Filter. "
         f"Wall time {result['wall_s']} s.",
