@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from roadpred.evaluate import (
+    adjacent_in,
     amr,
     connected_share,
     context_breakdown,
@@ -97,3 +98,23 @@ def test_rows_in_is_exact_row_membership() -> None:
     assert rows_in(rows, ref).tolist() == [True, False, True, False]
     assert rows_in(rows, ref[:0]).tolist() == [False] * 4
     assert rows_in(rows[:0], ref).tolist() == []
+
+
+def test_context_breakdown_splits_unseen_by_adjacency() -> None:
+    true = [[1, 2], [3, 4], [5, 6], [7, 8]]
+    pred = [[1, 2], [3, 4], [5, 0], [0, 0]]
+    b = context_breakdown(pred, true, [True, False, False, False], [True, True, False, False])
+    assert b["unseen"]["n_windows"] == 3 and b["unseen"]["amr"] == pytest.approx(50.0)
+    assert b["unseen_adjacent"] == {"n_windows": 1, "share_pct": 25.0, "amr": 100.0, "de": 0.0}
+    assert b["unseen_novel"]["n_windows"] == 2 and b["unseen_novel"]["amr"] == pytest.approx(25.0)
+    assert "unseen_adjacent" not in context_breakdown(pred, true, [False] * 4)
+
+
+def test_adjacent_in_hand_case() -> None:
+    # training path 1 2 3 4 5 6 as windows of 2 -> 1: (1 2|3) (2 3|4) (4 5|6)
+    tr_src, tr_tgt = np.array([[1, 2], [2, 3], [4, 5]]), np.array([[3], [4], [6]])
+    src = np.array([[3, 4], [5, 6], [9, 9], [3, 4]])
+    tgt = np.array([[5], [7], [9], [9]])
+    # (3 4|5): one later is (4 5) -> yes; (5 6|7): one earlier would be (4 5|6) -> yes;
+    # (9 9|9): no; (3 4|9): later (4 9) no, earlier (2 3|4) -> yes
+    assert adjacent_in(src, tgt, tr_src, tr_tgt).tolist() == [True, True, False, True]

@@ -169,6 +169,26 @@ def test_evaluate_breaks_down_by_seen_input_and_writes_predictions(tmp_path: Pat
     hit = (pred_ids == truth_ids).mean(axis=1)
     assert 100 * hit[seen_ref].mean() == pytest.approx(b["seen"]["amr"])
     assert 100 * hit[~seen_ref].mean() == pytest.approx(b["unseen"]["amr"])
+    # unseen inputs next to a training window (one segment earlier or later along the path)
+    tr_src, tr_tgt = (a[:n_train] for a in ds.part("train"))
+    tr_in = {tuple(r) for r in tr_src.tolist()}
+    tr_shifted = {
+        tuple(a[1:] + b[:1]) for a, b in zip(tr_src.tolist(), tr_tgt.tolist(), strict=True)
+    }
+    adj_ref = np.array(
+        [
+            tuple(a[1:] + b[:1]) in tr_in or tuple(a) in tr_shifted
+            for a, b in zip(src.tolist(), tgt.tolist(), strict=True)
+        ]
+    )
+    for part, m in (
+        ("unseen_adjacent", ~seen_ref & adj_ref),
+        ("unseen_novel", ~seen_ref & ~adj_ref),
+    ):
+        assert b[part]["n_windows"] == m.sum()
+        if m.any():
+            assert 100 * hit[m].mean() == pytest.approx(b[part]["amr"])
+    assert b["unseen_adjacent"]["n_windows"] > 0
     # on its own training windows every input is seen
     own = evaluate_run(tmp_path / "mk", config=EvalConfig(split="train", max_windows=n_train))
     assert own["by_context"]["seen"]["share_pct"] == 100.0

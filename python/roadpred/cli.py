@@ -395,11 +395,17 @@ def _evaluate(
         f"({res['split_kind']}, {res['n_windows']} windows)  AMR {res['amr']:.2f} %  "
         f"DE {res['de']:.2f} %  connected {res['connected_pct']:.1f} %"
     )
-    for part in ("seen", "unseen"):
+    names = {
+        "seen": "input seen in training",
+        "unseen": "input unseen in training",
+        "unseen_adjacent": "  of which next to a training window",
+        "unseen_novel": "  of which not",
+    }
+    for part, name in names.items():
         b = res["by_context"][part]
         if b["n_windows"]:
             print(
-                f"  input {part} in training: {b['n_windows']} windows ({b['share_pct']:.1f} %)  "
+                f"  {name}: {b['n_windows']} windows ({b['share_pct']:.1f} %)  "
                 f"AMR {b['amr']:.2f} %  DE {b['de']:.2f} %"
             )
 

@@ -122,19 +122,36 @@ def sequence_metrics(
 
 
 def context_breakdown(
-    pred: npt.ArrayLike, true: npt.ArrayLike, seen: npt.ArrayLike
+    pred: npt.ArrayLike,
+    true: npt.ArrayLike,
+    seen: npt.ArrayLike,
+    adjacent: npt.ArrayLike | None = None,
 ) -> dict[str, dict[str, Any]]:
     """AMR / DE (%) over the windows whose input was ``seen`` in training and over the rest.
 
-    Returns ``{"seen": {...}, "unseen": {...}}``, each with ``n_windows``, ``share_pct``, ``amr``
-    and ``de`` (``None`` for an empty part).
+    ``adjacent`` (optional, ``[N]`` bool) marks the windows next to a training window: one that
+    starts one segment earlier or later along the same path (:func:`adjacent_in`). With it the
+    unseen part is split further into ``unseen_adjacent`` and ``unseen_novel``: under a random
+    split over overlapping windows, a model with a long enough context can recognise the trip and
+    recall its continuation from the adjacent training windows, which a disjoint split rules out.
+
+    Returns ``{"seen": {...}, "unseen": {...}[, "unseen_adjacent": ..., "unseen_novel": ...]}``,
+    each with ``n_windows``, ``share_pct`` (of all windows), ``amr`` and ``de`` (``None`` for an
+    empty part).
     """
     p, t = _check_shapes(pred, true)
-    mask = np.asarray(seen, dtype=bool)
-    if mask.shape != (len(p),):
-        raise ValueError(f"seen {mask.shape} must be [N] = [{len(p)}]")
+    masks = {"seen": np.asarray(seen, dtype=bool)}
+    if adjacent is not None:
+        masks["adjacent"] = np.asarray(adjacent, dtype=bool)
+    for name, m in masks.items():
+        if m.shape != (len(p),):
+            raise ValueError(f"{name} {m.shape} must be [N] = [{len(p)}]")
+    parts = {"seen": masks["seen"], "unseen": ~masks["seen"]}
+    if adjacent is not None:
+        parts["unseen_adjacent"] = ~masks["seen"] & masks["adjacent"]
+        parts["unseen_novel"] = ~masks["seen"] & ~masks["adjacent"]
     out = {}
-    for name, part in (("seen", mask), ("unseen", ~mask)):
+    for name, part in parts.items():
         n = int(part.sum())
         out[name] = {
             "n_windows": n,
@@ -143,6 +160,19 @@ def context_breakdown(
             "de": de(p[part], t[part]) if n else None,
         }
     return out
+
+
+def adjacent_in(
+    src: npt.NDArray[np.int64],
+    tgt: npt.NDArray[np.int64],
+    train_src: npt.NDArray[np.int64],
+    train_tgt: npt.NDArray[np.int64],
+) -> npt.NDArray[np.bool_]:
+    """``[N]`` bool: a training window starts one segment later (its input is ``src[1:] +
+    tgt[:1]``) or one segment earlier (its input shifted by one is ``src``) along the same path."""
+    later = rows_in(np.concatenate([src[:, 1:], tgt[:, :1]], axis=1), train_src)
+    earlier = rows_in(src, np.concatenate([train_src[:, 1:], train_tgt[:, :1]], axis=1))
+    return later | earlier
 
 
 def write_predictions(
@@ -267,10 +297,12 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     )
     seconds = time.perf_counter() - t0
     metrics = sequence_metrics(pred, tgt, src=src, graph=run.dataset.graph, topk_first=top)
-    train_src, _ = run.dataset.part("train")
+    train_src, train_tgt = run.dataset.part("train")
     if run.train_config.max_train_windows:  # the windows this model was trained on
         train_src = train_src[: run.train_config.max_train_windows]
+        train_tgt = train_tgt[: run.train_config.max_train_windows]
     seen = rows_in(src, train_src)
+    adjacent = adjacent_in(src, tgt, train_src, train_tgt)
     if config.predictions:
         write_predictions(config.predictions, src, tgt, pred, seen, run.dataset.graph)
     manifest = run.dataset.manifest
@@ -285,7 +317,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         "beam": config.beam,
         **{k: v for k, v in metrics.items() if k not in ("amr", "de")},
         "overlap_with_train_pct": None if overlap is None or math.isnan(overlap) else overlap,
-        "by_context": context_breakdown(pred, tgt, seen),
+        "by_context": context_breakdown(pred, tgt, seen, adjacent),
         "l_in": run.dataset.l_in,
         "l_out": run.dataset.l_out,
         "dataset_sizes": run.dataset.sizes(),
