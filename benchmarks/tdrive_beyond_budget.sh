@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The "what limits STATVTPred against the Markov chain" runs of docs/results.md (T-Drive + Beijing).
 # usage: R=runs/tdrive benchmarks/tdrive_beyond_budget.sh STEP...
-#   STEP = context | lin16 | seeds | full
+#   STEP = context | lin16 | seeds | full | capacity
 #   needs $R/data_trip and $R/data_random (`roadpred dataset build ... --split trip|random`) and,
 #   for `context`, the runs of benchmarks/tdrive_cpu_budget.sh. Every evaluation: Filter on, the
 #   first 10,000 test windows, written to RUN/eval_ctx_on_10k.json (with the seen/unseen-input
@@ -52,6 +52,10 @@ for step in "$@"; do
       done
       $RP train "$R/data_trip" --model transformer "${BUDGET[@]}" --seed 0 -o "$R/full_trip_transformer"
       ev "$R/full_trip_transformer" ;;
-    *) echo "unknown step $step (context | lin16 | seeds | full)" >&2; exit 2 ;;
+    capacity)  # the paper's M = 256 (d_ff 1024), every training window, 2 epochs, trip split
+      $RP train "$R/data_trip" --model statvtpred "${BUDGET[@]}" --epochs 2 --d-model 256 --d-ff 1024 \
+          --seed 0 -o "$R/full_trip_statvtpred_d256"
+      ev "$R/full_trip_statvtpred_d256" ;;
+    *) echo "unknown step $step (context | lin16 | seeds | full | capacity)" >&2; exit 2 ;;
   esac
 done
