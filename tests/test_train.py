@@ -189,6 +189,7 @@ def test_evaluate_breaks_down_by_seen_input_and_writes_predictions(tmp_path: Pat
         if m.any():
             assert 100 * hit[m].mean() == pytest.approx(b[part]["amr"])
     assert b["unseen_adjacent"]["n_windows"] > 0
+    assert t["adjacent_to_training"] == adj_ref.tolist()
     # on its own training windows every input is seen
     own = evaluate_run(tmp_path / "mk", config=EvalConfig(split="train", max_windows=n_train))
     assert own["by_context"]["seen"]["share_pct"] == 100.0

@@ -181,10 +181,12 @@ def write_predictions(
     true: npt.NDArray[np.int64],
     pred: npt.NDArray[np.int64],
     seen: npt.NDArray[np.bool_],
+    adjacent: npt.NDArray[np.bool_],
     graph: SegmentGraph,
 ) -> None:
     """One Parquet row per window: ``window`` (its row in the split), ``input``, ``truth``,
-    ``prediction`` (lists of external segment ids), ``input_seen_in_training``; atomic."""
+    ``prediction`` (lists of external segment ids), ``input_seen_in_training`` and
+    ``adjacent_to_training`` (:func:`adjacent_in`); written atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -199,6 +201,7 @@ def write_predictions(
             "truth": lists(true),
             "prediction": lists(pred),
             "input_seen_in_training": pa.array(np.asarray(seen, bool)),
+            "adjacent_to_training": pa.array(np.asarray(adjacent, bool)),
         }
     )
     with atomic_path(path) as tmp:
@@ -304,7 +307,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     seen = rows_in(src, train_src)
     adjacent = adjacent_in(src, tgt, train_src, train_tgt)
     if config.predictions:
-        write_predictions(config.predictions, src, tgt, pred, seen, run.dataset.graph)
+        write_predictions(config.predictions, src, tgt, pred, seen, adjacent, run.dataset.graph)
     manifest = run.dataset.manifest
     overlap = manifest.get("overlap_with_train_pct", {}).get(config.split)
     result: dict[str, Any] = {

@@ -679,7 +679,13 @@ def _markdown(config: ExperimentConfig, result: dict[str, Any], plots: list[str]
     paper = result["paper"]
     cols: list[tuple[str, str]]
     if config.kind == "lengths":
-        cols = [("l_in", "L_in"), ("l_out", "L_out"), ("de", "DE %"), ("amr", "AMR %")]
+        cols = [
+            ("l_in", "L_in"),
+            ("l_out", "L_out"),
+            ("de", "DE %"),
+            ("amr", "AMR %"),
+            ("seen_input_pct", "test inputs seen in training %"),
+        ]
     elif config.kind == "dimension":
         cols = [
             ("d_model", "M"),
@@ -709,7 +715,9 @@ def _markdown(config: ExperimentConfig, result: dict[str, Any], plots: list[str]
         )
         + f"; test windows whose whole sequence also occurs in training: "
         f"**{_fmt(overlap)} %**; test windows whose input sequence the model saw in training "
-        f"(the AMR of both parts is in the table): **{_fmt(seen)} %**. "
+        f"(the AMR of both parts is in the table): **{_fmt(seen)} %**"
+        + (" (for the first row; every row in the table)" if config.kind == "lengths" else "")
+        + ". "
         f"L_in {config.l_in}, L_out {config.l_out} (unless varied), "
         f"M {config.d_model}, up to {config.epochs} epochs (patience {config.patience}), "
         f"validation {'with' if config.val_filter else 'without'} the Filter. "
