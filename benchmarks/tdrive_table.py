@@ -4,14 +4,14 @@ paper's random split and on the trip-disjoint split, AMR and DE (paper IV-C, %).
 Input: matched paths (the matcher's Parquet: ``trip_id``, ``cpath``[, ``vehicle_id``]) and the
 network directory they were matched on. For T-Drive (``../shared/data``), the sequence is::
 
-    roadpred network build <Beijing edges> -o runs/beijing           # network layer
-    roadpred gps clean <T-Drive txt> -o runs/trips.parquet           # GPS branch
-    roadpred match runs/trips.parquet --network runs/beijing/network -o runs/matched.parquet
+    roadpred network build <Beijing edges> -o runs/beijing           # (docs/results.md: options)
+    roadpred gps import <T-Drive .tar.gz> -o runs/raw.parquet
+    roadpred gps clean runs/raw.parquet -o runs/trips.parquet --bbox tdrive
+    roadpred match runs/beijing runs/trips.parquet -o runs/matched.parquet --delta-m 5000
     nice .venv/bin/python benchmarks/tdrive_table.py runs/matched.parquet \\
-        --network runs/beijing/network -o runs/table --epochs 40
+        --network runs/beijing -o runs/table --epochs 40
 
-(the ``gps`` and ``match`` commands come from the other branches; their exact options may
-differ). Without ``matched`` paths at hand, ``--demo`` runs the same table on random walks over
+Without ``matched`` paths at hand, ``--demo`` runs the same table on random walks over
 the built-in Helsinki network, which only shows that the pipeline works (random walks are not
 predictable beyond the network's structure).
 
@@ -63,9 +63,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from roadpred.dataset import DatasetConfig, dataset_build, load_network_graph
-    from roadpred.evaluate import EvalConfig, evaluate_run
+    from roadpred.experiments import train_and_evaluate
     from roadpred.models.config import ModelConfig
-    from roadpred.train import TrainConfig, train
+    from roadpred.train import TrainConfig
 
     args.out.mkdir(parents=True, exist_ok=True)
     if args.demo:
@@ -92,29 +92,17 @@ def main() -> None:
                 threads=args.threads,
                 device=args.device,
             )
-            if (run / "last.pt").exists():
-                res = train(
-                    data_dir,
-                    out_dir=run,
-                    config=cfg,
-                    resume=True,
-                    model_config=ModelConfig(d_model=args.d_model),
-                )
-            else:
-                res = train(
-                    data_dir,
-                    out_dir=run,
-                    config=cfg,
-                    model_config=ModelConfig(d_model=args.d_model),
-                )
-            wall = sum(float(h["seconds"]) for h in res.history)  # a resumed run counts whole
-            for f in ("off", "on"):
-                ev = evaluate_run(
-                    run,
-                    config=EvalConfig(
-                        filter=f, max_windows=args.max_test_windows, device=args.device
-                    ),
-                )
+            # train once (resumed if the run exists), evaluate without and with the Filter
+            mrun = train_and_evaluate(
+                data_dir,
+                run,
+                model=model,
+                train_config=cfg,
+                model_config=ModelConfig(d_model=args.d_model),
+                filters=(False, True),
+                max_test_windows=args.max_test_windows,
+            )
+            for ev in mrun.results:
                 rows.append(
                     {
                         "split": split,
@@ -123,13 +111,13 @@ def main() -> None:
                         "amr": ev["amr"],
                         "de": ev["de"],
                         "connected_pct": ev["connected_pct"],
-                        "test_windows": ev["n_windows"],
+                        "test_windows": ev["test_windows"],
                         "train_windows": ds.sizes()["train"]
                         if not args.max_train_windows
                         else min(args.max_train_windows, ds.sizes()["train"]),
-                        "epochs": len(res.history),
-                        "best_epoch": res.best_epoch,
-                        "train_wall_s": round(wall, 1),
+                        "epochs": ev["epochs"],
+                        "best_epoch": ev["best_epoch"],
+                        "train_wall_s": round(ev["train_s"], 1),
                         "test_overlap_pct": ds.manifest["overlap_with_train_pct"]["test"],
                     }
                 )
