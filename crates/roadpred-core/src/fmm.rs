@@ -690,6 +690,11 @@ mod tests {
         Fix { g, idx, ub }
     }
 
+    /// A trajectory without timestamps.
+    fn xy<'a>(x: &'a [f64], y: &'a [f64]) -> Trajectory<'a> {
+        Trajectory { x, y, t: None }
+    }
+
     fn cfg() -> MatchConfig {
         MatchConfig {
             k: 4,
@@ -744,14 +749,7 @@ mod tests {
         let x: Vec<f64> = (0..10).map(|i| 15.0 + 35.0 * i as f64).collect();
         let y = vec![103.0; 10];
         let mut ws = Workspace::default();
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         assert_eq!(r.pieces.len(), 1);
         let want: Vec<u32> = (8..12).map(|a| edge(&f.g, a, a + 1)).collect();
         assert_eq!(r.pieces[0].cpath, want);
@@ -767,14 +765,7 @@ mod tests {
         let x = [50.0, 100.0 + 2.0, 103.0];
         let y = [2.0, 150.0, 250.0];
         let mut ws = Workspace::default();
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         let want = vec![
             edge(&f.g, 0, 1),
             edge(&f.g, 1, 9),
@@ -819,25 +810,8 @@ mod tests {
         assert_eq!(r.pieces[0].points, vec![0, 2, 4]);
         assert_connected(&f.g, &r);
         // Empty, one point, mismatched lengths: no panic.
-        assert!(m
-            .match_one(
-                Trajectory {
-                    x: &[],
-                    y: &[],
-                    t: None
-                },
-                &mut ws
-            )
-            .pieces
-            .is_empty());
-        let r = m.match_one(
-            Trajectory {
-                x: &[20.0],
-                y: &[1.0],
-                t: None,
-            },
-            &mut ws,
-        );
+        assert!(m.match_one(xy(&[], &[]), &mut ws).pieces.is_empty());
+        let r = m.match_one(xy(&[20.0], &[1.0]), &mut ws);
         assert_eq!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
         let r = m.match_one(
             Trajectory {
@@ -857,14 +831,7 @@ mod tests {
         let y = [1.0, 1.0, 1.0, 1.0];
         let mut ws = Workspace::default();
         let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         assert_eq!(r.pieces.len(), 2);
         assert_eq!(r.pieces[0].end, PieceEnd::Unreachable);
         assert_eq!(r.pieces[0].points, vec![0, 1]);
@@ -876,14 +843,7 @@ mod tests {
             ..cfg()
         };
         let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         assert_eq!(r.pieces.len(), 1);
         let want: Vec<u32> = (0..7).map(|a| edge(&f.g, a, a + 1)).collect();
         assert_eq!(r.pieces[0].cpath, want);
@@ -912,14 +872,7 @@ mod tests {
         );
         assert_eq!(r.pieces.len(), 2);
         assert_eq!(r.pieces[0].end, PieceEnd::TooFast);
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         assert_eq!(r.pieces.len(), 1);
     }
 
@@ -934,24 +887,10 @@ mod tests {
         };
         let m = Matcher::new(&f.g, &f.idx, &f.ub, tol).unwrap();
         let mut ws = Workspace::default();
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         assert_eq!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
         let m = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
-        let r = m.match_one(
-            Trajectory {
-                x: &x,
-                y: &y,
-                t: None,
-            },
-            &mut ws,
-        );
+        let r = m.match_one(xy(&x, &y), &mut ws);
         assert_ne!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
         assert_connected(&f.g, &r);
     }
