@@ -26,7 +26,8 @@ CHILD = r"""
 import json, resource, sys, time
 from pathlib import Path
 import pandas as pd, pyarrow
-from roadpred.gps import CleanConfig, ImportConfig, gps_clean, gps_import
+from roadpred.cleaning import CleanConfig, gps_clean
+from roadpred.readers import ImportConfig, gps_import
 what, arg, out = sys.argv[1:4]
 t = time.perf_counter()
 points = 0

@@ -24,11 +24,11 @@ from roadpred.matching import (
     build_ubodt,
     load_ubodt,
     match_trips,
-    read_trips,
     save_ubodt,
     ubodt_cached,
 )
 from roadpred.network import RoadNetwork
+from roadpred.trips import read_trips
 from tests._matchnet import SHARED, lattice, toy_network
 
 TOY = SHARED / "fmm_example_data" / "toy_network"

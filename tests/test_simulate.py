@@ -13,7 +13,7 @@ import pytest
 import shapely
 
 from roadpred._errors import ConfigError
-from roadpred.gps import CleanConfig, clean_trips
+from roadpred.cleaning import CleanConfig, clean_trips
 from roadpred.simulate import (
     SimConfig,
     _Graph,

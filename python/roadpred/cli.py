@@ -187,8 +187,9 @@ def _match(
     config: MatchConfig | None = None,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
-    from roadpred.matching import match_trips, read_trips
+    from roadpred.matching import match_trips
     from roadpred.network import network_load
+    from roadpred.trips import read_trips
 
     assert config is not None  # filled in by cli_options
     net = network_load(network_dir)
@@ -223,7 +224,8 @@ def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
     Console().print(table)
 
 
-from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+from roadpred.cleaning import CleanConfig  # noqa: E402
+from roadpred.readers import ImportConfig  # noqa: E402
 
 
 @gps_app.command("import")
@@ -234,7 +236,7 @@ def gps_import_cmd(
     config: ImportConfig,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
-    from roadpred.gps import gps_import
+    from roadpred.readers import gps_import
 
     r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
@@ -258,7 +260,7 @@ def gps_clean_cmd(
     config: CleanConfig,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
-    from roadpred.gps import gps_clean
+    from roadpred.cleaning import gps_clean
 
     report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]

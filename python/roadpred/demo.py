@@ -6,7 +6,7 @@ On a fresh machine, with nothing but the installed wheels, it runs the whole pip
    (:func:`roadpred.network.default_network`);
 2. simulate a taxi fleet on it (:func:`roadpred.simulate.simulate`: noisy GPS, outliers,
    dropouts, duplicates, and the true segment path of every trip);
-3. clean the fixes into trips (:func:`roadpred.gps.clean_trips`);
+3. clean the fixes into trips (:func:`roadpred.cleaning.clean_trips`);
 4. map-match them (:func:`roadpred.matching.match_trips`, the Rust FMM) and score the matching
    against the simulator's truth: per fix (``opath`` = true segment) and per trip (route
    precision / recall of the ``cpath`` segments against the true path);
@@ -121,7 +121,7 @@ def _net_stage(out: Path) -> RoadNetwork:
 def _clean_stage(sim_dir: Path, out: Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     import pandas as pd
 
-    from roadpred.gps import clean_trips
+    from roadpred.cleaning import clean_trips
 
     path, rep_path = out / "trips_clean.parquet", out / "clean_report.json"
     if path.exists() and rep_path.exists() and path.stat().st_mtime >= sim_dir.stat().st_mtime:

@@ -2,8 +2,8 @@
 
 The algorithm runs in the Rust core (``roadpred._core``): candidates from an R-tree, network
 distances from an upper-bounded origin-destination table (UBODT), an HMM solved by Viterbi.
-This module is its Python front: the typed :class:`MatchConfig`, the UBODT cache, trip readers
-(Parquet, CSV, FMM's ``id;x;y;timestamp`` point file), :func:`match_trips` and the Parquet
+This module is its Python front: the typed :class:`MatchConfig`, the UBODT cache,
+:func:`match_trips` (trips files are read by :func:`roadpred.trips.read_trips`) and the Parquet
 output with one row per matched piece.
 """
 
@@ -23,7 +23,9 @@ import numpy.typing as npt
 from roadpred import _core
 from roadpred._errors import MatchError
 from roadpred._io import atomic_path
+from roadpred._tables import find_column
 from roadpred.config import check, option
+from roadpred.trips import TRIP_ID_NAMES
 
 if TYPE_CHECKING:  # pandas and pyarrow are imported where used: the CLI starts faster
     import pandas as pd
@@ -40,7 +42,6 @@ __all__ = [
     "build_ubodt",
     "load_ubodt",
     "match_trips",
-    "read_trips",
     "save_ubodt",
     "ubodt_cached",
 ]
@@ -193,55 +194,7 @@ def ubodt_cached(
 
 # ---------------------------------------------------------------------------------------- trips
 
-_ID_COLS = ("trip_id", "id", "traj_id", "tid", "trajectory_id")
 _T_COLS = ("t", "time", "timestamp", "datetime", "ts")
-
-
-def _pick(df: pd.DataFrame, names: tuple[str, ...]) -> str | None:
-    lower = {str(c).lower(): c for c in df.columns}
-    for n in names:
-        if n in lower:
-            return str(lower[n])
-    return None
-
-
-def read_trips(path: str | Path) -> pd.DataFrame:
-    """Read a trips file: Parquet, CSV (``,`` or ``;``), or FMM's point/trajectory files.
-
-    Columns are found by name: trip id (``trip_id``/``id``), ``lon``/``lat`` or ``x``/``y``,
-    time (``t``/``time``/``timestamp``, optional), or a WKT ``geom`` column of LineStrings (FMM's
-    ``trips.csv``: one row per trip, one point per vertex).
-    """
-    import pandas as pd
-    import pyarrow as pa
-
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"trips file {path} does not exist")
-    suffix = path.suffix.lower()
-    try:
-        if suffix in (".parquet", ".pq"):
-            df = pd.read_parquet(path)
-        else:
-            with path.open() as f:
-                header = f.readline()
-            sep = ";" if header.count(";") > header.count(",") else ","
-            df = pd.read_csv(path, sep=sep)
-    except (OSError, ValueError, pa.ArrowException) as e:
-        raise MatchError(f"{path}: cannot read the trips table ({e})") from e
-    geom = _pick(df, ("geom", "geometry", "wkt"))
-    if geom is not None and _pick(df, ("x", "lon", "longitude")) is None:
-        import shapely
-
-        idc = _pick(df, _ID_COLS)
-        try:
-            lines = shapely.from_wkt(df[geom].to_numpy(dtype=object))
-        except shapely.errors.ShapelyError as e:
-            raise MatchError(f"{path}: column {geom!r} holds invalid WKT ({e})") from e
-        xy, owner = shapely.get_coordinates(lines, return_index=True)
-        ids = df[idc].to_numpy()[owner] if idc else owner
-        return pd.DataFrame({"trip_id": ids, "x": xy[:, 0], "y": xy[:, 1]})
-    return df
 
 
 def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
@@ -270,13 +223,16 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
     import pandas as pd
 
     df = trips if isinstance(trips, pd.DataFrame) else pd.DataFrame(dict(trips))
-    idc = _pick(df, _ID_COLS)
+    idc = find_column(df.columns, TRIP_ID_NAMES)
     if idc is None:
         raise MatchError(
-            f"trips need a trip id column ({'/'.join(_ID_COLS)}); got {list(df.columns)}"
+            f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {list(df.columns)}"
         )
-    lon, lat = _pick(df, ("lon", "longitude", "lng")), _pick(df, ("lat", "latitude"))
-    xc, yc = _pick(df, ("x",)), _pick(df, ("y",))
+    lon, lat = (
+        find_column(df.columns, ("lon", "longitude", "lng")),
+        find_column(df.columns, ("lat", "latitude")),
+    )
+    xc, yc = find_column(df.columns, ("x",)), find_column(df.columns, ("y",))
     if lon and lat:
         if net.planar:
             raise MatchError("trips have lon/lat columns but the network is planar; name them x, y")
@@ -300,7 +256,7 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
         raise MatchError(f"trips need lon/lat or x/y columns; got {list(df.columns)}")
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
-    tc = _pick(df, _T_COLS)
+    tc = find_column(df.columns, _T_COLS)
     t = _seconds(df[tc]) if tc else None
     ids = df[idc].to_numpy()
     # Group points by trip in order of first appearance, keeping each trip's own point order.
@@ -308,7 +264,7 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
     order = np.argsort(codes, kind="stable")
     counts = np.bincount(codes, minlength=len(uniq))
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint64)
-    vc = _pick(df, ("vehicle_id",))
+    vc = find_column(df.columns, ("vehicle_id",))
     vehicle_ids = None
     if vc is not None and len(order):
         # One vehicle per trip (the first fix's), carried to the output for vehicle-wise splits.

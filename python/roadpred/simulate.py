@@ -12,7 +12,7 @@ of every trip are written beside the GPS so the pipeline can be scored end to en
 
 Output directory (written atomically by :func:`simulate`):
 
-- ``trips.parquet``: the trips schema of :mod:`roadpred.gps` (``trip_id, vehicle_id, t, lon,
+- ``trips.parquet``: the trips schema of :mod:`roadpred.trips` (``trip_id, vehicle_id, t, lon,
   lat``), one trip per period of continuous driving.
 - ``truth.parquet``: one row per trip: ``trip_id, vehicle_id, path`` (list of external segment
   ids, consecutive ones are successors in the network), and per fix, aligned with the trip's
@@ -39,8 +39,8 @@ from roadpred._errors import ConfigError, NetworkError
 from roadpred._io import atomic_path, write_json
 from roadpred._lazy import LazyModule
 from roadpred.config import check, option
-from roadpred.gps import trips_schema
 from roadpred.network import RoadNetwork
+from roadpred.trips import trips_schema
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -548,7 +548,7 @@ def attach_truth(trips: pd.DataFrame, fixes: pd.DataFrame) -> pd.DataFrame:
     ----------
     trips
         Fixes of the simulation, raw (``trip_id``) or cleaned (``source_trip_id`` names the
-        simulated trip, as :func:`roadpred.gps.clean_trips` writes it).
+        simulated trip, as :func:`roadpred.cleaning.clean_trips` writes it).
     fixes
         Per-fix truth, as the second table of :func:`read_truth` (or ``SimResult.fixes``).
 

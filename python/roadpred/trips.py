@@ -1,0 +1,122 @@
+"""The trips table: its schema, and the one reader of trips files that matching and cleaning use.
+
+A trips table holds GPS fixes, one row per fix, written by ``roadpred gps import`` (readers),
+``roadpred gps clean`` (cleaning) and ``roadpred simulate``:
+
+==========  ============================  ==================================================
+column      type                          meaning
+==========  ============================  ==================================================
+trip_id     int64                         trip (after import: one per vehicle, or per source
+                                          trip where the format has trips; after cleaning:
+                                          one per cleaned trip, dense 0..n-1)
+vehicle_id  string                        vehicle / taxi / driver id as in the source
+t           timestamp[ms, tz=UTC]         fix time in UTC (naive source times are local to
+                                          ``ImportConfig.tz`` and converted)
+lon, lat    float64                       WGS-84 degrees (GCJ-02 converted with ``gcj02``)
+occupied    int8 (only where the source   taxi occupied flag (Chengdu, DeepTTE, or a mapped
+            has it)                       CSV column)
+==========  ============================  ==================================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pyarrow as pa
+
+from roadpred._errors import GPSError
+from roadpred._tables import find_column, sniff_separator
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = ["TRIPS_COLUMNS", "TRIP_ID_NAMES", "read_trips", "report_path", "trips_schema"]
+
+#: The columns every trips table has (``occupied`` is optional).
+TRIPS_COLUMNS = ("trip_id", "vehicle_id", "t", "lon", "lat")
+
+#: Names a trip id column goes by in other tools' files, in order of preference.
+TRIP_ID_NAMES = ("trip_id", "id", "traj_id", "tid", "trajectory_id")
+
+# ``t`` as int64 milliseconds: the value of a missing time.
+NAT_MS = np.iinfo(np.int64).min
+
+
+def trips_schema(*, occupied: bool = False) -> pa.Schema:
+    """The Arrow schema of a trips table (see the module docstring)."""
+    fields = [
+        pa.field("trip_id", pa.int64(), nullable=False),
+        pa.field("vehicle_id", pa.string(), nullable=False),
+        pa.field("t", pa.timestamp("ms", tz="UTC"), nullable=False),
+        pa.field("lon", pa.float64()),
+        pa.field("lat", pa.float64()),
+    ]
+    if occupied:
+        fields.append(pa.field("occupied", pa.int8()))
+    return pa.schema(fields)
+
+
+def read_trips(path: str | Path, *, require: Sequence[str] = ()) -> pd.DataFrame:
+    """Read a file of GPS fixes into a DataFrame, with its columns as stored.
+
+    Parameters
+    ----------
+    path
+        Parquet (``.parquet``/``.pq``), or delimited text with the separator sniffed from the
+        header line (``,``, ``;``, tab or ``|``). FMM's trajectory CSV, one row per trip with a
+        WKT ``geom`` column of LineStrings and no coordinate columns, comes back as one row per
+        vertex with columns ``trip_id, x, y``.
+    require
+        Columns that must be present, e.g. :data:`TRIPS_COLUMNS` for a table written by
+        ``roadpred gps import``. Without it the caller finds its columns by name, as
+        :func:`roadpred.matching.match_trips` does.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``path`` does not exist.
+    GPSError
+        The file cannot be read, holds invalid WKT, or lacks a ``require``d column.
+    """
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"trips file {path} does not exist")
+    try:
+        if path.suffix.lower() in (".parquet", ".pq"):
+            df = pq.read_table(path).to_pandas()
+        else:
+            df = pd.read_csv(path, sep=sniff_separator(path))
+    except (OSError, ValueError, pa.ArrowException) as e:
+        raise GPSError(f"{path}: cannot read the trips table ({e})") from e
+    geom = find_column(df.columns, ("geom", "geometry", "wkt"))
+    if geom is not None and find_column(df.columns, ("x", "lon", "longitude")) is None:
+        import shapely
+
+        idc = find_column(df.columns, TRIP_ID_NAMES)
+        try:
+            lines = shapely.from_wkt(df[geom].to_numpy(dtype=object))
+        except shapely.errors.ShapelyError as e:
+            raise GPSError(f"{path}: column {geom!r} holds invalid WKT ({e})") from e
+        xy, owner = shapely.get_coordinates(lines, return_index=True)
+        ids = df[idc].to_numpy()[owner] if idc else owner
+        df = pd.DataFrame({"trip_id": ids, "x": xy[:, 0], "y": xy[:, 1]})
+    missing = [c for c in require if c not in df.columns]
+    if missing:
+        raise GPSError(
+            f"{path} is not a trips table: columns {missing} are missing "
+            f"(have {list(df.columns)}); make one with `roadpred gps import`"
+        )
+    return df
+
+
+def report_path(out: str | Path) -> Path:
+    """Where the JSON report of a stage that wrote the trips table ``out`` goes:
+    ``trips.parquet`` -> ``trips.report.json``."""
+    out = Path(out)
+    return out.with_name(out.name.removesuffix(".parquet") + ".report.json")
