@@ -10,9 +10,7 @@ saves / loads networks.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import gzip
 import hashlib
 import json
 import math
@@ -30,6 +28,7 @@ import pyarrow.parquet as pq
 from roadpred import _core
 from roadpred._errors import NetworkError
 from roadpred._io import atomic_path, read_json, write_json
+from roadpred._tables import find_column, sniff_separator
 from roadpred.config import check, option
 
 __all__ = [
@@ -881,16 +880,6 @@ def _detect_format(path: Path) -> str:
     )
 
 
-def _sniff_sep(path: Path) -> str:
-    opener = gzip.open if path.suffix == ".gz" else open
-    with opener(path, "rt", encoding="utf-8", errors="replace") as f:
-        head = f.readline()
-    try:
-        return csv.Sniffer().sniff(head, delimiters=",;\t|").delimiter
-    except csv.Error:
-        return ","
-
-
 def _read_table(path: Path, cfg: TableConfig) -> tuple[Any, str | None]:
     """Read the table as a (Geo)DataFrame plus the CRS it declares (None if none)."""
     import pandas as pd
@@ -898,7 +887,7 @@ def _read_table(path: Path, cfg: TableConfig) -> tuple[Any, str | None]:
     fmt = cfg.format or _detect_format(path)
     if fmt == "csv":
         try:
-            df = pd.read_csv(path, sep=cfg.sep or _sniff_sep(path), low_memory=False)
+            df = pd.read_csv(path, sep=cfg.sep or sniff_separator(path), low_memory=False)
         except (OSError, ValueError, UnicodeDecodeError) as e:
             raise NetworkError(f"{path}: cannot read CSV ({e})") from e
         return df, None
@@ -931,11 +920,7 @@ def _column(df: Any, name: str | None, auto: Sequence[str], path: Path, what: st
                 f"{path}: no column {name!r} for the {what}; columns are {list(df.columns)}"
             )
         return name
-    lower = {str(c).lower(): c for c in df.columns}
-    for a in auto:
-        if a in lower:
-            return str(lower[a])
-    return None
+    return find_column(df.columns, auto)
 
 
 def _int_column(df: Any, col: str, path: Path, what: str) -> Int64:

@@ -43,6 +43,7 @@ from roadpred._errors import GPSError
 from roadpred._geo import gcj02_to_wgs84
 from roadpred._io import atomic_path, write_json
 from roadpred._lazy import LazyModule
+from roadpred._tables import find_column
 from roadpred.config import check, option
 from roadpred.trips import NAT_MS, report_path, trips_schema
 
@@ -489,9 +490,9 @@ def _layout_from_header(fmt: str, fields: list[str], cfg: ImportConfig, source: 
         return base
     if fmt == "chengdu":
         for role, names in _SYNONYMS.items():
-            for i, f in enumerate(low):
-                if f in names and role not in roles:
-                    roles[role] = i
+            col = find_column(fields, names)
+            if col is not None:
+                roles[role] = fields.index(col)
         missing = [r for r in ("id", "lat", "lon", "time") if r not in roles]
         if missing:
             raise GPSError(
