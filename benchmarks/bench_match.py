@@ -33,7 +33,13 @@ import numpy as np
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 STOCKHOLM = SHARED / "fmm_example_data" / "stockholm_web_demo_epsg3006" / "edges.shp"
-PARAMS = {"k": 8, "radius": 300.0, "gps_error": 50.0, "delta": 3000.0, "reverse_tolerance": 0.0}
+PARAMS = {
+    "k": 8,
+    "radius_m": 300.0,
+    "gps_error_m": 50.0,
+    "delta_m": 3000.0,
+    "reverse_tolerance_m": 0.0,
+}
 
 
 def rss_mb() -> float:
@@ -141,7 +147,7 @@ def run_roadpred(d: dict[str, np.ndarray], threads: int, repeat: int) -> dict[st
         int(d["n_nodes"]), d["u_idx"], d["v_idx"], d["length_m"], d["geom_offsets"], d["xy"]
     )
     t0 = time.perf_counter()
-    ub = _core.Ubodt.build(net, delta=PARAMS["delta"], fingerprint="bench", threads=threads)
+    ub = _core.Ubodt.build(net, delta_m=PARAMS["delta_m"], fingerprint="bench", threads=threads)
     t_ubodt = time.perf_counter() - t0
     t_match = cpu_match = float("inf")
     for _ in range(repeat):
@@ -153,10 +159,13 @@ def run_roadpred(d: dict[str, np.ndarray], threads: int, repeat: int) -> dict[st
             d["y"],
             d["offsets"],
             k=PARAMS["k"],
-            radius=PARAMS["radius"],
-            gps_error=PARAMS["gps_error"],
-            reverse_tolerance=PARAMS["reverse_tolerance"],
+            radius_m=PARAMS["radius_m"],
+            gps_error_m=PARAMS["gps_error_m"],
+            reverse_tolerance_m=PARAMS["reverse_tolerance_m"],
+            max_speed_mps=0.0,
+            fallback_delta_m=0.0,
             threads=threads,
+            chunk=4096,
         )
         t_match = min(t_match, time.perf_counter() - t0)
         cpu_match = min(cpu_match, time.process_time() - c0)
@@ -194,7 +203,7 @@ def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path, repeat: int)
     matcher = fastmm.FastMapMatch(
         net,
         fastmm.TransitionMode.SHORTEST,
-        max_distance_between_candidates=PARAMS["delta"],
+        max_distance_between_candidates=PARAMS["delta_m"],
         cache_dir=str(cache),
     )
     t_ubodt = time.perf_counter() - t0
@@ -217,9 +226,9 @@ def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path, repeat: int)
         res = matcher.match(
             tr,
             max_candidates=PARAMS["k"],
-            candidate_search_radius=PARAMS["radius"],
-            gps_error=PARAMS["gps_error"],
-            reverse_tolerance=PARAMS["reverse_tolerance"],
+            candidate_search_radius=PARAMS["radius_m"],
+            gps_error=PARAMS["gps_error_m"],
+            reverse_tolerance=PARAMS["reverse_tolerance_m"],
         )
         out: list[int] = []
         for sub in res.subtrajectories:

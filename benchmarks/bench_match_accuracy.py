@@ -141,7 +141,7 @@ def _fastmm_arcs(
         max_candidates=cfg.k,
         candidate_search_radius=cfg.radius_m,
         gps_error=cfg.gps_error_m,
-        reverse_tolerance=cfg.reverse_tolerance,
+        reverse_tolerance=cfg.reverse_tolerance_m,
     )
     matched: set[int] = set()
     for sub in res.subtrajectories:
@@ -282,7 +282,7 @@ def run_kubicka(args: argparse.Namespace) -> None:
         r: MatchConfig(
             **base,
             delta_m=1000.0 if r == 1 else 3000.0,
-            reverse_tolerance=args.reverse_tolerance,
+            reverse_tolerance_m=args.reverse_tolerance_m,
             fallback_delta_m=args.fallback_delta_m if args.fallback_delta_m else 0.0,
         )
         for r in rates
@@ -389,7 +389,7 @@ def main() -> None:
     ap.add_argument("--radius-m", type=float, default=300.0)
     ap.add_argument("--gps-error-m", type=float, default=50.0)
     ap.add_argument("--delta-m", type=float, default=3000.0, help="Beijing only")
-    ap.add_argument("--reverse-tolerance", type=float, default=0.0)
+    ap.add_argument("--reverse-tolerance-m", type=float, default=0.0)
     ap.add_argument("--fallback-delta-m", type=float, default=0.0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")

@@ -58,10 +58,10 @@ def bench_queries(n: int = 100_000) -> dict[str, float]:
     lo, hi = net.xy.min(axis=0), net.xy.max(axis=0)
     pts = rng.uniform(lo, hi, size=(n, 2))
     t = time.perf_counter()
-    qi, *_ = net.core.nearest(pts[:, 0], pts[:, 1], k=1, radius=1e9)
+    qi, *_ = net.core.nearest(pts[:, 0], pts[:, 1], k=1, radius_m=1e9)
     ours_k1 = time.perf_counter() - t
     t = time.perf_counter()
-    net.core.nearest(pts[:, 0], pts[:, 1], k=8, radius=300.0)
+    net.core.nearest(pts[:, 0], pts[:, 1], k=8, radius_m=300.0)
     ours_k8 = time.perf_counter() - t
     lines = shapely.linestrings(
         net.xy, indices=np.repeat(np.arange(net.n_segments), np.diff(net.geom_offsets))

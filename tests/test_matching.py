@@ -291,7 +291,7 @@ def test_speed_bound_splits() -> None:
         ("radius_m", -1.0),
         ("gps_error_m", 0.0),
         ("delta_m", float("nan")),
-        ("reverse_tolerance", -1.0),
+        ("reverse_tolerance_m", -1.0),
         ("threads", -1),
         ("fallback_delta_m", 100.0),
     ],
@@ -308,7 +308,7 @@ def test_config_validation(field: str, value: Any) -> None:
 def test_ubodt_round_trip_and_errors(tmp_path: Path) -> None:
     net = grid()
     ub = build_ubodt(net, delta_m=500)
-    assert ub.fingerprint == net.fingerprint and ub.delta == 500
+    assert ub.fingerprint == net.fingerprint and ub.delta_m == 500
     f = save_ubodt(ub, tmp_path / "u.bin")
     back = load_ubodt(net, f, delta_m=500)
     assert back.n_rows == ub.n_rows

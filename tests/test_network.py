@@ -374,7 +374,9 @@ def test_nearest_equals_brute_force(helsinki: RoadNetwork) -> None:
     lo, hi = helsinki.xy.min(axis=0), helsinki.xy.max(axis=0)
     pts = rng.uniform(lo - 100, hi + 100, size=(300, 2))
     k, radius = 5, 150.0
-    qi, edge, dist, offset, px, py = helsinki.core.nearest(pts[:, 0], pts[:, 1], k=k, radius=radius)
+    qi, edge, dist, offset, px, py = helsinki.core.nearest(
+        pts[:, 0], pts[:, 1], k=k, radius_m=radius
+    )
     lines = [shapely.LineString(helsinki.segment_xy(i)) for i in range(helsinki.n_segments)]
     tree_d = np.array([[ln.distance(shapely.Point(p)) for ln in lines] for p in pts])
     for q in range(len(pts)):

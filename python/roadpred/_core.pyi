@@ -37,8 +37,8 @@ class Network:
         x: npt.NDArray[np.float64],
         y: npt.NDArray[np.float64],
         *,
-        k: int = 8,
-        radius: float = 300.0,
+        k: int,
+        radius_m: float,
     ) -> tuple[
         npt.NDArray[np.uint32],
         npt.NDArray[np.uint32],
@@ -53,18 +53,18 @@ class Ubodt:
     """Upper-bounded origin-destination table: shortest paths between intersections."""
 
     @staticmethod
-    def build(network: Network, *, delta: float, fingerprint: str, threads: int = 0) -> Ubodt: ...
+    def build(network: Network, *, delta_m: float, fingerprint: str, threads: int) -> Ubodt: ...
     @staticmethod
     def load(
         network: Network,
         path: str | os.PathLike[str],
         *,
         fingerprint: str | None = None,
-        delta: float | None = None,
+        delta_m: float | None = None,
     ) -> Ubodt: ...
     def save(self, path: str | os.PathLike[str]) -> None: ...
     @property
-    def delta(self) -> float: ...
+    def delta_m(self) -> float: ...
     @property
     def fingerprint(self) -> str: ...
     @property
@@ -84,13 +84,13 @@ def match_batch(
     offsets: npt.NDArray[np.uint64],
     t: npt.NDArray[np.float64] | None = None,
     *,
-    k: int = 8,
-    radius: float = 300.0,
-    gps_error: float = 50.0,
-    reverse_tolerance: float = 0.0,
-    max_speed: float = 0.0,
-    fallback_delta: float = 0.0,
-    threads: int = 0,
+    k: int,
+    radius_m: float,
+    gps_error_m: float,
+    reverse_tolerance_m: float,
+    max_speed_mps: float,
+    fallback_delta_m: float,
+    threads: int,
     progress: Callable[[int], object] | None = None,
-    chunk: int = 4096,
+    chunk: int,
 ) -> dict[str, npt.NDArray[Any]]: ...

@@ -51,6 +51,9 @@ POINT_STATUS = ("matched", "no_candidate", "bad_coordinate", "bad_time", "duplic
 #: Why a matched piece ended (``piece_end`` / the ``status`` column of the output).
 PIECE_END = ("end", "unreachable", "too_fast")
 
+# Trajectories per GIL-released call of the core: progress updates and Ctrl-C come between calls.
+_CHUNK = 4096
+
 
 class NetworkLike(Protocol):
     """What matching needs from a :class:`roadpred.network.RoadNetwork`."""
@@ -76,7 +79,7 @@ class MatchConfig:
     radius_m: float = option(300.0, "Search radius for candidates around each GPS point (m).")
     gps_error_m: float = option(50.0, "GPS error standard deviation for the emission (m).")
     delta_m: float = option(3000.0, "UBODT bound: longest precomputed network distance (m).")
-    reverse_tolerance: float = option(
+    reverse_tolerance_m: float = option(
         0.0, "Backward move allowed along one segment at no cost (m), for GPS jitter."
     )
     max_speed_kmh: float = option(
@@ -104,9 +107,9 @@ class MatchConfig:
         )
         check(self.delta_m > 0 and np.isfinite(self.delta_m), "delta_m", self.delta_m, "> 0")
         check(
-            self.reverse_tolerance >= 0 and np.isfinite(self.reverse_tolerance),
-            "reverse_tolerance",
-            self.reverse_tolerance,
+            self.reverse_tolerance_m >= 0 and np.isfinite(self.reverse_tolerance_m),
+            "reverse_tolerance_m",
+            self.reverse_tolerance_m,
             ">= 0",
         )
         check(
@@ -132,7 +135,7 @@ def build_ubodt(net: NetworkLike, *, delta_m: float, threads: int = 0) -> _core.
     """Build the UBODT of ``net`` (bounded Dijkstra from every intersection)."""
     check(delta_m > 0 and np.isfinite(delta_m), "delta_m", delta_m, "> 0")
     return _core.Ubodt.build(
-        net.core, delta=float(delta_m), fingerprint=net.fingerprint, threads=threads
+        net.core, delta_m=float(delta_m), fingerprint=net.fingerprint, threads=threads
     )
 
 
@@ -160,7 +163,7 @@ def load_ubodt(net: NetworkLike, path: str | Path, *, delta_m: float | None = No
             net.core,
             path,
             fingerprint=net.fingerprint,
-            delta=None if delta_m is None else float(delta_m),
+            delta_m=None if delta_m is None else float(delta_m),
         )
     except ValueError as e:
         raise MatchError(str(e)) from e
@@ -503,13 +506,14 @@ def match_trips(
             batch.offsets,
             batch.t,
             k=cfg.k,
-            radius=cfg.radius_m,
-            gps_error=cfg.gps_error_m,
-            reverse_tolerance=cfg.reverse_tolerance,
-            max_speed=cfg.max_speed_kmh / 3.6,
-            fallback_delta=cfg.fallback_delta_m,
+            radius_m=cfg.radius_m,
+            gps_error_m=cfg.gps_error_m,
+            reverse_tolerance_m=cfg.reverse_tolerance_m,
+            max_speed_mps=cfg.max_speed_kmh / 3.6,
+            fallback_delta_m=cfg.fallback_delta_m,
             threads=cfg.threads,
             progress=cb,
+            chunk=_CHUNK,
         )
     except ValueError as e:
         raise MatchError(str(e)) from e

@@ -1,8 +1,8 @@
 //! Fast Map Matching (Yang & Gidofalvi 2018): an HMM over candidate road positions, with
 //! network distances taken from a precomputed [`Ubodt`].
 //!
-//! For each GPS point the `k` nearest segments within `radius` are candidates. Emission is a
-//! Gaussian of the point-to-segment distance, `exp(-0.5 (d / gps_error)^2)`; transition between
+//! For each GPS point the `k` nearest segments within `radius_m` are candidates. Emission is a
+//! Gaussian of the point-to-segment distance, `exp(-0.5 (d / gps_error_m)^2)`; transition between
 //! consecutive candidates is `min(1, euclid / network)`, the network distance being the rest of
 //! the first segment, the UBODT distance between the two intersections and the start of the
 //! second segment (or the offset difference for a forward move on one segment). Viterbi runs in
@@ -12,7 +12,7 @@
 //! reported; a break (no finite transition into a point) ends the current piece and starts a
 //! new one instead of failing the trajectory; an optional bounded on-the-fly Dijkstra fills pairs
 //! that the UBODT lacks when a break would happen otherwise; an optional speed bound rejects
-//! transitions faster than `max_speed` given timestamps. A batch of trajectories runs in parallel
+//! transitions faster than `max_speed_mps` given timestamps. A batch of trajectories runs in parallel
 //! (rayon) and the result does not depend on the number of threads.
 
 use std::collections::HashMap;
@@ -29,31 +29,18 @@ use crate::ubodt::{Dijkstra, Settled, Ubodt};
 pub struct MatchConfig {
     /// Number of candidate segments per point.
     pub k: usize,
-    /// Search radius around each point.
-    pub radius: f64,
+    /// Search radius_m around each point.
+    pub radius_m: f64,
     /// Standard deviation of the GPS error (emission).
-    pub gps_error: f64,
+    pub gps_error_m: f64,
     /// Backward move allowed on one segment (distance along it) at no cost.
-    pub reverse_tolerance: f64,
+    pub reverse_tolerance_m: f64,
     /// Reject transitions implying a network speed above this (m/s); 0 disables the bound.
     /// Used only when timestamps are given.
-    pub max_speed: f64,
+    pub max_speed_mps: f64,
     /// Bound of the on-the-fly Dijkstra used for pairs missing from the UBODT when a break
     /// would happen otherwise; 0 disables it.
-    pub fallback_delta: f64,
-}
-
-impl Default for MatchConfig {
-    fn default() -> Self {
-        Self {
-            k: 8,
-            radius: 300.0,
-            gps_error: 50.0,
-            reverse_tolerance: 0.0,
-            max_speed: 0.0,
-            fallback_delta: 0.0,
-        }
-    }
+    pub fallback_delta_m: f64,
 }
 
 impl MatchConfig {
@@ -68,27 +55,68 @@ impl MatchConfig {
         if self.k == 0 || self.k > 1024 {
             return bad("k", self.k as f64, "must be between 1 and 1024");
         }
-        if !(self.radius.is_finite() && self.radius > 0.0) {
-            return bad("radius", self.radius, "must be a positive distance");
+        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
+            return bad("radius_m", self.radius_m, "must be a positive distance");
         }
-        if !(self.gps_error.is_finite() && self.gps_error > 0.0) {
-            return bad("gps_error", self.gps_error, "must be a positive distance");
-        }
-        if !(self.reverse_tolerance.is_finite() && self.reverse_tolerance >= 0.0) {
-            return bad("reverse_tolerance", self.reverse_tolerance, "must be >= 0");
-        }
-        if !(self.max_speed.is_finite() && self.max_speed >= 0.0) {
-            return bad("max_speed", self.max_speed, "must be >= 0 (0 = off)");
-        }
-        if !(self.fallback_delta.is_finite() && self.fallback_delta >= 0.0) {
+        if !(self.gps_error_m.is_finite() && self.gps_error_m > 0.0) {
             return bad(
-                "fallback_delta",
-                self.fallback_delta,
+                "gps_error_m",
+                self.gps_error_m,
+                "must be a positive distance",
+            );
+        }
+        if !(self.reverse_tolerance_m.is_finite() && self.reverse_tolerance_m >= 0.0) {
+            return bad(
+                "reverse_tolerance_m",
+                self.reverse_tolerance_m,
+                "must be >= 0",
+            );
+        }
+        if !(self.max_speed_mps.is_finite() && self.max_speed_mps >= 0.0) {
+            return bad(
+                "max_speed_mps",
+                self.max_speed_mps,
+                "must be >= 0 (0 = off)",
+            );
+        }
+        if !(self.fallback_delta_m.is_finite() && self.fallback_delta_m >= 0.0) {
+            return bad(
+                "fallback_delta_m",
+                self.fallback_delta_m,
                 "must be >= 0 (0 = off)",
             );
         }
         Ok(())
     }
+}
+
+/// Check the columns of a batch: `x`, `y` (and `t`) of one length, and `offsets` rising from 0
+/// to that length (one entry per trajectory + 1). [`Matcher::match_batch`] runs it; a caller
+/// that feeds a batch in chunks runs it once first, so a bad batch fails before any work.
+pub fn check_batch(x: &[f64], y: &[f64], t: Option<&[f64]>, offsets: &[usize]) -> Result<()> {
+    let n = x.len();
+    if y.len() != n || t.is_some_and(|t| t.len() != n) {
+        return Err(Error::new(
+            ErrorKind::InvalidInput,
+            format!(
+                "x, y and t must have the same length (got {}, {}, {})",
+                n,
+                y.len(),
+                t.map_or(n, |t| t.len())
+            ),
+        ));
+    }
+    if offsets.first().is_some_and(|&o| o != 0)
+        || offsets.last().is_some_and(|&o| o != n)
+        || offsets.windows(2).any(|w| w[0] > w[1])
+    {
+        return Err(Error::new(
+            ErrorKind::InvalidInput,
+            "trajectory offsets must rise from 0 to the number of points (one entry per \
+             trajectory + 1)",
+        ));
+    }
+    Ok(())
 }
 
 /// What happened to one input point.
@@ -97,7 +125,7 @@ impl MatchConfig {
 pub enum PointStatus {
     /// The point is part of a matched piece.
     Matched = 0,
-    /// No segment within the radius.
+    /// No segment within the radius_m.
     NoCandidate = 1,
     /// A coordinate is NaN or infinite.
     BadCoordinate = 2,
@@ -115,7 +143,7 @@ pub enum PieceEnd {
     End = 0,
     /// No candidate of the next kept point is reachable within the bound(s).
     Unreachable = 1,
-    /// Reachable, but only faster than `max_speed`.
+    /// Reachable, but only faster than `max_speed_mps`.
     TooFast = 2,
 }
 
@@ -271,7 +299,7 @@ impl<'a> Matcher<'a> {
 
     fn fallback_row<'w>(&self, s: u32, ws: &'w mut Workspace) -> &'w Settled {
         let g = self.g;
-        let bound = self.cfg.fallback_delta;
+        let bound = self.cfg.fallback_delta_m;
         let Workspace {
             dijkstra, fallback, ..
         } = ws;
@@ -291,7 +319,7 @@ impl<'a> Matcher<'a> {
             if a.offset <= b.offset {
                 return b.offset - a.offset;
             }
-            if a.offset - b.offset <= self.cfg.reverse_tolerance {
+            if a.offset - b.offset <= self.cfg.reverse_tolerance_m {
                 return 0.0;
             }
         }
@@ -304,7 +332,7 @@ impl<'a> Matcher<'a> {
 
     fn stays(&self, a: &Candidate, b: &Candidate) -> bool {
         a.edge == b.edge
-            && (a.offset <= b.offset || a.offset - b.offset <= self.cfg.reverse_tolerance)
+            && (a.offset <= b.offset || a.offset - b.offset <= self.cfg.reverse_tolerance_m)
     }
 
     /// Append the path from the end of `a` to `b` (excluding `a`, including `b`). Returns
@@ -322,7 +350,7 @@ impl<'a> Matcher<'a> {
             out.push(b.edge);
             return true;
         }
-        if self.cfg.fallback_delta <= 0.0 {
+        if self.cfg.fallback_delta_m <= 0.0 {
             return false;
         }
         let row = self.fallback_row(s, ws);
@@ -357,7 +385,7 @@ impl<'a> Matcher<'a> {
         ws.kept.clear();
         ws.fallback.clear();
         ws.layer_off.push(0);
-        let ln_norm = -0.5 / (self.cfg.gps_error * self.cfg.gps_error);
+        let ln_norm = -0.5 / (self.cfg.gps_error_m * self.cfg.gps_error_m);
         let mut last_t = f64::NEG_INFINITY;
         for i in 0..n {
             let p = [traj.x[i], traj.y[i]];
@@ -377,7 +405,7 @@ impl<'a> Matcher<'a> {
                 }
                 last_t = ti;
             }
-            let cands = self.index.nearest(self.g, p, self.cfg.k, self.cfg.radius);
+            let cands = self.index.nearest(self.g, p, self.cfg.k, self.cfg.radius_m);
             if cands.is_empty() {
                 status[i] = PointStatus::NoCandidate;
                 continue;
@@ -427,7 +455,7 @@ impl<'a> Matcher<'a> {
         let (ia, ib) = (ws.kept[j - 1] as usize, ws.kept[j] as usize);
         let eu = ((traj.x[ib] - traj.x[ia]).powi(2) + (traj.y[ib] - traj.y[ia]).powi(2)).sqrt();
         let max_sp = match traj.t {
-            Some(t) if self.cfg.max_speed > 0.0 => self.cfg.max_speed * (t[ib] - t[ia]),
+            Some(t) if self.cfg.max_speed_mps > 0.0 => self.cfg.max_speed_mps * (t[ib] - t[ia]),
             _ => f64::INFINITY,
         };
         let (a0, a1) = (ws.layer_off[j - 1], ws.layer_off[j]);
@@ -469,7 +497,7 @@ impl<'a> Matcher<'a> {
                 let cb = ws.states[b].c;
                 let sp = if sa.c.edge == cb.edge
                     && (sa.c.offset <= cb.offset
-                        || sa.c.offset - cb.offset <= self.cfg.reverse_tolerance)
+                        || sa.c.offset - cb.offset <= self.cfg.reverse_tolerance_m)
                 {
                     (cb.offset - sa.c.offset).max(0.0)
                 } else {
@@ -510,7 +538,7 @@ impl<'a> Matcher<'a> {
             connected |= best.1 != NO_PREV;
         }
         // Fallback pass: only when the table left the layer unreachable.
-        if !connected && self.cfg.fallback_delta > self.ubodt.delta() {
+        if !connected && self.cfg.fallback_delta_m > self.ubodt.delta_m() {
             for b in b0..b1 {
                 let cb = ws.states[b].c;
                 let log_ep = ws.states[b].log_ep;
@@ -634,27 +662,7 @@ impl<'a> Matcher<'a> {
         t: Option<&[f64]>,
         offsets: &[usize],
     ) -> Result<Vec<MatchResult>> {
-        let n = x.len();
-        if y.len() != n || t.is_some_and(|t| t.len() != n) {
-            return Err(Error::new(
-                ErrorKind::InvalidInput,
-                format!(
-                    "x, y and t must have the same length (got {}, {}, {})",
-                    n,
-                    y.len(),
-                    t.map_or(n, |t| t.len())
-                ),
-            ));
-        }
-        if offsets.first().is_some_and(|&o| o != 0)
-            || offsets.last().is_some_and(|&o| o != n)
-            || offsets.windows(2).any(|w| w[0] > w[1])
-        {
-            return Err(Error::new(
-                ErrorKind::InvalidInput,
-                "trajectory offsets must rise from 0 to the number of points",
-            ));
-        }
+        check_batch(x, y, t, offsets)?;
         let n_traj = offsets.len().saturating_sub(1);
         Ok((0..n_traj)
             .into_par_iter()
@@ -683,10 +691,10 @@ mod tests {
         ub: Ubodt,
     }
 
-    fn fix(delta: f64) -> Fix {
+    fn fix(delta_m: f64) -> Fix {
         let g = lattice(8, 8, 100.0);
         let idx = SegmentIndex::new(&g);
-        let ub = Ubodt::build(&g, delta, "lattice").unwrap();
+        let ub = Ubodt::build(&g, delta_m, "lattice").unwrap();
         Fix { g, idx, ub }
     }
 
@@ -698,9 +706,11 @@ mod tests {
     fn cfg() -> MatchConfig {
         MatchConfig {
             k: 4,
-            radius: 40.0,
-            gps_error: 10.0,
-            ..Default::default()
+            radius_m: 40.0,
+            gps_error_m: 10.0,
+            reverse_tolerance_m: 0.0,
+            max_speed_mps: 0.0,
+            fallback_delta_m: 0.0,
         }
     }
 
@@ -839,7 +849,7 @@ mod tests {
         assert_connected(&f.g, &r);
 
         let c = MatchConfig {
-            fallback_delta: 2000.0,
+            fallback_delta_m: 2000.0,
             ..cfg()
         };
         let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
@@ -857,7 +867,7 @@ mod tests {
         let y = [1.0, 1.0, 1.0, 1.0];
         let t = [0.0, 1.0, 2.0, 3.0];
         let c = MatchConfig {
-            max_speed: 50.0,
+            max_speed_mps: 50.0,
             ..cfg()
         };
         let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
@@ -882,7 +892,7 @@ mod tests {
         let x = [20.0, 60.0, 55.0, 90.0];
         let y = [1.0, 1.0, 1.0, 1.0];
         let tol = MatchConfig {
-            reverse_tolerance: 10.0,
+            reverse_tolerance_m: 10.0,
             ..cfg()
         };
         let m = Matcher::new(&f.g, &f.idx, &f.ub, tol).unwrap();
@@ -942,15 +952,15 @@ mod tests {
         for c in [
             MatchConfig { k: 0, ..cfg() },
             MatchConfig {
-                radius: f64::NAN,
+                radius_m: f64::NAN,
                 ..cfg()
             },
             MatchConfig {
-                gps_error: 0.0,
+                gps_error_m: 0.0,
                 ..cfg()
             },
             MatchConfig {
-                reverse_tolerance: -1.0,
+                reverse_tolerance_m: -1.0,
                 ..cfg()
             },
         ] {

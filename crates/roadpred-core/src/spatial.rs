@@ -2,7 +2,7 @@
 //!
 //! Each straight piece of every segment polyline goes into an R-tree (`rstar`); a query walks
 //! the pieces in increasing distance and keeps the first (closest) piece of each segment, so
-//! the k nearest *segments* within a radius come out exactly, in order of distance.
+//! the k nearest *segments* within a radius_m come out exactly, in order of distance.
 
 use rstar::primitives::{GeomWithData, Line};
 use rstar::RTree;
@@ -113,14 +113,14 @@ impl SegmentIndex {
         g.geometry_offset(e)
     }
 
-    /// The `k` nearest segments to `p` whose distance is at most `radius`, nearest first.
+    /// The `k` nearest segments to `p` whose distance is at most `radius_m`, nearest first.
     /// Ties are broken by segment index, so results are deterministic.
-    pub fn nearest(&self, g: &Graph, p: [f64; 2], k: usize, radius: f64) -> Vec<Candidate> {
+    pub fn nearest(&self, g: &Graph, p: [f64; 2], k: usize, radius_m: f64) -> Vec<Candidate> {
         let mut out: Vec<Candidate> = Vec::with_capacity(k);
-        if k == 0 || !p[0].is_finite() || !p[1].is_finite() || radius.is_nan() || radius < 0.0 {
+        if k == 0 || !p[0].is_finite() || !p[1].is_finite() || radius_m.is_nan() || radius_m < 0.0 {
             return out;
         }
-        let r2 = radius * radius;
+        let r2 = radius_m * radius_m;
         let mut kth_d2 = f64::INFINITY;
         for (piece, d2) in self.tree.nearest_neighbor_iter_with_distance_2(&p) {
             if d2 > r2 || d2 > kth_d2 {

@@ -1,7 +1,7 @@
 //! The Upper-Bounded Origin-Destination Table (UBODT) of Fast Map Matching.
 //!
 //! For every intersection `s` a bounded Dijkstra over the directed segments keeps each node
-//! `t` whose network distance from `s` is at most `delta`, with that distance and the last
+//! `t` whose network distance from `s` is at most `delta_m`, with that distance and the last
 //! segment of the shortest path (`prev_edge`). Rows are grouped by source in CSR form and sorted
 //! by target, so a lookup is a binary search inside one source's block: its cost depends on the
 //! size of that block only, not on a hash function tuned for large networks (FMM's hash uses a
@@ -35,7 +35,7 @@
 //! .unwrap();
 //! let ub = Ubodt::build(&g, 15.0, "toy").unwrap();
 //! assert_eq!(ub.get(0, 1).unwrap().dist, 10.0);
-//! assert!(ub.get(0, 2).is_none()); // 20 m > delta
+//! assert!(ub.get(0, 2).is_none()); // 20 m > delta_m
 //! let mut path = Vec::new();
 //! assert!(ub.path(&g, 1, 2, &mut path));
 //! assert_eq!(path, vec![1]);
@@ -70,7 +70,7 @@ pub struct Record {
 /// (`key = rank[target]`).
 #[derive(Debug, Clone)]
 pub struct Ubodt {
-    delta: f64,
+    delta_m: f64,
     fingerprint: String,
     n_nodes: u32,
     n_segments: u32,
@@ -167,8 +167,8 @@ impl Dijkstra {
         }
     }
 
-    /// All nodes within `delta` of `source` (source excluded), in settling order.
-    pub fn run(&mut self, g: &Graph, source: u32, delta: f64, out: &mut Settled) {
+    /// All nodes within `delta_m` of `source` (source excluded), in settling order.
+    pub fn run(&mut self, g: &Graph, source: u32, delta_m: f64, out: &mut Settled) {
         out.clear();
         let lengths = g.length_m();
         let vs = g.v();
@@ -188,7 +188,7 @@ impl Dijkstra {
             for &e in g.out_segments(node) {
                 let nd = dist + lengths[e as usize];
                 let w = vs[e as usize] as usize;
-                if nd <= delta && nd < self.dist[w] {
+                if nd <= delta_m && nd < self.dist[w] {
                     if self.dist[w].is_infinite() {
                         self.touched.push(w as u32);
                     }
@@ -213,13 +213,13 @@ impl Dijkstra {
 const BATCH: usize = 512;
 
 impl Ubodt {
-    /// Run a bounded Dijkstra (up to `delta`) from every node, in parallel over sources on the
+    /// Run a bounded Dijkstra (up to `delta_m`) from every node, in parallel over sources on the
     /// current rayon pool. The result does not depend on the number of threads.
-    pub fn build(g: &Graph, delta: f64, fingerprint: &str) -> Result<Self> {
-        if !(delta.is_finite() && delta >= 0.0) {
+    pub fn build(g: &Graph, delta_m: f64, fingerprint: &str) -> Result<Self> {
+        if !(delta_m.is_finite() && delta_m >= 0.0) {
             return Err(Error::new(
                 ErrorKind::InvalidValue,
-                format!("delta = {delta} must be a finite non-negative distance"),
+                format!("delta_m = {delta_m} must be a finite non-negative distance"),
             ));
         }
         let n = g.n_nodes();
@@ -234,7 +234,7 @@ impl Ubodt {
                 .map_init(
                     || (Dijkstra::new(n), Settled::new()),
                     |(dj, settled), &s| {
-                        dj.run(g, s, delta, settled);
+                        dj.run(g, s, delta_m, settled);
                         let mut row: Vec<(u32, f32, u32)> = settled
                             .iter()
                             .map(|&(t, d, e)| (rank[t as usize], d as f32, e))
@@ -260,7 +260,7 @@ impl Ubodt {
             }
         }
         Ok(Self {
-            delta,
+            delta_m,
             fingerprint: fingerprint.to_owned(),
             n_nodes: n as u32,
             n_segments: g.n_segments() as u32,
@@ -272,8 +272,8 @@ impl Ubodt {
         })
     }
 
-    pub fn delta(&self) -> f64 {
-        self.delta
+    pub fn delta_m(&self) -> f64 {
+        self.delta_m
     }
     pub fn fingerprint(&self) -> &str {
         &self.fingerprint
@@ -281,7 +281,7 @@ impl Ubodt {
     pub fn n_nodes(&self) -> usize {
         self.n_nodes as usize
     }
-    /// Number of rows (source-target pairs within `delta`).
+    /// Number of rows (source-target pairs within `delta_m`).
     pub fn n_rows(&self) -> usize {
         self.key.len()
     }
@@ -295,7 +295,7 @@ impl Ubodt {
         self.n_nodes as usize == g.n_nodes() && self.n_segments as usize == g.n_segments()
     }
 
-    /// The row `source -> target`, or `None` when the target is farther than `delta`
+    /// The row `source -> target`, or `None` when the target is farther than `delta_m`
     /// (or either index is out of range). `get(s, s)` is `None`: a node's distance to itself
     /// is 0 and needs no table.
     #[inline]
@@ -375,7 +375,7 @@ impl Ubodt {
         w.put(&(self.fingerprint.len() as u32).to_le_bytes())
             .map_err(ctx)?;
         w.put(self.fingerprint.as_bytes()).map_err(ctx)?;
-        w.put(&self.delta.to_le_bytes()).map_err(ctx)?;
+        w.put(&self.delta_m.to_le_bytes()).map_err(ctx)?;
         w.put(&(self.n_nodes as u64).to_le_bytes()).map_err(ctx)?;
         w.put(&(self.n_segments as u64).to_le_bytes())
             .map_err(ctx)?;
@@ -393,12 +393,12 @@ impl Ubodt {
     }
 
     /// Read a table written by [`Ubodt::save`] and check it against `g` and, when given, the
-    /// expected network fingerprint and delta. A truncated, corrupt or foreign file is an error.
+    /// expected network fingerprint and delta_m. A truncated, corrupt or foreign file is an error.
     pub fn load(
         path: &Path,
         g: &Graph,
         fingerprint: Option<&str>,
-        delta: Option<f64>,
+        delta_m: Option<f64>,
     ) -> Result<Self> {
         let p = path.display().to_string();
         let file = File::open(path)
@@ -446,13 +446,13 @@ impl Ubodt {
                 ));
             }
         }
-        if let Some(want) = delta {
+        if let Some(want) = delta_m {
             if want != file_delta {
                 return Err(Error::new(
                     ErrorKind::Mismatch,
                     format!(
-                        "UBODT {p} was built with delta = {file_delta}, not {want}; \
-                         rebuild it with the wanted delta"
+                        "UBODT {p} was built with delta_m = {file_delta}, not {want}; \
+                         rebuild it with the wanted delta_m"
                     ),
                 ));
             }
@@ -528,7 +528,7 @@ impl Ubodt {
             }
         }
         Ok(Self {
-            delta: file_delta,
+            delta_m: file_delta,
             fingerprint: fp,
             n_nodes: n_nodes as u32,
             n_segments: n_segments as u32,

@@ -1,7 +1,18 @@
 //! `roadpred._core`: the PyO3 binding of `roadpred-core`.
 //!
-//! This crate only converts types and errors. Opaque handles (`Network`) cross the boundary;
-//! bulk data crosses as numpy arrays; the GIL is released while Rust works.
+//! This crate only converts types and errors (one `From<CoreError> for PyErr`). Two opaque
+//! handles cross the boundary, `Network` (graph + R-tree) and `Ubodt`; bulk data crosses as
+//! numpy arrays, one `match_batch` call serves a whole batch of trajectories, and the GIL is
+//! released while Rust works. Options are required keyword arguments: their defaults live
+//! once, in `roadpred.matching.MatchConfig`, and the checks in the core.
+//!
+//! ```python
+//! from roadpred import _core
+//! ub = _core.Ubodt.build(net.core, delta_m=3000.0, fingerprint=net.fingerprint, threads=0)
+//! raw = _core.match_batch(net.core, ub, x, y, offsets, k=8, radius_m=300.0, gps_error_m=50.0,
+//!                         reverse_tolerance_m=0.0, max_speed_mps=0.0, fallback_delta_m=0.0,
+//!                         threads=0, chunk=4096)
+//! ```
 
 use std::sync::Arc;
 
@@ -131,7 +142,7 @@ impl Network {
     ///
     /// Returns flat arrays `(point, edge, dist, offset, px, py)`: one row per candidate,
     /// grouped by query point in input order, nearest first within a point.
-    #[pyo3(signature = (x, y, *, k = 8, radius = 300.0))]
+    #[pyo3(signature = (x, y, *, k, radius_m))]
     #[allow(clippy::type_complexity)]
     fn nearest<'py>(
         &self,
@@ -139,7 +150,7 @@ impl Network {
         x: PyReadonlyArray1<'py, f64>,
         y: PyReadonlyArray1<'py, f64>,
         k: usize,
-        radius: f64,
+        radius_m: f64,
     ) -> PyResult<(
         Bound<'py, PyArray1<u32>>,
         Bound<'py, PyArray1<u32>>,
@@ -157,9 +168,9 @@ impl Network {
                 y.len()
             )));
         }
-        if radius.is_nan() || radius < 0.0 {
+        if radius_m.is_nan() || radius_m < 0.0 {
             return Err(PyValueError::new_err(format!(
-                "radius must be a non-negative number, got {radius}"
+                "radius_m must be a non-negative number, got {radius_m}"
             )));
         }
         let (g, idx) = (self.graph.clone(), self.index.clone());
@@ -167,7 +178,7 @@ impl Network {
             let mut cols: (Vec<u32>, Vec<u32>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) =
                 Default::default();
             for (i, (&px, &py_)) in x.iter().zip(&y).enumerate() {
-                for c in idx.nearest(&g, [px, py_], k, radius) {
+                for c in idx.nearest(&g, [px, py_], k, radius_m) {
                     cols.0.push(i as u32);
                     cols.1.push(c.edge);
                     cols.2.push(c.dist);

@@ -9,7 +9,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use roadpred_core::fmm::{MatchConfig, MatchResult, Matcher};
+use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher};
 use roadpred_core::ubodt::Ubodt as CoreUbodt;
 use roadpred_core::{Error, ErrorKind};
 
@@ -32,11 +32,11 @@ pub struct Ubodt {
 impl Ubodt {
     /// Build the table for `network` with a bounded Dijkstra from every node.
     #[staticmethod]
-    #[pyo3(signature = (network, *, delta, fingerprint, threads = 0))]
+    #[pyo3(signature = (network, *, delta_m, fingerprint, threads))]
     fn build(
         py: Python<'_>,
         network: &Network,
-        delta: f64,
+        delta_m: f64,
         fingerprint: &str,
         threads: usize,
     ) -> PyResult<Self> {
@@ -44,27 +44,27 @@ impl Ubodt {
         let fp = fingerprint.to_owned();
         let pool = pool(threads)?;
         let ub = py
-            .allow_threads(move || pool.install(|| CoreUbodt::build(&g, delta, &fp)))
+            .allow_threads(move || pool.install(|| CoreUbodt::build(&g, delta_m, &fp)))
             .map_err(CoreError)?;
         Ok(Self {
             inner: Arc::new(ub),
         })
     }
 
-    /// Read a table saved by `save`, checked against `network` (and the fingerprint and delta
+    /// Read a table saved by `save`, checked against `network` (and the fingerprint and delta_m
     /// when given).
     #[staticmethod]
-    #[pyo3(signature = (network, path, *, fingerprint = None, delta = None))]
+    #[pyo3(signature = (network, path, *, fingerprint = None, delta_m = None))]
     fn load(
         py: Python<'_>,
         network: &Network,
         path: PathBuf,
         fingerprint: Option<String>,
-        delta: Option<f64>,
+        delta_m: Option<f64>,
     ) -> PyResult<Self> {
         let g = network.graph().clone();
         let ub = py
-            .allow_threads(move || CoreUbodt::load(&path, &g, fingerprint.as_deref(), delta))
+            .allow_threads(move || CoreUbodt::load(&path, &g, fingerprint.as_deref(), delta_m))
             .map_err(CoreError)?;
         Ok(Self {
             inner: Arc::new(ub),
@@ -80,8 +80,8 @@ impl Ubodt {
     }
 
     #[getter]
-    fn delta(&self) -> f64 {
-        self.inner.delta()
+    fn delta_m(&self) -> f64 {
+        self.inner.delta_m()
     }
     #[getter]
     fn fingerprint(&self) -> String {
@@ -100,7 +100,7 @@ impl Ubodt {
         self.inner.memory_bytes()
     }
 
-    /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta.
+    /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta_m.
     fn get(&self, source: u32, target: u32) -> Option<(f64, u32)> {
         self.inner
             .get(source, target)
@@ -123,10 +123,10 @@ impl Ubodt {
 
     fn __repr__(&self) -> String {
         format!(
-            "Ubodt(n_nodes={}, n_rows={}, delta={}, fingerprint={:?})",
+            "Ubodt(n_nodes={}, n_rows={}, delta_m={}, fingerprint={:?})",
             self.inner.n_nodes(),
             self.inner.n_rows(),
-            self.inner.delta(),
+            self.inner.delta_m(),
             self.inner.fingerprint()
         )
     }
@@ -173,9 +173,8 @@ impl Columns {
 /// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
 #[pyfunction]
 #[pyo3(signature = (
-    network, ubodt, x, y, offsets, t = None, *, k = 8, radius = 300.0, gps_error = 50.0,
-    reverse_tolerance = 0.0, max_speed = 0.0, fallback_delta = 0.0, threads = 0,
-    progress = None, chunk = 4096
+    network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
+    max_speed_mps, fallback_delta_m, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -187,22 +186,22 @@ fn match_batch<'py>(
     offsets: PyReadonlyArray1<'py, u64>,
     t: Option<PyReadonlyArray1<'py, f64>>,
     k: usize,
-    radius: f64,
-    gps_error: f64,
-    reverse_tolerance: f64,
-    max_speed: f64,
-    fallback_delta: f64,
+    radius_m: f64,
+    gps_error_m: f64,
+    reverse_tolerance_m: f64,
+    max_speed_mps: f64,
+    fallback_delta_m: f64,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cfg = MatchConfig {
         k,
-        radius,
-        gps_error,
-        reverse_tolerance,
-        max_speed,
-        fallback_delta,
+        radius_m,
+        gps_error_m,
+        reverse_tolerance_m,
+        max_speed_mps,
+        fallback_delta_m,
     };
     let (g, idx, ub) = (
         network.graph().clone(),
@@ -217,23 +216,8 @@ fn match_batch<'py>(
         None => None,
     };
     let offsets: Vec<usize> = offsets.as_slice()?.iter().map(|&o| o as usize).collect();
-    // Validate the whole batch once, before the first chunk runs.
-    if y.len() != x.len() || t.is_some_and(|t| t.len() != x.len()) {
-        return Err(PyValueError::new_err(format!(
-            "x, y and t must have the same length (got {}, {}, {})",
-            x.len(),
-            y.len(),
-            t.map_or(x.len(), |t| t.len())
-        )));
-    }
-    if offsets.first().is_some_and(|&o| o != 0)
-        || offsets.last().is_some_and(|&o| o != x.len())
-        || offsets.windows(2).any(|w| w[0] > w[1])
-    {
-        return Err(PyValueError::new_err(
-            "offsets must rise from 0 to the number of points (one entry per trip + 1)",
-        ));
-    }
+    // Check the whole batch once, before the first chunk runs.
+    check_batch(x, y, t, &offsets).map_err(CoreError)?;
     let pool = pool(threads)?;
     let n_traj = offsets.len().saturating_sub(1);
     let chunk = chunk.max(1);
