@@ -9,6 +9,7 @@ import json
 import tarfile
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -183,6 +184,12 @@ def test_fast_path_equals_exact_path(tmp_path: Path) -> None:
     pd.testing.assert_frame_equal(res[0], res[2])
 
 
+# Hypothesis with pytest's tmp_path_factory: each example makes its own folder.
+_FUZZ: dict[str, Any] = {
+    "deadline": None,
+    "suppress_health_check": [HealthCheck.function_scoped_fixture],
+}
+
 _line = st.text(
     alphabet=st.characters(blacklist_categories=["Cs"], blacklist_characters="\n"), max_size=60
 )
@@ -192,9 +199,7 @@ _fieldy = st.lists(
 ).map(",".join)
 
 
-@settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+@settings(max_examples=60, **_FUZZ)
 @given(junk=st.lists(st.one_of(_line, _fieldy), max_size=12))
 def test_no_line_crashes_the_tdrive_reader(
     tmp_path_factory: pytest.TempPathFactory, junk: list[str]
@@ -209,9 +214,7 @@ def test_no_line_crashes_the_tdrive_reader(
     assert ((df.vehicle_id == "7") & (df.lon == 116.4)).any()
 
 
-@settings(
-    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+@settings(max_examples=40, **_FUZZ)
 @given(junk=st.lists(st.one_of(_line, _fieldy), max_size=8))
 def test_no_line_crashes_csv_porto_chengdu_deeptte(
     tmp_path_factory: pytest.TempPathFactory, junk: list[str]

@@ -8,16 +8,14 @@ import numpy.typing as npt
 
 __all__ = ["EARTH_RADIUS_M", "gcj02_to_wgs84", "haversine_m", "near_m", "wgs84_to_gcj02"]
 
+Degrees = npt.NDArray[np.float64]
+Metres = npt.NDArray[np.float64]
+
 #: Mean Earth radius (IUGG), metres.
 EARTH_RADIUS_M = 6_371_008.8
 
 
-def haversine_m(
-    lon1: npt.NDArray[np.float64],
-    lat1: npt.NDArray[np.float64],
-    lon2: npt.NDArray[np.float64],
-    lat2: npt.NDArray[np.float64],
-) -> npt.NDArray[np.float64]:
+def haversine_m(lon1: Degrees, lat1: Degrees, lon2: Degrees, lat2: Degrees) -> Metres:
     """Great-circle distance in metres between arrays of lon/lat points (vectorised)."""
     p1, p2 = np.radians(lat1), np.radians(lat2)
     dp = p2 - p1
@@ -26,12 +24,7 @@ def haversine_m(
     return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0)))
 
 
-def near_m(
-    lon1: npt.NDArray[np.float64],
-    lat1: npt.NDArray[np.float64],
-    lon2: npt.NDArray[np.float64],
-    lat2: npt.NDArray[np.float64],
-) -> npt.NDArray[np.float64]:
+def near_m(lon1: Degrees, lat1: Degrees, lon2: Degrees, lat2: Degrees) -> Metres:
     """Equirectangular distance in metres: within 0.1 % of :func:`haversine_m` below ~100 km
     (consecutive fixes) and about 3x cheaper; cleaning thresholds need no more."""
     k = np.pi / 180.0

@@ -7,7 +7,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -46,3 +46,29 @@ def write_json(path: str | Path, obj: Any) -> None:
 
 def read_json(path: str | Path) -> Any:
     return json.loads(Path(path).read_text())
+
+
+def read_versioned(
+    path: Path,
+    *,
+    want: dict[str, Any],
+    error: type[Exception],
+    missing: str,
+    rebuild: str,
+    read: Callable[[Path], Any] = read_json,
+) -> Any:
+    """Read a stored artifact and check that it is the kind and version this code writes.
+
+    ``path`` must be a file (else ``error(missing)``); every key of ``want`` must hold its value
+    in what ``read(path)`` returns (else ``error`` naming the found and the wanted values, then
+    ``rebuild``: how to make a current one).
+    """
+    if not path.is_file():
+        raise error(missing)
+    obj = read(path)
+    got = {k: obj.get(k) for k in want}
+    if got != want:
+        found = " ".join(f"{k} {v!r}" for k, v in got.items())
+        wanted = " ".join(f"{k} {v!r}" for k, v in want.items())
+        raise error(f"{path}: {found} is not {wanted}; {rebuild}")
+    return obj

@@ -42,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from roadpred._errors import DatasetError
-from roadpred._io import atomic_path, read_json, write_json
+from roadpred._io import atomic_path, read_json, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.segment_graph import SegmentGraph
 
@@ -477,17 +477,14 @@ def dataset_build(
 def dataset_load(path: str | Path) -> WindowDataset:
     """Load a dataset directory written by :func:`dataset_build`."""
     path = Path(path)
-    manifest_path = path / "manifest.json"
-    if not manifest_path.exists():
-        raise DatasetError(
-            f"{path}: not a dataset directory (no manifest.json); build one with "
-            "`roadpred dataset build`"
-        )
-    manifest = read_json(manifest_path)
-    if manifest.get("format") != FORMAT_VERSION:
-        raise DatasetError(
-            f"{manifest_path}: format {manifest.get('format')} is not {FORMAT_VERSION}; rebuild it"
-        )
+    manifest = read_versioned(
+        path / "manifest.json",
+        want={"format": FORMAT_VERSION},
+        error=DatasetError,
+        missing=f"{path}: not a dataset directory (no manifest.json); build one with "
+        "`roadpred dataset build`",
+        rebuild="rebuild it with `roadpred dataset build`",
+    )
     config = DatasetConfig(**manifest["config"])
     with np.load(path / "graph.npz") as g:
         graph = SegmentGraph(

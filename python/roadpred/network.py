@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 
 from roadpred import _core
 from roadpred._errors import NetworkError
-from roadpred._io import atomic_path, read_json, write_json
+from roadpred._io import atomic_path, read_versioned, write_json
 from roadpred._tables import find_column, sniff_separator
 from roadpred.config import check, option
 
@@ -377,18 +377,14 @@ class RoadNetwork:
 def network_load(path: str | Path) -> RoadNetwork:
     """Load a network saved by :meth:`RoadNetwork.save` (or ``roadpred network build``)."""
     path = Path(path)
-    meta_path = path / "network.json"
-    if not meta_path.is_file():
-        raise NetworkError(
-            f"{path}: not a saved roadpred network (no network.json); "
-            "create one with `roadpred network build INPUT -o DIR`"
-        )
-    meta = read_json(meta_path)
-    if meta.get("format") != "roadpred-network" or meta.get("version") != FORMAT_VERSION:
-        raise NetworkError(
-            f"{meta_path}: format {meta.get('format')!r} version {meta.get('version')!r} is not "
-            f"roadpred-network version {FORMAT_VERSION}; rebuild it with `roadpred network build`"
-        )
+    meta = read_versioned(
+        path / "network.json",
+        want={"format": "roadpred-network", "version": FORMAT_VERSION},
+        error=NetworkError,
+        missing=f"{path}: not a saved roadpred network (no network.json); "
+        "create one with `roadpred network build INPUT -o DIR`",
+        rebuild="rebuild it with `roadpred network build`",
+    )
     try:
         # ParquetFile, unlike read_table, does not import pyarrow.dataset (and pandas): 1 s less.
         table = pq.ParquetFile(path / "segments.parquet").read(columns=_ATTR_COLUMNS)
@@ -447,6 +443,49 @@ def _planar_lengths(xy: Float64, offsets: UInt32) -> Float64:
     cum = np.concatenate([[0.0], np.cumsum(d)])
     o = offsets.astype(np.int64)
     return np.asarray(cum[o[1:] - 1] - cum[o[:-1]], dtype=np.float64)
+
+
+@dataclasses.dataclass
+class _Segments:
+    """Directed segments collected one by one by a reader, as :func:`network_from_arrays`
+    takes them."""
+
+    edge_id: list[int] = dataclasses.field(default_factory=list)
+    u: list[int] = dataclasses.field(default_factory=list)
+    v: list[int] = dataclasses.field(default_factory=list)
+    geom_offsets: list[int] = dataclasses.field(default_factory=lambda: [0])
+    coords: list[tuple[float, float]] = dataclasses.field(default_factory=list)
+    highway: list[str] = dataclasses.field(default_factory=list)
+    oneway: list[bool] = dataclasses.field(default_factory=list)
+    maxspeed_kmh: list[float] = dataclasses.field(default_factory=list)
+    name: list[str] = dataclasses.field(default_factory=list)
+
+    def add(
+        self,
+        edge_id: int,
+        u: int,
+        v: int,
+        pts: Sequence[tuple[float, float]],
+        *,
+        highway: str,
+        oneway: bool,
+        maxspeed_kmh: float,
+        name: str,
+    ) -> None:
+        self.edge_id.append(edge_id)
+        self.u.append(u)
+        self.v.append(v)
+        self.coords.extend(pts)
+        self.geom_offsets.append(len(self.coords))
+        self.highway.append(highway)
+        self.oneway.append(oneway)
+        self.maxspeed_kmh.append(maxspeed_kmh)
+        self.name.append(name)
+
+    def build(self, **kwargs: Any) -> RoadNetwork:
+        """The network of these segments; ``kwargs`` go to :func:`network_from_arrays`."""
+        columns = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return network_from_arrays(**columns, **kwargs)
 
 
 def network_from_arrays(
@@ -671,15 +710,7 @@ def network_from_osm(path: str | Path, *, config: NetworkConfig | None = None) -
         for i, r in enumerate(refs):
             use[r] = use.get(r, 0) + (2 if i in (0, len(refs) - 1) else 1)
 
-    ids: list[int] = []
-    us: list[int] = []
-    vs: list[int] = []
-    offsets = [0]
-    coords: list[tuple[float, float]] = []
-    hw: list[str] = []
-    oneway: list[bool] = []
-    maxspeed: list[float] = []
-    names: list[str] = []
+    segs = _Segments()
 
     def emit(
         way_id: int,
@@ -693,16 +724,16 @@ def network_from_osm(path: str | Path, *, config: NetworkConfig | None = None) -
             if piece >= 5000:
                 raise NetworkError(f"{path}: way {way_id} has more than 5000 pieces")
             seq_n = nodes if direction == 0 else nodes[::-1]
-            seq_p = pts if direction == 0 else pts[::-1]
-            ids.append(way_id * 10000 + 2 * piece + direction)
-            us.append(seq_n[0])
-            vs.append(seq_n[-1])
-            coords.extend(seq_p)
-            offsets.append(len(coords))
-            hw.append(tags.get("highway", ""))
-            oneway.append(d != 0)
-            maxspeed.append(_parse_maxspeed(tags.get("maxspeed")))
-            names.append(tags.get("name", ""))
+            segs.add(
+                way_id * 10000 + 2 * piece + direction,
+                seq_n[0],
+                seq_n[-1],
+                pts if direction == 0 else pts[::-1],
+                highway=tags.get("highway", ""),
+                oneway=d != 0,
+                maxspeed_kmh=_parse_maxspeed(tags.get("maxspeed")),
+                name=tags.get("name", ""),
+            )
 
     for way_id, refs, locs, tags in ways:
         d = _oneway_direction(tags)
@@ -726,23 +757,7 @@ def network_from_osm(path: str | Path, *, config: NetworkConfig | None = None) -
                 cur_n, cur_p = [r], [loc]
         if len(cur_n) >= 2:
             emit(way_id, piece, cur_n, cur_p, d, tags)
-    return network_from_arrays(
-        edge_id=ids,
-        u=us,
-        v=vs,
-        geom_offsets=offsets,
-        coords=coords,
-        highway=hw,
-        oneway=oneway,
-        maxspeed_kmh=maxspeed,
-        name=names,
-        config=config,
-        source=str(path),
-    )
-
-
-# The name users of PBF files look for; the reader takes .osm XML too.
-network_from_pbf = network_from_osm
+    return segs.build(config=config, source=str(path))
 
 
 def default_pbf_path() -> Path:
@@ -791,7 +806,8 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
     if not edges:
         raise NetworkError(f"{path}: the graph has no edges")
     highways = set(config.highways) if config else set(DRIVE_HIGHWAYS)
-    ids, us, vs, offsets, coords, hw, ow, ms, nm, lens = [], [], [], [0], [], [], [], [], [], []
+    segs = _Segments()
+    lens = []
     for i, (a, b, _k, d) in enumerate(edges):
         h = _first(d.get("highway"))
         if h and h not in highways:
@@ -803,30 +819,22 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
                 raise NetworkError(f"{path}: edge ({a}, {b}) has invalid WKT geometry") from e
         else:
             pts = [pos[a], pos[b]]
-        ids.append(i)
-        us.append(_as_int(a))
-        vs.append(_as_int(b))
-        coords.extend(pts)
-        offsets.append(len(coords))
-        hw.append(h or "")
-        ow.append(str(d.get("oneway", "False")).lower() in {"true", "1", "yes"})
-        ms.append(_parse_maxspeed(_first(d.get("maxspeed"))))
-        nm.append(_first(d.get("name")) or "")
+        segs.add(
+            i,
+            _as_int(a),
+            _as_int(b),
+            pts,
+            highway=h or "",
+            oneway=str(d.get("oneway", "False")).lower() in {"true", "1", "yes"},
+            maxspeed_kmh=_parse_maxspeed(_first(d.get("maxspeed"))),
+            name=_first(d.get("name")) or "",
+        )
         lens.append(float(d["length"]) if "length" in d else math.nan)
     crs = g.graph.get("crs")
     lens_a = np.asarray(lens)
-    return network_from_arrays(
-        edge_id=ids,
-        u=us,
-        v=vs,
-        geom_offsets=offsets,
-        coords=coords,
+    return segs.build(
         crs=str(crs) if crs else None,
         length_m=None if np.isnan(lens_a).any() else lens_a,
-        highway=hw,
-        oneway=ow,
-        maxspeed_kmh=ms,
-        name=nm,
         config=config,
         source=str(path),
     )

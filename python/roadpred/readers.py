@@ -112,6 +112,15 @@ class ImportConfig:
         for name in ("id_col", "lon_col", "lat_col", "time_col"):
             check(bool(getattr(self, name)), name, getattr(self, name), "a column name")
 
+    def column_roles(self) -> dict[str, str]:
+        """csv/parquet: the column of each role (id, lon, lat, time; trip, occupied if set)."""
+        roles = {"id": self.id_col, "lon": self.lon_col, "lat": self.lat_col, "time": self.time_col}
+        if self.trip_col:
+            roles["trip"] = self.trip_col
+        if self.occupied_col:
+            roles["occupied"] = self.occupied_col
+        return roles
+
     @property
     def time_zone(self) -> str:
         return self.tz or _DEFAULT_TZ.get(self.format, "UTC")
@@ -428,8 +437,6 @@ def _blocks(stream: IO[bytes], size: int) -> Iterator[tuple[int, bytes]]:
 
 # --------------------------------------------------------------------------- delimited formats
 
-# Column roles of a delimited layout.
-_ROLES = ("id", "trip", "time", "lon", "lat", "occupied", "polyline")
 
 _SYNONYMS = {
     "id": ("id", "vehicle_id", "taxi_id", "taxiid", "driverid", "driver_id", "car_id", "carid"),
@@ -509,12 +516,7 @@ def _layout_from_header(fmt: str, fields: list[str], cfg: ImportConfig, source: 
                 )
             roles[role] = low.index(name)
     else:
-        want = {"id": cfg.id_col, "lon": cfg.lon_col, "lat": cfg.lat_col, "time": cfg.time_col}
-        if cfg.trip_col:
-            want["trip"] = cfg.trip_col
-        if cfg.occupied_col:
-            want["occupied"] = cfg.occupied_col
-        for role, name in want.items():
+        for role, name in cfg.column_roles().items():
             if name in fields:
                 roles[role] = fields.index(name)
             elif name.lower() in low:
@@ -939,11 +941,7 @@ def _parquet_tables(
 ) -> Iterator[pa.Table]:
     pf = pq.ParquetFile(path)
     names = pf.schema_arrow.names
-    want = {"id": cfg.id_col, "lon": cfg.lon_col, "lat": cfg.lat_col, "time": cfg.time_col}
-    if cfg.trip_col:
-        want["trip"] = cfg.trip_col
-    if cfg.occupied_col:
-        want["occupied"] = cfg.occupied_col
+    want = cfg.column_roles()
     for role, name in want.items():
         if name not in names:
             raise GPSError(

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from roadpred._errors import ConfigError, DatasetError
-from roadpred._io import atomic_path, write_json
+from roadpred._io import atomic_path, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
 from roadpred.evaluate import amr, de, predict
@@ -191,11 +191,14 @@ def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 def _load_checkpoint(path: Path, device: torch.device) -> dict[str, Any]:
     import torch
 
-    if not path.exists():
-        raise ConfigError(f"{path}: no checkpoint here (train a run with `roadpred train` first)")
-    state: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path}: checkpoint format {state.get('format')} is not supported")
+    state: dict[str, Any] = read_versioned(
+        path,
+        want={"format": CHECKPOINT_FORMAT},
+        error=ConfigError,
+        missing=f"{path}: no checkpoint here (train a run with `roadpred train` first)",
+        rebuild="train the run again with `roadpred train`",
+        read=lambda p: torch.load(p, map_location=device, weights_only=True),
+    )
     return state
 
 

@@ -55,36 +55,43 @@ impl MatchConfig {
         if self.k == 0 || self.k > 1024 {
             return bad("k", self.k as f64, "must be between 1 and 1024");
         }
-        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
-            return bad("radius_m", self.radius_m, "must be a positive distance");
-        }
-        if !(self.gps_error_m.is_finite() && self.gps_error_m > 0.0) {
-            return bad(
+        // (field, value, zero allowed, rule)
+        let distances = [
+            (
+                "radius_m",
+                self.radius_m,
+                false,
+                "must be a positive distance",
+            ),
+            (
                 "gps_error_m",
                 self.gps_error_m,
+                false,
                 "must be a positive distance",
-            );
-        }
-        if !(self.reverse_tolerance_m.is_finite() && self.reverse_tolerance_m >= 0.0) {
-            return bad(
+            ),
+            (
                 "reverse_tolerance_m",
                 self.reverse_tolerance_m,
+                true,
                 "must be >= 0",
-            );
-        }
-        if !(self.max_speed_mps.is_finite() && self.max_speed_mps >= 0.0) {
-            return bad(
+            ),
+            (
                 "max_speed_mps",
                 self.max_speed_mps,
+                true,
                 "must be >= 0 (0 = off)",
-            );
-        }
-        if !(self.fallback_delta_m.is_finite() && self.fallback_delta_m >= 0.0) {
-            return bad(
+            ),
+            (
                 "fallback_delta_m",
                 self.fallback_delta_m,
+                true,
                 "must be >= 0 (0 = off)",
-            );
+            ),
+        ];
+        for (name, v, zero_ok, rule) in distances {
+            if !(v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0))) {
+                return bad(name, v, rule);
+            }
         }
         Ok(())
     }
