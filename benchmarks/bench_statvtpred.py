@@ -44,7 +44,7 @@ from roadpred.models.base import ModelConfig, SegmentGraph, build_model
 from roadpred.models.statvtpred import STATVTPred, StatvtpredConfig
 from roadpred.nn.decode import greedy_decode
 from roadpred.nn.filter import SuccessorFilter
-from roadpred.nn.graph import predecessors_from_successors
+from roadpred.segment_graph import predecessors_csr
 
 
 def grid_graph(n: int) -> SegmentGraph:
@@ -82,7 +82,7 @@ def random_walk_windows(
     """
     rng = np.random.default_rng(seed)
     off, succ = graph.succ_offsets, graph.succ
-    poff, pred = predecessors_from_successors(off, succ)
+    poff, pred = predecessors_csr(off, succ)
     choices = []
     for s in range(graph.n_segments):
         nxt = succ[off[s] : off[s + 1]]

@@ -26,8 +26,8 @@ from roadpred.nn.graph import (
     LocalGraphAttention,
     csr_to_tensors,
     local_graph,
-    predecessors_from_successors,
 )
+from roadpred.segment_graph import predecessors_csr
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -231,9 +231,9 @@ def test_local_graph_attention_shapes_and_repr() -> None:
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 25), max_deg=st.integers(0, 5))
-def test_predecessors_from_successors(seed: int, n: int, max_deg: int) -> None:
+def test_predecessors_csr(seed: int, n: int, max_deg: int) -> None:
     g = random_graph(np.random.default_rng(seed), n, max_deg)
-    off, pred = predecessors_from_successors(g.succ_offsets, g.succ)
+    off, pred = predecessors_csr(g.succ_offsets, g.succ)
     assert off.tolist() == g.pred_offsets.tolist()
     assert pred.tolist() == g.pred.tolist()
 

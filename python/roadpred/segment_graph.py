@@ -6,19 +6,17 @@ external id is ``edge_id[i]``. Kept free of torch so that the dataset stage and 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from roadpred._errors import DatasetError
 
-if TYPE_CHECKING:
-    import torch
-
-__all__ = ["SegmentGraph"]
+__all__ = ["SegmentGraph", "predecessors_csr"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +92,20 @@ class SegmentGraph:
     def n_links(self) -> int:
         return len(self.succ)
 
+    @functools.cached_property
+    def _pred_csr(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        return predecessors_csr(self.succ_offsets, self.succ)
+
+    @property
+    def pred_offsets(self) -> npt.NDArray[np.int64]:
+        """Offsets of the predecessor CSR (built from the successors on first use)."""
+        return self._pred_csr[0]
+
+    @property
+    def pred(self) -> npt.NDArray[np.int64]:
+        """Predecessors of ``i``: ``pred[pred_offsets[i]:pred_offsets[i + 1]]``, sorted."""
+        return self._pred_csr[1]
+
     def successors(self, i: int) -> npt.NDArray[np.int64]:
         return self.succ[self.succ_offsets[i] : self.succ_offsets[i + 1]]
 
@@ -113,13 +125,6 @@ class SegmentGraph:
         ok[ok] = keys[pos[ok]] == q[ok]
         return ok
 
-    def edge_index(self) -> torch.Tensor:
-        """``[2, E]`` ``int64`` tensor of links ``a -> b`` (torch_geometric's ``edge_index``)."""
-        import torch
-
-        rows = np.repeat(np.arange(self.n_segments, dtype=np.int64), self.out_degree())
-        return torch.from_numpy(np.stack([rows, self.succ]))
-
     def index_of(self, edge_ids: npt.ArrayLike) -> npt.NDArray[np.int64]:
         """Dense indices of external ids; ``-1`` where an id is not in the network."""
         ids = np.asarray(edge_ids, dtype=np.int64)
@@ -129,3 +134,21 @@ class SegmentGraph:
         pos_c = np.minimum(pos, len(sorted_ids) - 1)
         found = (pos < len(sorted_ids)) & (sorted_ids[pos_c] == ids)
         return np.where(found, order[pos_c], -1).astype(np.int64)
+
+
+def predecessors_csr(
+    succ_offsets: npt.NDArray[np.integer], succ: npt.NDArray[np.integer]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """The predecessor CSR of a successor CSR (for graphs that carry successors only).
+
+    Each predecessor list comes out sorted ascending, as :class:`roadpred.network.RoadNetwork`
+    keeps its own (from the Rust core).
+    """
+    off = np.asarray(succ_offsets, dtype=np.int64)
+    nxt = np.asarray(succ, dtype=np.int64)
+    n = len(off) - 1
+    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(off))
+    order = np.lexsort((rows, nxt))  # by target, then by source
+    pred_offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(nxt, minlength=n), out=pred_offsets[1:])
+    return pred_offsets, rows[order]

@@ -28,7 +28,7 @@ To add a model (STATVTPred does it this way)::
     class STATVTPred(Seq2SeqModel):
         def __init__(self, config: ModelConfig, graph: SegmentGraph) -> None:
             super().__init__(config)
-            ...                                   # graph.edge_index() gives torch_geometric edges
+            ...                                   # graph.succ / graph.pred: CSR neighbours
             self.head = nn.Linear(config.d_model, config.n_segments)
 
         def encode(self, src): ...                # memory, batch dimension first

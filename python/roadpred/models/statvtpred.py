@@ -27,8 +27,8 @@ from roadpred.nn.graph import (
     LocalGraphAttention,
     csr_to_tensors,
     local_graph,
-    predecessors_from_successors,
 )
+from roadpred.segment_graph import predecessors_csr
 
 __all__ = ["GraphCSR", "STATVTPred", "StatvtpredConfig"]
 
@@ -217,9 +217,7 @@ class STATVTPred(Seq2SeqModel):
         if hasattr(graph, "pred_offsets") and hasattr(graph, "pred"):
             pred_offsets, pred = csr_to_tensors(graph.pred_offsets, graph.pred)
         else:
-            pred_offsets, pred = csr_to_tensors(
-                *predecessors_from_successors(graph.succ_offsets, graph.succ)
-            )
+            pred_offsets, pred = csr_to_tensors(*predecessors_csr(graph.succ_offsets, graph.succ))
         for name, off in (("successor", succ_offsets), ("predecessor", pred_offsets)):
             if off.numel() - 1 != arch.n_segments:
                 raise NetworkError(

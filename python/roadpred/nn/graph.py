@@ -259,20 +259,3 @@ class LocalGraphAttention(torch.nn.Module):
             f"{type(self).__name__}({self.channels}, heads={self.heads}, layers={self.layers}, "
             f"edge_dim={self.edge_embedding.embedding_dim})"
         )
-
-
-def predecessors_from_successors(
-    succ_offsets: npt.NDArray[np.integer], succ: npt.NDArray[np.integer]
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """The predecessor CSR of a successor CSR (for graphs that carry successors only).
-
-    Each predecessor list comes out sorted ascending, as :class:`RoadNetwork` keeps its own.
-    """
-    off = np.asarray(succ_offsets, dtype=np.int64)
-    nxt = np.asarray(succ, dtype=np.int64)
-    n = len(off) - 1
-    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(off))
-    order = np.lexsort((rows, nxt))  # by target, then by source
-    pred_offsets = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(nxt, minlength=n), out=pred_offsets[1:])
-    return pred_offsets, rows[order]
