@@ -168,8 +168,9 @@ def _planar(net: Any, e: int) -> float:
 
 
 def kubicka_track(
-    tid: str, rates: list[int], cfgs: dict[int, MatchConfig], *, with_fastmm: bool = False
+    tid: str, cfgs: dict[tuple[str, int], MatchConfig], *, with_fastmm: bool = False
 ) -> list[dict[str, Any]]:
+    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared)."""
     d = KUBICKA / tid
     nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
     arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
@@ -211,8 +212,7 @@ def kubicka_track(
                 geom=[(float(a), float(b)) for a, b in xy],
             )
         fmm_net.finalize()
-    for rate in rates:
-        cfg = cfgs[rate]
+    for (variant, rate), cfg in cfgs.items():
         t = track[:, 2]
         if rate > 1:
             bins = np.floor((t - t[0]) / rate)
@@ -258,6 +258,7 @@ def kubicka_track(
             {
                 **extra,
                 "track": tid,
+                "variant": variant,
                 "rate_s": rate,
                 "points": len(pts),
                 "segments": net.n_segments,
@@ -274,17 +275,55 @@ def kubicka_track(
     return out
 
 
+SCORING = (
+    "transition_beta_m",
+    "heading_weight",
+    "uturn_penalty",
+    "speed_weight",
+    "route_time_weight",
+)
+
+
+def _scoring(args: argparse.Namespace) -> dict[str, Any]:
+    """The options beyond FMM given on the command line (the rest keep MatchConfig's defaults)."""
+    out: dict[str, Any] = {n: getattr(args, n) for n in SCORING if getattr(args, n) is not None}
+    if args.fmm_exact:
+        out["fmm_exact"] = True
+    return out
+
+
+def _variants(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
+    """``--variants "exact:fmm_exact=1 nk:transition_beta_m=200,heading_weight=1"``: named
+    option sets over the command line's, run on the same network and UBODT."""
+    if not args.variants:
+        return [("cli", {})]
+    out = []
+    for item in args.variants.split():
+        name, _, opts = item.partition(":")
+        kv: dict[str, Any] = {}
+        for pair in filter(None, opts.split(",")):
+            k, _, v = pair.partition("=")
+            kv[k] = bool(int(v)) if k == "fmm_exact" else float(v)
+        out.append((name, kv))
+    return out
+
+
 def run_kubicka(args: argparse.Namespace) -> None:
     lo, hi = (int(x) for x in args.tracks.split("-"))
     rates = [int(r) for r in args.rates.split(",")]
     base = dict(k=args.k, radius_m=args.radius_m, gps_error_m=args.gps_error_m)
     cfgs = {
-        r: MatchConfig(
-            **base,
-            delta_m=1000.0 if r == 1 else 3000.0,
-            reverse_tolerance_m=args.reverse_tolerance_m,
-            fallback_delta_m=args.fallback_delta_m if args.fallback_delta_m else 0.0,
+        (name, r): MatchConfig(
+            **{
+                **base,
+                "delta_m": 1000.0 if r == 1 else 3000.0,
+                "reverse_tolerance_m": args.reverse_tolerance_m,
+                "fallback_delta_m": args.fallback_delta_m if args.fallback_delta_m else 0.0,
+                **_scoring(args),
+                **kv,
+            }
         )
+        for name, kv in _variants(args)
         for r in rates
     }
     rows = []
@@ -295,7 +334,7 @@ def run_kubicka(args: argparse.Namespace) -> None:
     for i in range(lo, hi + 1):
         if args.max_nodes and n_nodes.get(f"{i:08d}", 0) > args.max_nodes:
             continue
-        for row in kubicka_track(f"{i:08d}", rates, cfgs, with_fastmm=args.fastmm):
+        for row in kubicka_track(f"{i:08d}", cfgs, with_fastmm=args.fastmm):
             rows.append(row)
             print(
                 json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}),
@@ -303,18 +342,18 @@ def run_kubicka(args: argparse.Namespace) -> None:
             )
     print(f"\nconfigs: {[(r, c.__dict__) for r, c in cfgs.items()]}")
     print(
-        "| rate | tracks | precision (mean) | recall (mean) | precision (length-weighted) "
-        "| recall (length-weighted) | splits |"
+        "| variant | rate | tracks | precision (mean) | recall (mean) | "
+        "precision (length-weighted) | recall (length-weighted) | splits |"
     )
-    print("|---|---|---|---|---|---|---|")
-    for r in rates:
-        sel = [x for x in rows if x["rate_s"] == r]
+    print("|---|---|---|---|---|---|---|---|")
+    for name, r in cfgs:
+        sel = [x for x in rows if x["rate_s"] == r and x["variant"] == name]
         w = np.array([x["true_m"] for x in sel])
         p = np.array([x["precision"] for x in sel])
         c = np.array([x["recall"] for x in sel])
         splits = sum(x["pieces"] - 1 for x in sel)
         print(
-            f"| {r} s | {len(sel)} | {p.mean():.4f} | {c.mean():.4f} | "
+            f"| {name} | {r} s | {len(sel)} | {p.mean():.4f} | {c.mean():.4f} | "
             f"{np.average(p, weights=w):.4f} | {np.average(c, weights=w):.4f} | {splits} |"
         )
         if args.fastmm:
@@ -337,15 +376,16 @@ def run_beijing(args: argparse.Namespace) -> None:
     cases = [
         json.loads(ln) for ln in (BEIJING / "groundtruth_benchmark.jsonl").read_text().splitlines()
     ]
-    cfg = MatchConfig(
+    base = dict(
         k=args.k,
         radius_m=args.radius_m,
         gps_error_m=args.gps_error_m,
         delta_m=args.delta_m,
         fallback_delta_m=args.fallback_delta_m,
+        **_scoring(args),
     )
     t0 = time.perf_counter()
-    ub = build_ubodt(net, delta_m=cfg.delta_m)
+    ub = build_ubodt(net, delta_m=args.delta_m)
     print(
         f"beijing: {net.n_segments} segments; UBODT {ub.n_rows} rows "
         f"in {time.perf_counter() - t0:.1f} s"
@@ -356,28 +396,34 @@ def run_beijing(args: argparse.Namespace) -> None:
         ids += [i] * len(pts)
         lon += pts[:, 0].tolist()
         lat += pts[:, 1].tolist()
-    res = match_trips(net, {"trip_id": ids, "lon": lon, "lat": lat}, cfg, ubodt=ub)
-    matched: dict[int, set[int]] = {i: set() for i in range(len(cases))}
-    for p in res:
-        matched[int(p.trip_id)].update(p.cpath.tolist())
     length = dict(zip(net.edge_id.tolist(), net.length_m.tolist(), strict=True))
-    tp = mm = tt = 0.0
-    per = []
-    for i, c in enumerate(cases):
-        truth = {e for e in c["true_path_edge_ids"] if e is not None}
-        got = matched[i]
-        inter = sum(length.get(e, 0.0) for e in got & truth)
-        m = sum(length.get(e, 0.0) for e in got)
-        t = sum(length.get(e, 0.0) for e in truth)
-        tp, mm, tt = tp + inter, mm + m, tt + t
-        per.append((inter / m if m else 0.0, inter / t if t else 0.0))
-    p = np.array(per)
-    print(f"config: {cfg}")
-    print(f"summary: {res.summary()}")
     print(
-        f"beijing {len(cases)} cases: precision {p[:, 0].mean():.4f} / recall {p[:, 1].mean():.4f} "
-        f"(mean per case); length-weighted precision {tp / mm:.4f} / recall {tp / tt:.4f}"
+        "| variant | splits | precision (mean / length-weighted) | recall (mean / length-weighted) |"
     )
+    print("|---|---|---|---|")
+    for name, kv in _variants(args):
+        cfg = MatchConfig(**{**base, **kv})
+        res = match_trips(net, {"trip_id": ids, "lon": lon, "lat": lat}, cfg, ubodt=ub)
+        matched: dict[int, set[int]] = {i: set() for i in range(len(cases))}
+        for p in res:
+            matched[int(p.trip_id)].update(p.cpath.tolist())
+        tp = mm = tt = 0.0
+        per = []
+        for i, c in enumerate(cases):
+            truth = {e for e in c["true_path_edge_ids"] if e is not None}
+            got = matched[i]
+            inter = sum(length.get(e, 0.0) for e in got & truth)
+            m = sum(length.get(e, 0.0) for e in got)
+            t = sum(length.get(e, 0.0) for e in truth)
+            tp, mm, tt = tp + inter, mm + m, tt + t
+            per.append((inter / m if m else 0.0, inter / t if t else 0.0))
+        pr = np.array(per)
+        s = res.summary()
+        print(
+            f"| {name} | {s['splits']} | {pr[:, 0].mean():.4f} / {tp / mm:.4f} | "
+            f"{pr[:, 1].mean():.4f} / {tp / tt:.4f} |",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -391,6 +437,10 @@ def main() -> None:
     ap.add_argument("--delta-m", type=float, default=3000.0, help="Beijing only")
     ap.add_argument("--reverse-tolerance-m", type=float, default=0.0)
     ap.add_argument("--fallback-delta-m", type=float, default=0.0)
+    for n in SCORING:
+        ap.add_argument("--" + n.replace("_", "-"), type=float, default=None)
+    ap.add_argument("--fmm-exact", action="store_true", help="score exactly as FMM")
+    ap.add_argument("--variants", default="", help="name:opt=v,opt=v ... (space-separated)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(

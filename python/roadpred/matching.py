@@ -62,6 +62,8 @@ class NetworkLike(Protocol):
     edge_id: npt.NDArray[np.int64]
     fingerprint: str
     crs_metric: str
+    highway: npt.NDArray[np.object_]
+    maxspeed_kmh: npt.NDArray[np.float64]
 
     @property
     def planar(self) -> bool: ...
@@ -89,6 +91,38 @@ class MatchConfig:
         0.0,
         "When a pair beyond delta would split a trip, search the network up to this distance "
         "(m) on the fly; 0 = off (split instead).",
+    )
+    # Beyond FMM: each term is off at 0; `fmm_exact` turns them all off at once. The defaults
+    # are measured (docs/benchmarks.md, "Transition model beyond FMM").
+    fmm_exact: bool = option(
+        False, "Score exactly as FMM (ignore the four terms below; today's matcher)."
+    )
+    transition_beta_m: float = option(
+        0.0,
+        "Newson & Krumm (2009) transition exp(-|route - straight line| / beta) (m) instead of "
+        "FMM's min(1, straight / route); 0 = FMM's ratio.",
+    )
+    heading_weight: float = option(
+        0.0,
+        "Weight of the agreement between the direction of consecutive fixes and the candidate "
+        "segment's direction (ST-Matching / IVMM), as weight * (cos - 1) in log space; 0 = off.",
+    )
+    uturn_penalty: float = option(
+        0.0,
+        "Log penalty of a U-turn (onto the reverse segment, backwards beyond "
+        "reverse_tolerance_m, or arriving by the reverse segment); 0 = off.",
+    )
+    speed_weight: float = option(
+        0.0,
+        "Time plausibility (ST-Matching's temporal term, soft): with timestamps, penalise "
+        "weight * (v / v_road - 1)^2 when the implied speed v exceeds the road speed "
+        "(maxspeed, else a road-class default); 0 = off.",
+    )
+    route_time_weight: float = option(
+        0.0,
+        "Route cost between fixes as a mix of distance (0) and travel time (1) at the road "
+        "speeds (fastmm FASTEST / Valhalla costing), so sparse fixes are joined along "
+        "arterials; routes come from an on-demand bounded Dijkstra; 0 = the UBODT's distance.",
     )
     threads: int = option(0, "Worker threads (0 = all cores).")
     crs: str | None = option(
@@ -125,7 +159,50 @@ class MatchConfig:
             self.fallback_delta_m,
             "0 (off) or a finite distance larger than delta_m",
         )
+        for name in _SCORING[:4]:
+            v = getattr(self, name)
+            check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
+        w = self.route_time_weight
+        check(0 <= w <= 1, "route_time_weight", w, "between 0 (distance) and 1 (time)")
         check(self.threads >= 0, "threads", self.threads, ">= 0 (0 = all cores)")
+
+    def scoring(self) -> dict[str, float]:
+        """The terms beyond FMM as the core takes them (all 0 when ``fmm_exact``)."""
+        return {n: 0.0 if self.fmm_exact else float(getattr(self, n)) for n in _SCORING}
+
+
+_SCORING = (
+    "transition_beta_m",
+    "heading_weight",
+    "uturn_penalty",
+    "speed_weight",
+    "route_time_weight",
+)
+
+
+#: Road speed (km/h) of a segment without ``maxspeed``, by OSM ``highway`` class (urban
+#: defaults of the kind Valhalla and OSRM's car profile use); other classes get ``_SPEED_OTHER``.
+_SPEED_BY_CLASS = {
+    "motorway": 100.0,
+    "trunk": 80.0,
+    "primary": 60.0,
+    "secondary": 50.0,
+    "tertiary": 40.0,
+    "unclassified": 30.0,
+    "residential": 30.0,
+    "living_street": 10.0,
+    "service": 20.0,
+}
+_SPEED_OTHER = 50.0
+
+
+def road_speeds_mps(net: NetworkLike) -> npt.NDArray[np.float64]:
+    """Speed of every segment (m/s): its ``maxspeed``, else its road class's default."""
+    ms = np.asarray(net.maxspeed_kmh, dtype=np.float64)
+    cls = [str(h).removesuffix("_link") if h is not None else "" for h in net.highway]
+    default = np.array([_SPEED_BY_CLASS.get(c, _SPEED_OTHER) for c in cls], dtype=np.float64)
+    kmh = np.where(np.isfinite(ms) & (ms > 0), ms, default)
+    return np.ascontiguousarray(kmh / 3.6)
 
 
 # ---------------------------------------------------------------------------------------- UBODT
@@ -496,6 +573,9 @@ def match_trips(
         def cb(n: int) -> None:
             user(n, n_trips)
 
+    scoring = cfg.scoring()
+    needs_speeds = scoring["speed_weight"] > 0 or scoring["route_time_weight"] > 0
+    speeds = road_speeds_mps(net) if needs_speeds else None
     start = time.perf_counter()
     try:
         raw = _core.match_batch(
@@ -511,6 +591,12 @@ def match_trips(
             reverse_tolerance_m=cfg.reverse_tolerance_m,
             max_speed_mps=cfg.max_speed_kmh / 3.6,
             fallback_delta_m=cfg.fallback_delta_m,
+            transition_beta_m=scoring["transition_beta_m"],
+            heading_weight=scoring["heading_weight"],
+            uturn_penalty=scoring["uturn_penalty"],
+            speed_weight=scoring["speed_weight"],
+            route_time_weight=scoring["route_time_weight"],
+            road_speed_mps=speeds,
             threads=cfg.threads,
             progress=cb,
             chunk=_CHUNK,

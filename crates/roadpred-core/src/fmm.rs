@@ -21,6 +21,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
+use crate::route_cost::{CostDijkstra, CostRow};
 use crate::spatial::{Candidate, SegmentIndex};
 use crate::ubodt::{Dijkstra, Settled, Ubodt};
 
@@ -41,6 +42,42 @@ pub struct MatchConfig {
     /// Bound of the on-the-fly Dijkstra used for pairs missing from the UBODT when a break
     /// would happen otherwise; 0 disables it.
     pub fallback_delta_m: f64,
+    /// Transition model beyond FMM (every field 0 = off; all off = FMM-exact).
+    pub scoring: Scoring,
+}
+
+/// The terms that FMM leaves out of its transition/emission scores, each a log-probability
+/// added to a transition (or to a candidate) and each off at 0. See [`Scoring::is_fmm`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Scoring {
+    /// Newson & Krumm (2009): the transition is `exp(-|network - euclid| / beta)` instead of
+    /// FMM's `min(1, euclid / network)`; 0 keeps FMM's ratio.
+    pub transition_beta_m: f64,
+    /// Heading agreement: `heading_weight * (cos(angle) - 1)` between the displacement of two
+    /// consecutive fixes (when longer than `gps_error_m`) and the direction of the candidate's
+    /// segment at its offset (as ST-Matching's and IVMM's direction terms).
+    pub heading_weight: f64,
+    /// Log penalty of a U-turn: a transition onto the reverse of the segment, a backward move
+    /// on one segment beyond `reverse_tolerance_m` (FMM explains it by a loop), or a route that
+    /// arrives by the reverse of the target segment.
+    pub uturn_penalty: f64,
+    /// Time plausibility (ST-Matching's temporal term, made soft): with timestamps and road
+    /// speeds, `-speed_weight * (v / v_road - 1)^2` when the implied network speed `v` exceeds
+    /// the faster road speed `v_road` of the two candidates' segments.
+    pub speed_weight: f64,
+    /// Route cost as a mix of distance and travel time (fastmm's FASTEST mode, Valhalla's
+    /// costing): segment `e` costs `length * ((1 - w) + w * v_max / v_e)`, `v_max` the fastest
+    /// road speed, so routes follow arterials; routes come from an on-demand bounded Dijkstra
+    /// ([`crate::route_cost`]) and the transition scores their cost in place of the distance.
+    /// Needs road speeds ([`Matcher::with_road_speeds`]); 0 = distance (the UBODT).
+    pub route_time_weight: f64,
+}
+
+impl Scoring {
+    /// True when every term is off: the matcher then scores exactly as FMM.
+    pub fn is_fmm(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 impl MatchConfig {
@@ -87,7 +124,35 @@ impl MatchConfig {
                 true,
                 "must be >= 0 (0 = off)",
             ),
+            (
+                "transition_beta_m",
+                self.scoring.transition_beta_m,
+                true,
+                "must be >= 0 (0 = FMM's ratio)",
+            ),
+            (
+                "heading_weight",
+                self.scoring.heading_weight,
+                true,
+                "must be >= 0 (0 = off)",
+            ),
+            (
+                "uturn_penalty",
+                self.scoring.uturn_penalty,
+                true,
+                "must be >= 0 (0 = off)",
+            ),
+            (
+                "speed_weight",
+                self.scoring.speed_weight,
+                true,
+                "must be >= 0 (0 = off)",
+            ),
         ];
+        let w = self.scoring.route_time_weight;
+        if !(0.0..=1.0).contains(&w) {
+            return bad("route_time_weight", w, "must be between 0 and 1");
+        }
         for (name, v, zero_ok, rule) in distances {
             if !(v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0))) {
                 return bad(name, v, rule);
@@ -198,6 +263,10 @@ pub struct Trajectory<'a> {
 struct State {
     c: Candidate,
     log_ep: f64,
+    /// Per-candidate terms beyond FMM (heading); 0 in FMM-exact mode.
+    prior: f64,
+    /// The transition into this state was scored on a min-cost route (not the UBODT's).
+    via_cost: bool,
     score: f64,
     prev: u32,
     tp: f64,
@@ -216,6 +285,9 @@ pub struct Workspace {
     lane_i: Vec<u32>,
     dijkstra: Option<Dijkstra>,
     fallback: HashMap<u32, Settled>,
+    cost_dijkstra: Option<CostDijkstra>,
+    /// Min-cost rows of this trajectory by source node, with the bound they were run with.
+    cost_rows: HashMap<u32, (f64, Vec<CostRow>)>,
 }
 
 /// The matcher: a graph, its spatial index, a UBODT and a validated config.
@@ -224,10 +296,17 @@ pub struct Matcher<'a> {
     index: &'a SegmentIndex,
     ubodt: &'a Ubodt,
     cfg: MatchConfig,
+    road_speed_mps: Option<&'a [f64]>,
+    /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
+    cost_per_m: Option<Vec<f64>>,
 }
 
 const NO_PREV: u32 = u32::MAX;
 const NO_ROW: u32 = u32::MAX;
+const NO_EDGE: u32 = u32::MAX;
+/// Bound of the min-cost search: this many times the straight line between the fixes (plus
+/// twice the GPS error), in cost units (metres at the fastest road speed).
+const COST_BOUND_FACTOR: f64 = 3.0;
 
 /// Find each of `targets` in the sorted `row`: `out[l]` is its position, or `NO_ROW`.
 /// All lanes step through the same halving sequence with branch-free updates, so the loads
@@ -278,7 +357,261 @@ impl<'a> Matcher<'a> {
             index,
             ubodt,
             cfg,
+            road_speed_mps: None,
+            cost_per_m: None,
         })
+    }
+
+    /// Give the road speed of every segment (m/s, e.g. from maxspeed or road class), used by
+    /// [`Scoring::speed_weight`]; without it that term is off.
+    pub fn with_road_speeds(mut self, road_speed_mps: &'a [f64]) -> Result<Self> {
+        if road_speed_mps.len() != self.g.n_segments() {
+            return Err(Error::new(
+                ErrorKind::InvalidInput,
+                format!(
+                    "road_speed_mps has {} entries, the network {} segments",
+                    road_speed_mps.len(),
+                    self.g.n_segments()
+                ),
+            ));
+        }
+        if let Some(i) = road_speed_mps
+            .iter()
+            .position(|&v| !(v.is_finite() && v > 0.0))
+        {
+            return Err(Error::new(
+                ErrorKind::InvalidValue,
+                format!(
+                    "road_speed_mps[{i}] = {} is invalid: must be a positive speed",
+                    road_speed_mps[i]
+                ),
+            ));
+        }
+        self.road_speed_mps = Some(road_speed_mps);
+        let w = self.cfg.scoring.route_time_weight;
+        if w > 0.0 {
+            let v_max = road_speed_mps.iter().fold(0.0f64, |m, &v| m.max(v));
+            self.cost_per_m = Some(
+                road_speed_mps
+                    .iter()
+                    .map(|&v| (1.0 - w) + w * v_max / v)
+                    .collect(),
+            );
+        }
+        Ok(self)
+    }
+
+    /// The min-cost row of `source` covering costs up to `bound` (cached per trajectory; a
+    /// row run with a larger bound serves, its entries beyond `bound` are ignored by callers).
+    fn cost_row<'w>(
+        &self,
+        source: u32,
+        bound: f64,
+        cost_per_m: &[f64],
+        dj: &mut Option<CostDijkstra>,
+        rows: &'w mut HashMap<u32, (f64, Vec<CostRow>)>,
+    ) -> &'w [CostRow] {
+        let g = self.g;
+        let entry = rows.entry(source).or_insert((-1.0, Vec::new()));
+        if entry.0 < bound {
+            let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
+            dj.run(g, cost_per_m, source, bound, &mut entry.1);
+            entry.0 = bound;
+        }
+        &entry.1
+    }
+
+    /// Viterbi step into layer `j` over min-cost routes ([`Scoring::route_time_weight`]).
+    /// Returns `(connected, reachable)`; the states of layer `j` are set when connected.
+    #[allow(clippy::too_many_arguments)]
+    fn cost_pass(
+        &self,
+        cost_per_m: &[f64],
+        j: usize,
+        eu: f64,
+        dt: f64,
+        max_sp: f64,
+        ws: &mut Workspace,
+    ) -> (bool, bool) {
+        let (lengths, us, vs) = (self.g.length_m(), self.g.u(), self.g.v());
+        let (a0, a1) = (ws.layer_off[j - 1], ws.layer_off[j]);
+        let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
+        // A true route between two fixes is rarely longer than a few straight lines between
+        // them (plus the GPS error at both ends); bounding the search there keeps it local.
+        let cap = self.ubodt.delta_m().max(self.cfg.fallback_delta_m);
+        let bound = (COST_BOUND_FACTOR * (eu + 2.0 * self.cfg.gps_error_m)).min(cap);
+        let Workspace {
+            states,
+            best,
+            cost_dijkstra,
+            cost_rows,
+            ..
+        } = ws;
+        best.clear();
+        best.resize(b1 - b0, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        let mut reachable = false;
+        for a in a0..a1 {
+            let sa = states[a];
+            if sa.score == f64::NEG_INFINITY {
+                continue;
+            }
+            let ea = sa.c.edge as usize;
+            let src = vs[ea];
+            let rest = lengths[ea] - sa.c.offset;
+            let row = self.cost_row(src, bound, cost_per_m, cost_dijkstra, cost_rows);
+            for b in b0..b1 {
+                let sb = states[b];
+                if sa.score + sb.log_ep + sb.prior < best[b - b0].0 {
+                    continue; // tp <= 1: `a` cannot win for `b`
+                }
+                let cb = sb.c;
+                let eb = cb.edge as usize;
+                let stays = self.stays(&sa.c, &cb);
+                let (cost, dist, last) = if stays {
+                    let d = (cb.offset - sa.c.offset).max(0.0);
+                    (d * cost_per_m[ea], d, NO_EDGE)
+                } else {
+                    let (c, d, last) = if us[eb] == src {
+                        (0.0, 0.0, NO_EDGE)
+                    } else {
+                        match row.binary_search_by_key(&us[eb], |r| r.0) {
+                            Ok(i) if row[i].1 <= bound => (row[i].1, row[i].2, row[i].3),
+                            _ => continue,
+                        }
+                    };
+                    (
+                        c + rest * cost_per_m[ea] + cb.offset * cost_per_m[eb],
+                        d + rest + cb.offset,
+                        last,
+                    )
+                };
+                reachable = true;
+                if dist > max_sp {
+                    continue;
+                }
+                let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
+                let score = sa.score + l + sb.log_ep + sb.prior;
+                let bb = &mut best[b - b0];
+                if score >= bb.0 && score > f64::NEG_INFINITY {
+                    *bb = (score, a as u32, l.exp());
+                }
+            }
+        }
+        let mut connected = false;
+        for b in b0..b1 {
+            let bb = best[b - b0];
+            if bb.1 != NO_PREV {
+                connected = true;
+            }
+        }
+        if connected {
+            for b in b0..b1 {
+                let bb = best[b - b0];
+                let st = &mut states[b];
+                st.score = bb.0;
+                st.prev = bb.1;
+                st.tp = bb.2;
+                st.via_cost = true;
+            }
+        }
+        (connected, reachable)
+    }
+
+    fn is_reverse(&self, a: u32, b: u32) -> bool {
+        let (u, v) = (self.g.u(), self.g.v());
+        u[a as usize] == v[b as usize] && v[a as usize] == u[b as usize]
+    }
+
+    /// Unit direction of segment `e` at `offset` (along its polyline).
+    fn direction_at(&self, e: u32, offset: f64) -> [f64; 2] {
+        let pts = self.g.geometry(e);
+        let len = self.g.length_m()[e as usize];
+        let planar = self.index.planar_length(e);
+        let mut left = if len > 0.0 { offset / len * planar } else { 0.0 };
+        let mut dir = [0.0, 0.0];
+        for w in pts.windows(2) {
+            let d = [w[1][0] - w[0][0], w[1][1] - w[0][1]];
+            let l = d[0].hypot(d[1]);
+            if l > 0.0 {
+                dir = [d[0] / l, d[1] / l];
+            }
+            left -= l;
+            if left <= 0.0 && l > 0.0 {
+                break;
+            }
+        }
+        dir
+    }
+
+    /// The heading term of every candidate: its segment's direction against the displacement
+    /// into its fix from the previous kept fix (for the first fix: out of it to the next).
+    fn heading_priors(&self, traj: Trajectory<'_>, ws: &mut Workspace) {
+        let w = self.cfg.scoring.heading_weight;
+        let n_layers = ws.kept.len();
+        if w <= 0.0 || n_layers < 2 {
+            return;
+        }
+        for j in 0..n_layers {
+            let (ia, ib) = if j == 0 {
+                (ws.kept[0] as usize, ws.kept[1] as usize)
+            } else {
+                (ws.kept[j - 1] as usize, ws.kept[j] as usize)
+            };
+            let d = [traj.x[ib] - traj.x[ia], traj.y[ib] - traj.y[ia]];
+            let l = d[0].hypot(d[1]);
+            if l <= self.cfg.gps_error_m {
+                continue;
+            }
+            for s in ws.layer_off[j]..ws.layer_off[j + 1] {
+                let c = ws.states[s].c;
+                let dir = self.direction_at(c.edge, c.offset);
+                let cos = (d[0] * dir[0] + d[1] * dir[1]) / l;
+                ws.states[s].prior = w * (cos - 1.0);
+            }
+        }
+    }
+
+    /// Log transition probability from `a` to `b` with route cost `sp` (the network distance
+    /// unless [`Scoring::route_time_weight`]) and length `dist`, euclidean
+    /// distance `eu` between the fixes, `dt` seconds between them (0 when unknown) and
+    /// `last_edge` the route's last segment into `b` (`NO_EDGE` when none or unknown).
+    /// FMM-exact when every [`Scoring`] term is off.
+    #[allow(clippy::too_many_arguments)]
+    fn transition_log(
+        &self,
+        a: &Candidate,
+        b: &Candidate,
+        sp: f64,
+        dist: f64,
+        eu: f64,
+        dt: f64,
+        stays: bool,
+        last_edge: u32,
+    ) -> f64 {
+        let sc = &self.cfg.scoring;
+        let mut l = if sc.transition_beta_m > 0.0 {
+            -(sp - eu).abs() / sc.transition_beta_m
+        } else if eu >= sp {
+            0.0
+        } else {
+            (eu / sp).ln()
+        };
+        if sc.uturn_penalty > 0.0
+            && !stays
+            && (a.edge == b.edge
+                || self.is_reverse(a.edge, b.edge)
+                || (last_edge != NO_EDGE && self.is_reverse(last_edge, b.edge)))
+        {
+            l -= sc.uturn_penalty;
+        }
+        if let (true, true, Some(v)) = (sc.speed_weight > 0.0, dt > 0.0, self.road_speed_mps) {
+            let v_road = v[a.edge as usize].max(v[b.edge as usize]);
+            let z = dist / dt / v_road - 1.0;
+            if z > 0.0 {
+                l -= sc.speed_weight * z * z;
+            }
+        }
+        l
     }
 
     pub fn config(&self) -> &MatchConfig {
@@ -348,11 +681,15 @@ impl<'a> Matcher<'a> {
         &self,
         a: &Candidate,
         b: &Candidate,
+        via_cost: bool,
         ws: &mut Workspace,
         out: &mut Vec<u32>,
     ) -> bool {
         let g = self.g;
         let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
+        if via_cost {
+            return self.connect_min_cost(s, t, b.edge, ws, out);
+        }
         if self.ubodt.path(g, s, t, out) {
             out.push(b.edge);
             return true;
@@ -382,6 +719,39 @@ impl<'a> Matcher<'a> {
         false
     }
 
+    /// Append the min-cost route from node `s` to node `t` (cached row of `s`), then `last`.
+    fn connect_min_cost(
+        &self,
+        s: u32,
+        t: u32,
+        last: u32,
+        ws: &Workspace,
+        out: &mut Vec<u32>,
+    ) -> bool {
+        let start = out.len();
+        let Some((_, row)) = ws.cost_rows.get(&s) else {
+            return false;
+        };
+        let us = self.g.u();
+        let mut cur = t;
+        for _ in 0..=row.len() {
+            if cur == s {
+                out[start..].reverse();
+                out.push(last);
+                return true;
+            }
+            match row.binary_search_by_key(&cur, |r| r.0) {
+                Ok(i) => {
+                    out.push(row[i].3);
+                    cur = us[row[i].3 as usize];
+                }
+                Err(_) => break,
+            }
+        }
+        out.truncate(start);
+        false
+    }
+
     /// Match one trajectory. Never panics on bad input: such points are reported in `status`.
     pub fn match_one(&self, traj: Trajectory<'_>, ws: &mut Workspace) -> MatchResult {
         let n = traj.x.len().min(traj.y.len());
@@ -391,6 +761,7 @@ impl<'a> Matcher<'a> {
         ws.layer_off.clear();
         ws.kept.clear();
         ws.fallback.clear();
+        ws.cost_rows.clear();
         ws.layer_off.push(0);
         let ln_norm = -0.5 / (self.cfg.gps_error_m * self.cfg.gps_error_m);
         let mut last_t = f64::NEG_INFINITY;
@@ -422,6 +793,8 @@ impl<'a> Matcher<'a> {
                 ws.states.push(State {
                     c,
                     log_ep,
+                    prior: 0.0,
+                    via_cost: false,
                     score: f64::NEG_INFINITY,
                     prev: NO_PREV,
                     tp: f64::NAN,
@@ -436,9 +809,10 @@ impl<'a> Matcher<'a> {
         if n_layers == 0 {
             return MatchResult { pieces, status };
         }
+        self.heading_priors(traj, ws);
         let mut piece_start = 0usize;
         for s in ws.layer_off[0]..ws.layer_off[1] {
-            ws.states[s].score = ws.states[s].log_ep;
+            ws.states[s].score = ws.states[s].log_ep + ws.states[s].prior;
         }
         for j in 1..n_layers {
             let end = self.update_layer(traj, j, ws);
@@ -447,7 +821,7 @@ impl<'a> Matcher<'a> {
                 piece_start = j;
                 for s in ws.layer_off[j]..ws.layer_off[j + 1] {
                     let st = &mut ws.states[s];
-                    st.score = st.log_ep;
+                    st.score = st.log_ep + st.prior;
                     st.prev = NO_PREV;
                     st.tp = f64::NAN;
                 }
@@ -465,6 +839,17 @@ impl<'a> Matcher<'a> {
             Some(t) if self.cfg.max_speed_mps > 0.0 => self.cfg.max_speed_mps * (t[ib] - t[ia]),
             _ => f64::INFINITY,
         };
+        let dt = traj.t.map_or(0.0, |t| t[ib] - t[ia]);
+        let fmm = self.cfg.scoring.is_fmm();
+        let mut cost_reachable = false;
+        if let Some(w) = self.cost_per_m.as_deref() {
+            let (connected, reachable) = self.cost_pass(w, j, eu, dt, max_sp, ws);
+            if connected {
+                return None;
+            }
+            // Nothing within the search bound: the distance table (and fallback) decide.
+            cost_reachable = reachable;
+        }
         let (a0, a1) = (ws.layer_off[j - 1], ws.layer_off[j]);
         let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
         let mut reachable = false;
@@ -487,13 +872,14 @@ impl<'a> Matcher<'a> {
             let src = vs[sa.c.edge as usize];
             let src_key = self.ubodt.key_of(src);
             let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
-            let (row_t, row_d, _) = self.ubodt.row(src);
+            let (row_t, row_d, row_p) = self.ubodt.row(src);
             // Prune: tp <= 1, so `b` cannot reach (or tie) its best score through `a` when even
             // tp = 1 falls short; those lookups are skipped (the result is unchanged).
             ws.lane_sel.clear();
             ws.lane_q.clear();
             for l in 0..nb {
-                if sa.score + ws.states[b0 + l].log_ep >= ws.best[l].0 {
+                let sb = &ws.states[b0 + l];
+                if sa.score + sb.log_ep + sb.prior >= ws.best[l].0 {
                     ws.lane_sel.push(l as u32);
                     ws.lane_q.push(ws.lane_t[l]);
                 }
@@ -502,10 +888,11 @@ impl<'a> Matcher<'a> {
             for j in 0..ws.lane_sel.len() {
                 let b = b0 + ws.lane_sel[j] as usize;
                 let cb = ws.states[b].c;
-                let sp = if sa.c.edge == cb.edge
+                let stays = sa.c.edge == cb.edge
                     && (sa.c.offset <= cb.offset
-                        || sa.c.offset - cb.offset <= self.cfg.reverse_tolerance_m)
-                {
+                        || sa.c.offset - cb.offset <= self.cfg.reverse_tolerance_m);
+                let mut last_edge = NO_EDGE;
+                let sp = if stays {
                     (cb.offset - sa.c.offset).max(0.0)
                 } else {
                     let d = if ws.lane_q[j] == src_key {
@@ -513,7 +900,10 @@ impl<'a> Matcher<'a> {
                     } else {
                         match ws.lane_i[j] {
                             NO_ROW => continue,
-                            i => row_d[i as usize] as f64,
+                            i => {
+                                last_edge = row_p[i as usize];
+                                row_d[i as usize] as f64
+                            }
                         }
                     };
                     d + rest_a + cb.offset
@@ -522,13 +912,17 @@ impl<'a> Matcher<'a> {
                 if sp > max_sp {
                     continue;
                 }
-                // ln(1) = 0: skip the logarithm for the common case sp <= eu.
-                let (tp, log_tp) = if eu >= sp {
+                let (tp, log_tp) = if !fmm {
+                    let l = self.transition_log(&sa.c, &cb, sp, sp, eu, dt, stays, last_edge);
+                    (l.exp(), l)
+                } else if eu >= sp {
+                    // ln(1) = 0: skip the logarithm for the common case sp <= eu.
                     (1.0, 0.0)
                 } else {
                     (eu / sp, (eu / sp).ln())
                 };
-                let score = sa.score + log_tp + ws.states[b].log_ep;
+                let sb = &ws.states[b];
+                let score = sa.score + log_tp + sb.log_ep + sb.prior;
                 let best = &mut ws.best[b - b0];
                 // `>=` as FMM: among equal scores the later predecessor wins.
                 if score >= best.0 && score > f64::NEG_INFINITY {
@@ -542,13 +936,15 @@ impl<'a> Matcher<'a> {
             st.score = best.0;
             st.prev = best.1;
             st.tp = best.2;
+            st.via_cost = false;
             connected |= best.1 != NO_PREV;
         }
+        reachable |= cost_reachable;
         // Fallback pass: only when the table left the layer unreachable.
         if !connected && self.cfg.fallback_delta_m > self.ubodt.delta_m() {
             for b in b0..b1 {
                 let cb = ws.states[b].c;
-                let log_ep = ws.states[b].log_ep;
+                let log_ep = ws.states[b].log_ep + ws.states[b].prior;
                 let mut best = (f64::NEG_INFINITY, NO_PREV, f64::NAN);
                 for a in a0..a1 {
                     let sa = ws.states[a];
@@ -563,8 +959,15 @@ impl<'a> Matcher<'a> {
                     if sp > max_sp {
                         continue;
                     }
-                    let tp = if eu >= sp { 1.0 } else { eu / sp };
-                    let score = sa.score + tp.ln() + log_ep;
+                    let (tp, log_tp) = if fmm {
+                        let tp = if eu >= sp { 1.0 } else { eu / sp };
+                        (tp, tp.ln())
+                    } else {
+                        let stays = self.stays(&sa.c, &cb);
+                        let l = self.transition_log(&sa.c, &cb, sp, sp, eu, dt, stays, NO_EDGE);
+                        (l.exp(), l)
+                    };
+                    let score = sa.score + log_tp + log_ep;
                     if score >= best.0 && score > f64::NEG_INFINITY {
                         best = (score, a as u32, tp);
                     }
@@ -635,7 +1038,7 @@ impl<'a> Matcher<'a> {
                 Some(a) if self.stays(&a, &st.c) => {}
                 Some(a) => {
                     let mut seg = std::mem::take(&mut piece.cpath);
-                    let ok = self.connect(&a, &st.c, ws, &mut seg);
+                    let ok = self.connect(&a, &st.c, st.via_cost, ws, &mut seg);
                     piece.cpath = seg;
                     if !ok {
                         // Only a table inconsistent with its own distances gets here; a wrong
@@ -718,6 +1121,7 @@ mod tests {
             reverse_tolerance_m: 0.0,
             max_speed_mps: 0.0,
             fallback_delta_m: 0.0,
+            scoring: Scoring::default(),
         }
     }
 

@@ -27,6 +27,7 @@
 pub mod error;
 pub mod fmm;
 pub mod graph;
+pub mod route_cost;
 pub mod spatial;
 #[cfg(test)]
 mod testutil;

@@ -9,7 +9,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher};
+use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher, Scoring};
 use roadpred_core::ubodt::Ubodt as CoreUbodt;
 use roadpred_core::{Error, ErrorKind};
 
@@ -174,7 +174,8 @@ impl Columns {
 #[pyfunction]
 #[pyo3(signature = (
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
-    max_speed_mps, fallback_delta_m, threads, progress = None, chunk
+    max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
+    speed_weight, route_time_weight, road_speed_mps, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -191,6 +192,12 @@ fn match_batch<'py>(
     reverse_tolerance_m: f64,
     max_speed_mps: f64,
     fallback_delta_m: f64,
+    transition_beta_m: f64,
+    heading_weight: f64,
+    uturn_penalty: f64,
+    speed_weight: f64,
+    route_time_weight: f64,
+    road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
@@ -202,13 +209,27 @@ fn match_batch<'py>(
         reverse_tolerance_m,
         max_speed_mps,
         fallback_delta_m,
+        scoring: Scoring {
+            transition_beta_m,
+            heading_weight,
+            uturn_penalty,
+            speed_weight,
+            route_time_weight,
+        },
     };
     let (g, idx, ub) = (
         network.graph().clone(),
         network.index().clone(),
         ubodt.inner.clone(),
     );
-    let matcher = Matcher::new(&g, &idx, &ub, cfg).map_err(CoreError)?;
+    let speeds = match &road_speed_mps {
+        Some(v) => Some(v.as_slice()?),
+        None => None,
+    };
+    let mut matcher = Matcher::new(&g, &idx, &ub, cfg).map_err(CoreError)?;
+    if let Some(v) = speeds {
+        matcher = matcher.with_road_speeds(v).map_err(CoreError)?;
+    }
     let x = x.as_slice()?;
     let y = y.as_slice()?;
     let t = match &t {
