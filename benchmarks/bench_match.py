@@ -139,8 +139,17 @@ def make_traces(net: Any, n: int, seed: int) -> dict[str, np.ndarray]:
 # ------------------------------------------------------------------------------ engines
 
 
-def run_roadpred(d: dict[str, np.ndarray], threads: int, repeat: int) -> dict[str, Any]:
+def run_roadpred(
+    d: dict[str, np.ndarray], threads: int, repeat: int, *, defaults: bool = False
+) -> dict[str, Any]:
+    """``defaults``: MatchConfig's default terms beyond FMM and fallback (engine
+    ``roadpred-defaults``; the traces carry no road classes, so every segment gets the same
+    speed, and no timestamps); otherwise FMM-exact (engine ``roadpred``)."""
     from roadpred import _core
+    from roadpred.matching import MatchConfig
+
+    cfg = MatchConfig() if defaults else MatchConfig(fmm_exact=True, fallback_delta_m=0.0)
+    speeds = np.full(len(d["u_idx"]), 50 / 3.6) if defaults else None
 
     base = rss_mb()
     net = _core.Network(
@@ -163,7 +172,9 @@ def run_roadpred(d: dict[str, np.ndarray], threads: int, repeat: int) -> dict[st
             gps_error_m=PARAMS["gps_error_m"],
             reverse_tolerance_m=PARAMS["reverse_tolerance_m"],
             max_speed_mps=0.0,
-            fallback_delta_m=0.0,
+            fallback_delta_m=cfg.fallback_delta_m,
+            **cfg.scoring(),
+            road_speed_mps=speeds,
             threads=threads,
             chunk=4096,
         )
@@ -264,8 +275,8 @@ def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path, repeat: int)
 
 def worker(args: argparse.Namespace) -> None:
     d = dict(np.load(args.data))
-    if args.engine == "roadpred":
-        r = run_roadpred(d, args.threads, args.repeat)
+    if args.engine in ("roadpred", "roadpred-defaults"):
+        r = run_roadpred(d, args.threads, args.repeat, defaults=args.engine != "roadpred")
     else:
         with tempfile.TemporaryDirectory() as cache:
             r = run_fastmm(d, args.threads, Path(cache), args.repeat)
@@ -363,6 +374,13 @@ def main() -> None:
     by = {(r["engine"], r["threads"]): r for r in rows}
     for threads in sorted({r["threads"] for r in rows}):
         a, b = by.get(("roadpred", threads)), by.get(("fastmm", threads))
+        n = by.get(("roadpred-defaults", threads))
+        if a and n:
+            print(
+                f"threads={threads}: roadpred-defaults / FMM-exact roadpred = "
+                f"{n['points_per_s'] / a['points_per_s']:.2f}x points/s (wall), "
+                f"{n['points_per_cpu_s'] / a['points_per_cpu_s']:.2f}x per CPU-s"
+            )
         if a and b:
             print(
                 f"threads={threads}: speed ratio roadpred/fastmm = "

@@ -32,7 +32,8 @@ from roadpred.trips import read_trips
 from tests._matchnet import SHARED, lattice, toy_network
 
 TOY = SHARED / "fmm_example_data" / "toy_network"
-TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3)
+# FMM-exact mode: today's matcher, as FMM scores (its toy example's exact cpaths).
+TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3, fmm_exact=True, fallback_delta_m=0)
 TOY_EXPECTED = {1: [2, 5, 13, 14, 23], 2: [25, 4, 3, 5, 17, 19], 3: [8, 11, 13, 18, 20, 24]}
 
 
@@ -265,16 +266,20 @@ def test_unsorted_trips_and_datetimes() -> None:
 def test_a_gap_splits_into_pieces_and_fallback_joins() -> None:
     net = grid()
     trips = {"trip_id": [1] * 4, "x": [20.0, 60.0, 550.0, 590.0], "y": [1.0] * 4}
-    cfg = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200)
+    cfg = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fallback_delta_m=0)
     res = match_trips(net, trips, cfg)
     assert [p.status for p in res] == ["unreachable", "end"]
     assert [p.piece for p in res] == [0, 1]
     assert res.summary()["splits"] == 1
-    joined = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fallback_delta_m=2000)
-    res = match_trips(net, trips, joined)
-    assert len(res) == 1
-    assert len(next(iter(res)).cpath) == 6
-    assert_connected(net, res)
+    for joined in (
+        MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fallback_delta_m=2000),
+        MatchConfig(radius_m=30, gps_error_m=5, delta_m=200),  # the defaults join too
+        MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fmm_exact=True),
+    ):
+        res = match_trips(net, trips, joined)
+        assert len(res) == 1
+        assert len(next(iter(res)).cpath) == 6
+        assert_connected(net, res)
 
 
 def test_speed_bound_splits() -> None:
@@ -293,7 +298,9 @@ def test_speed_bound_splits() -> None:
         ("delta_m", float("nan")),
         ("reverse_tolerance_m", -1.0),
         ("threads", -1),
-        ("fallback_delta_m", 100.0),
+        ("fallback_delta_m", -1.0),
+        ("route_time_weight", 1.5),
+        ("heading_weight", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
@@ -407,8 +414,12 @@ def test_kubicka_tracks_match_their_true_routes(track: str) -> None:
     if not (KUBICKA / track).exists():
         pytest.skip("shared Kubicka data not available")
     pins = [(r, p, c) for t, r, p, c in KUBICKA_PINNED if t == track]
-    cfgs = {r: MatchConfig(delta_m=1000.0 if r == 1 else 3000.0) for r, _, _ in pins}
-    rows = {row["rate_s"]: row for row in kubicka_track(track, list(cfgs), cfgs)}
-    for rate, min_p, min_r in pins:
-        row = rows[rate]
-        assert row["precision"] >= min_p and row["recall"] >= min_r, row
+    cfgs = {
+        (mode, r): MatchConfig(delta_m=1000.0 if r == 1 else 3000.0, fmm_exact=mode == "fmm")
+        for r, _, _ in pins
+        for mode in ("fmm", "defaults")
+    }
+    rows = {(row["variant"], row["rate_s"]): row for row in kubicka_track(track, cfgs)}
+    for (mode, rate), row in rows.items():
+        _, min_p, min_r = next(p for p in pins if p[0] == rate)
+        assert row["precision"] >= min_p and row["recall"] >= min_r, (mode, row)

@@ -88,9 +88,9 @@ class MatchConfig:
         0.0, "Reject transitions faster than this given timestamps (km/h); 0 = off."
     )
     fallback_delta_m: float = option(
-        0.0,
+        10000.0,
         "When a pair beyond delta would split a trip, search the network up to this distance "
-        "(m) on the fly; 0 = off (split instead).",
+        "(m) on the fly (the cost bound of that search); 0 or <= delta_m = off (split instead).",
     )
     # Beyond FMM: each term is off at 0; `fmm_exact` turns them all off at once. The defaults
     # are measured (docs/benchmarks.md, "Transition model beyond FMM").
@@ -98,7 +98,7 @@ class MatchConfig:
         False, "Score exactly as FMM (ignore the four terms below; today's matcher)."
     )
     transition_beta_m: float = option(
-        0.0,
+        300.0,
         "Newson & Krumm (2009) transition exp(-|route - straight line| / beta) (m) instead of "
         "FMM's min(1, straight / route); 0 = FMM's ratio.",
     )
@@ -108,18 +108,18 @@ class MatchConfig:
         "segment's direction (ST-Matching / IVMM), as weight * (cos - 1) in log space; 0 = off.",
     )
     uturn_penalty: float = option(
-        0.0,
+        3.0,
         "Log penalty of a U-turn (onto the reverse segment, backwards beyond "
         "reverse_tolerance_m, or arriving by the reverse segment); 0 = off.",
     )
     speed_weight: float = option(
-        0.0,
+        1.0,
         "Time plausibility (ST-Matching's temporal term, soft): with timestamps, penalise "
         "weight * (v / v_road - 1)^2 when the implied speed v exceeds the road speed "
         "(maxspeed, else a road-class default); 0 = off.",
     )
     route_time_weight: float = option(
-        0.0,
+        0.5,
         "Route cost between fixes as a mix of distance (0) and travel time (1) at the road "
         "speeds (fastmm FASTEST / Valhalla costing), so sparse fixes are joined along "
         "arterials; routes come from an on-demand bounded Dijkstra; 0 = the UBODT's distance.",
@@ -153,11 +153,10 @@ class MatchConfig:
             ">= 0 (0 = off)",
         )
         check(
-            self.fallback_delta_m == 0
-            or (self.fallback_delta_m > self.delta_m and np.isfinite(self.fallback_delta_m)),
+            self.fallback_delta_m >= 0 and np.isfinite(self.fallback_delta_m),
             "fallback_delta_m",
             self.fallback_delta_m,
-            "0 (off) or a finite distance larger than delta_m",
+            ">= 0 (0 or <= delta_m = off)",
         )
         for name in _SCORING[:4]:
             v = getattr(self, name)

@@ -1317,6 +1317,42 @@ mod tests {
     }
 
     #[test]
+    fn time_weighted_routes_take_the_fast_street_and_exact_mode_the_short_one() {
+        let f = fix(1000.0);
+        // Row y = 0 is slow (2 m/s), every other street fast (30 m/s).
+        let speeds: Vec<f64> = (0..f.g.n_segments())
+            .map(|e| if f.g.u()[e] < 8 && f.g.v()[e] < 8 { 2.0 } else { 30.0 })
+            .collect();
+        let (x, y) = ([50.0, 650.0], [1.0, 1.0]);
+        let mut ws = Workspace::default();
+        let exact = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let r = exact.match_one(xy(&x, &y), &mut ws);
+        let row0: Vec<u32> = (0..7).map(|a| edge(&f.g, a, a + 1)).collect();
+        assert_eq!(r.pieces[0].cpath, row0);
+        let timed = MatchConfig {
+            scoring: Scoring {
+                route_time_weight: 1.0,
+                ..Scoring::default()
+            },
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, timed)
+            .unwrap()
+            .with_road_speeds(&speeds)
+            .unwrap();
+        let r = m.match_one(xy(&x, &y), &mut ws);
+        let mut want = vec![edge(&f.g, 0, 1), edge(&f.g, 1, 9)];
+        want.extend((9..14).map(|a| edge(&f.g, a, a + 1)));
+        want.extend([edge(&f.g, 14, 6), edge(&f.g, 6, 7)]);
+        assert_eq!(r.pieces[0].cpath, want);
+        assert_connected(&f.g, &r);
+        assert!(Matcher::new(&f.g, &f.idx, &f.ub, cfg())
+            .unwrap()
+            .with_road_speeds(&speeds[1..])
+            .is_err());
+    }
+
+    #[test]
     fn batch_is_thread_count_invariant() {
         let f = fix(600.0);
         let mut s = 7u64;
