@@ -140,7 +140,12 @@ def make_traces(net: Any, n: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def run_roadpred(
-    d: dict[str, np.ndarray], threads: int, repeat: int, *, defaults: bool = False
+    d: dict[str, np.ndarray],
+    threads: int,
+    repeat: int,
+    *,
+    defaults: bool = False,
+    options: str = "",
 ) -> dict[str, Any]:
     """``defaults``: MatchConfig's default terms beyond FMM and fallback (engine
     ``roadpred-defaults``; the traces carry no road classes, so every segment gets the same
@@ -148,7 +153,8 @@ def run_roadpred(
     from roadpred import _core
     from roadpred.matching import MatchConfig
 
-    cfg = MatchConfig() if defaults else MatchConfig(fmm_exact=True, fallback_delta_m=0.0)
+    over = {k: float(v) for k, v in (kv.split("=") for kv in filter(None, options.split(",")))}
+    cfg = MatchConfig(**over) if defaults else MatchConfig(fmm_exact=True, fallback_delta_m=0.0)
     speeds = np.full(len(d["u_idx"]), 50 / 3.6) if defaults else None
 
     base = rss_mb()
@@ -276,7 +282,9 @@ def run_fastmm(d: dict[str, np.ndarray], threads: int, cache: Path, repeat: int)
 def worker(args: argparse.Namespace) -> None:
     d = dict(np.load(args.data))
     if args.engine in ("roadpred", "roadpred-defaults"):
-        r = run_roadpred(d, args.threads, args.repeat, defaults=args.engine != "roadpred")
+        r = run_roadpred(
+            d, args.threads, args.repeat, defaults=args.engine != "roadpred", options=args.options
+        )
     else:
         with tempfile.TemporaryDirectory() as cache:
             r = run_fastmm(d, args.threads, Path(cache), args.repeat)
@@ -309,6 +317,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=3, help="matching runs per engine (best kept)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument(
+        "--options", default="", help="roadpred-defaults: MatchConfig overrides, opt=v,opt=v"
+    )
     ap.add_argument("--_worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--engine", help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
@@ -337,7 +348,7 @@ def main() -> None:
                 out = Path(tmp) / f"{engine}-{threads}.json"
                 cmd = [sys.executable, __file__, "--_worker", "--engine", engine]
                 cmd += ["--threads", str(threads), "--data", str(data), "--out", str(out)]
-                cmd += ["--repeat", str(args.repeat)]
+                cmd += ["--repeat", str(args.repeat), "--options", args.options]
                 subprocess.run(cmd, check=True)
                 r = json.loads(out.read_text())
                 prec, rec = score(r.pop("paths"), d)

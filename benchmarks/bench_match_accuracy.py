@@ -286,7 +286,8 @@ SCORING = (
 
 def _scoring(args: argparse.Namespace) -> dict[str, Any]:
     """The options beyond FMM given on the command line (the rest keep MatchConfig's defaults)."""
-    out: dict[str, Any] = {n: getattr(args, n) for n in SCORING if getattr(args, n) is not None}
+    names = (*SCORING, "fallback_delta_m")
+    out: dict[str, Any] = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
     if args.fmm_exact:
         out["fmm_exact"] = True
     return out
@@ -318,7 +319,6 @@ def run_kubicka(args: argparse.Namespace) -> None:
                 **base,
                 "delta_m": 1000.0 if r == 1 else 3000.0,
                 "reverse_tolerance_m": args.reverse_tolerance_m,
-                "fallback_delta_m": args.fallback_delta_m if args.fallback_delta_m else 0.0,
                 **_scoring(args),
                 **kv,
             }
@@ -381,7 +381,6 @@ def run_beijing(args: argparse.Namespace) -> None:
         radius_m=args.radius_m,
         gps_error_m=args.gps_error_m,
         delta_m=args.delta_m,
-        fallback_delta_m=args.fallback_delta_m,
         **_scoring(args),
     )
     t0 = time.perf_counter()
@@ -398,7 +397,8 @@ def run_beijing(args: argparse.Namespace) -> None:
         lat += pts[:, 1].tolist()
     length = dict(zip(net.edge_id.tolist(), net.length_m.tolist(), strict=True))
     print(
-        "| variant | splits | precision (mean / length-weighted) | recall (mean / length-weighted) |"
+        "| variant | splits | precision (mean / length-weighted) "
+        "| recall (mean / length-weighted) |"
     )
     print("|---|---|---|---|")
     for name, kv in _variants(args):
@@ -436,7 +436,7 @@ def main() -> None:
     ap.add_argument("--gps-error-m", type=float, default=50.0)
     ap.add_argument("--delta-m", type=float, default=3000.0, help="Beijing only")
     ap.add_argument("--reverse-tolerance-m", type=float, default=0.0)
-    ap.add_argument("--fallback-delta-m", type=float, default=0.0)
+    ap.add_argument("--fallback-delta-m", type=float, default=None)
     for n in SCORING:
         ap.add_argument("--" + n.replace("_", "-"), type=float, default=None)
     ap.add_argument("--fmm-exact", action="store_true", help="score exactly as FMM")

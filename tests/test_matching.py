@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import subprocess
@@ -33,7 +34,7 @@ from tests._matchnet import SHARED, lattice, toy_network
 
 TOY = SHARED / "fmm_example_data" / "toy_network"
 # FMM-exact mode: today's matcher, as FMM scores (its toy example's exact cpaths).
-TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3, fmm_exact=True, fallback_delta_m=0)
+TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3, fmm_exact=True)
 TOY_EXPECTED = {1: [2, 5, 13, 14, 23], 2: [25, 4, 3, 5, 17, 19], 3: [8, 11, 13, 18, 20, 24]}
 
 
@@ -66,11 +67,13 @@ def assert_connected(net: RoadNetwork, res: MatchResult) -> None:
 # ------------------------------------------------------------------------- FMM's toy example
 
 
+@pytest.mark.parametrize("exact", [True, False])
 @pytest.mark.parametrize("name", ["trips.csv", "gps.csv", "gps_timestamps.csv"])
-def test_toy_example_reproduces_fmm(name: str) -> None:
+def test_toy_example_reproduces_fmm(name: str, exact: bool) -> None:
     net = toy()
     assert net.n_segments == 30
-    res = match_trips(net, read_trips(TOY / name), TOY_CFG)
+    cfg = TOY_CFG if exact else dataclasses.replace(TOY_CFG, fmm_exact=False)
+    res = match_trips(net, read_trips(TOY / name), cfg)
     got = {int(p.trip_id): p.cpath.tolist() for p in res}
     assert got == TOY_EXPECTED
     assert all(p.status == "end" for p in res)
@@ -266,7 +269,7 @@ def test_unsorted_trips_and_datetimes() -> None:
 def test_a_gap_splits_into_pieces_and_fallback_joins() -> None:
     net = grid()
     trips = {"trip_id": [1] * 4, "x": [20.0, 60.0, 550.0, 590.0], "y": [1.0] * 4}
-    cfg = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fallback_delta_m=0)
+    cfg = MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fmm_exact=True)
     res = match_trips(net, trips, cfg)
     assert [p.status for p in res] == ["unreachable", "end"]
     assert [p.piece for p in res] == [0, 1]
@@ -274,7 +277,6 @@ def test_a_gap_splits_into_pieces_and_fallback_joins() -> None:
     for joined in (
         MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fallback_delta_m=2000),
         MatchConfig(radius_m=30, gps_error_m=5, delta_m=200),  # the defaults join too
-        MatchConfig(radius_m=30, gps_error_m=5, delta_m=200, fmm_exact=True),
     ):
         res = match_trips(net, trips, joined)
         assert len(res) == 1

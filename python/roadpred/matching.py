@@ -95,10 +95,12 @@ class MatchConfig:
     # Beyond FMM: each term is off at 0; `fmm_exact` turns them all off at once. The defaults
     # are measured (docs/benchmarks.md, "Transition model beyond FMM").
     fmm_exact: bool = option(
-        False, "Score exactly as FMM (ignore the four terms below; today's matcher)."
+        False,
+        "Match exactly as FMM (the matcher before these options): the five terms below and "
+        "fallback_delta_m are ignored.",
     )
     transition_beta_m: float = option(
-        300.0,
+        0.0,
         "Newson & Krumm (2009) transition exp(-|route - straight line| / beta) (m) instead of "
         "FMM's min(1, straight / route); 0 = FMM's ratio.",
     )
@@ -589,7 +591,7 @@ def match_trips(
             gps_error_m=cfg.gps_error_m,
             reverse_tolerance_m=cfg.reverse_tolerance_m,
             max_speed_mps=cfg.max_speed_kmh / 3.6,
-            fallback_delta_m=cfg.fallback_delta_m,
+            fallback_delta_m=0.0 if cfg.fmm_exact else cfg.fallback_delta_m,
             transition_beta_m=scoring["transition_beta_m"],
             heading_weight=scoring["heading_weight"],
             uturn_penalty=scoring["uturn_penalty"],

@@ -304,9 +304,10 @@ pub struct Matcher<'a> {
 const NO_PREV: u32 = u32::MAX;
 const NO_ROW: u32 = u32::MAX;
 const NO_EDGE: u32 = u32::MAX;
-/// Bound of the min-cost search: this many times the straight line between the fixes (plus
-/// twice the GPS error), in cost units (metres at the fastest road speed).
-const COST_BOUND_FACTOR: f64 = 3.0;
+/// Beyond FMM, a route between two fixes may cost at most this many times the straight line
+/// between them plus twice the GPS error (metres, or cost units of the min-cost search:
+/// metres at the fastest road speed); it bounds the min-cost search and the fallback.
+const DETOUR_FACTOR: f64 = 3.0;
 
 /// Find each of `targets` in the sorted `row`: `out[l]` is its position, or `NO_ROW`.
 /// All lanes step through the same halving sequence with branch-free updates, so the loads
@@ -439,7 +440,7 @@ impl<'a> Matcher<'a> {
         // A true route between two fixes is rarely longer than a few straight lines between
         // them (plus the GPS error at both ends); bounding the search there keeps it local.
         let cap = self.ubodt.delta_m().max(self.cfg.fallback_delta_m);
-        let bound = (COST_BOUND_FACTOR * (eu + 2.0 * self.cfg.gps_error_m)).min(cap);
+        let bound = (DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m)).min(cap);
         let Workspace {
             states,
             best,
@@ -527,7 +528,11 @@ impl<'a> Matcher<'a> {
         let pts = self.g.geometry(e);
         let len = self.g.length_m()[e as usize];
         let planar = self.index.planar_length(e);
-        let mut left = if len > 0.0 { offset / len * planar } else { 0.0 };
+        let mut left = if len > 0.0 {
+            offset / len * planar
+        } else {
+            0.0
+        };
         let mut dir = [0.0, 0.0];
         for w in pts.windows(2) {
             let d = [w[1][0] - w[0][0], w[1][1] - w[0][1]];
@@ -942,6 +947,7 @@ impl<'a> Matcher<'a> {
         reachable |= cost_reachable;
         // Fallback pass: only when the table left the layer unreachable.
         if !connected && self.cfg.fallback_delta_m > self.ubodt.delta_m() {
+            let detour_bound = DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m);
             for b in b0..b1 {
                 let cb = ws.states[b].c;
                 let log_ep = ws.states[b].log_ep + ws.states[b].prior;
@@ -952,7 +958,10 @@ impl<'a> Matcher<'a> {
                         continue;
                     }
                     let sp = self.sp_dist(&sa.c, &cb, true, ws);
-                    if !sp.is_finite() {
+                    // Beyond FMM the fallback has a cost bound relative to the gap, as the
+                    // min-cost search: a 1 km route between fixes 30 m apart is a GPS jump,
+                    // better split than joined by a detour.
+                    if !sp.is_finite() || (!fmm && sp > detour_bound) {
                         continue;
                     }
                     reachable = true;
@@ -1321,7 +1330,13 @@ mod tests {
         let f = fix(1000.0);
         // Row y = 0 is slow (2 m/s), every other street fast (30 m/s).
         let speeds: Vec<f64> = (0..f.g.n_segments())
-            .map(|e| if f.g.u()[e] < 8 && f.g.v()[e] < 8 { 2.0 } else { 30.0 })
+            .map(|e| {
+                if f.g.u()[e] < 8 && f.g.v()[e] < 8 {
+                    2.0
+                } else {
+                    30.0
+                }
+            })
             .collect();
         let (x, y) = ([50.0, 650.0], [1.0, 1.0]);
         let mut ws = Workspace::default();

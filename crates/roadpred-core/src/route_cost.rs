@@ -93,7 +93,10 @@ impl CostDijkstra {
                     self.cost[w] = nc;
                     self.dist[w] = d + len;
                     self.prev[w] = e;
-                    self.heap.push(Item { cost: nc, node: w as u32 });
+                    self.heap.push(Item {
+                        cost: nc,
+                        node: w as u32,
+                    });
                 }
             }
         }
