@@ -115,7 +115,7 @@ class MatchConfig:
         "reverse_tolerance_m, or arriving by the reverse segment); 0 = off.",
     )
     speed_weight: float = option(
-        1.0,
+        0.0,
         "Time plausibility (ST-Matching's temporal term, soft): with timestamps, penalise "
         "weight * (v / v_road - 1)^2 when the implied speed v exceeds the road speed "
         "(maxspeed, else a road-class default); 0 = off.",
