@@ -28,11 +28,11 @@ def main() -> None:
     ds = dataset_load(data)
     src, tgt = ds.part("train")
     for name in models.split(","):
-        mc = ModelConfig(d_model=d_model, n_heads=4, d_ff=4 * d_model).resolved(
+        mc = ModelConfig(kind=name, d_model=d_model, n_heads=4, d_ff=4 * d_model).resolved(
             n_segments=ds.n_segments, l_in=ds.l_in, l_out=ds.l_out
         )
         torch.manual_seed(0)
-        m = build_model(name, mc, ds.graph)
+        m = build_model(mc, ds.graph)
         opt = make_optimizer(list(m.parameters()), TrainConfig())
         m.train()
         times = []

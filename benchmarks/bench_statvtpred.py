@@ -40,9 +40,9 @@ import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
+from roadpred.decode import greedy_decode
 from roadpred.models.base import ModelConfig, SegmentGraph, build_model
 from roadpred.models.statvtpred import STATVTPred, StatvtpredConfig
-from roadpred.nn.decode import greedy_decode
 from roadpred.nn.filter import SuccessorFilter
 from roadpred.nn.graph import predecessors_from_successors
 
@@ -125,7 +125,10 @@ def main() -> None:
     mc = ModelConfig(d_model=args.d_model).resolved(
         n_segments=graph.n_segments, l_in=l_in, l_out=l_out
     )
-    models = {name: build_model(name, mc, graph) for name in ("transformer", "statvtpred")}
+    models = {
+        name: build_model(dataclasses.replace(mc, kind=name), graph)
+        for name in ("transformer", "statvtpred")
+    }
     # The paper does not give layer counts; the registry's STATVTPred has the Transformer's
     # depth (1 temporal + 1 fusion + 2 decoder layers). A deeper variant for comparison:
     deep = dataclasses.replace(

@@ -64,7 +64,7 @@ def step_times(
     from roadpred.nn.filter import SuccessorFilter, restricted_loss
     from roadpred.train import TrainConfig, make_optimizer
 
-    cfg = ModelConfig(n_segments=graph.n_segments, l_in=8, l_out=4)  # type: ignore[attr-defined]
+    cfg = ModelConfig(kind=model_name, n_segments=graph.n_segments, l_in=8, l_out=4)  # type: ignore[attr-defined]
     filt = SuccessorFilter(graph)  # type: ignore[arg-type]
     variants = {
         "full": ("full", True),
@@ -74,7 +74,7 @@ def step_times(
     state = {}
     for key, (_, fused) in variants.items():
         torch.manual_seed(0)
-        m = build_model(model_name, cfg, graph)  # type: ignore[arg-type]
+        m = build_model(cfg, graph)  # type: ignore[arg-type]
         params = list(m.parameters())
         opt = (
             make_optimizer(params, TrainConfig())
@@ -127,8 +127,10 @@ def main() -> None:
 
     rows = []
     t = time.perf_counter()
-    mk = build_model("markov", ModelConfig(n_segments=graph.n_segments, l_in=8, l_out=4), graph)
-    mk.fit(windows[:, :8], windows[:, 8:])  # type: ignore[operator]
+    mk = build_model(
+        ModelConfig(kind="markov", n_segments=graph.n_segments, l_in=8, l_out=4), graph
+    )
+    mk.fit(windows[:, :8], windows[:, 8:])
     dt = time.perf_counter() - t
     rows.append(("markov", "counts (fit)", len(windows) / dt, 1.0))
     for model in ("lstm", "transformer"):

@@ -95,14 +95,13 @@ def main() -> None:
                 args.out / "ds",
                 out_dir=run_dir,
                 config=TrainConfig(
-                    model=name,
                     epochs=args.epochs,
                     seed=args.seed,
                     threads=args.threads,
                     patience=0,
                     progress=False,
                 ),
-                model_config=ModelConfig(d_model=args.d_model),
+                model_config=ModelConfig(kind=name, d_model=args.d_model),
             )
         wall = time.perf_counter() - t0
         for filt in ("off", "on"):

@@ -83,7 +83,6 @@ def main() -> None:
         for model in args.models.split(","):
             run = args.out / f"run_{split}_{model}"
             cfg = TrainConfig(
-                model=model,
                 filter=args.filter_train,
                 loss=args.loss,
                 epochs=args.epochs,
@@ -96,9 +95,8 @@ def main() -> None:
             mrun = train_and_evaluate(
                 data_dir,
                 run,
-                model=model,
                 train_config=cfg,
-                model_config=ModelConfig(d_model=args.d_model),
+                model_config=ModelConfig(kind=model, d_model=args.d_model),
                 filters=(False, True),
                 max_test_windows=args.max_test_windows,
             )

@@ -26,8 +26,22 @@ LABELS = [
 
 def test_quick_config_is_small() -> None:
     q = DemoConfig(quick=True, seed=3).resolved()
-    assert q.epochs == 1 and q.vehicles < DemoConfig().vehicles and q.seed == 3
+    assert q.train.epochs == 1 and q.sim.vehicles < DemoConfig().sim.vehicles
+    assert q.seed == q.sim.seed == q.dataset.seed == q.train.seed == 3
+    assert q.match.threads == q.train.threads == 1
     assert DemoConfig().resolved() == DemoConfig()
+
+
+def test_demo_options_keep_their_short_names() -> None:
+    from typer.testing import CliRunner
+
+    from roadpred.cli import app
+
+    r = CliRunner().invoke(app, ["demo", "--help"], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    for name in ("--epochs", "--train-epochs", "--d-model", "--vehicles", "--radius-m", "--seed"):
+        assert name in r.output, name
+    assert "--model-kind" not in r.output  # the demo trains every model itself
 
 
 @pytest.mark.slow

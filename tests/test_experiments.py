@@ -11,17 +11,17 @@ from typer.testing import CliRunner
 from roadpred._errors import ConfigError
 from roadpred.cli import app
 from roadpred.dataset import DatasetConfig, dataset_build
-from roadpred.experiments import (
-    PAPER,
-    ExperimentConfig,
-    label,
-    load_experiment_config,
-    markdown_table,
-)
+from roadpred.experiments import PAPER, ExperimentConfig, load_experiment_config
+from roadpred.models.config import ModelConfig
+from roadpred.report import label, markdown_table
+from roadpred.train import TrainConfig
 from synth import grid_network, random_walks, write_matched
 
 PNG = b"\x89PNG\r\n\x1a\n"
-TINY = "epochs = 1\nd_model = 16\nn_heads = 2\nd_ff = 32\nbatch_size = 32\nthreads = 1\n"
+TINY = (
+    "[model]\nd_model = 16\nn_heads = 2\nd_ff = 32\n"
+    "[train]\nepochs = 1\nbatch_size = 32\nthreads = 1\n"
+)
 
 
 @pytest.fixture(scope="module")
@@ -54,21 +54,33 @@ def test_labels_follow_the_paper() -> None:
 
 def test_config_errors_name_the_field(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text('kind = "compare"\ndataset = "x"\nepoch = 3\n')
+    bad.write_text('kind = "compare"\ndataset_dir = "x"\nepoch = 3\n')
     with pytest.raises(ConfigError, match=r"unknown option.*epoch"):
         load_experiment_config(bad)
-    bad.write_text('kind = "tables"\ndataset = "x"\n')
+    # a stage option outside its table: rejected by name, with the table it belongs in
+    bad.write_text('kind = "compare"\ndataset_dir = "x"\nepochs = 3\n')
+    with pytest.raises(ConfigError, match=r"\['epochs'\].*\[train\] epochs"):
+        load_experiment_config(bad)
+    bad.write_text('kind = "compare"\ndataset_dir = "x"\n[model]\nd_modell = 3\n')
+    with pytest.raises(ConfigError, match=r"\['d_modell'\] in \[model\]"):
+        load_experiment_config(bad)
+    bad.write_text('kind = "compare"\ndataset_dir = "x"\n[model]\nd_model = 32\n')
+    assert load_experiment_config(bad).model.d_model == 32
+    bad.write_text('kind = "tables"\ndataset_dir = "x"\n')
     with pytest.raises(ConfigError, match="kind = 'tables'"):
         load_experiment_config(bad)
     with pytest.raises(ConfigError, match="matched"):
         ExperimentConfig(kind="compare").validate()
     with pytest.raises(ConfigError, match="lengths"):
-        ExperimentConfig(kind="lengths", dataset="d").validate()
+        ExperimentConfig(kind="lengths", dataset_dir="d").validate()
+    # the preset's seed goes to every stage with a seed
+    cfg = ExperimentConfig(seed=7)
+    assert cfg.dataset.seed == cfg.train.seed == 7
 
 
 def test_ablation_experiment_end_to_end(inputs: Path, tmp_path: Path) -> None:
     cfg = inputs / "ablation.toml"  # relative paths are taken from the config's folder
-    cfg.write_text('kind = "ablation"\ndataset = "data"\n' + TINY)
+    cfg.write_text('kind = "ablation"\ndataset_dir = "data"\n' + TINY)
     out = tmp_path / "out"
     r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
     assert r.exit_code == 0, r.output
@@ -106,14 +118,11 @@ def test_lengths_grid_cuts_windows_per_cell(inputs: Path, tmp_path: Path) -> Non
                 "kind": "lengths",
                 "matched": str(inputs / "m.parquet"),
                 "network": str(inputs / "data"),
-                "split": "trip",
                 "grid_l_in": [2, 3],
                 "grid_l_out": [1],
-                "epochs": 1,
-                "d_model": 16,
-                "n_heads": 2,
-                "d_ff": 32,
-                "threads": 1,
+                "dataset": {"split": "trip"},
+                "model": {"d_model": 16, "n_heads": 2, "d_ff": 32},
+                "train": {"epochs": 1, "threads": 1},
             }
         )
     )
@@ -132,12 +141,10 @@ def test_dimension_sweep_reports_seconds_per_epoch(inputs: Path, tmp_path: Path)
 
     cfg = ExperimentConfig(
         kind="dimension",
-        dataset=str(inputs / "data"),
+        dataset_dir=str(inputs / "data"),
         dims=[8, 16],
-        epochs=1,
-        n_heads=2,
-        batch_size=32,
-        threads=1,
+        model=ModelConfig(n_heads=2),
+        train=TrainConfig(epochs=1, batch_size=32, threads=1, progress=False),
     )
     res = run_experiment(cfg, tmp_path, log=lambda s: None)
     assert [r["d_model"] for r in res["rows"]] == [8, 16]

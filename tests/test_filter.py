@@ -9,9 +9,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from roadpred.evaluate import connected_share
+from roadpred.decode import beam_search, greedy_decode
+from roadpred.metrics import connected_share
 from roadpred.models.base import ModelConfig, SegmentGraph, build_model
-from roadpred.nn.decode import beam_search, greedy_decode
 from roadpred.nn.filter import SuccessorFilter, restricted_loss
 from synth import FakeNetwork
 
@@ -76,7 +76,6 @@ def test_beam_width_one_equals_greedy(grid: FakeNetwork, use_filter: bool) -> No
     for model in (
         RandomModel(g.n_segments),
         build_model(
-            "transformer",
             ModelConfig(n_segments=g.n_segments, l_in=4, l_out=3, d_model=16, n_heads=2, d_ff=32),
             g,
         ).eval(),

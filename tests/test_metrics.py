@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from roadpred.evaluate import (
+from roadpred.metrics import (
     adjacent_in,
     amr,
     connected_share,

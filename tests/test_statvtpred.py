@@ -420,10 +420,10 @@ def test_built_by_the_registry_from_the_shared_config() -> None:
     from tests.synth import grid_network
 
     graph = SegmentGraph.from_network(grid_network(3, 3))
-    mc = ModelConfig(d_model=32, n_heads=2, n_layers=1, d_ff=64).resolved(
+    mc = ModelConfig(kind="statvtpred", d_model=32, n_heads=2, n_layers=1, d_ff=64).resolved(
         n_segments=graph.n_segments, l_in=4, l_out=2
     )
-    model = build_model("statvtpred", mc, graph)
+    model = build_model(mc, graph)
     assert isinstance(model, STATVTPred)
     assert model.config is mc  # checkpoints rebuild the model from the shared config
     assert repr(model) == (
@@ -437,7 +437,8 @@ def test_built_by_the_registry_from_the_shared_config() -> None:
 @pytest.mark.parametrize("loss", ["full", "restricted"])
 def test_trains_end_to_end_through_train_py(tmp_path: Path, loss: str) -> None:
     from roadpred.dataset import DatasetConfig, dataset_build
-    from roadpred.evaluate import amr, predict
+    from roadpred.decode import predict
+    from roadpred.metrics import amr
     from roadpred.models.base import ModelConfig
     from roadpred.nn.filter import SuccessorFilter
     from roadpred.train import TrainConfig, load_run, train
@@ -452,7 +453,6 @@ def test_trains_end_to_end_through_train_py(tmp_path: Path, loss: str) -> None:
         tmp_path / "ds",
         out_dir=tmp_path / "run",
         config=TrainConfig(
-            model="statvtpred",
             loss=loss,
             epochs=4,
             batch_size=64,
@@ -460,14 +460,16 @@ def test_trains_end_to_end_through_train_py(tmp_path: Path, loss: str) -> None:
             patience=0,
             progress=False,
         ),
-        model_config=ModelConfig(d_model=32, n_heads=2, n_layers=1, d_ff=64, dropout=0.0),
+        model_config=ModelConfig(
+            kind="statvtpred", d_model=32, n_heads=2, n_layers=1, d_ff=64, dropout=0.0
+        ),
     )
     losses = [h["loss"] for h in result.history]
     assert losses[-1] < losses[0]
     run = load_run(tmp_path / "run")
     assert isinstance(run.model, STATVTPred)
     src, tgt = run.dataset.part("test")
-    pred, _ = predict(run.model, src, l_out=2, filt=SuccessorFilter(run.dataset.graph))  # type: ignore[arg-type]
+    pred, _ = predict(run.model, src, l_out=2, filt=SuccessorFilter(run.dataset.graph))
     # Random walks without U-turns on a 3x3 grid: 1 to 3 choices per step, chance over all
     # 24 segments ~4 %; a model that learned the connectivity does far better.
     assert amr(pred, tgt) > 25.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -48,8 +49,8 @@ def test_tiny_model_overfits_tiny_dataset(data: Path, tmp_path: Path, model: str
     res = train(
         data,
         out_dir=tmp_path / "run",
-        config=_cfg(model=model, epochs=60, lr=1e-2, schedule="constant", warmup_steps=0),
-        model_config=TINY,
+        config=_cfg(epochs=60, lr=1e-2, schedule="constant", warmup_steps=0),
+        model_config=dataclasses.replace(TINY, kind=model),
     )
     losses = [h["loss"] for h in res.history]
     assert losses[-1] < 0.1 * losses[0]
@@ -64,8 +65,8 @@ def test_restricted_loss_trains_too(data: Path, tmp_path: Path) -> None:
     res = train(
         data,
         out_dir=tmp_path / "run",
-        config=_cfg(model="lstm", epochs=30, lr=1e-2, loss="restricted", filter=True),
-        model_config=TINY,
+        config=_cfg(epochs=30, lr=1e-2, loss="restricted", filter=True),
+        model_config=dataclasses.replace(TINY, kind="lstm"),
     )
     assert res.history[-1]["loss"] < 0.5 * res.history[0]["loss"]
     assert all(h["loss_skipped_positions"] == 0 for h in res.history)
@@ -78,7 +79,7 @@ class _Killed(Exception):
 
 
 def test_resume_equals_uninterrupted(data: Path, tmp_path: Path) -> None:
-    cfg = _cfg(model="transformer", epochs=4, lr=3e-3)
+    cfg = _cfg(epochs=4, lr=3e-3)
     mcfg = ModelConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32, dropout=0.1)  # dropout: RNG
     full = train(data, out_dir=tmp_path / "a", config=cfg, model_config=mcfg)
 
@@ -107,8 +108,8 @@ def test_resume_equals_uninterrupted(data: Path, tmp_path: Path) -> None:
 
 def test_markov_counts_and_backoff() -> None:
     g = SegmentGraph.from_csr([0, 2, 3, 4, 5], [1, 2, 3, 3, 0])  # 0->1,2; 1->3; 2->3; 3->0
-    cfg = ModelConfig(n_segments=4, l_in=2, l_out=1, markov_order=2)
-    m = build_model("markov", cfg, g)
+    cfg = ModelConfig(kind="markov", n_segments=4, l_in=2, l_out=1, markov_order=2)
+    m = build_model(cfg, g)
     assert isinstance(m, MarkovChain)
     # 3 0 -> 1 twice, 3 0 -> 2 once; 1 3 -> 0
     src = np.array([[3, 0], [3, 0], [3, 0], [1, 3]])
@@ -121,7 +122,7 @@ def test_markov_counts_and_backoff() -> None:
     assert p[1, 1] == pytest.approx(2 / 3)
     assert int(p[1].argmax()) == 1
     # the counts survive a state_dict round trip
-    m2 = build_model("markov", cfg, g)
+    m2 = build_model(cfg, g)
     m2.load_state_dict(m.state_dict())
     assert torch.equal(
         m2.decode_step(None, torch.tensor([[3, 0]]), torch.zeros(1, 0).long()), logp[:1]
@@ -144,7 +145,8 @@ def test_evaluate_breaks_down_by_seen_input_and_writes_predictions(tmp_path: Pat
     train(
         data,
         out_dir=tmp_path / "mk",
-        config=_cfg(model="markov", filter=True, max_train_windows=n_train),
+        config=_cfg(filter=True, max_train_windows=n_train),
+        model_config=ModelConfig(kind="markov"),
     )
     preds = tmp_path / "out" / "pred.parquet"
     out = evaluate_run(tmp_path / "mk", config=EvalConfig(split="test", predictions=str(preds)))
@@ -202,16 +204,20 @@ def test_evaluate_breaks_down_by_seen_input_and_writes_predictions(tmp_path: Pat
 
 
 def test_markov_run_and_registry_errors(data: Path, tmp_path: Path) -> None:
-    res = train(data, out_dir=tmp_path / "mk", config=_cfg(model="markov", filter=True))
+    res = train(
+        data,
+        out_dir=tmp_path / "mk",
+        config=_cfg(filter=True),
+        model_config=ModelConfig(kind="markov"),
+    )
     assert len(res.history) == 1
     out = evaluate_run(tmp_path / "mk", config=EvalConfig(beam=2))
     assert out["connected_pct"] == 100.0 and 0.0 <= out["amr"] <= 100.0
-    with pytest.raises(ConfigError, match="known models"):
+    with pytest.raises(ConfigError, match=r"kind = 'nope' is invalid: must be one of \['lstm'"):
         build_model(
-            "nope", ModelConfig(n_segments=4, l_in=2, l_out=1), SegmentGraph.from_csr([0] * 5, [])
+            ModelConfig(kind="nope", n_segments=4, l_in=2, l_out=1),
+            SegmentGraph.from_csr([0] * 5, []),
         )
-    with pytest.raises(ConfigError, match="model"):
-        TrainConfig(model="nope").validate()
 
 
 def test_lr_schedule_shapes() -> None:
@@ -229,7 +235,7 @@ def test_model_shapes_and_repr(grid: FakeNetwork) -> None:
     src = torch.randint(0, g.n_segments, (7, 5))
     tgt = torch.randint(0, g.n_segments, (7, 3))
     for name in ("lstm", "transformer"):
-        m = build_model(name, cfg, g)
+        m = build_model(dataclasses.replace(cfg, kind=name), g)
         assert m(src, tgt).shape == (7, 3, 16)
         mem = m.encode(src)  # type: ignore[operator]
         assert m.decode_step(mem, src, tgt[:, :2]).shape == (7, g.n_segments)  # type: ignore[operator]

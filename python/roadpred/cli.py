@@ -16,7 +16,15 @@ from rich.console import Console
 from roadpred import __version__
 from roadpred._errors import RoadpredError
 from roadpred.config import cli_options
+from roadpred.dataset import DatasetConfig
+from roadpred.demo import DemoConfig
+from roadpred.evaluate import EvalConfig
+from roadpred.gps import CleanConfig, ImportConfig
+from roadpred.matching import MatchConfig
+from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
+from roadpred.simulate import SimConfig
+from roadpred.train import TrainConfig
 
 console = Console(stderr=True)
 app = typer.Typer(
@@ -124,8 +132,7 @@ def network_export_cmd(
     console.print(f"wrote {geojson}")
 
 
-# ---- demo + experiments (issue 6): roadpred.demo, roadpred.experiments; keep this block thin
-from roadpred.demo import DemoConfig  # noqa: E402
+# --------------------------------------------------------------------------- demo, experiments
 
 
 @app.command("demo")
@@ -162,12 +169,7 @@ def experiments_cmd(
     console.print(f"{res['split']} split, wall {res['wall_s']} s -> {out / 'results.md'}")
 
 
-# ---- end demo + experiments
-
-
 # --------------------------------------------------------------------------- match
-# (owned by the matching work: roadpred.matching; keep this block thin)
-from roadpred.matching import MatchConfig  # noqa: E402
 
 
 @app.command("match")
@@ -223,9 +225,6 @@ def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
     Console().print(table)
 
 
-from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
-
-
 @gps_app.command("import")
 @cli_options(ImportConfig)
 def gps_import_cmd(
@@ -265,7 +264,6 @@ def gps_clean_cmd(
 
 
 # --------------------------------------------------------------------------- simulate
-from roadpred.simulate import SimConfig  # noqa: E402
 
 
 @app.command("simulate")
@@ -302,12 +300,7 @@ def simulate_cmd(
     )
 
 
-# ---- ml: datasets, training, evaluation (issue 5)
-# Thin wrappers; the configs live in dataset.py, models/config.py, train.py, evaluate.py.
-from roadpred.dataset import DatasetConfig  # noqa: E402
-from roadpred.evaluate import EvalConfig  # noqa: E402
-from roadpred.models.config import ModelConfig  # noqa: E402
-from roadpred.train import TrainConfig  # noqa: E402
+# ----------------------------------------------------------------------- dataset, train, evaluate
 
 dataset_app = typer.Typer(
     help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
@@ -365,7 +358,7 @@ def _train(
     config: TrainConfig,
     model_config: ModelConfig,
 ) -> None:
-    """Train a model (markov | lstm | transformer | statvtpred) on a dataset."""
+    """Train a model (--kind markov | lstm | transformer | statvtpred) on a dataset."""
     from roadpred.train import train
 
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
@@ -408,9 +401,6 @@ def _evaluate(
                 f"  {name}: {b['n_windows']} windows ({b['share_pct']:.1f} %)  "
                 f"AMR {b['amr']:.2f} %  DE {b['de']:.2f} %"
             )
-
-
-# ---- end ml
 
 
 def main() -> None:

@@ -27,23 +27,22 @@ trained once and evaluated with and without it.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from roadpred._errors import ConfigError
 from roadpred._io import atomic_path, write_json
-from roadpred.config import check, from_dict, option
+from roadpred.config import check, from_dict, option, share_fields, stage
 from roadpred.dataset import DatasetConfig, dataset_build, dataset_load, load_network_graph
 from roadpred.evaluate import EvalConfig, evaluate_run
 from roadpred.models.config import ModelConfig
+from roadpred.plots import plot_convergence, plot_dimension, plot_lengths
+from roadpred.report import MODEL_LABELS, experiment_report, label, write_csv
 from roadpred.train import TrainConfig, train
 
 __all__ = [
@@ -51,34 +50,10 @@ __all__ = [
     "PAPER",
     "ExperimentConfig",
     "ModelRun",
-    "label",
     "load_experiment_config",
-    "plot_convergence",
     "run_experiment",
     "train_and_evaluate",
 ]
-
-#: Display names, as the paper writes them.
-MODEL_LABELS = {
-    "markov": "Markov chain",
-    "lstm": "LSTM-ED",
-    "transformer": "Transformer",
-    "statvtpred": "STATVTPred",
-}
-
-
-def label(model: str, use_filter: bool) -> str:
-    """The paper's name of a model variant: ``LSTM-ED+Filter``, ``STATVTPred-Filter`` ...
-
-    STATVTPred includes the Filter (the paper's full model), so its unfiltered variant is
-    ``STATVTPred-Filter``; every other model is named bare without the Filter and ``+Filter``
-    with it.
-    """
-    name = MODEL_LABELS.get(model, model)
-    if model == "statvtpred":
-        return name if use_filter else f"{name}-Filter"
-    return f"{name}+Filter" if use_filter else name
-
 
 # --------------------------------------------------------------------------- the paper's numbers
 # Copied from shared/paper/statvtpred.tex (section IV); DE and AMR in percent.
@@ -192,7 +167,6 @@ def train_and_evaluate(
     data_dir: str | Path,
     run_dir: str | Path,
     *,
-    model: str,
     train_config: TrainConfig,
     model_config: ModelConfig,
     filters: Sequence[bool] = (False,),
@@ -200,7 +174,8 @@ def train_and_evaluate(
     max_test_windows: int = 0,
     on_epoch_end: Callable[[int, dict[str, Any]], None] | None = None,
 ) -> ModelRun:
-    """Train ``model`` on the dataset ``data_dir`` once, then evaluate it under each Filter setting.
+    """Train the model ``model_config.kind`` on the dataset ``data_dir`` once, then evaluate it
+    under each Filter setting.
 
     Parameters
     ----------
@@ -209,12 +184,10 @@ def train_and_evaluate(
     run_dir
         Where the run goes; an existing finished run there is resumed (returns at once), so an
         interrupted experiment continues where it stopped.
-    model
-        Registered model name (``markov``, ``lstm``, ``transformer``, ``statvtpred``).
     train_config, model_config
-        Training and model options; ``train_config.model`` is replaced by ``model``.
-        ``train_config.filter`` decides whether validation (early stopping, the convergence
-        curves) decodes with the Filter.
+        Training and model options (``model_config.kind``: ``markov``, ``lstm``, ``transformer``,
+        ``statvtpred``). ``train_config.filter`` decides whether validation (early stopping,
+        the convergence curves) decodes with the Filter.
     filters
         Filter settings to evaluate (``False``: plain greedy decoding, ``True``: with the Filter).
     eval_split, max_test_windows
@@ -226,13 +199,13 @@ def train_and_evaluate(
         History, one result dict per Filter setting (``label``, ``model``, ``filter``, ``amr``,
         ``de``, ``split``, ``epochs``, ``train_s`` ...), training time.
     """
-    cfg = dataclasses.replace(train_config, model=model)
+    model = model_config.kind
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
     res = train(
         data_dir,
         out_dir=run_dir,
-        config=cfg,
+        config=train_config,
         model_config=model_config,
         resume=(run_dir / "last.pt").exists(),
         on_epoch_end=on_epoch_end,
@@ -247,7 +220,7 @@ def train_and_evaluate(
                 split=eval_split,
                 filter="on" if f else "off",
                 max_windows=max_test_windows,
-                device=cfg.device,
+                device=train_config.device,
             ),
         )
         results.append(
@@ -290,167 +263,55 @@ def train_and_evaluate(
     return run
 
 
-# --------------------------------------------------------------------------- tables and plots
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return "–" if math.isnan(v) else f"{v:.2f}"
-    return "–" if v is None else str(v)
-
-
-def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str]]) -> str:
-    """A Markdown table of ``rows`` with ``columns`` = ``[(key, header), ...]``."""
-    head = "| " + " | ".join(h for _, h in columns) + " |"
-    rule = "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"
-    body = ["| " + " | ".join(_fmt(r.get(k)) for k, _ in columns) + " |" for r in rows]
-    return "\n".join([head, rule, *body])
-
-
-def write_csv(path: str | Path, rows: Sequence[dict[str, Any]]) -> None:
-    """Write ``rows`` (scalar columns only) as CSV, atomically."""
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k, v in r.items() if k not in keys and not isinstance(v, list | dict)]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
-    w.writeheader()
-    w.writerows(rows)
-    with atomic_path(path) as tmp:
-        tmp.write_text(buf.getvalue())
-
-
-def _save_fig(fig: Any, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight")
-    plt.close(fig)
-
-
-def plot_convergence(runs: Sequence[ModelRun], path: str | Path, *, title: str = "") -> None:
-    """Validation AMR and training loss per epoch of each neural model (like the paper's fig:7)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    for run in runs:
-        if run.model == "markov":  # counted, not trained: one validation value
-            if run.history:
-                ax1.axhline(run.history[-1]["val_amr"], color="0.4", ls="--", label="Markov chain")
-            continue
-        ep = [h["epoch"] for h in run.history]
-        name = MODEL_LABELS.get(run.model, run.model)
-        ax1.plot(ep, [h["val_amr"] for h in run.history], marker="o", ms=3, label=name)
-        ax2.plot(ep, [h["loss"] for h in run.history], marker="o", ms=3, label=name)
-    ax1.set(xlabel="epoch", ylabel="validation AMR (%)", title="validation AMR")
-    ax2.set(xlabel="epoch", ylabel="training loss (cross-entropy)", title="training loss")
-    for ax in (ax1, ax2):
-        ax.grid(alpha=0.3)
-        ax.legend()
-    if title:
-        fig.suptitle(title)
-    _save_fig(fig, Path(path))
-
-
-def _plot_dimension(rows: Sequence[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    dims = [r["d_model"] for r in rows]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for ax, key, ylabel in zip(
-        axes,
-        ("amr", "de", "seconds_per_epoch"),
-        ("AMR (%)", "DE (%)", "training seconds per epoch"),
-        strict=True,
-    ):
-        ax.plot(dims, [r[key] for r in rows], marker="o")
-        ax.set(xlabel="feature dimension M", ylabel=ylabel, xscale="log", xticks=dims)
-        ax.set_xticklabels([str(d) for d in dims])
-        ax.grid(alpha=0.3)
-    fig.suptitle("STATVTPred against the feature dimension (like the paper's fig:com)")
-    _save_fig(fig, path)
-
-
-def _plot_lengths(rows: Sequence[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    lins = sorted({r["l_in"] for r in rows})
-    louts = sorted({r["l_out"] for r in rows})
-    grid = np.full((len(lins), len(louts)), np.nan)
-    for r in rows:
-        grid[lins.index(r["l_in"]), louts.index(r["l_out"])] = r["amr"]
-    fig, ax = plt.subplots(figsize=(5, 4))
-    im = ax.imshow(grid, cmap="viridis", origin="lower")
-    ax.set(
-        xticks=range(len(louts)),
-        xticklabels=[str(v) for v in louts],
-        yticks=range(len(lins)),
-        yticklabels=[str(v) for v in lins],
-        xlabel="L_out",
-        ylabel="L_in",
-        title="STATVTPred AMR (%) by input / output length",
-    )
-    for i in range(len(lins)):
-        for j in range(len(louts)):
-            if not math.isnan(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.1f}", ha="center", va="center", color="w")
-    fig.colorbar(im, ax=ax)
-    _save_fig(fig, path)
-
-
 # --------------------------------------------------------------------------- experiment config
 
 
 @dataclass
 class ExperimentConfig:
-    """One experiment of the paper's section IV (a TOML / JSON file; paths relative to it)."""
+    """One experiment of the paper's section IV (a TOML / JSON file; paths relative to it).
+
+    A preset: the experiment's own options at the top level and the stage configs as tables
+    (``[dataset]``, ``[model]``, ``[train]``), with the values that differ from each stage's
+    defaults set here once. ``seed`` goes to every stage that has one.
+    """
+
+    #: set by the experiment itself (it trains the models of its plan)
+    fixed: ClassVar[tuple[str, ...]] = ("model.kind",)
 
     kind: str = option("compare", f"which experiment: {' | '.join(KINDS)}")
     matched: str = option("", "matched paths (Parquet with trip_id, cpath); needs `network`")
     network: str = option("", "network directory the paths were matched on")
-    dataset: str = option("", "an existing dataset directory (instead of matched + network)")
-    split: str = option("trip", "random (paper) | trip | vehicle, when windows are cut here")
-    l_in: int = option(8, "input length L_in, when windows are cut here (paper: 8)")
-    l_out: int = option(4, "output length L_out, when windows are cut here (paper: 4)")
+    dataset_dir: str = option("", "an existing dataset directory (instead of matched + network)")
     grid_l_in: list[int] = option([2, 4, 6, 8], "lengths: L_in values (paper: 2, 4, 6, 8)")
     grid_l_out: list[int] = option([1, 2, 3, 4], "lengths: L_out values (paper: 1 .. 4)")
     dims: list[int] = option([32, 64, 128, 256], "dimension: feature dimensions M to sweep")
     models: list[str] = option([], "models to train (empty: the experiment's default set)")
-    epochs: int = option(10, "maximum training epochs per model (paper: 40)")
-    patience: int = option(5, "early-stopping patience on validation AMR (0: never)")
-    batch_size: int = option(100, "windows per batch (paper: 100)")
-    lr: float = option(1e-3, "peak learning rate (AdamW, warm-up then cosine decay)")
-    d_model: int = option(128, "feature dimension M (paper: 256)")
-    n_heads: int = option(4, "attention heads")
-    n_layers: int = option(2, "encoder / decoder layers")
-    d_ff: int = option(512, "feed-forward width")
-    dropout: float = option(0.1, "dropout (paper: 0.1)")
-    markov_order: int = option(3, "order of the Markov chain")
-    val_filter: bool = option(True, "decode validation with the Filter (early stopping, curves)")
-    max_train_windows: int = option(0, "train on at most this many windows (0: all)")
-    max_val_windows: int = option(2000, "validate on at most this many windows (0: all)")
     max_test_windows: int = option(0, "evaluate on at most this many test windows (0: all)")
     seed: int = option(0, "seed of the split, initialisation and shuffling")
-    threads: int = option(0, "torch CPU threads (0: torch's default)")
-    device: str = option("auto", "auto | cpu | cuda")
+    # when windows are cut here: trip-disjoint, the random split leaks near copies into training
+    dataset: DatasetConfig = stage(
+        lambda: DatasetConfig(split="trip"), "windows and split, when cut from `matched`"
+    )
+    # M = 128 (paper: 256) and d_ff = 4 M, 4 heads: every experiment runs on a CPU in hours
+    model: ModelConfig = stage(
+        lambda: ModelConfig(d_model=128, n_heads=4, d_ff=512), "model hyperparameters"
+    )
+    # 10 epochs (paper: 40) with early stopping; validation with the Filter, as the full model
+    train: TrainConfig = stage(
+        lambda: TrainConfig(filter=True, epochs=10, max_val_windows=2000, progress=False),
+        "training",
+    )
+
+    def __post_init__(self) -> None:
+        share_fields(self)
 
     def validate(self) -> None:
         check(self.kind in KINDS, "kind", self.kind, f"one of {list(KINDS)}")
         check(
-            bool(self.dataset) or (bool(self.matched) and bool(self.network)),
-            "dataset",
-            self.dataset,
-            "give `dataset` (a dataset directory) or both `matched` and `network`",
+            bool(self.dataset_dir) or (bool(self.matched) and bool(self.network)),
+            "dataset_dir",
+            self.dataset_dir,
+            "give `dataset_dir` (a dataset directory) or both `matched` and `network`",
         )
         check(
             self.kind != "lengths" or (bool(self.matched) and bool(self.network)),
@@ -458,50 +319,21 @@ class ExperimentConfig:
             self.matched,
             "the lengths experiment cuts windows for each L_in, L_out: give matched + network",
         )
-        check(
-            self.split in ("random", "trip", "vehicle"), "split", self.split, "random|trip|vehicle"
-        )
         for name in ("grid_l_in", "grid_l_out", "dims"):
             vals = getattr(self, name)
             check(bool(vals) and min(vals) >= 1, name, vals, "a non-empty list of values >= 1")
         for m in self.models:
             check(m in MODEL_LABELS, "models", m, f"models from {list(MODEL_LABELS)}")
-        check(self.epochs >= 1, "epochs", self.epochs, ">= 1")
         for d in self.dims:
             check(
-                d % self.n_heads == 0,
+                d % self.model.n_heads == 0,
                 "dims",
                 d,
-                f"each must be divisible by n_heads = {self.n_heads}",
+                f"each must be divisible by n_heads = {self.model.n_heads}",
             )
-        self.train_config().validate()
-        self.model_config().validate()
-
-    def train_config(self) -> TrainConfig:
-        return TrainConfig(
-            filter=self.val_filter,
-            epochs=self.epochs,
-            patience=self.patience,
-            batch_size=self.batch_size,
-            lr=self.lr,
-            seed=self.seed,
-            threads=self.threads,
-            device=self.device,
-            max_train_windows=self.max_train_windows,
-            max_val_windows=self.max_val_windows,
-            progress=False,
-        )
-
-    def model_config(self, **over: Any) -> ModelConfig:
-        base = ModelConfig(
-            d_model=self.d_model,
-            n_heads=self.n_heads,
-            n_layers=self.n_layers,
-            d_ff=self.d_ff,
-            dropout=self.dropout,
-            markov_order=self.markov_order,
-        )
-        return dataclasses.replace(base, **over)
+        self.dataset.validate()
+        self.model.validate()
+        self.train.validate()
 
     def plan(self) -> list[tuple[str, tuple[bool, ...]]]:
         """The models to train and the Filter settings each is evaluated with."""
@@ -515,7 +347,8 @@ class ExperimentConfig:
 def load_experiment_config(path: str | Path) -> ExperimentConfig:
     """Read an experiment config (``.toml`` or ``.json``); relative paths are taken from its folder.
 
-    A TOML file may hold the options at the top level or in an ``[experiment]`` table.
+    A TOML file may hold the options at the top level or in an ``[experiment]`` table; the
+    stage options are tables (``[model] d_model = 64``).
     """
     import tomllib
 
@@ -533,7 +366,7 @@ def load_experiment_config(path: str | Path) -> ExperimentConfig:
         raise ConfigError(f"{path}: expected a table of options at the top level")
     if "experiment" in data and isinstance(data["experiment"], dict):
         data = data["experiment"]
-    for key in ("matched", "network", "dataset"):
+    for key in ("matched", "network", "dataset_dir"):
         if data.get(key):
             p = Path(data[key]).expanduser()
             data[key] = str(p if p.is_absolute() else (path.parent / p).resolve())
@@ -545,15 +378,15 @@ def load_experiment_config(path: str | Path) -> ExperimentConfig:
 
 def _prepare(cfg: ExperimentConfig, out: Path, *, l_in: int, l_out: int) -> Path:
     """The dataset directory to train on (built and cached under ``out`` when needed)."""
-    if cfg.dataset and cfg.kind != "lengths":
-        dataset_load(cfg.dataset)  # fails early with a clear error when it is not a dataset
-        return Path(cfg.dataset)
-    data_dir = out / f"data_{cfg.split}_{l_in}x{l_out}"
+    if cfg.dataset_dir and cfg.kind != "lengths":
+        dataset_load(cfg.dataset_dir)  # fails early with a clear error when it is not a dataset
+        return Path(cfg.dataset_dir)
+    data_dir = out / f"data_{cfg.dataset.split}_{l_in}x{l_out}"
     dataset_build(
         cfg.matched,
         load_network_graph(cfg.network),
         out_dir=data_dir,
-        config=DatasetConfig(l_in=l_in, l_out=l_out, split=cfg.split, seed=cfg.seed),
+        config=dataclasses.replace(cfg.dataset, l_in=l_in, l_out=l_out),
     )
     return data_dir
 
@@ -576,7 +409,6 @@ def run_experiment(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paper_key = KINDS[config.kind][0]
-    tcfg = config.train_config()
     rows: list[dict[str, Any]] = []
     runs: list[ModelRun] = []
     t_start = time.perf_counter()
@@ -584,7 +416,7 @@ def run_experiment(
     def progress(name: str) -> Callable[[int, dict[str, Any]], None]:
         def cb(epoch: int, row: dict[str, Any]) -> None:
             log(
-                f"  {name} epoch {epoch}/{config.epochs}: loss {row['loss']:.4f}  "
+                f"  {name} epoch {epoch}/{config.train.epochs}: loss {row['loss']:.4f}  "
                 f"val AMR {row['val_amr']:.2f} %  ({row['seconds']:.1f} s)"
             )
 
@@ -595,7 +427,7 @@ def run_experiment(
     if config.kind == "lengths":
         shapes = [(li, lo) for li in config.grid_l_in for lo in config.grid_l_out]
     else:
-        shapes = [(config.l_in, config.l_out)]
+        shapes = [(config.dataset.l_in, config.dataset.l_out)]
     dims: list[int | None] = list(config.dims) if config.kind == "dimension" else [None]
     data_dirs: dict[tuple[int, int], Path] = {}
     for li, lo in shapes:
@@ -618,16 +450,12 @@ def run_experiment(
                 if (li, lo) not in data_dirs:
                     data_dirs[(li, lo)] = _prepare(config, out, l_in=li, l_out=lo)
                 log(msg)
+                sizes = {} if d is None else {"d_model": d, "d_ff": 4 * d}
                 run = train_and_evaluate(
                     data_dirs[(li, lo)],
                     out / name,
-                    model=model,
-                    train_config=tcfg,
-                    model_config=(
-                        config.model_config()
-                        if d is None
-                        else config.model_config(d_model=d, d_ff=4 * d)
-                    ),
+                    train_config=config.train,
+                    model_config=dataclasses.replace(config.model, kind=model, **sizes),
                     filters=filters,
                     max_test_windows=config.max_test_windows,
                     on_epoch_end=progress(tag),
@@ -635,7 +463,7 @@ def run_experiment(
                 runs.append(run)
                 rows += run.results
 
-    split = rows[0]["split"] if rows else config.split
+    split = rows[0]["split"] if rows else config.dataset.split
     overlap = rows[0]["overlap_with_train_pct"] if rows else None
     result = {
         "kind": config.kind,
@@ -654,7 +482,7 @@ def run_experiment(
         write_csv(out / "paper.csv", PAPER[paper_key]["rows"])
     plots = _plots(config, runs, rows, out)
     with atomic_path(out / "results.md") as tmp:
-        tmp.write_text(_markdown(config, result, plots))
+        tmp.write_text(experiment_report(result, plots))
     return result
 
 
@@ -663,87 +491,12 @@ def _plots(
 ) -> list[str]:
     names: list[str] = []
     if config.kind == "lengths":
-        _plot_lengths(rows, out / "lengths.png")
+        plot_lengths(rows, out / "lengths.png")
         names.append("lengths.png")
     elif config.kind == "dimension":
-        _plot_dimension(rows, out / "dimension.png")
+        plot_dimension(rows, out / "dimension.png")
         names.append("dimension.png")
     if any(r.model != "markov" for r in runs) and config.kind != "lengths":
         plot_convergence(runs, out / "convergence.png", title=f"experiment: {config.kind}")
         names.append("convergence.png")
     return names
-
-
-def _markdown(config: ExperimentConfig, result: dict[str, Any], plots: list[str]) -> str:
-    rows = result["rows"]
-    paper = result["paper"]
-    cols: list[tuple[str, str]]
-    if config.kind == "lengths":
-        cols = [
-            ("l_in", "L_in"),
-            ("l_out", "L_out"),
-            ("de", "DE %"),
-            ("amr", "AMR %"),
-            ("seen_input_pct", "test inputs seen in training %"),
-        ]
-    elif config.kind == "dimension":
-        cols = [
-            ("d_model", "M"),
-            ("de", "DE %"),
-            ("amr", "AMR %"),
-            ("seconds_per_epoch", "s / epoch"),
-        ]
-    else:
-        cols = [("label", "method"), ("de", "DE %"), ("amr", "AMR %")]
-    cols += [
-        ("amr_seen_input", "AMR % input seen"),
-        ("amr_unseen_input", "AMR % input unseen"),
-        ("connected_pct", "connected %"),
-        ("epochs", "epochs"),
-        ("train_s", "train s"),
-    ]
-    overlap = result["overlap_with_train_pct"]
-    seen = rows[0]["seen_input_pct"] if rows else None
-    lines = [
-        f"# Experiment `{config.kind}` ({paper['caption'].split(':')[0]})",
-        "",
-        f"Split: **{result['split']}**"
-        + (
-            " (the paper's protocol, over windows)"
-            if result["split"] == "random"
-            else " (disjoint)"
-        )
-        + f"; test windows whose whole sequence also occurs in training: "
-        f"**{_fmt(overlap)} %**; test windows whose input sequence the model saw in training "
-        f"(the AMR of both parts is in the table): **{_fmt(seen)} %**"
-        + (" (for the first row; every row in the table)" if config.kind == "lengths" else "")
-        + ". "
-        f"L_in {config.l_in}, L_out {config.l_out} (unless varied), "
-        f"M {config.d_model}, up to {config.epochs} epochs (patience {config.patience}), "
-        f"validation {'with' if config.val_filter else 'without'} the Filter. "
-        f"Wall time {result['wall_s']} s.",
-        "",
-        "## Ours",
-        "",
-        markdown_table(rows, cols),
-        "",
-    ]
-    if "rows" in paper:
-        pcols = [
-            (k, {"method": "method", "de": "DE %", "amr": "AMR %"}.get(k, k))
-            for k in paper["rows"][0]
-        ]
-        lines += [
-            f"## The paper's numbers ({paper['caption']})",
-            "",
-            "Copied from the paper for comparison; measured on T-Drive / Chengdu with the "
-            "paper's random split, not on this input.",
-            "",
-            markdown_table(paper["rows"], pcols),
-            "",
-        ]
-    else:
-        lines += [f"The paper: {paper['caption']}.", ""]
-    for p in plots:
-        lines += [f"![{p}]({p})", ""]
-    return "\n".join(lines)

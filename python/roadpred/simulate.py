@@ -47,7 +47,17 @@ if TYPE_CHECKING:
 else:
     pd = LazyModule("pandas")
 
-__all__ = ["SimConfig", "SimResult", "attach_truth", "read_truth", "simulate", "simulate_fleet"]
+__all__ = [
+    "KIND_DUPLICATE",
+    "KIND_FIX",
+    "KIND_OUTLIER",
+    "SimConfig",
+    "SimResult",
+    "attach_truth",
+    "read_truth",
+    "simulate",
+    "simulate_fleet",
+]
 
 Float64 = npt.NDArray[np.float64]
 Int64 = npt.NDArray[np.int64]
@@ -79,7 +89,9 @@ CLASS_COST = {
     "road": 1.2,
 }
 
-_KIND_FIX, _KIND_OUTLIER, _KIND_DUPLICATE = 0, 1, 2
+#: ``kind`` of a simulated fix (``fixes.kind``, ``fix_kind``): a plain fix, an injected far
+#: outlier, or the second report of a duplicated fix
+KIND_FIX, KIND_OUTLIER, KIND_DUPLICATE = 0, 1, 2
 
 
 @dataclass
@@ -364,13 +376,13 @@ def _sample(
         keep[a : a + L] = False
     keep[0] = keep[-1] = True  # the trip's ends are observed
     noise = rng.normal(0.0, cfg.gps_sigma_m, size=(n, 2)) if cfg.gps_sigma_m else np.zeros((n, 2))
-    kind = np.full(n, _KIND_FIX, dtype=np.int8)
+    kind = np.full(n, KIND_FIX, dtype=np.int8)
     out = rng.random(n) < cfg.outlier_prob
     out[0] = out[-1] = False
     r = rng.uniform(cfg.outlier_min_m, cfg.outlier_max_m, size=n)
     ang = rng.uniform(0.0, 2 * np.pi, size=n)
     noise[out] = np.c_[r * np.cos(ang), r * np.sin(ang)][out]
-    kind[out] = _KIND_OUTLIER
+    kind[out] = KIND_OUTLIER
     dup = (rng.random(n) < cfg.duplicate_prob) & keep
     obs_xy = true_xy + noise
     idx = np.flatnonzero(keep)
@@ -379,7 +391,7 @@ def _sample(
     idx = np.repeat(idx, rep)
     kinds = kind[idx].copy()
     second = np.r_[False, idx[1:] == idx[:-1]]
-    kinds[second] = _KIND_DUPLICATE
+    kinds[second] = KIND_DUPLICATE
     return {
         "t": times[idx],
         "x": obs_xy[idx, 0],
@@ -473,8 +485,8 @@ def simulate_fleet(net: RoadNetwork, config: SimConfig | None = None) -> SimResu
         "trips": int(trip_id),
         "fixes": len(trips),
         "vehicles": cfg.vehicles,
-        "outliers": int((cat["kind"] == _KIND_OUTLIER).sum()),
-        "duplicates": int((cat["kind"] == _KIND_DUPLICATE).sum()),
+        "outliers": int((cat["kind"] == KIND_OUTLIER).sum()),
+        "duplicates": int((cat["kind"] == KIND_DUPLICATE).sum()),
         "path_segments": int(sum(len(p) for p in path_df["path"])),
         "network_fingerprint": net.fingerprint,
         "network_segments": net.n_segments,
@@ -559,7 +571,7 @@ def attach_truth(trips: pd.DataFrame, fixes: pd.DataFrame) -> pd.DataFrame:
         2 duplicate), joined on the simulated trip and the fix time.
     """
     key = "source_trip_id" if "source_trip_id" in trips.columns else "trip_id"
-    truth = fixes[fixes["kind"] != _KIND_DUPLICATE].rename(
+    truth = fixes[fixes["kind"] != KIND_DUPLICATE].rename(
         columns={"trip_id": key, "segment": "true_segment", "offset_m": "true_offset_m"}
     )[[key, "t", "true_segment", "true_offset_m", "kind"]]
     out = trips.merge(truth, on=[key, "t"], how="left", validate="many_to_one")

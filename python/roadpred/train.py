@@ -1,4 +1,5 @@
-"""The training loop, separate from the models (every registered model trains here).
+"""The training loop, separate from the models (every registered model trains here through
+the hooks of :class:`roadpred.models.base.PredictionModel`).
 
 Paper preset (Table I): AdamW, weight decay 0.01, batch 100, dropout 0.1, ReLU, 40 epochs,
 feature dimension 256, ``L_in = 8``, ``L_out = 4`` — the defaults of :class:`TrainConfig` and
@@ -43,7 +44,7 @@ from roadpred._errors import ConfigError, DatasetError
 from roadpred._io import atomic_path, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
-from roadpred.evaluate import amr, de, predict
+from roadpred.metrics import amr, de
 from roadpred.models.config import ModelConfig
 
 # torch is imported inside the functions: this module's configs build CLI options, and the CLI
@@ -52,6 +53,7 @@ if TYPE_CHECKING:
     import torch
     from torch import nn
 
+    from roadpred.models.base import PredictionModel
     from roadpred.nn.filter import SuccessorFilter
 
 CHECKPOINT_FORMAT = 1
@@ -61,7 +63,6 @@ CHECKPOINT_FORMAT = 1
 class TrainConfig:
     """Training options; defaults are the paper's preset (Table I) with a usable LR schedule."""
 
-    model: str = option("transformer", "model name: markov | lstm | transformer | statvtpred")
     filter: bool = option(False, "use the connectivity Filter when decoding (val and evaluation)")
     loss: str = option(
         "full", "full (softmax over all segments, paper) | restricted (over successors only)"
@@ -84,10 +85,6 @@ class TrainConfig:
     progress: bool = option(True, "show progress bars")
 
     def validate(self) -> None:
-        from roadpred.models.base import model_names
-
-        names = model_names()
-        check(self.model in names, "model", self.model, f"must be one of {names}")
         check(self.loss in ("full", "restricted"), "loss", self.loss, "full | restricted")
         check(self.epochs >= 1, "epochs", self.epochs, "must be >= 1")
         check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
@@ -124,7 +121,7 @@ class LoadedRun:
     """A trained run, ready to decode (:func:`load_run`)."""
 
     run_dir: Path
-    model: nn.Module
+    model: PredictionModel
     train_config: TrainConfig
     model_config: ModelConfig
     dataset: WindowDataset
@@ -246,7 +243,7 @@ def _check_resumable(path: Path, old: dict[str, Any], new: dict[str, Any]) -> No
 
 
 def _validate_split(
-    model: nn.Module,
+    model: PredictionModel,
     data: WindowDataset,
     config: TrainConfig,
     filt: SuccessorFilter | None,
@@ -257,8 +254,10 @@ def _validate_split(
         src, tgt = src[: config.max_val_windows], tgt[: config.max_val_windows]
     if len(src) == 0:
         return float("nan"), float("nan")
+    from roadpred.decode import predict
+
     pred, _ = predict(
-        model,  # type: ignore[arg-type]
+        model,
         src,
         l_out=data.l_out,
         filt=filt,
@@ -266,6 +265,107 @@ def _validate_split(
         device=device,
     )
     return amr(pred, tgt), de(pred, tgt)
+
+
+@dataclass
+class _Progress:
+    """What a checkpoint carries besides the weights: the log and the early-stopping state."""
+
+    history: list[dict[str, Any]] = field(default_factory=list)
+    next_epoch: int = 0
+    best_val_amr: float = -1.0
+    best_epoch: int = -1
+    bad_epochs: int = 0
+    finished: bool = False
+    stopped: bool = False
+
+
+def _training_windows(
+    data: WindowDataset, config: TrainConfig, data_dir: Path
+) -> tuple[np.ndarray, np.ndarray]:
+    src, tgt = data.part("train")
+    if config.max_train_windows:
+        src, tgt = src[: config.max_train_windows], tgt[: config.max_train_windows]
+    if len(src) == 0:
+        raise DatasetError(f"{data_dir}: the training split holds no windows")
+    return src, tgt
+
+
+def _optimizer(
+    model: PredictionModel, config: TrainConfig, total_steps: int
+) -> tuple[torch.optim.Optimizer | None, torch.optim.lr_scheduler.LRScheduler | None]:
+    """AdamW and its warm-up + decay schedule (``None, None`` for a model without gradients)."""
+    import torch
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not (model.trainable and params):
+        return None, None
+    optimizer = make_optimizer(params, config)
+    warmup = _warmup(config, total_steps)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer,
+        lambda s: lr_lambda(s, total_steps=total_steps, warmup=warmup, schedule=config.schedule),
+    )
+    return optimizer, scheduler
+
+
+def _gradient_epoch(
+    model: PredictionModel,
+    src_all: np.ndarray,
+    tgt_all: np.ndarray,
+    *,
+    epoch: int,
+    config: TrainConfig,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    filt: SuccessorFilter,
+    device: torch.device,
+) -> tuple[float, int]:
+    """One epoch of AdamW over a ``(seed, epoch)``-seeded shuffle: ``(mean loss, skipped)``."""
+    import torch
+    from torch import nn
+    from tqdm.auto import tqdm
+
+    model.train()
+    n_train = len(src_all)
+    steps = math.ceil(n_train / config.batch_size)
+    gen = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
+    perm = torch.randperm(n_train, generator=gen).numpy()
+    params = [p for p in model.parameters() if p.requires_grad]
+    total_loss, n_batches, n_skipped = 0.0, 0, 0
+    bar = tqdm(
+        range(steps),
+        desc=f"epoch {epoch + 1}/{config.epochs}",
+        disable=None if config.progress else True,  # None: off when not a TTY
+        leave=False,
+    )
+    for b in bar:
+        idx = perm[b * config.batch_size : (b + 1) * config.batch_size]
+        src = torch.as_tensor(src_all[idx], device=device)
+        tgt = torch.as_tensor(tgt_all[idx], device=device)
+        loss, skipped = model.training_loss(src, tgt, loss=config.loss, filt=filt)
+        n_skipped += skipped
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip:
+            nn.utils.clip_grad_norm_(params, config.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        total_loss += float(loss.detach())
+        n_batches += 1
+        if n_batches % 20 == 0:
+            bar.set_postfix(loss=f"{total_loss / n_batches:.4f}")
+    return total_loss / max(n_batches, 1), n_skipped
+
+
+def _tensorboard(config: TrainConfig, run_dir: Path) -> Any:
+    if not config.tensorboard:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(run_dir / "tb"))
 
 
 def train(
@@ -277,7 +377,8 @@ def train(
     resume: bool = False,
     on_epoch_end: Callable[[int, dict[str, Any]], None] | None = None,
 ) -> TrainResult:
-    """Train ``config.model`` on the dataset directory ``dataset``; the run goes to ``out_dir``.
+    """Train the model ``model_config.kind`` on the dataset directory ``dataset``; the run goes
+    to ``out_dir``.
 
     Parameters
     ----------
@@ -293,11 +394,9 @@ def train(
         Called with ``(epoch, log_row)`` after each epoch's checkpoint is written.
     """
     import torch
-    import torch.nn.functional as F
-    from torch import nn
 
     from roadpred.models.base import build_model
-    from roadpred.nn.filter import SuccessorFilter, restricted_loss
+    from roadpred.nn.filter import SuccessorFilter
 
     config = config or TrainConfig()
     config.validate()
@@ -326,35 +425,15 @@ def train(
     }
 
     torch.manual_seed(config.seed)
-    model = build_model(config.model, mcfg, data.graph).to(device)
+    model = build_model(mcfg, data.graph).to(device)
     filt = SuccessorFilter(data.graph).to(device)
     dec_filter = filt if config.filter else None
-    src_all, tgt_all = data.part("train")
-    if config.max_train_windows:
-        src_all, tgt_all = src_all[: config.max_train_windows], tgt_all[: config.max_train_windows]
-    if len(src_all) == 0:
-        raise DatasetError(f"{data_dir}: the training split holds no windows")
+    src_all, tgt_all = _training_windows(data, config, data_dir)
     n_train = len(src_all)
-    steps_per_epoch = math.ceil(n_train / config.batch_size)
-    total_steps = steps_per_epoch * config.epochs
-    warmup = _warmup(config, total_steps)
-    trainable = bool(getattr(model, "trainable", True))
+    total_steps = math.ceil(n_train / config.batch_size) * config.epochs
+    optimizer, scheduler = _optimizer(model, config, total_steps)
 
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = make_optimizer(params, config) if trainable and params else None
-    scheduler = (
-        torch.optim.lr_scheduler.LambdaLR(
-            optimizer,
-            lambda s: lr_lambda(
-                s, total_steps=total_steps, warmup=warmup, schedule=config.schedule
-            ),
-        )
-        if optimizer is not None
-        else None
-    )
-
-    history: list[dict[str, Any]] = []
-    start_epoch, best_amr, best_epoch, bad_epochs = 0, -1.0, -1, 0
+    prog = _Progress()
     if resume and last_path.exists():
         state = _load_checkpoint(last_path, device)
         _check_resumable(last_path, state["meta"], run_meta)
@@ -363,26 +442,21 @@ def train(
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
         _set_rng_state(state["rng"], device)
-        history = list(state["history"])
-        start_epoch = int(state["epoch"]) + 1
-        best_amr, best_epoch = float(state["best_val_amr"]), int(state["best_epoch"])
-        bad_epochs = int(state["bad_epochs"])
+        prog = _Progress(
+            history=list(state["history"]),
+            next_epoch=int(state["epoch"]) + 1,
+            best_val_amr=float(state["best_val_amr"]),
+            best_epoch=int(state["best_epoch"]),
+            bad_epochs=int(state["bad_epochs"]),
+        )
         if state.get("finished"):
-            return TrainResult(run_dir, history, best_epoch, best_amr, bool(state["stopped"]))
+            return TrainResult(
+                run_dir, prog.history, prog.best_epoch, prog.best_val_amr, bool(state["stopped"])
+            )
     write_json(run_dir / "config.json", run_meta)
+    writer = _tensorboard(config, run_dir)
 
-    writer = None
-    if config.tensorboard:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer = SummaryWriter(str(run_dir / "tb"))
-        except ImportError:
-            writer = None
-
-    from tqdm.auto import tqdm
-
-    def checkpoint(epoch: int, finished: bool, stopped: bool) -> dict[str, Any]:
+    def checkpoint(epoch: int) -> dict[str, Any]:
         return {
             "format": CHECKPOINT_FORMAT,
             "meta": run_meta,
@@ -391,59 +465,34 @@ def train(
             "optimizer": optimizer.state_dict() if optimizer is not None else None,
             "scheduler": scheduler.state_dict() if scheduler is not None else None,
             "rng": _rng_state(device),
-            "history": history,
-            "best_val_amr": best_amr,
-            "best_epoch": best_epoch,
-            "bad_epochs": bad_epochs,
-            "finished": finished,
-            "stopped": stopped,
+            "history": prog.history,
+            "best_val_amr": prog.best_val_amr,
+            "best_epoch": prog.best_epoch,
+            "bad_epochs": prog.bad_epochs,
+            "finished": prog.finished,
+            "stopped": prog.stopped,
             "edge_id": torch.from_numpy(data.graph.edge_id),
             "network_fingerprint": data.graph.fingerprint,
         }
 
-    stopped = False
-    last_epochs = 1 if not trainable else config.epochs
-    for epoch in range(start_epoch, last_epochs):
+    last_epochs = config.epochs if model.trainable else 1
+    for epoch in range(prog.next_epoch, last_epochs):
         t0 = time.perf_counter()
-        n_skipped = 0
-        if not trainable:
-            model.fit(src_all, tgt_all)  # type: ignore[operator]
-            mean_loss = float("nan")
-        else:
-            model.train()
-            gen = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
-            perm = torch.randperm(n_train, generator=gen).numpy()
-            total_loss, n_batches = 0.0, 0
-            bar = tqdm(
-                range(steps_per_epoch),
-                desc=f"epoch {epoch + 1}/{config.epochs}",
-                disable=None if config.progress else True,  # None: off when not a TTY
-                leave=False,
+        if optimizer is not None and scheduler is not None:
+            mean_loss, n_skipped = _gradient_epoch(
+                model,
+                src_all,
+                tgt_all,
+                epoch=epoch,
+                config=config,
+                optimizer=optimizer,
+                scheduler=scheduler,
+                filt=filt,
+                device=device,
             )
-            assert optimizer is not None and scheduler is not None
-            for b in bar:
-                idx = perm[b * config.batch_size : (b + 1) * config.batch_size]
-                src = torch.as_tensor(src_all[idx], device=device)
-                tgt = torch.as_tensor(tgt_all[idx], device=device)
-                hidden = model(src, tgt)
-                if config.loss == "full":
-                    logits = model.project(hidden)  # type: ignore[operator]
-                    loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), tgt.reshape(-1))
-                else:
-                    prev = torch.cat([src[:, -1:], tgt[:, :-1]], dim=1)
-                    loss, skipped = restricted_loss(hidden, model.head, prev, tgt, filt)  # type: ignore[arg-type]
-                    n_skipped += skipped
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.grad_clip:
-                    nn.utils.clip_grad_norm_(params, config.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                total_loss += float(loss.detach())
-                n_batches += 1
-                if n_batches % 20 == 0:
-                    bar.set_postfix(loss=f"{total_loss / n_batches:.4f}")
-            mean_loss = total_loss / max(n_batches, 1)
+        else:
+            model.fit(src_all, tgt_all)
+            mean_loss, n_skipped = float("nan"), 0
         train_seconds = time.perf_counter() - t0
         val_amr, val_de = _validate_split(model, data, config, dec_filter, device)
         seconds = time.perf_counter() - t0
@@ -458,18 +507,18 @@ def train(
             "windows_per_s": round(n_train / train_seconds, 1) if train_seconds > 0 else 0.0,
             "loss_skipped_positions": n_skipped,
         }
-        history.append(row)
-        improved = not math.isnan(val_amr) and val_amr > best_amr
-        if improved or best_epoch < 0:
-            best_amr = val_amr if not math.isnan(val_amr) else best_amr
-            best_epoch, bad_epochs = epoch + 1, 0
-            _save_checkpoint(best_path, {**checkpoint(epoch, False, False), "optimizer": None})
+        prog.history.append(row)
+        improved = not math.isnan(val_amr) and val_amr > prog.best_val_amr
+        if improved or prog.best_epoch < 0:
+            prog.best_val_amr = val_amr if not math.isnan(val_amr) else prog.best_val_amr
+            prog.best_epoch, prog.bad_epochs = epoch + 1, 0
+            _save_checkpoint(best_path, {**checkpoint(epoch), "optimizer": None})
         else:
-            bad_epochs += 1
-        stopped = bool(config.patience) and bad_epochs >= config.patience
-        finished = stopped or epoch + 1 == last_epochs
-        _save_checkpoint(last_path, checkpoint(epoch, finished, stopped))
-        _write_logs(run_dir, history)
+            prog.bad_epochs += 1
+        prog.stopped = bool(config.patience) and prog.bad_epochs >= config.patience
+        prog.finished = prog.stopped or epoch + 1 == last_epochs
+        _save_checkpoint(last_path, checkpoint(epoch))
+        _write_logs(run_dir, prog.history)
         if writer is not None:
             for k in ("loss", "val_amr", "val_de", "lr"):
                 writer.add_scalar(k, row[k], epoch + 1)
@@ -481,11 +530,11 @@ def train(
             )
         if on_epoch_end is not None:
             on_epoch_end(epoch + 1, row)
-        if stopped:
+        if prog.stopped:
             break
     if writer is not None:
         writer.close()
-    return TrainResult(run_dir, history, best_epoch, best_amr, stopped)
+    return TrainResult(run_dir, prog.history, prog.best_epoch, prog.best_val_amr, prog.stopped)
 
 
 def load_run(
@@ -506,8 +555,11 @@ def load_run(
         path = run_dir / "last.pt"
     state = _load_checkpoint(path, device)
     meta = state["meta"]
-    tcfg = TrainConfig(**meta["train_config"])
-    mcfg = ModelConfig(**meta["model_config"])
+    train_meta, model_meta = dict(meta["train_config"]), dict(meta["model_config"])
+    if "model" in train_meta:  # a run written before the model kind moved into ModelConfig
+        model_meta.setdefault("kind", train_meta.pop("model"))
+    tcfg = TrainConfig(**train_meta)
+    mcfg = ModelConfig(**model_meta)
     data_dir = Path(meta["dataset_dir"])
     data = dataset_load(data_dir)
     if data.graph.fingerprint != state["network_fingerprint"]:
@@ -518,7 +570,7 @@ def load_run(
         )
     if not np.array_equal(data.graph.edge_id, state["edge_id"].cpu().numpy()):
         raise DatasetError(f"{data_dir}: segment mapping differs from the checkpoint's")
-    model = build_model(tcfg.model, mcfg, data.graph).to(device)
+    model = build_model(mcfg, data.graph).to(device)
     model.load_state_dict(state["model"])
     model.eval()
     last = _load_checkpoint(run_dir / "last.pt", device) if path.name != "last.pt" else state

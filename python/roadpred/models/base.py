@@ -11,16 +11,20 @@ Three layers of the interface, from the loosest to the most convenient:
 
 * :class:`SequenceModel` — the protocol decoding needs (``encode`` / ``decode_step`` /
   ``select``). Anything that implements it can be decoded greedily or by beam search, with or
-  without the Filter (:mod:`roadpred.nn.decode`).
-* :class:`Seq2SeqModel` — an ``nn.Module`` base class for the neural models. A subclass writes
+  without the Filter (:mod:`roadpred.decode`).
+* :class:`PredictionModel` — the ``nn.Module`` base of every built-in model: the protocol plus
+  the two hooks the training loop calls, :meth:`~PredictionModel.fit` (closed-form fitting; the
+  Markov chain counts here and has ``trainable = False``) and
+  :meth:`~PredictionModel.training_loss` (one batch, for gradient training).
+* :class:`Seq2SeqModel` — the base class of the neural models. A subclass writes
   ``encode(src)`` and ``decode_hidden(memory, src, prefix) -> [B, t + 1, d_model]`` and keeps
   its output layer in ``self.head`` (``nn.Linear(d_model, n_segments)``); the base class gives
   ``decode_step``, ``select``, ``project`` and the teacher-forcing ``forward`` the training loop
   calls. Having the hidden states and ``self.head`` apart is what lets the successor-restricted
   loss (:func:`roadpred.nn.filter.restricted_loss`) compute logits only over successors.
 * :class:`ModelConfig` + :func:`register_model` / :func:`build_model` — one typed config shared
-  by every model (a model ignores the fields it has no use for) and a registry, so that
-  ``roadpred train --model NAME`` works for every registered model.
+  by every model (a model ignores the fields it has no use for; ``kind`` names the model) and a
+  registry, so that ``roadpred train --kind NAME`` works for every registered model.
 
 To add a model (STATVTPred does it this way)::
 
@@ -44,17 +48,22 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
+import numpy as np
+import numpy.typing as npt
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from roadpred._errors import ConfigError
 from roadpred.models.config import ModelConfig
+from roadpred.nn.filter import SuccessorFilter, restricted_loss
 from roadpred.segment_graph import SegmentGraph
 
 __all__ = [
     "ModelConfig",
+    "PredictionModel",
     "SegmentGraph",
     "Seq2SeqModel",
     "SequenceModel",
@@ -90,7 +99,7 @@ _REGISTRY: dict[str, type] = {}
 
 
 def register_model(name: str) -> Callable[[M], M]:
-    """Class decorator: make a model buildable by name (``roadpred train --model NAME``).
+    """Class decorator: make a model buildable by name (``ModelConfig.kind``).
 
     The class is called as ``cls(config: ModelConfig, graph: SegmentGraph)``.
     """
@@ -102,27 +111,19 @@ def register_model(name: str) -> Callable[[M], M]:
     return deco
 
 
-#: modules of roadpred.models imported (and so registered) before a model is looked up by name;
-#: a missing one is skipped, so a branch without statvtpred.py still works
+#: modules of roadpred.models imported (and so registered) before a model is looked up by name
 BUILTIN_MODELS = ("markov", "lstm", "transformer", "statvtpred")
 
 
 def model_names() -> list[str]:
     """Names of the registered models (imports the built-in model modules first)."""
     for mod in BUILTIN_MODELS:
-        try:
-            importlib.import_module(f"roadpred.models.{mod}")
-        except ModuleNotFoundError as e:
-            if e.name != f"roadpred.models.{mod}":
-                raise
+        importlib.import_module(f"roadpred.models.{mod}")
     return sorted(_REGISTRY)
 
 
-def build_model(name: str, config: ModelConfig, graph: SegmentGraph) -> nn.Module:
-    """Build the registered model ``name`` from a resolved ``config`` over ``graph``."""
-    names = model_names()
-    if name not in _REGISTRY:
-        raise ConfigError(f"model = {name!r} is invalid: known models are {names}")
+def build_model(config: ModelConfig, graph: SegmentGraph) -> PredictionModel:
+    """Build the model ``config.kind`` from a resolved ``config`` over ``graph``."""
     config.validate()
     if config.n_segments != graph.n_segments:
         raise ConfigError(
@@ -130,7 +131,7 @@ def build_model(name: str, config: ModelConfig, graph: SegmentGraph) -> nn.Modul
         )
     if config.l_in <= 0 or config.l_out <= 0:
         raise ConfigError("l_in and l_out must be resolved (> 0) before building a model")
-    model: nn.Module = _REGISTRY[name](config, graph)
+    model: PredictionModel = _REGISTRY[config.kind](config, graph)
     return model
 
 
@@ -150,7 +151,44 @@ def select_batch(memory: Any, index: torch.Tensor) -> Any:
     raise TypeError(f"cannot select the batch of a {type(memory).__name__} memory")
 
 
-class Seq2SeqModel(nn.Module):
+class PredictionModel(nn.Module):
+    """Base class of every model: the :class:`SequenceModel` protocol and the training hooks.
+
+    ``roadpred.train`` calls :meth:`fit` once on the training windows when the model is not
+    ``trainable``, and otherwise :meth:`training_loss` on every batch for gradient descent.
+    """
+
+    #: trained by gradient descent through :meth:`training_loss` (False: :meth:`fit` only)
+    trainable: ClassVar[bool] = True
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+
+    def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> None:
+        """Fit in closed form on the training windows ``src [N, L_in]``, ``tgt [N, L_out]``."""
+        raise NotImplementedError(f"{type(self).__name__} is trained by gradient descent")
+
+    def training_loss(
+        self, src: torch.Tensor, tgt: torch.Tensor, *, loss: str, filt: SuccessorFilter
+    ) -> tuple[torch.Tensor, int]:
+        """The loss of one batch (teacher forcing) and how many positions it left out."""
+        raise NotImplementedError(f"{type(self).__name__} is not trained by gradient descent")
+
+    def encode(self, src: torch.Tensor) -> Any:
+        """Encode ``src [B, L_in]`` into the state ``decode_step`` needs (the "memory")."""
+        raise NotImplementedError
+
+    def decode_step(self, memory: Any, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        """Logits ``[B, V]`` of the next output position given ``prefix [B, t]``."""
+        raise NotImplementedError
+
+    def select(self, memory: Any, index: torch.Tensor) -> Any:
+        """Reorder / repeat the batch dimension of ``memory`` (beam search)."""
+        return select_batch(memory, index)
+
+
+class Seq2SeqModel(PredictionModel):
     """Base class of the neural encoder–decoder models (see the module docstring).
 
     Subclasses set ``self.head = nn.Linear(d_model, n_segments)`` and implement
@@ -158,16 +196,7 @@ class Seq2SeqModel(nn.Module):
     (so the default :meth:`select` works); override :meth:`select` otherwise.
     """
 
-    #: trained by gradient descent (the Markov chain sets this to False and is fitted by counts)
-    trainable: bool = True
     head: nn.Linear
-
-    def __init__(self, config: ModelConfig) -> None:
-        super().__init__()
-        self.config = config
-
-    def encode(self, src: torch.Tensor) -> Any:
-        raise NotImplementedError
 
     def decode_hidden(self, memory: Any, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         """Hidden states ``[B, t + 1, d_model]``; position ``j`` predicts output ``j``."""
@@ -180,12 +209,22 @@ class Seq2SeqModel(nn.Module):
     def decode_step(self, memory: Any, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         return self.project(self.decode_hidden(memory, src, prefix)[:, -1])
 
-    def select(self, memory: Any, index: torch.Tensor) -> Any:
-        return select_batch(memory, index)
-
     def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
         """Teacher forcing: hidden states ``[B, L_out, d_model]`` for targets ``tgt [B, L_out]``."""
         return self.decode_hidden(self.encode(src), src, tgt[:, :-1])
+
+    def training_loss(
+        self, src: torch.Tensor, tgt: torch.Tensor, *, loss: str, filt: SuccessorFilter
+    ) -> tuple[torch.Tensor, int]:
+        """``full``: softmax cross-entropy over every segment (the paper); ``restricted``: over
+        the successors of the previous true segment only
+        (:func:`roadpred.nn.filter.restricted_loss`)."""
+        hidden = self(src, tgt)
+        if loss == "full":
+            logits = self.project(hidden)
+            return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), tgt.reshape(-1)), 0
+        prev = torch.cat([src[:, -1:], tgt[:, :-1]], dim=1)
+        return restricted_loss(hidden, self.head, prev, tgt, filt)
 
     def extra_repr(self) -> str:
         c = self.config

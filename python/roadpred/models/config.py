@@ -1,5 +1,7 @@
 """The one typed config of every model (torch-free, so the CLI builds its options fast).
 
+A model is a function of this config and the road network:
+``roadpred.models.base.build_model(config, graph)`` builds the model ``config.kind``.
 Re-exported by :mod:`roadpred.models.base`; see there for how models use it.
 """
 
@@ -19,12 +21,16 @@ class ModelConfig:
     """Hyperparameters of every model (one config; a model ignores the fields it does not use).
 
     Defaults are the paper's Table I (feature dimension 256, dropout 0.1, ReLU, ``L_in = 8``,
-    ``L_out = 4``). ``n_segments``, ``l_in`` and ``l_out`` are taken from the dataset when 0.
+    ``L_out = 4``). ``n_segments``, ``l_in`` and ``l_out`` are taken from the dataset
+    (:meth:`resolved`; 0 until then) and are not options.
     """
 
-    n_segments: int = option(0, "vocabulary size = network segments (0: from the dataset)")
-    l_in: int = option(0, "input length L_in (0: from the dataset)")
-    l_out: int = option(0, "output length L_out (0: from the dataset)")
+    kind: str = option(
+        "transformer", "model: markov | lstm | transformer | statvtpred", aliases=("--model",)
+    )
+    n_segments: int = option(0, "vocabulary size = network segments (from the dataset)", cli=False)
+    l_in: int = option(0, "input length L_in (from the dataset)", cli=False)
+    l_out: int = option(0, "output length L_out (from the dataset)", cli=False)
     d_model: int = option(256, "feature dimension (paper: 256)")
     dropout: float = option(0.1, "dropout probability (paper: 0.1)")
     n_heads: int = option(8, "attention heads (Transformer / STATVTPred)")
@@ -34,8 +40,15 @@ class ModelConfig:
     markov_backoff: float = option(
         0.4, "Markov back-off weight per dropped order (stupid back-off)"
     )
+    gat_heads: int = option(4, "attention heads of each graph attention layer (STATVTPred)")
+    gat_layers: int = option(2, "graph attention layers (STATVTPred; paper: 2)")
+    edge_dim: int = option(16, "width of the learned edge-type embedding in graph attention")
 
     def validate(self) -> None:
+        from roadpred.models.base import model_names
+
+        names = model_names()
+        check(self.kind in names, "kind", self.kind, f"must be one of {names}")
         check(self.n_segments >= 0, "n_segments", self.n_segments, "must be >= 0")
         check(self.l_in >= 0, "l_in", self.l_in, "must be >= 0")
         check(self.l_out >= 0, "l_out", self.l_out, "must be >= 0")
@@ -52,6 +65,9 @@ class ModelConfig:
         check(self.d_ff > 0, "d_ff", self.d_ff, "must be > 0")
         check(self.markov_order >= 1, "markov_order", self.markov_order, "must be >= 1")
         check(0 < self.markov_backoff <= 1, "markov_backoff", self.markov_backoff, "in (0, 1]")
+        check(self.gat_heads >= 1, "gat_heads", self.gat_heads, "must be >= 1")
+        check(self.gat_layers >= 1, "gat_layers", self.gat_layers, "must be >= 1")
+        check(self.edge_dim >= 1, "edge_dim", self.edge_dim, "must be >= 1")
 
     def resolved(self, *, n_segments: int, l_in: int, l_out: int) -> ModelConfig:
         """A copy with the dataset's sizes filled in (a non-zero value that disagrees: error)."""

@@ -12,7 +12,7 @@ with ``ctx_k`` the last ``k`` segments. An order whose context was never seen is
 ``decode_step`` returns ``log S`` as logits, so the Filter and the decoders treat the chain like
 any other model. The counts travel in ``state_dict`` (as extra state), so checkpoints work as for
 the neural models; the chain has no parameters and is not trained by gradient
-(``trainable = False``; the training loop calls :meth:`MarkovChain.fit`).
+(``trainable = False``; the training loop calls :meth:`MarkovChain.fit` once).
 """
 
 from __future__ import annotations
@@ -23,20 +23,18 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import torch
-from torch import nn
 
-from roadpred.models.base import ModelConfig, SegmentGraph, register_model
+from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
 
 
 @register_model("markov")
-class MarkovChain(nn.Module):
+class MarkovChain(PredictionModel):
     """Back-off Markov chain over dense segment indices (see the module docstring)."""
 
     trainable = False
 
     def __init__(self, config: ModelConfig, graph: SegmentGraph | None = None) -> None:
-        super().__init__()
-        self.config = config
+        super().__init__(config)
         self.order = config.markov_order
         self.alpha = config.markov_backoff
         self._tables: dict[int, dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]]] = {}
@@ -45,7 +43,7 @@ class MarkovChain(nn.Module):
         self._state: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> MarkovChain:
+    def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> None:
         """Count transitions of every order in the training windows (src + tgt)."""
         seq = np.concatenate([np.asarray(src), np.asarray(tgt)], axis=1).astype(np.int64)
         length = seq.shape[1]
@@ -61,7 +59,6 @@ class MarkovChain(nn.Module):
             state[f"grams{k}"] = torch.from_numpy(uniq.astype(np.int64))
             state[f"counts{k}"] = torch.from_numpy(cnt.astype(np.int64))
         self.set_extra_state(state)
-        return self
 
     def get_extra_state(self) -> dict[str, torch.Tensor]:
         return dict(self._state)

@@ -29,6 +29,7 @@ from roadpred.nn.graph import (
     local_graph,
     predecessors_from_successors,
 )
+from roadpred.nn.transformer import sinusoidal_positions, transformer_decoder, transformer_encoder
 
 __all__ = ["GraphCSR", "STATVTPred", "StatvtpredConfig"]
 
@@ -91,18 +92,15 @@ class StatvtpredConfig:
         Transformer baseline's encoder depth and decoder depth: the decoder gets ``n_layers``
         and the encoder side is split into ``n_layers // 2`` temporal and the rest fusion
         layers (at least one each), so STATVTPred and the Transformer have the same depth and
-        differ by the graph branch.  Options the shared config does not carry (``gat_heads``,
-        ``gat_layers``, ``edge_dim``) are read from it when it has them and take this class's
-        defaults otherwise.
+        differ by the graph branch.
         """
-        defaults = cls()
         return cls(
             n_segments=mc.n_segments,
             d_model=mc.d_model,
             heads=mc.n_heads,
-            gat_heads=getattr(mc, "gat_heads", defaults.gat_heads),
-            gat_layers=getattr(mc, "gat_layers", defaults.gat_layers),
-            edge_dim=getattr(mc, "edge_dim", defaults.edge_dim),
+            gat_heads=mc.gat_heads,
+            gat_layers=mc.gat_layers,
+            edge_dim=mc.edge_dim,
             temporal_layers=max(1, mc.n_layers // 2),
             fusion_layers=max(1, mc.n_layers - mc.n_layers // 2),
             decoder_layers=mc.n_layers,
@@ -111,24 +109,6 @@ class StatvtpredConfig:
             l_in=mc.l_in,
             l_out=mc.l_out,
         )
-
-
-def sinusoidal_positions(length: int, d_model: int, *, device: torch.device) -> torch.Tensor:
-    """The Transformer's fixed sinusoidal positional encoding, ``[length, d_model]``."""
-    pos = torch.arange(length, device=device, dtype=torch.float32)[:, None]
-    i = torch.arange(0, d_model, 2, device=device, dtype=torch.float32)
-    angle = pos * torch.exp(-math.log(10000.0) * i / d_model)
-    pe = torch.zeros(length, d_model, device=device)
-    pe[:, 0::2] = torch.sin(angle)
-    pe[:, 1::2] = torch.cos(angle[:, : d_model // 2])
-    return pe
-
-
-def _encoder(cfg: StatvtpredConfig, n_layers: int) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(
-        cfg.d_model, cfg.heads, cfg.d_ff, cfg.dropout, activation="relu", batch_first=True
-    )
-    return nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
 
 
 @register_model("statvtpred")
@@ -250,13 +230,11 @@ class STATVTPred(Seq2SeqModel):
             dropout=arch.dropout,
         )
         self.spatial_norm = nn.LayerNorm(m)
-        self.temporal = _encoder(arch, arch.temporal_layers)
+        stack = (m, arch.heads, arch.d_ff, arch.dropout)
+        self.temporal = transformer_encoder(*stack, arch.temporal_layers)
         self.aggregate = nn.Linear(2 * m, m)
-        self.fusion = _encoder(arch, arch.fusion_layers)
-        layer = nn.TransformerDecoderLayer(
-            m, arch.heads, arch.d_ff, arch.dropout, activation="relu", batch_first=True
-        )
-        self.decoder = nn.TransformerDecoder(layer, arch.decoder_layers)
+        self.fusion = transformer_encoder(*stack, arch.fusion_layers)
+        self.decoder = transformer_decoder(*stack, arch.decoder_layers)
         self.dropout = nn.Dropout(arch.dropout)
         self.head = nn.Linear(m, arch.n_segments)
         nn.init.normal_(self.embedding.weight, std=m**-0.5)

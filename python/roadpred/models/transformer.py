@@ -20,32 +20,7 @@ import torch
 from torch import nn
 
 from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, register_model
-
-
-class PositionalEncoding(nn.Module):
-    """Sinusoidal positional encoding (Vaswani et al. 2017): ``PE[p, 2i] = sin(p / 10000^(2i/d))``.
-
-    Shapes: ``x [B, T, d]`` and ``start`` -> ``x + PE[start : start + T]``.
-    """
-
-    pe: torch.Tensor
-
-    def __init__(self, d_model: int, max_len: int) -> None:
-        super().__init__()
-        pos = torch.arange(max_len, dtype=torch.float32).unsqueeze(1)
-        div = torch.exp(
-            torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(1e4) / d_model)
-        )
-        pe = torch.zeros(max_len, d_model)
-        pe[:, 0::2] = torch.sin(pos * div)
-        pe[:, 1::2] = torch.cos(pos * div)[:, : d_model // 2]
-        self.register_buffer("pe", pe, persistent=False)
-
-    def forward(self, x: torch.Tensor, start: int = 0) -> torch.Tensor:
-        return x + self.pe[start : start + x.shape[1]].unsqueeze(0)
-
-    def extra_repr(self) -> str:
-        return f"d_model={self.pe.shape[1]}, max_len={self.pe.shape[0]}"
+from roadpred.nn.transformer import PositionalEncoding, transformer_decoder, transformer_encoder
 
 
 @register_model("transformer")
@@ -58,14 +33,9 @@ class TransformerSeq2Seq(Seq2SeqModel):
         self.embed = nn.Embedding(config.n_segments, d)
         self.pos = PositionalEncoding(d, config.l_in + config.l_out)
         self.drop = nn.Dropout(config.dropout)
-        enc_layer = nn.TransformerEncoderLayer(
-            d, config.n_heads, config.d_ff, config.dropout, activation="relu", batch_first=True
-        )
-        dec_layer = nn.TransformerDecoderLayer(
-            d, config.n_heads, config.d_ff, config.dropout, activation="relu", batch_first=True
-        )
-        self.encoder = nn.TransformerEncoder(enc_layer, config.n_layers, enable_nested_tensor=False)
-        self.decoder = nn.TransformerDecoder(dec_layer, config.n_layers)
+        stack = (d, config.n_heads, config.d_ff, config.dropout, config.n_layers)
+        self.encoder = transformer_encoder(*stack)
+        self.decoder = transformer_decoder(*stack)
         self.head = nn.Linear(d, config.n_segments)
         self._scale = math.sqrt(d)
 

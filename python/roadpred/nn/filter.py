@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from roadpred.models.base import SegmentGraph
+from roadpred.segment_graph import SegmentGraph
 
 
 class SuccessorFilter(nn.Module):

@@ -1,4 +1,5 @@
-"""Greedy decoding (as the paper) and beam search, both with or without the Filter.
+"""Decoding: greedy (as the paper) and beam search, both with or without the Filter, and
+:func:`predict` over a whole split in batches.
 
 Both work on any :class:`roadpred.models.base.SequenceModel`. With the Filter, step 1 is
 restricted to successors of the last input segment and step ``t`` to successors of the output
@@ -12,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
 import torch
 
 from roadpred.models.base import SequenceModel
@@ -133,3 +136,28 @@ def decode(
     if beam == 1:
         return greedy_decode(model, src, l_out=l_out, filt=filt, top_k=top_k)
     return beam_search(model, src, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
+
+
+def predict(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    *,
+    l_out: int,
+    filt: SuccessorFilter | None = None,
+    beam: int = 1,
+    batch_size: int = 500,
+    device: torch.device | str = "cpu",
+    top_k: int = 5,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``."""
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    preds, tops = [], []
+    for i in range(0, len(src), batch_size):
+        s = torch.as_tensor(src[i : i + batch_size], dtype=torch.int64, device=device)
+        out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
+        preds.append(out.pred.cpu().numpy())
+        tops.append(out.topk_first.cpu().numpy())
+    if not preds:
+        return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
+    return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
