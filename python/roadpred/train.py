@@ -368,6 +368,120 @@ def _tensorboard(config: TrainConfig, run_dir: Path) -> Any:
     return SummaryWriter(str(run_dir / "tb"))
 
 
+@dataclass
+class _Run:
+    """Everything one training run holds while it trains (what a checkpoint is made of)."""
+
+    run_dir: Path
+    meta: dict[str, Any]
+    data: WindowDataset
+    model: PredictionModel
+    optimizer: torch.optim.Optimizer | None
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None
+    device: torch.device
+    prog: _Progress
+
+    def checkpoint(self, epoch: int) -> dict[str, Any]:
+        import torch
+
+        p = self.prog
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "meta": self.meta,
+            "epoch": epoch,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict() if self.optimizer is not None else None,
+            "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
+            "rng": _rng_state(self.device),
+            "history": p.history,
+            "best_val_amr": p.best_val_amr,
+            "best_epoch": p.best_epoch,
+            "bad_epochs": p.bad_epochs,
+            "finished": p.finished,
+            "stopped": p.stopped,
+            "edge_id": torch.from_numpy(self.data.graph.edge_id),
+            "network_fingerprint": self.data.graph.fingerprint,
+        }
+
+    def resume(self, path: Path) -> None:
+        """Load weights, optimizer, schedule, RNG and progress from the checkpoint ``path``."""
+        state = _load_checkpoint(path, self.device)
+        _check_resumable(path, state["meta"], self.meta)
+        self.model.load_state_dict(state["model"])
+        if self.optimizer is not None and self.scheduler is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"], self.device)
+        self.prog = _Progress(
+            history=list(state["history"]),
+            next_epoch=int(state["epoch"]) + 1,
+            best_val_amr=float(state["best_val_amr"]),
+            best_epoch=int(state["best_epoch"]),
+            bad_epochs=int(state["bad_epochs"]),
+            finished=bool(state.get("finished")),
+            stopped=bool(state["stopped"]),
+        )
+
+    def record(self, epoch: int, row: dict[str, Any], *, config: TrainConfig, last: int) -> None:
+        """Log the epoch, update early stopping, write ``best.pt`` / ``last.pt`` and the logs."""
+        p, run_dir = self.prog, self.run_dir
+        p.history.append(row)
+        val_amr = row["val_amr"]
+        if (not math.isnan(val_amr) and val_amr > p.best_val_amr) or p.best_epoch < 0:
+            p.best_val_amr = val_amr if not math.isnan(val_amr) else p.best_val_amr
+            p.best_epoch, p.bad_epochs = epoch + 1, 0
+            _save_checkpoint(run_dir / "best.pt", {**self.checkpoint(epoch), "optimizer": None})
+        else:
+            p.bad_epochs += 1
+        p.stopped = bool(config.patience) and p.bad_epochs >= config.patience
+        p.finished = p.stopped or epoch + 1 == last
+        _save_checkpoint(run_dir / "last.pt", self.checkpoint(epoch))
+        _write_logs(run_dir, p.history)
+
+
+def _epoch(
+    run: _Run,
+    epoch: int,
+    src_all: np.ndarray,
+    tgt_all: np.ndarray,
+    *,
+    config: TrainConfig,
+    filt: SuccessorFilter,
+) -> dict[str, Any]:
+    """Train (or fit) one epoch, validate, and return its log row."""
+    t0 = time.perf_counter()
+    if run.optimizer is not None and run.scheduler is not None:
+        mean_loss, n_skipped = _gradient_epoch(
+            run.model,
+            src_all,
+            tgt_all,
+            epoch=epoch,
+            config=config,
+            optimizer=run.optimizer,
+            scheduler=run.scheduler,
+            filt=filt,
+            device=run.device,
+        )
+    else:
+        run.model.fit(src_all, tgt_all)
+        mean_loss, n_skipped = float("nan"), 0
+    train_seconds = time.perf_counter() - t0
+    dec_filter = filt if config.filter else None
+    val_amr, val_de = _validate_split(run.model, run.data, config, dec_filter, run.device)
+    seconds = time.perf_counter() - t0
+    return {
+        "epoch": epoch + 1,
+        "loss": mean_loss,
+        "val_amr": val_amr,
+        "val_de": val_de,
+        "lr": run.scheduler.get_last_lr()[0] if run.scheduler is not None else float("nan"),
+        "train_seconds": round(train_seconds, 3),
+        "seconds": round(seconds, 3),
+        "windows_per_s": round(len(src_all) / train_seconds, 1) if train_seconds > 0 else 0.0,
+        "loss_skipped_positions": n_skipped,
+    }
+
+
 def train(
     dataset: str | Path,
     *,
@@ -410,7 +524,7 @@ def train(
     if config.threads:
         torch.set_num_threads(config.threads)
 
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    last_path = run_dir / "last.pt"
     if last_path.exists() and not resume:
         raise ConfigError(
             f"{run_dir} already holds a run (last.pt); pass --resume to continue it or choose "
@@ -427,114 +541,39 @@ def train(
     torch.manual_seed(config.seed)
     model = build_model(mcfg, data.graph).to(device)
     filt = SuccessorFilter(data.graph).to(device)
-    dec_filter = filt if config.filter else None
     src_all, tgt_all = _training_windows(data, config, data_dir)
-    n_train = len(src_all)
-    total_steps = math.ceil(n_train / config.batch_size) * config.epochs
+    total_steps = math.ceil(len(src_all) / config.batch_size) * config.epochs
     optimizer, scheduler = _optimizer(model, config, total_steps)
-
-    prog = _Progress()
+    run = _Run(run_dir, run_meta, data, model, optimizer, scheduler, device, _Progress())
     if resume and last_path.exists():
-        state = _load_checkpoint(last_path, device)
-        _check_resumable(last_path, state["meta"], run_meta)
-        model.load_state_dict(state["model"])
-        if optimizer is not None and scheduler is not None:
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-        _set_rng_state(state["rng"], device)
-        prog = _Progress(
-            history=list(state["history"]),
-            next_epoch=int(state["epoch"]) + 1,
-            best_val_amr=float(state["best_val_amr"]),
-            best_epoch=int(state["best_epoch"]),
-            bad_epochs=int(state["bad_epochs"]),
-        )
-        if state.get("finished"):
-            return TrainResult(
-                run_dir, prog.history, prog.best_epoch, prog.best_val_amr, bool(state["stopped"])
-            )
+        run.resume(last_path)
+        if run.prog.finished:
+            p = run.prog
+            return TrainResult(run_dir, p.history, p.best_epoch, p.best_val_amr, p.stopped)
     write_json(run_dir / "config.json", run_meta)
     writer = _tensorboard(config, run_dir)
 
-    def checkpoint(epoch: int) -> dict[str, Any]:
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "meta": run_meta,
-            "epoch": epoch,
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict() if optimizer is not None else None,
-            "scheduler": scheduler.state_dict() if scheduler is not None else None,
-            "rng": _rng_state(device),
-            "history": prog.history,
-            "best_val_amr": prog.best_val_amr,
-            "best_epoch": prog.best_epoch,
-            "bad_epochs": prog.bad_epochs,
-            "finished": prog.finished,
-            "stopped": prog.stopped,
-            "edge_id": torch.from_numpy(data.graph.edge_id),
-            "network_fingerprint": data.graph.fingerprint,
-        }
-
     last_epochs = config.epochs if model.trainable else 1
-    for epoch in range(prog.next_epoch, last_epochs):
-        t0 = time.perf_counter()
-        if optimizer is not None and scheduler is not None:
-            mean_loss, n_skipped = _gradient_epoch(
-                model,
-                src_all,
-                tgt_all,
-                epoch=epoch,
-                config=config,
-                optimizer=optimizer,
-                scheduler=scheduler,
-                filt=filt,
-                device=device,
-            )
-        else:
-            model.fit(src_all, tgt_all)
-            mean_loss, n_skipped = float("nan"), 0
-        train_seconds = time.perf_counter() - t0
-        val_amr, val_de = _validate_split(model, data, config, dec_filter, device)
-        seconds = time.perf_counter() - t0
-        row = {
-            "epoch": epoch + 1,
-            "loss": mean_loss,
-            "val_amr": val_amr,
-            "val_de": val_de,
-            "lr": scheduler.get_last_lr()[0] if scheduler is not None else float("nan"),
-            "train_seconds": round(train_seconds, 3),
-            "seconds": round(seconds, 3),
-            "windows_per_s": round(n_train / train_seconds, 1) if train_seconds > 0 else 0.0,
-            "loss_skipped_positions": n_skipped,
-        }
-        prog.history.append(row)
-        improved = not math.isnan(val_amr) and val_amr > prog.best_val_amr
-        if improved or prog.best_epoch < 0:
-            prog.best_val_amr = val_amr if not math.isnan(val_amr) else prog.best_val_amr
-            prog.best_epoch, prog.bad_epochs = epoch + 1, 0
-            _save_checkpoint(best_path, {**checkpoint(epoch), "optimizer": None})
-        else:
-            prog.bad_epochs += 1
-        prog.stopped = bool(config.patience) and prog.bad_epochs >= config.patience
-        prog.finished = prog.stopped or epoch + 1 == last_epochs
-        _save_checkpoint(last_path, checkpoint(epoch))
-        _write_logs(run_dir, prog.history)
+    for epoch in range(run.prog.next_epoch, last_epochs):
+        row = _epoch(run, epoch, src_all, tgt_all, config=config, filt=filt)
+        run.record(epoch, row, config=config, last=last_epochs)
         if writer is not None:
             for k in ("loss", "val_amr", "val_de", "lr"):
                 writer.add_scalar(k, row[k], epoch + 1)
         if config.progress:
             print(
-                f"epoch {epoch + 1}: loss {mean_loss:.4f}  val AMR {val_amr:.2f} %  "
-                f"DE {val_de:.2f} %  ({seconds:.1f} s)",
+                f"epoch {epoch + 1}: loss {row['loss']:.4f}  val AMR {row['val_amr']:.2f} %  "
+                f"DE {row['val_de']:.2f} %  ({row['seconds']:.1f} s)",
                 flush=True,
             )
         if on_epoch_end is not None:
             on_epoch_end(epoch + 1, row)
-        if prog.stopped:
+        if run.prog.stopped:
             break
     if writer is not None:
         writer.close()
-    return TrainResult(run_dir, prog.history, prog.best_epoch, prog.best_val_amr, prog.stopped)
+    p = run.prog
+    return TrainResult(run_dir, p.history, p.best_epoch, p.best_val_amr, p.stopped)
 
 
 def load_run(
