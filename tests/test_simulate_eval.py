@@ -7,7 +7,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from roadpred.gps import clean_trips
+from roadpred.cleaning import clean_trips
 from roadpred.matching import MatchConfig, match_trips
 from roadpred.simulate import SimConfig, read_truth, simulate
 from roadpred.simulate_eval import matching_accuracy, write_matched

@@ -15,14 +15,15 @@ from rich.console import Console
 
 from roadpred import __version__
 from roadpred._errors import RoadpredError
+from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
 from roadpred.dataset import DatasetConfig
 from roadpred.demo import DemoConfig
 from roadpred.evaluate import EvalConfig
-from roadpred.gps import CleanConfig, ImportConfig
 from roadpred.matching import MatchConfig
 from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
+from roadpred.readers import ImportConfig
 from roadpred.simulate import SimConfig
 from roadpred.train import TrainConfig
 
@@ -189,8 +190,9 @@ def _match(
     config: MatchConfig | None = None,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
-    from roadpred.matching import match_trips, read_trips
+    from roadpred.matching import match_trips
     from roadpred.network import network_load
+    from roadpred.trips import read_trips
 
     assert config is not None  # filled in by cli_options
     net = network_load(network_dir)
@@ -233,7 +235,7 @@ def gps_import_cmd(
     config: ImportConfig,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
-    from roadpred.gps import gps_import
+    from roadpred.readers import gps_import
 
     r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
@@ -257,7 +259,7 @@ def gps_clean_cmd(
     config: CleanConfig,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
-    from roadpred.gps import gps_clean
+    from roadpred.cleaning import gps_clean
 
     report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]

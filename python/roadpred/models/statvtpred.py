@@ -27,9 +27,9 @@ from roadpred.nn.graph import (
     LocalGraphAttention,
     csr_to_tensors,
     local_graph,
-    predecessors_from_successors,
 )
 from roadpred.nn.transformer import sinusoidal_positions, transformer_decoder, transformer_encoder
+from roadpred.segment_graph import predecessors_csr
 
 __all__ = ["GraphCSR", "STATVTPred", "StatvtpredConfig"]
 
@@ -197,9 +197,7 @@ class STATVTPred(Seq2SeqModel):
         if hasattr(graph, "pred_offsets") and hasattr(graph, "pred"):
             pred_offsets, pred = csr_to_tensors(graph.pred_offsets, graph.pred)
         else:
-            pred_offsets, pred = csr_to_tensors(
-                *predecessors_from_successors(graph.succ_offsets, graph.succ)
-            )
+            pred_offsets, pred = csr_to_tensors(*predecessors_csr(graph.succ_offsets, graph.succ))
         for name, off in (("successor", succ_offsets), ("predecessor", pred_offsets)):
             if off.numel() - 1 != arch.n_segments:
                 raise NetworkError(
