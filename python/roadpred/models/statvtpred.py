@@ -22,6 +22,7 @@ from torch import nn
 
 from roadpred._errors import NetworkError
 from roadpred.config import check, option
+from roadpred.dataset import DatasetConfig
 from roadpred.models.base import ModelConfig, Seq2SeqModel, register_model
 from roadpred.nn.graph import (
     LocalGraphAttention,
@@ -47,23 +48,36 @@ class GraphCSR(Protocol):
     def succ(self) -> npt.NDArray[np.integer]: ...
 
 
+#: the shared defaults the architecture's defaults come from (the paper's Table I)
+_MODEL, _DATA = ModelConfig(), DatasetConfig()
+
+
 @dataclass
 class StatvtpredConfig:
-    """Architecture of STATVTPred (the training schedule lives in the training config)."""
+    """Architecture of STATVTPred (the training schedule lives in the training config).
+
+    Derived from the shared :class:`ModelConfig` by :meth:`from_model_config` (what
+    ``build_model`` does); its defaults are that mapping of the shared defaults.
+    """
 
     n_segments: int = option(0, "number of road segments in the network (the vocabulary size V)")
-    d_model: int = option(256, "segment feature dimension M (embedding and every layer)")
-    heads: int = option(8, "attention heads of the Transformer encoders and decoder")
-    gat_heads: int = option(4, "attention heads of each graph attention layer")
-    gat_layers: int = option(2, "graph attention layers in the spatial branch (paper: 2)")
-    edge_dim: int = option(16, "width of the learned edge-type embedding in graph attention")
-    temporal_layers: int = option(1, "Transformer encoder layers of the temporal branch")
-    fusion_layers: int = option(1, "Transformer encoder layers after aggregating both branches")
-    decoder_layers: int = option(2, "Transformer decoder layers")
-    d_ff: int = option(1024, "hidden width of the Transformer feed-forward sublayers")
-    dropout: float = option(0.1, "dropout probability (paper Table I: 0.1)")
-    l_in: int = option(8, "input length L_in the model is trained for (paper: 8)")
-    l_out: int = option(4, "output length L_out the model is trained for (paper: 4)")
+    d_model: int = option(_MODEL.d_model, "segment feature dimension M (embedding and every layer)")
+    heads: int = option(_MODEL.n_heads, "attention heads of the Transformer encoders and decoder")
+    gat_heads: int = option(_MODEL.gat_heads, "attention heads of each graph attention layer")
+    gat_layers: int = option(_MODEL.gat_layers, "graph attention layers in the spatial branch")
+    edge_dim: int = option(_MODEL.edge_dim, "width of the learned edge-type embedding")
+    temporal_layers: int = option(
+        max(1, _MODEL.n_layers // 2), "Transformer encoder layers of the temporal branch"
+    )
+    fusion_layers: int = option(
+        max(1, _MODEL.n_layers - _MODEL.n_layers // 2),
+        "Transformer encoder layers after aggregating both branches",
+    )
+    decoder_layers: int = option(_MODEL.n_layers, "Transformer decoder layers")
+    d_ff: int = option(_MODEL.d_ff, "hidden width of the Transformer feed-forward sublayers")
+    dropout: float = option(_MODEL.dropout, "dropout probability (paper Table I: 0.1)")
+    l_in: int = option(_DATA.l_in, "input length L_in the model is trained for")
+    l_out: int = option(_DATA.l_out, "output length L_out the model is trained for")
 
     def validate(self) -> None:
         check(self.n_segments >= 1, "n_segments", self.n_segments, "must be >= 1")
