@@ -1,8 +1,14 @@
 """Typed configs: one dataclass per stage, each option defined once.
 
 Every field carries its help text in ``metadata["help"]``; :func:`cli_options` turns a config
-class into command-line options (``--field-name``), so the CLI never restates an option.
-Units live in the field names (``radius_m``, ``max_gap_s``).
+class into command-line options (``--field-name``) and :func:`from_dict` reads it from a config
+file, so neither the CLI nor the files restate an option. Units live in the field names
+(``radius_m``, ``max_gap_s``).
+
+A *preset* (``DemoConfig``, ``ExperimentConfig``) is a dataclass whose fields include stage
+configs (declared with :func:`stage`): its differing defaults are the stage configs it builds;
+on the command line a stage's field is ``--stage-field`` (and ``--field`` when unambiguous), in
+TOML a ``[stage]`` table; see :func:`cli_options`, :func:`from_dict`, :func:`share_fields`.
 """
 
 from __future__ import annotations
