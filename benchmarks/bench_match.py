@@ -180,6 +180,7 @@ def run_roadpred(
             max_speed_mps=0.0,
             fallback_delta_m=cfg.fallback_delta_m,
             **cfg.scoring(),
+            route_time_min_gap_m=cfg.route_time_min_gap_m,
             road_speed_mps=speeds,
             threads=threads,
             chunk=4096,

@@ -303,6 +303,7 @@ def test_speed_bound_splits() -> None:
         ("fallback_delta_m", -1.0),
         ("route_time_weight", 1.5),
         ("heading_weight", -1.0),
+        ("route_time_min_gap_m", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

@@ -95,6 +95,7 @@ def match_batch(
     uturn_penalty: float,
     speed_weight: float,
     route_time_weight: float,
+    route_time_min_gap_m: float,
     road_speed_mps: npt.NDArray[np.float64] | None,
     threads: int,
     progress: Callable[[int], object] | None = None,

@@ -42,6 +42,7 @@ __all__ = [
     "build_ubodt",
     "load_ubodt",
     "match_trips",
+    "road_speeds_mps",
     "save_ubodt",
     "ubodt_cached",
 ]
@@ -126,6 +127,11 @@ class MatchConfig:
         "speeds (fastmm FASTEST / Valhalla costing), so sparse fixes are joined along "
         "arterials; routes come from an on-demand bounded Dijkstra; 0 = the UBODT's distance.",
     )
+    route_time_min_gap_m: float = option(
+        500.0,
+        "Use route_time_weight only between fixes at least this far apart (straight line, m): "
+        "at dense rates a time cost only biases the candidates towards fast roads.",
+    )
     threads: int = option(0, "Worker threads (0 = all cores).")
     crs: str | None = option(
         None,
@@ -165,6 +171,8 @@ class MatchConfig:
             check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
         w = self.route_time_weight
         check(0 <= w <= 1, "route_time_weight", w, "between 0 (distance) and 1 (time)")
+        g = self.route_time_min_gap_m
+        check(g >= 0 and np.isfinite(g), "route_time_min_gap_m", g, ">= 0")
         check(self.threads >= 0, "threads", self.threads, ">= 0 (0 = all cores)")
 
     def scoring(self) -> dict[str, float]:
@@ -597,6 +605,7 @@ def match_trips(
             uturn_penalty=scoring["uturn_penalty"],
             speed_weight=scoring["speed_weight"],
             route_time_weight=scoring["route_time_weight"],
+            route_time_min_gap_m=cfg.route_time_min_gap_m,
             road_speed_mps=speeds,
             threads=cfg.threads,
             progress=cb,

@@ -71,6 +71,10 @@ pub struct Scoring {
     /// ([`crate::route_cost`]) and the transition scores their cost in place of the distance.
     /// Needs road speeds ([`Matcher::with_road_speeds`]); 0 = distance (the UBODT).
     pub route_time_weight: f64,
+    /// The min-cost routes of `route_time_weight` are used only between fixes at least this
+    /// far apart (straight line): at dense rates the route is a segment or two, and a time
+    /// cost would only act as a road-class prior on the candidates.
+    pub route_time_min_gap_m: f64,
 }
 
 impl Scoring {
@@ -147,6 +151,12 @@ impl MatchConfig {
                 self.scoring.speed_weight,
                 true,
                 "must be >= 0 (0 = off)",
+            ),
+            (
+                "route_time_min_gap_m",
+                self.scoring.route_time_min_gap_m,
+                true,
+                "must be >= 0",
             ),
         ];
         let w = self.scoring.route_time_weight;
@@ -847,7 +857,11 @@ impl<'a> Matcher<'a> {
         let dt = traj.t.map_or(0.0, |t| t[ib] - t[ia]);
         let fmm = self.cfg.scoring.is_fmm();
         let mut cost_reachable = false;
-        if let Some(w) = self.cost_per_m.as_deref() {
+        if let Some(w) = self
+            .cost_per_m
+            .as_deref()
+            .filter(|_| eu >= self.cfg.scoring.route_time_min_gap_m)
+        {
             let (connected, reachable) = self.cost_pass(w, j, eu, dt, max_sp, ws);
             if connected {
                 return None;

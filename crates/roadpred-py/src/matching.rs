@@ -175,7 +175,7 @@ impl Columns {
 #[pyo3(signature = (
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
-    speed_weight, route_time_weight, road_speed_mps, threads, progress = None, chunk
+    speed_weight, route_time_weight, route_time_min_gap_m, road_speed_mps, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -197,6 +197,7 @@ fn match_batch<'py>(
     uturn_penalty: f64,
     speed_weight: f64,
     route_time_weight: f64,
+    route_time_min_gap_m: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
@@ -215,6 +216,7 @@ fn match_batch<'py>(
             uturn_penalty,
             speed_weight,
             route_time_weight,
+            route_time_min_gap_m,
         },
     };
     let (g, idx, ub) = (
