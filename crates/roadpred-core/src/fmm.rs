@@ -78,9 +78,13 @@ pub struct Scoring {
 }
 
 impl Scoring {
-    /// True when every term is off: the matcher then scores exactly as FMM.
+    /// True when every term is off (whatever `route_time_min_gap_m`): the matcher then scores
+    /// exactly as FMM.
     pub fn is_fmm(&self) -> bool {
-        *self == Self::default()
+        Self {
+            route_time_min_gap_m: 0.0,
+            ..*self
+        } == Self::default()
     }
 }
 
