@@ -5,7 +5,7 @@ Every command prints a clear one-line error and exits non-zero on bad input.
 
 from __future__ import annotations
 
-import json
+import contextlib
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -15,6 +15,7 @@ from rich.console import Console
 
 from roadpred import __version__
 from roadpred._errors import RoadpredError
+from roadpred._io import allow_replace, check_output, dumps
 from roadpred.config import cli_options
 from roadpred.network import NetworkConfig, TableConfig
 
@@ -44,7 +45,26 @@ def _root(
 
 
 def _print_json(obj: object) -> None:
-    print(json.dumps(obj, indent=2, default=str))
+    print(dumps(obj))
+
+
+Force = Annotated[
+    bool,
+    typer.Option(
+        "--force", help="replace the output even if it is a directory roadpred did not write"
+    ),
+]
+
+
+def _output(
+    out: Path | None, *inputs: Path | None, kind: str, force: bool = False
+) -> contextlib.AbstractContextManager[None]:
+    """Check ``out`` before any work (never an input, never a foreign directory or special
+    file); the returned context lets ``--force`` replace a foreign directory."""
+    if out is None:
+        return contextlib.nullcontext()
+    check_output(out, inputs=inputs, force=force, kind=kind)
+    return allow_replace(out) if force else contextlib.nullcontext()
 
 
 # --------------------------------------------------------------------------- network
@@ -86,11 +106,15 @@ def network_build_cmd(
     out: Annotated[Path, typer.Option("-o", "--out", help="Directory to write the network to.")],
     config: NetworkConfig,
     table: TableConfig,
+    force: Force = False,
 ) -> None:
     """Build a directed road-segment network and save it to a directory."""
     from roadpred.network import network_build
 
-    with console.status(f"building network from {input} ..."):
+    with (
+        _output(out, input, kind="dir", force=force),
+        console.status(f"building network from {input} ..."),
+    ):
         net = network_build(input, table=table, config=config)
         net.save(out)
     _network_summary(net.info())
@@ -116,11 +140,13 @@ def network_info_cmd(
 def network_export_cmd(
     network_dir: Annotated[Path, typer.Argument(help="A saved network directory.")],
     geojson: Annotated[Path, typer.Option("--geojson", help="GeoJSON file to write.")],
+    force: Force = False,
 ) -> None:
     """Export the segments (with successor ids) as GeoJSON for QGIS / kepler.gl."""
     from roadpred.network import export_geojson, network_load
 
-    export_geojson(network_load(network_dir), geojson)
+    with _output(geojson, network_dir, kind="file", force=force):
+        export_geojson(network_load(network_dir), geojson)
     console.print(f"wrote {geojson}")
 
 
@@ -135,6 +161,7 @@ def demo_cmd(*, config: DemoConfig) -> None:
     windows 8 -> 4, Markov / LSTM-ED / Transformer / STATVTPred (+- Filter), report + plots."""
     from roadpred.demo import run_demo
 
+    check_output(config.out, kind="into")
     run_demo(config, console=console)
 
 
@@ -153,6 +180,7 @@ def experiments_cmd(
 
     cfg = load_experiment_config(config_file)
     out = out or Path("runs") / config_file.stem
+    check_output(out, inputs=[config_file], kind="into")
     res = run_experiment(cfg, out, log=console.print)
     for r in res["rows"]:
         console.print(
@@ -185,15 +213,17 @@ def _match(
         Path, typer.Option("-o", "--output", help="Output Parquet, one row per matched piece.")
     ] = Path("matched.parquet"),
     config: MatchConfig | None = None,
+    force: Force = False,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
     from roadpred.matching import match_trips, read_trips
     from roadpred.network import network_load
 
     assert config is not None  # filled in by cli_options
-    net = network_load(network_dir)
-    res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
-    res.to_parquet(output)
+    with _output(output, network_dir, trips, kind="file", force=force):
+        net = network_load(network_dir)
+        res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
+        res.to_parquet(output)
     s = res.summary()
     reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
     print(
@@ -232,11 +262,13 @@ def gps_import_cmd(
     input: Annotated[Path, typer.Argument(help="File, folder, .tar.gz or .zip of GPS files.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
     config: ImportConfig,
+    force: Force = False,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
     from roadpred.gps import gps_import
 
-    r = gps_import(input, output, config=config)
+    with _output(output, input, kind="file", force=force):
+        r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
         ("files", r.files, "input files read"),
         ("points", r.points, "fixes written"),
@@ -256,11 +288,13 @@ def gps_clean_cmd(
     input: Annotated[Path, typer.Argument(help="Trips Parquet (from `roadpred gps import`).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
     config: CleanConfig,
+    force: Force = False,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
     from roadpred.gps import gps_clean
 
-    report = gps_clean(input, output, config=config)
+    with _output(output, input, kind="file", force=force):
+        report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
@@ -278,6 +312,7 @@ def simulate_cmd(
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Directory to write trips/truth/config to.")
     ] = Path("sim"),
+    force: Force = False,
     *,
     config: SimConfig,
 ) -> None:
@@ -285,8 +320,9 @@ def simulate_cmd(
     from roadpred.network import default_network, network_load
     from roadpred.simulate import simulate
 
-    net = default_network() if network_dir is None else network_load(network_dir)
-    res = simulate(net, output, config=config)
+    with _output(output, network_dir, kind="dir", force=force):
+        net = default_network() if network_dir is None else network_load(network_dir)
+        res = simulate(net, output, config=config)
     i = res.info
     _gps_table(
         f"simulate -> {output}",
@@ -341,6 +377,7 @@ def _dataset_build(
     """Cut L_in -> L_out windows from matched cpaths, split them and store them (cached)."""
     from roadpred.dataset import dataset_build
 
+    check_output(out, inputs=[matched, network], kind="into")
     ds = dataset_build(matched, _load_network(network), out_dir=out, config=config, force=force)
     m = ds.manifest
     if as_json:
@@ -368,7 +405,16 @@ def _train(
     """Train a model (markov | lstm | transformer | statvtpred) on a dataset."""
     from roadpred.train import train
 
+    check_output(out, inputs=[data], kind="into")
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
+    if res.best_val_amr != res.best_val_amr:  # NaN: the val split is empty
+        console.print(
+            f"[yellow]warning:[/] the val split of {data} holds no windows: no model selection, "
+            "best.pt is the first epoch; rebuild the dataset with more trips or another split",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return
     console.print(
         f"best val AMR {res.best_val_amr:.2f} % at epoch {res.best_epoch} "
         f"({len(res.history)} epochs{', stopped early' if res.stopped_early else ''}) -> {out}"
@@ -380,13 +426,16 @@ def _train(
 def _evaluate(
     run: Annotated[Path, typer.Argument(help="run directory (`roadpred train`)")],
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    force: Force = False,
     *,
     config: EvalConfig,
 ) -> None:
     """Evaluate a trained run: AMR and DE (percent, paper IV-C) and more; writes eval_*.json."""
     from roadpred.evaluate import evaluate_run
 
-    res = evaluate_run(run, config=config)
+    pred = Path(config.predictions) if config.predictions else None
+    with _output(pred, run, kind="file", force=force):
+        res = evaluate_run(run, config=config)
     if as_json:
         _print_json(res)
         return

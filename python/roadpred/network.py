@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from roadpred import _core
 from roadpred._errors import NetworkError
-from roadpred._io import atomic_path, read_json, write_json
+from roadpred._io import atomic_path, dumps, read_json, write_json
 from roadpred.config import check, option
 
 __all__ = [
@@ -1174,5 +1174,5 @@ def export_geojson(net: RoadNetwork, path: str | Path) -> Path:
         )
     out = Path(path)
     with atomic_path(out) as tmp, tmp.open("w") as f:
-        json.dump({"type": "FeatureCollection", "features": feats}, f)
+        f.write(dumps({"type": "FeatureCollection", "features": feats}, indent=None))
     return out

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from roadpred._errors import ConfigError, DatasetError
-from roadpred._io import atomic_path, write_json
+from roadpred._io import atomic_path, dir_lock, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
 from roadpred.evaluate import amr, de, predict
@@ -235,10 +235,15 @@ def _check_resumable(path: Path, old: dict[str, Any], new: dict[str, Any]) -> No
     def strip(cfg: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in cfg.items() if k not in _RESUME_FREE}
 
+    if old.get("dataset_key") != new.get("dataset_key"):
+        raise ConfigError(
+            f"{path}: cannot resume, the dataset_key differs from the run's "
+            f"({str(old.get('dataset_key'))[:12]} != {str(new.get('dataset_key'))[:12]}): the "
+            "dataset was rebuilt since; rebuild it as it was or train a new run"
+        )
     pairs = {
         "train_config": (strip(old["train_config"]), strip(new["train_config"])),
         "model_config": (old["model_config"], new["model_config"]),
-        "dataset_key": (old.get("dataset_key"), new.get("dataset_key")),
     }
     for key, (a, b) in pairs.items():
         if a != b:
@@ -291,7 +296,33 @@ def train(
         Continue the run in ``out_dir`` from its ``last.pt`` (same configs required).
     on_epoch_end
         Called with ``(epoch, log_row)`` after each epoch's checkpoint is written.
+
+    Raises
+    ------
+    OutputError
+        Another process is training into ``out_dir`` (the directory is locked while training).
     """
+    with dir_lock(out_dir, what="`roadpred train`"):
+        return _train(
+            dataset,
+            out_dir=out_dir,
+            config=config,
+            model_config=model_config,
+            resume=resume,
+            on_epoch_end=on_epoch_end,
+        )
+
+
+def _train(
+    dataset: str | Path,
+    *,
+    out_dir: str | Path,
+    config: TrainConfig | None,
+    model_config: ModelConfig | None,
+    resume: bool,
+    on_epoch_end: Callable[[int, dict[str, Any]], None] | None,
+) -> TrainResult:
+    """:func:`train` with the run directory locked."""
     import torch
     import torch.nn.functional as F
     from torch import nn
@@ -368,7 +399,8 @@ def train(
         best_amr, best_epoch = float(state["best_val_amr"]), int(state["best_epoch"])
         bad_epochs = int(state["bad_epochs"])
         if state.get("finished"):
-            return TrainResult(run_dir, history, best_epoch, best_amr, bool(state["stopped"]))
+            best = best_amr if best_amr >= 0 else math.nan
+            return TrainResult(run_dir, history, best_epoch, best, bool(state["stopped"]))
     write_json(run_dir / "config.json", run_meta)
 
     writer = None
@@ -485,7 +517,10 @@ def train(
             break
     if writer is not None:
         writer.close()
-    return TrainResult(run_dir, history, best_epoch, best_amr, stopped)
+    # no validation window ever scored: report NaN (shown as "no val windows"), never -1
+    return TrainResult(
+        run_dir, history, best_epoch, best_amr if best_amr >= 0 else math.nan, stopped
+    )
 
 
 def load_run(
@@ -510,6 +545,14 @@ def load_run(
     mcfg = ModelConfig(**meta["model_config"])
     data_dir = Path(meta["dataset_dir"])
     data = dataset_load(data_dir)
+    key = data.manifest.get("key")
+    if meta.get("dataset_key") is not None and key != meta["dataset_key"]:
+        raise DatasetError(
+            f"{run_dir}: trained on the dataset in {data_dir} with key "
+            f"{str(meta['dataset_key'])[:12]}, but that directory now holds another dataset "
+            f"(key {str(key)[:12]}: other input, split or L_in/L_out); rebuild the dataset as it "
+            "was, or train a new run on the new one"
+        )
     if data.graph.fingerprint != state["network_fingerprint"]:
         raise DatasetError(
             f"{data_dir}: network fingerprint {data.graph.fingerprint[:12]} differs from the "

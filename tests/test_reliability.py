@@ -1,0 +1,330 @@
+"""Reliability (issue 15): bad input, misuse and leftovers end in one line, never in lost files.
+
+Each case runs through the real CLI (``roadpred.cli.main`` in this process, or a subprocess
+where another process matters) and checks: exit code 1, one line on stderr, no traceback,
+nothing written and nothing destroyed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from roadpred import cli
+
+#: A planar lon/lat square around Helsinki (4 two-way streets), as a WKT edge table.
+EDGES = (
+    "id,source,target,wkt\n"
+    '1,1,2,"LINESTRING(24.940 60.170, 24.945 60.170)"\n'
+    '2,2,1,"LINESTRING(24.945 60.170, 24.940 60.170)"\n'
+    '3,2,3,"LINESTRING(24.945 60.170, 24.945 60.173)"\n'
+    '4,3,2,"LINESTRING(24.945 60.173, 24.945 60.170)"\n'
+    '5,3,4,"LINESTRING(24.945 60.173, 24.940 60.173)"\n'
+    '6,4,3,"LINESTRING(24.940 60.173, 24.945 60.173)"\n'
+    '7,4,1,"LINESTRING(24.940 60.173, 24.940 60.170)"\n'
+    '8,1,4,"LINESTRING(24.940 60.170, 24.940 60.173)"\n'
+)
+
+TRIPS = (
+    "id,trip_id,lon,lat,t\n"
+    "7,1,24.9405,60.1701,0\n7,1,24.9420,60.1701,10\n7,1,24.9440,60.1701,20\n"
+    "7,1,24.9449,60.1710,30\n7,1,24.9449,60.1725,40\n"
+)
+
+
+class Result:
+    def __init__(self, code: int, out: str, err: str, exc: BaseException | None) -> None:
+        self.code, self.out, self.err, self.exc = code, out, err, exc
+
+    @property
+    def lines(self) -> list[str]:
+        return [ln for ln in self.err.strip().splitlines() if ln.strip()]
+
+    def one_line_error(self, *needles: str) -> str:
+        """Assert exit 1 with exactly one stderr line (no traceback) holding ``needles``."""
+        assert self.exc is None, f"uncaught {type(self.exc).__name__}: {self.exc}"
+        assert self.code == 1, (self.code, self.err)
+        assert len(self.lines) == 1 and "Traceback" not in self.err, self.err
+        for n in needles:
+            assert n in self.lines[0], (n, self.lines[0])
+        return self.lines[0]
+
+
+@pytest.fixture
+def roadpred(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-untyped-def]
+    """Run the CLI in this process: ``roadpred("gps", "clean", ...)`` -> :class:`Result`."""
+
+    def run(*args: str | Path) -> Result:
+        monkeypatch.setattr(sys, "argv", ["roadpred", *map(str, args)])
+        code, exc = 0, None
+        try:
+            cli.main()
+        except SystemExit as e:
+            code = int(e.code or 0)
+        except Exception as e:  # a traceback in the real CLI
+            exc = e
+        c = capsys.readouterr()
+        return Result(code, c.out, c.err, exc)
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def net_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A saved 8-segment network (built once per module through the CLI code)."""
+    from roadpred.network import NetworkConfig, TableConfig, network_from_table
+
+    d = tmp_path_factory.mktemp("net")
+    (d / "edges.csv").write_text(EDGES)
+    net = network_from_table(
+        d / "edges.csv", table=TableConfig(), config=NetworkConfig(keep_largest_scc=False)
+    )
+    net.save(d / "net")
+    return d / "net"
+
+
+def tree(p: Path) -> dict[str, bytes]:
+    """Every file under ``p`` with its bytes (to check nothing changed)."""
+    return {str(f.relative_to(p)): f.read_bytes() for f in sorted(p.rglob("*")) if f.is_file()}
+
+
+# ------------------------------------------------------------------------- 1. -o never destroys
+
+
+def _foreign_dir(tmp_path: Path) -> Path:
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / "keep.txt").write_text("x")
+    return d
+
+
+def test_output_onto_foreign_directory_is_refused(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    d = _foreign_dir(tmp_path)
+    cases = [
+        ("gps", "import", tmp_path / "trips.csv", "-o", d, "--format", "csv"),
+        ("match", net_dir, tmp_path / "trips.csv", "-o", d),
+        ("network", "export", net_dir, "--geojson", d),
+        ("network", "build", net_dir.parent / "edges.csv", "-o", d),
+        ("simulate", net_dir, "-o", d, "--vehicles", "1", "--hours", "0.1"),
+    ]
+    for args in cases:
+        r = roadpred(*args)
+        r.one_line_error(str(d), "--force")
+        assert (d / "keep.txt").read_text() == "x" and [p.name for p in d.iterdir()] == ["keep.txt"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no tmp left
+
+
+def test_output_onto_an_input_is_refused(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    before = tree(net_dir)
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", net_dir)
+    r.one_line_error(str(net_dir), "input")
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", tmp_path / "trips.csv")
+    r.one_line_error("is the input")
+    inp = tmp_path / "in"
+    inp.mkdir()
+    (inp / "edges.csv").write_text(EDGES)
+    r = roadpred("network", "build", inp / "edges.csv", "-o", inp, "--no-keep-largest-scc")
+    r.one_line_error("contains the input")
+    assert (inp / "edges.csv").read_text() == EDGES
+    r = roadpred("network", "export", net_dir, "--geojson", net_dir / "network.json")
+    r.one_line_error("input")
+    assert tree(net_dir) == before
+
+
+def test_output_replaces_only_what_the_tool_wrote(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    src = net_dir.parent / "edges.csv"
+    out = tmp_path / "net"
+    assert roadpred("network", "build", src, "-o", out, "--no-keep-largest-scc").code == 0
+    assert (out / ".roadpred").is_file()
+    # a second build replaces the tool's own directory
+    assert roadpred("network", "build", src, "-o", out, "--no-keep-largest-scc").code == 0
+    # a file over a directory (even the tool's) is refused: it is almost always a typo
+    r = roadpred("network", "export", net_dir, "--geojson", out)
+    r.one_line_error("is a directory")
+    # a directory over a regular file is refused too
+    f = tmp_path / "notes.txt"
+    f.write_text("mine")
+    roadpred("network", "build", src, "-o", f, "--no-keep-largest-scc").one_line_error("is a file")
+    assert f.read_text() == "mine"
+    # --force replaces a foreign directory on purpose
+    d = _foreign_dir(tmp_path)
+    r = roadpred("network", "build", src, "-o", d, "--no-keep-largest-scc", "--force")
+    assert r.code == 0, r.err
+    assert not (d / "keep.txt").exists() and (d / "network.json").is_file()
+    # an empty directory is fine without --force
+    e = tmp_path / "empty"
+    e.mkdir()
+    assert roadpred("network", "export", out, "--geojson", e).code == 0 and e.is_file()
+
+
+def test_output_onto_a_special_file_is_refused(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    r = roadpred("network", "export", net_dir, "--geojson", fifo, "--force")
+    r.one_line_error("special file")
+    assert fifo.exists() and not fifo.is_file()
+
+
+def test_stale_tmp_folders_are_cleaned(tmp_path: Path) -> None:
+    from roadpred._io import atomic_path
+
+    dead = tmp_path / ".x.json.999999999.abc.tmp"  # a pid that cannot exist
+    dead.mkdir()
+    (dead / "x.json").write_text("half")
+    old = tmp_path / ".x.json.abc.tmp"  # the old naming, no pid: removed once old enough
+    old.mkdir()
+    os.utime(old, (0, 0))
+    alive = tmp_path / f".x.json.{os.getppid()}.abc.tmp"  # a live process: kept
+    alive.mkdir()
+    other = tmp_path / ".y.json.999999999.abc.tmp"  # another output: not ours to judge
+    other.mkdir()
+    with atomic_path(tmp_path / "x.json") as tmp:
+        tmp.write_text("{}")
+    assert not dead.exists() and not old.exists() and alive.exists() and other.exists()
+
+
+# ------------------------------------------------------------------ 2. strict JSON, 3. stale runs
+
+
+def strict_loads(text: str) -> object:
+    """``json.loads`` that rejects ``NaN`` / ``Infinity`` (what a strict JSON parser does)."""
+
+    def bad(name: str) -> object:
+        raise ValueError(f"not JSON: {name}")
+
+    return json.loads(text, parse_constant=bad)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """network -> matched paths -> dataset -> Markov run (+ an evaluation), all through the CLI."""
+    from synth import random_walks, write_matched
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _matchnet import lattice
+
+    d = tmp_path_factory.mktemp("pipe")
+    net = lattice(6, 6, 100.0)
+    net.save(d / "net")
+    write_matched(random_walks(net, n_trips=30, length=14, seed=0), d / "m.parquet")
+    code = _cli("dataset", "build", d / "m.parquet", "--network", d / "net", "-o", d / "data",
+                "--l-in", "4", "--l-out", "2", "--split", "trip")  # fmt: skip
+    assert code == 0
+    assert _cli("train", d / "data", "-o", d / "run", "--model", "markov", "--no-progress") == 0
+    assert _cli("evaluate", d / "run", "--split", "test") == 0
+    return d
+
+
+def _cli(*args: str | Path) -> int:
+    old = sys.argv
+    sys.argv = ["roadpred", *map(str, args)]
+    try:
+        cli.main()
+    except SystemExit as e:
+        return int(e.code or 0)
+    finally:
+        sys.argv = old
+    return 0
+
+
+def test_every_json_written_is_strict(pipeline: Path, roadpred, tmp_path: Path) -> None:
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    r = roadpred("gps", "import", tmp_path / "trips.csv", "-o", tmp_path / "i.parquet",
+                 "--format", "csv", "--time-col", "t")  # fmt: skip
+    assert r.code == 0, r.err
+    assert roadpred("gps", "clean", tmp_path / "i.parquet", "-o", tmp_path / "c.parquet").code == 0
+    r = roadpred("simulate", pipeline / "net", "-o", tmp_path / "sim", "--vehicles", "1",
+                 "--hours", "0.1")  # fmt: skip
+    assert r.code == 0, r.err
+    files = [*pipeline.rglob("*.json"), *tmp_path.rglob("*.json")]
+    names = {f.name for f in files}
+    for n in ("manifest.json", "log.json", "config.json", "eval_test.json", "network.json"):
+        assert n in names, n
+    assert {"i.report.json", "c.report.json"} <= names
+    for f in files:
+        strict_loads(f.read_text())
+    # the Markov chain has no loss: null, not NaN
+    log = strict_loads((pipeline / "run" / "log.json").read_text())
+    assert isinstance(log, list) and log[0]["loss"] is None
+    for args in (
+        ("network", "info", pipeline / "net", "--json"),
+        ("evaluate", pipeline / "run", "--json", "--split", "val"),
+        ("dataset", "build", pipeline / "m.parquet", "--network", pipeline / "net", "-o",
+         pipeline / "data", "--l-in", "4", "--l-out", "2", "--split", "trip", "--json"),
+    ):  # fmt: skip
+        r = roadpred(*args)
+        assert r.code == 0, r.err
+        strict_loads(r.out)
+
+
+def test_write_json_turns_nan_into_null(tmp_path: Path) -> None:
+    import numpy as np
+
+    from roadpred._io import write_json
+
+    write_json(tmp_path / "x.json", {"a": math.nan, "b": [math.inf, np.float32("nan"), 1.5]})
+    assert strict_loads((tmp_path / "x.json").read_text()) == {"a": None, "b": [None, None, 1.5]}
+
+
+def test_empty_val_split_is_a_warning(pipeline: Path, roadpred, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    r = roadpred("dataset", "build", pipeline / "m.parquet", "--network", pipeline / "net",
+                 "-o", data, "--l-in", "4", "--l-out", "2", "--train-frac", "0.9",
+                 "--val-frac", "0", "--test-frac", "0.1")  # fmt: skip
+    assert r.code == 0, r.err
+    r = roadpred("train", data, "-o", tmp_path / "run", "--model", "markov", "--no-progress")
+    assert r.code == 0, r.err
+    assert "-1.00" not in r.err and "val split" in r.err and "no windows" in r.err
+
+
+def test_evaluate_refuses_a_run_whose_dataset_was_rebuilt(
+    pipeline: Path, roadpred, tmp_path: Path
+) -> None:
+    import shutil
+
+    data, run = tmp_path / "data", tmp_path / "run"
+    shutil.copytree(pipeline / "data", data)
+    assert roadpred("train", data, "-o", run, "--model", "markov", "--no-progress").code == 0
+    assert roadpred("evaluate", run).code == 0
+    # rebuild the dataset directory in place with other windows
+    r = roadpred("dataset", "build", pipeline / "m.parquet", "--network", pipeline / "net",
+                 "-o", data, "--l-in", "3", "--l-out", "2")  # fmt: skip
+    assert r.code == 0, r.err
+    before = tree(run)
+    roadpred("evaluate", run).one_line_error(str(run), "another dataset", "rebuild")
+    r = roadpred("train", data, "-o", run, "--model", "markov", "--no-progress", "--resume")
+    r.one_line_error("dataset_key")
+    assert tree(run) == before
+
+
+def test_two_trains_into_one_directory(pipeline: Path, tmp_path: Path) -> None:
+    """While one process holds the run directory, a second `train` into it fails at once."""
+    from roadpred._io import dir_lock
+
+    run = tmp_path / "run"
+    with dir_lock(run):
+        r = subprocess_run("train", pipeline / "data", "-o", run, "--model", "markov")
+        assert r.returncode == 1 and "in use by another" in r.stderr
+        assert f"pid {os.getpid()}" in r.stderr
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        assert sorted(p.name for p in run.iterdir()) == [".lock"]
+    # the holder is gone (a killed run's lock goes with it): the next train proceeds
+    r = subprocess_run("train", pipeline / "data", "-o", run, "--model", "markov", "--no-progress")
+    assert r.returncode == 0, r.stderr
+
+
+def subprocess_run(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "roadpred", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
