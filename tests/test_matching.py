@@ -204,7 +204,7 @@ def test_bad_points_are_skipped_and_reported() -> None:
             "t": [0, 1, 2, 2, 3, 1, 5, 0, 0, 1],
         }
     )
-    res = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5))
+    res = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5, sort_by_time=False))
     names = [POINT_STATUS[s] for s in res.status]
     assert names == [
         "matched",

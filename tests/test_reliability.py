@@ -328,3 +328,118 @@ def subprocess_run(*args: str | Path) -> subprocess.CompletedProcess[str]:
         text=True,
         timeout=120,
     )
+
+
+# -------------------------------------------------------------------------------- 4. bounds
+
+
+def test_evaluate_beam_beyond_the_memory_limit_is_refused(pipeline: Path, roadpred) -> None:
+    before = tree(pipeline / "run")
+    line = roadpred("evaluate", pipeline / "run", "--beam", "100000").one_line_error(
+        "--beam 100000", "GB", "--max-decode-gb"
+    )
+    assert "use --beam" in line
+    assert tree(pipeline / "run") == before
+    # under the limit the batch shrinks instead: same result as with the default batch
+    a = roadpred("evaluate", pipeline / "run", "--beam", "3", "--json")
+    b = roadpred("evaluate", pipeline / "run", "--beam", "3", "--json", "--max-decode-gb", "0.01")
+    assert a.code == b.code == 0, (a.err, b.err)
+    assert json.loads(a.out)["amr"] == json.loads(b.out)["amr"]
+
+
+def test_match_lattice_beyond_the_limit_is_refused(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    before = tree(net_dir)
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", tmp_path / "m.parquet",
+                 "--k", "1024", "--max-lattice-gb", "0.0001")  # fmt: skip
+    r.one_line_error("5 points", "k 1024", "--max-lattice-gb")
+    assert not (tmp_path / "m.parquet").exists() and tree(net_dir) == before  # no UBODT built
+
+
+# ------------------------------------------------------------------- 5./6. matching input
+
+
+def test_match_bad_time_and_crs_are_one_line(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    out = tmp_path / "m.parquet"
+    bad_t = tmp_path / "bad_t.csv"
+    bad_t.write_text(TRIPS.replace("\n7,1,24.9420,60.1701,10\n", "\n7,1,24.9420,60.1701,noon\n"))
+    roadpred("match", net_dir, bad_t, "-o", out).one_line_error("time column 't'", "'noon'")
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", out, "--crs", "nonsense")
+    r.one_line_error("unknown CRS 'nonsense'")
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", out, "--crs", "EPSG:3006")
+    r.one_line_error("--crs EPSG:3006 applies to x/y")
+    xy = tmp_path / "xy.csv"
+    xy.write_text(TRIPS.replace("lon,lat", "x,y"))
+    r = roadpred("match", net_dir, xy, "-o", out, "--crs", "nonsense")
+    r.one_line_error("unknown CRS 'nonsense'")
+    assert not out.exists()
+
+
+def test_match_sorts_shuffled_rows_by_time(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    lines = TRIPS.strip().split("\n")
+    (tmp_path / "a.csv").write_text(TRIPS)
+    (tmp_path / "b.csv").write_text("\n".join([lines[0], *reversed(lines[1:])]) + "\n")
+    a = roadpred("match", net_dir, tmp_path / "a.csv", "-o", tmp_path / "a.parquet")
+    b = roadpred("match", net_dir, tmp_path / "b.csv", "-o", tmp_path / "b.parquet")
+    assert a.code == b.code == 0, (a.err, b.err)
+    assert "bad_time" not in b.out and "1 trip(s) had rows out of time order" in b.err
+    assert "out of time order" not in a.err
+    assert a.out.split("->")[0].split(";")[0] == b.out.split("->")[0].split(";")[0]
+
+
+# ------------------------------------------------------------- 5. one line, not a traceback
+
+
+def test_edge_table_with_an_empty_geometry_cell(roadpred, tmp_path: Path) -> None:
+    e = tmp_path / "edges.csv"
+    e.write_text(EDGES.replace('"LINESTRING(24.945 60.170, 24.945 60.173)"', ""))
+    r = roadpred("network", "build", e, "-o", tmp_path / "net")
+    r.one_line_error("row 3 (id 3)", "empty")
+    assert not (tmp_path / "net").exists()
+
+
+def _copy_net(net_dir: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(net_dir, tmp_path / "net"))
+
+
+def test_corrupt_saved_network(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    net = _copy_net(net_dir, tmp_path)
+    (net / "network.json").write_text('{"format": "roadpred-network", "vers')
+    roadpred("network", "info", net).one_line_error("network.json", "corrupt", "rebuild")
+    net = _copy_net(net_dir, tmp_path / "b")
+    data = (net / "arrays.npz").read_bytes()
+    (net / "arrays.npz").write_bytes(data[: len(data) // 2])
+    roadpred("network", "info", net).one_line_error("cannot read the saved network", "rebuild")
+
+
+def test_truncated_checkpoint_on_resume(pipeline: Path, roadpred, tmp_path: Path) -> None:
+    import shutil
+
+    run = Path(shutil.copytree(pipeline / "run", tmp_path / "run"))
+    data = (run / "last.pt").read_bytes()
+    (run / "last.pt").write_bytes(data[: len(data) // 3])
+    r = roadpred("train", pipeline / "data", "-o", run, "--model", "markov", "--resume")
+    r.one_line_error("last.pt", "corrupt or truncated")
+    roadpred("evaluate", run, "--checkpoint", "last").one_line_error("last.pt", "corrupt")
+
+
+def test_corrupt_windows_cache_is_rebuilt(pipeline: Path, roadpred, tmp_path: Path) -> None:
+    import shutil
+
+    data = Path(shutil.copytree(pipeline / "data", tmp_path / "data"))
+    (data / "windows.npz").write_bytes(b"PK\x03\x04 not a zip")
+    roadpred("train", data, "-o", tmp_path / "run").one_line_error("damaged", "--force")
+    args = ("dataset", "build", pipeline / "m.parquet", "--network", pipeline / "net", "-o", data,
+            "--l-in", "4", "--l-out", "2", "--split", "trip", "--json")  # fmt: skip
+    r = roadpred(*args)
+    assert r.code == 0, r.err
+    assert (
+        json.loads(r.out)["sizes"]
+        == json.loads((pipeline / "data" / "manifest.json").read_text())["sizes"]
+    )
+    from roadpred.dataset import dataset_load
+
+    assert len(dataset_load(data).windows) == len(dataset_load(pipeline / "data").windows)

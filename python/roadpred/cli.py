@@ -232,6 +232,13 @@ def _match(
         + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
         f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
     )
+    if s["time_sorted_trips"]:
+        console.print(
+            f"[yellow]note:[/] {s['time_sorted_trips']} trip(s) had rows out of time order; "
+            "they were matched sorted by time",
+            highlight=False,
+            soft_wrap=True,
+        )
 
 
 # --------------------------------------------------------------------------- gps

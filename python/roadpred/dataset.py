@@ -33,7 +33,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,6 +51,8 @@ from roadpred.segment_graph import SegmentGraph
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
 SPLIT_KINDS = ("random", "trip", "vehicle")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -394,7 +398,10 @@ def dataset_build(
         except (OSError, ValueError):
             old = {}
         if old.get("key") == key:
-            return dataset_load(out_dir)
+            try:
+                return dataset_load(out_dir)
+            except DatasetError as e:  # a damaged cache is rebuilt, as the UBODT cache is
+                log.warning("%s; rebuilding it", e)
 
     t0 = time.perf_counter()
     pieces = _read_cpaths(matched)
@@ -483,22 +490,32 @@ def dataset_load(path: str | Path) -> WindowDataset:
             f"{path}: not a dataset directory (no manifest.json); build one with "
             "`roadpred dataset build`"
         )
-    manifest = read_json(manifest_path)
-    if manifest.get("format") != FORMAT_VERSION:
+    try:
+        manifest = read_json(manifest_path)
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{manifest_path}: corrupt ({e}); rebuild the dataset") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_VERSION:
+        manifest = manifest if isinstance(manifest, dict) else {}
         raise DatasetError(
             f"{manifest_path}: format {manifest.get('format')} is not {FORMAT_VERSION}; rebuild it"
         )
-    config = DatasetConfig(**manifest["config"])
-    with np.load(path / "graph.npz") as g:
-        graph = SegmentGraph(
-            g["succ_offsets"].astype(np.int64),
-            g["succ"].astype(np.int64),
-            g["edge_id"].astype(np.int64),
-            manifest["network_fingerprint"],
-        )
-    with np.load(path / "windows.npz") as w:
-        windows = w["windows"].astype(np.int64)
-        split = w["split"].astype(np.uint8)
-        trip = w["trip"].astype(np.int64)
-        piece = w["piece"].astype(np.int64)
+    try:
+        config = DatasetConfig(**manifest["config"])
+        with (path / "graph.npz").open("rb") as fh, np.load(fh) as g:
+            graph = SegmentGraph(
+                g["succ_offsets"].astype(np.int64),
+                g["succ"].astype(np.int64),
+                g["edge_id"].astype(np.int64),
+                manifest["network_fingerprint"],
+            )
+        with (path / "windows.npz").open("rb") as fh, np.load(fh) as w:
+            windows = w["windows"].astype(np.int64)
+            split = w["split"].astype(np.uint8)
+            trip = w["trip"].astype(np.int64)
+            piece = w["piece"].astype(np.int64)
+    except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
+        raise DatasetError(
+            f"{path}: the dataset files are damaged ({type(e).__name__}: {e}); rebuild with "
+            "`roadpred dataset build ... --force`"
+        ) from None
     return WindowDataset(windows, split, trip, piece, graph, config, manifest)

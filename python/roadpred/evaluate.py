@@ -254,6 +254,9 @@ class EvalConfig:
     predictions: str = option(
         "", "also write every window's input, truth and prediction to this Parquet file"
     )
+    max_decode_gb: float = option(
+        4.0, "refuse a decoding whose estimated memory (beam x vocabulary x ...) exceeds this GB"
+    )
 
     def validate(self) -> None:
         check(self.split in ("train", "val", "test"), "split", self.split, "train | val | test")
@@ -262,6 +265,40 @@ class EvalConfig:
         check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
         check(self.max_windows >= 0, "max_windows", self.max_windows, "must be >= 0")
         check(self.checkpoint in ("best", "last"), "checkpoint", self.checkpoint, "best | last")
+        check(
+            self.max_decode_gb > 0 and math.isfinite(self.max_decode_gb),
+            "max_decode_gb",
+            self.max_decode_gb,
+            "> 0",
+        )
+
+
+def decode_bytes_per_window(
+    *, beam: int, vocab: int, l_in: int, l_out: int, d_model: int, d_ff: int, n_layers: int
+) -> int:
+    """Estimated peak bytes that decoding one window allocates.
+
+    Each of the ``beam`` rows holds about four float32 ``[vocab]`` tensors per step (logits,
+    log-probabilities, the beam scores added, the Filter mask) and the model's activations over
+    ``L_in + L_out`` positions.
+    """
+    per_row = 16 * vocab + 4 * (l_in + l_out) * max(n_layers, 1) * (8 * d_model + d_ff)
+    return beam * per_row
+
+
+def decode_batch_size(config: EvalConfig, **shape: int) -> int:
+    """The decoding batch (windows) that keeps the estimate under ``config.max_decode_gb``."""
+    per_window = decode_bytes_per_window(beam=config.beam, **shape)
+    limit = config.max_decode_gb * 1e9
+    if per_window > limit:
+        per_beam = per_window / config.beam
+        raise ConfigError(
+            f"--beam {config.beam} would need about {per_window / 1e9:.1f} GB even one window at "
+            f"a time (beam x vocabulary {shape['vocab']:,} x ...), above --max-decode-gb "
+            f"{config.max_decode_gb:g}; use --beam {max(1, int(limit // per_beam))} or less, or "
+            f"raise --max-decode-gb to {math.ceil(per_window / 1e9)}"
+        )
+    return max(1, min(config.batch_size, int(limit // per_window)))
 
 
 def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> dict[str, Any]:
@@ -286,6 +323,16 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     if len(src) == 0:
         raise ConfigError(f"split = {config.split!r} of {run.dataset_dir} holds no windows")
     filt = SuccessorFilter(run.dataset.graph).to(run.device) if use_filter else None
+    mc = run.model_config
+    batch_size = decode_batch_size(
+        config,
+        vocab=run.dataset.n_segments,
+        l_in=run.dataset.l_in,
+        l_out=run.dataset.l_out,
+        d_model=mc.d_model,
+        d_ff=mc.d_ff,
+        n_layers=mc.n_layers,
+    )
     import time
 
     t0 = time.perf_counter()
@@ -295,7 +342,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         l_out=run.dataset.l_out,
         filt=filt,
         beam=config.beam,
-        batch_size=config.batch_size,
+        batch_size=batch_size,
         device=run.device,
     )
     seconds = time.perf_counter() - t0

@@ -12,7 +12,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
+import math
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -91,6 +93,16 @@ class MatchConfig:
         None,
         "CRS of x/y trip columns (e.g. EPSG:3006 or EPSG:4326); default: the network's metric CRS.",
     )
+    sort_by_time: bool = option(
+        True,
+        "Match each trip's points in time order, sorting rows that are out of order (counted); "
+        "off: the given order, a time before the previous point's is skipped as bad_time.",
+    )
+    max_lattice_gb: float = option(
+        4.0,
+        "Refuse a trip whose candidate lattice (k x its points, ~80 bytes each) would exceed "
+        "this many GB; 0 = no limit.",
+    )
 
     def validate(self) -> None:
         check(1 <= self.k <= 1024, "k", self.k, "must be between 1 and 1024")
@@ -122,6 +134,35 @@ class MatchConfig:
             "0 (off) or a finite distance larger than delta_m",
         )
         check(self.threads >= 0, "threads", self.threads, ">= 0 (0 = all cores)")
+        check(
+            self.max_lattice_gb >= 0 and np.isfinite(self.max_lattice_gb),
+            "max_lattice_gb",
+            self.max_lattice_gb,
+            ">= 0 (0 = no limit)",
+        )
+
+
+#: Bytes the matcher keeps per candidate of a trip's lattice (a Viterbi state: the candidate,
+#: its emission, score, back pointer and transition probability).
+LATTICE_STATE_BYTES = 80
+
+
+def check_lattice(
+    batch_sizes: npt.NDArray[np.integer[Any]], trip_ids: Any, cfg: MatchConfig
+) -> None:
+    """Raise :class:`MatchError` when the longest trip's lattice exceeds ``max_lattice_gb``."""
+    if not cfg.max_lattice_gb or len(batch_sizes) == 0:
+        return
+    i = int(np.argmax(batch_sizes))
+    n = int(batch_sizes[i])
+    gb = cfg.k * n * LATTICE_STATE_BYTES / 1e9
+    if gb > cfg.max_lattice_gb:
+        raise MatchError(
+            f"trip {trip_ids[i]!r} has {n:,} points: its candidate lattice (k {cfg.k} x {n:,} "
+            f"points) would take about {gb:.1f} GB, above --max-lattice-gb "
+            f"{cfg.max_lattice_gb:g}; lower --k, split long trips (`roadpred gps clean`), or "
+            f"raise --max-lattice-gb to {math.ceil(gb)}"
+        )
 
 
 # ---------------------------------------------------------------------------------------- UBODT
@@ -250,7 +291,33 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
 
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
-    ts = pd.to_datetime(col, utc=True, errors="coerce")
+    num = pd.to_numeric(col, errors="coerce")
+    if num.notna().any():  # numbers written as text: every value must be one
+        bad = num.isna() & col.notna()
+        if not bad.any():
+            return num.to_numpy(dtype=np.float64, na_value=np.nan)
+        raise MatchError(
+            f"time column {col.name!r}: {int(bad.sum())} value(s) are not numbers (first: "
+            f"{col[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); fix the "
+            "column or drop it"
+        )
+    try:
+        with warnings.catch_warnings():  # "could not infer format": the check below says more
+            warnings.simplefilter("ignore", UserWarning)
+            ts = pd.to_datetime(col, utc=True, errors="coerce")
+    except (ValueError, OverflowError, TypeError) as e:  # OutOfBoundsDatetime is a ValueError
+        raise MatchError(
+            f"time column {col.name!r} holds values that are neither numbers nor timestamps "
+            f"({e}); fix the column or drop it"
+        ) from None
+    bad = ts.isna() & col.notna()
+    if bad.any():
+        first = col[bad].iloc[0]
+        raise MatchError(
+            f"time column {col.name!r}: {int(bad.sum())} value(s) are neither numbers nor "
+            f"timestamps (first: {first!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); "
+            "fix the column or drop it"
+        )
     secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
     return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
 
@@ -264,9 +331,16 @@ class _Batch:
     t: npt.NDArray[np.float64] | None
     row: npt.NDArray[np.int64]  # input row of each point
     vehicle_ids: npt.NDArray[Any] | None  # per trip, when the input has a vehicle_id column
+    time_sorted_trips: int = 0  # trips whose rows were not in time order (sorted here)
 
 
-def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str | None) -> _Batch:
+def _to_batch(
+    net: NetworkLike,
+    trips: pd.DataFrame | dict[str, Any],
+    crs: str | None,
+    *,
+    sort_by_time: bool = False,
+) -> _Batch:
     import pandas as pd
 
     df = trips if isinstance(trips, pd.DataFrame) else pd.DataFrame(dict(trips))
@@ -277,6 +351,20 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
         )
     lon, lat = _pick(df, ("lon", "longitude", "lng")), _pick(df, ("lat", "latitude"))
     xc, yc = _pick(df, ("x",)), _pick(df, ("y",))
+    if crs is not None:
+        import pyproj
+
+        try:
+            user_crs = pyproj.CRS.from_user_input(crs)
+        except pyproj.exceptions.CRSError:
+            raise MatchError(
+                f"unknown CRS {crs!r} (--crs); give an EPSG code such as EPSG:3006 or EPSG:4326"
+            ) from None
+        if lon and lat and not user_crs.is_geographic:
+            raise MatchError(
+                f"--crs {crs} applies to x/y columns, but the trips have lon/lat columns (WGS84 "
+                "degrees); drop --crs, or name the columns x, y"
+            )
     if lon and lat:
         if net.planar:
             raise MatchError("trips have lon/lat columns but the network is planar; name them x, y")
@@ -303,10 +391,18 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
     tc = _pick(df, _T_COLS)
     t = _seconds(df[tc]) if tc else None
     ids = df[idc].to_numpy()
-    # Group points by trip in order of first appearance, keeping each trip's own point order.
+    # Group points by trip in order of first appearance; within a trip by time when there is
+    # one (rows shuffled within a trip would otherwise be skipped as bad_time), else as given.
     codes, uniq = pd.factorize(ids, use_na_sentinel=False)
     order = np.argsort(codes, kind="stable")
     counts = np.bincount(codes, minlength=len(uniq))
+    time_sorted = 0
+    if sort_by_time and t is not None and len(order) > 1:
+        ts, same = t[order], codes[order][1:] == codes[order][:-1]
+        back = same & (ts[1:] < ts[:-1])
+        if back.any():
+            time_sorted = len(np.unique(codes[order][1:][back]))
+            order = np.lexsort((t, codes))  # NaN times last within their trip
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint64)
     vc = _pick(df, ("vehicle_id",))
     vehicle_ids = None
@@ -321,6 +417,7 @@ def _to_batch(net: NetworkLike, trips: pd.DataFrame | dict[str, Any], crs: str |
         y=np.ascontiguousarray(y[order]),
         t=None if t is None else np.ascontiguousarray(t[order]),
         row=order.astype(np.int64),
+        time_sorted_trips=time_sorted,
     )
 
 
@@ -365,6 +462,8 @@ class MatchResult:
     input_row: npt.NDArray[np.int64]
     seconds: float
     vehicle_ids: npt.NDArray[Any] | None = None
+    #: Trips whose input rows were not in time order (matched sorted by time).
+    time_sorted_trips: int = 0
 
     @property
     def n_pieces(self) -> int:
@@ -418,6 +517,7 @@ class MatchResult:
             "splits": self.n_pieces - trips_with,
             "seconds": round(self.seconds, 3),
             "points_per_s": round(n_points / self.seconds, 1) if self.seconds > 0 else None,
+            "time_sorted_trips": self.time_sorted_trips,
         }
 
     def to_arrow(self) -> pa.Table:
@@ -491,9 +591,11 @@ def match_trips(
     trips
         A table (or dict of arrays) with a trip id column, ``lon``/``lat`` or ``x``/``y``
         (metric, or in ``config.crs``) and optionally a time column (seconds or datetimes).
-        Points of a trip are matched in the given order; a point with bad coordinates, no
-        road within the radius, or a time not after the previous point's is skipped and
-        reported in :attr:`MatchResult.status`.
+        Points of a trip are matched in time order (rows out of order within a trip are
+        sorted and counted in :attr:`MatchResult.time_sorted_trips`; ``sort_by_time=False``
+        or no times: in the given order); a point with bad coordinates, no road within the
+        radius, or a time not after the previous point's is skipped and reported in
+        :attr:`MatchResult.status`.
     config
         Matching options; defaults as FMM.
     ubodt
@@ -510,6 +612,11 @@ def match_trips(
     """
     cfg = config or MatchConfig()
     cfg.validate()
+    batch = _to_batch(
+        net, trips, cfg.crs, sort_by_time=cfg.sort_by_time
+    )  # first: bad input fails before a UBODT build
+    off = batch.offsets.astype(np.int64)
+    check_lattice(off[1:] - off[:-1], batch.trip_ids, cfg)
     if ubodt is None:
         ubodt = ubodt_cached(net, delta_m=cfg.delta_m, cache_dir=cache_dir, threads=cfg.threads)
     elif ubodt.fingerprint != net.fingerprint:
@@ -517,7 +624,6 @@ def match_trips(
             f"the UBODT was built for network {ubodt.fingerprint[:12]}…, not this one "
             f"({net.fingerprint[:12]}…); rebuild it"
         )
-    batch = _to_batch(net, trips, cfg.crs)
     n_trips = len(batch.trip_ids)
     bar: Any = None
     cb: Callable[[int], None] | None = None
@@ -569,4 +675,5 @@ def match_trips(
         input_row=batch.row,
         seconds=seconds,
         vehicle_ids=batch.vehicle_ids,
+        time_sorted_trips=batch.time_sorted_trips,
     )

@@ -17,6 +17,7 @@ import hashlib
 import json
 import math
 import re
+import zipfile
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -384,7 +385,14 @@ def network_load(path: str | Path) -> RoadNetwork:
             f"{path}: not a saved roadpred network (no network.json); "
             "create one with `roadpred network build INPUT -o DIR`"
         )
-    meta = read_json(meta_path)
+    try:
+        meta = read_json(meta_path)
+    except (OSError, ValueError) as e:
+        raise NetworkError(
+            f"{meta_path}: corrupt ({e}); rebuild the network with `roadpred network build`"
+        ) from None
+    if not isinstance(meta, dict):
+        raise NetworkError(f"{meta_path}: not a network manifest; rebuild the network")
     if meta.get("format") != "roadpred-network" or meta.get("version") != FORMAT_VERSION:
         raise NetworkError(
             f"{meta_path}: format {meta.get('format')!r} version {meta.get('version')!r} is not "
@@ -393,9 +401,16 @@ def network_load(path: str | Path) -> RoadNetwork:
     try:
         # ParquetFile, unlike read_table, does not import pyarrow.dataset (and pandas): 1 s less.
         table = pq.ParquetFile(path / "segments.parquet").read(columns=_ATTR_COLUMNS)
-        arrays = np.load(path / "arrays.npz")
-    except (OSError, ValueError, pa.ArrowException) as e:
-        raise NetworkError(f"{path}: cannot read the saved network ({e})") from e
+        # read now, from a file we close: a truncated archive fails here, not later
+        with (path / "arrays.npz").open("rb") as fh, np.load(fh) as z:
+            arrays = {k: z[k] for k in z.files}
+        for k in ("geom_offsets", "xy"):
+            if k not in arrays:
+                raise ValueError(f"arrays.npz has no {k!r}")
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, pa.ArrowException) as e:
+        raise NetworkError(
+            f"{path}: cannot read the saved network ({e}); rebuild it with `roadpred network build`"
+        ) from None
     cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in _ATTR_COLUMNS}
     net = RoadNetwork(
         edge_id=cols["edge_id"],
@@ -404,7 +419,7 @@ def network_load(path: str | Path) -> RoadNetwork:
         length_m=cols["length_m"],
         geom_offsets=arrays["geom_offsets"],
         xy=arrays["xy"],
-        lonlat=arrays.get("lonlat", None),
+        lonlat=arrays.get("lonlat"),
         crs_metric=meta["crs_metric"],
         highway=cols["highway"],
         oneway=cols["oneway"],
@@ -984,6 +999,13 @@ def network_from_table(
     geom_col = _column(df, cfg.geometry, ("geometry", "wkt", "geom", "the_geom"), path, "geometry")
     if geom_col is not None:
         geoms = df[geom_col]
+        empty = geoms.isna().to_numpy() | (geoms.astype(str).str.strip() == "").to_numpy()
+        if empty.any():
+            row = int(np.flatnonzero(empty)[0])
+            raise NetworkError(
+                f"{path}: row {row + 1} (id {ids[row]}): the {geom_col!r} cell is empty "
+                f"({int(empty.sum())} empty in all); give every segment a LineString"
+            )
         first = geoms.iloc[0]
         if isinstance(first, str):
             try:

@@ -31,6 +31,7 @@ import csv
 import dataclasses
 import io
 import math
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -193,9 +194,16 @@ def _load_checkpoint(path: Path, device: torch.device) -> dict[str, Any]:
 
     if not path.exists():
         raise ConfigError(f"{path}: no checkpoint here (train a run with `roadpred train` first)")
-    state: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path}: checkpoint format {state.get('format')} is not supported")
+    try:
+        state: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as e:
+        raise ConfigError(
+            f"{path}: corrupt or truncated checkpoint ({str(e).splitlines()[0][:120]}); "
+            "delete the run directory and train again"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        fmt = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise ConfigError(f"{path}: checkpoint format {fmt} is not supported")
     return state
 
 
