@@ -443,3 +443,152 @@ def test_corrupt_windows_cache_is_rebuilt(pipeline: Path, roadpred, tmp_path: Pa
     from roadpred.dataset import dataset_load
 
     assert len(dataset_load(data).windows) == len(dataset_load(pipeline / "data").windows)
+
+
+# --------------------------------------------------------------------- 6. silent surprises
+
+
+def test_network_crs_outside_its_area_of_use(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    src = net_dir.parent / "edges.csv"
+    r = roadpred("network", "build", src, "-o", tmp_path / "n", "--crs", "EPSG:3006")
+    r.one_line_error("EPSG:3006", "area of use", "drop --crs")
+    r = roadpred("network", "build", src, "-o", tmp_path / "n", "--crs", "nonsense")
+    r.one_line_error("unknown CRS 'nonsense'")
+    assert not (tmp_path / "n").exists()
+
+
+# ------------------------------------------------------------- property: every reader, any input
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+#: Nasty cells: empty, non-numbers, out-of-range and non-finite numbers, quotes, separators.
+_CELLS = st.sampled_from(
+    ["", "nan", "NaN", "inf", "-inf", "1e999", "95", "-200", "abc", '"', "'", ";", ",", "0",
+     "1", "24.94", "60.17", "2008-02-02 15:36:08", "1201930244", "[[", "[[1,2]]", "null",
+     "\\", "\t", "é", "LINESTRING(0 0, 1 1)", "LINESTRING(", "{"]
+)  # fmt: skip
+_ROWS = st.lists(st.lists(_CELLS, min_size=0, max_size=9), min_size=0, max_size=12)
+
+#: (CLI arguments with IN / OUT placeholders, input file name) for every reader.
+READERS = [
+    (["gps", "import", "IN", "-o", "OUT", "--format", "tdrive"], "in.txt"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "chengdu"], "in.txt"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "deeptte"], "in.json"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "porto"], "in.csv"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "csv"], "in.csv"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "parquet"], "in.parquet"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "csv"], "in.csv.gz"),
+    (["gps", "import", "IN", "-o", "OUT", "--format", "csv"], "in.tar.gz"),
+    (["gps", "clean", "IN", "-o", "OUT"], "in.parquet"),
+    (["network", "build", "IN", "-o", "OUT"], "edges.csv"),
+    (["match", "NET", "IN", "-o", "OUT"], "trips.csv"),
+]
+
+
+def _inproc(args: list[str]) -> Result:
+    import contextlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    old, code, exc = sys.argv, 0, None
+    sys.argv = ["roadpred", *args]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            cli.main()
+    except SystemExit as e:
+        code = int(e.code or 0)
+    except Exception as e:
+        exc = e
+    finally:
+        sys.argv = old
+    return Result(code, out.getvalue(), err.getvalue(), exc)
+
+
+def _check_reader(args: list[str], name: str, data: bytes, net_dir: Path) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        inp, out = Path(d) / name, Path(d) / "out"
+        inp.write_bytes(data)
+        sub = {"IN": str(inp), "OUT": str(out), "NET": str(net_dir)}
+        r = _inproc([sub.get(a, a) for a in args])
+        assert r.exc is None, (
+            f"{args[:2]} on {data[:80]!r}: uncaught {type(r.exc).__name__}: {r.exc}"
+        )
+        assert "Traceback" not in r.err
+        if r.code != 0:
+            assert r.code == 1 and len(r.lines) == 1, (data[:80], r.err)
+            left = sorted(p.name for p in Path(d).iterdir())
+            assert left == [name], left  # nothing written, no tmp left
+
+
+def _gz(data: bytes) -> bytes:
+    import gzip
+
+    return gzip.compress(data)
+
+
+def _tgz(data: bytes) -> bytes:
+    import io
+    import tarfile
+
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+        info = tarfile.TarInfo("a.csv")
+        info.size = len(data)
+        tf.addfile(info, io.BytesIO(data))
+    return buf.getvalue()
+
+
+PROPS = settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+
+
+@pytest.mark.parametrize(("args", "name"), READERS, ids=[f"{a[0]}-{a[-1]}-{n}" for a, n in READERS])
+@PROPS
+@given(data=st.binary(max_size=400), cut=st.integers(0, 400))
+def test_readers_on_random_bytes(
+    args: list[str], name: str, data: bytes, cut: int, net_dir: Path
+) -> None:
+    if name.endswith(".tar.gz"):
+        data = _tgz(data)[: cut + 10]  # a truncated or whole archive of random bytes
+    elif name.endswith(".gz"):
+        data = _gz(data)[: cut + 10]
+    _check_reader(args, name, data, net_dir)
+
+
+@pytest.mark.parametrize(("args", "name"), READERS, ids=[f"{a[0]}-{a[-1]}-{n}" for a, n in READERS])
+@PROPS
+@given(rows=_ROWS, sep=st.sampled_from([",", ";"]), header=st.booleans())
+def test_readers_on_malformed_rows(
+    args: list[str], name: str, rows: list[list[str]], sep: str, header: bool, net_dir: Path
+) -> None:
+    head = {
+        "in.csv": "id,trip_id,lon,lat,time",
+        "in.csv.gz": "id,trip_id,lon,lat,time",
+        "in.tar.gz": "id,trip_id,lon,lat,time",
+        "edges.csv": "id,source,target,wkt",
+        "trips.csv": "id,lon,lat,t",
+    }.get(name, "")
+    text = "\n".join(([head] if header and head else []) + [sep.join(r) for r in rows]) + "\n"
+    data = text.encode()
+    if name.endswith(".parquet"):
+        import io
+
+        import pandas as pd
+
+        width = max([len(r) for r in rows] + [1])
+        cols = ["id", "trip_id", "lon", "lat", "t", "vehicle_id", "x", "y", "occupied"][:width]
+        df = pd.DataFrame(
+            [r + [""] * (width - len(r)) for r in rows] or [[""] * width], columns=cols
+        )
+        buf = io.BytesIO()
+        df.to_parquet(buf)
+        data = buf.getvalue()
+    elif name.endswith(".tar.gz"):
+        data = _tgz(data)
+    elif name.endswith(".gz"):
+        data = _gz(data)
+    _check_reader(args, name, data, net_dir)

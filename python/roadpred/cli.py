@@ -469,26 +469,58 @@ def _evaluate(
 # ---- end ml
 
 
+def _input_damaged(e: BaseException) -> None:
+    """The last resort for a truncated / corrupt compressed input that no reader caught."""
+    from rich.markup import escape
+
+    what = escape(" ".join(str(e).split()) or type(e).__name__)
+    console.print(
+        f"[bold red]error:[/] an input file is truncated or corrupt ({what}); check the "
+        "download or re-create the file",
+        highlight=False,
+        soft_wrap=True,
+    )
+    sys.exit(1)
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
         app(standalone_mode=False)
-    except RoadpredError as e:
-        console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
-        sys.exit(1)
-    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
-        console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+    except (
+        RoadpredError,
+        FileNotFoundError,
+        IsADirectoryError,
+        NotADirectoryError,
+        PermissionError,
+    ) as e:
+        # one line, even when the message quotes a multi-line library error
+        from rich.markup import escape
+
+        msg = escape(" ".join(str(e).split()))
+        console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except typer.Exit as e:
         sys.exit(e.exit_code)
-    except typer.Abort:
+    except typer.Abort as e:
+        if isinstance(e.__cause__, EOFError):  # click turns EOFError into Abort: not a Ctrl-C
+            _input_damaged(e.__cause__)
         console.print("aborted")
         sys.exit(130)
+    except EOFError as e:
+        _input_damaged(e)
     except KeyboardInterrupt:
         console.print("interrupted")
         sys.exit(130)
     except Exception as e:  # click usage errors and friends
+        import tarfile
+        import zipfile
+        import zlib
+
         import click
+
+        if isinstance(e, tarfile.TarError | zipfile.BadZipFile | zlib.error):
+            _input_damaged(e)
 
         if isinstance(e, click.ClickException):
             e.show()

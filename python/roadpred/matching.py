@@ -334,6 +334,23 @@ class _Batch:
     time_sorted_trips: int = 0  # trips whose rows were not in time order (sorted here)
 
 
+def _numeric(df: pd.DataFrame, col: str) -> npt.NDArray[np.float64]:
+    """Column ``col`` as floats (empty cells NaN); a cell that is not a number is an error."""
+    import pandas as pd
+
+    c = df[col]
+    if pd.api.types.is_numeric_dtype(c) and not pd.api.types.is_bool_dtype(c):
+        return c.to_numpy(np.float64, na_value=np.nan)
+    num = pd.to_numeric(c, errors="coerce")
+    bad = num.isna() & c.notna()
+    if bad.any():
+        raise MatchError(
+            f"column {col!r}: {int(bad.sum())} value(s) are not numbers (first: "
+            f"{c[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1})"
+        )
+    return num.to_numpy(np.float64, na_value=np.nan)
+
+
 def _to_batch(
     net: NetworkLike,
     trips: pd.DataFrame | dict[str, Any],
@@ -368,10 +385,10 @@ def _to_batch(
     if lon and lat:
         if net.planar:
             raise MatchError("trips have lon/lat columns but the network is planar; name them x, y")
-        x, y = net.to_metric(df[lon].to_numpy(np.float64), df[lat].to_numpy(np.float64))
+        x, y = net.to_metric(_numeric(df, lon), _numeric(df, lat))
     elif xc and yc:
-        x = df[xc].to_numpy(np.float64)
-        y = df[yc].to_numpy(np.float64)
+        x = _numeric(df, xc)
+        y = _numeric(df, yc)
         if crs is not None and not net.planar:
             import pyproj
 

@@ -440,6 +440,33 @@ _ATTR_COLUMNS = ["edge_id", "u", "v", "length_m", "highway", "oneway", "maxspeed
 
 
 # ====================================================================== building
+def _check_area_of_use(
+    src: Any, crs: str, raw: Float64, lonlat: Float64, source: str | None
+) -> None:
+    """Refuse coordinates that, read in ``crs``, land outside its area of use (+- 2 degrees):
+    almost always lon/lat data given a projected ``--crs``, or the wrong EPSG code."""
+    area = src.area_of_use
+    if area is None:
+        return
+    m = 2.0
+    lon, lat = lonlat[:, 0], lonlat[:, 1]
+    bad = ~(np.isfinite(lon) & np.isfinite(lat)) | (lat < area.south - m) | (lat > area.north + m)
+    if area.west <= area.east:  # an area across the antimeridian: latitude only
+        bad |= (lon < area.west - m) | (lon > area.east + m)
+    if not bad.any():
+        return
+    i = int(np.flatnonzero(bad)[0])
+    hint = ""
+    if (np.abs(raw[:, 0]) <= 180).all() and (np.abs(raw[:, 1]) <= 90).all():
+        hint = "; the input looks like lon/lat degrees: drop --crs"
+    raise NetworkError(
+        f"{source or 'input'}: {int(bad.sum())} of {len(bad)} points read as {crs} fall outside "
+        f"its area of use ({area.name}: lon {area.west:g}..{area.east:g}, lat "
+        f"{area.south:g}..{area.north:g}), e.g. ({raw[i, 0]:g}, {raw[i, 1]:g}) -> lon "
+        f"{lon[i]:.4f}, lat {lat[i]:.4f}; give the right --crs{hint}"
+    )
+
+
 def utm_crs(lon: float, lat: float) -> str:
     """EPSG code of the UTM zone containing ``(lon, lat)``."""
     zone = math.floor((lon + 180.0) / 6.0) % 60 + 1
@@ -513,6 +540,7 @@ def network_from_arrays(
                 raise NetworkError(f"{source or 'input'}: unknown CRS {crs!r} ({e})") from e
             t = Transformer.from_crs(src, "EPSG:4326", always_xy=True)
             lon, lat = t.transform(pts[:, 0], pts[:, 1])
+            _check_area_of_use(src, crs, pts, np.column_stack([lon, lat]), source)
             pts = np.column_stack([lon, lat])
         if (np.abs(pts[:, 0]) > 180).any() or (np.abs(pts[:, 1]) > 90).any():
             raise NetworkError(
