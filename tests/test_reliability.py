@@ -422,7 +422,7 @@ def test_truncated_checkpoint_on_resume(pipeline: Path, roadpred, tmp_path: Path
     data = (run / "last.pt").read_bytes()
     (run / "last.pt").write_bytes(data[: len(data) // 3])
     r = roadpred("train", pipeline / "data", "-o", run, "--model", "markov", "--resume")
-    r.one_line_error("last.pt", "corrupt or truncated")
+    r.one_line_error("last.pt", "corrupt")
     roadpred("evaluate", run, "--checkpoint", "last").one_line_error("last.pt", "corrupt")
 
 
@@ -592,3 +592,77 @@ def test_readers_on_malformed_rows(
     elif name.endswith(".gz"):
         data = _gz(data)
     _check_reader(args, name, data, net_dir)
+
+
+# ------------------------------------------------------------------------ 5./6. GPS readers
+
+
+def _big_csv(tmp_path: Path) -> Path:
+    rows = "".join(f"7,1,24.94,60.17,{i}\n" for i in range(5000))
+    p = tmp_path / "a.csv"
+    p.write_text("id,trip_id,lon,lat,time\n" + rows)
+    return p
+
+
+def test_truncated_tar_gz_and_jsonl_gz(roadpred, tmp_path: Path) -> None:
+    import gzip
+    import tarfile
+
+    src = _big_csv(tmp_path)
+    with tarfile.open(tmp_path / "a.tar.gz", "w:gz") as tf:
+        tf.add(src, arcname="a.csv")
+    data = (tmp_path / "a.tar.gz").read_bytes()
+    (tmp_path / "t.tar.gz").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "o.parquet"
+    r = roadpred("gps", "import", tmp_path / "t.tar.gz", "-o", out, "--format", "csv")
+    r.one_line_error("t.tar.gz", "truncated or corrupt")
+    lines = "".join(
+        json.dumps({"driverID": 1, "dateID": 1, "timeID": 1, "lngs": [104.0] * 50,
+                    "lats": [30.6] * 50, "time_gap": list(range(50))}) + "\n"
+        for _ in range(200)
+    )  # fmt: skip
+    data = gzip.compress(lines.encode())
+    (tmp_path / "t.jsonl.gz").write_bytes(data[: len(data) // 2])
+    r = roadpred("gps", "import", tmp_path / "t.jsonl.gz", "-o", out, "--format", "deeptte")
+    assert r.code == 1 and "aborted" not in r.err
+    r.one_line_error("t.jsonl.gz", "truncated or corrupt")
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_gps_clean_on_a_file_that_is_not_parquet(roadpred, tmp_path: Path) -> None:
+    src = _big_csv(tmp_path)
+    r = roadpred("gps", "clean", src, "-o", tmp_path / "c.parquet")
+    r.one_line_error("a.csv", "not a trips Parquet file")
+    assert not (tmp_path / "c.parquet").exists()
+
+
+def test_gps_import_counts_non_finite_and_out_of_range_fixes(roadpred, tmp_path: Path) -> None:
+    p = tmp_path / "a.csv"
+    p.write_text(
+        "id,trip_id,lon,lat,time\n7,1,24.94,60.17,0\n7,1,nan,60.17,1\n7,1,24.94,inf,2\n"
+        "7,1,24.94,95,3\n7,1,-200,60.17,4\n7,1,,60.17,5\n7,1,24.95,60.17,6\n"
+    )
+    out = tmp_path / "o.parquet"
+    r = roadpred("gps", "import", p, "-o", out, "--format", "csv")
+    assert r.code == 0, r.err
+    rep = strict_loads((tmp_path / "o.report.json").read_text())
+    assert isinstance(rep, dict) and rep["points"] == 2 and rep["malformed"] == 5
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(out).num_rows == 2
+
+
+def test_porto_keeps_the_source_trip_id(roadpred, tmp_path: Path) -> None:
+    from tests.test_readers import PORTO
+
+    p = tmp_path / "train.csv"
+    p.write_text(PORTO)
+    out = tmp_path / "o.parquet"
+    r = roadpred("gps", "import", p, "-o", out, "--format", "porto")
+    assert r.code == 0, r.err
+    import pyarrow.parquet as pq
+
+    df = pq.read_table(out).to_pandas()
+    a = df[df.vehicle_id == "20000589"]
+    assert set(a.source_trip_id) == {"1372636858620000589"} and len(a) == 3
+    assert df.groupby("trip_id").source_trip_id.nunique().eq(1).all()

@@ -19,7 +19,7 @@ import shutil
 import stat
 import tempfile
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -308,3 +308,34 @@ def dir_lock(directory: str | Path, *, what: str = "run") -> Iterator[None]:
             lock.unlink(missing_ok=True)
             directory.rmdir()
         os.close(fd)
+
+
+def read_versioned(
+    path: Path,
+    *,
+    want: dict[str, Any],
+    error: type[Exception],
+    missing: str,
+    rebuild: str,
+    read: Callable[[Path], Any] = read_json,
+) -> Any:
+    """Read a stored artifact and check that it is the kind and version this code writes.
+
+    ``path`` must be a file (else ``error(missing)``); every key of ``want`` must hold its value
+    in what ``read(path)`` returns (else ``error`` naming the found and the wanted values, then
+    ``rebuild``: how to make a current one).
+    """
+    if not path.is_file():
+        raise error(missing)
+    try:
+        obj = read(path)
+    except (OSError, ValueError) as e:  # truncated / not JSON
+        raise error(f"{path}: corrupt ({' '.join(str(e).split())}); {rebuild}") from None
+    if not isinstance(obj, dict):
+        raise error(f"{path}: corrupt (not an object); {rebuild}")
+    got = {k: obj.get(k) for k in want}
+    if got != want:
+        found = " ".join(f"{k} {v!r}" for k, v in got.items())
+        wanted = " ".join(f"{k} {v!r}" for k, v in want.items())
+        raise error(f"{path}: {found} is not {wanted}; {rebuild}")
+    return obj

@@ -216,8 +216,9 @@ def _match(
     force: Force = False,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
-    from roadpred.matching import match_trips, read_trips
+    from roadpred.matching import match_trips
     from roadpred.network import network_load
+    from roadpred.trips import read_trips
 
     assert config is not None  # filled in by cli_options
     with _output(output, network_dir, trips, kind="file", force=force):
@@ -260,7 +261,8 @@ def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
     Console().print(table)
 
 
-from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+from roadpred.cleaning import CleanConfig  # noqa: E402
+from roadpred.readers import ImportConfig  # noqa: E402
 
 
 @gps_app.command("import")
@@ -272,7 +274,7 @@ def gps_import_cmd(
     force: Force = False,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
-    from roadpred.gps import gps_import
+    from roadpred.readers import gps_import
 
     with _output(output, input, kind="file", force=force):
         r = gps_import(input, output, config=config)
@@ -298,7 +300,7 @@ def gps_clean_cmd(
     force: Force = False,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
-    from roadpred.gps import gps_clean
+    from roadpred.cleaning import gps_clean
 
     with _output(output, input, kind="file", force=force):
         report = gps_clean(input, output, config=config)
@@ -522,7 +524,8 @@ def main() -> None:
         if isinstance(e, tarfile.TarError | zipfile.BadZipFile | zlib.error):
             _input_damaged(e)
 
-        if isinstance(e, click.ClickException):
+        # typer >= 0.29 vendors click: its usage errors are typer.TyperException, not click's
+        if isinstance(e, click.ClickException | typer.TyperException) and hasattr(e, "show"):
             e.show()
-            sys.exit(e.exit_code)
+            sys.exit(int(getattr(e, "exit_code", 2)))
         raise

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from roadpred._errors import ConfigError, DatasetError
-from roadpred._io import atomic_path, dir_lock, write_json
+from roadpred._io import atomic_path, dir_lock, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
 from roadpred.evaluate import amr, de, predict
@@ -192,18 +192,21 @@ def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 def _load_checkpoint(path: Path, device: torch.device) -> dict[str, Any]:
     import torch
 
-    if not path.exists():
-        raise ConfigError(f"{path}: no checkpoint here (train a run with `roadpred train` first)")
-    try:
-        state: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError) as e:
-        raise ConfigError(
-            f"{path}: corrupt or truncated checkpoint ({str(e).splitlines()[0][:120]}); "
-            "delete the run directory and train again"
-        ) from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        fmt = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise ConfigError(f"{path}: checkpoint format {fmt} is not supported")
+    def read(p: Path) -> Any:
+        try:
+            return torch.load(p, map_location=device, weights_only=True)
+        except (RuntimeError, EOFError, pickle.UnpicklingError) as e:
+            first = (str(e).splitlines() or [type(e).__name__])[0][:120]
+            raise ValueError(f"a truncated or damaged checkpoint: {first}") from None
+
+    state: dict[str, Any] = read_versioned(
+        path,
+        want={"format": CHECKPOINT_FORMAT},
+        error=ConfigError,
+        missing=f"{path}: no checkpoint here (train a run with `roadpred train` first)",
+        rebuild="train the run again with `roadpred train`",
+        read=read,
+    )
     return state
 
 
