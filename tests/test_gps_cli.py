@@ -37,7 +37,8 @@ def test_simulate_clean_and_reimport(tmp_path: Path) -> None:
     sim = tmp_path / "sim"
     r = run("simulate", "-o", str(sim), "--vehicles", "2", "--hours", "0.5", "--seed", "5")
     assert r.returncode == 0, r.stderr
-    assert {p.name for p in sim.iterdir()} == {"trips.parquet", "truth.parquet", "config.json"}
+    files = {p.name for p in sim.iterdir()}
+    assert files == {"trips.parquet", "truth.parquet", "config.json", ".roadpred"}
     assert json.loads((sim / "config.json").read_text())["config"]["vehicles"] == 2
     r = run("gps", "clean", str(sim / "trips.parquet"), "-o", str(tmp_path / "clean.parquet"))
     assert r.returncode == 0, r.stderr

@@ -666,3 +666,20 @@ def test_porto_keeps_the_source_trip_id(roadpred, tmp_path: Path) -> None:
     a = df[df.vehicle_id == "20000589"]
     assert set(a.source_trip_id) == {"1372636858620000589"} and len(a) == 3
     assert df.groupby("trip_id").source_trip_id.nunique().eq(1).all()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_demo_writes_strict_json(tmp_path: Path) -> None:
+    """Every JSON file of a quick demo run parses with a parser that rejects NaN."""
+    r = subprocess.run(
+        [sys.executable, "-m", "roadpred", "demo", "--quick", "--out", str(tmp_path / "d")],
+        capture_output=True,
+        text=True,
+        timeout=200,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    files = list((tmp_path / "d").rglob("*.json"))
+    assert "metrics.json" in {f.name for f in files} and len(files) > 5
+    for f in files:
+        strict_loads(f.read_text())
