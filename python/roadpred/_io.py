@@ -68,15 +68,16 @@ def check_output(
 ) -> None:
     """Raise :class:`OutputError` unless writing ``path`` is safe.
 
-    Refused: ``path`` is (or holds) one of ``inputs``, or is an existing file inside an input
-    directory; ``path`` is a special file; ``path`` is a
-    non-empty directory that roadpred did not write; ``kind`` (``"file"`` or ``"dir"``, what
-    will be written) differs from what is there and ``path`` is not empty (the last two unless
-    ``force``). ``kind="into"`` is a directory that files are added to (a run, a dataset):
-    only an input equal to ``path`` and a non-directory at ``path`` are refused.
+    Always refused: ``path`` is (or holds) one of ``inputs``; ``path`` is a special file.
+    Refused unless ``force``: ``path`` is an existing file inside an input directory (a
+    network's ``network.json``, a run's ``best.pt``); ``path`` is a non-empty directory that
+    roadpred did not write; ``kind`` (``"file"`` or ``"dir"``: what will be written) differs
+    from what is there. ``kind="into"`` is a directory that files are added to (a run, a
+    dataset): only an input equal to ``path`` and a non-directory at ``path`` are refused.
     """
     path = Path(path)
     real = path.resolve()
+    force = force or real in _forced.get()
     for inp in inputs:
         if inp is None:
             continue
@@ -86,12 +87,11 @@ def check_output(
             raise OutputError(
                 f"output {path} {what} the input {inp} of this command; choose another output path"
             )
-        if src.is_dir() and _inside(real, src) and os.path.lexists(path):
+        if src.is_dir() and _inside(real, src) and os.path.lexists(path) and not force:
             raise OutputError(
                 f"output {path} would overwrite a file of the input {inp} of this command; "
-                "choose another output path"
+                "choose another output path or pass --force to replace it"
             )
-    force = force or real in _forced.get()
     try:
         st = path.lstat()
     except FileNotFoundError:
