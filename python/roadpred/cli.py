@@ -16,8 +16,17 @@ from rich.console import Console
 from roadpred import __version__
 from roadpred._errors import RoadpredError
 from roadpred._io import allow_replace, check_output, dumps
+from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
+from roadpred.dataset import DatasetConfig
+from roadpred.demo import DemoConfig
+from roadpred.evaluate import EvalConfig
+from roadpred.matching import MatchConfig
+from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
+from roadpred.readers import ImportConfig
+from roadpred.simulate import SimConfig
+from roadpred.train import TrainConfig
 
 console = Console(stderr=True)
 app = typer.Typer(
@@ -150,8 +159,7 @@ def network_export_cmd(
     console.print(f"wrote {geojson}")
 
 
-# ---- demo + experiments (issue 6): roadpred.demo, roadpred.experiments; keep this block thin
-from roadpred.demo import DemoConfig  # noqa: E402
+# --------------------------------------------------------------------------- demo, experiments
 
 
 @app.command("demo")
@@ -190,12 +198,7 @@ def experiments_cmd(
     console.print(f"{res['split']} split, wall {res['wall_s']} s -> {out / 'results.md'}")
 
 
-# ---- end demo + experiments
-
-
 # --------------------------------------------------------------------------- match
-# (owned by the matching work: roadpred.matching; keep this block thin)
-from roadpred.matching import MatchConfig  # noqa: E402
 
 
 @app.command("match")
@@ -261,10 +264,6 @@ def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
     Console().print(table)
 
 
-from roadpred.cleaning import CleanConfig  # noqa: E402
-from roadpred.readers import ImportConfig  # noqa: E402
-
-
 @gps_app.command("import")
 @cli_options(ImportConfig)
 def gps_import_cmd(
@@ -308,7 +307,6 @@ def gps_clean_cmd(
 
 
 # --------------------------------------------------------------------------- simulate
-from roadpred.simulate import SimConfig  # noqa: E402
 
 
 @app.command("simulate")
@@ -347,12 +345,7 @@ def simulate_cmd(
     )
 
 
-# ---- ml: datasets, training, evaluation (issue 5)
-# Thin wrappers; the configs live in dataset.py, models/config.py, train.py, evaluate.py.
-from roadpred.dataset import DatasetConfig  # noqa: E402
-from roadpred.evaluate import EvalConfig  # noqa: E402
-from roadpred.models.config import ModelConfig  # noqa: E402
-from roadpred.train import TrainConfig  # noqa: E402
+# ----------------------------------------------------------------------- dataset, train, evaluate
 
 dataset_app = typer.Typer(
     help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
@@ -411,7 +404,7 @@ def _train(
     config: TrainConfig,
     model_config: ModelConfig,
 ) -> None:
-    """Train a model (markov | lstm | transformer | statvtpred) on a dataset."""
+    """Train a model (--kind markov | lstm | transformer | statvtpred) on a dataset."""
     from roadpred.train import train
 
     check_output(out, inputs=[data], kind="into")
@@ -466,9 +459,6 @@ def _evaluate(
                 f"  {name}: {b['n_windows']} windows ({b['share_pct']:.1f} %)  "
                 f"AMR {b['amr']:.2f} %  DE {b['de']:.2f} %"
             )
-
-
-# ---- end ml
 
 
 def _input_damaged(e: BaseException) -> None:
