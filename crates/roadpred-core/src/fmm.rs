@@ -1,5 +1,6 @@
 //! Fast Map Matching (Yang & Gidofalvi 2018): an HMM over candidate road positions, with
-//! network distances taken from a precomputed [`Ubodt`].
+//! network distances taken from a precomputed [`Ubodt`](crate::ubodt::Ubodt)
+//! or from on-demand rows ([`OnDemand`](crate::ubodt::OnDemand)), both as [`Routes`].
 //!
 //! For each GPS point the `k` nearest segments within `radius` are candidates. Emission is a
 //! Gaussian of the point-to-segment distance, `exp(-0.5 (d / gps_error)^2)`; transition between
@@ -22,7 +23,7 @@ use rayon::prelude::*;
 use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
 use crate::spatial::{Candidate, SegmentIndex};
-use crate::ubodt::{Dijkstra, Settled, Ubodt};
+use crate::ubodt::{Dijkstra, Routes, Settled};
 
 /// Matching parameters, in the network's metric units (metres) and seconds.
 #[derive(Debug, Clone, PartialEq)]
@@ -183,11 +184,12 @@ pub struct Workspace {
     fallback: HashMap<u32, Settled>,
 }
 
-/// The matcher: a graph, its spatial index, a UBODT and a validated config.
+/// The matcher: a graph, its spatial index, its shortest paths (a UBODT or on-demand rows)
+/// and a validated config.
 pub struct Matcher<'a> {
     g: &'a Graph,
     index: &'a SegmentIndex,
-    ubodt: &'a Ubodt,
+    routes: Routes<'a>,
     cfg: MatchConfig,
 }
 
@@ -224,16 +226,17 @@ impl<'a> Matcher<'a> {
     pub fn new(
         g: &'a Graph,
         index: &'a SegmentIndex,
-        ubodt: &'a Ubodt,
+        routes: impl Into<Routes<'a>>,
         cfg: MatchConfig,
     ) -> Result<Self> {
         cfg.validate()?;
-        if !ubodt.fits(g) {
+        let routes = routes.into();
+        if !routes.fits(g) {
             return Err(Error::new(
                 ErrorKind::Mismatch,
                 format!(
                     "the UBODT has {} nodes, the network {}: it belongs to another network",
-                    ubodt.n_nodes(),
+                    routes.n_nodes(),
                     g.n_nodes()
                 ),
             ));
@@ -241,7 +244,7 @@ impl<'a> Matcher<'a> {
         Ok(Self {
             g,
             index,
-            ubodt,
+            routes,
             cfg,
         })
     }
@@ -256,7 +259,7 @@ impl<'a> Matcher<'a> {
         if s == t {
             return Some(0.0);
         }
-        if let Some(r) = self.ubodt.get(s, t) {
+        if let Some(r) = self.routes.get(self.g, s, t) {
             return Some(r.dist);
         }
         if !fallback {
@@ -318,7 +321,7 @@ impl<'a> Matcher<'a> {
     ) -> bool {
         let g = self.g;
         let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
-        if self.ubodt.path(g, s, t, out) {
+        if self.routes.path(g, s, t, out) {
             out.push(b.edge);
             return true;
         }
@@ -443,16 +446,18 @@ impl<'a> Matcher<'a> {
         ws.best.resize(nb, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         ws.lane_t.clear();
         ws.lane_t
-            .extend((b0..b1).map(|b| self.ubodt.key_of(us[ws.states[b].c.edge as usize])));
+            .extend((b0..b1).map(|b| self.routes.key_of(us[ws.states[b].c.edge as usize])));
         for a in a0..a1 {
             let sa = ws.states[a];
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
             let src = vs[sa.c.edge as usize];
-            let src_key = self.ubodt.key_of(src);
+            let src_key = self.routes.key_of(src);
             let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
-            let (row_t, row_d, _) = self.ubodt.row(src);
+            let row = self.routes.row(self.g, src);
+            let row = row.view();
+            let (row_t, row_d) = (row.key, row.dist);
             // Prune: tp <= 1, so `b` cannot reach (or tie) its best score through `a` when even
             // tp = 1 falls short; those lookups are skipped (the result is unchanged).
             ws.lane_sel.clear();
@@ -510,7 +515,7 @@ impl<'a> Matcher<'a> {
             connected |= best.1 != NO_PREV;
         }
         // Fallback pass: only when the table left the layer unreachable.
-        if !connected && self.cfg.fallback_delta > self.ubodt.delta() {
+        if !connected && self.cfg.fallback_delta > self.routes.delta() {
             for b in b0..b1 {
                 let cb = ws.states[b].c;
                 let log_ep = ws.states[b].log_ep;
@@ -676,6 +681,7 @@ impl<'a> Matcher<'a> {
 mod tests {
     use super::*;
     use crate::testutil::lattice;
+    use crate::ubodt::{OnDemand, Ubodt};
 
     struct Fix {
         g: Graph,
@@ -934,6 +940,48 @@ mod tests {
         }
         assert!(m.match_batch(&x, &y[1..], None, &off).is_err());
         assert!(m.match_batch(&x, &y, None, &[0, 5]).is_err());
+    }
+
+    #[test]
+    fn on_demand_gives_the_same_result_as_the_table_on_random_networks() {
+        use crate::testutil::{random_network, Rng};
+        let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+        for round in 0..12 {
+            let g = random_network(10, 9, 100.0, &mut rng);
+            let idx = SegmentIndex::new(&g);
+            let delta = 150.0 + rng.f() * 600.0;
+            let ub = Ubodt::build(&g, delta, "r").unwrap();
+            let (mut x, mut y, mut off) = (Vec::new(), Vec::new(), vec![0usize]);
+            for _ in 0..20 {
+                let (mut px, mut py) = (rng.f() * 900.0, rng.f() * 800.0);
+                for _ in 0..(rng.f() * 25.0) as usize {
+                    px += rng.f() * 160.0 - 80.0;
+                    py += rng.f() * 160.0 - 80.0;
+                    x.push(px);
+                    y.push(py);
+                }
+                off.push(x.len());
+            }
+            let c = MatchConfig {
+                k: 1 + (rng.f() * 6.0) as usize,
+                radius: 120.0,
+                gps_error: 10.0 + rng.f() * 40.0,
+                fallback_delta: if round % 3 == 0 { delta * 2.0 } else { 0.0 },
+                ..MatchConfig::default()
+            };
+            let od = OnDemand::new(&g, delta).unwrap();
+            let a = Matcher::new(&g, &idx, &ub, c.clone()).unwrap();
+            let b = Matcher::new(&g, &idx, &od, c).unwrap();
+            let ra = a.match_batch(&x, &y, None, &off).unwrap();
+            let rb = b.match_batch(&x, &y, None, &off).unwrap();
+            // Debug text, not `==`: `tp` starts every piece with NaN.
+            assert_eq!(format!("{ra:?}"), format!("{rb:?}"), "round {round}");
+            for r in &ra {
+                assert_connected(&g, r);
+            }
+            // Only the sources the job needed were computed.
+            assert!(od.n_sources() <= g.n_nodes());
+        }
     }
 
     #[test]

@@ -45,6 +45,8 @@ pub struct Graph {
     pred: Vec<u32>,
     node_out_offsets: Vec<u32>,
     node_out: Vec<u32>,
+    node_in_offsets: Vec<u32>,
+    node_in: Vec<u32>,
 }
 
 fn csr(n_rows: usize, rows: &[u32], cols: &[u32]) -> (Vec<u32>, Vec<u32>) {
@@ -145,6 +147,7 @@ impl Graph {
         let seg_ids: Vec<u32> = (0..n as u32).collect();
         // Segments leaving each node, then successor pairs (a, b) with v(a) == u(b).
         let (node_out_offsets, node_out) = csr(nn, &input.u, &seg_ids);
+        let (node_in_offsets, node_in) = csr(nn, &input.v, &seg_ids);
         let mut rows = Vec::new();
         let mut cols = Vec::new();
         for a in 0..n {
@@ -174,6 +177,8 @@ impl Graph {
             pred,
             node_out_offsets,
             node_out,
+            node_in_offsets,
+            node_in,
         })
     }
 
@@ -206,6 +211,19 @@ impl Graph {
     pub fn out_segments(&self, n: u32) -> &[u32] {
         let n = n as usize;
         &self.node_out[self.node_out_offsets[n] as usize..self.node_out_offsets[n + 1] as usize]
+    }
+    /// Segments that end at node `n`, sorted.
+    pub fn in_segments(&self, n: u32) -> &[u32] {
+        let n = n as usize;
+        &self.node_in[self.node_in_offsets[n] as usize..self.node_in_offsets[n + 1] as usize]
+    }
+    /// The largest number of segments ending at one node.
+    pub fn max_in_degree(&self) -> usize {
+        self.node_in_offsets
+            .windows(2)
+            .map(|w| (w[1] - w[0]) as usize)
+            .max()
+            .unwrap_or(0)
     }
     /// The polyline of segment `e` (metric coordinates).
     pub fn geometry(&self, e: u32) -> &[[f64; 2]] {
