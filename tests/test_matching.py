@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import subprocess
@@ -22,14 +23,16 @@ from roadpred.matching import (
     MatchConfig,
     MatchResult,
     build_ubodt,
+    estimate_ubodt,
     load_ubodt,
     match_trips,
     read_trips,
     save_ubodt,
+    ubodt_cache_info,
     ubodt_cached,
 )
-from roadpred.network import RoadNetwork
-from tests._matchnet import SHARED, lattice, toy_network
+from roadpred.network import RoadNetwork, network_from_arrays
+from tests._matchnet import ALL, SHARED, lattice, toy_network
 
 TOY = SHARED / "fmm_example_data" / "toy_network"
 TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3)
@@ -345,15 +348,167 @@ def test_ubodt_cache_reuses_and_rebuilds(tmp_path: Path) -> None:
     net = grid()
     a = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
     (f,) = tmp_path.glob("ubodt-*.bin")
-    stamp = f.stat().st_mtime_ns
+    inode = f.stat().st_ino
     b = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
-    assert f.stat().st_mtime_ns == stamp and b.n_rows == a.n_rows
+    # Reused (same file; its mtime now records the last use, for eviction), memory-mapped.
+    assert f.stat().st_ino == inode and b.n_rows == a.n_rows and b.mapped
     ubodt_cached(net, delta_m=400, cache_dir=tmp_path)
     assert len(list(tmp_path.glob("ubodt-*.bin"))) == 2
     f.write_bytes(f.read_bytes()[:100])
     c = ubodt_cached(net, delta_m=300, cache_dir=tmp_path)
     assert c.n_rows == a.n_rows
     assert load_ubodt(net, f, delta_m=300).n_rows == a.n_rows
+
+
+# ------------------------------------------------------------------------- UBODT modes
+
+
+@pytest.mark.parametrize("mode", ["table", "on_demand"])
+def test_toy_example_exact_cpaths_in_both_modes(mode: str) -> None:
+    net = toy()
+    cfg = dataclasses.replace(TOY_CFG, ubodt_mode=mode)
+    res = match_trips(net, read_trips(TOY / "gps.csv"), cfg)
+    assert {int(p.trip_id): p.cpath.tolist() for p in res} == TOY_EXPECTED
+    assert res.ubodt is not None and res.ubodt["mode"] == mode
+    assert res.summary()["ubodt"]["mode"] == mode
+
+
+def random_network(seed: int) -> RoadNetwork:
+    """A jittered grid: streets dropped at random, some one-way, curved (longer than straight)."""
+    rng = np.random.default_rng(seed)
+    w, h, step = int(rng.integers(3, 9)), int(rng.integers(3, 9)), 100.0
+    pos = np.stack(
+        [np.tile(np.arange(w), h), np.repeat(np.arange(h), w)], axis=1
+    ) * step + rng.uniform(-15, 15, (w * h, 2))
+    src, dst, coords = [], [], []
+    for a in range(w * h):
+        for b in ([a + 1] if a % w + 1 < w else []) + ([a + w] if a // w + 1 < h else []):
+            if rng.random() < 0.15:
+                continue
+            r = rng.random()
+            dirs = [(a, b), (b, a)] if r < 0.6 else [(a, b)] if r < 0.8 else [(b, a)]
+            bend = (pos[a] + pos[b]) / 2 + rng.uniform(-20, 20, 2)
+            for s, t in dirs:
+                src.append(s)
+                dst.append(t)
+                coords += [pos[s], bend, pos[t]]
+    n = len(src)
+    return network_from_arrays(
+        edge_id=np.arange(1, n + 1) * 3,
+        u=np.array(src),
+        v=np.array(dst),
+        geom_offsets=np.arange(0, 3 * n + 1, 3),
+        coords=np.array(coords, dtype=np.float64),
+        planar=True,
+        config=ALL,
+    )
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    delta=st.floats(120.0, 900.0),
+    k=st.integers(1, 8),
+    fallback=st.booleans(),
+)
+def test_on_demand_equals_the_table_on_random_networks(
+    seed: int, delta: float, k: int, fallback: bool
+) -> None:
+    net = random_network(seed)
+    rng = np.random.default_rng(seed + 1)
+    n = int(rng.integers(1, 60))
+    lo, hi = net.xy.min(axis=0), net.xy.max(axis=0)
+    start = rng.uniform(lo, hi, (8, 2))
+    steps = rng.normal(0, 40, (8, n, 2)).cumsum(axis=1) + start[:, None, :]
+    trips = {
+        "trip_id": np.repeat(np.arange(8), n),
+        "x": steps[..., 0].ravel(),
+        "y": steps[..., 1].ravel(),
+    }
+    base = MatchConfig(
+        k=k,
+        radius_m=80,
+        gps_error_m=20,
+        delta_m=delta,
+        fallback_delta_m=2 * delta if fallback else 0.0,
+    )
+    a = match_trips(net, trips, dataclasses.replace(base, ubodt_mode="table"))
+    b = match_trips(net, trips, dataclasses.replace(base, ubodt_mode="on_demand"))
+    assert a.ubodt is not None and b.ubodt is not None
+    assert (a.ubodt["mode"], b.ubodt["mode"]) == ("table", "on_demand")
+    assert a.raw.keys() == b.raw.keys()
+    for key in a.raw:
+        np.testing.assert_array_equal(a.raw[key], b.raw[key], err_msg=key)
+    # On demand computed rows for some of the sources only, never more than the table holds.
+    assert b.ubodt["sources"] <= net.n_nodes and b.ubodt["rows"] <= a.ubodt["rows"]
+    assert_connected(net, b)
+
+
+def test_auto_mode_rule_and_report(tmp_path: Path) -> None:
+    net = grid()  # 49 nodes
+    small = {"trip_id": [1, 1], "x": [110.0, 190.0], "y": [2.0, 3.0]}
+    cfg = MatchConfig(k=2, radius_m=30, gps_error_m=10, delta_m=300)
+    r = match_trips(net, small, cfg, cache_dir=tmp_path)
+    assert r.ubodt is not None and r.ubodt["mode"] == "on_demand"
+    assert "points x k" in r.ubodt["reason"] and not list(tmp_path.glob("ubodt-*.bin"))
+    big = noisy_trips(40, 3)
+    r = match_trips(net, big, cfg, cache_dir=tmp_path)
+    assert r.ubodt is not None and r.ubodt["mode"] == "table" and r.ubodt["mapped"]
+    assert "candidate end nodes" in r.ubodt["reason"]
+    # Now a table is cached: auto takes it even for the small job.
+    r = match_trips(net, small, cfg, cache_dir=tmp_path)
+    assert r.ubodt is not None and r.ubodt["mode"] == "table"
+    assert r.ubodt["reason"].startswith("a cached table")
+    r = match_trips(net, big, dataclasses.replace(cfg, ubodt_mode="on_demand"))
+    assert r.ubodt is not None and r.ubodt["mode"] == "on_demand"
+    with pytest.raises(ConfigError, match="ubodt_mode"):
+        MatchConfig(ubodt_mode="lazy").validate()
+
+
+def test_ubodt_cache_keeps_the_most_recent_and_cleans_killed_builds(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import os
+    import socket
+
+    net = grid()
+    dead = tmp_path / f".ubodt-build.{socket.gethostname()}.999999999.1.tmp"
+    dead.mkdir()
+    (dead / "x.bin").write_bytes(b"\0" * 1000)
+    live = tmp_path / f".ubodt-build.{socket.gethostname()}.{os.getpid()}.2.tmp"
+    live.mkdir()
+    info = ubodt_cache_info(tmp_path)
+    assert [s["path"] for s in info["stale_build_folders"]] == [dead.name]
+    for d in (200, 300, 400):
+        ubodt_cached(net, delta_m=d, cache_dir=tmp_path, keep=2)
+    assert not dead.exists() and live.exists()
+    assert "killed UBODT build" in caplog.text and "ubodt_cache_keep" in caplog.text
+    info = ubodt_cache_info(tmp_path)
+    assert sorted(t["delta_m"] for t in info["ubodt_tables"]) == [300.0, 400.0]
+    assert info["ubodt_bytes"] == sum(t["bytes"] for t in info["ubodt_tables"])
+    # Using the older table makes it the most recent: the next build evicts 400, not 300.
+    ubodt_cached(net, delta_m=300, cache_dir=tmp_path, keep=2)
+    ubodt_cached(net, delta_m=500, cache_dir=tmp_path, keep=2)
+    info = ubodt_cache_info(tmp_path)
+    assert sorted(t["delta_m"] for t in info["ubodt_tables"]) == [300.0, 500.0]
+
+
+def test_ubodt_size_is_estimated_and_refused_above_the_limit(tmp_path: Path) -> None:
+    net = grid()
+    est = estimate_ubodt(net, delta_m=1e9)
+    assert est.rows == 49 * 48  # every node reaches every other; all 49 sources sampled
+    ub = build_ubodt(net, delta_m=1e9)
+    assert abs(est.bytes - ub.memory_bytes) / ub.memory_bytes < 0.05
+    trips = noisy_trips(5, 4)
+    cfg = MatchConfig(delta_m=1e9, ubodt_max_gb=1e-5, ubodt_mode="table")
+    with pytest.raises(MatchError, match=r"would take .* GB .* ubodt_max_gb"):
+        match_trips(net, trips, cfg, cache_dir=tmp_path)
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(MatchError, match="on-demand"):
+        match_trips(net, trips, dataclasses.replace(cfg, ubodt_mode="on_demand", ubodt_max_gb=1e-7))
+    ok = match_trips(net, trips, dataclasses.replace(cfg, ubodt_max_gb=0), cache_dir=tmp_path)
+    assert ok.ubodt is not None and ok.ubodt["rows"] == 49 * 48
+
 
 
 # ------------------------------------------------------------------------- command line
@@ -377,6 +532,15 @@ def test_cli_match_toy(tmp_path: Path) -> None:
     tab = pq.read_table(out).to_pandas()
     assert {int(row.trip_id): list(row.cpath) for row in tab.itertuples()} == TOY_EXPECTED
     assert len(list((tmp_path / "toy").glob("ubodt-*.bin"))) == 1
+    assert "ubodt: table" in r.stdout
+    r = roadpred_cli("network", "info", str(tmp_path / "toy"))
+    assert r.returncode == 0, r.stderr
+    assert "UBODT tables: 1 (3 m:" in r.stdout
+    r = roadpred_cli(
+        "match", str(tmp_path / "toy"), str(TOY / "gps_timestamps.csv"), "-o", str(out),
+        *toy_opts[:-1], "1e9", "--ubodt-mode", "table", "--ubodt-max-gb", "1e-6",
+    )  # fmt: skip
+    assert r.returncode == 1 and "would take" in r.stderr and "Traceback" not in r.stderr
 
     r = roadpred_cli(
         "match", str(tmp_path / "toy"), str(TOY / "gps.csv"), "-o", str(out), "--k", "0"

@@ -50,10 +50,25 @@ class Network:
 
 @final
 class Ubodt:
-    """Upper-bounded origin-destination table: shortest paths between intersections."""
+    """Upper-bounded origin-destination table (heap or memory-mapped file), or on-demand rows."""
 
     @staticmethod
     def build(network: Network, *, delta: float, fingerprint: str, threads: int = 0) -> Ubodt: ...
+    @staticmethod
+    def build_file(
+        network: Network,
+        path: str | os.PathLike[str],
+        *,
+        delta: float,
+        fingerprint: str,
+        threads: int,
+    ) -> Ubodt: ...
+    @staticmethod
+    def on_demand(network: Network, *, delta: float, fingerprint: str) -> Ubodt: ...
+    @staticmethod
+    def estimate(
+        network: Network, *, delta: float, samples: int, threads: int
+    ) -> tuple[float, float, float]: ...
     @staticmethod
     def load(
         network: Network,
@@ -63,12 +78,19 @@ class Ubodt:
         delta: float | None = None,
     ) -> Ubodt: ...
     def save(self, path: str | os.PathLike[str]) -> None: ...
+    def verify(self) -> None: ...
+    @property
+    def mode(self) -> str: ...
+    @property
+    def mapped(self) -> bool: ...
     @property
     def delta(self) -> float: ...
     @property
     def fingerprint(self) -> str: ...
     @property
     def n_rows(self) -> int: ...
+    @property
+    def n_sources(self) -> int: ...
     @property
     def n_nodes(self) -> int: ...
     @property

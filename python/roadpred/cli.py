@@ -105,11 +105,31 @@ def network_info_cmd(
     """Print a saved network's counts, extent and CRS."""
     from roadpred.network import network_load
 
+    from roadpred.matching import ubodt_cache_info
+
     info = network_load(network_dir).info()
+    info["disk"] = ubodt_cache_info(network_dir)
     if as_json:
         _print_json(info)
     else:
         _network_summary(info)
+        d = info["disk"]
+        tables = ", ".join(
+            f"{format(t['delta_m'], 'g') if t['delta_m'] is not None else '?'} m: "
+            f"{t['bytes'] / 2**20:,.1f} MB"
+            for t in d["ubodt_tables"]
+        )
+        stale = d["stale_build_folders"]
+        print(
+            f"on disk: {d['disk_bytes'] / 2**20:,.1f} MB; UBODT tables: "
+            f"{len(d['ubodt_tables'])} ({tables or 'none'})"
+            + (
+                f"; {len(stale)} folders of killed builds "
+                f"({sum(s['bytes'] for s in stale) / 2**20:,.1f} MB, removed on the next match)"
+                if stale
+                else ""
+            )
+        )
 
 
 @network_app.command("export")
@@ -202,6 +222,14 @@ def _match(
         + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
         f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
     )
+    u = s["ubodt"]
+    if u is not None:
+        print(
+            f"ubodt: {u['mode']} ({u['reason']}), delta {u['delta_m']:g} m, "
+            f"{u['sources']:,} sources, {u['rows']:,} rows, {u['bytes'] / 2**20:,.1f} MB"
+            + (", memory-mapped" if u["mapped"] else "")
+            + f", {u['seconds']:.2f} s"
+        )
 
 
 # --------------------------------------------------------------------------- gps

@@ -9,9 +9,11 @@ output with one row per matched piece.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import logging
+import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -34,14 +36,17 @@ log = logging.getLogger(__name__)
 __all__ = [
     "PIECE_END",
     "POINT_STATUS",
+    "UBODT_MODES",
     "MatchConfig",
     "MatchResult",
     "MatchedPiece",
     "build_ubodt",
+    "estimate_ubodt",
     "load_ubodt",
     "match_trips",
     "read_trips",
     "save_ubodt",
+    "ubodt_cache_info",
     "ubodt_cached",
 ]
 
@@ -49,6 +54,8 @@ __all__ = [
 POINT_STATUS = ("matched", "no_candidate", "bad_coordinate", "bad_time", "duplicate_time")
 #: Why a matched piece ended (``piece_end`` / the ``status`` column of the output).
 PIECE_END = ("end", "unreachable", "too_fast")
+#: Values of :attr:`MatchConfig.ubodt_mode`.
+UBODT_MODES = ("auto", "table", "on_demand")
 
 
 class NetworkLike(Protocol):
@@ -56,6 +63,7 @@ class NetworkLike(Protocol):
 
     core: _core.Network
     edge_id: npt.NDArray[np.int64]
+    v_idx: npt.NDArray[np.uint32]
     fingerprint: str
     crs_metric: str
 
@@ -85,6 +93,20 @@ class MatchConfig:
         0.0,
         "When a pair beyond delta would split a trip, search the network up to this distance "
         "(m) on the fly; 0 = off (split instead).",
+    )
+    ubodt_mode: str = option(
+        "auto",
+        "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
+        "'on_demand' (rows computed only for the candidates this job meets, nothing written), "
+        "or 'auto' (a cached table if there is one, else on_demand when points x k < nodes).",
+    )
+    ubodt_max_gb: float = option(
+        4.0,
+        "Refuse to build a UBODT (or on-demand rows) estimated above this size in GB, saying "
+        "what it would take; 0 = no limit.",
+    )
+    ubodt_cache_keep: int = option(
+        2, "UBODT tables kept per network directory (most recently used); older are deleted."
     )
     threads: int = option(0, "Worker threads (0 = all cores).")
     crs: str | None = option(
@@ -121,6 +143,19 @@ class MatchConfig:
             self.fallback_delta_m,
             "0 (off) or a finite distance larger than delta_m",
         )
+        check(
+            self.ubodt_mode in UBODT_MODES,
+            "ubodt_mode",
+            self.ubodt_mode,
+            f"one of {', '.join(UBODT_MODES)}",
+        )
+        check(
+            self.ubodt_max_gb >= 0 and np.isfinite(self.ubodt_max_gb),
+            "ubodt_max_gb",
+            self.ubodt_max_gb,
+            ">= 0 (0 = no limit)",
+        )
+        check(self.ubodt_cache_keep >= 1, "ubodt_cache_keep", self.ubodt_cache_keep, ">= 1")
         check(self.threads >= 0, "threads", self.threads, ">= 0 (0 = all cores)")
 
 
@@ -128,7 +163,7 @@ class MatchConfig:
 
 
 def build_ubodt(net: NetworkLike, *, delta_m: float, threads: int = 0) -> _core.Ubodt:
-    """Build the UBODT of ``net`` (bounded Dijkstra from every intersection)."""
+    """Build the UBODT of ``net`` in memory (bounded Dijkstra from every intersection)."""
     check(delta_m > 0 and np.isfinite(delta_m), "delta_m", delta_m, "> 0")
     return _core.Ubodt.build(
         net.core, delta=float(delta_m), fingerprint=net.fingerprint, threads=threads
@@ -144,7 +179,10 @@ def save_ubodt(ubodt: _core.Ubodt, path: str | Path) -> Path:
 
 
 def load_ubodt(net: NetworkLike, path: str | Path, *, delta_m: float | None = None) -> _core.Ubodt:
-    """Read a UBODT file, checking it belongs to ``net`` (and was built with ``delta_m``).
+    """Map a UBODT file, checking it belongs to ``net`` (and was built with ``delta_m``).
+
+    The file is memory-mapped, not read: loading takes milliseconds whatever its size, and
+    processes that map the same file share its pages.
 
     Raises
     ------
@@ -165,30 +203,257 @@ def load_ubodt(net: NetworkLike, path: str | Path, *, delta_m: float | None = No
         raise MatchError(str(e)) from e
 
 
+@dataclasses.dataclass(frozen=True)
+class UbodtEstimate:
+    """What a UBODT for one delta would hold, from a bounded Dijkstra over a sample of sources."""
+
+    delta_m: float
+    rows: float
+    bytes: float
+    rows_per_source: float
+    n_nodes: int
+
+    def describe(self) -> str:
+        return (
+            f"about {self.rows:.3g} rows, {self.bytes / 1e9:.2f} GB ({self.n_nodes:,} nodes x "
+            f"{self.rows_per_source:,.0f} nodes within {self.delta_m:g} m of each)"
+        )
+
+
+def estimate_ubodt(net: NetworkLike, *, delta_m: float, threads: int = 0) -> UbodtEstimate:
+    """Estimate the rows and bytes of the UBODT for ``delta_m`` without building it (a bounded
+    Dijkstra from 256 sources spread over the network)."""
+    check(delta_m > 0 and np.isfinite(delta_m), "delta_m", delta_m, "> 0")
+    rows, nbytes, per = _core.Ubodt.estimate(
+        net.core, delta=float(delta_m), samples=256, threads=threads
+    )
+    return UbodtEstimate(float(delta_m), rows, nbytes, per, net.core.n_nodes)
+
+
 def _ubodt_name(net: NetworkLike, delta_m: float) -> str:
     key = hashlib.sha256(f"{net.fingerprint}|{float(delta_m)!r}".encode()).hexdigest()[:16]
     return f"ubodt-{float(delta_m):g}m-{key}.bin"
 
 
+#: Prefix of the hidden folder a table is built in (host and process id follow, so that a
+#: later run can tell a dead build from a live one).
+_TMP_PREFIX = ".ubodt-build."
+
+
+def _stale_tmp(cache_dir: Path) -> list[Path]:
+    """Hidden build folders in ``cache_dir`` whose process is gone (killed builds)."""
+    import socket
+
+    host = socket.gethostname()
+    stale = []
+    for p in cache_dir.glob(".ubodt-*.tmp"):
+        parts = p.name[len(_TMP_PREFIX) :].split(".") if p.name.startswith(_TMP_PREFIX) else []
+        age = time.time() - p.stat().st_mtime
+        if len(parts) >= 3 and parts[0] == host and parts[1].isdigit():
+            try:
+                os.kill(int(parts[1]), 0)
+                alive = True
+            except ProcessLookupError:
+                alive = False
+            except PermissionError:  # another user's live process
+                alive = True
+            if not alive:
+                stale.append(p)
+        elif age > 24 * 3600:  # another host's, or an older roadpred's atomic_path folder
+            stale.append(p)
+    return stale
+
+
+def _dir_bytes(p: Path) -> int:
+    if p.is_file():
+        return p.stat().st_size
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+def _clean_stale(cache_dir: Path) -> None:
+    import shutil
+
+    for p in _stale_tmp(cache_dir):
+        size = _dir_bytes(p)
+        shutil.rmtree(p, ignore_errors=True)
+        log.warning("removed %s (%.1f MB) left by a killed UBODT build", p, size / 2**20)
+
+
+def _evict(cache_dir: Path, keep: int, current: Path) -> None:
+    """Delete all but the ``keep`` most recently used tables (mtime, touched on every use)."""
+    tables = sorted(
+        cache_dir.glob("ubodt-*.bin"), key=lambda p: (p == current, p.stat().st_mtime_ns)
+    )
+    for p in tables[: max(len(tables) - keep, 0)]:
+        size = p.stat().st_size
+        p.unlink(missing_ok=True)
+        log.warning(
+            "removed the UBODT %s (%.1f MB): a network directory keeps the %d most recently "
+            "used tables (ubodt_cache_keep)",
+            p.name,
+            size / 2**20,
+            keep,
+        )
+
+
+def _refuse_if_too_big(est: UbodtEstimate, nbytes: float, max_gb: float, what: str) -> None:
+    if max_gb > 0 and nbytes > max_gb * 1e9:
+        raise MatchError(
+            f"{what} for delta_m = {est.delta_m:g} would take {nbytes / 1e9:.1f} GB "
+            f"({est.describe()}), above ubodt_max_gb = {max_gb:g} (--ubodt-max-gb); lower "
+            f"--delta-m, raise --ubodt-max-gb to at least {nbytes / 1e9:.1f}"
+            + (", or match small jobs with --ubodt-mode on_demand" if what == "the UBODT" else "")
+        )
+
+
 def ubodt_cached(
-    net: NetworkLike, *, delta_m: float, cache_dir: str | Path | None, threads: int = 0
+    net: NetworkLike,
+    *,
+    delta_m: float,
+    cache_dir: str | Path | None,
+    threads: int = 0,
+    keep: int = 2,
+    max_gb: float = 0.0,
 ) -> _core.Ubodt:
-    """The UBODT of ``net`` for ``delta_m``: read from ``cache_dir`` when a file for this network
-    fingerprint and delta is there and valid, built (and saved there) otherwise."""
+    """The UBODT of ``net`` for ``delta_m``: mapped from ``cache_dir`` when a file for this
+    network fingerprint and delta is there and valid, built (into ``cache_dir``) otherwise.
+
+    Before a build: hidden folders of killed builds are removed, and the table's size is
+    estimated and refused above ``max_gb`` (0 = no limit). After it: the directory keeps the
+    ``keep`` most recently used tables and deletes (and logs) the rest.
+    """
     if cache_dir is None:
+        if max_gb > 0:
+            est = estimate_ubodt(net, delta_m=delta_m, threads=threads)
+            _refuse_if_too_big(est, est.bytes, max_gb, "the UBODT")
         return build_ubodt(net, delta_m=delta_m, threads=threads)
-    path = Path(cache_dir) / _ubodt_name(net, delta_m)
+    cache_dir = Path(cache_dir)
+    path = cache_dir / _ubodt_name(net, delta_m)
     if path.exists():
         try:
-            return load_ubodt(net, path, delta_m=delta_m)
+            ub = load_ubodt(net, path, delta_m=delta_m)
+            with contextlib.suppress(OSError):
+                os.utime(path)  # most recently used, for eviction
+            return ub
         except MatchError as e:
             log.warning("rebuilding the UBODT: %s", e)
-    ub = build_ubodt(net, delta_m=delta_m, threads=threads)
+    with contextlib.suppress(OSError):
+        _clean_stale(cache_dir)
+    if max_gb > 0:
+        est = estimate_ubodt(net, delta_m=delta_m, threads=threads)
+        _refuse_if_too_big(est, est.bytes, max_gb, "the UBODT")
+    import shutil
+    import socket
+
     try:
-        save_ubodt(ub, path)
+        tmp = cache_dir / f"{_TMP_PREFIX}{socket.gethostname()}.{os.getpid()}.{time.time_ns()}.tmp"
+        tmp.mkdir()
     except OSError as e:  # a read-only network directory must not stop matching
-        log.warning("cannot cache the UBODT at %s: %s", path, e)
+        log.warning("cannot cache the UBODT in %s: %s", cache_dir, e)
+        return build_ubodt(net, delta_m=delta_m, threads=threads)
+    try:
+        ub = _core.Ubodt.build_file(
+            net.core,
+            tmp / path.name,
+            delta=float(delta_m),
+            fingerprint=net.fingerprint,
+            threads=threads,
+        )
+        (tmp / path.name).replace(path)  # the map follows the file (same inode)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        _evict(cache_dir, keep, path)
     return ub
+
+
+def ubodt_cache_info(cache_dir: str | Path) -> dict[str, Any]:
+    """What a network directory holds on disk: UBODT tables per delta, leftovers of killed
+    builds, and the total (as ``roadpred network info`` prints it)."""
+    import datetime as dt
+
+    cache_dir = Path(cache_dir)
+    tables = []
+    for p in sorted(cache_dir.glob("ubodt-*.bin")):
+        st = p.stat()
+        name = p.name.removeprefix("ubodt-")
+        delta = name.split("m-", 1)[0]
+        tables.append(
+            {
+                "file": p.name,
+                "delta_m": float(delta) if delta.replace(".", "").isdigit() else None,
+                "bytes": st.st_size,
+                "last_used": dt.datetime.fromtimestamp(st.st_mtime, dt.UTC).isoformat(
+                    timespec="seconds"
+                ),
+            }
+        )
+    stale = [{"path": p.name, "bytes": _dir_bytes(p)} for p in _stale_tmp(cache_dir)]
+    total = sum(_dir_bytes(p) for p in cache_dir.iterdir())
+    return {
+        "disk_bytes": total,
+        "ubodt_tables": tables,
+        "ubodt_bytes": sum(t["bytes"] for t in tables),
+        "stale_build_folders": stale,
+    }
+
+
+def _choose_ubodt(
+    net: NetworkLike, cfg: MatchConfig, batch: _Batch, cache_dir: str | Path | None
+) -> tuple[_core.Ubodt, dict[str, Any]]:
+    """The shortest-path source for one job, and why it was picked.
+
+    ``auto`` rule: a valid cached table costs a memory map, so it is used when present.
+    Otherwise the table costs one bounded Dijkstra per node (``n_nodes``) plus its file, while
+    on-demand rows cost one Dijkstra per distinct end node of the candidates the job meets
+    (``sources``) and write nothing, but serve this job only, while a table serves every later
+    job on the network. So on_demand is picked when it is clearly less work,
+    ``4 x sources < n_nodes`` (the 4 stands for a few later jobs that would reuse the table; on
+    the Kubicka 1 Hz tracks ``sources`` is a few hundred to a few thousand on 1k-155k nodes).
+    ``sources`` is at most ``points x k``; when that bound
+    does not already decide, the candidates are looked up (an R-tree query per point, the same
+    the matcher makes; up to 1 M points, beyond which the table is taken) and counted. Both
+    modes give the same ``cpath``s (the rows are computed by the same function).
+    """
+    n_nodes = net.core.n_nodes
+    n_points = len(batch.x)
+    bound = n_points * cfg.k
+    mode = cfg.ubodt_mode
+    t0 = time.perf_counter()
+    cached = None if cache_dir is None else Path(cache_dir) / _ubodt_name(net, cfg.delta_m)
+    if mode == "auto":
+        if cached is not None and cached.exists():
+            mode, reason = "table", "a cached table is in the network directory"
+        elif 4 * bound < n_nodes:
+            mode = "on_demand"
+            reason = f"4 x points x k = {4 * bound:,} < {n_nodes:,} nodes"
+        elif n_points <= 1_000_000:
+            _, edge, *_ = net.core.nearest(batch.x, batch.y, k=cfg.k, radius=cfg.radius_m)
+            bound = len(np.unique(net.v_idx[edge]))
+            rel = "<" if 4 * bound < n_nodes else ">="
+            mode = "on_demand" if 4 * bound < n_nodes else "table"
+            reason = f"4 x candidate end nodes = {4 * bound:,} {rel} {n_nodes:,} nodes"
+        else:
+            mode, reason = "table", f"{n_points:,} points > 1 M"
+    else:
+        reason = "ubodt_mode"
+    if mode == "on_demand":
+        if cfg.ubodt_max_gb > 0:
+            est = estimate_ubodt(net, delta_m=cfg.delta_m, threads=cfg.threads)
+            # Rows of at most min(points x k, n_nodes) sources, 12 bytes each in memory.
+            need = min(bound, n_nodes) * est.rows_per_source * 12.0
+            _refuse_if_too_big(est, need, cfg.ubodt_max_gb, "on-demand UBODT rows")
+        ub = _core.Ubodt.on_demand(net.core, delta=float(cfg.delta_m), fingerprint=net.fingerprint)
+    else:
+        ub = ubodt_cached(
+            net,
+            delta_m=cfg.delta_m,
+            cache_dir=cache_dir,
+            threads=cfg.threads,
+            keep=cfg.ubodt_cache_keep,
+            max_gb=cfg.ubodt_max_gb,
+        )
+    return ub, {"mode": mode, "reason": reason, "seconds": time.perf_counter() - t0}
 
 
 # ---------------------------------------------------------------------------------------- trips
@@ -365,6 +630,10 @@ class MatchResult:
     input_row: npt.NDArray[np.int64]
     seconds: float
     vehicle_ids: npt.NDArray[Any] | None = None
+    #: How shortest paths were found: ``mode`` ("table" or "on_demand"), ``reason``,
+    #: ``seconds`` to get the table (or make the on-demand store), ``delta_m``, ``sources`` and
+    #: ``rows`` (on demand: computed for this job), ``bytes``, ``mapped``.
+    ubodt: dict[str, Any] | None = None
 
     @property
     def n_pieces(self) -> int:
@@ -418,6 +687,7 @@ class MatchResult:
             "splits": self.n_pieces - trips_with,
             "seconds": round(self.seconds, 3),
             "points_per_s": round(n_points / self.seconds, 1) if self.seconds > 0 else None,
+            "ubodt": self.ubodt,
         }
 
     def to_arrow(self) -> pa.Table:
@@ -510,14 +780,16 @@ def match_trips(
     """
     cfg = config or MatchConfig()
     cfg.validate()
+    batch = _to_batch(net, trips, cfg.crs)
     if ubodt is None:
-        ubodt = ubodt_cached(net, delta_m=cfg.delta_m, cache_dir=cache_dir, threads=cfg.threads)
+        ubodt, choice = _choose_ubodt(net, cfg, batch, cache_dir)
     elif ubodt.fingerprint != net.fingerprint:
         raise MatchError(
             f"the UBODT was built for network {ubodt.fingerprint[:12]}…, not this one "
             f"({net.fingerprint[:12]}…); rebuild it"
         )
-    batch = _to_batch(net, trips, cfg.crs)
+    else:
+        choice = {"mode": ubodt.mode, "reason": "given", "seconds": 0.0}
     n_trips = len(batch.trip_ids)
     bar: Any = None
     cb: Callable[[int], None] | None = None
@@ -561,7 +833,15 @@ def match_trips(
         if bar is not None:
             bar.close()
     seconds = time.perf_counter() - start
+    choice.update(
+        delta_m=float(ubodt.delta),
+        sources=ubodt.n_sources,
+        rows=ubodt.n_rows,
+        bytes=ubodt.memory_bytes,
+        mapped=ubodt.mapped,
+    )
     return MatchResult(
+        ubodt=choice,
         trip_ids=batch.trip_ids,
         raw=raw,
         edge_id=np.asarray(net.edge_id, dtype=np.int64),

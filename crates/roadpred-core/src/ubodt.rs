@@ -91,10 +91,10 @@ const HEADER_LEN: usize = 4096;
 const INDEX_HASH_AT: usize = HEADER_LEN - 8;
 /// Longest fingerprint the header holds.
 const MAX_FINGERPRINT: usize = INDEX_HASH_AT - 112;
-/// Bytes of blocks per chunk checksum.
-const CHUNK_BYTES: u64 = 4 << 20;
+/// Bytes of blocks per chunk checksum (smaller in unit tests, to test sampling on small tables).
+const CHUNK_BYTES: u64 = if cfg!(test) { 1 << 10 } else { 4 << 20 };
 /// Tables with at most this many bytes of blocks have every chunk verified on load.
-const FULL_VERIFY_BYTES: u64 = 64 << 20;
+const FULL_VERIFY_BYTES: u64 = if cfg!(test) { 16 << 10 } else { 64 << 20 };
 /// Chunks verified on load in a larger table (first, last and the rest spread between).
 const SAMPLED_CHUNKS: u64 = 16;
 
@@ -1597,6 +1597,38 @@ mod tests {
                 .kind,
             ErrorKind::Io
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_large_table_samples_chunks_on_load_and_verify_reads_all() {
+        let g = lattice(12, 12, 10.0);
+        let ub = Ubodt::build(&g, 80.0, "x").unwrap();
+        let l = ub.layout;
+        assert!(l.blocks_len > FULL_VERIFY_BYTES && l.n_hashes > 2 * SAMPLED_CHUNKS);
+        let sampled: Vec<u64> = (0..SAMPLED_CHUNKS)
+            .map(|i| i * (l.n_hashes - 1) / (SAMPLED_CHUNKS - 1))
+            .collect();
+        let skipped = (0..l.n_hashes).find(|i| !sampled.contains(i)).unwrap();
+        let dir = tmpdir("sample");
+        let f = dir.join("u.bin");
+        let good = bytes(&ub);
+        for (chunk, caught_on_load) in [(sampled[3], true), (skipped, false)] {
+            let mut bad = good.clone();
+            bad[HEADER_LEN + (chunk * CHUNK_BYTES) as usize + 5] ^= 1;
+            std::fs::write(&f, &bad).unwrap();
+            match Ubodt::load(&f, &g, None, None) {
+                Err(e) => {
+                    assert!(caught_on_load, "{e}");
+                    assert!(e.message.contains(&format!("chunk {chunk}")), "{e}");
+                }
+                Ok(back) => {
+                    assert!(!caught_on_load);
+                    let e = back.verify().unwrap_err();
+                    assert!(e.message.contains(&format!("chunk {chunk}")), "{e}");
+                }
+            }
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -10,7 +10,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use roadpred_core::fmm::{MatchConfig, MatchResult, Matcher};
-use roadpred_core::ubodt::Ubodt as CoreUbodt;
+use roadpred_core::graph::Graph;
+use roadpred_core::ubodt::{OnDemand, Routes, Ubodt as CoreUbodt};
 use roadpred_core::{Error, ErrorKind};
 
 use crate::{CoreError, Network};
@@ -22,15 +23,35 @@ fn pool(threads: usize) -> PyResult<rayon::ThreadPool> {
         .map_err(|e| PyValueError::new_err(format!("cannot start {threads} threads: {e}")))
 }
 
-/// An upper-bounded origin-destination table of shortest paths between intersections.
+/// What a `Ubodt` handle holds: a table (heap or memory-mapped file) or on-demand rows.
+enum Inner {
+    Table(Arc<CoreUbodt>),
+    OnDemand(Arc<OnDemand>),
+}
+
+/// An upper-bounded origin-destination table of shortest paths between intersections, or its
+/// on-demand stand-in (rows computed per source on first use, kept for the handle's life).
 #[pyclass(frozen, module = "roadpred._core")]
 pub struct Ubodt {
-    inner: Arc<CoreUbodt>,
+    inner: Inner,
+    graph: Arc<Graph>,
+    fingerprint: String,
+}
+
+impl Ubodt {
+    fn table(ub: CoreUbodt, graph: Arc<Graph>) -> Self {
+        let fingerprint = ub.fingerprint().to_owned();
+        Self {
+            inner: Inner::Table(Arc::new(ub)),
+            graph,
+            fingerprint,
+        }
+    }
 }
 
 #[pymethods]
 impl Ubodt {
-    /// Build the table for `network` with a bounded Dijkstra from every node.
+    /// Build the table for `network` in memory with a bounded Dijkstra from every node.
     #[staticmethod]
     #[pyo3(signature = (network, *, delta, fingerprint, threads = 0))]
     fn build(
@@ -43,16 +64,69 @@ impl Ubodt {
         let g = network.graph().clone();
         let fp = fingerprint.to_owned();
         let pool = pool(threads)?;
+        let g2 = g.clone();
         let ub = py
-            .allow_threads(move || pool.install(|| CoreUbodt::build(&g, delta, &fp)))
+            .allow_threads(move || pool.install(|| CoreUbodt::build(&g2, delta, &fp)))
             .map_err(CoreError)?;
+        Ok(Self::table(ub, g))
+    }
+
+    /// Build the table straight into the file `path` and map it (not atomic by itself: write
+    /// to a temporary path and rename).
+    #[staticmethod]
+    #[pyo3(signature = (network, path, *, delta, fingerprint, threads))]
+    fn build_file(
+        py: Python<'_>,
+        network: &Network,
+        path: PathBuf,
+        delta: f64,
+        fingerprint: &str,
+        threads: usize,
+    ) -> PyResult<Self> {
+        let g = network.graph().clone();
+        let fp = fingerprint.to_owned();
+        let pool = pool(threads)?;
+        let g2 = g.clone();
+        let ub = py
+            .allow_threads(move || pool.install(|| CoreUbodt::build_file(&g2, delta, &fp, &path)))
+            .map_err(CoreError)?;
+        Ok(Self::table(ub, g))
+    }
+
+    /// Rows computed on first use by a bounded Dijkstra from each source the matcher asks for.
+    #[staticmethod]
+    #[pyo3(signature = (network, *, delta, fingerprint))]
+    fn on_demand(network: &Network, delta: f64, fingerprint: &str) -> PyResult<Self> {
+        let g = network.graph().clone();
+        let od = OnDemand::new(&g, delta).map_err(CoreError)?;
         Ok(Self {
-            inner: Arc::new(ub),
+            inner: Inner::OnDemand(Arc::new(od)),
+            graph: g,
+            fingerprint: fingerprint.to_owned(),
         })
     }
 
-    /// Read a table saved by `save`, checked against `network` (and the fingerprint and delta
-    /// when given).
+    /// `(rows, bytes, rows_per_source)` the table for `delta` would have, from a bounded
+    /// Dijkstra over `samples` sources spread over the network.
+    #[staticmethod]
+    #[pyo3(signature = (network, *, delta, samples, threads))]
+    fn estimate(
+        py: Python<'_>,
+        network: &Network,
+        delta: f64,
+        samples: usize,
+        threads: usize,
+    ) -> PyResult<(f64, f64, f64)> {
+        let g = network.graph().clone();
+        let pool = pool(threads)?;
+        let e = py
+            .allow_threads(move || pool.install(|| CoreUbodt::estimate(&g, delta, samples)))
+            .map_err(CoreError)?;
+        Ok((e.rows, e.bytes, e.rows_per_source))
+    }
+
+    /// Map a table saved by `save` or `build_file`, checked against `network` (and the
+    /// fingerprint and delta when given).
     #[staticmethod]
     #[pyo3(signature = (network, path, *, fingerprint = None, delta = None))]
     fn load(
@@ -63,54 +137,102 @@ impl Ubodt {
         delta: Option<f64>,
     ) -> PyResult<Self> {
         let g = network.graph().clone();
+        let g2 = g.clone();
         let ub = py
-            .allow_threads(move || CoreUbodt::load(&path, &g, fingerprint.as_deref(), delta))
+            .allow_threads(move || CoreUbodt::load(&path, &g2, fingerprint.as_deref(), delta))
             .map_err(CoreError)?;
-        Ok(Self {
-            inner: Arc::new(ub),
-        })
+        Ok(Self::table(ub, g))
     }
 
     /// Write the table to `path` (not atomic by itself: write to a temporary path and rename).
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
-        let ub = self.inner.clone();
+        let Inner::Table(ub) = &self.inner else {
+            return Err(PyValueError::new_err(
+                "an on-demand UBODT has no table to save",
+            ));
+        };
+        let ub = ub.clone();
         py.allow_threads(move || ub.save(&path))
             .map_err(CoreError)?;
         Ok(())
     }
 
+    /// Check every row chunk of the table against its checksum (reads the whole table).
+    fn verify(&self, py: Python<'_>) -> PyResult<()> {
+        if let Inner::Table(ub) = &self.inner {
+            let ub = ub.clone();
+            py.allow_threads(move || ub.verify()).map_err(CoreError)?;
+        }
+        Ok(())
+    }
+
+    /// `"table"` or `"on_demand"`.
+    #[getter]
+    fn mode(&self) -> &'static str {
+        match self.inner {
+            Inner::Table(_) => "table",
+            Inner::OnDemand(_) => "on_demand",
+        }
+    }
+    /// Is the table a memory map of its file?
+    #[getter]
+    fn mapped(&self) -> bool {
+        matches!(&self.inner, Inner::Table(u) if u.is_mapped())
+    }
     #[getter]
     fn delta(&self) -> f64 {
-        self.inner.delta()
+        match &self.inner {
+            Inner::Table(u) => u.delta(),
+            Inner::OnDemand(o) => o.delta(),
+        }
     }
     #[getter]
     fn fingerprint(&self) -> String {
-        self.inner.fingerprint().to_owned()
+        self.fingerprint.clone()
     }
+    /// Rows of the table (on demand: rows computed so far).
     #[getter]
     fn n_rows(&self) -> usize {
-        self.inner.n_rows()
+        match &self.inner {
+            Inner::Table(u) => u.n_rows(),
+            Inner::OnDemand(o) => o.n_rows(),
+        }
+    }
+    /// Sources with rows (on demand: sources computed so far).
+    #[getter]
+    fn n_sources(&self) -> usize {
+        match &self.inner {
+            Inner::Table(u) => u.n_nodes(),
+            Inner::OnDemand(o) => o.n_sources(),
+        }
     }
     #[getter]
     fn n_nodes(&self) -> usize {
-        self.inner.n_nodes()
+        match &self.inner {
+            Inner::Table(u) => u.n_nodes(),
+            Inner::OnDemand(o) => o.n_nodes(),
+        }
     }
+    /// Bytes of the table (its file size when mapped) or of the rows computed so far.
     #[getter]
     fn memory_bytes(&self) -> usize {
-        self.inner.memory_bytes()
+        match &self.inner {
+            Inner::Table(u) => u.memory_bytes(),
+            Inner::OnDemand(o) => o.memory_bytes(),
+        }
     }
 
     /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta.
     fn get(&self, source: u32, target: u32) -> Option<(f64, u32)> {
-        self.inner
-            .get(source, target)
+        self.routes()
+            .get(&self.graph, source, target)
             .map(|r| (r.dist, r.prev_edge))
     }
 
     /// Dense segment indices of the shortest path from node `source` to node `target`, or None.
     fn path(&self, network: &Network, source: u32, target: u32) -> PyResult<Option<Vec<u32>>> {
         let g = network.graph();
-        if !self.inner.fits(g) {
+        if !self.routes().fits(g) {
             return Err(CoreError(Error::new(
                 ErrorKind::Mismatch,
                 "this UBODT belongs to another network",
@@ -118,17 +240,30 @@ impl Ubodt {
             .into());
         }
         let mut out = Vec::new();
-        Ok(self.inner.path(g, source, target, &mut out).then_some(out))
+        Ok(self
+            .routes()
+            .path(g, source, target, &mut out)
+            .then_some(out))
     }
 
     fn __repr__(&self) -> String {
         format!(
-            "Ubodt(n_nodes={}, n_rows={}, delta={}, fingerprint={:?})",
-            self.inner.n_nodes(),
-            self.inner.n_rows(),
-            self.inner.delta(),
-            self.inner.fingerprint()
+            "Ubodt(mode={:?}, n_nodes={}, n_rows={}, delta={}, fingerprint={:?})",
+            self.mode(),
+            self.n_nodes(),
+            self.n_rows(),
+            self.delta(),
+            self.fingerprint
         )
+    }
+}
+
+impl Ubodt {
+    fn routes(&self) -> Routes<'_> {
+        match &self.inner {
+            Inner::Table(u) => Routes::Table(u),
+            Inner::OnDemand(o) => Routes::OnDemand(o),
+        }
     }
 }
 
@@ -204,12 +339,8 @@ fn match_batch<'py>(
         max_speed,
         fallback_delta,
     };
-    let (g, idx, ub) = (
-        network.graph().clone(),
-        network.index().clone(),
-        ubodt.inner.clone(),
-    );
-    let matcher = Matcher::new(&g, &idx, &ub, cfg).map_err(CoreError)?;
+    let (g, idx) = (network.graph().clone(), network.index().clone());
+    let matcher = Matcher::new(&g, &idx, ubodt.routes(), cfg).map_err(CoreError)?;
     let x = x.as_slice()?;
     let y = y.as_slice()?;
     let t = match &t {
