@@ -3,9 +3,15 @@
 Runs against whichever ``roadpred`` is importable, so the old layout can be measured by the same
 script (``PYTHONPATH=<copy of an older python/ with its _core.abi3.so>``)::
 
-    roadpred network build ../shared/data/beijing_sparsetaxi_mapmatching_groundtruth/derived_lonlat/edges.csv.gz \
+    roadpred network build \
+        ../shared/data/beijing_sparsetaxi_mapmatching_groundtruth/derived_lonlat/edges.csv.gz \
         --id edge_id --source src_node_id --target dst_node_id -o /tmp/bench/beijing
     python benchmarks/bench_ubodt.py /tmp/bench/beijing --deltas 3000,5000,8000 --threads 2
+
+``--grid N`` measures a synthetic network instead: a jittered square grid of two-way 100 m
+streets with about ``N`` directed segments (issue 13's 200k-segment target at delta 3 km)::
+
+    python benchmarks/bench_ubodt.py /tmp/bench/grid200k --grid 200000 --deltas 3000 --threads 2
 
 Load time is measured twice: right after the build (file in the page cache) and, where allowed,
 after dropping the file from the page cache with ``posix_fadvise(DONTNEED)`` (cold).
@@ -32,8 +38,41 @@ def _drop_cache(path: Path) -> None:
         os.close(fd)
 
 
+def grid_network(n_segments: int, out: Path) -> None:
+    """Save a jittered grid of two-way 100 m streets with about ``n_segments`` segments."""
+    import numpy as np
+
+    from roadpred.network import NetworkConfig, network_from_arrays
+
+    side = round((n_segments / 4) ** 0.5) + 1
+    rng = np.random.default_rng(0)
+    pos = np.stack([np.tile(np.arange(side), side), np.repeat(np.arange(side), side)], 1) * 100.0
+    pos = pos + rng.uniform(-20, 20, pos.shape)
+    src, dst = [], []
+    for a in range(side * side):
+        for b in ([a + 1] if a % side + 1 < side else []) + (
+            [a + side] if a // side + 1 < side else []
+        ):
+            src += [a, b]
+            dst += [b, a]
+    u, v = np.array(src), np.array(dst)
+    coords = np.stack([pos[u], pos[v]], 1).reshape(-1, 2)
+    net = network_from_arrays(
+        edge_id=np.arange(len(u)),
+        u=u,
+        v=v,
+        geom_offsets=np.arange(0, 2 * len(u) + 1, 2),
+        coords=coords,
+        planar=True,
+        config=NetworkConfig(keep_largest_scc=False),
+        source=f"grid {side}x{side}",
+    )
+    net.save(out)
+
+
 def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, object]]:
     net = network_load(net_dir)
+    print(f"network: {net.n_segments} segments, {net.n_nodes} nodes", flush=True)
     rows = []
     with tempfile.TemporaryDirectory(dir=net_dir) as tmp:
         for delta in deltas:
@@ -82,7 +121,10 @@ def main() -> None:
     ap.add_argument("network", type=Path)
     ap.add_argument("--deltas", default="3000,5000,8000")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--grid", type=int, default=0, help="Build a synthetic grid of N segments.")
     a = ap.parse_args()
+    if a.grid:
+        grid_network(a.grid, a.network)
     run(a.network, [float(d) for d in a.deltas.split(",")], a.threads)
 
 

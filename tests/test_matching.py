@@ -510,7 +510,6 @@ def test_ubodt_size_is_estimated_and_refused_above_the_limit(tmp_path: Path) -> 
     assert ok.ubodt is not None and ok.ubodt["rows"] == 49 * 48
 
 
-
 # ------------------------------------------------------------------------- command line
 
 

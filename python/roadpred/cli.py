@@ -103,9 +103,8 @@ def network_info_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Print a saved network's counts, extent and CRS."""
-    from roadpred.network import network_load
-
     from roadpred.matching import ubodt_cache_info
+    from roadpred.network import network_load
 
     info = network_load(network_dir).info()
     info["disk"] = ubodt_cache_info(network_dir)
