@@ -80,23 +80,23 @@ def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, obje
             t0 = time.perf_counter()
             if hasattr(_core.Ubodt, "build_file"):  # mapped layout: built straight into the file
                 ub = _core.Ubodt.build_file(
-                    net.core, f, delta=delta, fingerprint=net.fingerprint, threads=threads
+                    net.core, f, delta_m=delta, fingerprint=net.fingerprint, threads=threads
                 )
             else:
                 ub = _core.Ubodt.build(
-                    net.core, delta=delta, fingerprint=net.fingerprint, threads=threads
+                    net.core, delta_m=delta, fingerprint=net.fingerprint, threads=threads
                 )
                 ub.save(f)
             build_s = time.perf_counter() - t0
             n_rows = ub.n_rows
             del ub
             t0 = time.perf_counter()
-            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, delta=delta)
+            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, delta_m=delta)
             warm_s = time.perf_counter() - t0
             del back
             _drop_cache(f)
             t0 = time.perf_counter()
-            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, delta=delta)
+            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, delta_m=delta)
             cold_s = time.perf_counter() - t0
             del back
             size = f.stat().st_size

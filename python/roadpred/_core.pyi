@@ -37,8 +37,8 @@ class Network:
         x: npt.NDArray[np.float64],
         y: npt.NDArray[np.float64],
         *,
-        k: int = 8,
-        radius: float = 300.0,
+        k: int,
+        radius_m: float,
     ) -> tuple[
         npt.NDArray[np.uint32],
         npt.NDArray[np.uint32],
@@ -53,21 +53,21 @@ class Ubodt:
     """Upper-bounded origin-destination table (heap or memory-mapped file), or on-demand rows."""
 
     @staticmethod
-    def build(network: Network, *, delta: float, fingerprint: str, threads: int = 0) -> Ubodt: ...
+    def build(network: Network, *, delta_m: float, fingerprint: str, threads: int) -> Ubodt: ...
     @staticmethod
     def build_file(
         network: Network,
         path: str | os.PathLike[str],
         *,
-        delta: float,
+        delta_m: float,
         fingerprint: str,
         threads: int,
     ) -> Ubodt: ...
     @staticmethod
-    def on_demand(network: Network, *, delta: float, fingerprint: str) -> Ubodt: ...
+    def on_demand(network: Network, *, delta_m: float, fingerprint: str) -> Ubodt: ...
     @staticmethod
     def estimate(
-        network: Network, *, delta: float, samples: int, threads: int
+        network: Network, *, delta_m: float, samples: int, threads: int
     ) -> tuple[float, float, float]: ...
     @staticmethod
     def load(
@@ -75,7 +75,7 @@ class Ubodt:
         path: str | os.PathLike[str],
         *,
         fingerprint: str | None = None,
-        delta: float | None = None,
+        delta_m: float | None = None,
     ) -> Ubodt: ...
     def save(self, path: str | os.PathLike[str]) -> None: ...
     def verify(self) -> None: ...
@@ -84,7 +84,7 @@ class Ubodt:
     @property
     def mapped(self) -> bool: ...
     @property
-    def delta(self) -> float: ...
+    def delta_m(self) -> float: ...
     @property
     def fingerprint(self) -> str: ...
     @property
@@ -106,13 +106,13 @@ def match_batch(
     offsets: npt.NDArray[np.uint64],
     t: npt.NDArray[np.float64] | None = None,
     *,
-    k: int = 8,
-    radius: float = 300.0,
-    gps_error: float = 50.0,
-    reverse_tolerance: float = 0.0,
-    max_speed: float = 0.0,
-    fallback_delta: float = 0.0,
-    threads: int = 0,
+    k: int,
+    radius_m: float,
+    gps_error_m: float,
+    reverse_tolerance_m: float,
+    max_speed_mps: float,
+    fallback_delta_m: float,
+    threads: int,
     progress: Callable[[int], object] | None = None,
-    chunk: int = 4096,
+    chunk: int,
 ) -> dict[str, npt.NDArray[Any]]: ...

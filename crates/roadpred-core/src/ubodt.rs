@@ -1,7 +1,7 @@
 //! The Upper-Bounded Origin-Destination Table (UBODT) of Fast Map Matching.
 //!
 //! For every intersection `s` a bounded Dijkstra over the directed segments keeps each node
-//! `t` whose network distance from `s` is at most `delta`, with that distance and the last
+//! `t` whose network distance from `s` is at most `delta_m`, with that distance and the last
 //! segment of the shortest path (`prev_edge`). Rows are grouped by source (one block per source,
 //! CSR byte offsets, so the source is implicit) and sorted by target, so a lookup is a binary
 //! search inside one source's block: its cost depends on the size of that block only.
@@ -25,7 +25,7 @@
 //! worker processes that map the same file share one copy in the page cache. The file is
 //! `header (4096 bytes) | blocks | block offsets (u64 per source + 1) | ranks (u32 per node) |
 //! chunk checksums (u64 per 4 MiB of blocks)`. The header holds the version, the network
-//! fingerprint, delta, the counts, and a checksum over the header, offsets, ranks and chunk
+//! fingerprint, delta_m, the counts, and a checksum over the header, offsets, ranks and chunk
 //! checksums ("index checksum").
 //!
 //! What a load verifies, and why not more: the index checksum, the file length, the offsets
@@ -61,7 +61,7 @@
 //! .unwrap();
 //! let ub = Ubodt::build(&g, 15.0, "toy").unwrap();
 //! assert_eq!(ub.get(&g, 0, 1).unwrap().dist, 10.0);
-//! assert!(ub.get(&g, 0, 2).is_none()); // 20 m > delta
+//! assert!(ub.get(&g, 0, 2).is_none()); // 20 m > delta_m
 //! let mut path = Vec::new();
 //! assert!(ub.path(&g, 1, 2, &mut path));
 //! assert_eq!(path, vec![1]);
@@ -235,8 +235,8 @@ impl Dijkstra {
         }
     }
 
-    /// All nodes within `delta` of `source` (source excluded), in settling order.
-    pub fn run(&mut self, g: &Graph, source: u32, delta: f64, out: &mut Settled) {
+    /// All nodes within `delta_m` of `source` (source excluded), in settling order.
+    pub fn run(&mut self, g: &Graph, source: u32, delta_m: f64, out: &mut Settled) {
         out.clear();
         let lengths = g.length_m();
         let vs = g.v();
@@ -256,7 +256,7 @@ impl Dijkstra {
             for &e in g.out_segments(node) {
                 let nd = dist + lengths[e as usize];
                 let w = vs[e as usize] as usize;
-                if nd <= delta && nd < self.dist[w] {
+                if nd <= delta_m && nd < self.dist[w] {
                     if self.dist[w].is_infinite() {
                         self.touched.push(w as u32);
                     }
@@ -285,9 +285,9 @@ fn source_rows(
     dj: &mut Dijkstra,
     settled: &mut Settled,
     source: u32,
-    delta: f64,
+    delta_m: f64,
 ) -> Vec<(u32, f32, u32)> {
-    dj.run(g, source, delta, settled);
+    dj.run(g, source, delta_m, settled);
     let mut row: Vec<(u32, f32, u32)> = settled
         .iter()
         .map(|&(t, d, e)| (rank[t as usize], d as f32, e))
@@ -296,13 +296,13 @@ fn source_rows(
     row
 }
 
-fn check_delta(delta: f64) -> Result<()> {
-    if delta.is_finite() && delta >= 0.0 {
+fn check_delta(delta_m: f64) -> Result<()> {
+    if delta_m.is_finite() && delta_m >= 0.0 {
         Ok(())
     } else {
         Err(Error::new(
             ErrorKind::InvalidValue,
-            format!("delta = {delta} must be a finite non-negative distance"),
+            format!("delta_m = {delta_m} must be a finite non-negative distance"),
         ))
     }
 }
@@ -503,7 +503,7 @@ impl Sink for FileSink<'_> {
 
 /// The numbers of a table that the header holds.
 struct Meta {
-    delta: f64,
+    delta_m: f64,
     fingerprint: String,
     n_nodes: u64,
     n_segments: u64,
@@ -516,7 +516,7 @@ fn header_bytes(m: &Meta, l: &Layout) -> Vec<u8> {
     h.extend_from_slice(MAGIC);
     h.extend_from_slice(&VERSION.to_le_bytes());
     h.extend_from_slice(&(m.width as u32).to_le_bytes());
-    h.extend_from_slice(&m.delta.to_le_bytes());
+    h.extend_from_slice(&m.delta_m.to_le_bytes());
     for x in [
         m.n_nodes,
         m.n_segments,
@@ -556,7 +556,7 @@ fn index_checksum(header: &[u8], offsets: &[u8], rank: &[u8], hashes: &[u8]) -> 
 /// An estimate of a table's size before it is built (see [`Ubodt::estimate`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Estimate {
-    /// Rows (source-target pairs within delta).
+    /// Rows (source-target pairs within delta_m).
     pub rows: f64,
     /// Bytes of the file (and of the table in memory).
     pub bytes: f64,
@@ -570,7 +570,7 @@ pub struct Estimate {
 /// (`key = rank[target]`).
 pub struct Ubodt {
     storage: Storage,
-    delta: f64,
+    delta_m: f64,
     fingerprint: String,
     n_nodes: u32,
     n_segments: u32,
@@ -584,7 +584,7 @@ pub struct Ubodt {
 impl std::fmt::Debug for Ubodt {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Ubodt")
-            .field("delta", &self.delta)
+            .field("delta_m", &self.delta_m)
             .field("fingerprint", &self.fingerprint)
             .field("n_nodes", &self.n_nodes)
             .field("n_rows", &self.n_rows)
@@ -594,15 +594,15 @@ impl std::fmt::Debug for Ubodt {
 }
 
 impl Ubodt {
-    /// Run a bounded Dijkstra (up to `delta`) from every node, in parallel over sources on the
+    /// Run a bounded Dijkstra (up to `delta_m`) from every node, in parallel over sources on the
     /// current rayon pool, into heap memory. The result does not depend on the number of
     /// threads.
-    pub fn build(g: &Graph, delta: f64, fingerprint: &str) -> Result<Self> {
+    pub fn build(g: &Graph, delta_m: f64, fingerprint: &str) -> Result<Self> {
         let mut sink = HeapSink {
             words: Vec::new(),
             len: 0,
         };
-        let (meta, layout, offsets, rank) = Self::write(g, delta, fingerprint, &mut sink, |s| {
+        let (meta, layout, offsets, rank) = Self::write(g, delta_m, fingerprint, &mut sink, |s| {
             Ok(chunk_checksums(&as_bytes(&s.words)[HEADER_LEN..s.len]))
         })?;
         let header = header_bytes(&meta, &layout);
@@ -629,7 +629,7 @@ impl Ubodt {
                 words: sink.words,
                 len: sink.len,
             },
-            delta,
+            delta_m,
             fingerprint: fingerprint.to_owned(),
             n_nodes: meta.n_nodes as u32,
             n_segments: meta.n_segments as u32,
@@ -644,7 +644,7 @@ impl Ubodt {
     /// Build the table straight into the file `path` (the caller makes it atomic by writing to
     /// a temporary path) and map it: the rows never sit in heap memory all at once, so a table
     /// larger than memory can be built.
-    pub fn build_file(g: &Graph, delta: f64, fingerprint: &str, path: &Path) -> Result<Self> {
+    pub fn build_file(g: &Graph, delta_m: f64, fingerprint: &str, path: &Path) -> Result<Self> {
         let ctx = |e: std::io::Error| {
             Error::new(
                 ErrorKind::Io,
@@ -662,7 +662,7 @@ impl Ubodt {
             w: BufWriter::with_capacity(1 << 20, file.try_clone().map_err(ctx)?),
             path,
         };
-        let (meta, layout, _, _) = Self::write(g, delta, fingerprint, &mut sink, |s| {
+        let (meta, layout, _, _) = Self::write(g, delta_m, fingerprint, &mut sink, |s| {
             s.w.flush().map_err(|e| s.err(e))?;
             if s.w.get_ref().metadata().map_err(|e| s.err(e))?.len() == HEADER_LEN as u64 {
                 return Ok(Vec::new());
@@ -691,7 +691,7 @@ impl Ubodt {
         file.write_all(&header).map_err(ctx)?;
         file.flush().map_err(ctx)?;
         drop(file);
-        Self::load(path, g, Some(fingerprint), Some(delta))
+        Self::load(path, g, Some(fingerprint), Some(delta_m))
     }
 
     /// Write header placeholder, blocks, offsets, ranks and chunk checksums to `sink`;
@@ -699,12 +699,12 @@ impl Ubodt {
     #[allow(clippy::type_complexity)]
     fn write<S: Sink>(
         g: &Graph,
-        delta: f64,
+        delta_m: f64,
         fingerprint: &str,
         sink: &mut S,
         hash_blocks: impl FnOnce(&mut S) -> Result<Vec<u64>>,
     ) -> Result<(Meta, Layout, Vec<u64>, Vec<u32>)> {
-        check_delta(delta)?;
+        check_delta(delta_m)?;
         if fingerprint.len() > MAX_FINGERPRINT {
             return Err(Error::new(
                 ErrorKind::InvalidValue,
@@ -728,7 +728,7 @@ impl Ubodt {
                 .map_init(
                     || (Dijkstra::new(n), Settled::new()),
                     |(dj, settled), &s| {
-                        let row = source_rows(g, &rank, dj, settled, s, delta);
+                        let row = source_rows(g, &rank, dj, settled, s, delta_m);
                         let mut out = Vec::new();
                         encode_block(g, &row, width, &mut out);
                         (row.len() as u64, out)
@@ -765,7 +765,7 @@ impl Ubodt {
         }
         sink.put(&buf)?;
         let meta = Meta {
-            delta,
+            delta_m,
             fingerprint: fingerprint.to_owned(),
             n_nodes: n as u64,
             n_segments: g.n_segments() as u64,
@@ -775,11 +775,11 @@ impl Ubodt {
         Ok((meta, layout, offsets, rank))
     }
 
-    /// Estimate the size of the table for `g` and `delta` from a bounded Dijkstra over
+    /// Estimate the size of the table for `g` and `delta_m` from a bounded Dijkstra over
     /// `samples` sources spread over the node indices (all nodes when there are fewer), without
     /// building it.
-    pub fn estimate(g: &Graph, delta: f64, samples: usize) -> Result<Estimate> {
-        check_delta(delta)?;
+    pub fn estimate(g: &Graph, delta_m: f64, samples: usize) -> Result<Estimate> {
+        check_delta(delta_m)?;
         let n = g.n_nodes();
         let k = samples.clamp(1, n.max(1)).min(n);
         let width: f64 = if g.max_in_degree() <= 255 { 1.0 } else { 4.0 };
@@ -788,7 +788,12 @@ impl Ubodt {
             .map_init(
                 || (Dijkstra::new(n), Settled::new()),
                 |(dj, settled), i| {
-                    dj.run(g, ((i as u64 * n as u64) / k as u64) as u32, delta, settled);
+                    dj.run(
+                        g,
+                        ((i as u64 * n as u64) / k as u64) as u32,
+                        delta_m,
+                        settled,
+                    );
                     settled.len()
                 },
             )
@@ -804,8 +809,8 @@ impl Ubodt {
         })
     }
 
-    pub fn delta(&self) -> f64 {
-        self.delta
+    pub fn delta_m(&self) -> f64 {
+        self.delta_m
     }
     pub fn fingerprint(&self) -> &str {
         &self.fingerprint
@@ -813,7 +818,7 @@ impl Ubodt {
     pub fn n_nodes(&self) -> usize {
         self.n_nodes as usize
     }
-    /// Number of rows (source-target pairs within `delta`).
+    /// Number of rows (source-target pairs within `delta_m`).
     pub fn n_rows(&self) -> usize {
         self.n_rows as usize
     }
@@ -867,7 +872,7 @@ impl Ubodt {
         }
     }
 
-    /// The row `source -> target`, or `None` when the target is farther than `delta`
+    /// The row `source -> target`, or `None` when the target is farther than `delta_m`
     /// (or either index is out of range). `get(s, s)` is `None`: a node's distance to itself
     /// is 0 and needs no table.
     #[inline]
@@ -897,13 +902,13 @@ impl Ubodt {
     }
 
     /// Map a table written by [`Ubodt::save`] or [`Ubodt::build_file`] and check it against
-    /// `g` and, when given, the expected network fingerprint and delta. A truncated, corrupt or
+    /// `g` and, when given, the expected network fingerprint and delta_m. A truncated, corrupt or
     /// foreign file is an error (see the module docs for what is verified).
     pub fn load(
         path: &Path,
         g: &Graph,
         fingerprint: Option<&str>,
-        delta: Option<f64>,
+        delta_m: Option<f64>,
     ) -> Result<Self> {
         let p = path.display().to_string();
         let file = File::open(path)
@@ -992,13 +997,13 @@ impl Ubodt {
                 ));
             }
         }
-        if let Some(want) = delta {
+        if let Some(want) = delta_m {
             if want != file_delta {
                 return Err(Error::new(
                     ErrorKind::Mismatch,
                     format!(
-                        "UBODT {p} was built with delta = {file_delta}, not {want}; \
-                         rebuild it with the wanted delta"
+                        "UBODT {p} was built with delta_m = {file_delta}, not {want}; \
+                         rebuild it with the wanted delta_m"
                     ),
                 ));
             }
@@ -1044,7 +1049,7 @@ impl Ubodt {
             }
         }
         let ub = Self {
-            delta: file_delta,
+            delta_m: file_delta,
             fingerprint: fp,
             n_nodes: n_nodes as u32,
             n_segments: n_segments as u32,
@@ -1169,7 +1174,7 @@ const SHARDS: usize = 64;
 /// by all threads. The rows are those [`Ubodt::build`] would store (the same function computes
 /// both), so matching gives the same result either way.
 pub struct OnDemand {
-    delta: f64,
+    delta_m: f64,
     n_nodes: u32,
     n_segments: u32,
     rank: Vec<u32>,
@@ -1182,7 +1187,7 @@ pub struct OnDemand {
 impl std::fmt::Debug for OnDemand {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("OnDemand")
-            .field("delta", &self.delta)
+            .field("delta_m", &self.delta_m)
             .field("sources", &self.n_sources())
             .field("rows", &self.n_rows())
             .finish()
@@ -1190,10 +1195,10 @@ impl std::fmt::Debug for OnDemand {
 }
 
 impl OnDemand {
-    pub fn new(g: &Graph, delta: f64) -> Result<Self> {
-        check_delta(delta)?;
+    pub fn new(g: &Graph, delta_m: f64) -> Result<Self> {
+        check_delta(delta_m)?;
         Ok(Self {
-            delta,
+            delta_m,
             n_nodes: g.n_nodes() as u32,
             n_segments: g.n_segments() as u32,
             rank: morton_rank(g),
@@ -1203,8 +1208,8 @@ impl OnDemand {
             sources: AtomicU64::new(0),
         })
     }
-    pub fn delta(&self) -> f64 {
-        self.delta
+    pub fn delta_m(&self) -> f64 {
+        self.delta_m
     }
     pub fn n_nodes(&self) -> usize {
         self.n_nodes as usize
@@ -1249,7 +1254,7 @@ impl OnDemand {
             .expect("no panics under the lock")
             .pop()
             .unwrap_or_else(|| (Dijkstra::new(g.n_nodes()), Settled::new()));
-        let rows = source_rows(g, &self.rank, &mut dj, &mut settled, source, self.delta);
+        let rows = source_rows(g, &self.rank, &mut dj, &mut settled, source, self.delta_m);
         self.scratch
             .lock()
             .expect("no panics under the lock")
@@ -1325,10 +1330,10 @@ impl RowRef<'_> {
 }
 
 impl<'a> Routes<'a> {
-    pub fn delta(&self) -> f64 {
+    pub fn delta_m(&self) -> f64 {
         match self {
-            Routes::Table(u) => u.delta(),
-            Routes::OnDemand(o) => o.delta(),
+            Routes::Table(u) => u.delta_m(),
+            Routes::OnDemand(o) => o.delta_m(),
         }
     }
     pub fn n_nodes(&self) -> usize {
@@ -1447,7 +1452,7 @@ mod tests {
         assert_eq!(bytes(&a), std::fs::read(&f).unwrap());
         assert_eq!(a.n_rows(), b.n_rows());
         b.verify().unwrap();
-        // An empty table (delta 0) is a valid file too.
+        // An empty table (delta_m 0) is a valid file too.
         let z = Ubodt::build_file(&g, 0.0, "fp", &dir.join("z.bin")).unwrap();
         assert_eq!(z.n_rows(), 0);
         assert!(z.get(&g, 0, 1).is_none());

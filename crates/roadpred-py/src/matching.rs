@@ -9,7 +9,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use roadpred_core::fmm::{MatchConfig, MatchResult, Matcher};
+use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher};
 use roadpred_core::graph::Graph;
 use roadpred_core::ubodt::{OnDemand, Routes, Ubodt as CoreUbodt};
 use roadpred_core::{Error, ErrorKind};
@@ -53,11 +53,11 @@ impl Ubodt {
 impl Ubodt {
     /// Build the table for `network` in memory with a bounded Dijkstra from every node.
     #[staticmethod]
-    #[pyo3(signature = (network, *, delta, fingerprint, threads = 0))]
+    #[pyo3(signature = (network, *, delta_m, fingerprint, threads))]
     fn build(
         py: Python<'_>,
         network: &Network,
-        delta: f64,
+        delta_m: f64,
         fingerprint: &str,
         threads: usize,
     ) -> PyResult<Self> {
@@ -66,7 +66,7 @@ impl Ubodt {
         let pool = pool(threads)?;
         let g2 = g.clone();
         let ub = py
-            .allow_threads(move || pool.install(|| CoreUbodt::build(&g2, delta, &fp)))
+            .allow_threads(move || pool.install(|| CoreUbodt::build(&g2, delta_m, &fp)))
             .map_err(CoreError)?;
         Ok(Self::table(ub, g))
     }
@@ -74,12 +74,12 @@ impl Ubodt {
     /// Build the table straight into the file `path` and map it (not atomic by itself: write
     /// to a temporary path and rename).
     #[staticmethod]
-    #[pyo3(signature = (network, path, *, delta, fingerprint, threads))]
+    #[pyo3(signature = (network, path, *, delta_m, fingerprint, threads))]
     fn build_file(
         py: Python<'_>,
         network: &Network,
         path: PathBuf,
-        delta: f64,
+        delta_m: f64,
         fingerprint: &str,
         threads: usize,
     ) -> PyResult<Self> {
@@ -88,17 +88,17 @@ impl Ubodt {
         let pool = pool(threads)?;
         let g2 = g.clone();
         let ub = py
-            .allow_threads(move || pool.install(|| CoreUbodt::build_file(&g2, delta, &fp, &path)))
+            .allow_threads(move || pool.install(|| CoreUbodt::build_file(&g2, delta_m, &fp, &path)))
             .map_err(CoreError)?;
         Ok(Self::table(ub, g))
     }
 
     /// Rows computed on first use by a bounded Dijkstra from each source the matcher asks for.
     #[staticmethod]
-    #[pyo3(signature = (network, *, delta, fingerprint))]
-    fn on_demand(network: &Network, delta: f64, fingerprint: &str) -> PyResult<Self> {
+    #[pyo3(signature = (network, *, delta_m, fingerprint))]
+    fn on_demand(network: &Network, delta_m: f64, fingerprint: &str) -> PyResult<Self> {
         let g = network.graph().clone();
-        let od = OnDemand::new(&g, delta).map_err(CoreError)?;
+        let od = OnDemand::new(&g, delta_m).map_err(CoreError)?;
         Ok(Self {
             inner: Inner::OnDemand(Arc::new(od)),
             graph: g,
@@ -106,40 +106,40 @@ impl Ubodt {
         })
     }
 
-    /// `(rows, bytes, rows_per_source)` the table for `delta` would have, from a bounded
+    /// `(rows, bytes, rows_per_source)` the table for `delta_m` would have, from a bounded
     /// Dijkstra over `samples` sources spread over the network.
     #[staticmethod]
-    #[pyo3(signature = (network, *, delta, samples, threads))]
+    #[pyo3(signature = (network, *, delta_m, samples, threads))]
     fn estimate(
         py: Python<'_>,
         network: &Network,
-        delta: f64,
+        delta_m: f64,
         samples: usize,
         threads: usize,
     ) -> PyResult<(f64, f64, f64)> {
         let g = network.graph().clone();
         let pool = pool(threads)?;
         let e = py
-            .allow_threads(move || pool.install(|| CoreUbodt::estimate(&g, delta, samples)))
+            .allow_threads(move || pool.install(|| CoreUbodt::estimate(&g, delta_m, samples)))
             .map_err(CoreError)?;
         Ok((e.rows, e.bytes, e.rows_per_source))
     }
 
     /// Map a table saved by `save` or `build_file`, checked against `network` (and the
-    /// fingerprint and delta when given).
+    /// fingerprint and delta_m when given).
     #[staticmethod]
-    #[pyo3(signature = (network, path, *, fingerprint = None, delta = None))]
+    #[pyo3(signature = (network, path, *, fingerprint = None, delta_m = None))]
     fn load(
         py: Python<'_>,
         network: &Network,
         path: PathBuf,
         fingerprint: Option<String>,
-        delta: Option<f64>,
+        delta_m: Option<f64>,
     ) -> PyResult<Self> {
         let g = network.graph().clone();
         let g2 = g.clone();
         let ub = py
-            .allow_threads(move || CoreUbodt::load(&path, &g2, fingerprint.as_deref(), delta))
+            .allow_threads(move || CoreUbodt::load(&path, &g2, fingerprint.as_deref(), delta_m))
             .map_err(CoreError)?;
         Ok(Self::table(ub, g))
     }
@@ -180,10 +180,10 @@ impl Ubodt {
         matches!(&self.inner, Inner::Table(u) if u.is_mapped())
     }
     #[getter]
-    fn delta(&self) -> f64 {
+    fn delta_m(&self) -> f64 {
         match &self.inner {
-            Inner::Table(u) => u.delta(),
-            Inner::OnDemand(o) => o.delta(),
+            Inner::Table(u) => u.delta_m(),
+            Inner::OnDemand(o) => o.delta_m(),
         }
     }
     #[getter]
@@ -222,7 +222,7 @@ impl Ubodt {
         }
     }
 
-    /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta.
+    /// `(distance, last segment)` of the shortest path between two nodes, or None beyond delta_m.
     fn get(&self, source: u32, target: u32) -> Option<(f64, u32)> {
         self.routes()
             .get(&self.graph, source, target)
@@ -248,11 +248,11 @@ impl Ubodt {
 
     fn __repr__(&self) -> String {
         format!(
-            "Ubodt(mode={:?}, n_nodes={}, n_rows={}, delta={}, fingerprint={:?})",
+            "Ubodt(mode={:?}, n_nodes={}, n_rows={}, delta_m={}, fingerprint={:?})",
             self.mode(),
             self.n_nodes(),
             self.n_rows(),
-            self.delta(),
+            self.delta_m(),
             self.fingerprint
         )
     }
@@ -308,9 +308,8 @@ impl Columns {
 /// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
 #[pyfunction]
 #[pyo3(signature = (
-    network, ubodt, x, y, offsets, t = None, *, k = 8, radius = 300.0, gps_error = 50.0,
-    reverse_tolerance = 0.0, max_speed = 0.0, fallback_delta = 0.0, threads = 0,
-    progress = None, chunk = 4096
+    network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
+    max_speed_mps, fallback_delta_m, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -322,22 +321,22 @@ fn match_batch<'py>(
     offsets: PyReadonlyArray1<'py, u64>,
     t: Option<PyReadonlyArray1<'py, f64>>,
     k: usize,
-    radius: f64,
-    gps_error: f64,
-    reverse_tolerance: f64,
-    max_speed: f64,
-    fallback_delta: f64,
+    radius_m: f64,
+    gps_error_m: f64,
+    reverse_tolerance_m: f64,
+    max_speed_mps: f64,
+    fallback_delta_m: f64,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cfg = MatchConfig {
         k,
-        radius,
-        gps_error,
-        reverse_tolerance,
-        max_speed,
-        fallback_delta,
+        radius_m,
+        gps_error_m,
+        reverse_tolerance_m,
+        max_speed_mps,
+        fallback_delta_m,
     };
     let (g, idx) = (network.graph().clone(), network.index().clone());
     let matcher = Matcher::new(&g, &idx, ubodt.routes(), cfg).map_err(CoreError)?;
@@ -348,23 +347,8 @@ fn match_batch<'py>(
         None => None,
     };
     let offsets: Vec<usize> = offsets.as_slice()?.iter().map(|&o| o as usize).collect();
-    // Validate the whole batch once, before the first chunk runs.
-    if y.len() != x.len() || t.is_some_and(|t| t.len() != x.len()) {
-        return Err(PyValueError::new_err(format!(
-            "x, y and t must have the same length (got {}, {}, {})",
-            x.len(),
-            y.len(),
-            t.map_or(x.len(), |t| t.len())
-        )));
-    }
-    if offsets.first().is_some_and(|&o| o != 0)
-        || offsets.last().is_some_and(|&o| o != x.len())
-        || offsets.windows(2).any(|w| w[0] > w[1])
-    {
-        return Err(PyValueError::new_err(
-            "offsets must rise from 0 to the number of points (one entry per trip + 1)",
-        ));
-    }
+    // Check the whole batch once, before the first chunk runs.
+    check_batch(x, y, t, &offsets).map_err(CoreError)?;
     let pool = pool(threads)?;
     let n_traj = offsets.len().saturating_sub(1);
     let chunk = chunk.max(1);
