@@ -9,7 +9,8 @@ script (``PYTHONPATH=<copy of an older python/ with its _core.abi3.so>``)::
     python benchmarks/bench_ubodt.py /tmp/bench/beijing --deltas 3000,5000,8000 --threads 2
 
 ``--grid N`` measures a synthetic network instead: a jittered square grid of two-way 100 m
-streets with about ``N`` directed segments (issue 13's 200k-segment target at delta 3 km)::
+streets with about ``N`` directed segments (issue 13's 200k-segment target at delta 3 km;
+``--grid-step-m 50`` for a street density like central Moscow's)::
 
     python benchmarks/bench_ubodt.py /tmp/bench/grid200k --grid 200000 --deltas 3000 --threads 2
 
@@ -38,16 +39,16 @@ def _drop_cache(path: Path) -> None:
         os.close(fd)
 
 
-def grid_network(n_segments: int, out: Path) -> None:
-    """Save a jittered grid of two-way 100 m streets with about ``n_segments`` segments."""
+def grid_network(n_segments: int, out: Path, step_m: float = 100.0) -> None:
+    """Save a jittered grid of two-way ``step_m`` streets with about ``n_segments`` segments."""
     import numpy as np
 
     from roadpred.network import NetworkConfig, network_from_arrays
 
     side = round((n_segments / 4) ** 0.5) + 1
     rng = np.random.default_rng(0)
-    pos = np.stack([np.tile(np.arange(side), side), np.repeat(np.arange(side), side)], 1) * 100.0
-    pos = pos + rng.uniform(-20, 20, pos.shape)
+    pos = np.stack([np.tile(np.arange(side), side), np.repeat(np.arange(side), side)], 1) * step_m
+    pos = pos + rng.uniform(-0.2 * step_m, 0.2 * step_m, pos.shape)
     src, dst = [], []
     for a in range(side * side):
         for b in ([a + 1] if a % side + 1 < side else []) + (
@@ -65,7 +66,7 @@ def grid_network(n_segments: int, out: Path) -> None:
         coords=coords,
         planar=True,
         config=NetworkConfig(keep_largest_scc=False),
-        source=f"grid {side}x{side}",
+        source=f"grid {side}x{side}, {step_m:g} m",
     )
     net.save(out)
 
@@ -122,9 +123,10 @@ def main() -> None:
     ap.add_argument("--deltas", default="3000,5000,8000")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--grid", type=int, default=0, help="Build a synthetic grid of N segments.")
+    ap.add_argument("--grid-step-m", type=float, default=100.0, help="Block size of --grid.")
     a = ap.parse_args()
     if a.grid:
-        grid_network(a.grid, a.network)
+        grid_network(a.grid, a.network, a.grid_step_m)
     run(a.network, [float(d) for d in a.deltas.split(",")], a.threads)
 
 
