@@ -21,9 +21,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from benchmarks.bench_match_accuracy import ALL, KUBICKA, _read, contract_chains
+from benchmarks.bench_match_accuracy import ALL, KUBICKA, contract_chains
 from roadpred.matching import MatchConfig, match_trips
 from roadpred.network import network_from_arrays, network_load
+
+
+def _read(path: Path, dtype: type) -> np.ndarray:
+    """A tab-separated Kubicka file as an array (pandas' C parser: 10x the line-split loop)."""
+    return pd.read_csv(path, sep="\t", header=None, dtype=dtype).to_numpy()
 
 
 def _disk(p: Path) -> int:
@@ -33,9 +38,9 @@ def _disk(p: Path) -> int:
 def one(tid: str, out: Path, cfg: MatchConfig) -> dict[str, object]:
     t0 = time.perf_counter()
     d = KUBICKA / tid
-    nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
-    arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
-    track = np.array(_read(d / f"{tid}.track.gz"), dtype=np.float64)
+    nodes = _read(d / f"{tid}.nodes.gz", np.float64)
+    arcs = _read(d / f"{tid}.arcs.gz", np.int64)
+    track = _read(d / f"{tid}.track.gz", np.float64)
     chains, chain_nodes = contract_chains(len(nodes), arcs[:, 0], arcs[:, 1])
     coords = np.concatenate([nodes[ns] for ns in chain_nodes])
     offsets = np.concatenate([[0], np.cumsum([len(ns) for ns in chain_nodes])])
