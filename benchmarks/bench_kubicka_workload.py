@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import resource
 import shutil
 import time
 from pathlib import Path
@@ -92,16 +93,20 @@ def main() -> None:
     a.out.mkdir(parents=True)
     cfg = dataclasses.replace(MatchConfig(), ubodt_mode=a.mode, threads=a.threads)
     t0 = time.perf_counter()
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     rows = []
     for i in range(lo, hi + 1):
         rows.append(one(f"{i:08d}", a.out, cfg))
         print(json.dumps(rows[-1]), flush=True)
     total = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime
     modes = pd.Series([r["mode"] for r in rows]).value_counts().to_dict()
     print(
         json.dumps(
             {
                 "total_s": round(total, 1),
+                "total_cpu_s": round(cpu, 1),
                 "disk_gb": round(_disk(a.out) / 1e9, 3),
                 "network_s": round(sum(float(r["network_s"]) for r in rows), 1),  # type: ignore[arg-type]
                 "match_s": round(sum(float(r["match_s"]) for r in rows), 1),  # type: ignore[arg-type]

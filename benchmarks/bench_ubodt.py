@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -71,6 +72,13 @@ def grid_network(n_segments: int, out: Path, step_m: float = 100.0) -> None:
     net.save(out)
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process, all threads (user + system): a figure a loaded machine
+    does not inflate the way it inflates wall time."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, object]]:
     net = network_load(net_dir)
     print(f"network: {net.n_segments} segments, {net.n_nodes} nodes", flush=True)
@@ -78,7 +86,7 @@ def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, obje
     with tempfile.TemporaryDirectory(dir=net_dir) as tmp:
         for delta in deltas:
             f = Path(tmp) / f"u-{delta:g}.bin"
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), _cpu_s()
             if hasattr(_core.Ubodt, "build_file"):  # mapped layout: built straight into the file
                 ub = _core.Ubodt.build_file(
                     net.core, f, delta_m=delta, fingerprint=net.fingerprint, threads=threads
@@ -88,7 +96,7 @@ def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, obje
                     net.core, delta_m=delta, fingerprint=net.fingerprint, threads=threads
                 )
                 ub.save(f)
-            build_s = time.perf_counter() - t0
+            build_s, build_cpu_s = time.perf_counter() - t0, _cpu_s() - c0
             n_rows = ub.n_rows
             del ub
             t0 = time.perf_counter()
@@ -108,6 +116,7 @@ def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, obje
                     "file_mb": round(size / 2**20, 1),
                     "bytes_per_row": round(size / max(n_rows, 1), 2),
                     "build_s": round(build_s, 2),
+                    "build_cpu_s": round(build_cpu_s, 2),
                     "load_warm_s": round(warm_s, 4),
                     "load_cold_s": round(cold_s, 4),
                 }
