@@ -220,8 +220,8 @@ class UbodtEstimate:
 
     def describe(self) -> str:
         return (
-            f"about {self.rows:.3g} rows, {self.bytes / 1e9:.2f} GB ({self.n_nodes:,} nodes x "
-            f"{self.rows_per_source:,.0f} nodes within {self.delta_m:g} m of each)"
+            f"{self.n_nodes:,} sources x {self.rows_per_source:,.0f} nodes within "
+            f"{self.delta_m:g} m of each = {self.rows:.3g} rows"
         )
 
 
@@ -305,8 +305,8 @@ def _refuse_if_too_big(est: UbodtEstimate, nbytes: float, max_gb: float, what: s
     if max_gb > 0 and nbytes > max_gb * 1e9:
         raise MatchError(
             f"{what} for delta_m = {est.delta_m:g} would take {nbytes / 1e9:.1f} GB "
-            f"({est.describe()}), above ubodt_max_gb = {max_gb:g} (--ubodt-max-gb); lower "
-            f"--delta-m, raise --ubodt-max-gb to at least {nbytes / 1e9:.1f}"
+            f"(estimated: {est.describe()}), above ubodt_max_gb = {max_gb:g} (--ubodt-max-gb); "
+            f"lower --delta-m, raise --ubodt-max-gb to at least {nbytes / 1e9:.1f}"
             + (", or match small jobs with --ubodt-mode on_demand" if what == "the UBODT" else "")
         )
 
@@ -327,8 +327,9 @@ def ubodt_cached(
     estimated and refused above ``max_gb`` (0 = no limit). After it: the directory keeps the
     ``keep`` most recently used tables and deletes (and logs) the rest.
     """
+    n = net.core.n_nodes
     if cache_dir is None:
-        if max_gb > 0:
+        if max_gb > 0 and n * n * 12.0 > max_gb * 1e9:  # skipped when even a full table fits
             est = estimate_ubodt(net, delta_m=delta_m, threads=threads)
             _refuse_if_too_big(est, est.bytes, max_gb, "the UBODT")
         return build_ubodt(net, delta_m=delta_m, threads=threads)
@@ -344,7 +345,7 @@ def ubodt_cached(
             log.warning("rebuilding the UBODT: %s", e)
     with contextlib.suppress(OSError):
         _clean_stale(cache_dir)
-    if max_gb > 0:
+    if max_gb > 0 and n * n * 12.0 > max_gb * 1e9:
         est = estimate_ubodt(net, delta_m=delta_m, threads=threads)
         _refuse_if_too_big(est, est.bytes, max_gb, "the UBODT")
     import shutil
@@ -443,7 +444,8 @@ def _choose_ubodt(
     else:
         reason = "ubodt_mode"
     if mode == "on_demand":
-        if cfg.ubodt_max_gb > 0:
+        # Skipped when even full rows (every node within delta) of every source would fit.
+        if cfg.ubodt_max_gb > 0 and min(bound, n_nodes) * n_nodes * 12.0 > cfg.ubodt_max_gb * 1e9:
             est = estimate_ubodt(net, delta_m=cfg.delta_m, threads=cfg.threads)
             # Rows of at most min(points x k, n_nodes) sources, 12 bytes each in memory.
             need = min(bound, n_nodes) * est.rows_per_source * 12.0
