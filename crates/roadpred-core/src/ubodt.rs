@@ -67,7 +67,7 @@
 //! assert_eq!(path, vec![1]);
 //! ```
 
-use std::cmp::Ordering;
+use std::cmp::Reverse;
 use std::collections::{BinaryHeap, HashMap};
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Seek, SeekFrom, Write};
@@ -193,24 +193,23 @@ pub fn morton_rank(g: &Graph) -> Vec<u32> {
     rank
 }
 
-#[derive(Clone, Copy, PartialEq)]
-struct HeapItem {
-    dist: f64,
-    node: u32,
+/// A min-heap of `(distance, node)` keys packed in a `u128` (the bits of a non-negative `f64`
+/// sort as the number does): pops in the order of `(distance, node)`, with integer compares.
+#[derive(Default)]
+struct MinHeap {
+    h: BinaryHeap<Reverse<u128>>,
 }
-impl Eq for HeapItem {}
-impl Ord for HeapItem {
-    fn cmp(&self, other: &Self) -> Ordering {
-        // Min-heap on distance, ties by node index (deterministic settling order).
-        other
-            .dist
-            .total_cmp(&self.dist)
-            .then_with(|| other.node.cmp(&self.node))
+
+impl MinHeap {
+    #[inline]
+    fn push(&mut self, dist: f64, node: u32) {
+        self.h
+            .push(Reverse(((dist.to_bits() as u128) << 32) | node as u128));
     }
-}
-impl PartialOrd for HeapItem {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
+    #[inline]
+    fn pop(&mut self) -> Option<(f64, u32)> {
+        let Reverse(k) = self.h.pop()?;
+        Some((f64::from_bits((k >> 32) as u64), k as u32))
     }
 }
 
@@ -219,7 +218,7 @@ pub struct Dijkstra {
     dist: Vec<f64>,
     prev: Vec<u32>,
     touched: Vec<u32>,
-    heap: BinaryHeap<HeapItem>,
+    heap: MinHeap,
 }
 
 /// What a bounded Dijkstra settled: `(node, dist, prev_edge)` in settling order, source excluded.
@@ -231,7 +230,7 @@ impl Dijkstra {
             dist: vec![f64::INFINITY; n_nodes],
             prev: vec![u32::MAX; n_nodes],
             touched: Vec::new(),
-            heap: BinaryHeap::new(),
+            heap: MinHeap::default(),
         }
     }
 
@@ -242,11 +241,8 @@ impl Dijkstra {
         let vs = g.v();
         self.dist[source as usize] = 0.0;
         self.touched.push(source);
-        self.heap.push(HeapItem {
-            dist: 0.0,
-            node: source,
-        });
-        while let Some(HeapItem { dist, node }) = self.heap.pop() {
+        self.heap.push(0.0, source);
+        while let Some((dist, node)) = self.heap.pop() {
             if dist > self.dist[node as usize] {
                 continue; // stale entry
             }
@@ -262,10 +258,7 @@ impl Dijkstra {
                     }
                     self.dist[w] = nd;
                     self.prev[w] = e;
-                    self.heap.push(HeapItem {
-                        dist: nd,
-                        node: w as u32,
-                    });
+                    self.heap.push(nd, w as u32);
                 }
             }
         }
