@@ -82,7 +82,9 @@ def _cpu_s() -> float:
 def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, object]]:
     net = network_load(net_dir)
     print(f"network: {net.n_segments} segments, {net.n_nodes} nodes", flush=True)
-    rows = []
+    rows: list[dict[str, object]] = []
+    new = hasattr(_core.Ubodt, "build_file")
+    dkw = "delta_m" if new else "delta"
     with tempfile.TemporaryDirectory(dir=net_dir) as tmp:
         for delta in deltas:
             f = Path(tmp) / f"u-{delta:g}.bin"
@@ -91,21 +93,20 @@ def run(net_dir: Path, deltas: list[float], threads: int) -> list[dict[str, obje
                 ub = _core.Ubodt.build_file(
                     net.core, f, delta_m=delta, fingerprint=net.fingerprint, threads=threads
                 )
-            else:
-                ub = _core.Ubodt.build(
-                    net.core, delta_m=delta, fingerprint=net.fingerprint, threads=threads
-                )
+            else:  # version 1 (read, not mapped), whose binding spelled the bound `delta`
+                kw = {dkw: delta}
+                ub = _core.Ubodt.build(net.core, fingerprint=net.fingerprint, threads=threads, **kw)
                 ub.save(f)
             build_s, build_cpu_s = time.perf_counter() - t0, _cpu_s() - c0
             n_rows = ub.n_rows
             del ub
             t0 = time.perf_counter()
-            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, delta_m=delta)
+            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, **{dkw: delta})
             warm_s = time.perf_counter() - t0
             del back
             _drop_cache(f)
             t0 = time.perf_counter()
-            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, delta_m=delta)
+            back = _core.Ubodt.load(net.core, f, fingerprint=net.fingerprint, **{dkw: delta})
             cold_s = time.perf_counter() - t0
             del back
             size = f.stat().st_size
