@@ -535,6 +535,16 @@ def test_cli_match_toy(tmp_path: Path) -> None:
     r = roadpred_cli("network", "info", str(tmp_path / "toy"))
     assert r.returncode == 0, r.stderr
     assert "UBODT tables: 1 (3 m:" in r.stdout
+    (table,) = (tmp_path / "toy").glob("ubodt-*.bin")
+    r = roadpred_cli("network", "info", str(tmp_path / "toy"), "--verify")
+    assert r.returncode == 0 and f"{table.name}: ok" in r.stdout, r.stderr
+    good = table.read_bytes()
+    bad = bytearray(good)
+    bad[4096 + 10] ^= 1  # a row byte
+    table.write_bytes(bytes(bad))
+    r = roadpred_cli("network", "info", str(tmp_path / "toy"), "--verify")
+    assert r.returncode == 1 and "checksum mismatch" in r.stdout and "corrupt UBODT" in r.stderr
+    table.write_bytes(good)
     r = roadpred_cli(
         "match", str(tmp_path / "toy"), str(TOY / "gps_timestamps.csv"), "-o", str(out),
         *toy_opts[:-1], "1e9", "--ubodt-mode", "table", "--ubodt-max-gb", "1e-6",

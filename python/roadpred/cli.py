@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
-from roadpred._errors import RoadpredError
+from roadpred._errors import MatchError, RoadpredError
 from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
 from roadpred.dataset import DatasetConfig
@@ -110,13 +110,22 @@ def network_build_cmd(
 def network_info_cmd(
     network_dir: Annotated[Path, typer.Argument(help="A saved network directory.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify",
+            help="Read every cached UBODT table in full against its checksums (matching "
+            "checks a sample of each); exit 1 if one is corrupt.",
+        ),
+    ] = False,
 ) -> None:
-    """Print a saved network's counts, extent and CRS."""
+    """Print a saved network's counts, extent, CRS and what its directory holds on disk."""
     from roadpred.matching import ubodt_cache_info
     from roadpred.network import network_load
 
-    info = network_load(network_dir).info()
-    info["disk"] = ubodt_cache_info(network_dir)
+    net = network_load(network_dir)
+    info = net.info()
+    info["disk"] = ubodt_cache_info(network_dir, verify=net if verify else None)
     if as_json:
         _print_json(info)
     else:
@@ -137,6 +146,15 @@ def network_info_cmd(
                 if stale
                 else ""
             )
+        )
+        for t in info["disk"]["ubodt_tables"]:
+            if "verified" in t:
+                print(f"{t['file']}: {t['verified']}")
+    bad = [t["file"] for t in info["disk"]["ubodt_tables"] if t.get("verified", "ok") != "ok"]
+    if bad:
+        raise MatchError(
+            f"corrupt UBODT table(s) in {network_dir}: {', '.join(bad)}; delete them "
+            "(the next match rebuilds what it needs)"
         )
 
 

@@ -373,9 +373,13 @@ def ubodt_cached(
     return ub
 
 
-def ubodt_cache_info(cache_dir: str | Path) -> dict[str, Any]:
+def ubodt_cache_info(cache_dir: str | Path, *, verify: NetworkLike | None = None) -> dict[str, Any]:
     """What a network directory holds on disk: UBODT tables per delta, leftovers of killed
-    builds, and the total (as ``roadpred network info`` prints it)."""
+    builds, and the total (as ``roadpred network info`` prints it).
+
+    With ``verify`` (the directory's network), every table is also mapped and checked chunk by
+    chunk against its checksums (a full read; a normal load checks a sample), and its entry gets
+    ``"verified": "ok"`` or the error."""
     import datetime as dt
 
     cache_dir = Path(cache_dir)
@@ -384,16 +388,21 @@ def ubodt_cache_info(cache_dir: str | Path) -> dict[str, Any]:
         st = p.stat()
         name = p.name.removeprefix("ubodt-")
         delta = name.split("m-", 1)[0]
-        tables.append(
-            {
-                "file": p.name,
-                "delta_m": float(delta) if delta.replace(".", "").isdigit() else None,
-                "bytes": st.st_size,
-                "last_used": dt.datetime.fromtimestamp(st.st_mtime, dt.UTC).isoformat(
-                    timespec="seconds"
-                ),
-            }
-        )
+        entry: dict[str, Any] = {
+            "file": p.name,
+            "delta_m": float(delta) if delta.replace(".", "").isdigit() else None,
+            "bytes": st.st_size,
+            "last_used": dt.datetime.fromtimestamp(st.st_mtime, dt.UTC).isoformat(
+                timespec="seconds"
+            ),
+        }
+        if verify is not None:
+            try:
+                load_ubodt(verify, p).verify()
+                entry["verified"] = "ok"
+            except (MatchError, ValueError, OSError) as e:
+                entry["verified"] = str(e)
+        tables.append(entry)
     stale = [{"path": p.name, "bytes": _dir_bytes(p)} for p in _stale_tmp(cache_dir)]
     total = sum(_dir_bytes(p) for p in cache_dir.iterdir())
     return {
