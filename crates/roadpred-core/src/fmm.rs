@@ -183,6 +183,16 @@ pub struct Workspace {
     fallback: HashMap<u32, Settled>,
 }
 
+impl Workspace {
+    /// Forget the cached fallback searches when more than `max` sources are cached (a
+    /// long-lived online session would otherwise keep every one).
+    pub(crate) fn trim_fallback(&mut self, max: usize) {
+        if self.fallback.len() > max {
+            self.fallback.clear();
+        }
+    }
+}
+
 /// The matcher: a graph, its spatial index, a UBODT and a validated config.
 pub struct Matcher<'a> {
     g: &'a Graph,
@@ -250,6 +260,11 @@ impl<'a> Matcher<'a> {
         &self.cfg
     }
 
+    /// The graph, spatial index and UBODT this matcher works on (for [`crate::online`]).
+    pub(crate) fn parts(&self) -> (&'a Graph, &'a SegmentIndex, &'a Ubodt) {
+        (self.g, self.index, self.ubodt)
+    }
+
     /// Network distance from node `s` to node `t` through the UBODT, or (when `fallback`) an
     /// on-the-fly bounded Dijkstra cached per source in `ws`.
     fn node_dist(&self, s: u32, t: u32, fallback: bool, ws: &mut Workspace) -> Option<f64> {
@@ -285,7 +300,13 @@ impl<'a> Matcher<'a> {
     }
 
     /// Shortest-path distance between two candidates (infinite when not connected).
-    fn sp_dist(&self, a: &Candidate, b: &Candidate, fallback: bool, ws: &mut Workspace) -> f64 {
+    pub(crate) fn sp_dist(
+        &self,
+        a: &Candidate,
+        b: &Candidate,
+        fallback: bool,
+        ws: &mut Workspace,
+    ) -> f64 {
         let g = self.g;
         if a.edge == b.edge {
             if a.offset <= b.offset {
@@ -302,14 +323,14 @@ impl<'a> Matcher<'a> {
         }
     }
 
-    fn stays(&self, a: &Candidate, b: &Candidate) -> bool {
+    pub(crate) fn stays(&self, a: &Candidate, b: &Candidate) -> bool {
         a.edge == b.edge
             && (a.offset <= b.offset || a.offset - b.offset <= self.cfg.reverse_tolerance)
     }
 
     /// Append the path from the end of `a` to `b` (excluding `a`, including `b`). Returns
     /// `false`, appending nothing, when no path is known.
-    fn connect(
+    pub(crate) fn connect(
         &self,
         a: &Candidate,
         b: &Candidate,

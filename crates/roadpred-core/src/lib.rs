@@ -27,6 +27,7 @@
 pub mod error;
 pub mod fmm;
 pub mod graph;
+pub mod online;
 pub mod spatial;
 #[cfg(test)]
 mod testutil;
