@@ -7,7 +7,7 @@ from typing import Any, final
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Network", "Ubodt", "__version__", "match_batch"]
+__all__ = ["Network", "OnlineMatcher", "OnlineSession", "Ubodt", "__version__", "match_batch"]
 
 __version__: str
 
@@ -94,3 +94,44 @@ def match_batch(
     progress: Callable[[int], object] | None = None,
     chunk: int = 4096,
 ) -> dict[str, npt.NDArray[Any]]: ...
+
+@final
+class OnlineMatcher:
+    """Online (incremental Viterbi) matching options over one network; opens sessions."""
+
+    def __new__(
+        cls,
+        network: Network,
+        ubodt: Ubodt,
+        *,
+        k: int,
+        radius: float,
+        gps_error: float,
+        reverse_tolerance: float,
+        max_speed: float,
+        fallback_delta: float,
+        lag: int,
+        keep_segments: int,
+    ) -> OnlineMatcher: ...
+    def session(self) -> OnlineSession: ...
+    @property
+    def lag(self) -> int: ...
+
+@final
+class OnlineSession:
+    """The online matching state of one vehicle."""
+
+    def push(
+        self,
+        x: npt.NDArray[np.float64],
+        y: npt.NDArray[np.float64],
+        t: npt.NDArray[np.float64] | None = None,
+    ) -> npt.NDArray[np.uint8]: ...
+    def current(self) -> tuple[npt.NDArray[np.uint32], int]: ...
+    def finish(self) -> dict[str, npt.NDArray[Any]]: ...
+    @property
+    def n_points(self) -> int: ...
+    @property
+    def forced(self) -> int: ...
+    @property
+    def window_len(self) -> int: ...

@@ -412,6 +412,10 @@ def _evaluate(
 
 # ---- end ml
 
+from roadpred.serve.cli import register as _register_serve  # noqa: E402
+
+_register_serve(app)
+
 
 def main() -> None:
     """Entry point of the ``roadpred`` script."""

@@ -15,6 +15,7 @@ use roadpred_core::spatial::SegmentIndex;
 use roadpred_core::{Error, ErrorKind};
 
 mod matching;
+mod online;
 
 /// The one conversion of core errors into Python exceptions.
 struct CoreError(Error);
@@ -202,5 +203,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<Network>()?;
     matching::register(m)?;
+    online::register(m)?;
     Ok(())
 }

@@ -28,6 +28,12 @@ pub struct Ubodt {
     inner: Arc<CoreUbodt>,
 }
 
+impl Ubodt {
+    pub(crate) fn inner(&self) -> &Arc<CoreUbodt> {
+        &self.inner
+    }
+}
+
 #[pymethods]
 impl Ubodt {
     /// Build the table for `network` with a bounded Dijkstra from every node.

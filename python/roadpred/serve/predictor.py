@@ -1,0 +1,336 @@
+"""The prediction code path shared by ``roadpred serve`` and ``roadpred predict``.
+
+GPS trace -> Fast Map Matching (Rust core, the batch matcher) -> the last ``L_in`` segments of
+the trace's last matched piece -> beam search over connected continuations (the Filter always
+on) -> the top-k continuations of ``L_out`` segments with their probabilities under the model.
+A history shorter than ``L_in`` is left-padded with its first segment.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from roadpred import _core
+from roadpred._errors import ConfigError, MatchError
+from roadpred.matching import POINT_STATUS, MatchConfig, ubodt_cached
+from roadpred.online import OnlineConfig, OnlineMatcher, _match_kwargs
+
+if TYPE_CHECKING:
+    import torch
+
+    from roadpred.network import RoadNetwork
+
+__all__ = [
+    "Continuation",
+    "Predictor",
+    "Trace",
+    "TracePrediction",
+    "predict_file",
+    "top_continuations",
+]
+
+#: A GPS trace: ``(lon, lat, t or None)``.
+Trace = tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike | None]
+
+
+@dataclass
+class Continuation:
+    """One predicted continuation: dense segment indices and its probability."""
+
+    segments: npt.NDArray[np.int64]
+    probability: float
+
+
+@dataclass
+class TracePrediction:
+    """What :meth:`Predictor.predict_traces` returns per trace."""
+
+    cpath: npt.NDArray[np.int64]  # dense indices of the last matched piece ([] if none)
+    status: list[str]  # per input point
+    continuations: list[Continuation]
+
+
+def top_continuations(
+    model: Any,
+    src: torch.Tensor,
+    *,
+    l_out: int,
+    k: int,
+    filt: Any,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Beam search of width ``k`` keeping every beam: ``(paths [B, k, l_out], logp [B, k])``,
+    best first; a beam that found no connected continuation has ``logp = -inf``."""
+    import torch
+
+    b = src.shape[0]
+    memory = model.encode(src)
+    index = torch.arange(b, device=src.device).repeat_interleave(k)
+    memory = model.select(memory, index)
+    src_w = src.index_select(0, index)
+    prefix = src.new_zeros((b * k, 0))
+    score = torch.full((b, k), float("-inf"), device=src.device)
+    score[:, 0] = 0.0
+    score = score.reshape(-1)
+    for _ in range(l_out):
+        logits = model.decode_step(memory, src_w, prefix)
+        prev = src_w[:, -1] if prefix.shape[1] == 0 else prefix[:, -1]
+        logp = torch.log_softmax(filt(logits, prev).float(), -1)
+        v = logp.shape[1]
+        total = (score.unsqueeze(1) + logp).view(b, k * v)
+        top_score, top_idx = total.topk(k, dim=-1)
+        beam = torch.div(top_idx, v, rounding_mode="floor")
+        token = top_idx % v
+        rows = (torch.arange(b, device=src.device).unsqueeze(1) * k + beam).reshape(-1)
+        prefix = torch.cat([prefix.index_select(0, rows), token.reshape(-1, 1)], dim=1)
+        score = top_score.reshape(-1)
+    return prefix.view(b, k, l_out), score.view(b, k)
+
+
+def _load_run(run_dir: Path) -> Any:
+    try:  # the run loader is moving to its own module
+        from roadpred.runs import load_run  # type: ignore[import-not-found,unused-ignore]
+    except ImportError:
+        from roadpred.train import load_run
+    return load_run(run_dir)
+
+
+class Predictor:
+    """A trained run, its network, the matchers and the decoder, ready to answer requests.
+
+    Parameters
+    ----------
+    run_dir
+        A run directory (``roadpred train``).
+    network
+        A saved network directory (``roadpred network build``) or a :class:`RoadNetwork`;
+        default: the built-in network, if it is the one the run was trained on.
+    match, online
+        Options of the batch and the online matcher.
+    """
+
+    def __init__(
+        self,
+        run_dir: str | Path,
+        *,
+        network: str | Path | RoadNetwork | None = None,
+        match: MatchConfig | None = None,
+        online: OnlineConfig | None = None,
+    ) -> None:
+        import torch
+
+        from roadpred.network import RoadNetwork, default_network, network_load
+        from roadpred.nn.filter import SuccessorFilter
+
+        self.run_dir = Path(run_dir)
+        self.run = _load_run(self.run_dir)
+        if isinstance(network, RoadNetwork):
+            net, cache = network, None
+        elif network is not None:
+            net, cache = network_load(network), Path(network)
+        else:
+            net, cache = default_network(), None
+        graph = self.run.dataset.graph
+        if net.fingerprint != graph.fingerprint:
+            raise ConfigError(
+                f"network = {network!r} is not the network the run was trained on "
+                f"(fingerprint {net.fingerprint[:12]} vs {graph.fingerprint[:12]}); "
+                "pass --network with the run's network directory"
+            )
+        self.net = net
+        self.match_config = match or MatchConfig()
+        self.match_config.validate()
+        self.ubodt = ubodt_cached(
+            net, delta_m=self.match_config.delta_m, cache_dir=cache, threads=1
+        )
+        self.online = OnlineMatcher(net, self.ubodt, config=self.match_config, online=online)
+        self.model = self.run.model
+        self.model.eval()
+        self.filt = SuccessorFilter(graph)
+        self.l_in = int(self.run.dataset.l_in)
+        self.l_out = int(self.run.dataset.l_out)
+        self.model_name = str(self.run.train_config.model)
+        self._torch = torch
+        self._lock = threading.Lock()  # models are not guaranteed to be re-entrant
+        self._midpoints = self._segment_midpoints()
+
+    # ------------------------------------------------------------------ matching
+    def to_dense(self, edge_ids: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """Dense indices of external segment ids (:class:`NetworkError` names an unknown id)."""
+        return self.net.index_of(edge_ids)
+
+    def match(
+        self,
+        traces: Sequence[Trace],
+    ) -> list[tuple[npt.NDArray[np.int64], list[str]]]:
+        """Match traces of ``(lon, lat, t or None)``; per trace the last piece's ``cpath``
+        (dense) and the status of each point. All traces in one core call."""
+        if not traces:
+            return []
+        timed = [t is not None for _, _, t in traces]
+        if any(timed) and not all(timed):
+            raise MatchError("either every trace has times or none has")
+        lon = np.concatenate([np.asarray(a, np.float64) for a, _, _ in traces])
+        lat = np.concatenate([np.asarray(b, np.float64) for _, b, _ in traces])
+        x, y = self.net.to_metric(lon, lat)
+        counts = [len(np.asarray(a)) for a, _, _ in traces]
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint64)
+        t = np.concatenate([np.asarray(c, np.float64) for _, _, c in traces]) if timed[0] else None
+        kw = _match_kwargs(self.match_config)
+        raw = _core.match_batch(
+            self.net.core,
+            self.ubodt,
+            np.ascontiguousarray(x, np.float64),
+            np.ascontiguousarray(y, np.float64),
+            offsets,
+            t,
+            threads=1,
+            **kw,
+        )
+        last_piece: dict[int, int] = {}
+        for i, trip in enumerate(raw["piece_trip"].tolist()):
+            last_piece[trip] = i
+        out = []
+        cpo = raw["piece_cpath_offsets"]
+        status = raw["status"]
+        for i in range(len(traces)):
+            st = [POINT_STATUS[s] for s in status[offsets[i] : offsets[i + 1]].tolist()]
+            p = last_piece.get(i)
+            cp = (
+                np.zeros(0, np.int64)
+                if p is None
+                else raw["cpath"][cpo[p] : cpo[p + 1]].astype(np.int64)
+            )
+            out.append((cp, st))
+        return out
+
+    # ------------------------------------------------------------------ prediction
+    def windows(self, cpaths: list[npt.NDArray[np.int64]]) -> npt.NDArray[np.int64]:
+        """The last ``L_in`` segments of each non-empty ``cpath`` (left-padded with its first)."""
+        src = np.empty((len(cpaths), self.l_in), np.int64)
+        for i, cp in enumerate(cpaths):
+            tail = cp[-self.l_in :]
+            src[i, : self.l_in - len(tail)] = tail[0]
+            src[i, self.l_in - len(tail) :] = tail
+        return src
+
+    def forecast(
+        self, src: npt.NDArray[np.int64], *, top_k: int, batch_size: int = 512
+    ) -> list[list[Continuation]]:
+        """Top-k connected continuations of each window ``src [N, L_in]`` (dense)."""
+        torch = self._torch
+        out: list[list[Continuation]] = []
+        for i in range(0, len(src), batch_size):
+            s = torch.as_tensor(src[i : i + batch_size], dtype=torch.int64)
+            with self._lock, torch.no_grad():
+                paths, logp = top_continuations(
+                    self.model, s, l_out=self.l_out, k=top_k, filt=self.filt
+                )
+            paths_np, prob = paths.numpy(), torch.exp(logp).numpy()
+            for r in range(len(s)):
+                out.append(
+                    [
+                        Continuation(paths_np[r, j].astype(np.int64), float(prob[r, j]))
+                        for j in range(top_k)
+                        if np.isfinite(logp[r, j].item()) and prob[r, j] > 0
+                    ]
+                )
+        return out
+
+    def predict_traces(
+        self,
+        traces: Sequence[Trace],
+        *,
+        top_k: int,
+    ) -> list[TracePrediction]:
+        """Match each trace and forecast from the end of its last matched piece."""
+        matched = self.match(traces)
+        have = [i for i, (cp, _) in enumerate(matched) if len(cp)]
+        conts = self.forecast(self.windows([matched[i][0] for i in have]), top_k=top_k)
+        by_trace = dict(zip(have, conts, strict=True))
+        return [TracePrediction(cp, st, by_trace.get(i, [])) for i, (cp, st) in enumerate(matched)]
+
+    # ------------------------------------------------------------------ geometry
+    def _segment_midpoints(self) -> npt.NDArray[np.float64]:
+        off = self.net.geom_offsets.astype(np.int64)
+        return 0.5 * (self.net.xy[off[:-1]] + self.net.xy[off[1:] - 1])
+
+    def segments_near(self, lon: float, lat: float, radius_m: float, limit: int) -> list[int]:
+        """Dense indices of segments whose midpoint is within ``radius_m`` (nearest first)."""
+        x, y = self.net.to_metric(np.array([lon]), np.array([lat]))
+        d2 = (self._midpoints[:, 0] - x[0]) ** 2 + (self._midpoints[:, 1] - y[0]) ** 2
+        idx = np.flatnonzero(d2 <= radius_m * radius_m)
+        idx = idx[np.argsort(d2[idx], kind="stable")][:limit]
+        return idx.tolist()
+
+    def lonlat(self, seg: int) -> list[list[float]]:
+        """The lon/lat polyline of dense segment ``seg``."""
+        return np.round(self.net.segment_lonlat(int(seg)), 7).tolist()
+
+    def edge_ids(self, dense: npt.ArrayLike) -> list[int]:
+        return self.net.edge_id[np.asarray(dense, np.int64)].tolist()
+
+
+def predict_file(pred: Predictor, trips: str | Path, out: str | Path, *, top_k: int) -> int:
+    """``roadpred predict``: every trip of ``trips`` through :meth:`Predictor.predict_traces`
+    (in chunks), written to the Parquet file ``out``: ``trip_id``, ``cpath``, ``prediction``
+    (top-1), ``topk`` (list of continuations) and ``probability`` (one per continuation), all
+    with external segment ids. Returns the number of trips."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from roadpred._io import atomic_path
+    from roadpred.matching import _T_COLS, _pick, _seconds, read_trips
+
+    if not 1 <= top_k <= 100:
+        raise ConfigError(f"top_k = {top_k} is invalid: must be in 1..100")
+    df = read_trips(trips)
+    idc = _pick(df, ("trip_id", "id", "traj_id", "tid", "trajectory_id"))
+    if idc is None or "lon" not in df or "lat" not in df:
+        raise MatchError(f"{trips}: need trip_id, lon and lat columns; got {list(df.columns)}")
+    tc = _pick(df, _T_COLS)
+    t_all = _seconds(df[tc]) if tc else None
+    groups = df.groupby(idc, sort=False).indices
+    ids: list[object] = []
+    traces: list[Trace] = []
+    for tid, rows in groups.items():
+        ids.append(tid)
+        traces.append(
+            (
+                df["lon"].to_numpy(np.float64)[rows],
+                df["lat"].to_numpy(np.float64)[rows],
+                None if t_all is None else t_all[rows],
+            )
+        )
+    res: list[TracePrediction] = []
+    for i in range(0, len(traces), 2048):
+        res += pred.predict_traces(traces[i : i + 2048], top_k=top_k)
+    ll = pa.list_(pa.int64())
+    table = pa.table(
+        {
+            "trip_id": pa.array([str(x) for x in ids]),
+            "cpath": pa.array([pred.edge_ids(r.cpath) for r in res], ll),
+            "prediction": pa.array(
+                [
+                    pred.edge_ids(r.continuations[0].segments) if r.continuations else []
+                    for r in res
+                ],
+                ll,
+            ),
+            "topk": pa.array(
+                [[pred.edge_ids(c.segments) for c in r.continuations] for r in res], pa.list_(ll)
+            ),
+            "probability": pa.array(
+                [[c.probability for c in r.continuations] for r in res], pa.list_(pa.float64())
+            ),
+        }
+    )
+    with atomic_path(Path(out)) as tmp:
+        pq.write_table(table, tmp)
+    return len(ids)
