@@ -9,7 +9,9 @@ request but ``/healthz`` must carry ``Authorization: Bearer TOKEN``.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
+import os
 import secrets
 import time
 from dataclasses import dataclass
@@ -17,6 +19,7 @@ from importlib.resources import files
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import FastAPI, HTTPException, Path, Query, Request
+from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -74,7 +77,7 @@ class ServeConfig:
         check(1 <= self.lag <= 4096, "lag", self.lag, "in 1..4096")
         loopback = self.host in {"127.0.0.1", "localhost", "::1"}
         check(
-            loopback or bool(self.token),
+            loopback or bool(self.token or os.environ.get("ROADPRED_TOKEN")),
             "host",
             self.host,
             "binding beyond loopback needs --token (or ROADPRED_TOKEN)",
@@ -271,6 +274,19 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         requests.labels(name, request.method, str(resp.status_code)).inc()
         latency.labels(name).observe(time.perf_counter() - start)
         return resp
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # The default handler echoes the input, which may be NaN (not JSON): a 500. Keep only
+        # what serialises.
+        errors = []
+        for e in jsonable_encoder(exc.errors()):
+            try:
+                json.dumps(e, allow_nan=False)
+            except (TypeError, ValueError):
+                e = {k: e[k] for k in ("type", "loc", "msg") if k in e}
+            errors.append(e)
+        return JSONResponse({"detail": errors}, 422)
 
     @app.exception_handler(RoadpredError)
     async def _bad_value(request: Request, exc: RoadpredError) -> JSONResponse:

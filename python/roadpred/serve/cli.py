@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("serve")
     @cli_options(MatchConfig, param="match")
+    @cli_options(ServeConfig)
     def serve_cmd(
         run: RunDir,
         network: NetworkDir = None,

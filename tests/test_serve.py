@@ -1,0 +1,237 @@
+"""The HTTP API on a real uvicorn server (127.0.0.1), the predict command, limits and state."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from _serving import running
+from roadpred._errors import ConfigError
+from roadpred.cli import app as cli_app
+from roadpred.serve.app import ServeConfig, create_app
+from roadpred.serve.predictor import Predictor
+from roadpred.serve.sample import SampleRun, build_sample_run
+from roadpred.serve.state import VehicleStore
+
+
+@pytest.fixture(scope="session")
+def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleRun:
+    return build_sample_run(tmp_path_factory.mktemp("serve") / "sample")
+
+
+@pytest.fixture(scope="session")
+def predictor(sample: SampleRun) -> Predictor:
+    return Predictor(sample.run_dir, network=sample.network_dir)
+
+
+@pytest.fixture(scope="module")
+def url(predictor: Predictor):  # type: ignore[no-untyped-def]
+    cfg = ServeConfig(max_points=50, max_body_bytes=200_000, max_vehicles=3, max_windows=100)
+    with running(create_app(predictor, cfg)) as u:
+        yield u
+
+
+@pytest.fixture(scope="module")
+def trip(sample: SampleRun) -> pd.DataFrame:
+    trips = pd.read_parquet(sample.trips)
+    sizes = trips.groupby("trip_id").size()
+    return trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
+
+
+def _points(trip: pd.DataFrame, timed: bool = False) -> list[dict[str, float]]:
+    t = (trip["t"] - trip["t"].iloc[0]).dt.total_seconds()
+    return [
+        {"lon": a, "lat": b, **({"t": c} if timed else {})}
+        for a, b, c in zip(trip["lon"], trip["lat"], t, strict=True)
+    ]
+
+
+def test_predict_matches_and_forecasts(url: str, trip: pd.DataFrame, predictor: Predictor) -> None:
+    r = httpx.post(f"{url}/v1/predict", json={"points": _points(trip, timed=True), "top_k": 3})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["model"] == "markov" and out["l_out"] == 4 and len(out["status"]) == 20
+    cp = predictor.to_dense(out["cpath"])
+    assert len(cp) >= 2 and all(predictor.net.v_idx[cp[:-1]] == predictor.net.u_idx[cp[1:]])
+    conts = out["continuations"]
+    assert 1 <= len(conts) <= 3
+    probs = [c["probability"] for c in conts]
+    assert probs == sorted(probs, reverse=True) and 0 < sum(probs) <= 1 + 1e-6
+    for c in conts:  # every continuation is connected to the end of the history
+        seq = predictor.to_dense([out["cpath"][-1], *c["segments"]])
+        assert all(predictor.net.v_idx[seq[:-1]] == predictor.net.u_idx[seq[1:]])
+    g = httpx.post(f"{url}/v1/predict?format=geojson", json={"points": _points(trip)}).json()
+    assert g["type"] == "FeatureCollection"
+    roles = [f["properties"]["role"] for f in g["features"]]
+    assert roles.count("history") == len(out["cpath"]) and "prediction" in roles
+
+
+def test_batch_equals_single_predictions(url: str, trip: pd.DataFrame) -> None:
+    one = httpx.post(f"{url}/v1/predict", json={"points": _points(trip), "top_k": 2}).json()
+    win = one["cpath"][-8:]
+    if len(win) < 8:
+        pytest.skip("trip too short for a full window")
+    r = httpx.post(f"{url}/v1/predict/batch", json={"windows": [win, win], "top_k": 2})
+    assert r.status_code == 200, r.text
+    preds = r.json()["predictions"]
+    assert len(preds) == 2 and preds[0] == preds[1] == one["continuations"]
+
+
+@pytest.mark.parametrize(
+    ("path", "body", "field"),
+    [
+        ("/v1/predict", {"points": [{"lon": 500.0, "lat": 1.0}]}, "lon"),
+        ("/v1/predict", {"points": [{"lon": 1.0, "lat": 1.0, "speed": 3}]}, "speed"),
+        ("/v1/predict", {"points": []}, "points"),
+        ("/v1/predict", {"points": [{"lon": 1.0, "lat": 1.0}] * 51}, "points"),
+        ("/v1/predict", {"points": [{"lon": 1, "lat": 1, "t": 0}, {"lon": 1, "lat": 1}]}, "points"),
+        ("/v1/predict", {"points": [{"lon": 1.0, "lat": 1.0}], "top_k": 11}, "top_k"),
+        ("/v1/predict/batch", {"windows": [[10, 20]]}, "windows"),
+        ("/v1/predict/batch", {"windows": [[7] * 8]}, "windows"),
+        ("/v1/vehicles/a%20b/fixes", {"fixes": [{"lon": 1.0, "lat": 1.0}]}, "vehicle_id"),
+    ],
+)
+def test_bad_input_is_422_naming_the_field(url: str, path: str, body: object, field: str) -> None:
+    r = httpx.post(url + path, json=body)
+    assert r.status_code == 422, r.text
+    assert field in r.text
+
+
+def test_limits_nan_and_unknown_routes(url: str) -> None:
+    big = b'{"points": [' + b'{"lon": 1.0, "lat": 1.0},' * 20_000 + b"]}"
+    r = httpx.post(f"{url}/v1/predict", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    r = httpx.post(
+        f"{url}/v1/predict",
+        content=b'{"points": [{"lon": NaN, "lat": 1.0}]}',
+        headers={"content-type": "application/json"},
+    )
+    assert r.status_code == 422
+    assert httpx.get(f"{url}/v1/vehicles/nobody/forecast").status_code == 404
+    assert httpx.get(f"{url}/etc/passwd").status_code == 404
+    assert httpx.get(f"{url}/static/../../pyproject.toml").status_code == 404
+
+
+def test_live_vehicle_follows_the_batch_match(url: str, trip: pd.DataFrame) -> None:
+    pts = _points(trip, timed=True)
+    for p in pts:
+        r = httpx.post(f"{url}/v1/vehicles/car-1/fixes", json={"fixes": [p]})
+        assert r.status_code == 200, r.text
+    assert r.json()["n_points"] == len(pts)
+    fc = httpx.get(f"{url}/v1/vehicles/car-1/forecast", params={"top_k": 2}).json()
+    one = httpx.post(f"{url}/v1/predict", json={"points": pts, "top_k": 2}).json()
+    # the online path (decided + tentative) is the batch path when nothing was forced
+    if fc["forced"] == 0:
+        assert fc["cpath"] == one["cpath"]
+        assert fc["continuations"] == one["continuations"]
+    assert 0 <= fc["decided"] <= len(fc["cpath"])
+    assert fc["last_fix"]["lon"] == pytest.approx(pts[-1]["lon"])
+    g = httpx.get(f"{url}/v1/vehicles/car-1/forecast", params={"format": "geojson"}).json()
+    assert any(f["properties"]["role"] == "prediction" for f in g["features"])
+
+
+def test_vehicles_are_bounded_by_the_lru(url: str, trip: pd.DataFrame) -> None:
+    p = _points(trip)[:2]
+    for v in ("lru-a", "lru-b", "lru-c", "lru-d"):  # max_vehicles = 3
+        assert httpx.post(f"{url}/v1/vehicles/{v}/fixes", json={"fixes": p}).status_code == 200
+    assert httpx.get(f"{url}/v1/vehicles/lru-a/forecast").status_code == 404
+    assert httpx.get(f"{url}/v1/vehicles/lru-d/forecast").status_code == 200
+    assert httpx.get(f"{url}/healthz").json()["live_vehicles"] == 3
+    assert httpx.delete(f"{url}/v1/vehicles/lru-d").status_code == 204
+    assert httpx.delete(f"{url}/v1/vehicles/lru-d").status_code == 404
+
+
+def test_ttl_and_sqlite_state_survive_a_restart(
+    predictor: Predictor, trip: pd.DataFrame, tmp_path: Path
+) -> None:
+    now = [1000.0]
+    db = tmp_path / "state.sqlite"
+    fixes = [(p["lon"], p["lat"], None) for p in _points(trip)]
+    s = VehicleStore(
+        predictor.online, max_vehicles=10, ttl_s=60, sqlite_path=db, clock=lambda: now[0]
+    )
+    v, status = s.add_fixes("bus", fixes)
+    before = v.trace.cpath()[0].tolist()
+    s.close()
+    s2 = VehicleStore(
+        predictor.online, max_vehicles=10, ttl_s=60, sqlite_path=db, clock=lambda: now[0]
+    )
+    v2 = s2.get("bus")
+    assert v2 is not None and v2.trace.cpath()[0].tolist() == before
+    now[0] += 61
+    assert s2.get("bus") is None  # expired, in memory and in SQLite
+    s2.close()
+    s3 = VehicleStore(
+        predictor.online, max_vehicles=10, ttl_s=60, sqlite_path=db, clock=lambda: now[0]
+    )
+    assert s3.get("bus") is None
+    s3.close()
+
+
+def test_metrics_and_health(url: str) -> None:
+    httpx.get(f"{url}/healthz")
+    text = httpx.get(f"{url}/metrics").text
+    for name in (
+        "roadpred_requests_total",
+        "roadpred_request_seconds_bucket",
+        "roadpred_live_vehicles",
+        'roadpred_model_info{l_in="8",model="markov"',
+    ):
+        assert name in text
+    assert httpx.get(f"{url}/openapi.json").json()["info"]["title"] == "roadpred"
+
+
+def test_token_is_required_off_loopback_and_checked(predictor: Predictor) -> None:
+    with pytest.raises(ConfigError, match="token"):
+        ServeConfig(host="0.0.0.0").validate()
+    with running(create_app(predictor, ServeConfig(token="s3cret"))) as u:
+        assert httpx.get(f"{u}/healthz").status_code == 200
+        assert httpx.get(f"{u}/metrics").status_code == 401
+        bad = {"Authorization": "Bearer nope"}
+        assert httpx.get(f"{u}/v1/sample-trip", headers=bad).status_code == 401
+        ok = {"Authorization": "Bearer s3cret"}
+        assert httpx.get(f"{u}/metrics", headers=ok).status_code == 200
+
+
+def test_predict_command_shares_the_service_path(
+    sample: SampleRun, predictor: Predictor, tmp_path: Path
+) -> None:
+    trips = pd.read_parquet(sample.trips)
+    first = trips["trip_id"].drop_duplicates().iloc[:5]
+    sub = trips[trips["trip_id"].isin(first)]
+    sub.to_parquet(tmp_path / "trips.parquet")
+    out = tmp_path / "pred.parquet"
+    res = CliRunner().invoke(
+        cli_app,
+        [
+            "predict",
+            str(sample.run_dir),
+            str(tmp_path / "trips.parquet"),
+            "-o",
+            str(out),
+            "--network",
+            str(sample.network_dir),
+            "--top-k",
+            "2",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    df = pd.read_parquet(out)
+    assert len(df) == 5 and set(df.columns) >= {"trip_id", "cpath", "prediction", "topk"}
+    g = sub[sub["trip_id"] == first.iloc[0]]
+    t = (g["t"] - g["t"].iloc[0]).dt.total_seconds().to_numpy()
+    (direct,) = predictor.predict_traces([(g["lon"], g["lat"], t)], top_k=2)
+    row = df[df["trip_id"] == str(first.iloc[0])].iloc[0]
+    assert list(row["prediction"]) == predictor.edge_ids(direct.continuations[0].segments)
+    assert np.allclose(list(row["probability"]), [c.probability for c in direct.continuations])
+
+
+def test_serve_command_refuses_an_open_bind_without_token(sample: SampleRun) -> None:
+    res = CliRunner().invoke(cli_app, ["serve", str(sample.run_dir), "--host", "0.0.0.0"])
+    assert res.exit_code != 0
+    assert "token" in str(res.exception) + res.output
