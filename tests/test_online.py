@@ -3,6 +3,7 @@ lattice; this checks the Python front and the binding on a real lon/lat network)
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +79,7 @@ def test_current_path_is_connected_and_bounded(fleet) -> None:  # type: ignore[n
         tr.push(np.array([lon]), np.array([lat]))
         cp, decided = tr.cpath()
         assert decided <= len(cp) <= 2 * 8 + 40
-        for a, b in zip(cp[:-1], cp[1:], strict=True):
+        for a, b in itertools.pairwise(cp):
             assert net.v_idx[a] == net.u_idx[b]
     assert tr.n_points == len(trips)
     with pytest.raises(ConfigError, match="lag"):

@@ -155,7 +155,7 @@ def test_ttl_and_sqlite_state_survive_a_restart(
     s = VehicleStore(
         predictor.online, max_vehicles=10, ttl_s=60, sqlite_path=db, clock=lambda: now[0]
     )
-    v, status = s.add_fixes("bus", fixes)
+    v, _status = s.add_fixes("bus", fixes)
     before = v.trace.cpath()[0].tolist()
     s.close()
     s2 = VehicleStore(
