@@ -9,6 +9,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import pytest
+
+from roadpred.serve.predictor import Predictor
+from roadpred.serve.sample import SampleRun, build_sample_run
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -37,3 +42,14 @@ def running(app: Any) -> Iterator[str]:
     finally:
         server.should_exit = True
         th.join(10)
+
+
+@pytest.fixture(scope="session")
+def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleRun:
+    """The sample deployment (grid network, simulated fleet, Markov chain), built once."""
+    return build_sample_run(tmp_path_factory.mktemp("serve") / "sample")
+
+
+@pytest.fixture(scope="session")
+def predictor(sample: SampleRun) -> Predictor:
+    return Predictor(sample.run_dir, network=sample.network_dir)

@@ -15,18 +15,8 @@ from roadpred._errors import ConfigError
 from roadpred.cli import app as cli_app
 from roadpred.serve.app import ServeConfig, create_app
 from roadpred.serve.predictor import Predictor
-from roadpred.serve.sample import SampleRun, build_sample_run
+from roadpred.serve.sample import SampleRun
 from roadpred.serve.state import VehicleStore
-
-
-@pytest.fixture(scope="session")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleRun:
-    return build_sample_run(tmp_path_factory.mktemp("serve") / "sample")
-
-
-@pytest.fixture(scope="session")
-def predictor(sample: SampleRun) -> Predictor:
-    return Predictor(sample.run_dir, network=sample.network_dir)
 
 
 @pytest.fixture(scope="module")

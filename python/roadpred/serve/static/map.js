@@ -18,6 +18,9 @@ async function api(path, body) {
 function fit(pts) {
   let [x0, y0, x1, y1] = [Infinity, Infinity, -Infinity, -Infinity];
   for (const [x, y] of pts) { x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y); }
+  // Room around the trip for the predicted continuation.
+  const [px, py] = [Math.max((x1 - x0) * 0.2, 0.002), Math.max((y1 - y0) * 0.2, 0.001)];
+  [x0, x1, y0, y1] = [x0 - px, x1 + px, y0 - py, y1 + py];
   const k = Math.cos(((y0 + y1) / 2) * Math.PI / 180);
   const w = Math.max((x1 - x0) * k, 1e-9), h = Math.max(y1 - y0, 1e-9);
   const s = Math.min(960 / w, 660 / h);
