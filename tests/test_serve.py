@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from _serving import running
+from _serving import predictor, running, sample  # noqa: F401
 from roadpred._errors import ConfigError
 from roadpred.cli import app as cli_app
 from roadpred.serve.app import ServeConfig, create_app

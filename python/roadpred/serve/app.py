@@ -4,6 +4,10 @@ with online matching, health, Prometheus metrics and the map page at ``/``.
 Bad input never gives a 5xx: request bodies are pydantic models (422 naming the field), bodies
 and traces have size limits (413 / 422), no request names a file, and with a token every
 request but ``/healthz`` must carry ``Authorization: Bearer TOKEN``.
+
+The endpoints are ``async``: their work is CPU-bound and short, and running it on the event
+loop in arrival order keeps the tail latency under concurrency lower than a thread pool
+contending for the GIL.
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ class ServeConfig:
     vehicle_ttl_s: float = option(3600.0, "drop a vehicle this long after its last fix (s)")
     state: str | None = option(None, "keep live vehicles across restarts: sqlite:PATH")
     lag: int = option(8, "online matching: fixes kept undecided behind the newest")
+    threads: int = option(1, "torch threads of the server process (1: best latency, shared cores)")
 
     def validate(self) -> None:
         check(0 < self.port < 65536, "port", self.port, "must be in 1..65535")
@@ -75,6 +80,7 @@ class ServeConfig:
             "must be sqlite:PATH",
         )
         check(1 <= self.lag <= 4096, "lag", self.lag, "in 1..4096")
+        check(self.threads >= 1, "threads", self.threads, ">= 1")
         loopback = self.host in {"127.0.0.1", "localhost", "::1"}
         check(
             loopback or bool(self.token or os.environ.get("ROADPRED_TOKEN")),
@@ -340,7 +346,7 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         return lon, lat, ([f.t for f in fixes] if timed[0] else None)
 
     @app.post("/v1/predict", response_model=PredictResponse)
-    def predict(
+    async def predict(
         body: PredictRequest, format: Literal["json", "geojson"] = "json"
     ) -> PredictResponse | JSONResponse:
         """Match a GPS trace and predict the next ``L_out`` segments (top-k, with probabilities)."""
@@ -360,7 +366,7 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         return out
 
     @app.post("/v1/predict/batch", response_model=BatchResponse)
-    def predict_batch(body: BatchRequest) -> BatchResponse:
+    async def predict_batch(body: BatchRequest) -> JSONResponse:
         """Top-k continuations of many segment windows (external ids, each ``L_in`` long)."""
         import numpy as np
 
@@ -377,10 +383,18 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
             src = p.to_dense(flat).reshape(len(body.windows), p.l_in)
         except RoadpredError as e:
             raise _validation_error(("body", "windows"), str(e)) from e
-        return BatchResponse(predictions=[conts(c) for c in p.forecast(src, top_k=k)])
+        # Built as plain JSON: validating 5,000 response models again costs more than decoding.
+        preds = [
+            [
+                {"segments": p.edge_ids(c.segments), "probability": round(c.probability, 6)}
+                for c in cs
+            ]
+            for cs in p.forecast(src, top_k=k)
+        ]
+        return JSONResponse({"predictions": preds})
 
     @app.post("/v1/vehicles/{vehicle_id}/fixes", response_model=FixesResponse)
-    def add_fixes(vehicle_id: VehicleId, body: FixesRequest) -> FixesResponse:
+    async def add_fixes(vehicle_id: VehicleId, body: FixesRequest) -> FixesResponse:
         """Append fixes to a live vehicle (created on its first fix); one Viterbi step each."""
         lon, lat, t = trace_of(body.fixes, ("body", "fixes"))
         fixes = list(zip(lon, lat, t or [None] * len(lon), strict=True))
@@ -396,7 +410,7 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         )
 
     @app.get("/v1/vehicles/{vehicle_id}/forecast", response_model=ForecastResponse)
-    def forecast(
+    async def forecast(
         vehicle_id: VehicleId,
         top_k: Annotated[int | None, Query(ge=1, le=100)] = None,
         format: Literal["json", "geojson"] = "json",

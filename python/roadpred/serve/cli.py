@@ -44,6 +44,9 @@ def register(app: typer.Typer) -> None:
         if config.token is None and os.environ.get("ROADPRED_TOKEN"):
             config.token = os.environ["ROADPRED_TOKEN"]
             config.validate()
+        import torch
+
+        torch.set_num_threads(config.threads)  # this process is the server: its own setting
         pred = Predictor(run, network=network, match=match, online=OnlineConfig(lag=config.lag))
         uvicorn.run(
             create_app(pred, config),

@@ -1,0 +1,167 @@
+"""Serving latency and throughput on loopback: ``roadpred serve`` in a subprocess, an httpx
+load generator (bounded request counts) in this one.
+
+Measures: p50/p99 of ``POST /v1/predict`` with a 20-point trace (match + L_out-segment top-k
+prediction) at concurrency 1 and 8; p50 of one new fix for a live vehicle; windows/s of
+``POST /v1/predict/batch``; the server's memory growth for 1,000 vehicles x 10 fixes, with the
+LRU above and below 1,000 vehicles.
+
+    .venv/bin/python benchmarks/bench_serve.py               # the sample deployment
+    .venv/bin/python benchmarks/bench_serve.py --run RUN --network NET   # a run of yours
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+class Server:
+    def __init__(self, run: Path, network: Path, *extra: str) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cmd = [sys.executable, "-m", "roadpred", "serve", str(run), "--network", str(network)]
+        cmd += ["--port", str(self.port), *extra]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        self.proc = subprocess.Popen(cmd, env=env)
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError("server did not start")
+            time.sleep(0.2)
+
+    def rss(self) -> float:
+        return _rss_mib(self.proc.pid)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(20)
+
+
+def _pct(xs: list[float]) -> dict[str, float]:
+    a = np.array(xs) * 1000
+    return {
+        "p50_ms": round(float(np.percentile(a, 50)), 2),
+        "p99_ms": round(float(np.percentile(a, 99)), 2),
+    }
+
+
+async def _load(url: str, body: dict, n: int, conc: int) -> list[float]:
+    lat: list[float] = []
+    async with httpx.AsyncClient(base_url=url, timeout=30) as c:
+
+        async def worker(k: int) -> None:
+            for _ in range(k):
+                t0 = time.perf_counter()
+                r = await c.post("/v1/predict", json=body)
+                lat.append(time.perf_counter() - t0)
+                r.raise_for_status()
+
+        for _ in range(10):  # warm-up
+            (await c.post("/v1/predict", json=body)).raise_for_status()
+        await asyncio.gather(*[worker(n // conc) for _ in range(conc)])
+    return lat
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--run", type=Path)
+    ap.add_argument("--network", type=Path)
+    ap.add_argument("--trips", type=Path, help="GPS trips to take traces from")
+    ap.add_argument("--requests", type=int, default=400)
+    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    args = ap.parse_args()
+    if args.run is None:
+        from roadpred.serve.sample import build_sample_run
+
+        s = build_sample_run(Path(tempfile.gettempdir()) / "roadpred-bench-serve")
+        args.run, args.network, args.trips = s.run_dir, s.network_dir, s.trips
+    trips = pd.read_parquet(args.trips)
+    sizes = trips.groupby("trip_id").size()
+    trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
+    body = {"points": [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]}
+    fixes = [{"lon": a, "lat": b} for a, b in zip(trips["lon"], trips["lat"], strict=True)]
+    out: dict[str, object] = {"cpu_count": os.cpu_count()}
+
+    srv = Server(args.run, args.network, "--max-vehicles", "100000")
+    try:
+        for conc in (1, 8):
+            lat = asyncio.run(_load(srv.url, body, args.requests, conc))
+            out[f"predict_c{conc}"] = {**_pct(lat), "n": len(lat)}
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            lat = []
+            for i in range(500):
+                t0 = time.perf_counter()
+                c.post("/v1/vehicles/bench/fixes", json={"fixes": [fixes[i % len(fixes)]]})
+                lat.append(time.perf_counter() - t0)
+            out["live_fix"] = {**_pct(lat), "n": len(lat)}
+            cp = c.post("/v1/predict", json=body).json()["cpath"]
+            l_in = c.post("/v1/predict", json=body).json()["l_in"]
+            win = (cp * l_in)[-l_in:]
+            wins = {"windows": [win] * 5000, "top_k": 1}
+            c.post("/v1/predict/batch", json={"windows": [win] * 100}).raise_for_status()
+            t0 = time.perf_counter()
+            for _ in range(3):
+                c.post("/v1/predict/batch", json=wins).raise_for_status()
+            out["batch_windows_per_s"] = round(3 * 5000 / (time.perf_counter() - t0))
+            out["vehicles_1000x10_no_lru"] = _fleet(c, srv, fixes)
+    finally:
+        srv.close()
+    srv = Server(args.run, args.network, "--max-vehicles", "200")
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as c:
+            out["vehicles_1000x10_lru_200"] = _fleet(c, srv, fixes)
+    finally:
+        srv.close()
+    print(json.dumps(out, indent=2))
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=2))
+
+
+def _fleet(c: httpx.Client, srv: Server, fixes: list[dict[str, float]]) -> dict[str, float]:
+    """1,000 vehicles fed 10 fixes each (round-robin, one fix per request)."""
+    before = srv.rss()
+    for k in range(10):
+        for v in range(1000):
+            c.post(
+                f"/v1/vehicles/fleet-{v}/fixes", json={"fixes": [fixes[(v * 37 + k) % len(fixes)]]}
+            )
+    live = c.get("/healthz").json()["live_vehicles"]
+    return {"rss_before_mib": round(before, 1), "rss_after_mib": round(srv.rss(), 1), "live": live}
+
+
+if __name__ == "__main__":
+    main()
