@@ -4,7 +4,8 @@ load generator (bounded request counts) in this one.
 Measures: p50/p99 of ``POST /v1/predict`` with a 20-point trace (match + L_out-segment top-k
 prediction) at concurrency 1 and 8; p50 of one new fix for a live vehicle; windows/s of
 ``POST /v1/predict/batch``; the server's memory growth for 1,000 vehicles x 10 fixes, with the
-LRU above and below 1,000 vehicles.
+LRU above and below 1,000 vehicles. The machine may be shared: the server's CPU time per
+request is reported beside the wall-clock figures, and the load average with them.
 
     .venv/bin/python benchmarks/bench_serve.py               # the sample deployment
     .venv/bin/python benchmarks/bench_serve.py --run RUN --network NET   # a run of yours
@@ -44,6 +45,12 @@ def _rss_mib(pid: int) -> float:
     return float("nan")
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (its threads included)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class Server:
     def __init__(self, run: Path, network: Path, *extra: str) -> None:
         self.port = _free_port()
@@ -62,6 +69,9 @@ class Server:
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 raise RuntimeError("server did not start")
             time.sleep(0.2)
+
+    def cpu(self) -> float:
+        return _cpu_s(self.proc.pid)
 
     def rss(self) -> float:
         return _rss_mib(self.proc.pid)
@@ -114,53 +124,75 @@ def main() -> None:
     trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
     body = {"points": [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]}
     fixes = [{"lon": a, "lat": b} for a, b in zip(trips["lon"], trips["lat"], strict=True)]
-    out: dict[str, object] = {"cpu_count": os.cpu_count()}
+    out: dict[str, object] = {"cpu_count": os.cpu_count(), "loadavg_1m": os.getloadavg()[0]}
 
     srv = Server(args.run, args.network, "--max-vehicles", "100000")
     try:
         for conc in (1, 8):
+            cpu0 = srv.cpu()
             lat = asyncio.run(_load(srv.url, body, args.requests, conc))
-            out[f"predict_c{conc}"] = {**_pct(lat), "n": len(lat)}
+            cpu_ms = (srv.cpu() - cpu0) / (len(lat) + 10) * 1000
+            out[f"predict_c{conc}"] = {
+                **_pct(lat),
+                "n": len(lat),
+                "server_cpu_ms": round(cpu_ms, 2),
+            }
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             lat = []
+            cpu0 = srv.cpu()
             for i in range(500):
                 t0 = time.perf_counter()
                 c.post("/v1/vehicles/bench/fixes", json={"fixes": [fixes[i % len(fixes)]]})
                 lat.append(time.perf_counter() - t0)
-            out["live_fix"] = {**_pct(lat), "n": len(lat)}
-            cp = c.post("/v1/predict", json=body).json()["cpath"]
-            l_in = c.post("/v1/predict", json=body).json()["l_in"]
-            win = (cp * l_in)[-l_in:]
-            wins = {"windows": [win] * 5000, "top_k": 1}
-            c.post("/v1/predict/batch", json={"windows": [win] * 100}).raise_for_status()
-            t0 = time.perf_counter()
+            cpu_ms = (srv.cpu() - cpu0) / len(lat) * 1000
+            out["live_fix"] = {**_pct(lat), "n": len(lat), "server_cpu_ms": round(cpu_ms, 2)}
+            wins = {"windows": _windows(args.run, 5000), "top_k": 1}
+            c.post("/v1/predict/batch", json={"windows": wins["windows"][:100]}).raise_for_status()
+            t0, cpu0 = time.perf_counter(), srv.cpu()
             for _ in range(3):
                 c.post("/v1/predict/batch", json=wins).raise_for_status()
             out["batch_windows_per_s"] = round(3 * 5000 / (time.perf_counter() - t0))
-            out["vehicles_1000x10_no_lru"] = _fleet(c, srv, fixes)
+            out["batch_windows_per_server_cpu_s"] = round(3 * 5000 / (srv.cpu() - cpu0))
     finally:
         srv.close()
-    srv = Server(args.run, args.network, "--max-vehicles", "200")
-    try:
-        with httpx.Client(base_url=srv.url, timeout=30) as c:
-            out["vehicles_1000x10_lru_200"] = _fleet(c, srv, fixes)
-    finally:
-        srv.close()
+    for lru in (100_000, 200):  # a fresh server per case: earlier phases leave freed heap behind
+        srv = Server(args.run, args.network, "--max-vehicles", str(lru))
+        try:
+            with httpx.Client(base_url=srv.url, timeout=30) as c:
+                out[f"fleet_max_vehicles_{lru}"] = _fleet(c, srv, fixes)
+        finally:
+            srv.close()
+    out["loadavg_1m_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))
     if args.out:
         args.out.write_text(json.dumps(out, indent=2))
 
 
-def _fleet(c: httpx.Client, srv: Server, fixes: list[dict[str, float]]) -> dict[str, float]:
-    """1,000 vehicles fed 10 fixes each (round-robin, one fix per request)."""
-    before = srv.rss()
+def _windows(run: Path, n: int) -> list[list[int]]:
+    """``n`` real input windows (external ids) of the run's dataset, cycled if fewer."""
+    from roadpred.train import load_run
+
+    r = load_run(run)
+    src = np.concatenate([r.dataset.part(p)[0] for p in ("test", "val", "train")])
+    ids = r.dataset.graph.edge_id[src[np.arange(n) % len(src)]]
+    return ids.tolist()  # type: ignore[no-any-return]
+
+
+def _fleet(c: httpx.Client, srv: Server, fixes: list[dict[str, float]]) -> dict[str, object]:
+    """Two rounds of 1,000 new vehicles fed 10 fixes each (round-robin, one fix per request):
+    the server's RSS after a warm-up vehicle, after round 1 and after round 2."""
     for k in range(10):
-        for v in range(1000):
-            c.post(
-                f"/v1/vehicles/fleet-{v}/fixes", json={"fixes": [fixes[(v * 37 + k) % len(fixes)]]}
-            )
-    live = c.get("/healthz").json()["live_vehicles"]
-    return {"rss_before_mib": round(before, 1), "rss_after_mib": round(srv.rss(), 1), "live": live}
+        c.post("/v1/vehicles/warm-up/fixes", json={"fixes": [fixes[k]]}).raise_for_status()
+    rss = [round(srv.rss(), 1)]
+    live = []
+    for rnd in range(2):
+        for k in range(10):
+            for v in range(1000):
+                f = fixes[(v * 37 + k) % len(fixes)]
+                c.post(f"/v1/vehicles/r{rnd}-{v}/fixes", json={"fixes": [f]}).raise_for_status()
+        rss.append(round(srv.rss(), 1))
+        live.append(c.get("/healthz").json()["live_vehicles"])
+    return {"rss_mib": rss, "live_vehicles": live}
 
 
 if __name__ == "__main__":

@@ -150,6 +150,15 @@ class Predictor:
             net, delta_m=self.match_config.delta_m, cache_dir=cache, threads=1
         )
         self.online = OnlineMatcher(net, self.ubodt, config=self.match_config, online=online)
+        # A lag beyond any trace: the online matcher then gives exactly the batch matcher's
+        # pieces (tested), without the batch call's thread pool, which costs milliseconds of
+        # thread hand-off on busy cores; used for requests with a few traces.
+        self._oneshot = OnlineMatcher(
+            net,
+            self.ubodt,
+            config=self.match_config,
+            online=OnlineConfig(lag=4096, keep_segments=0),
+        )
         self.model = self.run.model
         self.model.eval()
         self.filt = SuccessorFilter(graph)
@@ -170,12 +179,15 @@ class Predictor:
         traces: Sequence[Trace],
     ) -> list[tuple[npt.NDArray[np.int64], list[str]]]:
         """Match traces of ``(lon, lat, t or None)``; per trace the last piece's ``cpath``
-        (dense) and the status of each point. All traces in one core call."""
+        (dense) and the status of each point. Many traces go in one (parallel) batch call, a
+        few through the online matcher with an unbounded lag: the same pieces either way."""
         if not traces:
             return []
         timed = [t is not None for _, _, t in traces]
         if any(timed) and not all(timed):
             raise MatchError("either every trace has times or none has")
+        if len(traces) <= 4 and all(len(np.asarray(a)) <= 4096 for a, _, _ in traces):
+            return [self._match_one(*tr) for tr in traces]
         lon = np.concatenate([np.asarray(a, np.float64) for a, _, _ in traces])
         lat = np.concatenate([np.asarray(b, np.float64) for _, b, _ in traces])
         x, y = self.net.to_metric(lon, lat)
@@ -209,6 +221,16 @@ class Predictor:
             )
             out.append((cp, st))
         return out
+
+    def _match_one(
+        self, lon: npt.ArrayLike, lat: npt.ArrayLike, t: npt.ArrayLike | None
+    ) -> tuple[npt.NDArray[np.int64], list[str]]:
+        tr = self._oneshot.trace()
+        status = [POINT_STATUS[s] for s in tr.push(lon, lat, t).tolist()]
+        raw = tr.finish()
+        off = raw["piece_cpath_offsets"]
+        cp = raw["cpath"][off[-2] : off[-1]] if len(off) > 1 else raw["cpath"][:0]
+        return cp.astype(np.int64), status
 
     # ------------------------------------------------------------------ prediction
     def windows(self, cpaths: list[npt.NDArray[np.int64]]) -> npt.NDArray[np.int64]:
