@@ -7,7 +7,8 @@ prediction) at concurrency 1 and 8; p50 of one new fix for a live vehicle; windo
 LRU above and below 1,000 vehicles. The machine may be shared: the server's CPU time per
 request is reported beside the wall-clock figures, and the load average with them.
 
-    .venv/bin/python benchmarks/bench_serve.py               # the sample deployment
+    .venv/bin/python benchmarks/bench_serve.py               # the sample deployment (grid)
+    .venv/bin/python benchmarks/bench_serve.py --helsinki    # the same on the built-in network
     .venv/bin/python benchmarks/bench_serve.py --run RUN --network NET   # a run of yours
 """
 
@@ -111,13 +112,22 @@ def main() -> None:
     ap.add_argument("--run", type=Path)
     ap.add_argument("--network", type=Path)
     ap.add_argument("--trips", type=Path, help="GPS trips to take traces from")
+    ap.add_argument("--helsinki", action="store_true", help="sample on the built-in network")
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
     if args.run is None:
         from roadpred.serve.sample import build_sample_run
 
-        s = build_sample_run(Path(tempfile.gettempdir()) / "roadpred-bench-serve")
+        net = None
+        if args.helsinki:
+            from roadpred.network import default_network
+
+            net = default_network()
+        name = "roadpred-bench-serve" + ("-helsinki" if args.helsinki else "")
+        s = build_sample_run(
+            Path(tempfile.gettempdir()) / name, network=net, vehicles=20 if args.helsinki else 8
+        )
         args.run, args.network, args.trips = s.run_dir, s.network_dir, s.trips
     trips = pd.read_parquet(args.trips)
     sizes = trips.groupby("trip_id").size()

@@ -65,8 +65,15 @@ class SampleRun:
     run_dir: Path
 
 
-def build_sample_run(out: str | Path, *, seed: int = 0, vehicles: int = 8) -> SampleRun:
-    """Build (or reuse) the sample deployment under ``out``; returns its paths."""
+def build_sample_run(
+    out: str | Path,
+    *,
+    seed: int = 0,
+    vehicles: int = 8,
+    network: RoadNetwork | None = None,
+) -> SampleRun:
+    """Build (or reuse) the sample deployment under ``out``; returns its paths. ``network``
+    replaces the grid (e.g. :func:`roadpred.network.default_network`, Helsinki)."""
     import pandas as pd
 
     from roadpred.dataset import DatasetConfig, dataset_build
@@ -86,7 +93,7 @@ def build_sample_run(out: str | Path, *, seed: int = 0, vehicles: int = 8) -> Sa
     if (res.run_dir / "best.pt").exists() and res.truth.exists():
         return res
     root.mkdir(parents=True, exist_ok=True)
-    net = sample_network()
+    net = network if network is not None else sample_network()
     net.save(res.network_dir)
     sim = simulate_fleet(
         net,
