@@ -49,5 +49,6 @@ def test_fuzzed_requests_never_get_a_5xx(predictor: Predictor) -> None:
                     failures.append(f"{case.method} {case.formatted_path} -> {r.status_code}")
 
             check()
+    print(f"schemathesis: {n} requests, {len(failures)} with a 5xx")
     assert n >= 5 * EXAMPLES // 2
     assert not failures, failures[:10]
