@@ -1,5 +1,7 @@
 """The HTTP API on a real uvicorn server (127.0.0.1), the predict command, limits and state."""
 
+# ruff: noqa: F811  (the fixtures imported from _serving)
+
 from __future__ import annotations
 
 from pathlib import Path

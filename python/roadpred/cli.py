@@ -15,8 +15,17 @@ from rich.console import Console
 
 from roadpred import __version__
 from roadpred._errors import RoadpredError
+from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
+from roadpred.dataset import DatasetConfig
+from roadpred.demo import DemoConfig
+from roadpred.evaluate import EvalConfig
+from roadpred.matching import MatchConfig
+from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
+from roadpred.readers import ImportConfig
+from roadpred.simulate import SimConfig
+from roadpred.train import TrainConfig
 
 console = Console(stderr=True)
 app = typer.Typer(
@@ -124,8 +133,7 @@ def network_export_cmd(
     console.print(f"wrote {geojson}")
 
 
-# ---- demo + experiments (issue 6): roadpred.demo, roadpred.experiments; keep this block thin
-from roadpred.demo import DemoConfig  # noqa: E402
+# --------------------------------------------------------------------------- demo, experiments
 
 
 @app.command("demo")
@@ -162,12 +170,7 @@ def experiments_cmd(
     console.print(f"{res['split']} split, wall {res['wall_s']} s -> {out / 'results.md'}")
 
 
-# ---- end demo + experiments
-
-
 # --------------------------------------------------------------------------- match
-# (owned by the matching work: roadpred.matching; keep this block thin)
-from roadpred.matching import MatchConfig  # noqa: E402
 
 
 @app.command("match")
@@ -187,8 +190,9 @@ def _match(
     config: MatchConfig | None = None,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
-    from roadpred.matching import match_trips, read_trips
+    from roadpred.matching import match_trips
     from roadpred.network import network_load
+    from roadpred.trips import read_trips
 
     assert config is not None  # filled in by cli_options
     net = network_load(network_dir)
@@ -223,9 +227,6 @@ def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
     Console().print(table)
 
 
-from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
-
-
 @gps_app.command("import")
 @cli_options(ImportConfig)
 def gps_import_cmd(
@@ -234,7 +235,7 @@ def gps_import_cmd(
     config: ImportConfig,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
-    from roadpred.gps import gps_import
+    from roadpred.readers import gps_import
 
     r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
@@ -258,14 +259,13 @@ def gps_clean_cmd(
     config: CleanConfig,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
-    from roadpred.gps import gps_clean
+    from roadpred.cleaning import gps_clean
 
     report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- simulate
-from roadpred.simulate import SimConfig  # noqa: E402
 
 
 @app.command("simulate")
@@ -302,12 +302,7 @@ def simulate_cmd(
     )
 
 
-# ---- ml: datasets, training, evaluation (issue 5)
-# Thin wrappers; the configs live in dataset.py, models/config.py, train.py, evaluate.py.
-from roadpred.dataset import DatasetConfig  # noqa: E402
-from roadpred.evaluate import EvalConfig  # noqa: E402
-from roadpred.models.config import ModelConfig  # noqa: E402
-from roadpred.train import TrainConfig  # noqa: E402
+# ----------------------------------------------------------------------- dataset, train, evaluate
 
 dataset_app = typer.Typer(
     help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
@@ -365,7 +360,7 @@ def _train(
     config: TrainConfig,
     model_config: ModelConfig,
 ) -> None:
-    """Train a model (markov | lstm | transformer | statvtpred) on a dataset."""
+    """Train a model (--kind markov | lstm | transformer | statvtpred) on a dataset."""
     from roadpred.train import train
 
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
@@ -409,8 +404,6 @@ def _evaluate(
                 f"AMR {b['amr']:.2f} %  DE {b['de']:.2f} %"
             )
 
-
-# ---- end ml
 
 from roadpred.serve.cli import register as _register_serve  # noqa: E402
 

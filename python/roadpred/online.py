@@ -42,11 +42,11 @@ def _match_kwargs(cfg: MatchConfig) -> dict[str, Any]:
     """The core's keyword arguments of a :class:`MatchConfig` (metres, m/s)."""
     return {
         "k": cfg.k,
-        "radius": cfg.radius_m,
-        "gps_error": cfg.gps_error_m,
-        "reverse_tolerance": cfg.reverse_tolerance,
-        "max_speed": cfg.max_speed_kmh / 3.6,
-        "fallback_delta": cfg.fallback_delta_m,
+        "radius_m": cfg.radius_m,
+        "gps_error_m": cfg.gps_error_m,
+        "reverse_tolerance_m": cfg.reverse_tolerance_m,
+        "max_speed_mps": cfg.max_speed_kmh / 3.6,
+        "fallback_delta_m": cfg.fallback_delta_m,
     }
 
 

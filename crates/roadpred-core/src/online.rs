@@ -37,7 +37,14 @@
 //! })
 //! .unwrap();
 //! let (idx, ub) = (SegmentIndex::new(&g), Ubodt::build(&g, 100.0, "doc").unwrap());
-//! let cfg = MatchConfig { k: 2, radius: 5.0, gps_error: 2.0, ..Default::default() };
+//! let cfg = MatchConfig {
+//!     k: 2,
+//!     radius_m: 5.0,
+//!     gps_error_m: 2.0,
+//!     reverse_tolerance_m: 0.0,
+//!     max_speed_mps: 0.0,
+//!     fallback_delta_m: 0.0,
+//! };
 //! let m = Matcher::new(&g, &idx, &ub, cfg).unwrap();
 //! let mut online = OnlineMatch::new(OnlineConfig { lag: 8, keep_segments: 0 }).unwrap();
 //! for x in [2.0, 8.0, 14.0] {
@@ -188,11 +195,11 @@ impl OnlineMatch {
         }
         let cfg = m.config();
         let (g, index, _) = m.parts();
-        let cands = index.nearest(g, [x, y], cfg.k, cfg.radius);
+        let cands = index.nearest(g, [x, y], cfg.k, cfg.radius_m);
         if cands.is_empty() {
             return PointStatus::NoCandidate;
         }
-        let ln_norm = -0.5 / (cfg.gps_error * cfg.gps_error);
+        let ln_norm = -0.5 / (cfg.gps_error_m * cfg.gps_error_m);
         let states = cands
             .into_iter()
             .map(|c| {
@@ -485,7 +492,7 @@ fn step(m: &Matcher<'_>, ws: &mut Workspace, a: &Layer, b: &mut Layer) -> Option
     let (lengths, us, vs) = (g.length_m(), g.u(), g.v());
     let eu = ((b.p[0] - a.p[0]).powi(2) + (b.p[1] - a.p[1]).powi(2)).sqrt();
     let max_sp = match (a.t, b.t) {
-        (Some(ta), Some(tb)) if cfg.max_speed > 0.0 => cfg.max_speed * (tb - ta),
+        (Some(ta), Some(tb)) if cfg.max_speed_mps > 0.0 => cfg.max_speed_mps * (tb - ta),
         _ => f64::INFINITY,
     };
     let mut reachable = false;
@@ -529,7 +536,7 @@ fn step(m: &Matcher<'_>, ws: &mut Workspace, a: &Layer, b: &mut Layer) -> Option
         }
     }
     let mut connected = best.iter().any(|bb| bb.1 != NO_PREV);
-    if !connected && cfg.fallback_delta > ub.delta() {
+    if !connected && cfg.fallback_delta_m > ub.delta_m() {
         for bb in best.iter_mut() {
             *bb = (f64::NEG_INFINITY, NO_PREV, f64::NAN);
         }
@@ -594,9 +601,11 @@ mod tests {
     fn cfg() -> MatchConfig {
         MatchConfig {
             k: 4,
-            radius: 40.0,
-            gps_error: 10.0,
-            ..Default::default()
+            radius_m: 40.0,
+            gps_error_m: 10.0,
+            reverse_tolerance_m: 0.0,
+            max_speed_mps: 0.0,
+            fallback_delta_m: 0.0,
         }
     }
 
@@ -656,7 +665,7 @@ mod tests {
     fn online_equals_batch_with_a_lag_beyond_the_trace() {
         let mut breaks = 0;
         let with_fallback = MatchConfig {
-            fallback_delta: 2000.0,
+            fallback_delta_m: 2000.0,
             ..cfg()
         };
         for (delta, c) in [(250.0, cfg()), (250.0, with_fallback), (1000.0, cfg())] {
@@ -736,7 +745,7 @@ mod tests {
     fn timestamps_speed_bound_and_bad_fixes() {
         let f = fix(1000.0);
         let c = MatchConfig {
-            max_speed: 50.0,
+            max_speed_mps: 50.0,
             ..cfg()
         };
         let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();

@@ -42,19 +42,19 @@ pub struct OnlineMatcher {
 impl OnlineMatcher {
     #[new]
     #[pyo3(signature = (
-        network, ubodt, *, k, radius, gps_error, reverse_tolerance, max_speed, fallback_delta,
-        lag, keep_segments
+        network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
+        fallback_delta_m, lag, keep_segments
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         network: &Network,
         ubodt: &Ubodt,
         k: usize,
-        radius: f64,
-        gps_error: f64,
-        reverse_tolerance: f64,
-        max_speed: f64,
-        fallback_delta: f64,
+        radius_m: f64,
+        gps_error_m: f64,
+        reverse_tolerance_m: f64,
+        max_speed_mps: f64,
+        fallback_delta_m: f64,
         lag: usize,
         keep_segments: usize,
     ) -> PyResult<Self> {
@@ -64,11 +64,11 @@ impl OnlineMatcher {
             ubodt: ubodt.inner().clone(),
             cfg: MatchConfig {
                 k,
-                radius,
-                gps_error,
-                reverse_tolerance,
-                max_speed,
-                fallback_delta,
+                radius_m,
+                gps_error_m,
+                reverse_tolerance_m,
+                max_speed_mps,
+                fallback_delta_m,
             },
             online: OnlineConfig { lag, keep_segments },
         };

@@ -61,8 +61,7 @@ class ServeConfig:
     max_vehicles: int = option(10000, "live vehicles kept (least recently updated dropped)")
     vehicle_ttl_s: float = option(3600.0, "drop a vehicle this long after its last fix (s)")
     state: str | None = option(None, "keep live vehicles across restarts: sqlite:PATH")
-    lag: int = option(8, "online matching: fixes kept undecided behind the newest")
-    threads: int = option(1, "torch threads of the server process (1: best latency, shared cores)")
+    torch_threads: int = option(1, "torch threads of the server (1: best latency, shared cores)")
 
     def validate(self) -> None:
         check(0 < self.port < 65536, "port", self.port, "must be in 1..65535")
@@ -79,8 +78,7 @@ class ServeConfig:
             self.state,
             "must be sqlite:PATH",
         )
-        check(1 <= self.lag <= 4096, "lag", self.lag, "in 1..4096")
-        check(self.threads >= 1, "threads", self.threads, ">= 1")
+        check(self.torch_threads >= 1, "torch_threads", self.torch_threads, ">= 1")
         loopback = self.host in {"127.0.0.1", "localhost", "::1"}
         check(
             loopback or bool(self.token or os.environ.get("ROADPRED_TOKEN")),

@@ -10,6 +10,7 @@ import typer
 
 from roadpred.config import cli_options
 from roadpred.matching import MatchConfig
+from roadpred.online import OnlineConfig
 from roadpred.serve.app import ServeConfig
 
 __all__ = ["register"]
@@ -26,18 +27,19 @@ def register(app: typer.Typer) -> None:
 
     @app.command("serve")
     @cli_options(MatchConfig, param="match")
+    @cli_options(OnlineConfig, param="online")
     @cli_options(ServeConfig)
     def serve_cmd(
         run: RunDir,
         network: NetworkDir = None,
         *,
         config: ServeConfig,
+        online: OnlineConfig,
         match: MatchConfig,
     ) -> None:
         """Serve predictions over HTTP (FastAPI + uvicorn); the map page is at /."""
         import uvicorn
 
-        from roadpred.online import OnlineConfig
         from roadpred.serve.app import create_app
         from roadpred.serve.predictor import Predictor
 
@@ -46,8 +48,8 @@ def register(app: typer.Typer) -> None:
             config.validate()
         import torch
 
-        torch.set_num_threads(config.threads)  # this process is the server: its own setting
-        pred = Predictor(run, network=network, match=match, online=OnlineConfig(lag=config.lag))
+        torch.set_num_threads(config.torch_threads)  # this process is the server: its setting
+        pred = Predictor(run, network=network, match=match, online=online)
         uvicorn.run(
             create_app(pred, config),
             host=config.host,

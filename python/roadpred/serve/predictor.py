@@ -164,7 +164,7 @@ class Predictor:
         self.filt = SuccessorFilter(graph)
         self.l_in = int(self.run.dataset.l_in)
         self.l_out = int(self.run.dataset.l_out)
-        self.model_name = str(self.run.train_config.model)
+        self.model_name = str(self.run.model_config.kind)
         self._torch = torch
         self._lock = threading.Lock()  # models are not guaranteed to be re-entrant
         self._midpoints = self._segment_midpoints()
@@ -203,6 +203,7 @@ class Predictor:
             offsets,
             t,
             threads=1,
+            chunk=4096,
             **kw,
         )
         last_piece: dict[int, int] = {}
@@ -308,15 +309,16 @@ def predict_file(pred: Predictor, trips: str | Path, out: str | Path, *, top_k: 
     import pyarrow.parquet as pq
 
     from roadpred._io import atomic_path
-    from roadpred.matching import _T_COLS, _pick, _seconds, read_trips
+    from roadpred.matching import _T_COLS, _seconds
+    from roadpred.trips import TRIP_ID_NAMES, read_trips
 
     if not 1 <= top_k <= 100:
         raise ConfigError(f"top_k = {top_k} is invalid: must be in 1..100")
     df = read_trips(trips)
-    idc = _pick(df, ("trip_id", "id", "traj_id", "tid", "trajectory_id"))
+    idc = next((c for c in TRIP_ID_NAMES if c in df.columns), None)
     if idc is None or "lon" not in df or "lat" not in df:
         raise MatchError(f"{trips}: need trip_id, lon and lat columns; got {list(df.columns)}")
-    tc = _pick(df, _T_COLS)
+    tc = next((c for c in _T_COLS if c in df.columns), None)
     t_all = _seconds(df[tc]) if tc else None
     groups = df.groupby(idc, sort=False).indices
     ids: list[object] = []

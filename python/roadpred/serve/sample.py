@@ -131,7 +131,7 @@ def build_sample_run(
     train(
         root / "data",
         out_dir=res.run_dir,
-        config=TrainConfig(model="markov", epochs=1, progress=False, threads=1),
-        model_config=ModelConfig(),
+        config=TrainConfig(epochs=1, progress=False, threads=1),
+        model_config=ModelConfig(kind="markov"),
     )
     return res
