@@ -25,6 +25,7 @@ from roadpred.matching import MatchConfig
 from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
 from roadpred.readers import ImportConfig
+from roadpred.serve.cli import register as register_serve_commands
 from roadpred.simulate import SimConfig
 from roadpred.train import TrainConfig
 
@@ -518,6 +519,10 @@ def _input_damaged(e: BaseException) -> None:
         soft_wrap=True,
     )
     sys.exit(1)
+
+
+# roadpred serve / roadpred predict live in roadpred.serve.cli (FastAPI is imported there)
+register_serve_commands(app)
 
 
 def main() -> None:

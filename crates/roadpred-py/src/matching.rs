@@ -24,7 +24,9 @@ fn pool(threads: usize) -> PyResult<rayon::ThreadPool> {
 }
 
 /// What a `Ubodt` handle holds: a table (heap or memory-mapped file) or on-demand rows.
-enum Inner {
+/// Cloning shares the rows (an online matcher keeps one for its sessions).
+#[derive(Clone)]
+pub(crate) enum Inner {
     Table(Arc<CoreUbodt>),
     OnDemand(Arc<OnDemand>),
 }
@@ -45,6 +47,21 @@ impl Ubodt {
             inner: Inner::Table(Arc::new(ub)),
             graph,
             fingerprint,
+        }
+    }
+}
+
+impl Ubodt {
+    pub(crate) fn inner(&self) -> &Inner {
+        &self.inner
+    }
+}
+
+impl Inner {
+    pub(crate) fn routes(&self) -> Routes<'_> {
+        match self {
+            Inner::Table(u) => Routes::Table(u),
+            Inner::OnDemand(o) => Routes::OnDemand(o),
         }
     }
 }
@@ -260,10 +277,7 @@ impl Ubodt {
 
 impl Ubodt {
     fn routes(&self) -> Routes<'_> {
-        match &self.inner {
-            Inner::Table(u) => Routes::Table(u),
-            Inner::OnDemand(o) => Routes::OnDemand(o),
-        }
+        self.inner.routes()
     }
 }
 
