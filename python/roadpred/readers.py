@@ -27,6 +27,7 @@ import re
 import tarfile
 import time
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -195,6 +196,14 @@ def _parse_numbers(arr: pa.Array) -> tuple[npt.NDArray[np.float64], npt.NDArray[
         values = pd.to_numeric(ser, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
         bad = np.isnan(values) & ~is_null.to_numpy(zero_copy_only=False)
         return values, bad
+
+
+def _bad_lonlat(
+    lon: npt.NDArray[np.float64], lat: npt.NDArray[np.float64]
+) -> npt.NDArray[np.bool_]:
+    """Fixes that are not a place: NaN / inf (also empty cells), |lon| > 180 or |lat| > 90."""
+    with np.errstate(invalid="ignore"):
+        return ~(np.isfinite(lon) & np.isfinite(lat)) | (np.abs(lon) > 180) | (np.abs(lat) > 90)
 
 
 _OFFSET = re.compile(r"(?:Z|[+-]\d{2}:?\d{2})$")
@@ -550,6 +559,8 @@ class _Converter:
         self.vehicles: set[str] = set()
         self.occupied = cfg.format in ("chengdu", "deeptte") or bool(cfg.occupied_col)
         self.schema = trips_schema(occupied=self.occupied)
+        if cfg.format == "porto":  # the source's TRIP_ID, as `gps clean` keeps source_trip_id
+            self.schema = self.schema.append(pa.field("source_trip_id", pa.string()))
 
     def dense_trips(self, keys: pa.Array) -> npt.NDArray[np.int64]:
         """Dense trip ids (keys: strings) in order of first appearance across the import."""
@@ -579,6 +590,7 @@ class _Converter:
         lon: npt.NDArray[np.float64],
         lat: npt.NDArray[np.float64],
         occupied: npt.NDArray[np.int8] | None,
+        source_trip: pa.Array | None = None,
     ) -> pa.Table:
         if self.cfg.gcj02 and len(lon):
             lon, lat = gcj02_to_wgs84(lon, lat)
@@ -593,6 +605,8 @@ class _Converter:
         if self.occupied:
             occ = occupied if occupied is not None else np.zeros(len(lon), np.int8)
             cols.append(pa.array(occ, pa.int8()))
+        if source_trip is not None:
+            cols.append(source_trip)
         return pa.Table.from_arrays(cols, schema=self.schema)
 
     def convert(
@@ -626,6 +640,8 @@ class _Converter:
             return None
         lat, bad_lat = _parse_numbers(cols["lat"])
         if not flag(bad_lat, "latitude is not a number"):
+            return None
+        if not flag(_bad_lonlat(lon, lat), "lon/lat is empty, not finite or out of range"):
             return None
         occ: npt.NDArray[np.int8] | None = None
         if "occupied" in cols:
@@ -693,14 +709,22 @@ class _Converter:
             reasons.append((odd & ~bad, "POLYLINE is not a list of [lon, lat] pairs"))
             bad |= odd
         nums, bad_num = _parse_numbers(pc.list_flatten(parts))
-        bad_num |= np.isnan(nums)
+        bad_num |= ~np.isfinite(nums)
+        pairs = len(nums) // 2 * 2
+        with np.errstate(invalid="ignore"):
+            out = np.zeros(len(nums), dtype=bool)
+            out[0:pairs:2] = np.abs(nums[0:pairs:2]) > 180
+            out[1:pairs:2] = np.abs(nums[1:pairs:2]) > 90
+        bad_num |= out
         value_row = np.repeat(np.arange(n), lengths)
         if bad_num.any():
             if where is None:
                 return None
             row_bad = np.zeros(n, dtype=bool)
             row_bad[value_row[bad_num]] = True
-            reasons.append((row_bad & ~bad, "POLYLINE has a value that is not a number"))
+            reasons.append(
+                (row_bad & ~bad, "POLYLINE has a value that is not a number or out of range")
+            )
             bad |= row_bad
         self._report(reasons, where)
         pts = nums[~bad[value_row]].reshape(-1, 2)
@@ -711,13 +735,15 @@ class _Converter:
         # fix k of a trip is 15 s after fix k-1 (the Porto data's sampling)
         k = np.arange(len(point_row)) - np.repeat(np.cumsum(npts) - npts, npts)
         t_ms = t0_ms[point_row] + k * 15_000
+        take = pa.array(point_row, pa.int64())
         return self.table(
             trip_of_row[point_row],
-            vid.take(pa.array(point_row, pa.int64())),
+            vid.take(take),
             t_ms,
             pts[:, 0],
             pts[:, 1],
             None,
+            source_trip=_strings(cols["trip"]).take(take) if "trip" in cols else None,
         )
 
 
@@ -913,6 +939,8 @@ def _deeptte_tables(
             t0 = (month0 + np.timedelta64(day - 1, "D")).astype("datetime64[ms]").astype(np.int64)
             lon = np.asarray(lngs, dtype=np.float64)
             lat = np.asarray(lats, dtype=np.float64)
+            if _bad_lonlat(lon, lat).any():
+                raise ValueError("lngs/lats hold values that are not finite or out of range")
             gap = np.asarray(gaps, dtype=np.float64)
             occ = np.asarray(states, dtype=np.float64)
             if not (np.isfinite(gap).all() and np.isfinite(occ).all() and math.isfinite(minute)):
@@ -939,7 +967,10 @@ def _deeptte_tables(
 def _parquet_tables(
     path: Path, cfg: ImportConfig, conv: _Converter, problems: _Problems
 ) -> Iterator[pa.Table]:
-    pf = pq.ParquetFile(path)
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowException) as e:
+        raise GPSError(f"{path}: not a readable Parquet file ({e}); check --format") from None
     names = pf.schema_arrow.names
     want = cfg.column_roles()
     for role, name in want.items():
@@ -1041,6 +1072,12 @@ def gps_import(
             for tab in _iter_tables(path, cfg, conv, problems, report):
                 writer.write_table(tab)
                 report.points += tab.num_rows
+        except (EOFError, tarfile.TarError, zipfile.BadZipFile, zlib.error, gzip.BadGzipFile) as e:
+            raise GPSError(
+                f"{path}: truncated or corrupt compressed input "
+                f"({' '.join(str(e).split()) or type(e).__name__}) after {report.points:,} "
+                "points; check the download (gzip -t / tar -tzf) and import it again"
+            ) from None
         finally:
             writer.close()
         if report.points == 0:

@@ -1,5 +1,6 @@
 //! Fast Map Matching (Yang & Gidofalvi 2018): an HMM over candidate road positions, with
-//! network distances taken from a precomputed [`Ubodt`].
+//! network distances taken from a precomputed [`Ubodt`](crate::ubodt::Ubodt)
+//! or from on-demand rows ([`OnDemand`](crate::ubodt::OnDemand)), both as [`Routes`].
 //!
 //! For each GPS point the `k` nearest segments within `radius_m` are candidates. Emission is a
 //! Gaussian of the point-to-segment distance, `exp(-0.5 (d / gps_error_m)^2)`; transition between
@@ -23,7 +24,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
 use crate::route_cost::{CostDijkstra, CostRow};
 use crate::spatial::{Candidate, SegmentIndex};
-use crate::ubodt::{Dijkstra, Settled, Ubodt};
+use crate::ubodt::{Dijkstra, Routes, Settled};
 
 /// Matching parameters, in the network's metric units (metres) and seconds.
 #[derive(Debug, Clone, PartialEq)]
@@ -304,11 +305,21 @@ pub struct Workspace {
     cost_rows: HashMap<u32, (f64, Vec<CostRow>)>,
 }
 
+impl Workspace {
+    /// Forget the cached fallback searches when more than `max` sources are cached (a
+    /// long-lived online session would otherwise keep every one).
+    pub(crate) fn trim_fallback(&mut self, max: usize) {
+        if self.fallback.len() > max {
+            self.fallback.clear();
+        }
+    }
+}
+
 /// The matcher: a graph, its spatial index, a UBODT and a validated config.
 pub struct Matcher<'a> {
     g: &'a Graph,
     index: &'a SegmentIndex,
-    ubodt: &'a Ubodt,
+    routes: Routes<'a>,
     cfg: MatchConfig,
     road_speed_mps: Option<&'a [f64]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
@@ -353,16 +364,17 @@ impl<'a> Matcher<'a> {
     pub fn new(
         g: &'a Graph,
         index: &'a SegmentIndex,
-        ubodt: &'a Ubodt,
+        routes: impl Into<Routes<'a>>,
         cfg: MatchConfig,
     ) -> Result<Self> {
         cfg.validate()?;
-        if !ubodt.fits(g) {
+        let routes = routes.into();
+        if !routes.fits(g) {
             return Err(Error::new(
                 ErrorKind::Mismatch,
                 format!(
                     "the UBODT has {} nodes, the network {}: it belongs to another network",
-                    ubodt.n_nodes(),
+                    routes.n_nodes(),
                     g.n_nodes()
                 ),
             ));
@@ -370,7 +382,7 @@ impl<'a> Matcher<'a> {
         Ok(Self {
             g,
             index,
-            ubodt,
+            routes,
             cfg,
             road_speed_mps: None,
             cost_per_m: None,
@@ -453,7 +465,7 @@ impl<'a> Matcher<'a> {
         let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
         // A true route between two fixes is rarely longer than a few straight lines between
         // them (plus the GPS error at both ends); bounding the search there keeps it local.
-        let cap = self.ubodt.delta_m().max(self.cfg.fallback_delta_m);
+        let cap = self.routes.delta_m().max(self.cfg.fallback_delta_m);
         let bound = (DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m)).min(cap);
         let Workspace {
             states,
@@ -637,13 +649,19 @@ impl<'a> Matcher<'a> {
         &self.cfg
     }
 
+    /// The graph, spatial index and shortest-path rows (UBODT table or on-demand) this matcher
+    /// works on (for [`crate::online`]).
+    pub(crate) fn parts(&self) -> (&'a Graph, &'a SegmentIndex, Routes<'a>) {
+        (self.g, self.index, self.routes)
+    }
+
     /// Network distance from node `s` to node `t` through the UBODT, or (when `fallback`) an
     /// on-the-fly bounded Dijkstra cached per source in `ws`.
     fn node_dist(&self, s: u32, t: u32, fallback: bool, ws: &mut Workspace) -> Option<f64> {
         if s == t {
             return Some(0.0);
         }
-        if let Some(r) = self.ubodt.get(s, t) {
+        if let Some(r) = self.routes.get(self.g, s, t) {
             return Some(r.dist);
         }
         if !fallback {
@@ -672,7 +690,13 @@ impl<'a> Matcher<'a> {
     }
 
     /// Shortest-path distance between two candidates (infinite when not connected).
-    fn sp_dist(&self, a: &Candidate, b: &Candidate, fallback: bool, ws: &mut Workspace) -> f64 {
+    pub(crate) fn sp_dist(
+        &self,
+        a: &Candidate,
+        b: &Candidate,
+        fallback: bool,
+        ws: &mut Workspace,
+    ) -> f64 {
         let g = self.g;
         if a.edge == b.edge {
             if a.offset <= b.offset {
@@ -689,14 +713,13 @@ impl<'a> Matcher<'a> {
         }
     }
 
-    fn stays(&self, a: &Candidate, b: &Candidate) -> bool {
+    pub(crate) fn stays(&self, a: &Candidate, b: &Candidate) -> bool {
         a.edge == b.edge
             && (a.offset <= b.offset || a.offset - b.offset <= self.cfg.reverse_tolerance_m)
     }
 
-    /// Append the path from the end of `a` to `b` (excluding `a`, including `b`). Returns
-    /// `false`, appending nothing, when no path is known.
-    fn connect(
+    /// [`Self::connect`], or along the min-cost route when the transition was scored on one.
+    fn connect_via(
         &self,
         a: &Candidate,
         b: &Candidate,
@@ -704,12 +727,26 @@ impl<'a> Matcher<'a> {
         ws: &mut Workspace,
         out: &mut Vec<u32>,
     ) -> bool {
-        let g = self.g;
-        let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
         if via_cost {
+            let g = self.g;
+            let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
             return self.connect_min_cost(s, t, b.edge, ws, out);
         }
-        if self.ubodt.path(g, s, t, out) {
+        self.connect(a, b, ws, out)
+    }
+
+    /// Append the path from the end of `a` to `b` (excluding `a`, including `b`). Returns
+    /// `false`, appending nothing, when no path is known.
+    pub(crate) fn connect(
+        &self,
+        a: &Candidate,
+        b: &Candidate,
+        ws: &mut Workspace,
+        out: &mut Vec<u32>,
+    ) -> bool {
+        let g = self.g;
+        let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
+        if self.routes.path(g, s, t, out) {
             out.push(b.edge);
             return true;
         }
@@ -860,6 +897,8 @@ impl<'a> Matcher<'a> {
         };
         let dt = traj.t.map_or(0.0, |t| t[ib] - t[ia]);
         let fmm = self.cfg.scoring.is_fmm();
+        // The route's last segment is only needed for the U-turn penalty.
+        let want_last = self.cfg.scoring.uturn_penalty > 0.0;
         let mut cost_reachable = false;
         if let Some(w) = self
             .cost_per_m
@@ -886,16 +925,18 @@ impl<'a> Matcher<'a> {
         ws.best.resize(nb, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         ws.lane_t.clear();
         ws.lane_t
-            .extend((b0..b1).map(|b| self.ubodt.key_of(us[ws.states[b].c.edge as usize])));
+            .extend((b0..b1).map(|b| self.routes.key_of(us[ws.states[b].c.edge as usize])));
         for a in a0..a1 {
             let sa = ws.states[a];
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
             let src = vs[sa.c.edge as usize];
-            let src_key = self.ubodt.key_of(src);
+            let src_key = self.routes.key_of(src);
             let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
-            let (row_t, row_d, row_p) = self.ubodt.row(src);
+            let row = self.routes.row(self.g, src);
+            let row = row.view();
+            let (row_t, row_d) = (row.key, row.dist);
             // Prune: tp <= 1, so `b` cannot reach (or tie) its best score through `a` when even
             // tp = 1 falls short; those lookups are skipped (the result is unchanged).
             ws.lane_sel.clear();
@@ -924,7 +965,11 @@ impl<'a> Matcher<'a> {
                         match ws.lane_i[j] {
                             NO_ROW => continue,
                             i => {
-                                last_edge = row_p[i as usize];
+                                if want_last {
+                                    let t = us[cb.edge as usize];
+                                    last_edge =
+                                        row.prev_edge(self.g, i as usize, t).unwrap_or(NO_EDGE);
+                                }
                                 row_d[i as usize] as f64
                             }
                         }
@@ -964,7 +1009,7 @@ impl<'a> Matcher<'a> {
         }
         reachable |= cost_reachable;
         // Fallback pass: only when the table left the layer unreachable.
-        if !connected && self.cfg.fallback_delta_m > self.ubodt.delta_m() {
+        if !connected && self.cfg.fallback_delta_m > self.routes.delta_m() {
             let detour_bound = DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m);
             for b in b0..b1 {
                 let cb = ws.states[b].c;
@@ -1065,7 +1110,7 @@ impl<'a> Matcher<'a> {
                 Some(a) if self.stays(&a, &st.c) => {}
                 Some(a) => {
                     let mut seg = std::mem::take(&mut piece.cpath);
-                    let ok = self.connect(&a, &st.c, st.via_cost, ws, &mut seg);
+                    let ok = self.connect_via(&a, &st.c, st.via_cost, ws, &mut seg);
                     piece.cpath = seg;
                     if !ok {
                         // Only a table inconsistent with its own distances gets here; a wrong
@@ -1121,6 +1166,7 @@ impl<'a> Matcher<'a> {
 mod tests {
     use super::*;
     use crate::testutil::lattice;
+    use crate::ubodt::{OnDemand, Ubodt};
 
     struct Fix {
         g: Graph,
@@ -1424,6 +1470,50 @@ mod tests {
         }
         assert!(m.match_batch(&x, &y[1..], None, &off).is_err());
         assert!(m.match_batch(&x, &y, None, &[0, 5]).is_err());
+    }
+
+    #[test]
+    fn on_demand_gives_the_same_result_as_the_table_on_random_networks() {
+        use crate::testutil::{random_network, Rng};
+        let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+        for round in 0..12 {
+            let g = random_network(10, 9, 100.0, &mut rng);
+            let idx = SegmentIndex::new(&g);
+            let delta = 150.0 + rng.f() * 600.0;
+            let ub = Ubodt::build(&g, delta, "r").unwrap();
+            let (mut x, mut y, mut off) = (Vec::new(), Vec::new(), vec![0usize]);
+            for _ in 0..20 {
+                let (mut px, mut py) = (rng.f() * 900.0, rng.f() * 800.0);
+                for _ in 0..(rng.f() * 25.0) as usize {
+                    px += rng.f() * 160.0 - 80.0;
+                    py += rng.f() * 160.0 - 80.0;
+                    x.push(px);
+                    y.push(py);
+                }
+                off.push(x.len());
+            }
+            let c = MatchConfig {
+                k: 1 + (rng.f() * 6.0) as usize,
+                radius_m: 120.0,
+                gps_error_m: 10.0 + rng.f() * 40.0,
+                reverse_tolerance_m: 0.0,
+                max_speed_mps: 0.0,
+                fallback_delta_m: if round % 3 == 0 { delta * 2.0 } else { 0.0 },
+                scoring: Scoring::default(),
+            };
+            let od = OnDemand::new(&g, delta).unwrap();
+            let a = Matcher::new(&g, &idx, &ub, c.clone()).unwrap();
+            let b = Matcher::new(&g, &idx, &od, c).unwrap();
+            let ra = a.match_batch(&x, &y, None, &off).unwrap();
+            let rb = b.match_batch(&x, &y, None, &off).unwrap();
+            // Debug text, not `==`: `tp` starts every piece with NaN.
+            assert_eq!(format!("{ra:?}"), format!("{rb:?}"), "round {round}");
+            for r in &ra {
+                assert_connected(&g, r);
+            }
+            // Only the sources the job needed were computed.
+            assert!(od.n_sources() <= g.n_nodes());
+        }
     }
 
     #[test]
