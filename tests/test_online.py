@@ -35,7 +35,8 @@ def _batch_pieces(net, trips: pd.DataFrame, cfg: MatchConfig) -> dict[object, li
 @pytest.mark.parametrize("lag", [4096, 4])
 def test_online_path_equals_batch_path(fleet, lag: int) -> None:  # type: ignore[no-untyped-def]
     net, trips = fleet
-    cfg = MatchConfig(radius_m=100.0, gps_error_m=15.0, max_speed_kmh=150.0)
+    # The online matcher scores as FMM: compare with the batch matcher in FMM-exact mode.
+    cfg = MatchConfig(radius_m=100.0, gps_error_m=15.0, max_speed_kmh=150.0, fmm_exact=True)
     batch = _batch_pieces(net, trips, cfg)
     om = OnlineMatcher(
         net,

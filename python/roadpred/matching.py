@@ -229,6 +229,10 @@ class MatchConfig:
             ">= 0 (0 = no limit)",
         )
 
+    def scoring(self) -> dict[str, float]:
+        """The terms beyond FMM as the core takes them (all 0 when ``fmm_exact``)."""
+        return {n: 0.0 if self.fmm_exact else float(getattr(self, n)) for n in _SCORING}
+
 
 #: Bytes the matcher keeps per candidate of a trip's lattice (a Viterbi state: the candidate,
 #: its emission, score, back pointer and transition probability).
@@ -251,10 +255,6 @@ def check_lattice(
             f"{cfg.max_lattice_gb:g}; lower --k, split long trips (`roadpred gps clean`), or "
             f"raise --max-lattice-gb to {math.ceil(gb)}"
         )
-
-    def scoring(self) -> dict[str, float]:
-        """The terms beyond FMM as the core takes them (all 0 when ``fmm_exact``)."""
-        return {n: 0.0 if self.fmm_exact else float(getattr(self, n)) for n in _SCORING}
 
 
 _SCORING = (

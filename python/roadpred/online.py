@@ -46,7 +46,7 @@ def _match_kwargs(cfg: MatchConfig) -> dict[str, Any]:
         "gps_error_m": cfg.gps_error_m,
         "reverse_tolerance_m": cfg.reverse_tolerance_m,
         "max_speed_mps": cfg.max_speed_kmh / 3.6,
-        "fallback_delta_m": cfg.fallback_delta_m,
+        "fallback_delta_m": 0.0 if cfg.fmm_exact else cfg.fallback_delta_m,
     }
 
 
