@@ -47,6 +47,17 @@ def _print_json(obj: object) -> None:
     print(json.dumps(obj, indent=2, default=str))
 
 
+#: ``--dask ADDRESS`` of the data stages (roadpred.distributed): where to run, not what to do.
+DaskOption = Annotated[
+    str,
+    typer.Option(
+        "--dask",
+        help="run on a Dask cluster: local:N (N worker processes here) or tcp://HOST:8786 "
+        "(paths must be readable by the workers)",
+    ),
+]
+
+
 # --------------------------------------------------------------------------- network
 network_app = typer.Typer(help="Build, inspect and export road networks.", no_args_is_help=True)
 app.add_typer(network_app, name="network")
@@ -184,6 +195,7 @@ def _match(
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Output Parquet, one row per matched piece.")
     ] = Path("matched.parquet"),
+    dask: DaskOption = "",
     config: MatchConfig | None = None,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
@@ -191,10 +203,16 @@ def _match(
     from roadpred.network import network_load
 
     assert config is not None  # filled in by cli_options
-    net = network_load(network_dir)
-    res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
-    res.to_parquet(output)
-    s = res.summary()
+    if dask:
+        from roadpred.distributed import dask_client, match_dask
+
+        with dask_client(dask) as client:
+            s = match_dask(client, network_dir, trips, output, config)
+    else:
+        net = network_load(network_dir)
+        res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
+        res.to_parquet(output)
+        s = res.summary()
     reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
     print(
         f"points {s['points']}, matched {s['matched']}, skipped {s['skipped']}"
@@ -232,11 +250,18 @@ def gps_import_cmd(
     input: Annotated[Path, typer.Argument(help="File, folder, .tar.gz or .zip of GPS files.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
     config: ImportConfig,
+    dask: DaskOption = "",
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
     from roadpred.gps import gps_import
 
-    r = gps_import(input, output, config=config)
+    if dask:
+        from roadpred.distributed import dask_client, import_dask
+
+        with dask_client(dask) as client:
+            r = import_dask(client, input, output, config=config)
+    else:
+        r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
         ("files", r.files, "input files read"),
         ("points", r.points, "fixes written"),
@@ -256,11 +281,18 @@ def gps_clean_cmd(
     input: Annotated[Path, typer.Argument(help="Trips Parquet (from `roadpred gps import`).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
     config: CleanConfig,
+    dask: DaskOption = "",
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
     from roadpred.gps import gps_clean
 
-    report = gps_clean(input, output, config=config)
+    if dask:
+        from roadpred.distributed import clean_dask, dask_client
+
+        with dask_client(dask) as client:
+            report = clean_dask(client, input, output, config=config)
+    else:
+        report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
@@ -335,13 +367,23 @@ def _dataset_build(
         bool, typer.Option("--force", help="rebuild even when the cache is valid")
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the manifest as JSON")] = False,
+    dask: DaskOption = "",
     *,
     config: DatasetConfig,
 ) -> None:
     """Cut L_in -> L_out windows from matched cpaths, split them and store them (cached)."""
     from roadpred.dataset import dataset_build
 
-    ds = dataset_build(matched, _load_network(network), out_dir=out, config=config, force=force)
+    graph = _load_network(network)
+    if dask:
+        from roadpred.distributed import dask_client
+
+        with dask_client(dask) as client:
+            ds = dataset_build(
+                matched, graph, out_dir=out, config=config, force=force, client=client
+            )
+    else:
+        ds = dataset_build(matched, graph, out_dir=out, config=config, force=force)
     m = ds.manifest
     if as_json:
         _print_json(m)

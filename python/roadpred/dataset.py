@@ -139,7 +139,6 @@ class _Pieces:
 
 
 def _read_cpaths(path: Path) -> _Pieces:
-    import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -156,13 +155,20 @@ def _read_cpaths(path: Path) -> _Pieces:
             f"and optionally vehicle_id, as written by `roadpred match` (found {schema.names})"
         )
     cols = ["trip_id", "cpath"] + (["vehicle_id"] if "vehicle_id" in schema.names else [])
-    table = pq.read_table(path, columns=cols)
+    return _pieces_of_table(pq.read_table(path, columns=cols), where=str(path))
+
+
+def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
+    """The pieces of an Arrow table with ``trip_id``, ``cpath`` [, ``vehicle_id``]."""
+    import pandas as pd
+    import pyarrow as pa
+
     cp = table.column("cpath").combine_chunks()
     if not (pa.types.is_list(cp.type) or pa.types.is_large_list(cp.type)):
-        raise DatasetError(f"{path}: column cpath has type {cp.type}, expected a list of integers")
+        raise DatasetError(f"{where}: column cpath has type {cp.type}, expected a list of integers")
     if not pa.types.is_integer(cp.type.value_type):
         raise DatasetError(
-            f"{path}: column cpath holds {cp.type.value_type}, expected integer segment ids"
+            f"{where}: column cpath holds {cp.type.value_type}, expected integer segment ids"
         )
     if cp.null_count:
         cp = cp.fill_null(pa.scalar([], type=cp.type))
@@ -171,13 +177,13 @@ def _read_cpaths(path: Path) -> _Pieces:
     if flat.null_count:
         bad = int(np.nonzero(np.asarray(flat.is_null().to_numpy(zero_copy_only=False)))[0][0])
         row = int(np.searchsorted(offsets, bad + offsets[0], side="right") - 1)
-        raise DatasetError(f"{path}: row {row}: cpath contains a null segment id")
+        raise DatasetError(f"{where}: row {row}: cpath contains a null segment id")
     values = np.asarray(flat.to_numpy(), dtype=np.int64)
     offsets = offsets - offsets[0]
     trip_raw = table.column("trip_id").to_numpy()
     trip_codes, trip_ids = pd.factorize(trip_raw, use_na_sentinel=False)
     vehicle = None
-    if "vehicle_id" in cols:
+    if "vehicle_id" in table.column_names:
         vehicle, _ = pd.factorize(table.column("vehicle_id").to_numpy(), use_na_sentinel=False)
         vehicle = np.asarray(vehicle, dtype=np.int64)
     return _Pieces(
@@ -356,6 +362,35 @@ def load_network_graph(path: str | Path) -> SegmentGraph:
     return SegmentGraph.from_network(network_load(path))
 
 
+def _windows_of(
+    matched: Path, graph: SegmentGraph, config: DatasetConfig
+) -> tuple[
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int64] | None,
+    int,
+    dict[str, int],
+]:
+    """(windows, piece, trip, vehicle, n_trips, stats) of the matched pieces in ``matched``."""
+    pieces = _read_cpaths(matched)
+    dense = graph.index_of(pieces.values)
+    if (dense < 0).any():
+        bad = int(np.nonzero(dense < 0)[0][0])
+        row = int(np.searchsorted(pieces.offsets, bad, side="right") - 1)
+        n_bad = int((dense < 0).sum())
+        raise DatasetError(
+            f"{matched}: row {row} (trip_id {pieces.trip_ids[pieces.trip[row]]!r}): segment id "
+            f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
+            "build the dataset with the network the paths were matched on"
+        )
+    windows, piece, stats = cut_windows(
+        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+    )
+    vehicle = None if pieces.vehicle is None else pieces.vehicle[piece]
+    return windows, piece, pieces.trip[piece], vehicle, len(pieces.trip_ids), stats
+
+
 def dataset_build(
     matched: str | Path,
     network: Any,
@@ -363,6 +398,7 @@ def dataset_build(
     out_dir: str | Path,
     config: DatasetConfig | None = None,
     force: bool = False,
+    client: Any = None,
 ) -> WindowDataset:
     """Cut and split windows from the matcher's output ``matched`` and store them in ``out_dir``.
 
@@ -378,6 +414,9 @@ def dataset_build(
         Output directory; reused as a cache when its key matches (unless ``force``).
     config
         Window and split options (defaults: the paper's 8 -> 4, random 80/10/10).
+    client
+        A :class:`distributed.Client`: windows are cut on its workers
+        (:func:`roadpred.distributed.windows_dask`), with the same result.
     """
     config = config or DatasetConfig()
     config.validate()
@@ -397,36 +436,27 @@ def dataset_build(
             return dataset_load(out_dir)
 
     t0 = time.perf_counter()
-    pieces = _read_cpaths(matched)
-    dense = graph.index_of(pieces.values)
-    if (dense < 0).any():
-        bad = int(np.nonzero(dense < 0)[0][0])
-        row = int(np.searchsorted(pieces.offsets, bad, side="right") - 1)
-        n_bad = int((dense < 0).sum())
-        raise DatasetError(
-            f"{matched}: row {row} (trip_id {pieces.trip_ids[pieces.trip[row]]!r}): segment id "
-            f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
-            "build the dataset with the network the paths were matched on"
-        )
-    windows, piece, stats = cut_windows(
-        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
-    )
+    if client is None:
+        windows, piece, trip, vehicle, n_trips, stats = _windows_of(matched, graph, config)
+    else:
+        from roadpred.distributed import windows_dask
+
+        windows, piece, trip, vehicle, n_trips, stats = windows_dask(client, matched, graph, config)
     if len(windows) == 0:
         raise DatasetError(
             f"{matched}: no window of {config.l_in}+{config.l_out} connected segments "
             f"({stats['n_runs']} connected runs, all shorter); lower --l-in / --l-out"
         )
-    trip = pieces.trip[piece]
     if config.split == "random":
         groups = None
     elif config.split == "trip":
         groups = trip
     else:
-        if pieces.vehicle is None:
+        if vehicle is None:
             raise DatasetError(
                 f"{matched}: split = 'vehicle' needs a vehicle_id column; use --split trip"
             )
-        groups = pieces.vehicle[piece]
+        groups = vehicle
     split = split_windows(len(windows), groups=groups, config=config)
     overlap = overlap_share(windows, split)
     # the same leakage figure under every split kind this input allows, for the report
@@ -434,10 +464,10 @@ def dataset_build(
     for kind in SPLIT_KINDS:
         if kind == config.split:
             overlap_by_kind[kind] = overlap
-        elif kind == "random" or kind == "trip" or pieces.vehicle is not None:
+        elif kind == "random" or kind == "trip" or vehicle is not None:
             g = None if kind == "random" else trip
-            if kind == "vehicle" and pieces.vehicle is not None:
-                g = pieces.vehicle[piece]
+            if kind == "vehicle" and vehicle is not None:
+                g = vehicle
             alt = split_windows(
                 len(windows), groups=g, config=dataclasses.replace(config, split=kind)
             )
@@ -463,7 +493,7 @@ def dataset_build(
         "n_segments": graph.n_segments,
         "input": str(matched.resolve()),
         "input_sha256": input_sha,
-        "n_trips": len(pieces.trip_ids),
+        "n_trips": n_trips,
         "sizes": sizes,
         "overlap_with_train_pct": overlap,
         "overlap_with_train_pct_by_split": overlap_by_kind,

@@ -1,0 +1,132 @@
+"""The Dask paths (roadpred.distributed) give exactly the single-process outputs.
+
+One 2-worker LocalCluster (worker processes) for the module; tiny inputs split into many
+partitions so that trips, files and pieces really are spread over tasks and workers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from roadpred._errors import ConfigError, GPSError
+from roadpred.dataset import DatasetConfig, dataset_build
+from roadpred.distributed import (
+    clean_dask,
+    dask_client,
+    import_dask,
+    match_dask,
+)
+from roadpred.gps import ImportConfig, gps_clean, gps_import
+from roadpred.matching import MatchConfig, match_trips, read_trips
+from roadpred.segment_graph import SegmentGraph
+from roadpred.simulate import SimConfig, simulate
+
+
+def same(a: pa.Table, b: pa.Table) -> bool:
+    """Tables equal in schema and values, NaN equal to NaN (``tp`` of a piece's first point)."""
+
+    def arrays(x: pa.Array, y: pa.Array) -> bool:
+        if pa.types.is_list(x.type) or pa.types.is_large_list(x.type):
+            return x.offsets.equals(y.offsets) and arrays(x.flatten(), y.flatten())
+        if pa.types.is_floating(x.type):
+            return np.array_equal(x.to_numpy(), y.to_numpy(), equal_nan=True)
+        return x.equals(y)
+
+    return a.schema == b.schema and all(
+        arrays(a.column(n).combine_chunks(), b.column(n).combine_chunks()) for n in a.column_names
+    )
+
+
+@pytest.fixture(scope="module")
+def client() -> Iterator[object]:
+    with dask_client("local:2") as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory, helsinki) -> dict[str, Path]:  # type: ignore[no-untyped-def]
+    d = tmp_path_factory.mktemp("dist")
+    helsinki.save(d / "net")
+    simulate(helsinki, d / "sim", config=SimConfig(vehicles=8, hours=1.0, seed=3))
+    gps_clean(d / "sim" / "trips.parquet", d / "clean.parquet")
+    return {"dir": d, "net": d / "net", "raw": d / "sim" / "trips.parquet"}
+
+
+def test_clean_matches_single_process(client, data) -> None:  # type: ignore[no-untyped-def]
+    out = data["dir"] / "clean_dask.parquet"
+    rep = clean_dask(client, data["raw"], out, partition_rows=300)
+    single = pq.read_table(data["dir"] / "clean.parquet")
+    assert same(pq.read_table(out), single)
+    assert rep.counts["output_points"] == single.num_rows
+    assert rep.counts["output_trips"] == len(set(single.column("trip_id").to_pylist())) > 6
+
+
+def test_match_and_dataset_match_single_process(client, data) -> None:  # type: ignore[no-untyped-def]
+    from roadpred.network import network_load
+
+    cfg = MatchConfig(k=4, radius_m=100, gps_error_m=20, delta_m=1000)
+    trips = data["dir"] / "clean.parquet"
+    single = data["dir"] / "matched.parquet"
+    net = network_load(data["net"])
+    res = match_trips(net, read_trips(trips), cfg, cache_dir=data["net"])
+    res.to_parquet(single)
+    out = data["dir"] / "matched_dask.parquet"
+    summary = match_dask(client, data["net"], trips, out, cfg, partition_rows=400)
+    assert summary["partitions"] > 2
+    assert same(pq.read_table(out), pq.read_table(single))
+    for k in ("points", "matched", "skipped", "pieces", "splits", "trips", "trips_matched"):
+        assert summary[k] == res.summary()[k], k
+
+    graph = SegmentGraph.from_network(net)
+    dcfg = DatasetConfig(l_in=4, l_out=2, split="trip")
+    a = dataset_build(single, graph, out_dir=data["dir"] / "ds1", config=dcfg)
+    b = dataset_build(single, graph, out_dir=data["dir"] / "ds2", config=dcfg, client=client)
+    for name in ("windows", "split", "trip", "piece"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert len(a.windows) > 100
+    drop = ("build_seconds",)
+    assert {k: v for k, v in a.manifest.items() if k not in drop} == {
+        k: v for k, v in b.manifest.items() if k not in drop
+    }
+
+
+def test_import_folder_matches_single_process(client, data) -> None:  # type: ignore[no-untyped-def]
+    raw = read_trips(data["raw"])
+    folder = data["dir"] / "tdrive"
+    folder.mkdir()
+    local = raw["t"].dt.tz_convert("Asia/Shanghai").dt.strftime("%Y-%m-%d %H:%M:%S")
+    for k, (_, part) in enumerate(raw.groupby("vehicle_id", sort=True)):
+        lines = [
+            f"{k + 1},{ts},{lon:.5f},{lat:.5f}"
+            for ts, lon, lat in zip(local[part.index], part.lon, part.lat, strict=True)
+        ]
+        if k == 2:
+            lines.insert(3, "broken line")
+        (folder / f"{k + 1}.txt").write_text("\n".join(lines) + "\n")
+    cfg = ImportConfig(format="tdrive")
+    a = gps_import(folder, data["dir"] / "imp1.parquet", config=cfg)
+    b = import_dask(client, folder, data["dir"] / "imp2.parquet", config=cfg, files_per_task=2)
+    assert same(
+        pq.read_table(data["dir"] / "imp1.parquet"), pq.read_table(data["dir"] / "imp2.parquet")
+    )
+    assert (a.points, a.trips, a.vehicles, a.files, a.malformed) == (
+        b.points,
+        b.trips,
+        b.vehicles,
+        b.files,
+        b.malformed,
+    )
+    assert a.malformed == 1 and a.malformed_examples == b.malformed_examples
+
+
+def test_bad_address_and_archive_are_errors(client, data) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ConfigError, match="local:N"), dask_client("nowhere"):
+        pass
+    with pytest.raises(GPSError, match="folder"):
+        import_dask(client, data["raw"], data["dir"] / "x.parquet")
