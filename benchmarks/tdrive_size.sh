@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# The T-Drive-sized pipeline, single process and on a 2-worker Dask LocalCluster, each stage
+# timed by benchmarks/peak.py (wall, CPU, peak RSS of the whole process tree), then the
+# outputs of the two runs compared.
+#
+#   benchmarks/tdrive_size.sh NETWORK_DIR TDRIVE_FOLDER WORK_DIR [STAGES]
+#
+# NETWORK_DIR: `roadpred network build` of Beijing (README); TDRIVE_FOLDER: from
+# benchmarks/tdrive_size.py; STAGES: a subset of "single dask compare" (default: all three).
+# Results: WORK_DIR/stages.jsonl (one line per stage) and WORK_DIR/compare.txt.
+#
+# The single-process clean runs with --memory-rows 20000000 (one part, the reference the Dask
+# output equals); `single-clean-parts` times the default 4 M-row parts, whose trip numbering
+# differs (parts are hashed), once more.
+set -euo pipefail
+NET=${1:?network dir}
+IN=${2:?T-Drive folder}
+W=${3:?work dir}
+STAGES=${4:-single dask compare}
+R=.venv/bin/roadpred
+P=(.venv/bin/python benchmarks/peak.py --log "$W/stages.jsonl")
+MATCH=(--delta-m 3000 --fallback-delta-m 8000 --max-speed-kmh 150)
+mkdir -p "$W/single" "$W/dask"
+# the UBODT is cached in NETWORK_DIR; build it first so neither run pays for it
+.venv/bin/python -c "
+from roadpred.matching import ubodt_cached; from roadpred.network import network_load
+ubodt_cached(network_load('$NET'), delta_m=3000, cache_dir='$NET')"
+
+if [[ $STAGES == *single* ]]; then
+  S=$W/single
+  "${P[@]}" single-import -- $R gps import "$IN" -o "$S/trips.parquet"
+  "${P[@]}" single-clean -- $R gps clean "$S/trips.parquet" -o "$S/clean.parquet" \
+    --bbox tdrive --memory-rows 20000000
+  "${P[@]}" single-clean-parts -- $R gps clean "$S/trips.parquet" -o "$S/clean_parts.parquet" \
+    --bbox tdrive
+  "${P[@]}" single-match -- $R match "$NET" "$S/clean.parquet" -o "$S/matched.parquet" "${MATCH[@]}"
+  "${P[@]}" single-dataset -- $R dataset build "$S/matched.parquet" --network "$NET" \
+    -o "$S/data" --split trip
+fi
+if [[ $STAGES == *dask* ]]; then
+  D=$W/dask
+  "${P[@]}" dask-import -- $R gps import "$IN" -o "$D/trips.parquet" --dask local:2
+  "${P[@]}" dask-clean -- $R gps clean "$D/trips.parquet" -o "$D/clean.parquet" \
+    --bbox tdrive --dask local:2
+  "${P[@]}" dask-match -- $R match "$NET" "$D/clean.parquet" -o "$D/matched.parquet" \
+    "${MATCH[@]}" --dask local:2
+  "${P[@]}" dask-dataset -- $R dataset build "$D/matched.parquet" --network "$NET" \
+    -o "$D/data" --split trip --dask local:2
+fi
+if [[ $STAGES == *compare* ]]; then
+  {
+    for f in trips clean matched; do
+      echo -n "$f: "
+      .venv/bin/python benchmarks/same_parquet.py "$W/single/$f.parquet" "$W/dask/$f.parquet" || true
+    done
+    .venv/bin/python -c "
+import numpy as np
+from roadpred.dataset import dataset_load
+a, b = dataset_load('$W/single/data'), dataset_load('$W/dask/data')
+same = all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ('windows', 'split', 'trip', 'piece'))
+print('dataset:', 'same' if same else 'different', len(a.windows), 'windows', a.manifest['sizes'])"
+  } | tee "$W/compare.txt"
+fi
