@@ -7,7 +7,10 @@ vehicle-day on Beijing), so this script simulates a *pool* of vehicle-days once
 (:func:`roadpred.simulate.simulate_fleet`: routed trips, GPS noise, outliers, dropouts,
 duplicates) and lays every taxi-day out as one pool vehicle-day, drawn at random, shifted to that
 day with a random start and given fresh GPS noise. Routes repeat across taxis (the pool size
-says how often); the number of fixes, trips and their spacing are T-Drive's.
+says how often); the number of fixes per taxi and their spacing are T-Drive's: its fixes are
+177 s but only ~623 m apart on average (Yuan et al.; Beijing taxis are slow), while the simulated
+vehicles drive at free-flow speed, so the default is a fix every 60 s (~650 m) over 5.2-hour
+shifts (~207 fixes per taxi-day, 1,450 per taxi-week).
 
 Run::
 
@@ -40,8 +43,8 @@ def main() -> None:
     ap.add_argument("--taxis", type=int, default=10_357)
     ap.add_argument("--days", type=int, default=7)
     ap.add_argument("--pool", type=int, default=300, help="simulated vehicle-days to draw from")
-    ap.add_argument("--hours", type=float, default=15.0, help="shift length of a taxi-day")
-    ap.add_argument("--interval-s", type=float, default=177.0)
+    ap.add_argument("--hours", type=float, default=5.2, help="shift length of a taxi-day")
+    ap.add_argument("--interval-s", type=float, default=60.0)
     ap.add_argument("--noise-m", type=float, default=10.0, help="fresh GPS noise per copy (m)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()

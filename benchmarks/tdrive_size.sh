@@ -19,7 +19,7 @@ W=${3:?work dir}
 STAGES=${4:-single dask compare}
 R=.venv/bin/roadpred
 P=(.venv/bin/python benchmarks/peak.py --log "$W/stages.jsonl")
-MATCH=(--delta-m 3000 --fallback-delta-m 8000 --max-speed-kmh 150)
+MATCH=(--delta-m 3000 --max-speed-kmh 150)
 mkdir -p "$W/single" "$W/dask"
 # the UBODT is cached in NETWORK_DIR; build it first so neither run pays for it
 .venv/bin/python -c "
