@@ -199,8 +199,9 @@ def _match(
     config: MatchConfig | None = None,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
-    from roadpred.matching import match_trips, read_trips
+    from roadpred.matching import match_trips
     from roadpred.network import network_load
+    from roadpred.trips import read_trips
 
     assert config is not None  # filled in by cli_options
     if dask:
@@ -241,7 +242,8 @@ def _gps_table(title: str, rows: list[tuple[str, object, str]]) -> None:
     Console().print(table)
 
 
-from roadpred.gps import CleanConfig, ImportConfig  # noqa: E402
+from roadpred.cleaning import CleanConfig  # noqa: E402
+from roadpred.readers import ImportConfig  # noqa: E402
 
 
 @gps_app.command("import")
@@ -253,7 +255,7 @@ def gps_import_cmd(
     dask: DaskOption = "",
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
-    from roadpred.gps import gps_import
+    from roadpred.readers import gps_import
 
     if dask:
         from roadpred.distributed import dask_client, import_dask
@@ -284,7 +286,7 @@ def gps_clean_cmd(
     dask: DaskOption = "",
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
-    from roadpred.gps import gps_clean
+    from roadpred.cleaning import gps_clean
 
     if dask:
         from roadpred.distributed import clean_dask, dask_client
