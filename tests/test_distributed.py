@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from roadpred._errors import ConfigError, GPSError
+from roadpred.cleaning import gps_clean
 from roadpred.dataset import DatasetConfig, dataset_build
 from roadpred.distributed import (
     clean_dask,
@@ -22,10 +23,11 @@ from roadpred.distributed import (
     import_dask,
     match_dask,
 )
-from roadpred.gps import ImportConfig, gps_clean, gps_import
-from roadpred.matching import MatchConfig, match_trips, read_trips
+from roadpred.matching import MatchConfig, match_trips
+from roadpred.readers import ImportConfig, gps_import
 from roadpred.segment_graph import SegmentGraph
 from roadpred.simulate import SimConfig, simulate
+from roadpred.trips import read_trips
 
 
 def same(a: pa.Table, b: pa.Table) -> bool:

@@ -65,8 +65,12 @@ class DistContext:
         """This rank's training windows for ``epoch``, in order (``DistributedSampler``)."""
         from torch.utils.data import DistributedSampler
 
-        sampler = DistributedSampler(
-            range(n), num_replicas=self.world_size, rank=self.rank, shuffle=True, seed=seed
+        sampler: DistributedSampler[int] = DistributedSampler(
+            range(n),  # type: ignore[arg-type]  # any sized sequence does
+            num_replicas=self.world_size,
+            rank=self.rank,
+            shuffle=True,
+            seed=seed,
         )
         sampler.set_epoch(epoch)
         return np.fromiter(iter(sampler), dtype=np.int64, count=len(sampler))
@@ -99,7 +103,7 @@ class DistContext:
 
         box = [obj]
         dist.broadcast_object_list(box, src=0)
-        return box[0]  # type: ignore[no-any-return]
+        return box[0]
 
     def gather(self, obj: T) -> list[T]:
         """Every rank's ``obj``, in rank order (on every rank)."""

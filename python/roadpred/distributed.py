@@ -41,6 +41,7 @@ from distributed import WorkerPlugin
 
 from roadpred._errors import ConfigError, DatasetError, GPSError, MatchError
 from roadpred._io import atomic_path, write_json
+from roadpred.trips import report_path
 
 if TYPE_CHECKING:
     import dask.dataframe as dd
@@ -48,9 +49,10 @@ if TYPE_CHECKING:
     import pyarrow as pa
     from distributed import Client, Worker
 
+    from roadpred.cleaning import CleanConfig, CleanReport
     from roadpred.dataset import DatasetConfig
-    from roadpred.gps import CleanConfig, CleanReport, ImportConfig, ImportReport
     from roadpred.matching import MatchConfig
+    from roadpred.readers import ImportConfig, ImportReport
     from roadpred.segment_graph import SegmentGraph
 
 __all__ = [
@@ -224,12 +226,14 @@ def _match_part(
 ) -> tuple[pa.Table, dict[str, Any], tuple[Any, Any] | None]:
     from distributed import get_worker
 
-    from roadpred.matching import _ID_COLS, _pick, match_trips
+    from roadpred._tables import find_column
+    from roadpred.matching import match_trips
+    from roadpred.trips import TRIP_ID_NAMES
 
     m = get_worker().plugins[plugin]
     assert isinstance(m, MatcherPlugin)
     df = df.drop(columns="_row").reset_index(drop=True)
-    idc = _pick(df, _ID_COLS)
+    idc = find_column(df.columns, TRIP_ID_NAMES)
     res = match_trips(m.net, df, config, ubodt=m.ubodt)
     return res.to_arrow(), res.summary(), _key_range(df, idc) if idc else None
 
@@ -269,8 +273,10 @@ def match_dask(
     """
     import pyarrow.parquet as pq
 
-    from roadpred.matching import _ID_COLS, MatchConfig, ubodt_cached
+    from roadpred._tables import find_column
+    from roadpred.matching import MatchConfig, ubodt_cached
     from roadpred.network import network_load
+    from roadpred.trips import TRIP_ID_NAMES
 
     cfg = dataclasses.replace(config or MatchConfig())
     cfg.validate()
@@ -282,10 +288,9 @@ def match_dask(
     if trips.suffix.lower() not in (".parquet", ".pq") and not trips.is_dir():
         raise MatchError(f"{trips}: --dask reads trips from Parquet; convert it with `gps import`")
     names = pq.read_schema(_parquet_files(trips)[0]).names
-    lower = {n.lower(): n for n in names}
-    key = next((lower[n] for n in _ID_COLS if n in lower), None)
+    key = find_column(names, TRIP_ID_NAMES)
     if key is None:
-        raise MatchError(f"trips need a trip id column ({'/'.join(_ID_COLS)}); got {names}")
+        raise MatchError(f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {names}")
     net = network_load(network_dir)
     # build (or check) the cached UBODT once here, so the workers only read it
     ubodt_cached(net, delta_m=cfg.delta_m, cache_dir=network_dir, threads=0)
@@ -341,7 +346,8 @@ def _clean_part(
 ) -> tuple[pa.Table, dict[str, int], tuple[Any, Any] | None]:
     import pyarrow as pa
 
-    from roadpred.gps import clean_trips, trips_schema
+    from roadpred.cleaning import clean_trips
+    from roadpred.trips import trips_schema
 
     df = df.drop(columns="_row").reset_index(drop=True)
     out, report = clean_trips(df, config)
@@ -360,7 +366,7 @@ def clean_dask(
     config: CleanConfig | None = None,
     partition_rows: int = PARTITION_ROWS,
 ) -> CleanReport:
-    """:func:`roadpred.gps.gps_clean` on a Dask cluster: whole trips per partition, cleaned on
+    """:func:`roadpred.cleaning.gps_clean` on a Dask cluster: whole trips per partition, cleaned on
     the workers, written by the client in partition order with dense trip ids.
 
     The output equals ``gps_clean`` of the input in one part (``memory_rows`` above the input
@@ -370,7 +376,8 @@ def clean_dask(
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    from roadpred.gps import CleanConfig, CleanReport, read_trips
+    from roadpred.cleaning import CleanConfig, CleanReport
+    from roadpred.trips import TRIPS_COLUMNS, read_trips
 
     cfg = config or CleanConfig()
     cfg.validate()
@@ -378,9 +385,9 @@ def clean_dask(
     if not in_path.exists():
         raise FileNotFoundError(f"trips file {in_path} does not exist")
     names = pq.read_schema(_parquet_files(in_path)[0]).names
-    missing = [c for c in ("trip_id", "vehicle_id", "t", "lon", "lat") if c not in names]
-    if missing:
-        read_trips(_parquet_files(in_path)[0])  # raises the single-process error message
+    if any(c not in names for c in TRIPS_COLUMNS):
+        # the single-process error message
+        read_trips(_parquet_files(in_path)[0], require=TRIPS_COLUMNS)
     n = _npartitions(client, _n_rows(in_path), partition_rows)
     import dask
 
@@ -415,12 +422,8 @@ def clean_dask(
     report = CleanReport(counts=counts, config=dataclasses.asdict(cfg))
     d = report.to_dict()
     d["input"], d["output"], d["parts"] = str(input), str(out_path), n
-    write_json(_report(out_path), d)
+    write_json(report_path(out_path), d)
     return report
-
-
-def _report(out: Path) -> Path:
-    return out.with_name(out.name.removesuffix(".parquet") + ".report.json")
 
 
 # ------------------------------------------------------------------------------------- import
@@ -434,7 +437,7 @@ def _import_group(
     appearance (``keys[i]`` is local trip ``i``)."""
     import pyarrow as pa
 
-    from roadpred.gps import _Converter, _DelimitedReader, _open_maybe_gz, _Problems
+    from roadpred.readers import _Converter, _DelimitedReader, _open_maybe_gz, _Problems
 
     problems = _Problems(strict=config.strict, keep=config.max_listed_errors)
     conv = _Converter(config, problems)
@@ -466,7 +469,7 @@ def import_dask(
     config: ImportConfig | None = None,
     files_per_task: int = 256,
 ) -> ImportReport:
-    """:func:`roadpred.gps.gps_import` of a folder of files on a Dask cluster.
+    """:func:`roadpred.readers.gps_import` of a folder of files on a Dask cluster.
 
     Workers read consecutive groups of files (in the reader's order); the client renumbers the
     trips in order of first appearance over all groups and writes one Parquet: the rows, ids and
@@ -476,13 +479,8 @@ def import_dask(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from roadpred.gps import (
-        ImportConfig,
-        ImportReport,
-        _natural_key,
-        _wanted,
-        trips_schema,
-    )
+    from roadpred.readers import ImportConfig, ImportReport, _natural_key, _wanted
+    from roadpred.trips import trips_schema
 
     cfg = config or ImportConfig()
     cfg.validate()
@@ -535,7 +533,7 @@ def import_dask(
     report.vehicles = len(vehicles)
     report.trips = len(global_ids)
     report.seconds = round(time.perf_counter() - t0, 3)
-    write_json(_report(out), report.to_dict())
+    write_json(report_path(out), report.to_dict())
     return report
 
 
