@@ -17,6 +17,7 @@ the training set does not divide by ``W``, and each rank draws its own dropout m
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -75,14 +76,31 @@ class DistContext:
         sampler.set_epoch(epoch)
         return np.fromiter(iter(sampler), dtype=np.int64, count=len(sampler))
 
-    def wrap(self, module: nn.Module, device: torch.device) -> nn.Module:
-        """``module`` in :class:`DistributedDataParallel` (itself when there is one process)."""
+    def loss_step(
+        self,
+        model: nn.Module,
+        loss_fn: Callable[[nn.Module, torch.Tensor, torch.Tensor], tuple[torch.Tensor, int]],
+        device: torch.device,
+    ) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, int]]:
+        """``(src, tgt) -> (loss, skipped)`` of one batch: ``loss_fn(model, src, tgt)``, inside
+        :class:`DistributedDataParallel` when there are several processes (its ``forward`` must
+        see the whole loss for the gradient hooks to fire), else ``loss_fn`` itself."""
         if not self.distributed:
-            return module
+            return lambda src, tgt: loss_fn(model, src, tgt)
+        from torch import nn
         from torch.nn.parallel import DistributedDataParallel
 
+        class _Loss(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.model = model
+
+            def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> tuple[torch.Tensor, int]:
+                return loss_fn(self.model, src, tgt)
+
         ids = [device.index] if device.type == "cuda" else None
-        return DistributedDataParallel(module, device_ids=ids)
+        wrapped = DistributedDataParallel(_Loss(), device_ids=ids)
+        return lambda src, tgt: wrapped(src, tgt)
 
     def mean(self, value: float, device: torch.device) -> float:
         """The mean of ``value`` over the ranks."""
