@@ -22,12 +22,14 @@ from torch import nn
 
 from roadpred._errors import NetworkError
 from roadpred.config import check, option
+from roadpred.dataset import DatasetConfig
 from roadpred.models.base import ModelConfig, Seq2SeqModel, register_model
 from roadpred.nn.graph import (
     LocalGraphAttention,
     csr_to_tensors,
     local_graph,
 )
+from roadpred.nn.transformer import sinusoidal_positions, transformer_decoder, transformer_encoder
 from roadpred.segment_graph import predecessors_csr
 
 __all__ = ["GraphCSR", "STATVTPred", "StatvtpredConfig"]
@@ -46,23 +48,36 @@ class GraphCSR(Protocol):
     def succ(self) -> npt.NDArray[np.integer]: ...
 
 
+#: the shared defaults the architecture's defaults come from (the paper's Table I)
+_MODEL, _DATA = ModelConfig(), DatasetConfig()
+
+
 @dataclass
 class StatvtpredConfig:
-    """Architecture of STATVTPred (the training schedule lives in the training config)."""
+    """Architecture of STATVTPred (the training schedule lives in the training config).
+
+    Derived from the shared :class:`ModelConfig` by :meth:`from_model_config` (what
+    ``build_model`` does); its defaults are that mapping of the shared defaults.
+    """
 
     n_segments: int = option(0, "number of road segments in the network (the vocabulary size V)")
-    d_model: int = option(256, "segment feature dimension M (embedding and every layer)")
-    heads: int = option(8, "attention heads of the Transformer encoders and decoder")
-    gat_heads: int = option(4, "attention heads of each graph attention layer")
-    gat_layers: int = option(2, "graph attention layers in the spatial branch (paper: 2)")
-    edge_dim: int = option(16, "width of the learned edge-type embedding in graph attention")
-    temporal_layers: int = option(1, "Transformer encoder layers of the temporal branch")
-    fusion_layers: int = option(1, "Transformer encoder layers after aggregating both branches")
-    decoder_layers: int = option(2, "Transformer decoder layers")
-    d_ff: int = option(1024, "hidden width of the Transformer feed-forward sublayers")
-    dropout: float = option(0.1, "dropout probability (paper Table I: 0.1)")
-    l_in: int = option(8, "input length L_in the model is trained for (paper: 8)")
-    l_out: int = option(4, "output length L_out the model is trained for (paper: 4)")
+    d_model: int = option(_MODEL.d_model, "segment feature dimension M (embedding and every layer)")
+    heads: int = option(_MODEL.n_heads, "attention heads of the Transformer encoders and decoder")
+    gat_heads: int = option(_MODEL.gat_heads, "attention heads of each graph attention layer")
+    gat_layers: int = option(_MODEL.gat_layers, "graph attention layers in the spatial branch")
+    edge_dim: int = option(_MODEL.edge_dim, "width of the learned edge-type embedding")
+    temporal_layers: int = option(
+        max(1, _MODEL.n_layers // 2), "Transformer encoder layers of the temporal branch"
+    )
+    fusion_layers: int = option(
+        max(1, _MODEL.n_layers - _MODEL.n_layers // 2),
+        "Transformer encoder layers after aggregating both branches",
+    )
+    decoder_layers: int = option(_MODEL.n_layers, "Transformer decoder layers")
+    d_ff: int = option(_MODEL.d_ff, "hidden width of the Transformer feed-forward sublayers")
+    dropout: float = option(_MODEL.dropout, "dropout probability (paper Table I: 0.1)")
+    l_in: int = option(_DATA.l_in, "input length L_in the model is trained for")
+    l_out: int = option(_DATA.l_out, "output length L_out the model is trained for")
 
     def validate(self) -> None:
         check(self.n_segments >= 1, "n_segments", self.n_segments, "must be >= 1")
@@ -91,18 +106,15 @@ class StatvtpredConfig:
         Transformer baseline's encoder depth and decoder depth: the decoder gets ``n_layers``
         and the encoder side is split into ``n_layers // 2`` temporal and the rest fusion
         layers (at least one each), so STATVTPred and the Transformer have the same depth and
-        differ by the graph branch.  Options the shared config does not carry (``gat_heads``,
-        ``gat_layers``, ``edge_dim``) are read from it when it has them and take this class's
-        defaults otherwise.
+        differ by the graph branch.
         """
-        defaults = cls()
         return cls(
             n_segments=mc.n_segments,
             d_model=mc.d_model,
             heads=mc.n_heads,
-            gat_heads=getattr(mc, "gat_heads", defaults.gat_heads),
-            gat_layers=getattr(mc, "gat_layers", defaults.gat_layers),
-            edge_dim=getattr(mc, "edge_dim", defaults.edge_dim),
+            gat_heads=mc.gat_heads,
+            gat_layers=mc.gat_layers,
+            edge_dim=mc.edge_dim,
             temporal_layers=max(1, mc.n_layers // 2),
             fusion_layers=max(1, mc.n_layers - mc.n_layers // 2),
             decoder_layers=mc.n_layers,
@@ -111,24 +123,6 @@ class StatvtpredConfig:
             l_in=mc.l_in,
             l_out=mc.l_out,
         )
-
-
-def sinusoidal_positions(length: int, d_model: int, *, device: torch.device) -> torch.Tensor:
-    """The Transformer's fixed sinusoidal positional encoding, ``[length, d_model]``."""
-    pos = torch.arange(length, device=device, dtype=torch.float32)[:, None]
-    i = torch.arange(0, d_model, 2, device=device, dtype=torch.float32)
-    angle = pos * torch.exp(-math.log(10000.0) * i / d_model)
-    pe = torch.zeros(length, d_model, device=device)
-    pe[:, 0::2] = torch.sin(angle)
-    pe[:, 1::2] = torch.cos(angle[:, : d_model // 2])
-    return pe
-
-
-def _encoder(cfg: StatvtpredConfig, n_layers: int) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(
-        cfg.d_model, cfg.heads, cfg.d_ff, cfg.dropout, activation="relu", batch_first=True
-    )
-    return nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
 
 
 @register_model("statvtpred")
@@ -248,13 +242,11 @@ class STATVTPred(Seq2SeqModel):
             dropout=arch.dropout,
         )
         self.spatial_norm = nn.LayerNorm(m)
-        self.temporal = _encoder(arch, arch.temporal_layers)
+        stack = (m, arch.heads, arch.d_ff, arch.dropout)
+        self.temporal = transformer_encoder(*stack, arch.temporal_layers)
         self.aggregate = nn.Linear(2 * m, m)
-        self.fusion = _encoder(arch, arch.fusion_layers)
-        layer = nn.TransformerDecoderLayer(
-            m, arch.heads, arch.d_ff, arch.dropout, activation="relu", batch_first=True
-        )
-        self.decoder = nn.TransformerDecoder(layer, arch.decoder_layers)
+        self.fusion = transformer_encoder(*stack, arch.fusion_layers)
+        self.decoder = transformer_decoder(*stack, arch.decoder_layers)
         self.dropout = nn.Dropout(arch.dropout)
         self.head = nn.Linear(m, arch.n_segments)
         nn.init.normal_(self.embedding.weight, std=m**-0.5)
