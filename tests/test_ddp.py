@@ -2,8 +2,11 @@
 
 Tolerance: the two runs see the same global batches (DistributedSampler's shares of the
 single-process permutation) and, with dropout 0 and a training set that divides by 2, differ
-only in the floating-point order of the gradient average; validation AMR / DE then agree to
-within 1 point (one of the ~100 validation targets) and the training loss to 1e-3 relative.
+only in the floating-point order of the gradient average (measured: losses equal to ~1e-8
+relative, the same validation AMR / DE). The test allows the loss 1e-4 relative and the
+validation AMR / DE one validation window's share, for platforms whose rounding differs
+more; it is not exact because gloo's all-reduce adds the two ranks' mean gradients, which
+rounds differently from one mean over the whole batch.
 """
 
 from __future__ import annotations
@@ -21,15 +24,15 @@ from roadpred.models.config import ModelConfig
 from roadpred.train import TrainConfig, train
 from synth import grid_network, random_walks, write_matched
 
-TINY = dict(d_model=16, n_heads=2, n_layers=1, d_ff=32, dropout=0.0)
-OPTS = dict(epochs=3, batch_size=16, lr=3e-3, seed=0, patience=0, threads=1)
+TINY = dict(kind="transformer", d_model=16, n_heads=2, n_layers=1, d_ff=32, dropout=0.0)
+OPTS = dict(epochs=3, batch_size=16, lr=1e-2, seed=0, patience=0, threads=1)
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("ddp")
     net = grid_network(6, 6)
-    m = write_matched(random_walks(net, n_trips=16, length=14, seed=1), d / "m.parquet")
+    m = write_matched(random_walks(net, n_trips=30, length=16, seed=1), d / "m.parquet")
     dataset_build(m, net, out_dir=d / "data", config=DatasetConfig(l_in=5, l_out=3, seed=1))
     return d / "data"
 
@@ -42,21 +45,20 @@ def _torchrun(*args: str, nproc: int = 2) -> subprocess.CompletedProcess[str]:
 
 
 def _cli_opts(**kw: object) -> list[str]:
-    out = ["--model", "transformer", "--device", "cpu", "--no-progress"]
+    out = ["--device", "cpu"]
     for k, v in {**OPTS, **TINY, **kw}.items():
         out += [f"--{k.replace('_', '-')}", str(v)]
     return out
 
 
 def test_two_processes_match_one(data: Path, tmp_path: Path) -> None:
-    n_train = dataset_load(data).sizes()["train"]
-    cap = n_train - n_train % 2  # divisible by 2: no padded windows
+    sizes = dataset_load(data).sizes()
+    cap = sizes["train"] - sizes["train"] % 2  # divisible by 2: no padded windows
+    tol = 100.0 / sizes["val"]  # one validation window
     one = train(
         data,
         out_dir=tmp_path / "one",
-        config=TrainConfig(
-            model="transformer", device="cpu", progress=False, max_train_windows=cap, **OPTS
-        ),  # type: ignore[arg-type]
+        config=TrainConfig(device="cpu", max_train_windows=cap, **OPTS),  # type: ignore[arg-type]
         model_config=ModelConfig(**TINY),  # type: ignore[arg-type]
     )
     r = _torchrun(
@@ -67,9 +69,10 @@ def test_two_processes_match_one(data: Path, tmp_path: Path) -> None:
     two = json.loads((tmp_path / "two" / "log.json").read_text())
     assert len(two) == len(one.history) == OPTS["epochs"]
     for a, b in zip(one.history, two, strict=True):
-        assert abs(a["val_amr"] - b["val_amr"]) <= 1.0
-        assert abs(a["val_de"] - b["val_de"]) <= 1.0
-        assert b["loss"] == pytest.approx(a["loss"], rel=1e-3)
+        assert abs(a["val_amr"] - b["val_amr"]) <= tol
+        assert abs(a["val_de"] - b["val_de"]) <= tol
+        assert b["loss"] == pytest.approx(a["loss"], rel=1e-4)
+    assert one.history[-1]["val_amr"] > 5.0  # above chance: something worth comparing
     # rank 0 alone wrote the run: one log line per epoch, one checkpoint pair
     assert r.stdout.count("epoch 1:") == 1
     assert {p.name for p in (tmp_path / "two").iterdir()} >= {"last.pt", "best.pt", "log.json"}

@@ -6,6 +6,7 @@ Every command prints a clear one-line error and exits non-zero on bad input.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -406,6 +407,8 @@ def _train(
     from roadpred.train import train
 
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
+    if os.environ.get("RANK", "0") != "0":  # a torchrun job: rank 0 reports
+        return
     console.print(
         f"best val AMR {res.best_val_amr:.2f} % at epoch {res.best_epoch} "
         f"({len(res.history)} epochs{', stopped early' if res.stopped_early else ''}) -> {out}"

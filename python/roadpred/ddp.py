@@ -79,7 +79,7 @@ class DistContext:
     def loss_step(
         self,
         model: nn.Module,
-        loss_fn: Callable[[nn.Module, torch.Tensor, torch.Tensor], tuple[torch.Tensor, int]],
+        loss_fn: Callable[[Any, torch.Tensor, torch.Tensor], tuple[torch.Tensor, int]],
         device: torch.device,
     ) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, int]]:
         """``(src, tgt) -> (loss, skipped)`` of one batch: ``loss_fn(model, src, tgt)``, inside

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from roadpred import ddp
 from roadpred._errors import ConfigError, DatasetError
 from roadpred._io import atomic_path, read_versioned, write_json
 from roadpred.config import check, option
@@ -323,17 +324,21 @@ def _gradient_epoch(
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     filt: SuccessorFilter,
     device: torch.device,
+    dist: ddp.DistContext,
+    step: Callable[[Any, Any], tuple[torch.Tensor, int]],
 ) -> tuple[float, int]:
-    """One epoch of AdamW over a ``(seed, epoch)``-seeded shuffle: ``(mean loss, skipped)``."""
+    """One epoch of AdamW over a ``(seed, epoch)``-seeded shuffle: ``(mean loss, skipped)``.
+
+    Under torchrun each rank takes its ``DistributedSampler`` share of the shuffle and of every
+    batch (``step`` then averages the gradients); with one process the share is all of it."""
     import torch
     from torch import nn
     from tqdm.auto import tqdm
 
     model.train()
-    n_train = len(src_all)
-    steps = math.ceil(n_train / config.batch_size)
-    gen = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
-    perm = torch.randperm(n_train, generator=gen).numpy()
+    batch = dist.local_batch(config.batch_size)
+    perm = dist.epoch_indices(len(src_all), seed=config.seed * 1_000_003, epoch=epoch)
+    steps = math.ceil(len(perm) / batch)
     params = [p for p in model.parameters() if p.requires_grad]
     total_loss, n_batches, n_skipped = 0.0, 0, 0
     bar = tqdm(
@@ -343,10 +348,10 @@ def _gradient_epoch(
         leave=False,
     )
     for b in bar:
-        idx = perm[b * config.batch_size : (b + 1) * config.batch_size]
+        idx = perm[b * batch : (b + 1) * batch]
         src = torch.as_tensor(src_all[idx], device=device)
         tgt = torch.as_tensor(tgt_all[idx], device=device)
-        loss, skipped = model.training_loss(src, tgt, loss=config.loss, filt=filt)
+        loss, skipped = step(src, tgt)
         n_skipped += skipped
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -358,7 +363,7 @@ def _gradient_epoch(
         n_batches += 1
         if n_batches % 20 == 0:
             bar.set_postfix(loss=f"{total_loss / n_batches:.4f}")
-    return total_loss / max(n_batches, 1), n_skipped
+    return dist.mean(total_loss / max(n_batches, 1), device), n_skipped
 
 
 def _tensorboard(config: TrainConfig, run_dir: Path) -> Any:
@@ -383,6 +388,9 @@ class _Run:
     scheduler: torch.optim.lr_scheduler.LRScheduler | None
     device: torch.device
     prog: _Progress
+    dist: ddp.DistContext = field(default_factory=ddp.DistContext)
+    # every rank's RNG state at the last record(), so a resumed torchrun job continues exactly
+    rng_ranks: list[dict[str, Any]] | None = None
 
     def checkpoint(self, epoch: int) -> dict[str, Any]:
         import torch
@@ -396,6 +404,7 @@ class _Run:
             "optimizer": self.optimizer.state_dict() if self.optimizer is not None else None,
             "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
             "rng": _rng_state(self.device),
+            "rng_ranks": self.rng_ranks,
             "history": p.history,
             "best_val_amr": p.best_val_amr,
             "best_epoch": p.best_epoch,
@@ -414,7 +423,11 @@ class _Run:
         if self.optimizer is not None and self.scheduler is not None:
             self.optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])
-        _set_rng_state(state["rng"], self.device)
+        ranks = state.get("rng_ranks")  # every rank's, when the run was a torchrun job
+        if ranks is not None and len(ranks) == self.dist.world_size:
+            _set_rng_state(ranks[self.dist.rank], self.device)
+        else:
+            _set_rng_state(state["rng"], self.device)
         self.prog = _Progress(
             history=list(state["history"]),
             next_epoch=int(state["epoch"]) + 1,
@@ -426,20 +439,27 @@ class _Run:
         )
 
     def record(self, epoch: int, row: dict[str, Any], *, config: TrainConfig, last: int) -> None:
-        """Log the epoch, update early stopping, write ``best.pt`` / ``last.pt`` and the logs."""
-        p, run_dir = self.prog, self.run_dir
+        """Log the epoch, update early stopping, write ``best.pt`` / ``last.pt`` and the logs.
+
+        Every rank keeps the same progress (for early stopping); rank 0 alone writes."""
+        p, run_dir, main = self.prog, self.run_dir, self.dist.main
+        if self.dist.distributed:
+            self.rng_ranks = self.dist.gather(_rng_state(self.device))
         p.history.append(row)
         val_amr = row["val_amr"]
         if (not math.isnan(val_amr) and val_amr > p.best_val_amr) or p.best_epoch < 0:
             p.best_val_amr = val_amr if not math.isnan(val_amr) else p.best_val_amr
             p.best_epoch, p.bad_epochs = epoch + 1, 0
-            _save_checkpoint(run_dir / "best.pt", {**self.checkpoint(epoch), "optimizer": None})
+            if main:
+                best = {**self.checkpoint(epoch), "optimizer": None}
+                _save_checkpoint(run_dir / "best.pt", best)
         else:
             p.bad_epochs += 1
         p.stopped = bool(config.patience) and p.bad_epochs >= config.patience
         p.finished = p.stopped or epoch + 1 == last
-        _save_checkpoint(run_dir / "last.pt", self.checkpoint(epoch))
-        _write_logs(run_dir, p.history)
+        if main:
+            _save_checkpoint(run_dir / "last.pt", self.checkpoint(epoch))
+            _write_logs(run_dir, p.history)
 
 
 def _epoch(
@@ -450,10 +470,11 @@ def _epoch(
     *,
     config: TrainConfig,
     filt: SuccessorFilter,
+    step: Callable[[Any, Any], tuple[torch.Tensor, int]] | None = None,
 ) -> dict[str, Any]:
-    """Train (or fit) one epoch, validate, and return its log row."""
+    """Train (or fit) one epoch, validate (rank 0, sent to the others), return its log row."""
     t0 = time.perf_counter()
-    if run.optimizer is not None and run.scheduler is not None:
+    if run.optimizer is not None and run.scheduler is not None and step is not None:
         mean_loss, n_skipped = _gradient_epoch(
             run.model,
             src_all,
@@ -464,13 +485,20 @@ def _epoch(
             scheduler=run.scheduler,
             filt=filt,
             device=run.device,
+            dist=run.dist,
+            step=step,
         )
     else:
         run.model.fit(src_all, tgt_all)
         mean_loss, n_skipped = float("nan"), 0
     train_seconds = time.perf_counter() - t0
     dec_filter = filt if config.filter else None
-    val_amr, val_de = _validate_split(run.model, run.data, config, dec_filter, run.device)
+    val = (
+        _validate_split(run.model, run.data, config, dec_filter, run.device)
+        if run.dist.main
+        else (float("nan"), float("nan"))
+    )
+    val_amr, val_de = run.dist.from_main(val)
     seconds = time.perf_counter() - t0
     return {
         "epoch": epoch + 1,
@@ -508,7 +536,11 @@ def train(
     resume
         Continue the run in ``out_dir`` from its ``last.pt`` (same configs required).
     on_epoch_end
-        Called with ``(epoch, log_row)`` after each epoch's checkpoint is written.
+        Called with ``(epoch, log_row)`` after each epoch's checkpoint is written (on every
+        rank under torchrun).
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) the processes train data-parallel
+    (:mod:`roadpred.ddp`); rank 0 validates and writes the run.
     """
     import torch
 
@@ -523,7 +555,7 @@ def train(
     data = dataset_load(data_dir)
     run_dir = Path(out_dir)
     mcfg = model_config.resolved(n_segments=data.n_segments, l_in=data.l_in, l_out=data.l_out)
-    device = resolve_device(config.device)
+    dist, device = ddp.setup(resolve_device(config.device))
     if config.threads:
         torch.set_num_threads(config.threads)
 
@@ -543,27 +575,36 @@ def train(
 
     torch.manual_seed(config.seed)
     model = build_model(mcfg, data.graph).to(device)
+    if dist.rank:  # the same initial weights everywhere, then each rank its own dropout masks
+        torch.manual_seed(config.seed * 1_000_003 + dist.rank)
     filt = SuccessorFilter(data.graph).to(device)
     src_all, tgt_all = _training_windows(data, config, data_dir)
     total_steps = math.ceil(len(src_all) / config.batch_size) * config.epochs
     optimizer, scheduler = _optimizer(model, config, total_steps)
-    run = _Run(run_dir, run_meta, data, model, optimizer, scheduler, device, _Progress())
+    run = _Run(run_dir, run_meta, data, model, optimizer, scheduler, device, _Progress(), dist)
     if resume and last_path.exists():
         run.resume(last_path)
         if run.prog.finished:
             p = run.prog
+            dist.close()
             return TrainResult(run_dir, p.history, p.best_epoch, p.best_val_amr, p.stopped)
-    write_json(run_dir / "config.json", run_meta)
-    writer = _tensorboard(config, run_dir)
+    step = None
+    if optimizer is not None:
+        step = dist.loss_step(
+            model, lambda m, s, t: m.training_loss(s, t, loss=config.loss, filt=filt), device
+        )
+    if dist.main:
+        write_json(run_dir / "config.json", run_meta)
+    writer = _tensorboard(config, run_dir) if dist.main else None
 
     last_epochs = config.epochs if model.trainable else 1
     for epoch in range(run.prog.next_epoch, last_epochs):
-        row = _epoch(run, epoch, src_all, tgt_all, config=config, filt=filt)
+        row = _epoch(run, epoch, src_all, tgt_all, config=config, filt=filt, step=step)
         run.record(epoch, row, config=config, last=last_epochs)
         if writer is not None:
             for k in ("loss", "val_amr", "val_de", "lr"):
                 writer.add_scalar(k, row[k], epoch + 1)
-        if config.progress:
+        if config.progress and dist.main:
             print(
                 f"epoch {epoch + 1}: loss {row['loss']:.4f}  val AMR {row['val_amr']:.2f} %  "
                 f"DE {row['val_de']:.2f} %  ({row['seconds']:.1f} s)",
@@ -575,6 +616,7 @@ def train(
             break
     if writer is not None:
         writer.close()
+    dist.close()
     p = run.prog
     return TrainResult(run_dir, p.history, p.best_epoch, p.best_val_amr, p.stopped)
 
