@@ -6,8 +6,12 @@
 #   benchmarks/tdrive_size.sh NETWORK_DIR TDRIVE_FOLDER WORK_DIR [STAGES]
 #
 # NETWORK_DIR: `roadpred network build` of Beijing (README); TDRIVE_FOLDER: from
-# benchmarks/tdrive_size.py; STAGES: a subset of "single dask compare" (default: all three).
+# benchmarks/tdrive_size.py; STAGES: a subset of "single dask dataset compare" (default: all).
 # Results: WORK_DIR/stages.jsonl (one line per stage) and WORK_DIR/compare.txt.
+#
+# dataset build runs on the matched trips with trip_id < DATASET_TRIPS (env, default 46370:
+# a tenth of the cleaned trips): the full matched output gives ~73 M windows, which the
+# in-memory dataset format (windows + the train/test overlap sets) cannot hold in 8 GB.
 #
 # The single-process clean runs with --memory-rows 20000000 (one part, the reference the Dask
 # output equals); `single-clean-parts` times the default 4 M-row parts, whose trip numbering
@@ -16,7 +20,8 @@ set -euo pipefail
 NET=${1:?network dir}
 IN=${2:?T-Drive folder}
 W=${3:?work dir}
-STAGES=${4:-single dask compare}
+STAGES=${4:-single dask dataset compare}
+DATASET_TRIPS=${DATASET_TRIPS:-46370}
 R=.venv/bin/roadpred
 P=(.venv/bin/python benchmarks/peak.py --log "$W/stages.jsonl")
 MATCH=(--delta-m 3000 --max-speed-kmh 150)
@@ -34,8 +39,6 @@ if [[ $STAGES == *single* ]]; then
   "${P[@]}" single-clean-parts -- $R gps clean "$S/trips.parquet" -o "$S/clean_parts.parquet" \
     --bbox tdrive
   "${P[@]}" single-match -- $R match "$NET" "$S/clean.parquet" -o "$S/matched.parquet" "${MATCH[@]}"
-  "${P[@]}" single-dataset -- $R dataset build "$S/matched.parquet" --network "$NET" \
-    -o "$S/data" --split trip
 fi
 if [[ $STAGES == *dask* ]]; then
   D=$W/dask
@@ -44,8 +47,16 @@ if [[ $STAGES == *dask* ]]; then
     --bbox tdrive --dask local:2
   "${P[@]}" dask-match -- $R match "$NET" "$D/clean.parquet" -o "$D/matched.parquet" \
     "${MATCH[@]}" --dask local:2
-  "${P[@]}" dask-dataset -- $R dataset build "$D/matched.parquet" --network "$NET" \
-    -o "$D/data" --split trip --dask local:2
+fi
+if [[ $STAGES == *dataset* ]]; then
+  .venv/bin/python -c "
+import pyarrow.compute as pc, pyarrow.parquet as pq
+t = pq.read_table('$W/single/matched.parquet')
+pq.write_table(t.filter(pc.less(t['trip_id'], $DATASET_TRIPS)), '$W/matched_part.parquet')"
+  "${P[@]}" single-dataset -- $R dataset build "$W/matched_part.parquet" --network "$NET" \
+    -o "$W/single/data" --split trip
+  "${P[@]}" dask-dataset -- $R dataset build "$W/matched_part.parquet" --network "$NET" \
+    -o "$W/dask/data" --split trip --dask local:2
 fi
 if [[ $STAGES == *compare* ]]; then
   {
