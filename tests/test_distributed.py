@@ -6,6 +6,7 @@ partitions so that trips, files and pieces really are spread over tasks and work
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -63,6 +64,7 @@ def data(tmp_path_factory: pytest.TempPathFactory, helsinki) -> dict[str, Path]:
 def test_clean_matches_single_process(client, data) -> None:  # type: ignore[no-untyped-def]
     out = data["dir"] / "clean_dask.parquet"
     rep = clean_dask(client, data["raw"], out, partition_rows=300)
+    assert json.loads((data["dir"] / "clean_dask.report.json").read_text())["parts"] > 2
     single = pq.read_table(data["dir"] / "clean.parquet")
     assert same(pq.read_table(out), single)
     assert rep.counts["output_points"] == single.num_rows

@@ -97,7 +97,9 @@ def dask_client(address: str) -> Iterator[Client]:
                 n_workers=n,
                 threads_per_worker=threads,
                 processes=True,
-                dashboard_address=None,
+                # a free port: its HTTP server starts even without the dashboard, and a second
+                # cluster on this machine must not collide on 8787
+                dashboard_address=":0",
             ) as cluster,
             Client(cluster) as client,
         ):
@@ -151,6 +153,9 @@ def trip_partitions(
     ddf = dd.read_parquet(str(path), columns=list(columns) if columns else None)
     if key not in ddf.columns:
         raise GPSError(f"{path}: no column {key!r} to partition by (have {list(ddf.columns)})")
+    if ddf.npartitions < npartitions:
+        # a sort keeps a single partition (a file of one row group) as it is: cut it first
+        ddf = ddf.repartition(npartitions=npartitions)
     meta = ddf._meta.assign(_row=np.zeros(0, np.int64))
     ddf = ddf.map_partitions(_with_row, meta=meta)
     return ddf.sort_values([key, "_row"], npartitions=max(1, npartitions))
@@ -325,7 +330,7 @@ def match_dask(
     total["points_per_s"] = (
         round(total["points"] / total["seconds"], 1) if total["seconds"] > 0 else None
     )
-    total["partitions"] = n
+    total["partitions"] = sum(r is not None for r in ranges)  # non-empty ones
     return total
 
 
@@ -421,7 +426,8 @@ def clean_dask(
     assert counts is not None
     report = CleanReport(counts=counts, config=dataclasses.asdict(cfg))
     d = report.to_dict()
-    d["input"], d["output"], d["parts"] = str(input), str(out_path), n
+    d["input"], d["output"] = str(input), str(out_path)
+    d["parts"] = sum(r is not None for r in ranges)  # non-empty partitions
     write_json(report_path(out_path), d)
     return report
 
