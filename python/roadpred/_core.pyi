@@ -7,7 +7,7 @@ from typing import Any, final
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Network", "Ubodt", "__version__", "match_batch"]
+__all__ = ["Network", "OnlineMatcher", "OnlineSession", "Ubodt", "__version__", "match_batch"]
 
 __version__: str
 
@@ -50,10 +50,25 @@ class Network:
 
 @final
 class Ubodt:
-    """Upper-bounded origin-destination table: shortest paths between intersections."""
+    """Upper-bounded origin-destination table (heap or memory-mapped file), or on-demand rows."""
 
     @staticmethod
     def build(network: Network, *, delta_m: float, fingerprint: str, threads: int) -> Ubodt: ...
+    @staticmethod
+    def build_file(
+        network: Network,
+        path: str | os.PathLike[str],
+        *,
+        delta_m: float,
+        fingerprint: str,
+        threads: int,
+    ) -> Ubodt: ...
+    @staticmethod
+    def on_demand(network: Network, *, delta_m: float, fingerprint: str) -> Ubodt: ...
+    @staticmethod
+    def estimate(
+        network: Network, *, delta_m: float, samples: int, threads: int
+    ) -> tuple[float, float, float]: ...
     @staticmethod
     def load(
         network: Network,
@@ -63,12 +78,19 @@ class Ubodt:
         delta_m: float | None = None,
     ) -> Ubodt: ...
     def save(self, path: str | os.PathLike[str]) -> None: ...
+    def verify(self) -> None: ...
+    @property
+    def mode(self) -> str: ...
+    @property
+    def mapped(self) -> bool: ...
     @property
     def delta_m(self) -> float: ...
     @property
     def fingerprint(self) -> str: ...
     @property
     def n_rows(self) -> int: ...
+    @property
+    def n_sources(self) -> int: ...
     @property
     def n_nodes(self) -> int: ...
     @property
@@ -94,3 +116,44 @@ def match_batch(
     progress: Callable[[int], object] | None = None,
     chunk: int,
 ) -> dict[str, npt.NDArray[Any]]: ...
+
+@final
+class OnlineMatcher:
+    """Online (incremental Viterbi) matching options over one network; opens sessions."""
+
+    def __new__(
+        cls,
+        network: Network,
+        ubodt: Ubodt,
+        *,
+        k: int,
+        radius_m: float,
+        gps_error_m: float,
+        reverse_tolerance_m: float,
+        max_speed_mps: float,
+        fallback_delta_m: float,
+        lag: int,
+        keep_segments: int,
+    ) -> OnlineMatcher: ...
+    def session(self) -> OnlineSession: ...
+    @property
+    def lag(self) -> int: ...
+
+@final
+class OnlineSession:
+    """The online matching state of one vehicle."""
+
+    def push(
+        self,
+        x: npt.NDArray[np.float64],
+        y: npt.NDArray[np.float64],
+        t: npt.NDArray[np.float64] | None = None,
+    ) -> npt.NDArray[np.uint8]: ...
+    def current(self) -> tuple[npt.NDArray[np.uint32], int]: ...
+    def finish(self) -> dict[str, npt.NDArray[Any]]: ...
+    @property
+    def n_points(self) -> int: ...
+    @property
+    def forced(self) -> int: ...
+    @property
+    def window_len(self) -> int: ...

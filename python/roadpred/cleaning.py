@@ -320,7 +320,26 @@ def gps_clean(
     in_path = Path(input)
     if not in_path.exists():
         raise FileNotFoundError(f"trips file {in_path} does not exist")
-    n_rows = pq.ParquetFile(in_path).metadata.num_rows
+    try:
+        pf = pq.ParquetFile(in_path)
+    except (OSError, pa.ArrowException) as e:
+        raise GPSError(
+            f"{in_path}: not a trips Parquet file ({e}); make one with `roadpred gps import`"
+        ) from None
+    n_rows = pf.metadata.num_rows
+    kinds = {
+        "trip_id": (pa.types.is_integer, "integers"),
+        "t": (lambda t: pa.types.is_timestamp(t) or pa.types.is_integer(t), "timestamps"),
+        "lon": (lambda t: pa.types.is_floating(t) or pa.types.is_integer(t), "numbers"),
+        "lat": (lambda t: pa.types.is_floating(t) or pa.types.is_integer(t), "numbers"),
+    }
+    for name, (ok, what) in kinds.items():
+        i = pf.schema_arrow.get_field_index(name)
+        if i >= 0 and not ok(pf.schema_arrow.field(i).type):
+            raise GPSError(
+                f"{in_path}: column {name!r} holds {pf.schema_arrow.field(i).type}, not {what}: "
+                "not a trips table written by `roadpred gps import`; import it first"
+            )
     parts = max(1, math.ceil(n_rows / cfg.memory_rows))
     out_path = Path(output)
     report: CleanReport | None = None

@@ -5,7 +5,7 @@ Every command prints a clear one-line error and exits non-zero on bad input.
 
 from __future__ import annotations
 
-import json
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -15,7 +15,8 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
-from roadpred._errors import RoadpredError
+from roadpred._errors import MatchError, RoadpredError
+from roadpred._io import allow_replace, check_output, dumps
 from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
 from roadpred.dataset import DatasetConfig
@@ -25,6 +26,7 @@ from roadpred.matching import MatchConfig
 from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
 from roadpred.readers import ImportConfig
+from roadpred.serve.cli import register as register_serve_commands
 from roadpred.simulate import SimConfig
 from roadpred.train import TrainConfig
 
@@ -54,7 +56,26 @@ def _root(
 
 
 def _print_json(obj: object) -> None:
-    print(json.dumps(obj, indent=2, default=str))
+    print(dumps(obj))
+
+
+Force = Annotated[
+    bool,
+    typer.Option(
+        "--force", help="replace the output even if it is a directory roadpred did not write"
+    ),
+]
+
+
+def _output(
+    out: Path | None, *inputs: Path | None, kind: str, force: bool = False
+) -> contextlib.AbstractContextManager[None]:
+    """Check ``out`` before any work (never an input, never a foreign directory or special
+    file); the returned context lets ``--force`` replace a foreign directory."""
+    if out is None:
+        return contextlib.nullcontext()
+    check_output(out, inputs=inputs, force=force, kind=kind)
+    return allow_replace(out) if force else contextlib.nullcontext()
 
 
 #: ``--dask ADDRESS`` of the data stages (roadpred.distributed): where to run, not what to do.
@@ -107,11 +128,15 @@ def network_build_cmd(
     out: Annotated[Path, typer.Option("-o", "--out", help="Directory to write the network to.")],
     config: NetworkConfig,
     table: TableConfig,
+    force: Force = False,
 ) -> None:
     """Build a directed road-segment network and save it to a directory."""
     from roadpred.network import network_build
 
-    with console.status(f"building network from {input} ..."):
+    with (
+        _output(out, input, kind="dir", force=force),
+        console.status(f"building network from {input} ..."),
+    ):
         net = network_build(input, table=table, config=config)
         net.save(out)
     _network_summary(net.info())
@@ -122,26 +147,65 @@ def network_build_cmd(
 def network_info_cmd(
     network_dir: Annotated[Path, typer.Argument(help="A saved network directory.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify",
+            help="Read every cached UBODT table in full against its checksums (matching "
+            "checks a sample of each); exit 1 if one is corrupt.",
+        ),
+    ] = False,
 ) -> None:
-    """Print a saved network's counts, extent and CRS."""
+    """Print a saved network's counts, extent, CRS and what its directory holds on disk."""
+    from roadpred.matching import ubodt_cache_info
     from roadpred.network import network_load
 
-    info = network_load(network_dir).info()
+    net = network_load(network_dir)
+    info = net.info()
+    info["disk"] = ubodt_cache_info(network_dir, verify=net if verify else None)
     if as_json:
         _print_json(info)
     else:
         _network_summary(info)
+        d = info["disk"]
+        tables = ", ".join(
+            f"{format(t['delta_m'], 'g') if t['delta_m'] is not None else '?'} m: "
+            f"{t['bytes'] / 2**20:,.1f} MB"
+            for t in d["ubodt_tables"]
+        )
+        stale = d["stale_build_folders"]
+        print(
+            f"on disk: {d['disk_bytes'] / 2**20:,.1f} MB; UBODT tables: "
+            f"{len(d['ubodt_tables'])} ({tables or 'none'})"
+            + (
+                f"; {len(stale)} folders of killed builds "
+                f"({sum(s['bytes'] for s in stale) / 2**20:,.1f} MB, removed on the next match)"
+                if stale
+                else ""
+            )
+        )
+        for t in info["disk"]["ubodt_tables"]:
+            if "verified" in t:
+                print(f"{t['file']}: {t['verified']}")
+    bad = [t["file"] for t in info["disk"]["ubodt_tables"] if t.get("verified", "ok") != "ok"]
+    if bad:
+        raise MatchError(
+            f"corrupt UBODT table(s) in {network_dir}: {', '.join(bad)}; delete them "
+            "(the next match rebuilds what it needs)"
+        )
 
 
 @network_app.command("export")
 def network_export_cmd(
     network_dir: Annotated[Path, typer.Argument(help="A saved network directory.")],
     geojson: Annotated[Path, typer.Option("--geojson", help="GeoJSON file to write.")],
+    force: Force = False,
 ) -> None:
     """Export the segments (with successor ids) as GeoJSON for QGIS / kepler.gl."""
     from roadpred.network import export_geojson, network_load
 
-    export_geojson(network_load(network_dir), geojson)
+    with _output(geojson, network_dir, kind="file", force=force):
+        export_geojson(network_load(network_dir), geojson)
     console.print(f"wrote {geojson}")
 
 
@@ -155,6 +219,7 @@ def demo_cmd(*, config: DemoConfig) -> None:
     windows 8 -> 4, Markov / LSTM-ED / Transformer / STATVTPred (+- Filter), report + plots."""
     from roadpred.demo import run_demo
 
+    check_output(config.out, kind="into")
     run_demo(config, console=console)
 
 
@@ -173,6 +238,7 @@ def experiments_cmd(
 
     cfg = load_experiment_config(config_file)
     out = out or Path("runs") / config_file.stem
+    check_output(out, inputs=[config_file], kind="into")
     res = run_experiment(cfg, out, log=console.print)
     for r in res["rows"]:
         console.print(
@@ -201,6 +267,7 @@ def _match(
     ] = Path("matched.parquet"),
     dask: DaskOption = "",
     config: MatchConfig | None = None,
+    force: Force = False,
 ) -> None:
     """Map-match GPS trips onto the network (Fast Map Matching; UBODT cached in NETWORK_DIR)."""
     from roadpred.matching import match_trips
@@ -208,16 +275,17 @@ def _match(
     from roadpred.trips import read_trips
 
     assert config is not None  # filled in by cli_options
-    if dask:
-        from roadpred.distributed import dask_client, match_dask
+    with _output(output, network_dir, trips, kind="file", force=force):
+        if dask:
+            from roadpred.distributed import dask_client, match_dask
 
-        with dask_client(dask) as client:
-            s = match_dask(client, network_dir, trips, output, config)
-    else:
-        net = network_load(network_dir)
-        res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
-        res.to_parquet(output)
-        s = res.summary()
+            with dask_client(dask) as client:
+                s = match_dask(client, network_dir, trips, output, config)
+        else:
+            net = network_load(network_dir)
+            res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
+            res.to_parquet(output)
+            s = res.summary()
     reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
     print(
         f"points {s['points']}, matched {s['matched']}, skipped {s['skipped']}"
@@ -225,6 +293,21 @@ def _match(
         + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
         f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
     )
+    if s["time_sorted_trips"]:
+        console.print(
+            f"[yellow]note:[/] {s['time_sorted_trips']} trip(s) had rows out of time order; "
+            "they were matched sorted by time",
+            highlight=False,
+            soft_wrap=True,
+        )
+    u = s["ubodt"]
+    if u is not None:
+        print(
+            f"ubodt: {u['mode']} ({u['reason']}), delta {u['delta_m']:g} m, "
+            f"{u['sources']:,} sources, {u['rows']:,} rows, {u['bytes'] / 2**20:,.1f} MB"
+            + (", memory-mapped" if u["mapped"] else "")
+            + f", {u['seconds']:.2f} s"
+        )
 
 
 # --------------------------------------------------------------------------- gps
@@ -253,17 +336,19 @@ def gps_import_cmd(
     output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
     config: ImportConfig,
     dask: DaskOption = "",
+    force: Force = False,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
     from roadpred.readers import gps_import
 
-    if dask:
-        from roadpred.distributed import dask_client, import_dask
+    with _output(output, input, kind="file", force=force):
+        if dask:
+            from roadpred.distributed import dask_client, import_dask
 
-        with dask_client(dask) as client:
-            r = import_dask(client, input, output, config=config)
-    else:
-        r = gps_import(input, output, config=config)
+            with dask_client(dask) as client:
+                r = import_dask(client, input, output, config=config)
+        else:
+            r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
         ("files", r.files, "input files read"),
         ("points", r.points, "fixes written"),
@@ -284,17 +369,19 @@ def gps_clean_cmd(
     output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
     config: CleanConfig,
     dask: DaskOption = "",
+    force: Force = False,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
     from roadpred.cleaning import gps_clean
 
-    if dask:
-        from roadpred.distributed import clean_dask, dask_client
+    with _output(output, input, kind="file", force=force):
+        if dask:
+            from roadpred.distributed import clean_dask, dask_client
 
-        with dask_client(dask) as client:
-            report = clean_dask(client, input, output, config=config)
-    else:
-        report = gps_clean(input, output, config=config)
+            with dask_client(dask) as client:
+                report = clean_dask(client, input, output, config=config)
+        else:
+            report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
@@ -311,6 +398,7 @@ def simulate_cmd(
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Directory to write trips/truth/config to.")
     ] = Path("sim"),
+    force: Force = False,
     *,
     config: SimConfig,
 ) -> None:
@@ -318,8 +406,9 @@ def simulate_cmd(
     from roadpred.network import default_network, network_load
     from roadpred.simulate import simulate
 
-    net = default_network() if network_dir is None else network_load(network_dir)
-    res = simulate(net, output, config=config)
+    with _output(output, network_dir, kind="dir", force=force):
+        net = default_network() if network_dir is None else network_load(network_dir)
+        res = simulate(net, output, config=config)
     i = res.info
     _gps_table(
         f"simulate -> {output}",
@@ -370,6 +459,7 @@ def _dataset_build(
     """Cut L_in -> L_out windows from matched cpaths, split them and store them (cached)."""
     from roadpred.dataset import dataset_build
 
+    check_output(out, inputs=[matched, network], kind="into")
     graph = _load_network(network)
     if dask:
         from roadpred.distributed import dask_client
@@ -406,8 +496,17 @@ def _train(
     """Train a model (--kind markov | lstm | transformer | statvtpred) on a dataset."""
     from roadpred.train import train
 
+    check_output(out, inputs=[data], kind="into")
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
     if os.environ.get("RANK", "0") != "0":  # a torchrun job: rank 0 reports
+        return
+    if res.best_val_amr != res.best_val_amr:  # NaN: the val split is empty
+        console.print(
+            f"[yellow]warning:[/] the val split of {data} holds no windows: no model selection, "
+            "best.pt is the first epoch; rebuild the dataset with more trips or another split",
+            highlight=False,
+            soft_wrap=True,
+        )
         return
     console.print(
         f"best val AMR {res.best_val_amr:.2f} % at epoch {res.best_epoch} "
@@ -420,13 +519,16 @@ def _train(
 def _evaluate(
     run: Annotated[Path, typer.Argument(help="run directory (`roadpred train`)")],
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+    force: Force = False,
     *,
     config: EvalConfig,
 ) -> None:
     """Evaluate a trained run: AMR and DE (percent, paper IV-C) and more; writes eval_*.json."""
     from roadpred.evaluate import evaluate_run
 
-    res = evaluate_run(run, config=config)
+    pred = Path(config.predictions) if config.predictions else None
+    with _output(pred, run, kind="file", force=force):
+        res = evaluate_run(run, config=config)
     if as_json:
         _print_json(res)
         return
@@ -450,28 +552,65 @@ def _evaluate(
             )
 
 
+def _input_damaged(e: BaseException) -> None:
+    """The last resort for a truncated / corrupt compressed input that no reader caught."""
+    from rich.markup import escape
+
+    what = escape(" ".join(str(e).split()) or type(e).__name__)
+    console.print(
+        f"[bold red]error:[/] an input file is truncated or corrupt ({what}); check the "
+        "download or re-create the file",
+        highlight=False,
+        soft_wrap=True,
+    )
+    sys.exit(1)
+
+
+# roadpred serve / roadpred predict live in roadpred.serve.cli (FastAPI is imported there)
+register_serve_commands(app)
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
         app(standalone_mode=False)
-    except RoadpredError as e:
-        console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
-        sys.exit(1)
-    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
-        console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+    except (
+        RoadpredError,
+        FileNotFoundError,
+        IsADirectoryError,
+        NotADirectoryError,
+        PermissionError,
+    ) as e:
+        # one line, even when the message quotes a multi-line library error
+        from rich.markup import escape
+
+        msg = escape(" ".join(str(e).split()))
+        console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except typer.Exit as e:
         sys.exit(e.exit_code)
-    except typer.Abort:
+    except typer.Abort as e:
+        if isinstance(e.__cause__, EOFError):  # click turns EOFError into Abort: not a Ctrl-C
+            _input_damaged(e.__cause__)
         console.print("aborted")
         sys.exit(130)
+    except EOFError as e:
+        _input_damaged(e)
     except KeyboardInterrupt:
         console.print("interrupted")
         sys.exit(130)
     except Exception as e:  # click usage errors and friends
+        import tarfile
+        import zipfile
+        import zlib
+
         import click
 
-        if isinstance(e, click.ClickException):
+        if isinstance(e, tarfile.TarError | zipfile.BadZipFile | zlib.error):
+            _input_damaged(e)
+
+        # typer >= 0.29 vendors click: its usage errors are typer.TyperException, not click's
+        if isinstance(e, click.ClickException | typer.TyperException) and hasattr(e, "show"):
             e.show()
-            sys.exit(e.exit_code)
+            sys.exit(int(getattr(e, "exit_code", 2)))
         raise

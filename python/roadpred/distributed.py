@@ -193,14 +193,19 @@ class MatcherPlugin(WorkerPlugin):
     """A Dask worker plugin: the network and its UBODT, loaded once per worker.
 
     Registered by :func:`match_dask` under a name made of the network fingerprint and
-    ``delta_m``; tasks reach it through ``get_worker().plugins[name]``. The UBODT is read from
-    the network directory's cache (the client builds it there first).
+    ``delta_m``; tasks reach it through ``get_worker().plugins[name]``. ``mode`` ``table``
+    memory-maps the network directory's cached UBODT (the client builds it there first; the
+    page cache shares it between the workers of a machine); ``on_demand`` computes rows as the
+    worker's tasks need them, memoised for the job.
     """
 
-    def __init__(self, network_dir: str, fingerprint: str, delta_m: float) -> None:
+    def __init__(
+        self, network_dir: str, fingerprint: str, delta_m: float, *, mode: str = "table"
+    ) -> None:
         self.network_dir = network_dir
         self.fingerprint = fingerprint
         self.delta_m = float(delta_m)
+        self.mode = mode
         self.name = self.plugin_name(fingerprint, delta_m)
         self.net: Any = None
         self.ubodt: Any = None
@@ -220,7 +225,16 @@ class MatcherPlugin(WorkerPlugin):
                 f"{net.fingerprint[:12]}…, not {self.fingerprint[:12]}… as on the client"
             )
         self.net = net
-        self.ubodt = ubodt_cached(net, delta_m=self.delta_m, cache_dir=self.network_dir, threads=1)
+        if self.mode == "on_demand":
+            from roadpred import _core
+
+            self.ubodt = _core.Ubodt.on_demand(
+                net.core, delta_m=self.delta_m, fingerprint=net.fingerprint
+            )
+        else:
+            self.ubodt = ubodt_cached(
+                net, delta_m=self.delta_m, cache_dir=self.network_dir, threads=1
+            )
 
     def teardown(self, worker: Worker) -> None:
         self.net = self.ubodt = None
@@ -248,6 +262,9 @@ def _add_summary(total: dict[str, Any], s: dict[str, Any]) -> None:
         if k == "skipped_by_reason":
             for r, n in v.items():
                 total[k][r] = total[k].get(r, 0) + n
+        elif k == "ubodt":
+            if v is not None and total.get(k) is None:
+                total[k] = {**v, "reason": "--dask: one per worker, loaded once"}
         elif k in ("points_per_s",):
             continue
         else:
@@ -297,9 +314,18 @@ def match_dask(
     if key is None:
         raise MatchError(f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {names}")
     net = network_load(network_dir)
-    # build (or check) the cached UBODT once here, so the workers only read it
-    ubodt_cached(net, delta_m=cfg.delta_m, cache_dir=network_dir, threads=0)
-    plugin = MatcherPlugin(str(network_dir), net.fingerprint, cfg.delta_m)
+    # a job worth a cluster is one for the table (ubodt_mode auto), unless on_demand is asked for
+    mode = "on_demand" if cfg.ubodt_mode == "on_demand" else "table"
+    if mode == "table":  # build (or check) the cached table once here: the workers map it
+        ubodt_cached(
+            net,
+            delta_m=cfg.delta_m,
+            cache_dir=network_dir,
+            threads=0,
+            keep=cfg.ubodt_cache_keep,
+            max_gb=cfg.ubodt_max_gb,
+        )
+    plugin = MatcherPlugin(str(network_dir), net.fingerprint, cfg.delta_m, mode=mode)
     client.register_plugin(plugin, name=plugin.name)
     start = time.perf_counter()
     n = _npartitions(client, _n_rows(trips), partition_rows)
@@ -307,7 +333,7 @@ def match_dask(
     import dask
 
     tasks = [dask.delayed(_match_part)(p, plugin.name, cfg) for p in parts]
-    total: dict[str, Any] = {"skipped_by_reason": {}}
+    total: dict[str, Any] = {"skipped_by_reason": {}, "ubodt": None}
     ranges = []
     with atomic_path(output) as tmp:
         writer: pq.ParquetWriter | None = None

@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import re
+import zipfile
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,7 +28,7 @@ import pyarrow.parquet as pq
 
 from roadpred import _core
 from roadpred._errors import NetworkError
-from roadpred._io import atomic_path, read_versioned, write_json
+from roadpred._io import atomic_path, dumps, read_versioned, write_json
 from roadpred._tables import find_column, sniff_separator
 from roadpred.config import check, option
 
@@ -388,9 +389,16 @@ def network_load(path: str | Path) -> RoadNetwork:
     try:
         # ParquetFile, unlike read_table, does not import pyarrow.dataset (and pandas): 1 s less.
         table = pq.ParquetFile(path / "segments.parquet").read(columns=_ATTR_COLUMNS)
-        arrays = np.load(path / "arrays.npz")
-    except (OSError, ValueError, pa.ArrowException) as e:
-        raise NetworkError(f"{path}: cannot read the saved network ({e})") from e
+        # read now, from a file we close: a truncated archive fails here, not later
+        with (path / "arrays.npz").open("rb") as fh, np.load(fh) as z:
+            arrays = {k: z[k] for k in z.files}
+        for k in ("geom_offsets", "xy"):
+            if k not in arrays:
+                raise ValueError(f"arrays.npz has no {k!r}")
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, pa.ArrowException) as e:
+        raise NetworkError(
+            f"{path}: cannot read the saved network ({e}); rebuild it with `roadpred network build`"
+        ) from None
     cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in _ATTR_COLUMNS}
     net = RoadNetwork(
         edge_id=cols["edge_id"],
@@ -399,7 +407,7 @@ def network_load(path: str | Path) -> RoadNetwork:
         length_m=cols["length_m"],
         geom_offsets=arrays["geom_offsets"],
         xy=arrays["xy"],
-        lonlat=arrays.get("lonlat", None),
+        lonlat=arrays.get("lonlat"),
         crs_metric=meta["crs_metric"],
         highway=cols["highway"],
         oneway=cols["oneway"],
@@ -420,6 +428,33 @@ _ATTR_COLUMNS = ["edge_id", "u", "v", "length_m", "highway", "oneway", "maxspeed
 
 
 # ====================================================================== building
+def _check_area_of_use(
+    src: Any, crs: str, raw: Float64, lonlat: Float64, source: str | None
+) -> None:
+    """Refuse coordinates that, read in ``crs``, land outside its area of use (+- 2 degrees):
+    almost always lon/lat data given a projected ``--crs``, or the wrong EPSG code."""
+    area = src.area_of_use
+    if area is None:
+        return
+    m = 2.0
+    lon, lat = lonlat[:, 0], lonlat[:, 1]
+    bad = ~(np.isfinite(lon) & np.isfinite(lat)) | (lat < area.south - m) | (lat > area.north + m)
+    if area.west <= area.east:  # an area across the antimeridian: latitude only
+        bad |= (lon < area.west - m) | (lon > area.east + m)
+    if not bad.any():
+        return
+    i = int(np.flatnonzero(bad)[0])
+    hint = ""
+    if (np.abs(raw[:, 0]) <= 180).all() and (np.abs(raw[:, 1]) <= 90).all():
+        hint = "; the input looks like lon/lat degrees: drop --crs"
+    raise NetworkError(
+        f"{source or 'input'}: {int(bad.sum())} of {len(bad)} points read as {crs} fall outside "
+        f"its area of use ({area.name}: lon {area.west:g}..{area.east:g}, lat "
+        f"{area.south:g}..{area.north:g}), e.g. ({raw[i, 0]:g}, {raw[i, 1]:g}) -> lon "
+        f"{lon[i]:.4f}, lat {lat[i]:.4f}; give the right --crs{hint}"
+    )
+
+
 def utm_crs(lon: float, lat: float) -> str:
     """EPSG code of the UTM zone containing ``(lon, lat)``."""
     zone = math.floor((lon + 180.0) / 6.0) % 60 + 1
@@ -536,6 +571,7 @@ def network_from_arrays(
                 raise NetworkError(f"{source or 'input'}: unknown CRS {crs!r} ({e})") from e
             t = Transformer.from_crs(src, "EPSG:4326", always_xy=True)
             lon, lat = t.transform(pts[:, 0], pts[:, 1])
+            _check_area_of_use(src, crs, pts, np.column_stack([lon, lat]), source)
             pts = np.column_stack([lon, lat])
         if (np.abs(pts[:, 0]) > 180).any() or (np.abs(pts[:, 1]) > 90).any():
             raise NetworkError(
@@ -935,7 +971,7 @@ def _int_column(df: Any, col: str, path: Path, what: str) -> Int64:
     import pandas as pd
 
     s = pd.to_numeric(df[col], errors="coerce")
-    bad = s.isna() | (s != s.round())
+    bad = s.isna() | ~np.isfinite(s.astype(np.float64)) | (s != s.round())
     if bad.any():
         row = int(np.flatnonzero(bad.to_numpy())[0])
         raise NetworkError(
@@ -977,6 +1013,13 @@ def network_from_table(
     geom_col = _column(df, cfg.geometry, ("geometry", "wkt", "geom", "the_geom"), path, "geometry")
     if geom_col is not None:
         geoms = df[geom_col]
+        empty = geoms.isna().to_numpy() | (geoms.astype(str).str.strip() == "").to_numpy()
+        if empty.any():
+            row = int(np.flatnonzero(empty)[0])
+            raise NetworkError(
+                f"{path}: row {row + 1} (id {ids[row]}): the {geom_col!r} cell is empty "
+                f"({int(empty.sum())} empty in all); give every segment a LineString"
+            )
         first = geoms.iloc[0]
         if isinstance(first, str):
             try:
@@ -1167,5 +1210,5 @@ def export_geojson(net: RoadNetwork, path: str | Path) -> Path:
         )
     out = Path(path)
     with atomic_path(out) as tmp, tmp.open("w") as f:
-        json.dump({"type": "FeatureCollection", "features": feats}, f)
+        f.write(dumps({"type": "FeatureCollection", "features": feats}, indent=None))
     return out
