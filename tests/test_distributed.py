@@ -6,6 +6,7 @@ partitions so that trips, files and pieces really are spread over tasks and work
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -86,6 +87,11 @@ def test_match_and_dataset_match_single_process(client, data) -> None:  # type: 
     assert same(pq.read_table(out), pq.read_table(single))
     for k in ("points", "matched", "skipped", "pieces", "splits", "trips", "trips_matched"):
         assert summary[k] == res.summary()[k], k
+    # on-demand rows on every worker give the table's cpaths
+    od = data["dir"] / "matched_od.parquet"
+    cfg_od = dataclasses.replace(cfg, ubodt_mode="on_demand")
+    assert match_dask(client, data["net"], trips, od, cfg_od)["ubodt"]["mode"] == "on_demand"
+    assert same(pq.read_table(od), pq.read_table(single))
 
     graph = SegmentGraph.from_network(net)
     dcfg = DatasetConfig(l_in=4, l_out=2, split="trip")
