@@ -6,6 +6,7 @@ Every command prints a clear one-line error and exits non-zero on bad input.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -75,6 +76,17 @@ def _output(
         return contextlib.nullcontext()
     check_output(out, inputs=inputs, force=force, kind=kind)
     return allow_replace(out) if force else contextlib.nullcontext()
+
+
+#: ``--dask ADDRESS`` of the data stages (roadpred.distributed): where to run, not what to do.
+DaskOption = Annotated[
+    str,
+    typer.Option(
+        "--dask",
+        help="run on a Dask cluster: local:N (N worker processes here) or tcp://HOST:8786 "
+        "(paths must be readable by the workers)",
+    ),
+]
 
 
 # --------------------------------------------------------------------------- network
@@ -253,6 +265,7 @@ def _match(
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Output Parquet, one row per matched piece.")
     ] = Path("matched.parquet"),
+    dask: DaskOption = "",
     config: MatchConfig | None = None,
     force: Force = False,
 ) -> None:
@@ -263,10 +276,16 @@ def _match(
 
     assert config is not None  # filled in by cli_options
     with _output(output, network_dir, trips, kind="file", force=force):
-        net = network_load(network_dir)
-        res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
-        res.to_parquet(output)
-    s = res.summary()
+        if dask:
+            from roadpred.distributed import dask_client, match_dask
+
+            with dask_client(dask) as client:
+                s = match_dask(client, network_dir, trips, output, config)
+        else:
+            net = network_load(network_dir)
+            res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
+            res.to_parquet(output)
+            s = res.summary()
     reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
     print(
         f"points {s['points']}, matched {s['matched']}, skipped {s['skipped']}"
@@ -316,13 +335,20 @@ def gps_import_cmd(
     input: Annotated[Path, typer.Argument(help="File, folder, .tar.gz or .zip of GPS files.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Trips Parquet to write.")],
     config: ImportConfig,
+    dask: DaskOption = "",
     force: Force = False,
 ) -> None:
     """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
     from roadpred.readers import gps_import
 
     with _output(output, input, kind="file", force=force):
-        r = gps_import(input, output, config=config)
+        if dask:
+            from roadpred.distributed import dask_client, import_dask
+
+            with dask_client(dask) as client:
+                r = import_dask(client, input, output, config=config)
+        else:
+            r = gps_import(input, output, config=config)
     rows: list[tuple[str, object, str]] = [
         ("files", r.files, "input files read"),
         ("points", r.points, "fixes written"),
@@ -342,13 +368,20 @@ def gps_clean_cmd(
     input: Annotated[Path, typer.Argument(help="Trips Parquet (from `roadpred gps import`).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Cleaned trips Parquet to write.")],
     config: CleanConfig,
+    dask: DaskOption = "",
     force: Force = False,
 ) -> None:
     """Clean fixes into trips: outliers, duplicates, stationary runs, gaps, short trips."""
     from roadpred.cleaning import gps_clean
 
     with _output(output, input, kind="file", force=force):
-        report = gps_clean(input, output, config=config)
+        if dask:
+            from roadpred.distributed import clean_dask, dask_client
+
+            with dask_client(dask) as client:
+                report = clean_dask(client, input, output, config=config)
+        else:
+            report = gps_clean(input, output, config=config)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
@@ -419,6 +452,7 @@ def _dataset_build(
         bool, typer.Option("--force", help="rebuild even when the cache is valid")
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the manifest as JSON")] = False,
+    dask: DaskOption = "",
     *,
     config: DatasetConfig,
 ) -> None:
@@ -426,7 +460,16 @@ def _dataset_build(
     from roadpred.dataset import dataset_build
 
     check_output(out, inputs=[matched, network], kind="into")
-    ds = dataset_build(matched, _load_network(network), out_dir=out, config=config, force=force)
+    graph = _load_network(network)
+    if dask:
+        from roadpred.distributed import dask_client
+
+        with dask_client(dask) as client:
+            ds = dataset_build(
+                matched, graph, out_dir=out, config=config, force=force, client=client
+            )
+    else:
+        ds = dataset_build(matched, graph, out_dir=out, config=config, force=force)
     m = ds.manifest
     if as_json:
         _print_json(m)
@@ -455,6 +498,8 @@ def _train(
 
     check_output(out, inputs=[data], kind="into")
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
+    if os.environ.get("RANK", "0") != "0":  # a torchrun job: rank 0 reports
+        return
     if res.best_val_amr != res.best_val_amr:  # NaN: the val split is empty
         console.print(
             f"[yellow]warning:[/] the val split of {data} holds no windows: no model selection, "
