@@ -226,6 +226,14 @@ def predict(
 
     if isinstance(model, torch.nn.Module):
         model.eval()
+    # models that decode over candidates (the successor model; the Markov chain with the Filter)
+    fast = getattr(model, "predict_fast", None)
+    if fast is not None and (filt is not None or getattr(model, "structural_filter", False)):
+        try:
+            pred, top = fast(np.asarray(src, np.int64), l_out=l_out, beam=beam, top_k=top_k)
+            return np.asarray(pred, np.int64), np.asarray(top, np.int64)
+        except NotImplementedError:
+            pass
     preds, tops = [], []
     for i in range(0, len(src), batch_size):
         s = torch.as_tensor(src[i : i + batch_size], dtype=torch.int64, device=device)

@@ -43,6 +43,8 @@ class MarkovChain(nn.Module):
         self._unigram = np.full(config.n_segments, 1.0 / max(config.n_segments, 1))
         self._log_unigram32 = np.log(self._unigram).astype(np.float32)
         self._state: dict[str, torch.Tensor] = {}
+        self._graph = graph
+        self._counts: Any = None  # roadpred.features.NgramCounts, built on first predict_fast
 
     # ------------------------------------------------------------------ fitting
     def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> MarkovChain:
@@ -75,6 +77,7 @@ class MarkovChain(nn.Module):
             self._unigram = (c + 1.0) / (c.sum() + v)
             self._log_unigram32 = np.log(self._unigram).astype(np.float32)
         self._tables = {}
+        self._counts = None
         for k in range(1, self.order + 1):
             if f"grams{k}" not in self._state:
                 continue
@@ -131,6 +134,49 @@ class MarkovChain(nn.Module):
             for j, (nxt, logp) in enumerate(row_hits):
                 scores[r, nxt] = logp + (len(row_hits) - 1 - j) * log_alpha
         return torch.from_numpy(scores).to(device=src.device)
+
+    def predict_fast(
+        self,
+        src: npt.NDArray[np.int64],
+        *,
+        l_out: int,
+        beam: int = 1,
+        top_k: int = 5,
+        graph: SegmentGraph | None = None,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """Decoding with the Filter, vectorised over candidates (the successors of the previous
+        segment): the same scores as :meth:`decode_step` + the Filter, without a ``[B, V]`` row
+        per window (``roadpred.evaluate`` uses it whenever the Filter is on)."""
+        from roadpred.candidates import candidate_decode, candidate_table, log_softmax_rows
+        from roadpred.features import NgramCounts
+
+        graph = graph if graph is not None else self._graph
+        if graph is None:
+            raise ValueError("predict_fast needs the segment graph")
+        if self._counts is None:
+            grams = {
+                k: (self._state[f"grams{k}"].numpy(), self._state[f"counts{k}"].numpy())
+                for k in range(1, self.order + 1)
+                if f"grams{k}" in self._state
+            }
+            uni = self._state.get("unigram")
+            c = np.zeros(self.config.n_segments) if uni is None else uni.numpy()
+            self._counts = NgramCounts.from_grams(self.config.n_segments, self.order, c, grams)
+        counts = self._counts
+        if counts.order < self.order:
+            raise NotImplementedError(f"order {self.order} > {counts.order} packed in 64 bits")
+        table, deg = candidate_table(graph)
+
+        def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
+            prev = seq[:, -1]
+            cand = table[prev, : int(deg[prev].max())]
+            gram, ctxc = counts.lookup(seq, cand)
+            s = counts.backoff_scores(
+                gram, ctxc, np.maximum(cand, 0), order=self.order, alpha=self.alpha
+            )
+            return cand, log_softmax_rows(np.where(cand >= 0, s, -np.inf))
+
+        return candidate_decode(step, src, l_out=l_out, width=beam, top_k=top_k)
 
     def extra_repr(self) -> str:
         return f"order={self.order}, alpha={self.alpha}, n_segments={self.config.n_segments}"
