@@ -104,7 +104,7 @@ def register_model(name: str) -> Callable[[M], M]:
 
 #: modules of roadpred.models imported (and so registered) before a model is looked up by name;
 #: a missing one is skipped, so a branch without statvtpred.py still works
-BUILTIN_MODELS = ("markov", "lstm", "transformer", "statvtpred")
+BUILTIN_MODELS = ("markov", "lstm", "transformer", "statvtpred", "successor")
 
 
 def model_names() -> list[str]:

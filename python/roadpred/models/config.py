@@ -34,6 +34,19 @@ class ModelConfig:
     markov_backoff: float = option(
         0.4, "Markov back-off weight per dropped order (stupid back-off)"
     )
+    # the successor-scoring model (roadpred.models.successor, issue 11)
+    succ_network: str = option("", "successor: network directory for segment attributes")
+    succ_groups: str = option(
+        "counts,geom,road,fourier,context", "successor: feature groups (+ id)"
+    )
+    succ_hidden: int = option(64, "successor: width of the candidate MLP")
+    succ_id_dim: int = option(16, "successor: id embedding size (with the 'id' group)")
+    succ_epochs: int = option(3, "successor: epochs over the training windows")
+    succ_batch: int = option(1024, "successor: windows per batch")
+    succ_lr: float = option(3e-3, "successor: peak AdamW learning rate")
+    succ_folds: int = option(5, "successor: folds over trips for out-of-fold counts")
+    succ_decoder: str = option("mbr", "successor: greedy | beam | mbr")
+    succ_beam: int = option(8, "successor: beam width of beam / mbr decoding")
 
     def validate(self) -> None:
         check(self.n_segments >= 0, "n_segments", self.n_segments, "must be >= 0")

@@ -1,0 +1,145 @@
+"""Issue 11: the successor-scoring model against the order-2 Markov chain on one T-Drive split.
+
+Fits ``successor`` (out-of-fold counts by trip) and the order-2 chain on *all* training windows of
+a dataset directory, decodes the whole test split (or ``--max-test``) with greedy, beam and MBR
+decoding (the chain: candidate-restricted, i.e. with the Filter, greedy and beam), and writes
+AMR / DE with the seen / adjacent / novel breakdown of ``roadpred evaluate`` to ``OUT/result.json``
+(and the model to ``OUT/model.pt``)::
+
+    R=runs/tdrive
+    nice -n 10 .venv/bin/python benchmarks/tdrive_successor.py $R/data_trip --network $R/beijing \\
+        -o $R/succ_trip_s0 --seed 0 --threads 1
+
+``--groups counts,geom`` etc. gives the ablation rows (``--tag`` names them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", type=Path)
+    ap.add_argument("--network", default="")
+    ap.add_argument("-o", "--out", type=Path, required=True)
+    ap.add_argument("--groups", default="counts,geom,road,fourier,context")
+    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--hidden", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-train", type=int, default=0)
+    ap.add_argument("--max-test", type=int, default=0)
+    ap.add_argument("--decoders", default="greedy,beam,mbr")
+    ap.add_argument("--beam", type=int, default=8)
+    ap.add_argument("--no-markov", action="store_true")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from roadpred.dataset import dataset_load, rows_in
+    from roadpred.evaluate import adjacent_in, context_breakdown, sequence_metrics
+    from roadpred.models.base import ModelConfig, build_model
+    from roadpred.models.markov import MarkovChain
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    d = dataset_load(args.data)
+    src, tgt = d.part("train")
+    trips = d.trip[d.split == 0]
+    if args.max_train:
+        src, tgt, trips = src[: args.max_train], tgt[: args.max_train], trips[: args.max_train]
+    ts, tt = d.part("test")
+    if args.max_test:
+        ts, tt = ts[: args.max_test], tt[: args.max_test]
+    seen = rows_in(ts, src)
+    adjacent = adjacent_in(ts, tt, src, tgt)
+    result: dict[str, Any] = {
+        "data": str(args.data),
+        "split_kind": d.config.split,
+        "n_train": len(src),
+        "n_test": len(ts),
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "load_before": os.getloadavg(),
+        "rows": [],
+    }
+
+    def report(name: str, pred: Any, top: Any, seconds: float, extra: dict[str, Any]) -> None:
+        m = sequence_metrics(pred, tt, src=ts, graph=d.graph, topk_first=top)
+        row = {
+            "model": name,
+            "amr": m["amr"],
+            "de": m["de"],
+            "per_position_accuracy": m["per_position_accuracy"],
+            "connected_pct": m["connected_pct"],
+            "by_context": context_breakdown(pred, tt, seen, adjacent),
+            "decode_seconds": round(seconds, 2),
+            "windows_per_s": round(len(ts) / max(seconds, 1e-9), 1),
+            **extra,
+        }
+        result["rows"].append(row)
+        bc = row["by_context"]
+        print(
+            f"{name:28s} AMR {row['amr']:.2f}  DE {row['de']:.2f}  seen {bc['seen']['amr']:.2f}  "
+            f"unseen {bc['unseen']['amr']:.2f}  adj {bc['unseen_adjacent']['amr']}  "
+            f"novel {bc['unseen_novel']['amr']:.2f}  {row['windows_per_s']:.0f} win/s",
+            flush=True,
+        )
+        (args.out / "result.json").write_text(json.dumps(result, indent=1))
+
+    torch.manual_seed(args.seed)
+    cfg = ModelConfig(
+        succ_network=args.network,
+        succ_groups=args.groups,
+        succ_epochs=args.epochs,
+        succ_hidden=args.hidden,
+        succ_lr=args.lr,
+        succ_batch=args.batch,
+        succ_folds=args.folds,
+        succ_beam=args.beam,
+    ).resolved(n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out)
+    model = build_model("successor", cfg, d.graph)
+    t0 = time.perf_counter()
+    model.fit(src, tgt, trips, log=lambda s: print(s, flush=True))  # type: ignore[operator]
+    fit_s = time.perf_counter() - t0
+    result["successor_fit_seconds"] = round(fit_s, 1)
+    torch.save({"model_config": cfg.__dict__, "state": model.state_dict()}, args.out / "model.pt")
+    print(f"fit {fit_s:.0f} s", flush=True)
+    for dec in args.decoders.split(","):
+        t0 = time.perf_counter()
+        pred, top = model.predict_fast(ts, l_out=d.l_out, decoder=dec)  # type: ignore[operator]
+        report(f"successor {dec}", pred, top, time.perf_counter() - t0, {"fit_s": fit_s})
+
+    if not args.no_markov:
+        mc = MarkovChain(
+            ModelConfig(markov_order=2).resolved(
+                n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out
+            )
+        )
+        t0 = time.perf_counter()
+        mc.fit(src, tgt)
+        mfit = time.perf_counter() - t0
+        for w in (1, args.beam):
+            t0 = time.perf_counter()
+            pred, top = mc.predict_fast(ts, l_out=d.l_out, beam=w, graph=d.graph)
+            report(
+                f"markov2 {'greedy' if w == 1 else f'beam{w}'}",
+                pred,
+                top,
+                time.perf_counter() - t0,
+                {"fit_s": mfit},
+            )
+    result["load_after"] = os.getloadavg()
+    (args.out / "result.json").write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

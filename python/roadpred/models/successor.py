@@ -1,0 +1,458 @@
+"""Successor scoring: a small model that, at each output step, scores only the successors of the
+previous segment (issue 11).
+
+The Filter is structural: the candidates of step ``t`` are the successors of the segment chosen at
+step ``t - 1`` (of the last input segment at step 1), the loss is a softmax over those candidates
+only, and the cost of a step does not depend on the size of the network. Every candidate gets a
+feature vector, in groups that can be switched off one by one (``succ_groups``, the ablation):
+
+* ``counts`` — the counts as inputs: ``log P(cand | last k)`` for ``k = 1..3``, the gram and
+  context counts, whether each order's context was seen, the highest order with a hit (the back-off
+  level) and the stupid-back-off score of the order-2 and order-3 chains. **Training windows see
+  counts computed out of fold** (``succ_folds`` folds over trips, or over matched pieces when the
+  caller has no trip ids; the counts of a window never include its own trip), validation and test
+  windows the counts of all training windows.
+* ``geom`` — turn angle between the previous segment's exit and the candidate's entry heading,
+  the candidate's heading against the overall bearing of the path so far (first input segment's
+  start -> previous segment's end) and against the bearing of the last four segments, the progress
+  of the candidate along the overall bearing, U-turn and revisit flags.
+* ``road`` — the candidate's road class (one-hot, ``_link``), class change against the previous
+  segment, length, speed limit (where known), in- and out-degree, number of candidates.
+* ``fourier`` — Fourier features of the candidate's location (metric midpoint scaled to the
+  network's bounding box), so a place can have its own preferences without an id.
+* ``context`` — a small MLP over the last eight segments of the path (headings relative to the
+  previous segment, lengths, classes) whose output joins every candidate's features.
+* ``id`` — an optional embedding of the candidate's segment id (``succ_id_dim > 0``).
+
+Scoring: an MLP per candidate; decoding: greedy, beam search over candidates, or minimum Bayes
+risk over the final beam (the hypothesis maximising the sum over positions of the posterior
+probability that the position is right, which is what AMR counts): ``succ_decoder``.
+
+Segment attributes come from the network directory ``succ_network`` (from ``network build``); with
+none, the geometric and road features are zero and only degrees and counts remain. The model is
+fitted by :meth:`SuccessorModel.fit` (``trainable = False`` for the generic training loop, like the
+Markov chain: the counts and the gradient steps both happen in ``fit``); attributes and counts
+travel in the checkpoint (extra state).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from roadpred._errors import ConfigError
+from roadpred.candidates import candidate_table
+from roadpred.features import (
+    N_CLASSES,
+    NgramCounts,
+    SegmentAttributes,
+    chain_groups,
+    fold_of_rows,
+    graph_attributes,
+    segment_attributes,
+)
+from roadpred.models.base import ModelConfig, SegmentGraph, register_model
+
+GROUPS = ("counts", "geom", "road", "fourier", "context", "id")
+N_FREQ = 6
+CTX_LAST = 8
+COUNT_ORDER = 3
+
+
+def parse_groups(spec: str) -> tuple[str, ...]:
+    groups = tuple(g.strip() for g in spec.split(",") if g.strip())
+    bad = [g for g in groups if g not in GROUPS]
+    if bad:
+        raise ConfigError(f"succ_groups = {spec!r} is invalid: unknown {bad}, known {GROUPS}")
+    return groups
+
+
+def _angle_feats(a: npt.NDArray[np.float32]) -> list[npt.NDArray[np.float32]]:
+    return [np.cos(a), np.sin(a)]
+
+
+@register_model("successor")
+class SuccessorModel(nn.Module):
+    """Candidate scoring over successors (see the module docstring)."""
+
+    trainable = False  # the generic loop calls fit(), which trains by itself
+    structural_filter = True  # only successors are ever scored: decoded over candidates
+
+    def __init__(self, config: ModelConfig, graph: SegmentGraph) -> None:
+        super().__init__()
+        self.config = config
+        self.graph = graph
+        self.groups = parse_groups(config.succ_groups)
+        if config.succ_decoder not in ("greedy", "beam", "mbr"):
+            raise ConfigError(
+                f"succ_decoder = {config.succ_decoder!r} is invalid: greedy | beam | mbr"
+            )
+        v = graph.n_segments
+        deg = graph.out_degree()
+        self._cand, self._deg = candidate_table(graph)
+        self.c_max = self._cand.shape[1]
+        rows = np.repeat(np.arange(v), deg)
+        self._succ_keys = rows.astype(np.int64) * v + graph.succ  # sorted (CSR rows sorted)
+        self.attrs: SegmentAttributes = graph_attributes(graph)
+        self.counts = NgramCounts(v, COUNT_ORDER)
+        self._fold_counts: list[NgramCounts] | None = None
+
+        self.n_feat = self._n_features()
+        h = config.succ_hidden
+        self.ctx_dim = 32 if "context" in self.groups else 0
+        self.ctx_mlp = (
+            nn.Sequential(nn.Linear(CTX_LAST * 4 + 1, 64), nn.ReLU(), nn.Linear(64, self.ctx_dim))
+            if self.ctx_dim
+            else None
+        )
+        self.id_dim = config.succ_id_dim if "id" in self.groups else 0
+        self.emb = nn.Embedding(v, self.id_dim) if self.id_dim else None
+        self.scorer = nn.Sequential(
+            nn.Linear(self.n_feat + self.ctx_dim + self.id_dim, h),
+            nn.ReLU(),
+            nn.Dropout(config.dropout),
+            nn.Linear(h, h),
+            nn.ReLU(),
+            nn.Linear(h, 1),
+        )
+
+    # ------------------------------------------------------------------ features
+    def _n_features(self) -> int:
+        n = self.config.l_out  # step one-hot
+        if "counts" in self.groups:
+            n += 5 * COUNT_ORDER + 2 + (COUNT_ORDER + 1) + 1
+        if "geom" in self.groups:
+            n += 10
+        if "road" in self.groups:
+            n += N_CLASSES + 9
+        if "fourier" in self.groups:
+            n += 2 * 2 * N_FREQ
+        return n
+
+    def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+        q = a * self.graph.n_segments + b
+        keys = self._succ_keys
+        if len(keys) == 0:
+            return np.zeros(q.shape, bool)
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        return keys[pos] == q
+
+    def features(
+        self, seq: npt.NDArray[np.int64], counts: NgramCounts
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Candidates and features after the paths ``seq [M, T]`` (``T >= l_in``).
+
+        Returns ``cand [M, C]`` (``-1`` = padding), ``feats [M, C, F]`` and ``ctx [M, Fc]``.
+        """
+        a = self.attrs
+        m, t_len = seq.shape
+        prev = seq[:, -1]
+        c = max(int(self._deg[prev].max()) if m else 1, 1)
+        cand = self._cand[prev, :c]
+        cc = np.maximum(cand, 0)
+        valid = cand >= 0
+        parts: list[npt.NDArray[np.float32]] = []
+
+        def col(x: npt.ArrayLike) -> None:
+            arr = np.asarray(x, np.float32)
+            if arr.ndim == 1:  # per row
+                arr = np.broadcast_to(arr[:, None], (m, c))
+            parts.append(arr[..., None] if arr.ndim == 2 else arr)
+
+        step = min(t_len - self.config.l_in, self.config.l_out - 1)
+        onehot = np.zeros((m, c, self.config.l_out), np.float32)
+        onehot[:, :, step] = 1.0
+        parts.append(onehot)
+
+        if "counts" in self.groups:
+            gram, ctxc = counts.lookup(seq, cand)
+            hit_level = np.zeros((m, c), np.int64)
+            for k in range(1, COUNT_ORDER + 1):
+                g, cx = gram[k - 1], ctxc[k - 1]
+                seen = cx > 0
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)[:, None]), 0.0)
+                col(lp / 5.0)
+                col(g > 0)
+                col(np.log1p(g) / 5.0)
+                col(np.log1p(cx) / 5.0)
+                col(seen)
+                hit_level = np.where(g > 0, k, hit_level)
+            alpha = self.config.markov_backoff
+            for order in (2, 3):
+                s = counts.backoff_scores(gram, ctxc, cc, order=order, alpha=alpha)
+                col(np.maximum(s, -25.0) / 5.0)
+            lvl = np.zeros((m, c, COUNT_ORDER + 1), np.float32)
+            np.put_along_axis(lvl, hit_level[..., None], 1.0, axis=2)
+            parts.append(lvl)
+            s2 = counts.backoff_scores(gram, ctxc, cc, order=2, alpha=alpha)
+            s2 = np.where(valid, s2, -np.inf)
+            s2 = s2 - s2.max(axis=1, keepdims=True)
+            e = np.exp(s2)
+            col(e / e.sum(axis=1, keepdims=True))
+
+        origin = a.start[seq[:, 0]]
+        pe = a.end[prev]
+        dvec = pe - origin
+        dist = np.sqrt((dvec**2).sum(axis=1))
+        theta = np.arctan2(dvec[:, 1], dvec[:, 0])
+        if "geom" in self.groups:
+            parts += [x[..., None] for x in _angle_feats(a.head_in[cc] - a.head_out[prev][:, None])]
+            parts += [x[..., None] for x in _angle_feats(a.head[cc] - theta[:, None])]
+            o3 = a.start[seq[:, -min(4, t_len)]]
+            d3 = pe - o3
+            th3 = np.arctan2(d3[:, 1], d3[:, 0])
+            parts += [x[..., None] for x in _angle_feats(a.head[cc] - th3[:, None])]
+            unit = dvec / np.maximum(dist, 1.0)[:, None]
+            step_vec = a.end[cc] - pe[:, None, :]
+            col(np.clip((step_vec * unit[:, None, :]).sum(-1) / 200.0, -5, 5))
+            cross = step_vec[..., 0] * unit[:, None, 1] - step_vec[..., 1] * unit[:, None, 0]
+            col(np.clip(cross / 200.0, -5, 5))
+            col(self._is_succ(cc.ravel(), np.repeat(prev, c)).reshape(m, c))
+            col((seq[:, :, None] == cand[:, None, :]).any(axis=1))
+        if "road" in self.groups:
+            oh = np.zeros((m, c, N_CLASSES), np.float32)
+            np.put_along_axis(oh, a.klass[cc][..., None], 1.0, axis=2)
+            parts.append(oh)
+            col(a.link[cc])
+            col((a.klass[cc] - a.klass[prev][:, None]) / 4.0)
+            col(a.klass[cc] == a.klass[prev][:, None])
+            col(np.log1p(a.length[cc]) / 5.0)
+            col(a.maxspeed[cc] / 100.0)
+            col(a.maxspeed[cc] <= 0)
+            col(a.out_deg[cc] / 4.0)
+            col(a.in_deg[cc] / 4.0)
+            col(self._deg[prev] / 4.0)
+        if "fourier" in self.groups:
+            loc = a.loc[cc]  # [M, C, 2]
+            freqs = (2.0 ** np.arange(N_FREQ, dtype=np.float32)) * np.float32(math.pi)
+            ang = loc[..., :, None] * freqs  # [M, C, 2, N]
+            parts.append(np.sin(ang).reshape(m, c, -1))
+            parts.append(np.cos(ang).reshape(m, c, -1))
+        feats = np.concatenate(parts, axis=2).astype(np.float32)
+        feats[~valid] = 0.0
+
+        if "context" in self.groups:
+            last = seq[:, -CTX_LAST:]
+            if last.shape[1] < CTX_LAST:
+                last = np.concatenate(
+                    [np.repeat(last[:, :1], CTX_LAST - last.shape[1], axis=1), last], axis=1
+                )
+            rel = a.head[last] - a.head_out[prev][:, None]
+            ctx = np.concatenate(
+                [
+                    np.cos(rel),
+                    np.sin(rel),
+                    np.log1p(a.length[last]) / 5.0,
+                    a.klass[last] / float(N_CLASSES),
+                    (np.log1p(dist) / 10.0)[:, None],
+                ],
+                axis=1,
+            ).astype(np.float32)
+        else:
+            ctx = np.zeros((m, 0), np.float32)
+        return cand, feats, ctx
+
+    def score(
+        self,
+        cand: npt.NDArray[np.int64],
+        feats: npt.NDArray[np.float32],
+        ctx: npt.NDArray[np.float32],
+    ) -> torch.Tensor:
+        """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding)."""
+        dev = next(self.parameters()).device
+        x = torch.from_numpy(feats).to(dev)
+        m, c, _ = x.shape
+        pieces = [x]
+        if self.ctx_mlp is not None:
+            h = self.ctx_mlp(torch.from_numpy(ctx).to(dev))
+            pieces.append(h[:, None, :].expand(m, c, h.shape[1]))
+        if self.emb is not None:
+            pieces.append(self.emb(torch.from_numpy(np.maximum(cand, 0)).to(dev)))
+        z = self.scorer(torch.cat(pieces, dim=2)).squeeze(2)
+        z = z.masked_fill(torch.from_numpy(cand < 0).to(dev), float("-inf"))
+        return F.log_softmax(z, dim=1)
+
+    # ------------------------------------------------------------------ fitting
+    def fit(
+        self,
+        src: npt.NDArray[np.int64],
+        tgt: npt.NDArray[np.int64],
+        groups: npt.NDArray[np.int64] | None = None,
+        *,
+        log: Any = None,
+    ) -> SuccessorModel:
+        """Count, then train the scorer on out-of-fold counts (see the module docstring).
+
+        ``groups`` (e.g. trip ids per window) define the folds; without them the windows are
+        grouped by matched piece (:func:`roadpred.features.chain_groups`).
+        """
+        cfg = self.config
+        src = np.asarray(src, np.int64)
+        tgt = np.asarray(tgt, np.int64)
+        seqs = np.concatenate([src, tgt], axis=1)
+        v = self.graph.n_segments
+        if cfg.succ_network:
+            from roadpred.network import network_load
+
+            net = network_load(cfg.succ_network)
+            if net.n_segments != v:
+                raise ConfigError(
+                    f"succ_network = {cfg.succ_network!r} has {net.n_segments} segments, "
+                    f"the dataset {v}"
+                )
+            self.attrs = segment_attributes(net, self.graph)
+        t0 = time.perf_counter()
+        self.counts = NgramCounts.from_windows(seqs, v, COUNT_ORDER)
+        if groups is None:
+            groups = chain_groups(src, tgt)
+        k = max(cfg.succ_folds, 2)
+        fold = fold_of_rows(np.asarray(groups), k, seed=0)
+        fold_counts = [NgramCounts.from_windows(seqs[fold != f], v, COUNT_ORDER) for f in range(k)]
+        if log:
+            log(f"counts: {time.perf_counter() - t0:.1f} s ({k} folds)")
+
+        opt = torch.optim.AdamW(self.parameters(), lr=cfg.succ_lr, weight_decay=1e-4)
+        bs = cfg.succ_batch
+        fold_rows = [np.flatnonzero(fold == f) for f in range(k)]
+        n_batches = sum(math.ceil(len(r) / bs) for r in fold_rows)
+        total = n_batches * cfg.succ_epochs
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt,
+            lambda s: (
+                min(1.0, (s + 1) / max(1, total // 50))
+                * 0.5
+                * (1 + math.cos(math.pi * min(s, total) / max(total, 1)))
+            ),
+        )
+        rng = np.random.default_rng(1234)
+        self.train()
+        for epoch in range(cfg.succ_epochs):
+            t1 = time.perf_counter()
+            batches = []
+            for f, r in enumerate(fold_rows):
+                p = rng.permutation(r)
+                batches += [(f, p[i : i + bs]) for i in range(0, len(p), bs)]
+            order = rng.permutation(len(batches))
+            tot, nb = 0.0, 0
+            for bi in order:
+                f, idx = batches[bi]
+                loss = self._batch_loss(src[idx], tgt[idx], fold_counts[f])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.parameters(), 1.0)
+                opt.step()
+                sched.step()
+                tot += float(loss.detach())
+                nb += 1
+            if log:
+                log(
+                    f"epoch {epoch + 1}/{cfg.succ_epochs}: loss {tot / max(nb, 1):.4f}, "
+                    f"{time.perf_counter() - t1:.1f} s"
+                )
+        self.eval()
+        return self
+
+    def _batch_loss(
+        self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64], counts: NgramCounts
+    ) -> torch.Tensor:
+        losses = []
+        for t in range(tgt.shape[1]):
+            seq = np.concatenate([src, tgt[:, :t]], axis=1)
+            cand, feats, ctx = self.features(seq, counts)
+            hit = cand == tgt[:, t : t + 1]
+            ok = hit.any(axis=1)
+            if not ok.any():
+                continue
+            logp = self.score(cand[ok], feats[ok], ctx[ok])
+            target = torch.from_numpy(hit[ok].argmax(axis=1)).to(logp.device)
+            losses.append(F.nll_loss(logp, target, reduction="sum"))
+        n = tgt.size
+        return torch.stack(losses).sum() / n
+
+    # ------------------------------------------------------------------ state
+    def get_extra_state(self) -> dict[str, Any]:
+        st: dict[str, Any] = {}
+        for name, val in self.attrs.to_dict().items():
+            st[f"attr_{name}"] = torch.as_tensor(np.asarray(val))
+        for name, val in self.counts.state().items():
+            st[f"count_{name}"] = torch.from_numpy(np.ascontiguousarray(val))
+        return st
+
+    def set_extra_state(self, state: Any) -> None:
+        attrs = {k[5:]: v.numpy() for k, v in state.items() if k.startswith("attr_")}
+        if attrs:
+            attrs["has_geometry"] = bool(attrs["has_geometry"])
+            self.attrs = SegmentAttributes.from_dict(attrs)
+        cnt = {k[6:]: v.numpy() for k, v in state.items() if k.startswith("count_")}
+        if cnt:
+            self.counts = NgramCounts.from_state(cnt)
+
+    # ------------------------------------------------------------------ decoding
+    def encode(self, src: torch.Tensor) -> torch.Tensor:
+        return src
+
+    def select(self, memory: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        return memory.index_select(0, index)
+
+    @torch.no_grad()
+    def decode_step(
+        self, memory: torch.Tensor, src: torch.Tensor, prefix: torch.Tensor
+    ) -> torch.Tensor:
+        """Log-probabilities ``[B, V]``: the candidates' scores, ``-inf`` elsewhere (so the
+        generic decoders and the Filter work; :meth:`predict_fast` is the fast path)."""
+        seq = torch.cat([src, prefix], dim=1).cpu().numpy()
+        cand, feats, ctx = self.features(seq, self.counts)
+        logp = self.score(cand, feats, ctx).cpu()
+        out = torch.full((len(seq), self.graph.n_segments), float("-inf"))
+        rows = torch.arange(len(seq))[:, None].expand_as(logp)
+        ok = torch.from_numpy(cand >= 0)
+        out[rows[ok], torch.from_numpy(cand)[ok]] = logp[ok]
+        return out.to(src.device)
+
+    @torch.no_grad()
+    def predict_fast(
+        self,
+        src: npt.NDArray[np.int64],
+        *,
+        l_out: int,
+        beam: int = 1,
+        top_k: int = 5,
+        decoder: str | None = None,
+        batch_size: int = 4096,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """Decode ``src [N, L_in]`` over candidates: ``(pred [N, L_out], topk_first [N, top_k])``.
+
+        ``decoder``: ``greedy`` | ``beam`` | ``mbr`` (default: ``succ_decoder``; ``beam > 1``
+        with the default greedy means beam search). Beam width: ``beam`` if > 1 else
+        ``succ_beam``.
+        """
+        from roadpred.candidates import candidate_decode
+
+        self.eval()
+        dec = decoder or self.config.succ_decoder
+        if dec == "greedy" and beam > 1:
+            dec = "beam"
+        width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
+
+        def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
+            cand, feats, ctx = self.features(seq, self.counts)
+            return cand, self.score(cand, feats, ctx).cpu().numpy().astype(np.float64)
+
+        return candidate_decode(
+            step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k,
+            batch_size=batch_size,
+        )  # fmt: skip
+
+    def extra_repr(self) -> str:
+        return (
+            f"groups={','.join(self.groups)}, n_features={self.n_feat}, "
+            f"hidden={self.config.succ_hidden}, c_max={self.c_max}"
+        )

@@ -1,0 +1,123 @@
+"""The successor-scoring model, its n-gram counts and candidate decoding (issue 11); tiny."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from roadpred.candidates import candidate_decode, candidate_table
+from roadpred.dataset import DatasetConfig, dataset_build
+from roadpred.evaluate import EvalConfig, connected_share, evaluate_run, predict
+from roadpred.features import NgramCounts, fold_of_rows, segment_attributes
+from roadpred.models.base import ModelConfig, SegmentGraph, build_model
+from roadpred.models.markov import MarkovChain
+from roadpred.network import network_from_arrays
+from roadpred.nn.decode import decode
+from roadpred.nn.filter import SuccessorFilter
+from roadpred.train import TrainConfig, train
+from synth import FakeNetwork, random_walks, write_matched
+
+
+def _planar_grid(n: int = 4, spacing: float = 100.0):  # type: ignore[no-untyped-def]
+    xy = np.array([(i * spacing, j * spacing) for j in range(n) for i in range(n)], float)
+    pairs = []
+    for j in range(n):
+        for i in range(n):
+            a = j * n + i
+            if i + 1 < n:
+                pairs += [(a, a + 1), (a + 1, a)]
+            if j + 1 < n:
+                pairs += [(a, a + n), (a + n, a)]
+    u = np.array([p[0] for p in pairs])
+    v = np.array([p[1] for p in pairs])
+    coords = np.empty((2 * len(u), 2))
+    coords[0::2], coords[1::2] = xy[u], xy[v]
+    hw = ["primary" if (k // 4) % 2 else "residential_link" for k in range(len(u))]
+    return network_from_arrays(
+        edge_id=np.arange(len(u)) * 3 + 5, u=u, v=v,
+        geom_offsets=np.arange(0, 2 * len(u) + 1, 2), coords=coords, planar=True,
+        highway=hw, maxspeed_kmh=np.full(len(u), 50.0),
+    )  # fmt: skip
+
+
+def test_backoff_scores_equal_the_markov_chain(grid: FakeNetwork) -> None:
+    g = SegmentGraph.from_network(grid)
+    walks = random_walks(grid, n_trips=30, length=12, seed=1)
+    seqs = np.array([g.index_of(p) for p in walks["cpath"]])
+    for order in (1, 2, 3):
+        mc = MarkovChain(ModelConfig(markov_order=order, n_segments=g.n_segments), g)
+        mc.fit(seqs[:, :8], seqs[:, 8:])
+        counts = NgramCounts.from_windows(seqs, g.n_segments, order)
+        q = seqs[:5, :6]
+        cand = np.tile(np.arange(g.n_segments), (5, 1))
+        gram, ctx = counts.lookup(q, cand)
+        mine = counts.backoff_scores(gram, ctx, cand, order=order, alpha=0.4)
+        theirs = mc.decode_step(None, torch.as_tensor(q[:, :4]), torch.as_tensor(q[:, 4:]))
+        np.testing.assert_allclose(mine, theirs.numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_markov_predict_fast_equals_filtered_greedy(grid: FakeNetwork) -> None:
+    g = SegmentGraph.from_network(grid)
+    walks = random_walks(grid, n_trips=40, length=12, seed=2)
+    seqs = np.array([g.index_of(p) for p in walks["cpath"]])
+    mc = MarkovChain(ModelConfig(markov_order=2, n_segments=g.n_segments), g)
+    mc.fit(seqs[:30, :8], seqs[:30, 8:])
+    slow = decode(mc, torch.as_tensor(seqs[30:, :8]), l_out=4, filt=SuccessorFilter(g))
+    fast, top = mc.predict_fast(seqs[30:, :8], l_out=4)
+    np.testing.assert_array_equal(fast, slow.pred.numpy())
+    assert connected_share(fast, seqs[30:, :8], g) == 100.0
+    assert top.shape == (10, 5)
+
+
+def test_candidate_decoders_and_folds() -> None:
+    g = SegmentGraph.from_csr([0, 2, 3, 4, 4], [1, 2, 3, 3])  # 0 -> 1 | 2, 1 -> 3, 2 -> 3
+    table, deg = candidate_table(g)
+    assert table[3, 0] == 3 and deg[3] == 1  # a dead end continues on itself
+
+    def step(seq):  # type: ignore[no-untyped-def]
+        cand = table[seq[:, -1], :2]
+        lp = np.where(cand == 1, np.log(0.4), np.log(0.6))  # 0 -> 2 likelier
+        return cand, np.where(cand >= 0, np.where(cand == 3, 0.0, lp), -np.inf)
+
+    src = np.zeros((1, 1), np.int64)
+    greedy, _ = candidate_decode(step, src, l_out=2)
+    beam, _ = candidate_decode(step, src, l_out=2, width=4)
+    mbr, _ = candidate_decode(step, src, l_out=2, width=4, mbr=True)
+    assert greedy.tolist() == beam.tolist() == mbr.tolist() == [[2, 3]]
+    groups = np.repeat(np.arange(20), 3)
+    fold = fold_of_rows(groups, 4)
+    assert all(len(set(fold[groups == k])) == 1 for k in range(20))
+    assert set(fold) == {0, 1, 2, 3}
+
+
+def test_successor_trains_evaluates_and_reloads(tmp_path: Path) -> None:
+    net = _planar_grid()
+    net.save(tmp_path / "net")
+    attrs = segment_attributes(net)
+    assert attrs.has_geometry and attrs.link.sum() > 0 and attrs.length.min() > 0
+    m = write_matched(random_walks(net, n_trips=40, length=14, seed=0), tmp_path / "m.parquet")
+    dataset_build(m, net, out_dir=tmp_path / "data", config=DatasetConfig(l_in=5, l_out=3))
+    mcfg = ModelConfig(
+        succ_network=str(tmp_path / "net"), succ_epochs=2, succ_batch=64,
+        succ_groups="counts,geom,road,fourier,context,id", succ_id_dim=4,
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train(tmp_path / "data", out_dir=run, model_config=mcfg,
+          config=TrainConfig(model="successor", progress=False))  # fmt: skip
+    res = evaluate_run(run, config=EvalConfig(split="test"))
+    assert res["connected_pct"] == 100.0 and 0 <= res["amr"] <= 100
+    from roadpred.train import load_run
+
+    loaded = load_run(run)
+    model = loaded.model
+    src, _ = loaded.dataset.part("test")
+    fast, _ = predict(model, src, l_out=3)  # type: ignore[arg-type]
+    slow = decode(model, torch.as_tensor(src), l_out=3)  # type: ignore[arg-type]
+    greedy, _ = model.predict_fast(src, l_out=3, decoder="greedy")  # type: ignore[operator]
+    np.testing.assert_array_equal(greedy, slow.pred.numpy())
+    assert fast.shape == greedy.shape
+    again = build_model("successor", loaded.model_config, loaded.dataset.graph)
+    again.load_state_dict(model.state_dict())
+    np.testing.assert_array_equal(again.predict_fast(src, l_out=3)[0], fast)  # type: ignore[operator]
