@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("-o", "--out", type=Path, required=True)
     ap.add_argument("--groups", default="counts,geom,road,fourier,context")
     ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--orders", type=int, default=6)
+    ap.add_argument("--no-skipgrams", action="store_true")
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--batch", type=int, default=1024)
@@ -41,6 +43,7 @@ def main() -> None:
     ap.add_argument("--decoders", default="greedy,beam,mbr")
     ap.add_argument("--beam", type=int, default=8)
     ap.add_argument("--no-markov", action="store_true")
+    ap.add_argument("--load", type=Path, help="decode a saved OUT/model.pt instead of fitting")
     args = ap.parse_args()
 
     import torch
@@ -100,6 +103,8 @@ def main() -> None:
         succ_network=args.network,
         succ_groups=args.groups,
         succ_epochs=args.epochs,
+        succ_orders=args.orders,
+        succ_skipgrams=not args.no_skipgrams,
         succ_hidden=args.hidden,
         succ_lr=args.lr,
         succ_batch=args.batch,
@@ -108,10 +113,18 @@ def main() -> None:
     ).resolved(n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out)
     model = build_model("successor", cfg, d.graph)
     t0 = time.perf_counter()
-    model.fit(src, tgt, trips, log=lambda s: print(s, flush=True))  # type: ignore[operator]
-    fit_s = time.perf_counter() - t0
+    if args.load:
+        saved = torch.load(args.load, weights_only=True)
+        model.load_state_dict(saved["state"])
+        fit_s = float(saved.get("fit_seconds", float("nan")))
+    else:
+        model.fit(src, tgt, trips, log=lambda s: print(s, flush=True))  # type: ignore[operator]
+        fit_s = time.perf_counter() - t0
+        torch.save(
+            {"model_config": cfg.__dict__, "state": model.state_dict(), "fit_seconds": fit_s},
+            args.out / "model.pt",
+        )
     result["successor_fit_seconds"] = round(fit_s, 1)
-    torch.save({"model_config": cfg.__dict__, "state": model.state_dict()}, args.out / "model.pt")
     print(f"fit {fit_s:.0f} s", flush=True)
     for dec in args.decoders.split(","):
         t0 = time.perf_counter()

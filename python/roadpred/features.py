@@ -136,59 +136,105 @@ def segment_attributes(net: Any, graph: SegmentGraph | None = None) -> SegmentAt
 # --------------------------------------------------------------------------- n-gram counts
 
 
-def _bits(n_segments: int) -> int:
-    return max(1, math.ceil(math.log2(max(n_segments, 2))))
+_C1 = np.uint64(0x9E3779B97F4A7C15)
+_C2 = np.uint64(0xBF58476D1CE4E5B9)
+_C3 = np.uint64(0x94D049BB133111EB)
+
+
+def _mix(h: npt.NDArray[np.uint64], x: npt.NDArray[np.int64]) -> npt.NDArray[np.uint64]:
+    """One step of a 64-bit hash over segment indices (splitmix64 finaliser on ``h ^ x``)."""
+    z = (h ^ (x.astype(np.uint64) + _C1)) * _C2
+    z = (z ^ (z >> np.uint64(27))) * _C3
+    return z ^ (z >> np.uint64(31))
+
+
+def contiguous_patterns(order: int) -> list[tuple[int, ...]]:
+    """The contexts of orders ``1..order``: distances back from the position, oldest first."""
+    return [tuple(range(k, 0, -1)) for k in range(1, order + 1)]
 
 
 class NgramCounts:
-    """Counts of ``(ctx_k, next)`` for ``k = 1..order`` and of single segments, over windows.
+    """Counts of ``(context, next)`` over windows, for context *patterns*, and of segments.
+
+    A pattern is a tuple of distances back from the predicted position, oldest first: ``(1,)``
+    is the previous segment, ``(3, 2, 1)`` the last three (order 3), ``(8, 1)`` a skip-gram of
+    the previous segment and the one eight back. The first ``order`` patterns are always the
+    contiguous orders ``1..order`` (what :meth:`backoff_scores` uses); ``extra`` ones follow.
 
     ``seqs [N, L]``: every window (input + target), counted as :class:`MarkovChain` counts them
-    (each window on its own, so overlapping windows count a transition several times). Keys pack
-    ``k + 1`` segment indices of ``bits`` bits each into one ``uint64``; ``order`` is lowered
-    until ``(order + 1) * bits <= 64``.
+    (each window on its own, so overlapping windows count a transition several times). Contexts
+    and grams are 64-bit hashes of their segment indices (sorted arrays, one ``searchsorted`` per
+    pattern and lookup; a collision among the few million keys has probability ~1e-6).
     """
 
-    def __init__(self, n_segments: int, order: int) -> None:
+    def __init__(
+        self, n_segments: int, order: int, extra: tuple[tuple[int, ...], ...] = ()
+    ) -> None:
         self.n_segments = n_segments
-        self.bits = _bits(n_segments)
-        self.order = max(1, min(order, 64 // self.bits - 1))
+        self.order = max(1, order)
+        self.patterns: list[tuple[int, ...]] = contiguous_patterns(self.order) + [
+            tuple(p) for p in extra
+        ]
         self.unigram = np.zeros(n_segments, np.float64)
         self.gram_keys: dict[int, npt.NDArray[np.uint64]] = {}
         self.gram_counts: dict[int, npt.NDArray[np.float64]] = {}
         self.ctx_keys: dict[int, npt.NDArray[np.uint64]] = {}
         self.ctx_counts: dict[int, npt.NDArray[np.float64]] = {}
 
+    @property
+    def n_tables(self) -> int:
+        return len(self.patterns)
+
     # ------------------------------------------------------------------ building
-    def encode(self, cols: npt.NDArray[np.int64]) -> npt.NDArray[np.uint64]:
-        """Key of each row of ``cols [M, j]`` (``j <= order + 1``)."""
-        cols = np.asarray(cols)
-        key = np.zeros(cols.shape[0], np.uint64)
-        b = np.uint64(self.bits)
-        for j in range(cols.shape[1]):
-            key = (key << b) | cols[:, j].astype(np.uint64)
-        return key
+    def ctx_hash(self, j: int, cols: npt.NDArray[np.int64]) -> npt.NDArray[np.uint64]:
+        """Hash of the contexts ``cols [M, len(pattern)]`` of table ``j`` (1-based)."""
+        h = np.full(cols.shape[0], np.uint64(j), np.uint64)
+        for i in range(cols.shape[1]):
+            h = _mix(h, cols[:, i])
+        return h
+
+    @staticmethod
+    def gram_hash(
+        ctx: npt.NDArray[np.uint64], nxt: npt.NDArray[np.int64]
+    ) -> npt.NDArray[np.uint64]:
+        return _mix(ctx ^ _C3, nxt)
+
+    def _set(
+        self, j: int, ctx: npt.NDArray[np.uint64], gram: npt.NDArray[np.uint64], w: Any = None
+    ) -> None:
+        if w is None:
+            gk, gc = np.unique(gram, return_counts=True)
+            ck, cc = np.unique(ctx, return_counts=True)
+        else:
+            gk, gi = np.unique(gram, return_inverse=True)
+            gc = np.bincount(gi.ravel(), weights=w, minlength=len(gk))
+            ck, ci = np.unique(ctx, return_inverse=True)
+            cc = np.bincount(ci.ravel(), weights=w, minlength=len(ck))
+        self.gram_keys[j], self.gram_counts[j] = gk, np.asarray(gc, np.float64)
+        self.ctx_keys[j], self.ctx_counts[j] = ck, np.asarray(cc, np.float64)
 
     @classmethod
-    def from_windows(cls, seqs: npt.NDArray[np.int64], n_segments: int, order: int) -> NgramCounts:
-        self = cls(n_segments, order)
+    def from_windows(
+        cls,
+        seqs: npt.NDArray[np.int64],
+        n_segments: int,
+        order: int,
+        extra: tuple[tuple[int, ...], ...] = (),
+    ) -> NgramCounts:
+        self = cls(n_segments, order, extra)
         seqs = np.asarray(seqs, dtype=np.int64)
         length = seqs.shape[1] if seqs.ndim == 2 else 0
         if len(seqs):
             self.unigram = np.bincount(seqs.ravel(), minlength=n_segments).astype(np.float64)
-        for k in range(1, self.order + 1):
-            if k >= length or not len(seqs):
-                break
-            grams = np.concatenate([seqs[:, p - k : p + 1] for p in range(k, length)], axis=0)
-            keys, cnt = np.unique(self.encode(grams), return_counts=True)
-            ctx = keys >> np.uint64(self.bits)
-            # keys are sorted, so equal contexts are contiguous and ctx is sorted too
-            change = np.concatenate([[True], ctx[1:] != ctx[:-1]])
-            starts = np.flatnonzero(change)
-            self.gram_keys[k] = keys
-            self.gram_counts[k] = cnt.astype(np.float64)
-            self.ctx_keys[k] = ctx[starts]
-            self.ctx_counts[k] = np.add.reduceat(cnt, starts).astype(np.float64)
+        for j, pat in enumerate(self.patterns, start=1):
+            span = max(pat)
+            if span >= length or not len(seqs):
+                continue
+            ctx = np.concatenate(
+                [self.ctx_hash(j, seqs[:, [p - d for d in pat]]) for p in range(span, length)]
+            )
+            nxt = seqs[:, span:].T.ravel()  # the same position order as ctx
+            self._set(j, ctx, self.gram_hash(ctx, nxt))
         return self
 
     @classmethod
@@ -199,46 +245,46 @@ class NgramCounts:
         unigram: npt.NDArray[np.float64],
         grams: dict[int, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]],
     ) -> NgramCounts:
-        """From :class:`MarkovChain`'s state: ``grams[k] = (rows [G, k + 1] sorted, counts)``."""
+        """From :class:`MarkovChain`'s state: ``grams[k] = (rows [G, k + 1], counts)``."""
         self = cls(n_segments, order)
         self.unigram = np.asarray(unigram, np.float64)
         for k, (rows, cnt) in grams.items():
-            if k > self.order:
+            if k > self.order or len(rows) == 0:
                 continue
-            keys = self.encode(rows)
-            srt = np.argsort(keys, kind="stable")
-            keys, c = keys[srt], np.asarray(cnt, np.float64)[srt]
-            ctx = keys >> np.uint64(self.bits)
-            starts = np.flatnonzero(np.concatenate([[True], ctx[1:] != ctx[:-1]]))
-            self.gram_keys[k], self.gram_counts[k] = keys, c
-            self.ctx_keys[k] = ctx[starts]
-            self.ctx_counts[k] = np.add.reduceat(c, starts) if len(c) else c
+            ctx = self.ctx_hash(k, rows[:, :k])
+            self._set(k, ctx, self.gram_hash(ctx, rows[:, k]), np.asarray(cnt, np.float64))
         return self
 
     # ------------------------------------------------------------------ (de)serialising
     def state(self) -> dict[str, npt.NDArray[Any]]:
+        width = max(len(p) for p in self.patterns)
+        pats = np.zeros((len(self.patterns), width), np.int64)
+        for i, p in enumerate(self.patterns):
+            pats[i, : len(p)] = p
         out: dict[str, npt.NDArray[Any]] = {
             "unigram": self.unigram,
             "meta": np.array([self.n_segments, self.order], np.int64),
+            "patterns": pats,
         }
-        for k in self.gram_keys:
-            out[f"gram_keys{k}"] = self.gram_keys[k].view(np.int64)
-            out[f"gram_counts{k}"] = self.gram_counts[k]
-            out[f"ctx_keys{k}"] = self.ctx_keys[k].view(np.int64)
-            out[f"ctx_counts{k}"] = self.ctx_counts[k]
+        for j in self.gram_keys:
+            out[f"gram_keys{j}"] = self.gram_keys[j].view(np.int64)
+            out[f"gram_counts{j}"] = self.gram_counts[j]
+            out[f"ctx_keys{j}"] = self.ctx_keys[j].view(np.int64)
+            out[f"ctx_counts{j}"] = self.ctx_counts[j]
         return out
 
     @classmethod
     def from_state(cls, st: dict[str, npt.NDArray[Any]]) -> NgramCounts:
         n, order = (int(x) for x in np.asarray(st["meta"]))
-        self = cls(n, order)
+        pats = [tuple(int(d) for d in row if d > 0) for row in np.asarray(st["patterns"])]
+        self = cls(n, order, tuple(pats[order:]))
         self.unigram = np.asarray(st["unigram"], np.float64)
-        for k in range(1, self.order + 1):
-            if f"gram_keys{k}" in st:
-                self.gram_keys[k] = np.asarray(st[f"gram_keys{k}"], np.int64).view(np.uint64)
-                self.gram_counts[k] = np.asarray(st[f"gram_counts{k}"], np.float64)
-                self.ctx_keys[k] = np.asarray(st[f"ctx_keys{k}"], np.int64).view(np.uint64)
-                self.ctx_counts[k] = np.asarray(st[f"ctx_counts{k}"], np.float64)
+        for j in range(1, self.n_tables + 1):
+            if f"gram_keys{j}" in st:
+                self.gram_keys[j] = np.asarray(st[f"gram_keys{j}"], np.int64).view(np.uint64)
+                self.gram_counts[j] = np.asarray(st[f"gram_counts{j}"], np.float64)
+                self.ctx_keys[j] = np.asarray(st[f"ctx_keys{j}"], np.int64).view(np.uint64)
+                self.ctx_counts[j] = np.asarray(st[f"ctx_counts{j}"], np.float64)
         return self
 
     # ------------------------------------------------------------------ lookups
@@ -256,24 +302,33 @@ class NgramCounts:
     def lookup(
         self, seq: npt.NDArray[np.int64], cand: npt.NDArray[np.int64]
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Counts for the candidates ``cand [M, C]`` after the sequences ``seq [M, T]``.
+        """Counts for the candidates ``cand [M, C]`` after the paths ``seq [M, T]``.
 
-        Returns ``(gram [K, M, C], ctx [K, M])``: ``c(ctx_k, cand)`` and ``c(ctx_k)`` for
-        ``k = 1..K`` (``K = order``; zeros where ``k > T`` or the order was not counted).
+        Returns ``(gram [J, M, C], ctx [J, M])`` for the ``J`` patterns: ``c(ctx_j, cand)`` and
+        ``c(ctx_j)`` (zeros where the path is shorter than the pattern or it was not counted).
         """
         m, c = cand.shape
-        gram = np.zeros((self.order, m, c), np.float64)
-        ctxc = np.zeros((self.order, m), np.float64)
-        cand_u = np.maximum(cand, 0).astype(np.uint64)
-        b = np.uint64(self.bits)
-        for k in range(1, self.order + 1):
-            if k > seq.shape[1] or k not in self.gram_keys:
-                break
-            ck = self.encode(seq[:, -k:])
-            ctxc[k - 1] = self._find(self.ctx_keys[k], self.ctx_counts[k], ck)
-            q = (ck[:, None] << b) | cand_u
-            gram[k - 1] = self._find(self.gram_keys[k], self.gram_counts[k], q.ravel()).reshape(
-                m, c
+        row = np.repeat(np.arange(m), c)
+        gram, ctxc = self.lookup_flat(seq, row, np.maximum(cand, 0).ravel())
+        return gram.reshape(self.n_tables, m, c), ctxc
+
+    def lookup_flat(
+        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cand: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """:meth:`lookup` for flat pairs: candidate ``cand[i]`` after path ``seq[row[i]]``.
+
+        Returns ``(gram [J, P], ctx [J, M])``.
+        """
+        gram = np.zeros((self.n_tables, len(cand)), np.float64)
+        ctxc = np.zeros((self.n_tables, seq.shape[0]), np.float64)
+        t_len = seq.shape[1]
+        for j, pat in enumerate(self.patterns, start=1):
+            if max(pat) > t_len or j not in self.gram_keys:
+                continue
+            ck = self.ctx_hash(j, seq[:, [t_len - d for d in pat]])
+            ctxc[j - 1] = self._find(self.ctx_keys[j], self.ctx_counts[j], ck)
+            gram[j - 1] = self._find(
+                self.gram_keys[j], self.gram_counts[j], self.gram_hash(ck[row], cand)
             )
         return gram, ctxc
 
@@ -288,22 +343,25 @@ class NgramCounts:
     ) -> npt.NDArray[np.float64]:
         """``log S`` of :class:`MarkovChain` (stupid back-off, order ``order``) per candidate.
 
-        ``gram`` / ``ctxc`` from :meth:`lookup`. Orders whose context was seen each add
+        ``gram`` / ``ctxc`` from :meth:`lookup` (``ctxc [K, M]`` with ``gram [K, M, C]``) or of
+        the same shape as ``gram``. Orders whose context was seen each add
         ``log alpha`` to the scores of the orders below them, as in ``MarkovChain.decode_step``.
         """
         order = min(order, self.order)
+        if ctxc.ndim == gram.ndim - 1:
+            ctxc = ctxc[..., None]
         la = math.log(alpha)
         n_tot = self.unigram.sum() + self.n_segments
         out = np.log((self.unigram[np.maximum(cand, 0)] + 1.0) / n_tot)
-        seen = ctxc[:order] > 0  # [k, M]
-        n_seen = seen.sum(axis=0)  # [M]
-        out = out + (n_seen * la)[:, None]
+        seen = ctxc[:order] > 0  # [k, M, 1] or [k, ...] like gram
+        n_seen = seen.sum(axis=0)
+        out = out + n_seen * la
         for k in range(1, order + 1):  # higher orders override lower ones
             above = seen[k:].sum(axis=0)  # seen orders above k
             g = gram[k - 1]
-            hit = (g > 0) & seen[k - 1][:, None]
+            hit = (g > 0) & seen[k - 1]
             with np.errstate(divide="ignore"):
-                lp = np.log(g / np.maximum(ctxc[k - 1], 1.0)[:, None]) + (above * la)[:, None]
+                lp = np.log(g / np.maximum(ctxc[k - 1], 1.0)) + above * la
             out = np.where(hit, lp, out)
         return out
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import inspect
 import io
 import math
 import time
@@ -407,7 +408,11 @@ def train(
         t0 = time.perf_counter()
         n_skipped = 0
         if not trainable:
-            model.fit(src_all, tgt_all)  # type: ignore[operator]
+            fit_kw = {}
+            if "groups" in inspect.signature(model.fit).parameters:  # type: ignore[operator]
+                # out-of-fold statistics by trip (the successor model's count features)
+                fit_kw["groups"] = data.trip[data.split == 0][:n_train]
+            model.fit(src_all, tgt_all, **fit_kw)  # type: ignore[operator]
             mean_loss = float("nan")
         else:
             model.train()

@@ -39,6 +39,8 @@ class ModelConfig:
     succ_groups: str = option(
         "counts,geom,road,fourier,context", "successor: feature groups (+ id)"
     )
+    succ_orders: int = option(6, "successor: count features of the orders 1..k")
+    succ_skipgrams: bool = option(True, "successor: also skip-gram counts (8,1) and (5,1)")
     succ_hidden: int = option(64, "successor: width of the candidate MLP")
     succ_id_dim: int = option(16, "successor: id embedding size (with the 'id' group)")
     succ_epochs: int = option(3, "successor: epochs over the training windows")

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -48,7 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from roadpred._errors import ConfigError
-from roadpred.candidates import candidate_table
+from roadpred.candidates import candidate_table, log_softmax_rows
 from roadpred.features import (
     N_CLASSES,
     NgramCounts,
@@ -63,7 +64,19 @@ from roadpred.models.base import ModelConfig, SegmentGraph, register_model
 GROUPS = ("counts", "geom", "road", "fourier", "context", "id")
 N_FREQ = 6
 CTX_LAST = 8
-COUNT_ORDER = 3
+#: skip-gram contexts (distances back, oldest first) counted beside the contiguous orders
+SKIP_PATTERNS = ((8, 1), (5, 1))
+
+
+@dataclass
+class Features:
+    """Candidates after each path and their features (flat over the valid candidates)."""
+
+    cand: npt.NDArray[np.int64]  # [M, C], -1 = padding
+    row: npt.NDArray[np.int64]  # [P] row of each valid candidate
+    col: npt.NDArray[np.int64]  # [P] its column in cand
+    feats: npt.NDArray[np.float32]  # [P, F]
+    ctx: npt.NDArray[np.float32]  # [M, Fc] per-path context inputs
 
 
 def parse_groups(spec: str) -> tuple[str, ...]:
@@ -101,8 +114,9 @@ class SuccessorModel(nn.Module):
         rows = np.repeat(np.arange(v), deg)
         self._succ_keys = rows.astype(np.int64) * v + graph.succ  # sorted (CSR rows sorted)
         self.attrs: SegmentAttributes = graph_attributes(graph)
-        self.counts = NgramCounts(v, COUNT_ORDER)
-        self._fold_counts: list[NgramCounts] | None = None
+        self.n_orders = config.succ_orders
+        self.skips = SKIP_PATTERNS if config.succ_skipgrams else ()
+        self.counts = NgramCounts(v, self.n_orders, self.skips)
 
         self.n_feat = self._n_features()
         h = config.succ_hidden
@@ -127,7 +141,7 @@ class SuccessorModel(nn.Module):
     def _n_features(self) -> int:
         n = self.config.l_out  # step one-hot
         if "counts" in self.groups:
-            n += 5 * COUNT_ORDER + 2 + (COUNT_ORDER + 1) + 1
+            n += 5 * (self.n_orders + len(self.skips)) + 2 + (self.n_orders + 1) + 1
         if "geom" in self.groups:
             n += 10
         if "road" in self.groups:
@@ -144,100 +158,101 @@ class SuccessorModel(nn.Module):
         pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
         return keys[pos] == q
 
-    def features(
-        self, seq: npt.NDArray[np.int64], counts: NgramCounts
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Candidates and features after the paths ``seq [M, T]`` (``T >= l_in``).
+    def features(self, seq: npt.NDArray[np.int64], counts: NgramCounts) -> Features:
+        """Candidates and their features after the paths ``seq [M, T]`` (``T >= l_in``).
 
-        Returns ``cand [M, C]`` (``-1`` = padding), ``feats [M, C, F]`` and ``ctx [M, Fc]``.
+        Features are computed for the valid candidates only, flat (``P`` = number of
+        (row, candidate) pairs; a padded ``[M, C]`` layout would cost ``C_max / mean degree``,
+        about 5x on Beijing, more).
         """
         a = self.attrs
         m, t_len = seq.shape
         prev = seq[:, -1]
         c = max(int(self._deg[prev].max()) if m else 1, 1)
         cand = self._cand[prev, :c]
-        cc = np.maximum(cand, 0)
-        valid = cand >= 0
+        row, colix = np.nonzero(cand >= 0)
+        cf = cand[row, colix]
+        pv = prev[row]
+        p = len(cf)
         parts: list[npt.NDArray[np.float32]] = []
 
         def col(x: npt.ArrayLike) -> None:
-            arr = np.asarray(x, np.float32)
-            if arr.ndim == 1:  # per row
-                arr = np.broadcast_to(arr[:, None], (m, c))
-            parts.append(arr[..., None] if arr.ndim == 2 else arr)
+            parts.append(np.asarray(x, np.float32).reshape(p, 1))
 
         step = min(t_len - self.config.l_in, self.config.l_out - 1)
-        onehot = np.zeros((m, c, self.config.l_out), np.float32)
-        onehot[:, :, step] = 1.0
+        onehot = np.zeros((p, self.config.l_out), np.float32)
+        onehot[:, step] = 1.0
         parts.append(onehot)
 
         if "counts" in self.groups:
-            gram, ctxc = counts.lookup(seq, cand)
-            hit_level = np.zeros((m, c), np.int64)
-            for k in range(1, COUNT_ORDER + 1):
+            gram, ctxr = counts.lookup_flat(seq, row, cf)
+            ctxc = ctxr[:, row]  # [K, P]
+            hit_level = np.zeros(p, np.int64)
+            for k in range(1, counts.n_tables + 1):
                 g, cx = gram[k - 1], ctxc[k - 1]
-                seen = cx > 0
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)[:, None]), 0.0)
+                    lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
                 col(lp / 5.0)
                 col(g > 0)
                 col(np.log1p(g) / 5.0)
                 col(np.log1p(cx) / 5.0)
-                col(seen)
-                hit_level = np.where(g > 0, k, hit_level)
+                col(cx > 0)
+                if k <= self.n_orders:
+                    hit_level = np.where(g > 0, k, hit_level)
             alpha = self.config.markov_backoff
-            for order in (2, 3):
-                s = counts.backoff_scores(gram, ctxc, cc, order=order, alpha=alpha)
-                col(np.maximum(s, -25.0) / 5.0)
-            lvl = np.zeros((m, c, COUNT_ORDER + 1), np.float32)
-            np.put_along_axis(lvl, hit_level[..., None], 1.0, axis=2)
+            s2 = counts.backoff_scores(gram, ctxc, cf, order=2, alpha=alpha)
+            s3 = counts.backoff_scores(gram, ctxc, cf, order=3, alpha=alpha)
+            col(np.maximum(s2, -25.0) / 5.0)
+            col(np.maximum(s3, -25.0) / 5.0)
+            lvl = np.zeros((p, self.n_orders + 1), np.float32)
+            lvl[np.arange(p), hit_level] = 1.0
             parts.append(lvl)
-            s2 = counts.backoff_scores(gram, ctxc, cc, order=2, alpha=alpha)
-            s2 = np.where(valid, s2, -np.inf)
-            s2 = s2 - s2.max(axis=1, keepdims=True)
-            e = np.exp(s2)
-            col(e / e.sum(axis=1, keepdims=True))
+            full = np.full((m, c), -np.inf)
+            full[row, colix] = s2
+            col(np.exp(log_softmax_rows(full))[row, colix])
 
         origin = a.start[seq[:, 0]]
         pe = a.end[prev]
         dvec = pe - origin
         dist = np.sqrt((dvec**2).sum(axis=1))
-        theta = np.arctan2(dvec[:, 1], dvec[:, 0])
         if "geom" in self.groups:
-            parts += [x[..., None] for x in _angle_feats(a.head_in[cc] - a.head_out[prev][:, None])]
-            parts += [x[..., None] for x in _angle_feats(a.head[cc] - theta[:, None])]
+            theta = np.arctan2(dvec[:, 1], dvec[:, 0])
             o3 = a.start[seq[:, -min(4, t_len)]]
             d3 = pe - o3
             th3 = np.arctan2(d3[:, 1], d3[:, 0])
-            parts += [x[..., None] for x in _angle_feats(a.head[cc] - th3[:, None])]
-            unit = dvec / np.maximum(dist, 1.0)[:, None]
-            step_vec = a.end[cc] - pe[:, None, :]
-            col(np.clip((step_vec * unit[:, None, :]).sum(-1) / 200.0, -5, 5))
-            cross = step_vec[..., 0] * unit[:, None, 1] - step_vec[..., 1] * unit[:, None, 0]
+            for ang in (
+                a.head_in[cf] - a.head_out[pv],
+                a.head[cf] - theta[row],
+                a.head[cf] - th3[row],
+            ):
+                col(np.cos(ang))
+                col(np.sin(ang))
+            unit = (dvec / np.maximum(dist, 1.0)[:, None])[row]
+            step_vec = a.end[cf] - pe[row]
+            col(np.clip((step_vec * unit).sum(-1) / 200.0, -5, 5))
+            cross = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
             col(np.clip(cross / 200.0, -5, 5))
-            col(self._is_succ(cc.ravel(), np.repeat(prev, c)).reshape(m, c))
-            col((seq[:, :, None] == cand[:, None, :]).any(axis=1))
+            col(self._is_succ(cf, pv))
+            col((seq[row] == cf[:, None]).any(axis=1))
         if "road" in self.groups:
-            oh = np.zeros((m, c, N_CLASSES), np.float32)
-            np.put_along_axis(oh, a.klass[cc][..., None], 1.0, axis=2)
+            oh = np.zeros((p, N_CLASSES), np.float32)
+            oh[np.arange(p), a.klass[cf]] = 1.0
             parts.append(oh)
-            col(a.link[cc])
-            col((a.klass[cc] - a.klass[prev][:, None]) / 4.0)
-            col(a.klass[cc] == a.klass[prev][:, None])
-            col(np.log1p(a.length[cc]) / 5.0)
-            col(a.maxspeed[cc] / 100.0)
-            col(a.maxspeed[cc] <= 0)
-            col(a.out_deg[cc] / 4.0)
-            col(a.in_deg[cc] / 4.0)
-            col(self._deg[prev] / 4.0)
+            col(a.link[cf])
+            col((a.klass[cf] - a.klass[pv]) / 4.0)
+            col(a.klass[cf] == a.klass[pv])
+            col(np.log1p(a.length[cf]) / 5.0)
+            col(a.maxspeed[cf] / 100.0)
+            col(a.maxspeed[cf] <= 0)
+            col(a.out_deg[cf] / 4.0)
+            col(a.in_deg[cf] / 4.0)
+            col(self._deg[pv] / 4.0)
         if "fourier" in self.groups:
-            loc = a.loc[cc]  # [M, C, 2]
             freqs = (2.0 ** np.arange(N_FREQ, dtype=np.float32)) * np.float32(math.pi)
-            ang = loc[..., :, None] * freqs  # [M, C, 2, N]
-            parts.append(np.sin(ang).reshape(m, c, -1))
-            parts.append(np.cos(ang).reshape(m, c, -1))
-        feats = np.concatenate(parts, axis=2).astype(np.float32)
-        feats[~valid] = 0.0
+            ang = a.loc[cf][:, :, None] * freqs  # [P, 2, N]
+            parts.append(np.sin(ang).reshape(p, -1))
+            parts.append(np.cos(ang).reshape(p, -1))
+        feats = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
 
         if "context" in self.groups:
             last = seq[:, -CTX_LAST:]
@@ -258,27 +273,22 @@ class SuccessorModel(nn.Module):
             ).astype(np.float32)
         else:
             ctx = np.zeros((m, 0), np.float32)
-        return cand, feats, ctx
+        return Features(cand, row, colix, feats, ctx)
 
-    def score(
-        self,
-        cand: npt.NDArray[np.int64],
-        feats: npt.NDArray[np.float32],
-        ctx: npt.NDArray[np.float32],
-    ) -> torch.Tensor:
+    def score(self, f: Features) -> torch.Tensor:
         """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding)."""
         dev = next(self.parameters()).device
-        x = torch.from_numpy(feats).to(dev)
-        m, c, _ = x.shape
+        x = torch.from_numpy(f.feats).to(dev)
+        row = torch.from_numpy(f.row).to(dev)
         pieces = [x]
         if self.ctx_mlp is not None:
-            h = self.ctx_mlp(torch.from_numpy(ctx).to(dev))
-            pieces.append(h[:, None, :].expand(m, c, h.shape[1]))
+            pieces.append(self.ctx_mlp(torch.from_numpy(f.ctx).to(dev))[row])
         if self.emb is not None:
-            pieces.append(self.emb(torch.from_numpy(np.maximum(cand, 0)).to(dev)))
-        z = self.scorer(torch.cat(pieces, dim=2)).squeeze(2)
-        z = z.masked_fill(torch.from_numpy(cand < 0).to(dev), float("-inf"))
-        return F.log_softmax(z, dim=1)
+            pieces.append(self.emb(torch.from_numpy(f.cand[f.row, f.col]).to(dev)))
+        z = self.scorer(torch.cat(pieces, dim=1)).squeeze(1)
+        full = torch.full(f.cand.shape, float("-inf"), device=dev, dtype=z.dtype)
+        full = full.index_put((row, torch.from_numpy(f.col).to(dev)), z)
+        return F.log_softmax(full, dim=1)
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -310,12 +320,15 @@ class SuccessorModel(nn.Module):
                 )
             self.attrs = segment_attributes(net, self.graph)
         t0 = time.perf_counter()
-        self.counts = NgramCounts.from_windows(seqs, v, COUNT_ORDER)
+        self.counts = NgramCounts.from_windows(seqs, v, self.n_orders, self.skips)
         if groups is None:
             groups = chain_groups(src, tgt)
         k = max(cfg.succ_folds, 2)
         fold = fold_of_rows(np.asarray(groups), k, seed=0)
-        fold_counts = [NgramCounts.from_windows(seqs[fold != f], v, COUNT_ORDER) for f in range(k)]
+        fold_counts = [
+            NgramCounts.from_windows(seqs[fold != f], v, self.n_orders, self.skips)
+            for f in range(k)
+        ]
         if log:
             log(f"counts: {time.perf_counter() - t0:.1f} s ({k} folds)")
 
@@ -332,7 +345,7 @@ class SuccessorModel(nn.Module):
                 * (1 + math.cos(math.pi * min(s, total) / max(total, 1)))
             ),
         )
-        rng = np.random.default_rng(1234)
+        rng = np.random.default_rng(torch.initial_seed() % 2**32)  # torch.manual_seed(seed)
         self.train()
         for epoch in range(cfg.succ_epochs):
             t1 = time.perf_counter()
@@ -366,12 +379,12 @@ class SuccessorModel(nn.Module):
         losses = []
         for t in range(tgt.shape[1]):
             seq = np.concatenate([src, tgt[:, :t]], axis=1)
-            cand, feats, ctx = self.features(seq, counts)
-            hit = cand == tgt[:, t : t + 1]
+            f = self.features(seq, counts)
+            hit = f.cand == tgt[:, t : t + 1]
             ok = hit.any(axis=1)
             if not ok.any():
                 continue
-            logp = self.score(cand[ok], feats[ok], ctx[ok])
+            logp = self.score(f)[torch.from_numpy(ok)]
             target = torch.from_numpy(hit[ok].argmax(axis=1)).to(logp.device)
             losses.append(F.nll_loss(logp, target, reduction="sum"))
         n = tgt.size
@@ -409,8 +422,9 @@ class SuccessorModel(nn.Module):
         """Log-probabilities ``[B, V]``: the candidates' scores, ``-inf`` elsewhere (so the
         generic decoders and the Filter work; :meth:`predict_fast` is the fast path)."""
         seq = torch.cat([src, prefix], dim=1).cpu().numpy()
-        cand, feats, ctx = self.features(seq, self.counts)
-        logp = self.score(cand, feats, ctx).cpu()
+        f = self.features(seq, self.counts)
+        cand = f.cand
+        logp = self.score(f).cpu()
         out = torch.full((len(seq), self.graph.n_segments), float("-inf"))
         rows = torch.arange(len(seq))[:, None].expand_as(logp)
         ok = torch.from_numpy(cand >= 0)
@@ -443,8 +457,8 @@ class SuccessorModel(nn.Module):
         width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
 
         def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
-            cand, feats, ctx = self.features(seq, self.counts)
-            return cand, self.score(cand, feats, ctx).cpu().numpy().astype(np.float64)
+            f = self.features(seq, self.counts)
+            return f.cand, self.score(f).cpu().numpy().astype(np.float64)
 
         return candidate_decode(
             step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k,

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The issue-11 runs of docs/results.md: the successor model against the order-2 Markov chain on
+# T-Drive + Beijing (every training window, the whole test split), one run per line.
+# usage: R=runs/tdrive benchmarks/tdrive_successor.sh STEP...
+#   STEP = main | splits | seeds | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
+set -u
+cd "$(dirname "$0")/.."
+R=${R:-runs/tdrive}
+run() {  # OUT [options]
+  local o=$1; shift
+  [ -f "$R/$o/result.json" ] && grep -q load_after "$R/$o/result.json" && return
+  nice -n 10 .venv/bin/python benchmarks/tdrive_successor.py "$@" --network "$R/beijing" \
+      --threads 1 -o "$R/$o" > "$R/$o.log" 2>&1
+}
+for step in "$@"; do
+  case $step in
+    main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
+    orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
+    splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
+    seeds) for seed in 1 2; do run "succ_trip_s$seed" "$R/data_trip" --seed $seed --no-markov; done ;;
+    ablation)
+      for g in counts geom road fourier context geom,road,fourier,context; do
+        run "abl_trip_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --no-markov --decoders greedy,mbr
+      done ;;
+    *) echo "unknown step $step" >&2; exit 2 ;;
+  esac
+done
