@@ -17,10 +17,15 @@ for step in "$@"; do
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
-    seeds) for seed in 1 2; do run "succ_trip_s$seed" "$R/data_trip" --seed $seed --no-markov; done ;;
-    ablation)
-      for g in counts geom road fourier context geom,road,fourier,context; do
-        run "abl_trip_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --no-markov --decoders greedy,mbr
+    vehicle) run succ_vehicle_s0 "$R/data_vehicle" --seed 0 ;;
+    seeds) for seed in 1 2; do
+             run "succ_trip_s$seed" "$R/data_trip" --seed $seed --no-markov --decoders greedy,mbr
+           done ;;
+    ablation)  # 2 epochs each (the time budget), greedy decoding
+      for g in counts,geom,road,fourier,context counts geom road fourier context \
+               geom,road,fourier,context; do
+        run "abl_trip_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --no-markov \
+            --decoders greedy --epochs 2
       done ;;
     *) echo "unknown step $step" >&2; exit 2 ;;
   esac
