@@ -50,7 +50,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     from roadpred.dataset import dataset_load, rows_in
-    from roadpred.evaluate import adjacent_in, context_breakdown, sequence_metrics
+    from roadpred.metrics import adjacent_in, context_breakdown, sequence_metrics
     from roadpred.models.base import ModelConfig, build_model
     from roadpred.models.markov import MarkovChain
 
@@ -100,6 +100,7 @@ def main() -> None:
 
     torch.manual_seed(args.seed)
     cfg = ModelConfig(
+        kind="successor",
         succ_network=args.network,
         succ_groups=args.groups,
         succ_epochs=args.epochs,
@@ -111,7 +112,7 @@ def main() -> None:
         succ_folds=args.folds,
         succ_beam=args.beam,
     ).resolved(n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out)
-    model = build_model("successor", cfg, d.graph)
+    model = build_model(cfg, d.graph)
     t0 = time.perf_counter()
     if args.load:
         saved = torch.load(args.load, weights_only=True)

@@ -9,12 +9,13 @@ import torch
 
 from roadpred.candidates import candidate_decode, candidate_table
 from roadpred.dataset import DatasetConfig, dataset_build
-from roadpred.evaluate import EvalConfig, connected_share, evaluate_run, predict
+from roadpred.decode import decode, predict
+from roadpred.evaluate import EvalConfig, evaluate_run
 from roadpred.features import NgramCounts, fold_of_rows, segment_attributes
+from roadpred.metrics import connected_share
 from roadpred.models.base import ModelConfig, SegmentGraph, build_model
 from roadpred.models.markov import MarkovChain
 from roadpred.network import network_from_arrays
-from roadpred.nn.decode import decode
 from roadpred.nn.filter import SuccessorFilter
 from roadpred.train import TrainConfig, train
 from synth import FakeNetwork, random_walks, write_matched
@@ -100,12 +101,13 @@ def test_successor_trains_evaluates_and_reloads(tmp_path: Path) -> None:
     m = write_matched(random_walks(net, n_trips=40, length=14, seed=0), tmp_path / "m.parquet")
     dataset_build(m, net, out_dir=tmp_path / "data", config=DatasetConfig(l_in=5, l_out=3))
     mcfg = ModelConfig(
+        kind="successor",
         succ_network=str(tmp_path / "net"), succ_epochs=2, succ_batch=64,
         succ_groups="counts,geom,road,fourier,context,id", succ_id_dim=4,
     )  # fmt: skip
     run = tmp_path / "run"
     train(tmp_path / "data", out_dir=run, model_config=mcfg,
-          config=TrainConfig(model="successor", progress=False))  # fmt: skip
+          config=TrainConfig(progress=False))  # fmt: skip
     res = evaluate_run(run, config=EvalConfig(split="test"))
     assert res["connected_pct"] == 100.0 and 0 <= res["amr"] <= 100
     from roadpred.train import load_run
@@ -118,6 +120,6 @@ def test_successor_trains_evaluates_and_reloads(tmp_path: Path) -> None:
     greedy, _ = model.predict_fast(src, l_out=3, decoder="greedy")  # type: ignore[operator]
     np.testing.assert_array_equal(greedy, slow.pred.numpy())
     assert fast.shape == greedy.shape
-    again = build_model("successor", loaded.model_config, loaded.dataset.graph)
+    again = build_model(loaded.model_config, loaded.dataset.graph)
     again.load_state_dict(model.state_dict())
     np.testing.assert_array_equal(again.predict_fast(src, l_out=3)[0], fast)  # type: ignore[operator]

@@ -59,7 +59,7 @@ from roadpred.features import (
     graph_attributes,
     segment_attributes,
 )
-from roadpred.models.base import ModelConfig, SegmentGraph, register_model
+from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
 
 GROUPS = ("counts", "geom", "road", "fourier", "context", "id")
 N_FREQ = 6
@@ -92,15 +92,14 @@ def _angle_feats(a: npt.NDArray[np.float32]) -> list[npt.NDArray[np.float32]]:
 
 
 @register_model("successor")
-class SuccessorModel(nn.Module):
+class SuccessorModel(PredictionModel):
     """Candidate scoring over successors (see the module docstring)."""
 
     trainable = False  # the generic loop calls fit(), which trains by itself
     structural_filter = True  # only successors are ever scored: decoded over candidates
 
     def __init__(self, config: ModelConfig, graph: SegmentGraph) -> None:
-        super().__init__()
-        self.config = config
+        super().__init__(config)
         self.graph = graph
         self.groups = parse_groups(config.succ_groups)
         if config.succ_decoder not in ("greedy", "beam", "mbr"):
@@ -298,7 +297,7 @@ class SuccessorModel(nn.Module):
         groups: npt.NDArray[np.int64] | None = None,
         *,
         log: Any = None,
-    ) -> SuccessorModel:
+    ) -> None:
         """Count, then train the scorer on out-of-fold counts (see the module docstring).
 
         ``groups`` (e.g. trip ids per window) define the folds; without them the windows are
@@ -371,7 +370,6 @@ class SuccessorModel(nn.Module):
                     f"{time.perf_counter() - t1:.1f} s"
                 )
         self.eval()
-        return self
 
     def _batch_loss(
         self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64], counts: NgramCounts
