@@ -33,6 +33,7 @@ import dataclasses
 import inspect
 import io
 import math
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -42,7 +43,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from roadpred._errors import ConfigError, DatasetError
-from roadpred._io import atomic_path, read_versioned, write_json
+from roadpred._io import atomic_path, dir_lock, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
 from roadpred.metrics import amr, de
@@ -189,13 +190,20 @@ def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 def _load_checkpoint(path: Path, device: torch.device) -> dict[str, Any]:
     import torch
 
+    def read(p: Path) -> Any:
+        try:
+            return torch.load(p, map_location=device, weights_only=True)
+        except (RuntimeError, EOFError, pickle.UnpicklingError) as e:
+            first = (str(e).splitlines() or [type(e).__name__])[0][:120]
+            raise ValueError(f"a truncated or damaged checkpoint: {first}") from None
+
     state: dict[str, Any] = read_versioned(
         path,
         want={"format": CHECKPOINT_FORMAT},
         error=ConfigError,
         missing=f"{path}: no checkpoint here (train a run with `roadpred train` first)",
         rebuild="train the run again with `roadpred train`",
-        read=lambda p: torch.load(p, map_location=device, weights_only=True),
+        read=read,
     )
     return state
 
@@ -236,10 +244,15 @@ def _check_resumable(path: Path, old: dict[str, Any], new: dict[str, Any]) -> No
     def strip(cfg: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in cfg.items() if k not in _RESUME_FREE}
 
+    if old.get("dataset_key") != new.get("dataset_key"):
+        raise ConfigError(
+            f"{path}: cannot resume, the dataset_key differs from the run's "
+            f"({str(old.get('dataset_key'))[:12]} != {str(new.get('dataset_key'))[:12]}): the "
+            "dataset was rebuilt since; rebuild it as it was or train a new run"
+        )
     pairs = {
         "train_config": (strip(old["train_config"]), strip(new["train_config"])),
         "model_config": (old["model_config"], new["model_config"]),
-        "dataset_key": (old.get("dataset_key"), new.get("dataset_key")),
     }
     for key, (a, b) in pairs.items():
         if a != b:
@@ -514,7 +527,33 @@ def train(
         Continue the run in ``out_dir`` from its ``last.pt`` (same configs required).
     on_epoch_end
         Called with ``(epoch, log_row)`` after each epoch's checkpoint is written.
+
+    Raises
+    ------
+    OutputError
+        Another process is training into ``out_dir`` (the directory is locked while training).
     """
+    with dir_lock(out_dir, what="`roadpred train`"):
+        return _train(
+            dataset,
+            out_dir=out_dir,
+            config=config,
+            model_config=model_config,
+            resume=resume,
+            on_epoch_end=on_epoch_end,
+        )
+
+
+def _train(
+    dataset: str | Path,
+    *,
+    out_dir: str | Path,
+    config: TrainConfig | None,
+    model_config: ModelConfig | None,
+    resume: bool,
+    on_epoch_end: Callable[[int, dict[str, Any]], None] | None,
+) -> TrainResult:
+    """:func:`train` with the run directory locked."""
     import torch
 
     from roadpred.models.base import build_model
@@ -557,7 +596,8 @@ def train(
         run.resume(last_path)
         if run.prog.finished:
             p = run.prog
-            return TrainResult(run_dir, p.history, p.best_epoch, p.best_val_amr, p.stopped)
+            best = p.best_val_amr if p.best_val_amr >= 0 else math.nan
+            return TrainResult(run_dir, p.history, p.best_epoch, best, p.stopped)
     write_json(run_dir / "config.json", run_meta)
     writer = _tensorboard(config, run_dir)
 
@@ -581,7 +621,9 @@ def train(
     if writer is not None:
         writer.close()
     p = run.prog
-    return TrainResult(run_dir, p.history, p.best_epoch, p.best_val_amr, p.stopped)
+    # no validation window ever scored: NaN (the CLI warns), never -1
+    best = p.best_val_amr if p.best_val_amr >= 0 else math.nan
+    return TrainResult(run_dir, p.history, p.best_epoch, best, p.stopped)
 
 
 def load_run(
@@ -609,6 +651,14 @@ def load_run(
     mcfg = ModelConfig(**model_meta)
     data_dir = Path(meta["dataset_dir"])
     data = dataset_load(data_dir)
+    key = data.manifest.get("key")
+    if meta.get("dataset_key") is not None and key != meta["dataset_key"]:
+        raise DatasetError(
+            f"{run_dir}: trained on the dataset in {data_dir} with key "
+            f"{str(meta['dataset_key'])[:12]}, but that directory now holds another dataset "
+            f"(key {str(key)[:12]}: other input, split or L_in/L_out); rebuild the dataset as it "
+            "was, or train a new run on the new one"
+        )
     if data.graph.fingerprint != state["network_fingerprint"]:
         raise DatasetError(
             f"{data_dir}: network fingerprint {data.graph.fingerprint[:12]} differs from the "
