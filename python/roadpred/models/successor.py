@@ -6,8 +6,9 @@ step ``t - 1`` (of the last input segment at step 1), the loss is a softmax over
 only, and the cost of a step does not depend on the size of the network. Every candidate gets a
 feature vector, in groups that can be switched off one by one (``succ_groups``, the ablation):
 
-* ``counts`` — the counts as inputs: ``log P(cand | last k)`` for ``k = 1..3``, the gram and
-  context counts, whether each order's context was seen, the highest order with a hit (the back-off
+* ``counts`` — the counts as inputs: ``log P(cand | context)`` for the last ``k`` segments,
+  ``k = 1..succ_orders`` (6), and with ``succ_skipgrams`` for the skip-gram contexts "previous
+  segment + the one 8 / 5 back" (:data:`SKIP_PATTERNS`); the gram and context counts, whether each order's context was seen, the highest order with a hit (the back-off
   level) and the stupid-back-off score of the order-2 and order-3 chains. **Training windows see
   counts computed out of fold** (``succ_folds`` folds over trips, or over matched pieces when the
   caller has no trip ids; the counts of a window never include its own trip), validation and test
