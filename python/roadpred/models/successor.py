@@ -8,10 +8,11 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
 
 * ``counts`` — the counts as inputs: ``log P(cand | context)`` for the last ``k`` segments,
   ``k = 1..succ_orders`` (6), and with ``succ_skipgrams`` for the skip-gram contexts "previous
-  segment + the one 8 / 5 back" (:data:`SKIP_PATTERNS`); the gram and context counts, whether each order's context was seen, the highest order with a hit (the back-off
-  level) and the stupid-back-off score of the order-2 and order-3 chains. **Training windows see
-  counts computed out of fold** (``succ_folds`` folds over trips, or over matched pieces when the
-  caller has no trip ids; the counts of a window never include its own trip), validation and test
+  segment + the one 8 / 5 back" (:data:`SKIP_PATTERNS`); the gram and context counts, whether
+  each context was seen, the highest order with a hit (the back-off level) and the
+  stupid-back-off score of the order-2 and order-3 chains. **Training windows see counts
+  computed out of fold** (``succ_folds`` folds over trips, or over matched pieces when the caller
+  has no trip ids; the counts of a window never include its own trip), validation and test
   windows the counts of all training windows.
 * ``geom`` — turn angle between the previous segment's exit and the candidate's entry heading,
   the candidate's heading against the overall bearing of the path so far (first input segment's
