@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
-from roadpred._errors import RoadpredError
+from roadpred._errors import MatchError, RoadpredError
 from roadpred._io import allow_replace, check_output, dumps
 from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
@@ -25,6 +25,7 @@ from roadpred.matching import MatchConfig
 from roadpred.models.config import ModelConfig
 from roadpred.network import NetworkConfig, TableConfig
 from roadpred.readers import ImportConfig
+from roadpred.serve.cli import register as register_serve_commands
 from roadpred.simulate import SimConfig
 from roadpred.train import TrainConfig
 
@@ -134,15 +135,52 @@ def network_build_cmd(
 def network_info_cmd(
     network_dir: Annotated[Path, typer.Argument(help="A saved network directory.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify",
+            help="Read every cached UBODT table in full against its checksums (matching "
+            "checks a sample of each); exit 1 if one is corrupt.",
+        ),
+    ] = False,
 ) -> None:
-    """Print a saved network's counts, extent and CRS."""
+    """Print a saved network's counts, extent, CRS and what its directory holds on disk."""
+    from roadpred.matching import ubodt_cache_info
     from roadpred.network import network_load
 
-    info = network_load(network_dir).info()
+    net = network_load(network_dir)
+    info = net.info()
+    info["disk"] = ubodt_cache_info(network_dir, verify=net if verify else None)
     if as_json:
         _print_json(info)
     else:
         _network_summary(info)
+        d = info["disk"]
+        tables = ", ".join(
+            f"{format(t['delta_m'], 'g') if t['delta_m'] is not None else '?'} m: "
+            f"{t['bytes'] / 2**20:,.1f} MB"
+            for t in d["ubodt_tables"]
+        )
+        stale = d["stale_build_folders"]
+        print(
+            f"on disk: {d['disk_bytes'] / 2**20:,.1f} MB; UBODT tables: "
+            f"{len(d['ubodt_tables'])} ({tables or 'none'})"
+            + (
+                f"; {len(stale)} folders of killed builds "
+                f"({sum(s['bytes'] for s in stale) / 2**20:,.1f} MB, removed on the next match)"
+                if stale
+                else ""
+            )
+        )
+        for t in info["disk"]["ubodt_tables"]:
+            if "verified" in t:
+                print(f"{t['file']}: {t['verified']}")
+    bad = [t["file"] for t in info["disk"]["ubodt_tables"] if t.get("verified", "ok") != "ok"]
+    if bad:
+        raise MatchError(
+            f"corrupt UBODT table(s) in {network_dir}: {', '.join(bad)}; delete them "
+            "(the next match rebuilds what it needs)"
+        )
 
 
 @network_app.command("export")
@@ -242,6 +280,14 @@ def _match(
             "they were matched sorted by time",
             highlight=False,
             soft_wrap=True,
+        )
+    u = s["ubodt"]
+    if u is not None:
+        print(
+            f"ubodt: {u['mode']} ({u['reason']}), delta {u['delta_m']:g} m, "
+            f"{u['sources']:,} sources, {u['rows']:,} rows, {u['bytes'] / 2**20:,.1f} MB"
+            + (", memory-mapped" if u["mapped"] else "")
+            + f", {u['seconds']:.2f} s"
         )
 
 
@@ -473,6 +519,10 @@ def _input_damaged(e: BaseException) -> None:
         soft_wrap=True,
     )
     sys.exit(1)
+
+
+# roadpred serve / roadpred predict live in roadpred.serve.cli (FastAPI is imported there)
+register_serve_commands(app)
 
 
 def main() -> None:
