@@ -23,7 +23,7 @@ for step in "$@"; do
            done ;;
     ablation)  # 2 epochs each (the time budget), greedy decoding
       for g in counts,geom,road,fourier,context counts geom road fourier context \
-               geom,road,fourier,context; do
+               geom,road,fourier,context counts,geom,road,fourier,context,id; do
         run "abl_trip_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --no-markov \
             --decoders greedy --epochs 2
       done ;;
