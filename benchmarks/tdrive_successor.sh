@@ -2,7 +2,7 @@
 # The issue-11 runs of docs/results.md: the successor model against the order-2 Markov chain on
 # T-Drive + Beijing (every training window, the whole test split), one run per line.
 # usage: R=runs/tdrive benchmarks/tdrive_successor.sh STEP...
-#   STEP = main | splits | seeds | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
+#   STEP = main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -18,6 +18,10 @@ for step in "$@"; do
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
     vehicle) run succ_vehicle_s0 "$R/data_vehicle" --seed 0 ;;
+    variant) for seed in 0 1 2; do  # 10 folds, 128-wide MLP
+               run "var_trip_f10_h128_s$seed" "$R/data_trip" --seed $seed --folds 10 --hidden 128 \
+                   --no-markov --decoders greedy,mbr
+             done ;;
     seeds) for seed in 1 2; do
              run "succ_trip_s$seed" "$R/data_trip" --seed $seed --no-markov --decoders greedy,mbr
            done ;;
