@@ -450,7 +450,7 @@ def run_experiment(
                 if (li, lo) not in data_dirs:
                     data_dirs[(li, lo)] = _prepare(config, out, l_in=li, l_out=lo)
                 log(msg)
-                sizes = {} if d is None else {"d_model": d, "d_ff": 4 * d}
+                sizes: dict[str, Any] = {} if d is None else {"d_model": d, "d_ff": 4 * d}
                 run = train_and_evaluate(
                     data_dirs[(li, lo)],
                     out / name,

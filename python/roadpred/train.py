@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import inspect
 import io
 import math
 import os
@@ -504,7 +505,11 @@ def _epoch(
             step=step,
         )
     else:
-        run.model.fit(src_all, tgt_all)
+        fit_kw = {}
+        if "groups" in inspect.signature(run.model.fit).parameters:
+            # out-of-fold statistics by trip (the successor model's count features)
+            fit_kw["groups"] = run.data.trip[run.data.split == 0][: len(src_all)]
+        run.model.fit(src_all, tgt_all, **fit_kw)
         mean_loss, n_skipped = float("nan"), 0
     train_seconds = time.perf_counter() - t0
     dec_filter = filt if config.filter else None

@@ -112,7 +112,7 @@ def register_model(name: str) -> Callable[[M], M]:
 
 
 #: modules of roadpred.models imported (and so registered) before a model is looked up by name
-BUILTIN_MODELS = ("markov", "lstm", "transformer", "statvtpred")
+BUILTIN_MODELS = ("markov", "lstm", "transformer", "statvtpred", "successor")
 
 
 def model_names() -> list[str]:

@@ -26,7 +26,9 @@ class ModelConfig:
     """
 
     kind: str = option(
-        "transformer", "model: markov | lstm | transformer | statvtpred", aliases=("--model",)
+        "transformer",
+        "model: markov | lstm | transformer | statvtpred | successor",
+        aliases=("--model",),
     )
     n_segments: int = option(0, "vocabulary size = network segments (from the dataset)", cli=False)
     l_in: int = option(0, "input length L_in (from the dataset)", cli=False)
@@ -43,6 +45,21 @@ class ModelConfig:
     gat_heads: int = option(4, "attention heads of each graph attention layer (STATVTPred)")
     gat_layers: int = option(2, "graph attention layers (STATVTPred; paper: 2)")
     edge_dim: int = option(16, "width of the learned edge-type embedding in graph attention")
+    # the successor-scoring model (roadpred.models.successor, issue 11)
+    succ_network: str = option("", "successor: network directory for segment attributes")
+    succ_groups: str = option(
+        "counts,geom,road,fourier,context", "successor: feature groups (+ id)"
+    )
+    succ_orders: int = option(6, "successor: count features of the orders 1..k")
+    succ_skipgrams: bool = option(True, "successor: also skip-gram counts (8,1) and (5,1)")
+    succ_hidden: int = option(64, "successor: width of the candidate MLP")
+    succ_id_dim: int = option(16, "successor: id embedding size (with the 'id' group)")
+    succ_epochs: int = option(3, "successor: epochs over the training windows")
+    succ_batch: int = option(1024, "successor: windows per batch")
+    succ_lr: float = option(3e-3, "successor: peak AdamW learning rate")
+    succ_folds: int = option(5, "successor: folds over trips for out-of-fold counts")
+    succ_decoder: str = option("mbr", "successor: greedy | beam | mbr")
+    succ_beam: int = option(8, "successor: beam width of beam / mbr decoding")
 
     def validate(self) -> None:
         from roadpred.models.base import model_names

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The issue-11 runs of docs/results.md: the successor model against the order-2 Markov chain on
+# T-Drive + Beijing (every training window, the whole test split), one run per line.
+# usage: R=runs/tdrive benchmarks/tdrive_successor.sh STEP...
+#   STEP = main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
+set -u
+cd "$(dirname "$0")/.."
+R=${R:-runs/tdrive}
+run() {  # OUT [options]
+  local o=$1; shift
+  [ -f "$R/$o/result.json" ] && grep -q load_after "$R/$o/result.json" && return
+  nice -n 10 .venv/bin/python benchmarks/tdrive_successor.py "$@" --network "$R/beijing" \
+      --threads 1 -o "$R/$o" > "$R/$o.log" 2>&1
+}
+for step in "$@"; do
+  case $step in
+    main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
+    orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
+    splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
+    vehicle) run succ_vehicle_s0 "$R/data_vehicle" --seed 0 ;;
+    variant) for seed in 0 1 2; do  # 10 folds, 128-wide MLP
+               run "var_trip_f10_h128_s$seed" "$R/data_trip" --seed $seed --folds 10 --hidden 128 \
+                   --no-markov --decoders greedy,mbr
+             done ;;
+    seeds) for seed in 1 2; do
+             run "succ_trip_s$seed" "$R/data_trip" --seed $seed --no-markov --decoders greedy,mbr
+           done ;;
+    ablation)  # 2 epochs each (the time budget), greedy decoding
+      for g in counts,geom,road,fourier,context counts geom road fourier context \
+               geom,road,fourier,context counts,geom,road,fourier,context,id; do
+        run "abl_trip_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --no-markov \
+            --decoders greedy --epochs 2
+      done ;;
+    *) echo "unknown step $step" >&2; exit 2 ;;
+  esac
+done
