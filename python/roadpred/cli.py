@@ -493,7 +493,7 @@ def _train(
     config: TrainConfig,
     model_config: ModelConfig,
 ) -> None:
-    """Train a model (--kind markov | lstm | transformer | statvtpred) on a dataset."""
+    """Train a model (--kind markov | lstm | transformer | statvtpred | successor) on a dataset."""
     from roadpred.train import train
 
     check_output(out, inputs=[data], kind="into")
