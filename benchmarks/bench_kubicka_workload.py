@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from benchmarks.bench_match_accuracy import ALL, KUBICKA, contract_chains
+from benchmarks.bench_match_accuracy import KUBICKA, kubicka_network
 from roadpred.matching import MatchConfig, match_trips
-from roadpred.network import network_from_arrays, network_load
+from roadpred.network import network_load
 
 
 def _read(path: Path, dtype: type) -> np.ndarray:
@@ -42,18 +42,7 @@ def one(tid: str, out: Path, cfg: MatchConfig) -> dict[str, object]:
     nodes = _read(d / f"{tid}.nodes.gz", np.float64)
     arcs = _read(d / f"{tid}.arcs.gz", np.int64)
     track = _read(d / f"{tid}.track.gz", np.float64)
-    chains, chain_nodes = contract_chains(len(nodes), arcs[:, 0], arcs[:, 1])
-    coords = np.concatenate([nodes[ns] for ns in chain_nodes])
-    offsets = np.concatenate([[0], np.cumsum([len(ns) for ns in chain_nodes])])
-    net = network_from_arrays(
-        edge_id=np.arange(len(chains)),
-        u=np.array([ns[0] for ns in chain_nodes]),
-        v=np.array([ns[-1] for ns in chain_nodes]),
-        geom_offsets=offsets,
-        coords=coords,
-        config=ALL,
-        source=f"kubicka/{tid}",
-    )
+    _, net = kubicka_network(nodes, arcs[:, 0], arcs[:, 1], tid)
     net_dir = out / tid
     net.save(net_dir)
     t_build = time.perf_counter() - t0

@@ -97,6 +97,26 @@ def contract_chains(
     return chains, nodes
 
 
+def kubicka_network(
+    nodes: np.ndarray, src: np.ndarray, dst: np.ndarray, tid: str
+) -> tuple[list[list[int]], Any]:
+    """A Kubicka cut-out as a network: one segment per chain of arcs through pass-through nodes
+    (the chains are returned too, to map arc-level truth onto segments)."""
+    chains, chain_nodes = contract_chains(len(nodes), src, dst)
+    coords = np.concatenate([nodes[ns] for ns in chain_nodes])
+    offsets = np.concatenate([[0], np.cumsum([len(ns) for ns in chain_nodes])])
+    net = network_from_arrays(
+        edge_id=np.arange(len(chains)),
+        u=np.array([ns[0] for ns in chain_nodes]),
+        v=np.array([ns[-1] for ns in chain_nodes]),
+        geom_offsets=offsets,
+        coords=coords,
+        config=ALL,
+        source=f"kubicka/{tid}",
+    )
+    return chains, net
+
+
 def _haversine(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
     lo, la = np.radians(lon), np.radians(lat)
     a = (
@@ -181,18 +201,7 @@ def kubicka_track(
         np.stack([nodes[src, 0], nodes[dst, 0]], 1).ravel(),
         np.stack([nodes[src, 1], nodes[dst, 1]], 1).ravel(),
     )[::2]
-    chains, chain_nodes = contract_chains(len(nodes), src, dst)
-    coords = np.concatenate([nodes[ns] for ns in chain_nodes])
-    offsets = np.concatenate([[0], np.cumsum([len(ns) for ns in chain_nodes])])
-    net = network_from_arrays(
-        edge_id=np.arange(len(chains)),
-        u=np.array([ns[0] for ns in chain_nodes]),
-        v=np.array([ns[-1] for ns in chain_nodes]),
-        geom_offsets=offsets,
-        coords=coords,
-        config=ALL,
-        source=f"kubicka/{tid}",
-    )
+    chains, net = kubicka_network(nodes, src, dst, tid)
     truth = set(route)
     out = []
     ubodts: dict[float, Any] = {}
