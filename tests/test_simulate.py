@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
@@ -146,3 +147,94 @@ def test_planar_network_and_config_checks(toy_network) -> None:  # type: ignore[
     with pytest.raises(ConfigError, match="start"):
         SimConfig(start="yesterday").validate()
     assert pd.Timestamp(SimConfig().start).tzinfo is not None
+
+
+def _inputs_seen_share(net, sim, config) -> tuple[float, int]:  # type: ignore[no-untyped-def]
+    """Share of test inputs (first L_in segments of each window) that occur in training, on
+    the true paths under the dataset's trip-disjoint split, and the number of windows."""
+    from roadpred.dataset import cut_windows, rows_in, split_windows
+    from roadpred.segment_graph import SegmentGraph
+
+    graph = SegmentGraph.from_network(net)
+    paths = [net.index_of(np.asarray(p)) for p in sim.paths.path]
+    offsets = np.r_[0, np.cumsum([len(p) for p in paths])]
+    windows, piece, _ = cut_windows(
+        np.concatenate(paths), offsets, graph, l_in=config.l_in, l_out=config.l_out
+    )
+    split = split_windows(len(windows), groups=piece, config=config)
+    src = windows[:, : config.l_in]
+    return float(rows_in(src[split == 2], src[split == 0]).mean()), len(windows)
+
+
+def test_cruising_and_habits_give_varied_routes(helsinki) -> None:  # type: ignore[no-untyped-def]
+    """Cruising legs and driver habits spread the fleet's paths over the network: fewer test
+    inputs recur in training than with routed legs alone (which follow the same main roads)."""
+    from roadpred.demo import DemoConfig
+
+    demo = DemoConfig()
+    varied = simulate_fleet(helsinki, demo.sim)
+    routed = simulate_fleet(
+        helsinki,
+        dataclasses.replace(demo.sim, cruise_share=0.0, driver_noise=0.0, zone_share=0.85),
+    )
+    seen_varied, n_varied = _inputs_seen_share(helsinki, varied, demo.dataset)
+    seen_routed, n_routed = _inputs_seen_share(helsinki, routed, demo.dataset)
+    assert n_varied > 2000 and n_routed > 2000
+    # measured (seed 0, true paths): 0.65 against 0.84
+    assert seen_varied < 0.7 and seen_routed > seen_varied + 0.1
+    # distinct 8-segment inputs per window: routes that repeat a few paths would score low
+    for sim, low in ((varied, 0.35), (routed, 0.0)):
+        paths = [helsinki.index_of(np.asarray(p)) for p in sim.paths.path]
+        grams = {tuple(p[i : i + 8]) for p in paths for i in range(len(p) - 7)}
+        n = sum(max(len(p) - 7, 0) for p in paths)
+        assert len(grams) / n > low
+    covered = np.unique(
+        np.concatenate([helsinki.index_of(np.asarray(p)) for p in varied.paths.path])
+    )
+    assert len(covered) > 0.8 * helsinki.n_segments
+
+
+def test_cruising_turns_by_angle_and_avoids_uturns(helsinki) -> None:  # type: ignore[no-untyped-def]
+    g = _Graph(helsinki)
+    zones = _zones(g, SimConfig(), np.random.default_rng(0))
+
+    def turns(straight: float) -> tuple[float, float]:
+        veh = _Vehicle(g, SimConfig(cruise_straight=straight), np.random.default_rng(2), zones)
+        cos, uturns = [], 0
+        for a in range(0, helsinki.n_segments, 7):
+            path = veh.cruise(a, 120.0)
+            assert path[0] == a and len(path) >= 2
+            for x, y in itertools.pairwise(path):
+                lo, hi = g.succ_offsets[x], g.succ_offsets[x + 1]
+                j = lo + int(np.flatnonzero(g.succ[lo:hi] == y)[0])
+                cos.append(g.turn_cos[j])
+                # a U-turn only where nothing else continues the road
+                if g.uturn[j]:
+                    uturns += 1
+                    assert g.uturn[lo:hi].all()
+        return float(np.mean(cos)), uturns / len(cos)
+
+    free, u_free = turns(0.0)
+    straight, u_straight = turns(3.0)
+    assert straight > free + 0.05  # going straight on is preferred when asked for
+    assert u_free < 0.05 and u_straight < 0.05
+
+
+def test_driver_habits_change_routes(helsinki) -> None:  # type: ignore[no-untyped-def]
+    g = _Graph(helsinki)
+    cfg = SimConfig(route_noise=0.0, driver_noise=0.5)
+    zones = _zones(g, cfg, np.random.default_rng(0))
+    a_drv = _Vehicle(g, cfg, np.random.default_rng(1), zones)
+    b_drv = _Vehicle(g, cfg, np.random.default_rng(2), zones)
+    same = _Vehicle(g, SimConfig(route_noise=0.0), np.random.default_rng(3), zones)
+    rng = np.random.default_rng(4)
+    differ = 0
+    for _ in range(30):
+        a, b = (int(x) for x in rng.choice(helsinki.n_segments, size=2, replace=False))
+        # without noise a driver always takes one route; two drivers often take two
+        assert a_drv.route(a, b) == a_drv.route(a, b)
+        assert same.route(a, b) == _Vehicle(g, SimConfig(route_noise=0.0), rng, zones).route(a, b)
+        differ += a_drv.route(a, b) != b_drv.route(a, b)
+    assert differ >= 5
+    with pytest.raises(ConfigError, match="cruise_share"):
+        SimConfig(cruise_share=1.5).validate()

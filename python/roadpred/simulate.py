@@ -111,7 +111,23 @@ class SimConfig:
     zone_share: float = option(0.85, "share of destinations drawn from zones (rest: anywhere)")
     min_leg_m: float = option(300.0, "shortest leg (route length, metres)")
     dwell_max_s: float = option(60.0, "longest stop at a destination (uniform 0 .. this)")
+    cruise_share: float = option(
+        0.0,
+        "share of legs driven cruising (a vacant taxi looking for a fare: at each junction a "
+        "successor drawn by its turn angle) instead of routed to a destination",
+    )
+    cruise_minutes: float = option(3.0, "mean driving time of a cruising leg (minutes)")
+    cruise_straight: float = option(
+        1.5,
+        "cruising: preference for going straight on (successor weight exp(k cos(turn angle)); "
+        "0 = every turn alike)",
+    )
     route_noise: float = option(0.35, "sigma of the per-leg log-normal perturbation of costs")
+    driver_noise: float = option(
+        0.0,
+        "sigma of each driver's own log-normal perturbation of every segment's cost and of the "
+        "road-class preference, kept for the whole shift (habits; 0 = all drivers alike)",
+    )
     class_preference: float = option(1.0, "strength of the road-class preference (0 = none)")
     uturn_penalty_s: float = option(30.0, "extra route cost of a U-turn (seconds)")
     speed_noise: float = option(0.15, "sigma of the log-normal speed noise per segment")
@@ -140,7 +156,11 @@ class SimConfig:
         check(0 <= self.zone_share <= 1, "zone_share", self.zone_share, "in [0, 1]")
         check(self.min_leg_m >= 0, "min_leg_m", self.min_leg_m, ">= 0")
         check(self.dwell_max_s >= 0, "dwell_max_s", self.dwell_max_s, ">= 0")
+        check(0 <= self.cruise_share <= 1, "cruise_share", self.cruise_share, "in [0, 1]")
+        check(self.cruise_minutes > 0, "cruise_minutes", self.cruise_minutes, "> 0")
+        check(self.cruise_straight >= 0, "cruise_straight", self.cruise_straight, ">= 0")
         check(self.route_noise >= 0, "route_noise", self.route_noise, ">= 0")
+        check(self.driver_noise >= 0, "driver_noise", self.driver_noise, ">= 0")
         check(self.class_preference >= 0, "class_preference", self.class_preference, ">= 0")
         check(self.uturn_penalty_s >= 0, "uturn_penalty_s", self.uturn_penalty_s, ">= 0")
         check(0 <= self.speed_noise <= 1, "speed_noise", self.speed_noise, "in [0, 1]")
@@ -210,6 +230,13 @@ class _Graph:
         self.uturn = (net.u_idx[self.succ] == net.v_idx[src]) & (
             net.v_idx[self.succ] == net.u_idx[src]
         )
+        # cosine of the turn from each segment's exit heading into each successor's entry
+        # heading (1 straight on, -1 back), for the cruising legs
+        head_out = xy[off[1:] - 1] - xy[off[1:] - 2]
+        head_in = xy[off[:-1] + 1] - xy[off[:-1]]
+        a, b = head_out[src], head_in[self.succ]
+        norm = np.hypot(*a.T) * np.hypot(*b.T)
+        self.turn_cos = np.where(norm > 0, (a * b).sum(axis=1) / np.where(norm > 0, norm, 1), 0)
 
     def point(self, seg: Int64, offset: Float64) -> Float64:
         """Metric xy of the points ``offset`` metres along segments ``seg`` (vectorised)."""
@@ -242,6 +269,14 @@ class _Vehicle:
         self.rng = rng
         self.zones = zones
         self.speed_factor = float(np.clip(rng.normal(1.0, 0.08), 0.75, 1.25))
+        # a driver's habits: own cost of every segment and own taste for main roads, so two
+        # drivers with the same origin and destination take different routes; drawn only when
+        # on, so that driver_noise = 0 keeps the random stream (and the output) of before
+        self.habit: Float64 | float = 1.0
+        self.class_preference = cfg.class_preference
+        if cfg.driver_noise:
+            self.habit = rng.lognormal(0.0, cfg.driver_noise, size=g.net.n_segments)
+            self.class_preference *= float(rng.lognormal(0.0, cfg.driver_noise))
 
     def destination(self, exclude: int) -> int:
         g, cfg, rng = self.g, self.cfg, self.rng
@@ -261,7 +296,7 @@ class _Vehicle:
         g, cfg, rng = self.g, self.cfg, self.rng
         travel = g.len_m / g.speed_ms
         noise = rng.lognormal(0.0, cfg.route_noise, size=len(travel)) if cfg.route_noise else 1.0
-        cost_node = travel * g.class_cost**cfg.class_preference * noise
+        cost_node = travel * g.class_cost**self.class_preference * self.habit * noise
         w = cost_node[g.succ] + np.where(g.uturn, cfg.uturn_penalty_s, 0.0) + 1e-6
         n = g.net.n_segments
         import scipy.sparse as sp
@@ -275,6 +310,26 @@ class _Vehicle:
         while path[-1] != a:
             path.append(int(pred[path[-1]]))
         return path[::-1]
+
+    def cruise(self, a: int, seconds: float) -> list[int]:
+        """A cruising path from ``a`` (inclusive) of about ``seconds`` of driving: at each
+        junction a successor drawn with weight ``exp(cruise_straight * cos(turn))``, a U-turn
+        only at a dead end."""
+        g, cfg, rng = self.g, self.cfg, self.rng
+        path = [a]
+        t = 0.0
+        while t < seconds or len(path) < 2:
+            lo, hi = g.succ_offsets[path[-1]], g.succ_offsets[path[-1] + 1]
+            if hi == lo:
+                break
+            ok = ~g.uturn[lo:hi]
+            if not ok.any():
+                ok[:] = True
+            w = np.where(ok, np.exp(cfg.cruise_straight * g.turn_cos[lo:hi]), 0.0)
+            nxt = int(g.succ[lo + rng.choice(hi - lo, p=w / w.sum())])
+            path.append(nxt)
+            t += g.len_m[nxt] / g.speed_ms[nxt]
+        return path
 
     def speed(self, seg: int) -> float:
         noise = self.rng.lognormal(0.0, self.cfg.speed_noise) if self.cfg.speed_noise else 1.0
@@ -297,7 +352,12 @@ class _Vehicle:
             while t_trip < target and legs < 10_000:
                 legs += 1
                 path = None
-                for _ in range(20):
+                # drawn only when on, so that cruise_share = 0 keeps the output of before
+                if cfg.cruise_share and rng.random() < cfg.cruise_share:
+                    path = self.cruise(seg, rng.exponential(cfg.cruise_minutes * 60.0))
+                    if len(path) < 2:
+                        path = None
+                for _ in range(0 if path is not None else 20):
                     dest = self.destination(seg)
                     path = self.route(seg, dest)
                     if (
