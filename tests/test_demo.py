@@ -21,6 +21,7 @@ LABELS = [
     "Transformer+Filter",
     "STATVTPred-Filter",
     "STATVTPred",
+    "Successor",
 ]
 
 
@@ -68,6 +69,14 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
         for key in ("amr", "de"):
             assert math.isfinite(m[key]) and 0.0 <= m[key] <= 100.0, (name, key, m[key])
         assert m["split"] == "trip" and m["epochs"] == 1 and m["train_s"] >= 0
+        # every row splits the test windows by whether their input occurs in training
+        assert 0.0 < m["seen_input_pct"] < 100.0
+        for key in ("amr_seen_input", "amr_unseen_input"):
+            assert 0.0 <= m[key] <= 100.0, (name, key, m[key])
+    seen = {m["seen_input_pct"] for m in metrics["models"].values()}
+    assert len(seen) == 1  # one test set for all
+    # the successor model scores only successors: connected by construction
+    assert metrics["models"]["Successor"]["connected_pct"] == 100.0
     # the Filter only removes disconnected predictions
     assert metrics["models"]["STATVTPred"]["connected_pct"] == 100.0
     match = metrics["matching"]
@@ -83,3 +92,5 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
     for name in LABELS:
         assert f"| {name} |" in report
     assert "trip split" in report and "route precision" in report
+    assert f"occurs in training **{seen.pop():.1f} %**" in report
+    assert "| AMR % input seen | AMR % input unseen |" in report

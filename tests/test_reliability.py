@@ -321,6 +321,48 @@ def test_two_trains_into_one_directory(pipeline: Path, tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
 
 
+def test_train_demo_experiments_refuse_a_foreign_directory(
+    pipeline: Path, roadpred, tmp_path: Path
+) -> None:
+    """Commands that add files to a directory of their own refuse a non-empty one roadpred did
+    not write (nothing written, nothing deleted); --force adds to it and keeps the user's
+    files; the directory is then marked, so a second run needs no --force."""
+    d = _foreign_dir(tmp_path)
+    cfg = tmp_path / "exp.toml"
+    cfg.write_text(f'kind = "methods"\ndataset_dir = "{pipeline / "data"}"\n')
+    for args in (
+        ("train", pipeline / "data", "-o", d, "--model", "markov", "--no-progress"),
+        ("demo", "--out", d, "--quick"),
+        ("experiments", cfg, "-o", d),
+    ):
+        roadpred(*args).one_line_error(str(d), "did not write", "--force")
+        assert [p.name for p in d.iterdir()] == ["keep.txt"]
+    args = ("train", pipeline / "data", "-o", d, "--model", "markov", "--no-progress")
+    r = roadpred(*args, "--force")
+    assert r.code == 0, r.err
+    assert (d / "keep.txt").read_text() == "x" and (d / "best.pt").is_file()
+    assert (d / ".roadpred").is_file()
+    # a fresh run directory is marked too: its next use needs no --force
+    run = tmp_path / "own"
+    assert roadpred("train", pipeline / "data", "-o", run, "--model", "markov").code == 0
+    assert (run / ".roadpred").is_file()
+    r = roadpred("train", pipeline / "data", "-o", run, "--model", "markov", "--resume")
+    assert r.code == 0, r.err
+
+
+def test_count_models_show_no_loss(pipeline: Path, roadpred, tmp_path: Path) -> None:
+    """A model fitted without gradient steps has no loss: its progress line shows none (it
+    showed `loss nan`)."""
+    from roadpred.train import epoch_summary
+
+    r = roadpred("train", pipeline / "data", "-o", tmp_path / "run", "--model", "markov")
+    assert r.code == 0, r.err
+    line = next(ln for ln in r.out.splitlines() if ln.startswith("epoch 1:"))
+    assert "nan" not in line and "loss" not in line and "val AMR" in line
+    row = {"loss": 1.5, "val_amr": 60.0, "val_de": 40.0}
+    assert epoch_summary(row) == "loss 1.5000  val AMR 60.00 %  DE 40.00 %"
+
+
 def subprocess_run(*args: str | Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "roadpred", *map(str, args)],

@@ -180,7 +180,7 @@ def test_cruising_and_habits_give_varied_routes(helsinki) -> None:  # type: igno
     seen_varied, n_varied = _inputs_seen_share(helsinki, varied, demo.dataset)
     seen_routed, n_routed = _inputs_seen_share(helsinki, routed, demo.dataset)
     assert n_varied > 2000 and n_routed > 2000
-    # measured (seed 0, true paths): 0.65 against 0.84
+    # measured (seed 0, true paths): 0.52 against 0.84 (seeds 1, 2: 0.58, 0.62)
     assert seen_varied < 0.7 and seen_routed > seen_varied + 0.1
     # distinct 8-segment inputs per window: routes that repeat a few paths would score low
     for sim, low in ((varied, 0.35), (routed, 0.0)):

@@ -45,6 +45,8 @@ _forced: contextvars.ContextVar[frozenset[Path]] = contextvars.ContextVar(
 def _is_tool_dir(path: Path) -> bool:
     if (path / MARKER).is_file():
         return True
+    if [p.name for p in path.iterdir()] == [".lock"]:  # a run being started (dir_lock)
+        return True
     # written before the marker existed: a saved network, a simulation directory
     try:
         meta = json.loads((path / "network.json").read_text())
@@ -52,7 +54,14 @@ def _is_tool_dir(path: Path) -> bool:
             return True
     except (OSError, ValueError):
         pass
-    return (path / "truth.parquet").is_file() and (path / "config.json").is_file()
+    if (path / "config.json").is_file() and (
+        (path / "truth.parquet").is_file()  # a simulation
+        or (path / "last.pt").is_file()  # a training run
+    ):
+        return True
+    # a demo's or an experiment's output
+    demo = (path / "report.md").is_file() and (path / "metrics.json").is_file()
+    return demo or ((path / "results.json").is_file() and (path / "results.md").is_file())
 
 
 def _inside(child: Path, parent: Path) -> bool:
@@ -72,8 +81,12 @@ def check_output(
     Refused unless ``force``: ``path`` is an existing file inside an input directory (a
     network's ``network.json``, a run's ``best.pt``); ``path`` is a non-empty directory that
     roadpred did not write; ``kind`` (``"file"`` or ``"dir"``: what will be written) differs
-    from what is there. ``kind="into"`` is a directory that files are added to (a run, a
-    dataset): only an input equal to ``path`` and a non-directory at ``path`` are refused.
+    from what is there. ``kind="into"`` is a directory that files are added to (a dataset):
+    only an input equal to ``path`` and a non-directory at ``path`` are refused. ``kind="own"``
+    is a directory that files are added to and that the command takes as its own (a run, the
+    demo's or an experiment's output; :func:`mark_dir`): refused as ``"into"``, and also when it
+    is a non-empty directory that roadpred did not write, unless ``force`` (which adds to it and
+    deletes nothing).
     """
     path = Path(path)
     real = path.resolve()
@@ -97,9 +110,15 @@ def check_output(
     except FileNotFoundError:
         return
     mode = st.st_mode
-    if kind == "into":
+    if kind in ("into", "own"):
         if path.is_dir():
-            return
+            if kind == "into" or force or not any(path.iterdir()) or _is_tool_dir(path):
+                return
+            raise OutputError(
+                f"output {path} is a non-empty directory that roadpred did not write; "
+                "choose another output directory or pass --force to add to it (nothing in it "
+                "is deleted)"
+            )
         if stat.S_ISREG(mode) or stat.S_ISLNK(mode):
             raise OutputError(f"output {path} is a file, not a directory; choose another path")
     if stat.S_ISREG(mode) or stat.S_ISLNK(mode):
@@ -127,6 +146,17 @@ def check_output(
     raise OutputError(
         f"output {path} is a special file (device, FIFO or socket); refusing to replace it"
     )
+
+
+def mark_dir(path: str | Path) -> Path:
+    """Create the directory ``path`` (and its parents) if needed and give it the :data:`MARKER`,
+    so that later runs know roadpred writes there (:func:`check_output`, ``kind="own"``)."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    marker = path / MARKER
+    if not marker.is_file():
+        marker.write_text('{"tool": "roadpred"}\n')
+    return path
 
 
 @contextlib.contextmanager
@@ -303,9 +333,11 @@ def dir_lock(directory: str | Path, *, what: str = "run") -> Iterator[None]:
         yield
         ok = True
     finally:
-        if not ok and created and [p.name for p in directory.iterdir()] == [lock.name]:
+        left = {p.name for p in directory.iterdir()}
+        if not ok and created and left <= {lock.name, MARKER}:
             # failed before writing anything: leave no empty directory behind
-            lock.unlink(missing_ok=True)
+            for name in left:
+                (directory / name).unlink(missing_ok=True)
             directory.rmdir()
         os.close(fd)
 

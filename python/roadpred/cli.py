@@ -67,6 +67,16 @@ Force = Annotated[
 ]
 
 
+#: ``--force`` of the commands that write into a directory of their own (train, demo,
+#: experiments): they add files to it and delete none of the user's
+AddForce = Annotated[
+    bool,
+    typer.Option(
+        "--force", help="write into the output directory even if roadpred did not create it"
+    ),
+]
+
+
 def _output(
     out: Path | None, *inputs: Path | None, kind: str, force: bool = False
 ) -> contextlib.AbstractContextManager[None]:
@@ -214,12 +224,13 @@ def network_export_cmd(
 
 @app.command("demo")
 @cli_options(DemoConfig)
-def demo_cmd(*, config: DemoConfig) -> None:
+def demo_cmd(force: AddForce = False, *, config: DemoConfig) -> None:
     """The main job on the built-in default data: network, simulated fleet, cleaning, matching,
-    windows 8 -> 4, Markov / LSTM-ED / Transformer / STATVTPred (+- Filter), report + plots."""
+    windows 8 -> 4, Markov / LSTM-ED / Transformer / STATVTPred (+- Filter) / successor scoring,
+    report + plots."""
     from roadpred.demo import run_demo
 
-    check_output(config.out, kind="into")
+    check_output(config.out, kind="own", force=force)
     run_demo(config, console=console)
 
 
@@ -232,13 +243,14 @@ def experiments_cmd(
         Path | None,
         typer.Option("-o", "--out", help="output directory (default: runs/<config name>)"),
     ] = None,
+    force: AddForce = False,
 ) -> None:
     """Run one of the paper's experiments (Tables IV-VII, fig:com, fig:7): tables + plots."""
     from roadpred.experiments import load_experiment_config, run_experiment
 
     cfg = load_experiment_config(config_file)
     out = out or Path("runs") / config_file.stem
-    check_output(out, inputs=[config_file], kind="into")
+    check_output(out, inputs=[config_file], kind="own", force=force)
     res = run_experiment(cfg, out, log=console.print)
     for r in res["rows"]:
         console.print(
@@ -489,6 +501,7 @@ def _train(
     data: Annotated[Path, typer.Argument(help="dataset directory (`roadpred dataset build`)")],
     out: Annotated[Path, typer.Option("-o", "--out", help="run directory")],
     resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out")] = False,
+    force: AddForce = False,
     *,
     config: TrainConfig,
     model_config: ModelConfig,
@@ -496,7 +509,7 @@ def _train(
     """Train a model (--kind markov | lstm | transformer | statvtpred | successor) on a dataset."""
     from roadpred.train import train
 
-    check_output(out, inputs=[data], kind="into")
+    check_output(out, inputs=[data], kind="own", force=force)
     res = train(data, out_dir=out, config=config, model_config=model_config, resume=resume)
     if os.environ.get("RANK", "0") != "0":  # a torchrun job: rank 0 reports
         return

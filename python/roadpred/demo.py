@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from roadpred._io import atomic_path, read_json, write_json
+from roadpred._io import atomic_path, mark_dir, read_json, write_json
 from roadpred.config import check, option, share_fields, stage
 from roadpred.dataset import DatasetConfig, WindowDataset
 from roadpred.matching import MatchConfig
@@ -64,6 +64,9 @@ PLAN: list[tuple[str, tuple[bool, ...]]] = [
     ("lstm", (False, True)),
     ("transformer", (False, True)),
     ("statvtpred", (False, True)),
+    # scores only the successors of the previous segment: connected by construction, so the
+    # Filter changes nothing and one evaluation suffices
+    ("successor", (True,)),
 ]
 
 
@@ -91,10 +94,24 @@ class DemoConfig:
         False,
         "tiny run for tests: 8 vehicles x 0.5 h, 1 epoch, M = 32 (overrides those options)",
     )
-    # a small fleet sampled often: enough windows to learn the popular routes in seconds
+    # The Helsinki extract is small (1.0 x 1.7 km, 1,318 segments, only ~4,500 distinct
+    # 8-segment paths without U-turns): with taxis that only drive routed legs, most test inputs
+    # recur in training and the demo cannot rank models. So the fleet is small, trips are short
+    # (many trips: a stable trip-disjoint split), most legs are vacant cruising (turns drawn at
+    # each junction) and drivers have their own route habits; destinations are mostly anywhere
+    # on the network. Then about 55 % of the test inputs occur in training (52 / 58 / 62 % on the
+    # true paths with seeds 0 / 1 / 2; the matched figure is in report.md).
     sim: SimConfig = stage(
         lambda: SimConfig(
-            vehicles=40, hours=0.5, interval_s=10.0, trip_minutes=10.0, break_minutes=5.0
+            vehicles=16,
+            hours=0.5,
+            interval_s=10.0,
+            trip_minutes=4.0,
+            break_minutes=2.0,
+            zone_share=0.2,
+            cruise_share=0.85,
+            cruise_straight=0.5,
+            driver_noise=0.3,
         ),
         "fleet simulation",
     )
@@ -103,8 +120,12 @@ class DemoConfig:
     match: MatchConfig = stage(
         lambda: MatchConfig(radius_m=150.0, gps_error_m=20.0), "map matching"
     )
-    # trip-disjoint: the paper's random split puts near copies of test windows into training
-    dataset: DatasetConfig = stage(lambda: DatasetConfig(split="trip"), "windows and split")
+    # trip-disjoint: the paper's random split puts near copies of test windows into training;
+    # a fifth of the trips for testing, so the seen / unseen parts each hold hundreds of windows
+    dataset: DatasetConfig = stage(
+        lambda: DatasetConfig(split="trip", train_frac=0.7, val_frac=0.1, test_frac=0.2),
+        "windows and split",
+    )
     # M = 64 instead of the paper's 256: three neural models in minutes on 2 cores
     model: ModelConfig = stage(
         lambda: ModelConfig(d_model=64, n_heads=4, d_ff=256, markov_order=2), "models"
@@ -140,7 +161,7 @@ class DemoConfig:
         return dataclasses.replace(
             self,
             sim=dataclasses.replace(self.sim, vehicles=8, hours=0.5),
-            model=dataclasses.replace(self.model, d_model=32, d_ff=64),
+            model=dataclasses.replace(self.model, d_model=32, d_ff=64, succ_epochs=1),
             train=dataclasses.replace(self.train, epochs=1, max_val_windows=300),
         )
 
@@ -233,6 +254,8 @@ def _train_stage(cfg: DemoConfig, data_dir: Path, out: Path, console: Console) -
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from roadpred.experiments import train_and_evaluate
+    from roadpred.models.base import model_trainable
+    from roadpred.train import epoch_summary
 
     runs: list[ModelRun] = []
     with Progress(
@@ -244,7 +267,7 @@ def _train_stage(cfg: DemoConfig, data_dir: Path, out: Path, console: Console) -
         console=console,
     ) as prog:
         for model, filters in PLAN:
-            epochs = 1 if model == "markov" else cfg.train.epochs
+            epochs = cfg.train.epochs if model_trainable(model) else 1
             task = prog.add_task(f"train {model:<11}", total=epochs, info="")
 
             def on_epoch(
@@ -254,7 +277,7 @@ def _train_stage(cfg: DemoConfig, data_dir: Path, out: Path, console: Console) -
                 model: str = model,
                 epochs: int = epochs,
             ) -> None:
-                info = f"loss {row['loss']:.3f}  val AMR {row['val_amr']:.1f} %"
+                info = epoch_summary(row)
                 prog.update(task, completed=epoch, info=info)
                 if not console.is_terminal:  # no live bar in a log file: one line per epoch
                     console.print(
@@ -263,11 +286,15 @@ def _train_stage(cfg: DemoConfig, data_dir: Path, out: Path, console: Console) -
 
             run_dir = out / "runs" / model
             shutil.rmtree(run_dir, ignore_errors=True)
+            model_config = dataclasses.replace(cfg.model, kind=model)
+            if model == "successor" and not model_config.succ_network:
+                # road geometry and classes of the candidates come from the network directory
+                model_config.succ_network = str((out / "network").resolve())
             run = train_and_evaluate(
                 data_dir,
                 run_dir,
                 train_config=cfg.train,
-                model_config=dataclasses.replace(cfg.model, kind=model),
+                model_config=model_config,
                 filters=filters,
                 on_epoch_end=on_epoch,
             )
@@ -293,6 +320,7 @@ def _metrics(
         "matching": {k: v for k, v in matching.items() if k != "per_trip"},
         "dataset": {
             "split": cfg.dataset.split,
+            "test_frac": cfg.dataset.test_frac,
             "l_in": cfg.dataset.l_in,
             "l_out": cfg.dataset.l_out,
             "sizes": ds.sizes(),
@@ -342,8 +370,7 @@ def run_demo(config: DemoConfig | None = None, *, console: Console | None = None
     cfg = (config or DemoConfig()).resolved()
     cfg.validate()
     console = console or Console(stderr=True)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = mark_dir(cfg.out)
     t_all = time.perf_counter()
     stages: dict[str, float] = {}
 

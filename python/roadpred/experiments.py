@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from roadpred._errors import ConfigError
-from roadpred._io import atomic_path, write_json
+from roadpred._io import atomic_path, mark_dir, write_json
 from roadpred.config import check, from_dict, option, share_fields, stage
 from roadpred.dataset import DatasetConfig, dataset_build, dataset_load, load_network_graph
 from roadpred.evaluate import EvalConfig, evaluate_run
@@ -407,7 +407,7 @@ def run_experiment(
     """
     config.validate()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    mark_dir(out)
     paper_key = KINDS[config.kind][0]
     rows: list[dict[str, Any]] = []
     runs: list[ModelRun] = []

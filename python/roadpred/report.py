@@ -31,6 +31,7 @@ MODEL_LABELS = {
     "lstm": "LSTM-ED",
     "transformer": "Transformer",
     "statvtpred": "STATVTPred",
+    "successor": "Successor",
 }
 
 
@@ -38,13 +39,21 @@ def label(model: str, use_filter: bool) -> str:
     """The paper's name of a model variant: ``LSTM-ED+Filter``, ``STATVTPred-Filter`` ...
 
     STATVTPred includes the Filter (the paper's full model), so its unfiltered variant is
-    ``STATVTPred-Filter``; every other model is named bare without the Filter and ``+Filter``
+    ``STATVTPred-Filter``; the successor model scores only successors (the Filter is part of
+    it), so it has one name; every other model is named bare without the Filter and ``+Filter``
     with it.
     """
     name = MODEL_LABELS.get(model, model)
+    if model == "successor":
+        return name
     if model == "statvtpred":
         return name if use_filter else f"{name}-Filter"
     return f"{name}+Filter" if use_filter else name
+
+
+def _or_minus(v: Any) -> float:
+    """``v`` as a float for ranking; a missing or NaN value ranks last."""
+    return float(v) if isinstance(v, int | float) and not math.isnan(v) else -math.inf
 
 
 def _fmt(v: Any) -> str:
@@ -101,6 +110,7 @@ def demo_report(metrics: dict[str, Any]) -> str:
     stages = " · ".join(f"{k} {v:.0f} s" for k, v in metrics["stages_s"].items())
     mach = metrics["machine"]
     best = max(rows, key=lambda r: r["amr"])
+    best_unseen = max(rows, key=lambda r: _or_minus(r.get("amr_unseen_input")))
     rnd = by.get("random", {}).get("test", float("nan"))
     lines = [
         "# roadpred demo report",
@@ -118,12 +128,15 @@ def demo_report(metrics: dict[str, Any]) -> str:
         f"{d['sizes']['val']:,}) from {d['n_trips']} matched trips. Split **{d['split']}**: "
         f"test windows whose whole sequence also occurs in training **{ov['test']:.1f} %** "
         f"(under the paper's random split it would be {rnd:.1f} %); test windows whose input "
-        f"sequence occurs in training {rows[0]['seen_input_pct']:.1f} % ('input seen' / 'unseen': "
-        "the AMR of each part; the unseen part is where models generalise or not). "
-        f"Best: {best['name']} (AMR {best['amr']:.2f} %). AMR and DE as the paper's IV-C, in %; "
-        "'connected' = share of predictions that are connected paths continuing the input; "
-        "'+Filter' / STATVTPred = decoded with the connectivity Filter, "
-        "'STATVTPred-Filter' = the same trained model decoded without it.",
+        f"sequence occurs in training **{rows[0]['seen_input_pct']:.1f} %** ('input seen' / "
+        "'unseen': the AMR of each part; the unseen part is where models generalise or not). "
+        f"Best: {best['name']} (AMR {best['amr']:.2f} %); best on unseen inputs: "
+        f"{best_unseen['name']} (AMR {best_unseen['amr_unseen_input']:.2f} %). AMR and DE as "
+        "the paper's IV-C, in %; 'connected' = share of predictions that are connected paths "
+        "continuing the input; '+Filter' / STATVTPred = decoded with the connectivity Filter, "
+        "'STATVTPred-Filter' = the same trained model decoded without it; Successor = the "
+        "successor-scoring model (scores only the successors of the previous segment, so its "
+        "paths are connected by construction; docs/ml.md).",
         "",
         "![convergence](convergence.png)",
         "",
@@ -155,26 +168,34 @@ def demo_report(metrics: dict[str, Any]) -> str:
         "## Chosen sizes and why",
         "",
         f"- Fleet: {sc['vehicles']} vehicles × {sc['hours']:g} h, a fix every "
-        f"{sc['interval_s']:g} s: enough windows ({sum(d['sizes'].values()):,}) for the neural "
-        "models to learn the popular routes, while simulation + cleaning + matching stay "
-        "well under a minute.",
+        f"{sc['interval_s']:g} s, trips of about {sc['trip_minutes']:g} min; "
+        f"{100 * sc['cruise_share']:.0f} % of the legs are vacant cruising (a successor drawn "
+        f"at each junction, weight exp({sc['cruise_straight']:g} cos turn)), the others are "
+        f"routed to a destination ({100 * sc['zone_share']:.0f} % in {sc['n_zones']} popular "
+        "zones, the rest anywhere) along the fastest path under the driver's own cost habits "
+        f"(sigma {sc['driver_noise']:g}) and a per-leg perturbation (sigma "
+        f"{sc['route_noise']:g}). The extract is small (about 1.0 × 1.7 km): it holds only a "
+        "few thousand distinct 8-segment paths, so with more data or with routed legs alone "
+        "nearly every test input recurs in training and every model scores the same; this "
+        f"fleet gives {sum(d['sizes'].values()):,} windows, enough for the models to learn the "
+        "network's turns, and leaves a large unseen part (the figure above).",
         f"- Models: M = {mc['d_model']}, {mc['n_heads']} heads, {mc['n_layers']} layers, "
         f"feed-forward {mc['d_ff']}, batch {tc['batch_size']}, peak LR {tc['lr']:g} "
         f"(AdamW, warm-up + cosine), {tc['epochs']} epochs, Markov order "
-        f"{mc['markov_order']}. The paper's M = 256 and 40 epochs do not fit 10 minutes on 2 "
-        "cores for three neural models (a STATVTPred training step at M = 256, "
-        "d_ff 1024 took 5.5x the time of one at M = 64, d_ff 256, measured on this machine); "
-        "with M = 64 an epoch takes 5-25 s on one thread (one torch thread: "
-        "faster than two at these sizes, and far faster on shared cores), the validation AMR "
-        "levels off within these epochs (convergence plot) and the whole demo stays near half "
-        "of the 10-minute budget.",
+        f"{mc['markov_order']}; the successor model with its default features (counts "
+        "out of fold, geometry, road class, location, recent context) from the demo's network. "
+        "The paper's M = 256 and 40 epochs do not fit the 5-minute budget on 2 cores (a "
+        "STATVTPred training step at M = 256, d_ff 1024 took 5.5x the time of one at M = 64, "
+        "d_ff 256, measured on this machine); one torch thread is faster than two at these "
+        "sizes, and far faster on shared cores.",
         f"- Validation (early stopping off, best epoch kept) decodes with the Filter on at most "
         f"{tc['max_val_windows']} windows per epoch.",
         "- Split: trip-disjoint by default, because the paper's random split over overlapping "
-        "sliding windows puts near copies of test windows into training. On this small network "
-        "the overlap stays high even so (the figure above): many trips share the same main "
-        "roads, so whole 12-segment sequences recur across trips; on such data a counted Markov "
-        "chain is a strong baseline and differences between the models are small.",
+        "sliding windows puts near copies of test windows into training; "
+        f"{100 * d.get('test_frac', 0.2):.0f} % of the trips are test trips, so the seen and "
+        "unseen parts each hold hundreds of windows. Compare models on the unseen part: on "
+        "seen inputs a counted Markov chain is hard to beat, on unseen ones only a model that "
+        "generalises (road geometry, turns) does well.",
         "",
         "Reproduce: `roadpred demo --out DIR` (options: `roadpred demo --help`).",
         "",

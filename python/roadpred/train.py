@@ -46,7 +46,7 @@ import numpy as np
 
 from roadpred import ddp
 from roadpred._errors import ConfigError, DatasetError
-from roadpred._io import atomic_path, dir_lock, read_versioned, write_json
+from roadpred._io import atomic_path, dir_lock, mark_dir, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.dataset import WindowDataset, dataset_load
 from roadpred.metrics import amr, de
@@ -533,6 +533,15 @@ def _epoch(
     }
 
 
+def epoch_summary(row: dict[str, Any]) -> str:
+    """One epoch's log row as the progress lines show it: ``loss 1.2345  val AMR 61.20 %  DE
+    38.80 %``; no loss for a model fitted without gradient steps (its loss is NaN: nothing was
+    minimised, so there is nothing true to show)."""
+    loss = row.get("loss")
+    head = f"loss {loss:.4f}  " if isinstance(loss, float) and math.isfinite(loss) else ""
+    return f"{head}val AMR {row['val_amr']:.2f} %  DE {row['val_de']:.2f} %"
+
+
 def train(
     dataset: str | Path,
     *,
@@ -643,6 +652,7 @@ def _train(
             model, lambda m, s, t: m.training_loss(s, t, loss=config.loss, filt=filt), device
         )
     if dist.main:
+        mark_dir(run_dir)
         write_json(run_dir / "config.json", run_meta)
     writer = _tensorboard(config, run_dir) if dist.main else None
 
@@ -654,11 +664,7 @@ def _train(
             for k in ("loss", "val_amr", "val_de", "lr"):
                 writer.add_scalar(k, row[k], epoch + 1)
         if config.progress and dist.main:
-            print(
-                f"epoch {epoch + 1}: loss {row['loss']:.4f}  val AMR {row['val_amr']:.2f} %  "
-                f"DE {row['val_de']:.2f} %  ({row['seconds']:.1f} s)",
-                flush=True,
-            )
+            print(f"epoch {epoch + 1}: {epoch_summary(row)}  ({row['seconds']:.1f} s)", flush=True)
         if on_epoch_end is not None:
             on_epoch_end(epoch + 1, row)
         if run.prog.stopped:

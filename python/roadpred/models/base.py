@@ -69,6 +69,7 @@ __all__ = [
     "SequenceModel",
     "build_model",
     "model_names",
+    "model_trainable",
     "register_model",
     "select_batch",
 ]
@@ -120,6 +121,13 @@ def model_names() -> list[str]:
     for mod in BUILTIN_MODELS:
         importlib.import_module(f"roadpred.models.{mod}")
     return sorted(_REGISTRY)
+
+
+def model_trainable(kind: str) -> bool:
+    """Whether the model ``kind`` learns by gradient epochs (``False``: fitted in one pass, as
+    the count models are; training runs one epoch for them)."""
+    model_names()
+    return bool(getattr(_REGISTRY[kind], "trainable", True))
 
 
 def build_model(config: ModelConfig, graph: SegmentGraph) -> PredictionModel:
