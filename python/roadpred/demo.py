@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from roadpred._io import atomic_path, mark_dir, read_json, write_json
+from roadpred._io import atomic_path, check_output, mark_dir, read_json, write_json
 from roadpred.config import check, option, share_fields, stage
 from roadpred.dataset import DatasetConfig, WindowDataset
 from roadpred.matching import MatchConfig
@@ -285,6 +285,7 @@ def _train_stage(cfg: DemoConfig, data_dir: Path, out: Path, console: Console) -
                     )
 
             run_dir = out / "runs" / model
+            check_output(run_dir, kind="own")  # never delete a directory of the user's
             shutil.rmtree(run_dir, ignore_errors=True)
             model_config = dataclasses.replace(cfg.model, kind=model)
             if model == "successor" and not model_config.succ_network:
