@@ -683,3 +683,35 @@ def test_demo_writes_strict_json(tmp_path: Path) -> None:
     assert "metrics.json" in {f.name for f in files} and len(files) > 5
     for f in files:
         strict_loads(f.read_text())
+
+
+@pytest.mark.parametrize("memory_rows", [20_000_000, 1000])  # one part; two parts
+def test_gps_clean_keeps_the_source_trip_id(roadpred, tmp_path: Path, memory_rows: int) -> None:
+    """`gps clean` keeps a source key the import kept (Porto's TRIP_ID) instead of replacing it
+    with the imported trip number, in one part and in several."""
+    from tests.test_readers import PORTO_HEADER
+
+    rows = [
+        f'"{1372636858620000000 + k}","C","","","{20000000 + k % 50}","{1372636858 + 60 * k}",'
+        f'"A","False","[[-8.6186,41.1414],[-8.6185,41.1413],[-8.6203,41.1425]]"'
+        for k in range(600)
+    ]  # 1,800 fixes of 600 trips
+    p = tmp_path / "train.csv"
+    p.write_text("\n".join([PORTO_HEADER, *rows]) + "\n")
+    raw, out = tmp_path / "raw.parquet", tmp_path / "clean.parquet"
+    assert roadpred("gps", "import", p, "-o", raw, "--format", "porto").code == 0
+    r = roadpred(
+        "gps", "clean", raw, "-o", out, "--min-duration-s", "0", "--min-points", "2",
+        "--memory-rows", str(memory_rows),
+    )  # fmt: skip
+    assert r.code == 0, r.err
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(out)
+    assert t.schema.field("source_trip_id").type == pa.string()
+    df = t.to_pandas()
+    assert df.trip_id.nunique() == 600 and len(df) == 1800
+    # each cleaned trip still names its own Porto trip, whichever part it was cleaned in
+    assert df.groupby("trip_id").source_trip_id.nunique().eq(1).all()
+    assert set(df.source_trip_id) == {str(1372636858620000000 + k) for k in range(600)}

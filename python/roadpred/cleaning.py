@@ -159,7 +159,8 @@ def clean_trips(
     -------
     (DataFrame, CleanReport)
         Cleaned fixes sorted by ``trip_id, t`` with new dense ``trip_id`` (0..n-1) and the input
-        trip in ``source_trip_id``; and the counts per rule.
+        trip in ``source_trip_id`` (the input's own ``source_trip_id`` where it has one, such as
+        Porto's ``TRIP_ID`` kept by the import); and the counts per rule.
     """
     cfg = config or CleanConfig()
     cfg.validate()
@@ -297,13 +298,23 @@ def clean_trips(
     out = df.iloc[idx].reset_index(drop=True).copy()
     out.insert(0, "trip_id_new", dense)
     out = out.drop(columns=["trip_id"]).rename(columns={"trip_id_new": "trip_id"})
-    out["source_trip_id"] = src_trip
+    if "source_trip_id" not in out.columns:  # else keep the source's own key (Porto's TRIP_ID)
+        out["source_trip_id"] = src_trip
     cols = ["trip_id", "vehicle_id", "t", "lon", "lat"] + (["occupied"] if has_occ else [])
     cols += ["source_trip_id"]
     out = out[cols]
     counts["output_points"] = len(out)
     counts["output_trips"] = int(len(ok_trip) - counts["short_trips"])
     return out, CleanReport(counts=counts, config=dataclasses.asdict(cfg))
+
+
+def cleaned_schema(out: pd.DataFrame) -> pa.Schema:
+    """The Arrow schema of a table from :func:`clean_trips`: the trips schema plus
+    ``source_trip_id`` (the input's trip id, or the source's own string key where the import
+    kept one)."""
+    integer = pd.api.types.is_integer_dtype(out["source_trip_id"].dtype)
+    key = pa.int64() if integer else pa.string()
+    return trips_schema(occupied="occupied" in out.columns).append(pa.field("source_trip_id", key))
 
 
 def gps_clean(
@@ -351,9 +362,7 @@ def gps_clean(
                 out, rep_k = clean_trips(df, cfg)
                 out["trip_id"] += offset
                 offset += rep_k.counts["output_trips"]
-                schema = trips_schema(occupied="occupied" in out.columns).append(
-                    pa.field("source_trip_id", pa.int64())
-                )
+                schema = cleaned_schema(out)
                 table = pa.Table.from_pandas(out, schema=schema, preserve_index=False)
                 if writer is None:
                     writer = pq.ParquetWriter(tmp, schema, compression="zstd")

@@ -377,14 +377,11 @@ def _clean_part(
 ) -> tuple[pa.Table, dict[str, int], tuple[Any, Any] | None]:
     import pyarrow as pa
 
-    from roadpred.cleaning import clean_trips
-    from roadpred.trips import trips_schema
+    from roadpred.cleaning import clean_trips, cleaned_schema
 
     df = df.drop(columns="_row").reset_index(drop=True)
     out, report = clean_trips(df, config)
-    schema = trips_schema(occupied="occupied" in out.columns).append(
-        pa.field("source_trip_id", pa.int64())
-    )
+    schema = cleaned_schema(out)
     table = pa.Table.from_pandas(out, schema=schema, preserve_index=False)
     return table, report.counts, _key_range(df, "trip_id")
 
