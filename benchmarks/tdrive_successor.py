@@ -10,7 +10,10 @@ AMR / DE with the seen / adjacent / novel breakdown of ``roadpred evaluate`` to 
     nice -n 10 .venv/bin/python benchmarks/tdrive_successor.py $R/data_trip --network $R/beijing \\
         -o $R/succ_trip_s0 --seed 0 --threads 1
 
-``--groups counts,geom`` etc. gives the ablation rows (``--tag`` names them).
+``--groups counts,geom`` etc. gives the ablation rows; ``--groups +vehicle,smooth`` adds groups
+to the default. The windows' vehicle and time (dataset format 2) are passed to the model (the
+``vehicle`` / ``time`` groups); ``result.json`` also records how many test windows have a
+vehicle with training windows (``test_vehicle_in_train_pct``).
 """
 
 from __future__ import annotations
@@ -22,13 +25,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+DEFAULT_GROUPS = "counts,geom,road,fourier,context"
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=Path)
     ap.add_argument("--network", default="")
     ap.add_argument("-o", "--out", type=Path, required=True)
-    ap.add_argument("--groups", default="counts,geom,road,fourier,context")
+    ap.add_argument("--groups", default=DEFAULT_GROUPS, help="groups, or +groups to add")
+    ap.add_argument("--vehicle-orders", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--orders", type=int, default=6)
     ap.add_argument("--no-skipgrams", action="store_true")
@@ -45,7 +51,10 @@ def main() -> None:
     ap.add_argument("--no-markov", action="store_true")
     ap.add_argument("--load", type=Path, help="decode a saved OUT/model.pt instead of fitting")
     args = ap.parse_args()
+    if args.groups.startswith("+"):
+        args.groups = DEFAULT_GROUPS + "," + args.groups[1:]
 
+    import numpy as np
     import torch
 
     torch.set_num_threads(args.threads)
@@ -57,12 +66,16 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     d = dataset_load(args.data)
     src, tgt = d.part("train")
-    trips = d.trip[d.split == 0]
+    tr, te = d.split == 0, d.split == 2
+    trips, veh, tim = d.trip[tr], d.vehicle[tr], d.time[tr]
     if args.max_train:
         src, tgt, trips = src[: args.max_train], tgt[: args.max_train], trips[: args.max_train]
+        veh, tim = veh[: args.max_train], tim[: args.max_train]
     ts, tt = d.part("test")
+    tveh, ttim = d.vehicle[te], d.time[te]
     if args.max_test:
         ts, tt = ts[: args.max_test], tt[: args.max_test]
+        tveh, ttim = tveh[: args.max_test], ttim[: args.max_test]
     seen = rows_in(ts, src)
     adjacent = adjacent_in(ts, tt, src, tgt)
     result: dict[str, Any] = {
@@ -70,6 +83,10 @@ def main() -> None:
         "split_kind": d.config.split,
         "n_train": len(src),
         "n_test": len(ts),
+        "test_vehicle_in_train_pct": round(
+            100.0 * float(np.isin(tveh[tveh >= 0], veh).sum()) / max(len(tveh), 1), 2
+        ),
+        "train_time_known_pct": round(100.0 * float(np.isfinite(tim).mean()), 2),
         "args": {k: str(v) for k, v in vars(args).items()},
         "load_before": os.getloadavg(),
         "rows": [],
@@ -111,6 +128,7 @@ def main() -> None:
         succ_batch=args.batch,
         succ_folds=args.folds,
         succ_beam=args.beam,
+        succ_vehicle_orders=args.vehicle_orders,
     ).resolved(n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out)
     model = build_model(cfg, d.graph)
     t0 = time.perf_counter()
@@ -119,7 +137,7 @@ def main() -> None:
         model.load_state_dict(saved["state"])
         fit_s = float(saved.get("fit_seconds", float("nan")))
     else:
-        model.fit(src, tgt, trips, log=lambda s: print(s, flush=True))  # type: ignore[operator]
+        model.fit(src, tgt, trips, vehicle=veh, time=tim, log=lambda s: print(s, flush=True))  # type: ignore[operator]
         fit_s = time.perf_counter() - t0
         torch.save(
             {"model_config": cfg.__dict__, "state": model.state_dict(), "fit_seconds": fit_s},
@@ -129,7 +147,9 @@ def main() -> None:
     print(f"fit {fit_s:.0f} s", flush=True)
     for dec in args.decoders.split(","):
         t0 = time.perf_counter()
-        pred, top = model.predict_fast(ts, l_out=d.l_out, decoder=dec)  # type: ignore[operator]
+        pred, top = model.predict_fast(  # type: ignore[operator]
+            ts, l_out=d.l_out, decoder=dec, vehicle=tveh, time=ttim
+        )
         report(f"successor {dec}", pred, top, time.perf_counter() - t0, {"fit_s": fit_s})
 
     if not args.no_markov:

@@ -17,6 +17,7 @@ from roadpred.dataset import (
     dataset_build,
     dataset_load,
     overlap_share,
+    segment_times,
     split_windows,
 )
 from roadpred.models.base import SegmentGraph
@@ -37,20 +38,20 @@ def test_cut_windows_collapses_duplicates_and_cuts_disconnections() -> None:
     # piece 1: 1 2 | 5 0 1 2    -> 2 -> 5 is not a link: runs [1 2] and [5 0 1 2]
     values = np.array([0, 0, 1, 2, 2, 3, 4, 5, 1, 2, 5, 0, 1, 2])
     offsets = np.array([0, 8, 14])
-    w, piece, stats = cut_windows(values, offsets, g, l_in=2, l_out=2, stride=1)
+    w, piece, stats, _ = cut_windows(values, offsets, g, l_in=2, l_out=2, stride=1)
     assert w.tolist() == [[0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5], [5, 0, 1, 2]]
     assert piece.tolist() == [0, 0, 0, 1]
     assert stats["n_duplicates_collapsed"] == 2
     assert stats["n_connectivity_cuts"] == 1
     assert stats["n_runs_too_short"] == 1
-    w2, _, _ = cut_windows(values, offsets, g, l_in=2, l_out=2, stride=2)
+    w2, _, _, _ = cut_windows(values, offsets, g, l_in=2, l_out=2, stride=2)
     assert w2.tolist() == [[0, 1, 2, 3], [2, 3, 4, 5], [5, 0, 1, 2]]
 
 
 def test_windows_never_cross_pieces() -> None:
     g = _ring()
     # 0 1 2 | 3 4 5: connected across the boundary (2 -> 3) but two pieces
-    w, _, _ = cut_windows(np.array([0, 1, 2, 3, 4, 5]), np.array([0, 3, 6]), g, l_in=2, l_out=1)
+    w, _, _, _ = cut_windows(np.array([0, 1, 2, 3, 4, 5]), np.array([0, 3, 6]), g, l_in=2, l_out=1)
     assert w.tolist() == [[0, 1, 2], [3, 4, 5]]
 
 
@@ -211,7 +212,7 @@ def test_windows_are_connected_paths(
     g = _ring()
     values = np.array([x for p in pieces for x in p], dtype=np.int64)
     offsets = np.cumsum([0] + [len(p) for p in pieces]).astype(np.int64)
-    w, piece, _ = cut_windows(values, offsets, g, l_in=l_in, l_out=l_out, stride=stride)
+    w, piece, _, _ = cut_windows(values, offsets, g, l_in=l_in, l_out=l_out, stride=stride)
     assert w.shape[1] == l_in + l_out
     if len(w):
         assert g.is_successor(w[:, :-1].ravel(), w[:, 1:].ravel()).all()
@@ -219,3 +220,60 @@ def test_windows_are_connected_paths(
         for row, p in zip(w.tolist(), piece.tolist(), strict=True):
             src = [x for i, x in enumerate(pieces[p]) if i == 0 or x != pieces[p][i - 1]]
             assert any(src[i : i + len(row)] == row for i in range(len(src)))
+
+
+def test_segment_times_interpolate_within_each_piece() -> None:
+    # piece 0: 5 positions, fixes on positions 1 (t 10) and 3 (t 30); piece 1: 3 positions, one
+    # fix on position 0 (t 100); piece 2: 2 positions, no timed fix
+    t = segment_times(
+        np.array([0, 5, 8, 10]),
+        np.array([0, 2, 3, 4]),
+        np.array([1, 3, 0, 0]),
+        np.array([10.0, 30.0, 100.0, np.nan]),
+    )
+    np.testing.assert_allclose(t[:8], [10, 10, 20, 30, 30, 100, 100, 100])
+    assert np.isnan(t[8:]).all()
+
+
+def test_windows_carry_vehicle_and_time(tmp_path: Path, grid: FakeNetwork) -> None:
+    df = random_walks(grid, n_trips=6, length=14, seed=3, n_vehicles=2)
+    n = df["cpath"].map(len)
+    # one fix per segment, 10 s apart, starting at 1000 s per trip; the first trip has no times
+    df["cpath_index"] = [list(range(k)) for k in n]
+    df["t"] = [[1000.0 + 10 * i if r else np.nan for i in range(k)] for r, k in enumerate(n)]
+    m = write_matched(df, tmp_path / "m.parquet")
+    ds = dataset_build(m, grid, out_dir=tmp_path / "d", config=DatasetConfig(split="trip"))
+    back = dataset_load(tmp_path / "d")
+    for d in (ds, back):
+        assert len(d.vehicle) == len(d.time) == len(d.windows)
+        first = d.piece == 0
+        assert np.isnan(d.time[first]).all()
+        # walks never repeat a segment twice in a row: window w of a piece starts at segment w, so
+        # its last input segment (l_in = 8) is segment w + 7, reached at 1000 + 10 (w + 7) s
+        for p in range(1, 6):
+            rows = np.flatnonzero(d.piece == p)
+            want = 1000.0 + 10.0 * (np.arange(len(rows)) + 7)
+            np.testing.assert_allclose(d.time[rows], want)
+        codes = pd.factorize(df["vehicle_id"])[0]
+        np.testing.assert_array_equal(d.vehicle, codes[d.piece])
+    assert back.manifest["windows_with_time"] == int(np.isfinite(ds.time).sum()) > 0
+    # without the columns: vehicle -1, time NaN
+    bare = write_matched(df.drop(columns=["t", "vehicle_id"]), tmp_path / "b.parquet")
+    b = dataset_build(bare, grid, out_dir=tmp_path / "b")
+    assert (b.vehicle == -1).all() and np.isnan(b.time).all()
+
+
+def test_older_dataset_format_is_refused(tmp_path: Path, grid: FakeNetwork) -> None:
+    import json
+
+    m = _matched(tmp_path, grid)
+    dataset_build(m, grid, out_dir=tmp_path / "d")
+    man = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    man["format"] = 1
+    (tmp_path / "d" / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(DatasetError, match=r"format 1 is not format 2; rebuild it"):
+        dataset_load(tmp_path / "d")
+    # building again over it replaces the old directory (the cache key changed with the format)
+    again = dataset_build(m, grid, out_dir=tmp_path / "d")
+    assert again.manifest["format"] == 2
+    assert len(dataset_load(tmp_path / "d").vehicle) == len(again.windows)

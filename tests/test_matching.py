@@ -598,3 +598,22 @@ def test_kubicka_tracks_match_their_true_routes(track: str) -> None:
     for (mode, rate), row in rows.items():
         _, min_p, min_r = next(p for p in pins if p[0] == rate)
         assert row["precision"] >= min_p and row["recall"] >= min_r, (mode, row)
+
+
+def test_output_carries_each_matched_fix_time() -> None:
+    net = grid()
+    trips = pd.DataFrame(
+        {
+            "trip_id": ["a"] * 4 + ["b"] * 2,
+            "x": [20.0, np.nan, 60.0, 80.0, 150.0, 5e4],
+            "y": [1.0, 1.0, 1.0, 1.0, 1.0, 5e4],
+            "t": [100.0, 101.0, 102.0, 107.0, 50.0, 51.0],
+        }
+    )
+    tab = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5)).to_arrow()
+    got = dict(zip(tab.column("trip_id").to_pylist(), tab.column("t").to_pylist(), strict=True))
+    # the skipped fixes (no coordinate; no road within 30 m) leave their times out
+    assert got == {"a": [100.0, 102.0, 107.0], "b": [50.0]}
+    assert [len(t) for t in got.values()] == [len(p) for p in tab.column("point_index").to_pylist()]
+    untimed = trips.drop(columns="t")
+    assert "t" not in match_trips(net, untimed, MatchConfig(radius_m=30)).to_arrow().column_names

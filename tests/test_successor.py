@@ -123,3 +123,96 @@ def test_successor_trains_evaluates_and_reloads(tmp_path: Path) -> None:
     again = build_model(loaded.model_config, loaded.dataset.graph)
     again.load_state_dict(model.state_dict())
     np.testing.assert_array_equal(again.predict_fast(src, l_out=3)[0], fast)  # type: ignore[operator]
+
+
+def test_vehicle_counts_are_out_of_fold_by_trip(grid: FakeNetwork) -> None:
+    """A training window's vehicle counts hold its vehicle's *other* trips, never its own."""
+    from roadpred.models.successor import Side
+
+    g = SegmentGraph.from_network(grid)
+    walks = random_walks(grid, n_trips=60, length=14, seed=4, n_vehicles=5)
+    paths = [g.index_of(p) for p in walks["cpath"]]
+    seqs, trip, veh = [], [], []
+    for t, p in enumerate(paths):
+        for s in range(len(p) - 11):
+            seqs.append(p[s : s + 12])
+            trip.append(t)
+            veh.append(int(walks["vehicle_id"][t]))
+    seqs_a, trip_a, veh_a = np.array(seqs), np.array(trip), np.array(veh)
+    veh_a[trip_a == 0] = -1  # one trip of unknown vehicle: never counted, never found
+    cfg = ModelConfig(kind="successor", succ_groups="counts,vehicle", succ_vehicle_orders=2)
+    model = build_model(cfg.resolved(n_segments=g.n_segments, l_in=8, l_out=4), g)
+    side = Side.of(len(seqs_a), veh_a)
+    fold, _, vfolds = model.count_folds(seqs_a, trip_a, side, 3)  # type: ignore[operator]
+    rows = np.arange(len(seqs_a))
+    ctx, nxt = seqs_a[:, 6:8], seqs_a[:, 8]  # order 2 at the first output position
+    oof = np.zeros(len(seqs_a))
+    for f in range(3):
+        r = rows[fold == f]
+        gram, _ = vfolds[f].lookup_flat(seqs_a[r, :8], np.arange(len(r)), nxt[r], key=veh_a[r])
+        oof[r] = gram[1]
+    full, _ = model.vcounts.lookup_flat(seqs_a[:, :8], rows, nxt, key=veh_a)
+    # brute force: the same (vehicle, last two, next) in windows of other folds, any position
+    want = np.zeros(len(seqs_a))
+    for i in rows[veh_a >= 0]:
+        other = (fold != fold[i]) & (veh_a == veh_a[i])
+        s = seqs_a[other]
+        for p in range(2, 12):
+            want[i] += np.sum((s[:, p - 2 : p] == ctx[i]).all(axis=1) & (s[:, p] == nxt[i]))
+    np.testing.assert_array_equal(oof, want)
+    assert (oof[veh_a < 0] == 0).all() and (full[1][veh_a < 0] == 0).all()
+    # the full table counts every window's own trip, the fold tables never do
+    known = veh_a >= 0
+    assert (full[1][known] > oof[known]).all()
+    assert (oof[known] > 0).any()  # the vehicle's other trips do show up
+
+
+def test_new_groups_train_reload_and_degrade_without_vehicle(tmp_path: Path) -> None:
+    net = _planar_grid()
+    net.save(tmp_path / "net")
+    df = random_walks(net, n_trips=40, length=14, seed=0, n_vehicles=6)
+    df["cpath_index"] = [list(range(len(c))) for c in df["cpath"]]
+    df["t"] = [[1.2e9 + 3600.0 * i + 10 * j for j in range(len(c))] for i, c in enumerate(df.cpath)]
+    m = write_matched(df, tmp_path / "m.parquet")
+    dcfg = DatasetConfig(l_in=5, l_out=3, split="trip")
+    dataset_build(m, net, out_dir=tmp_path / "data", config=dcfg)
+    mcfg = ModelConfig(
+        kind="successor", succ_network=str(tmp_path / "net"), succ_epochs=1, succ_batch=64,
+        succ_groups="counts,geom,vehicle,time,smooth,gru",
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train(tmp_path / "data", out_dir=run, model_config=mcfg, config=TrainConfig(progress=False))
+    res = evaluate_run(run, config=EvalConfig(split="test"))
+    assert res["connected_pct"] == 100.0 and 0 <= res["amr"] <= 100
+    from roadpred.train import load_run
+
+    loaded = load_run(run)
+    model = loaded.model
+    d = loaded.dataset
+    src, _ = d.part("test")
+    te = d.split == 2
+    with_side, _ = model.predict_fast(src, l_out=3, vehicle=d.vehicle[te], time=d.time[te])  # type: ignore[operator]
+    without, _ = model.predict_fast(src, l_out=3)  # type: ignore[operator]
+    unknown, _ = model.predict_fast(src, l_out=3, vehicle=np.full(len(src), -1))  # type: ignore[operator]
+    np.testing.assert_array_equal(without, unknown)  # None = "no vehicle history"
+    assert with_side.shape == without.shape
+    f = model.features(src, model.counts)  # type: ignore[operator]
+    assert np.isfinite(f.feats).all() and f.path.shape == (len(src), 8, 6)
+    again = build_model(loaded.model_config, d.graph)
+    again.load_state_dict(model.state_dict())
+    again_pred, _ = again.predict_fast(src, l_out=3, vehicle=d.vehicle[te], time=d.time[te])  # type: ignore[operator]
+    np.testing.assert_array_equal(again_pred, with_side)
+
+
+def test_discounted_probabilities_sum_to_one_over_the_candidates() -> None:
+    from roadpred.features import discounted_logp
+
+    # one context seen 10 times: continuations a 7, b 3, c 0 (3 candidates); order 2 unseen
+    gram = np.array([[7.0, 3.0, 0.0], [0.0, 0.0, 0.0]])
+    ctx = np.array([[10.0] * 3, [0.0] * 3])
+    types = np.array([[2.0] * 3, [0.0] * 3])
+    lp = discounted_logp(gram, ctx, types, np.full(3, 3.0), discount=0.75)
+    p1 = np.exp(lp[0])
+    np.testing.assert_allclose(p1, [(6.25 + 0.5) / 10, (2.25 + 0.5) / 10, 0.5 / 10])
+    np.testing.assert_allclose(p1.sum(), 1.0)
+    np.testing.assert_allclose(lp[1], lp[0])  # unseen order 2: order 1's estimate

@@ -21,7 +21,10 @@ protocol lets in — so every table can state it (``overlap_with_train_pct``; an
 ``overlap_with_train_pct_by_split``, the same figure for every split kind the input allows).
 
 Storage (``out_dir``): ``windows.npz`` (``windows [N, L_in + L_out]``, ``split [N]`` with
-0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``), ``graph.npz`` (the segment graph: successor
+0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``, ``vehicle [N]`` (-1 without a ``vehicle_id``
+column) and ``time [N]``: seconds since 1970-01-01 UTC at the window's last input segment,
+interpolated between the matched fixes' times (the matcher's ``t`` column; NaN without one)),
+``graph.npz`` (the segment graph: successor
 CSR + external ids; dense index = network index = model vocabulary) and ``manifest.json``
 (config, network fingerprint, input hash, cache key, sizes, overlap shares), written last, so a
 directory with a manifest is complete. :func:`dataset_build` reuses the directory when the cache
@@ -48,7 +51,8 @@ from roadpred._io import atomic_path, read_json, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.segment_graph import SegmentGraph
 
-FORMAT_VERSION = 1
+#: 2: windows.npz carries ``vehicle`` and ``time`` per window (1 had neither; refused, rebuild).
+FORMAT_VERSION = 2
 SPLITS = ("train", "val", "test")
 SPLIT_KINDS = ("random", "trip", "vehicle")
 
@@ -93,6 +97,10 @@ class WindowDataset:
         ``uint8 [N]``: 0 train, 1 val, 2 test.
     trip, piece
         ``int64 [N]``: trip number (in the order of first appearance) and piece (input row).
+    vehicle
+        ``int64 [N]``: vehicle number (order of first appearance), -1 when the input had none.
+    time
+        ``float64 [N]``: seconds since 1970-01-01 UTC at the last input segment (NaN: unknown).
     graph
         The network's segment graph (successors, external ids, fingerprint).
     manifest
@@ -106,6 +114,15 @@ class WindowDataset:
     graph: SegmentGraph
     config: DatasetConfig
     manifest: dict[str, Any] = field(default_factory=dict)
+    vehicle: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    time: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(0, np.float64))
+
+    def __post_init__(self) -> None:  # not given: unknown vehicles (-1) and times (NaN)
+        n = len(self.windows)
+        if n and not len(self.vehicle):
+            self.vehicle = np.full(n, -1, np.int64)
+        if n and not len(self.time):
+            self.time = np.full(n, np.nan, np.float64)
 
     @property
     def l_in(self) -> int:
@@ -140,6 +157,7 @@ class _Pieces:
     offsets: npt.NDArray[np.int64]  # [P + 1] into values
     values: npt.NDArray[np.int64]  # external segment ids
     trip_ids: npt.NDArray[Any]
+    times: npt.NDArray[np.float64] | None = None  # per value: time at the segment (NaN: unknown)
 
 
 def _read_cpaths(path: Path) -> _Pieces:
@@ -158,8 +176,50 @@ def _read_cpaths(path: Path) -> _Pieces:
             f"{path}: missing column(s) {missing}; expected trip_id, cpath (list of segment ids) "
             f"and optionally vehicle_id, as written by `roadpred match` (found {schema.names})"
         )
-    cols = ["trip_id", "cpath"] + (["vehicle_id"] if "vehicle_id" in schema.names else [])
+    cols = ["trip_id", "cpath"] + [c for c in OPTIONAL_COLUMNS if c in schema.names]
     return _pieces_of_table(pq.read_table(path, columns=cols), where=str(path))
+
+
+#: columns of the matcher's output the windows use when present (vehicle; fix times, positions)
+OPTIONAL_COLUMNS = ("vehicle_id", "t", "cpath_index")
+
+
+def segment_times(
+    offsets: npt.NDArray[np.int64],
+    fix_offsets: npt.NDArray[np.int64],
+    fix_pos: npt.NDArray[np.int64],
+    fix_t: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """Time at every cpath position, interpolated linearly between the matched fixes.
+
+    Piece ``p`` owns positions ``offsets[p]:offsets[p + 1]`` and fixes
+    ``fix_offsets[p]:fix_offsets[p + 1]``; fix ``j`` lies on position ``fix_pos[j]`` (the
+    matcher's ``cpath_index``) at time ``fix_t[j]``. Positions before the first / after the last
+    fix of their piece take that fix's time; a piece without a timed fix gets NaN.
+    """
+    n = int(offsets[-1]) if len(offsets) else 0
+    out = np.full(n, np.nan, np.float64)
+    ok = np.isfinite(fix_t)
+    n_fix = np.diff(fix_offsets)
+    piece_of_fix = np.repeat(np.arange(len(n_fix)), n_fix)
+    gpos = (offsets[:-1][piece_of_fix] + fix_pos).astype(np.float64)
+    piece_of_fix, gpos, ft = piece_of_fix[ok], gpos[ok], fix_t[ok]
+    if not len(ft):
+        return out
+    # one interpolation over all pieces (positions are increasing piece by piece); the clamp to
+    # each piece's own first / last fix keeps a piece from reading its neighbour's times
+    order = np.lexsort((gpos, piece_of_fix))
+    piece_of_fix, gpos, ft = piece_of_fix[order], gpos[order], ft[order]
+    first = np.searchsorted(piece_of_fix, np.arange(len(n_fix)), side="left")
+    last = np.searchsorted(piece_of_fix, np.arange(len(n_fix)), side="right") - 1
+    piece_of_pos = np.repeat(np.arange(len(n_fix)), np.diff(offsets))
+    has = last >= first
+    pos = np.arange(n, dtype=np.float64)
+    top = len(gpos) - 1  # pieces without a timed fix: any index, masked by ``has`` below
+    lo, hi = np.clip(first, 0, top), np.clip(last, 0, top)
+    clamped = np.clip(pos, gpos[lo][piece_of_pos], gpos[hi][piece_of_pos])
+    vals = np.interp(clamped, gpos, ft)
+    return np.where(has[piece_of_pos], vals, np.nan)
 
 
 def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
@@ -190,9 +250,39 @@ def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
     if "vehicle_id" in table.column_names:
         vehicle, _ = pd.factorize(table.column("vehicle_id").to_numpy(), use_na_sentinel=False)
         vehicle = np.asarray(vehicle, dtype=np.int64)
+    times = None
+    if "t" in table.column_names and "cpath_index" in table.column_names:
+        ft = _flat_list(table, "t", where)
+        fp = _flat_list(table, "cpath_index", where)
+        if not np.array_equal(ft[0], fp[0]):
+            raise DatasetError(
+                f"{where}: columns t and cpath_index differ in length on some row (one entry "
+                "per matched fix each); write them with `roadpred match`"
+            )
+        times = segment_times(offsets, ft[0], fp[1].astype(np.int64), ft[1].astype(np.float64))
     return _Pieces(
-        np.asarray(trip_codes, dtype=np.int64), vehicle, offsets, values, np.asarray(trip_ids)
+        np.asarray(trip_codes, dtype=np.int64),
+        vehicle,
+        offsets,
+        values,
+        np.asarray(trip_ids),
+        times,
     )
+
+
+def _flat_list(table: Any, name: str, where: str) -> tuple[npt.NDArray[np.int64], Any]:
+    """``(offsets [R + 1], values)`` of list column ``name`` (nulls: empty lists / NaN)."""
+    import pyarrow as pa
+
+    col = table.column(name).combine_chunks()
+    if not (pa.types.is_list(col.type) or pa.types.is_large_list(col.type)):
+        raise DatasetError(f"{where}: column {name} has type {col.type}, expected a list")
+    if col.null_count:
+        col = col.fill_null(pa.scalar([], type=col.type))
+    off = np.asarray(col.offsets.to_numpy(), dtype=np.int64)
+    vals = col.values.slice(int(off[0]), int(off[-1] - off[0]))
+    arr = np.asarray(vals.to_numpy(zero_copy_only=False), dtype=np.float64)
+    return off - off[0], arr
 
 
 # --------------------------------------------------------------------------- windows
@@ -206,7 +296,8 @@ def cut_windows(
     l_in: int,
     l_out: int,
     stride: int = 1,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int]]:
+    times: npt.NDArray[np.float64] | None = None,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int], npt.NDArray[np.float64]]:
     """Windows of ``l_in + l_out`` dense segments from pieces ``values[offsets[p]:offsets[p+1]]``.
 
     Consecutive duplicates are collapsed and a piece is cut where two consecutive segments are
@@ -214,9 +305,11 @@ def cut_windows(
 
     Returns
     -------
-    windows, piece, stats
-        ``[N, L]`` windows, the piece each came from, and counts (collapsed duplicates,
-        connectivity cuts, pieces too short for one window).
+    windows, piece, stats, time
+        ``[N, L]`` windows, the piece each came from, counts (collapsed duplicates,
+        connectivity cuts, pieces too short for one window) and each window's time at its last
+        input segment (``float64 [N]``, from ``times``, one per value as
+        :func:`segment_times` gives them; NaN without ``times``).
     """
     length = l_in + l_out
     n_pieces = len(offsets) - 1
@@ -227,6 +320,7 @@ def cut_windows(
     dup[1:] &= values[1:] == values[:-1]
     keep = ~dup
     vals, piece_of, same_piece = values[keep], piece_of[keep], same_piece[keep]
+    # the first of a run of duplicates is kept: its time is when the path entered the segment
     same_piece[1:] = piece_of[1:] == piece_of[:-1]
     if len(vals):
         same_piece[0] = False
@@ -256,7 +350,11 @@ def cut_windows(
         "n_runs_too_short": int((run_len < length).sum()),
         "n_windows": total,
     }
-    return windows.astype(np.int64), piece_of[win_start].astype(np.int64), stats
+    if times is None:
+        time = np.full(total, np.nan, np.float64)
+    else:
+        time = np.asarray(times, np.float64)[keep][win_start + l_in - 1]
+    return windows.astype(np.int64), piece_of[win_start].astype(np.int64), stats, time
 
 
 def split_windows(
@@ -375,8 +473,9 @@ def _windows_of(
     npt.NDArray[np.int64] | None,
     int,
     dict[str, int],
+    npt.NDArray[np.float64],
 ]:
-    """(windows, piece, trip, vehicle, n_trips, stats) of the matched pieces in ``matched``."""
+    """(windows, piece, trip, vehicle, n_trips, stats, time) of the pieces in ``matched``."""
     pieces = _read_cpaths(matched)
     dense = graph.index_of(pieces.values)
     if (dense < 0).any():
@@ -388,11 +487,17 @@ def _windows_of(
             f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
             "build the dataset with the network the paths were matched on"
         )
-    windows, piece, stats = cut_windows(
-        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+    windows, piece, stats, time = cut_windows(
+        dense,
+        pieces.offsets,
+        graph,
+        l_in=config.l_in,
+        l_out=config.l_out,
+        stride=config.stride,
+        times=pieces.times,
     )
     vehicle = None if pieces.vehicle is None else pieces.vehicle[piece]
-    return windows, piece, pieces.trip[piece], vehicle, len(pieces.trip_ids), stats
+    return windows, piece, pieces.trip[piece], vehicle, len(pieces.trip_ids), stats, time
 
 
 def dataset_build(
@@ -444,11 +549,13 @@ def dataset_build(
 
     t0 = time.perf_counter()
     if client is None:
-        windows, piece, trip, vehicle, n_trips, stats = _windows_of(matched, graph, config)
+        windows, piece, trip, vehicle, n_trips, stats, wtime = _windows_of(matched, graph, config)
     else:
         from roadpred.distributed import windows_dask
 
-        windows, piece, trip, vehicle, n_trips, stats = windows_dask(client, matched, graph, config)
+        windows, piece, trip, vehicle, n_trips, stats, wtime = windows_dask(
+            client, matched, graph, config
+        )
     if len(windows) == 0:
         raise DatasetError(
             f"{matched}: no window of {config.l_in}+{config.l_out} connected segments "
@@ -480,13 +587,20 @@ def dataset_build(
             )
             overlap_by_kind[kind] = overlap_share(windows, alt)
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
+    vehicle_col = np.full(len(windows), -1, np.int64) if vehicle is None else vehicle
 
     out_dir.mkdir(parents=True, exist_ok=True)
     # the manifest marks a complete directory: drop a stale one before replacing the arrays
     manifest_path.unlink(missing_ok=True)
     with atomic_path(out_dir / "windows.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
-            f, windows=windows.astype(np.int32), split=split, trip=trip, piece=piece
+            f,
+            windows=windows.astype(np.int32),
+            split=split,
+            trip=trip,
+            piece=piece,
+            vehicle=vehicle_col,
+            time=wtime,
         )
     with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
@@ -505,10 +619,12 @@ def dataset_build(
         "overlap_with_train_pct": overlap,
         "overlap_with_train_pct_by_split": overlap_by_kind,
         "stats": stats,
+        "windows_with_vehicle": int((vehicle_col >= 0).sum()),
+        "windows_with_time": int(np.isfinite(wtime).sum()),
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
     write_json(manifest_path, manifest)
-    return WindowDataset(windows, split, trip, piece, graph, config, manifest)
+    return WindowDataset(windows, split, trip, piece, graph, config, manifest, vehicle_col, wtime)
 
 
 def dataset_load(path: str | Path) -> WindowDataset:
@@ -536,9 +652,11 @@ def dataset_load(path: str | Path) -> WindowDataset:
             split = w["split"].astype(np.uint8)
             trip = w["trip"].astype(np.int64)
             piece = w["piece"].astype(np.int64)
+            vehicle = w["vehicle"].astype(np.int64)
+            time = w["time"].astype(np.float64)
     except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
         raise DatasetError(
             f"{path}: the dataset files are damaged ({type(e).__name__}: {e}); rebuild with "
             "`roadpred dataset build ... --force`"
         ) from None
-    return WindowDataset(windows, split, trip, piece, graph, config, manifest)
+    return WindowDataset(windows, split, trip, piece, graph, config, manifest, vehicle, time)

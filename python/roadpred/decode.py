@@ -11,7 +11,9 @@ Shapes: ``src [B, L_in]`` in; predictions ``[B, L_out]`` out.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -148,15 +150,22 @@ def predict(
     batch_size: int = 500,
     device: torch.device | str = "cpu",
     top_k: int = 5,
+    side: dict[str, npt.NDArray[Any]] | None = None,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``."""
+    """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``.
+
+    ``side``: per-window arrays beside the path (``vehicle``, ``time``), passed to a model's
+    ``predict_fast`` that takes them (the successor model); other models ignore them.
+    """
     if isinstance(model, torch.nn.Module):
         model.eval()
     # models that decode over candidate sets: the successor model, the Markov chain with the Filter
     fast = getattr(model, "predict_fast", None)
     if fast is not None and (filt is not None or getattr(model, "structural_filter", False)):
+        params = inspect.signature(fast).parameters
+        kw = {k: v for k, v in (side or {}).items() if k in params}
         try:
-            pred, top = fast(np.asarray(src, np.int64), l_out=l_out, beam=beam, top_k=top_k)
+            pred, top = fast(np.asarray(src, np.int64), l_out=l_out, beam=beam, top_k=top_k, **kw)
             return np.asarray(pred, np.int64), np.asarray(top, np.int64)
         except NotImplementedError:
             pass

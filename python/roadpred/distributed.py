@@ -587,10 +587,16 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
         out["bad"] = (row, pieces.trip_ids[pieces.trip[row]], int(pieces.values[bad]))
         out["n_bad"] = int((dense < 0).sum())
         return out
-    windows, piece, stats = cut_windows(
-        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+    windows, piece, stats, time = cut_windows(
+        dense,
+        pieces.offsets,
+        graph,
+        l_in=config.l_in,
+        l_out=config.l_out,
+        stride=config.stride,
+        times=pieces.times,
     )
-    out.update(windows=windows, piece=piece, trip=pieces.trip[piece], stats=stats)
+    out.update(windows=windows, piece=piece, trip=pieces.trip[piece], stats=stats, time=time)
     if pieces.vehicle is not None:
         codes, uniq = pd.factorize(df["vehicle_id"].to_numpy(), use_na_sentinel=False)
         out["vehicle_ids"] = np.asarray(uniq)
@@ -607,6 +613,7 @@ def windows_dask(
     npt.NDArray[np.int64] | None,
     int,
     dict[str, int],
+    npt.NDArray[np.float64],
 ]:
     """Windows of the matched pieces in ``matched``, cut on the workers partition by partition.
 
@@ -616,12 +623,14 @@ def windows_dask(
 
     Returns
     -------
-    windows, piece, trip, vehicle, n_trips, stats
+    windows, piece, trip, vehicle, n_trips, stats, time
         As the single-process build computes them before the split.
     """
     import dask
     import dask.dataframe as dd
     import pyarrow.parquet as pq
+
+    from roadpred.dataset import OPTIONAL_COLUMNS
 
     names = pq.read_schema(matched).names
     missing = [c for c in ("trip_id", "cpath") if c not in names]
@@ -630,14 +639,14 @@ def windows_dask(
             f"{matched}: missing column(s) {missing}; expected trip_id, cpath (list of segment "
             f"ids) and optionally vehicle_id, as written by `roadpred match` (found {names})"
         )
-    cols = ["trip_id", "cpath"] + (["vehicle_id"] if "vehicle_id" in names else [])
+    cols = ["trip_id", "cpath"] + [c for c in OPTIONAL_COLUMNS if c in names]
     ddf = dd.read_parquet(str(matched), columns=cols, split_row_groups=True)
     ddf = ddf.repartition(npartitions=max(ddf.npartitions, 2 * _total_threads(client)))
     graph_f = client.scatter(graph, broadcast=True)
     tasks = [dask.delayed(_cut_part)(p, graph_f, config) for p in ddf.to_delayed()]
     trip_code: dict[Any, int] = {}
     veh_code: dict[Any, int] = {}
-    wins, pieces, trips, vehs = [], [], [], []
+    wins, pieces, trips, vehs, times = [], [], [], [], []
     stats: dict[str, int] = {}
     row0 = 0
     for part in _in_order(client, tasks):
@@ -650,6 +659,7 @@ def windows_dask(
             )
         remap = np.array([trip_code.setdefault(k, len(trip_code)) for k in part["trip_ids"]])
         wins.append(part["windows"])
+        times.append(part["time"])
         pieces.append(part["piece"] + row0)
         trips.append(remap[part["trip"]] if len(part["trip"]) else part["trip"])
         if "vehicle" in part:
@@ -668,4 +678,5 @@ def windows_dask(
         vehicle,
         len(trip_code),
         stats,
+        np.concatenate(times) if times else np.zeros(0, np.float64),
     )

@@ -18,7 +18,7 @@ import numpy.typing as npt
 from roadpred._errors import ConfigError
 from roadpred._io import atomic_path, write_json
 from roadpred.config import check, option
-from roadpred.dataset import rows_in
+from roadpred.dataset import SPLITS, rows_in
 from roadpred.metrics import adjacent_in, context_breakdown, sequence_metrics
 from roadpred.segment_graph import SegmentGraph
 
@@ -139,8 +139,11 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     run = load_run(run_dir, checkpoint=config.checkpoint, device=resolve_device(config.device))
     use_filter = run.train_config.filter if config.filter == "run" else config.filter == "on"
     src, tgt = run.dataset.part(config.split)
+    rows = run.dataset.split == SPLITS.index(config.split)
+    side = {"vehicle": run.dataset.vehicle[rows], "time": run.dataset.time[rows]}
     if config.max_windows:
         src, tgt = src[: config.max_windows], tgt[: config.max_windows]
+        side = {k: v[: config.max_windows] for k, v in side.items()}
     if len(src) == 0:
         raise ConfigError(f"split = {config.split!r} of {run.dataset_dir} holds no windows")
     filt = SuccessorFilter(run.dataset.graph).to(run.device) if use_filter else None
@@ -163,6 +166,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         beam=config.beam,
         batch_size=batch_size,
         device=run.device,
+        side=side,
     )
     seconds = time.perf_counter() - t0
     metrics = sequence_metrics(pred, tgt, src=src, graph=run.dataset.graph, topk_first=top)

@@ -31,6 +31,7 @@ __all__ = [
     "NgramCounts",
     "SegmentAttributes",
     "chain_groups",
+    "discounted_logp",
     "fold_of_rows",
     "graph_attributes",
     "segment_attributes",
@@ -165,12 +166,24 @@ class NgramCounts:
     (each window on its own, so overlapping windows count a transition several times). Contexts
     and grams are 64-bit hashes of their segment indices (sorted arrays, one ``searchsorted`` per
     pattern and lookup; a collision among the few million keys has probability ~1e-6).
+
+    ``keyed``: every context also holds a per-window key (e.g. the vehicle), so the counts are
+    ``c(key, context, next)``; windows with a negative key are not counted, and lookups with a
+    negative key find nothing. Beside the counts, every context stores its number of distinct
+    continuations ``N1+(ctx, .)`` (``ctx_types``), for the discounted estimates of
+    :meth:`discounted_logp`.
     """
 
     def __init__(
-        self, n_segments: int, order: int, extra: tuple[tuple[int, ...], ...] = ()
+        self,
+        n_segments: int,
+        order: int,
+        extra: tuple[tuple[int, ...], ...] = (),
+        *,
+        keyed: bool = False,
     ) -> None:
         self.n_segments = n_segments
+        self.keyed = keyed
         self.order = max(1, order)
         self.patterns: list[tuple[int, ...]] = contiguous_patterns(self.order) + [
             tuple(p) for p in extra
@@ -180,15 +193,20 @@ class NgramCounts:
         self.gram_counts: dict[int, npt.NDArray[np.float64]] = {}
         self.ctx_keys: dict[int, npt.NDArray[np.uint64]] = {}
         self.ctx_counts: dict[int, npt.NDArray[np.float64]] = {}
+        self.ctx_types: dict[int, npt.NDArray[np.float64]] = {}
 
     @property
     def n_tables(self) -> int:
         return len(self.patterns)
 
     # ------------------------------------------------------------------ building
-    def ctx_hash(self, j: int, cols: npt.NDArray[np.int64]) -> npt.NDArray[np.uint64]:
+    def ctx_hash(
+        self, j: int, cols: npt.NDArray[np.int64], key: npt.NDArray[np.int64] | None = None
+    ) -> npt.NDArray[np.uint64]:
         """Hash of the contexts ``cols [M, len(pattern)]`` of table ``j`` (1-based)."""
         h = np.full(cols.shape[0], np.uint64(j), np.uint64)
+        if key is not None:
+            h = _mix(h ^ _C2, np.asarray(key, np.int64))
         for i in range(cols.shape[1]):
             h = _mix(h, cols[:, i])
         return h
@@ -203,15 +221,18 @@ class NgramCounts:
         self, j: int, ctx: npt.NDArray[np.uint64], gram: npt.NDArray[np.uint64], w: Any = None
     ) -> None:
         if w is None:
-            gk, gc = np.unique(gram, return_counts=True)
+            gk, gfirst, gc = np.unique(gram, return_index=True, return_counts=True)
             ck, cc = np.unique(ctx, return_counts=True)
         else:
-            gk, gi = np.unique(gram, return_inverse=True)
+            gk, gfirst, gi = np.unique(gram, return_index=True, return_inverse=True)
             gc = np.bincount(gi.ravel(), weights=w, minlength=len(gk))
             ck, ci = np.unique(ctx, return_inverse=True)
             cc = np.bincount(ci.ravel(), weights=w, minlength=len(ck))
+        # distinct continuations of each context: one per distinct gram, at its context
+        ct = np.bincount(np.searchsorted(ck, ctx[gfirst]), minlength=len(ck))
         self.gram_keys[j], self.gram_counts[j] = gk, np.asarray(gc, np.float64)
         self.ctx_keys[j], self.ctx_counts[j] = ck, np.asarray(cc, np.float64)
+        self.ctx_types[j] = np.asarray(ct, np.float64)
 
     @classmethod
     def from_windows(
@@ -220,9 +241,15 @@ class NgramCounts:
         n_segments: int,
         order: int,
         extra: tuple[tuple[int, ...], ...] = (),
+        *,
+        key: npt.NDArray[np.int64] | None = None,
     ) -> NgramCounts:
-        self = cls(n_segments, order, extra)
+        """Count ``seqs [N, L]``; with ``key [N]`` keyed (rows with ``key < 0`` are left out)."""
+        self = cls(n_segments, order, extra, keyed=key is not None)
         seqs = np.asarray(seqs, dtype=np.int64)
+        if key is not None:
+            key = np.asarray(key, np.int64)
+            seqs, key = seqs[key >= 0], key[key >= 0]
         length = seqs.shape[1] if seqs.ndim == 2 else 0
         if len(seqs):
             self.unigram = np.bincount(seqs.ravel(), minlength=n_segments).astype(np.float64)
@@ -231,7 +258,7 @@ class NgramCounts:
             if span >= length or not len(seqs):
                 continue
             ctx = np.concatenate(
-                [self.ctx_hash(j, seqs[:, [p - d for d in pat]]) for p in range(span, length)]
+                [self.ctx_hash(j, seqs[:, [p - d for d in pat]], key) for p in range(span, length)]
             )
             nxt = seqs[:, span:].T.ravel()  # the same position order as ctx
             self._set(j, ctx, self.gram_hash(ctx, nxt))
@@ -263,7 +290,7 @@ class NgramCounts:
             pats[i, : len(p)] = p
         out: dict[str, npt.NDArray[Any]] = {
             "unigram": self.unigram,
-            "meta": np.array([self.n_segments, self.order], np.int64),
+            "meta": np.array([self.n_segments, self.order, int(self.keyed)], np.int64),
             "patterns": pats,
         }
         for j in self.gram_keys:
@@ -271,13 +298,16 @@ class NgramCounts:
             out[f"gram_counts{j}"] = self.gram_counts[j]
             out[f"ctx_keys{j}"] = self.ctx_keys[j].view(np.int64)
             out[f"ctx_counts{j}"] = self.ctx_counts[j]
+            out[f"ctx_types{j}"] = self.ctx_types[j]
         return out
 
     @classmethod
     def from_state(cls, st: dict[str, npt.NDArray[Any]]) -> NgramCounts:
-        n, order = (int(x) for x in np.asarray(st["meta"]))
+        meta = [int(x) for x in np.asarray(st["meta"])]
+        n, order = meta[0], meta[1]
+        keyed = len(meta) > 2 and bool(meta[2])  # saved before keyed tables: never keyed
         pats = [tuple(int(d) for d in row if d > 0) for row in np.asarray(st["patterns"])]
-        self = cls(n, order, tuple(pats[order:]))
+        self = cls(n, order, tuple(pats[order:]), keyed=keyed)
         self.unigram = np.asarray(st["unigram"], np.float64)
         for j in range(1, self.n_tables + 1):
             if f"gram_keys{j}" in st:
@@ -285,6 +315,11 @@ class NgramCounts:
                 self.gram_counts[j] = np.asarray(st[f"gram_counts{j}"], np.float64)
                 self.ctx_keys[j] = np.asarray(st[f"ctx_keys{j}"], np.int64).view(np.uint64)
                 self.ctx_counts[j] = np.asarray(st[f"ctx_counts{j}"], np.float64)
+                # saved before distinct continuations were stored: zeros (only the 'smooth'
+                # features of the successor model read them, and those models are newer)
+                self.ctx_types[j] = np.asarray(
+                    st.get(f"ctx_types{j}", np.zeros(len(self.ctx_keys[j]))), np.float64
+                )
         return self
 
     # ------------------------------------------------------------------ lookups
@@ -313,24 +348,46 @@ class NgramCounts:
         return gram.reshape(self.n_tables, m, c), ctxc
 
     def lookup_flat(
-        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cand: npt.NDArray[np.int64]
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        self,
+        seq: npt.NDArray[np.int64],
+        row: npt.NDArray[np.int64],
+        cand: npt.NDArray[np.int64],
+        *,
+        key: npt.NDArray[np.int64] | None = None,
+        types: bool = False,
+    ) -> Any:
         """:meth:`lookup` for flat pairs: candidate ``cand[i]`` after path ``seq[row[i]]``.
 
-        Returns ``(gram [J, P], ctx [J, M])``.
+        Returns ``(gram [J, P], ctx [J, M])``, and ``types [J, M]`` (distinct continuations of
+        each context) with ``types=True``. A keyed table needs ``key [M]`` (one per path).
         """
+        if self.keyed and key is None:
+            raise ValueError("a keyed NgramCounts needs key= (one per path) for lookups")
         gram = np.zeros((self.n_tables, len(cand)), np.float64)
         ctxc = np.zeros((self.n_tables, seq.shape[0]), np.float64)
+        ctxt = np.zeros((self.n_tables, seq.shape[0]), np.float64)
         t_len = seq.shape[1]
+        k = np.asarray(key, np.int64) if self.keyed and key is not None else None
         for j, pat in enumerate(self.patterns, start=1):
             if max(pat) > t_len or j not in self.gram_keys:
                 continue
-            ck = self.ctx_hash(j, seq[:, [t_len - d for d in pat]])
-            ctxc[j - 1] = self._find(self.ctx_keys[j], self.ctx_counts[j], ck)
+            ck = self.ctx_hash(j, seq[:, [t_len - d for d in pat]], k)
+            keys = self.ctx_keys[j]
+            if types and len(keys):  # one search for both the counts and the types
+                pos = np.minimum(np.searchsorted(keys, ck), len(keys) - 1)
+                hit = keys[pos] == ck
+                ctxc[j - 1] = np.where(hit, self.ctx_counts[j][pos], 0.0)
+                ctxt[j - 1] = np.where(hit, self.ctx_types[j][pos], 0.0)
+            else:
+                ctxc[j - 1] = self._find(keys, self.ctx_counts[j], ck)
             gram[j - 1] = self._find(
                 self.gram_keys[j], self.gram_counts[j], self.gram_hash(ck[row], cand)
             )
-        return gram, ctxc
+        if k is not None:  # unknown keys find nothing (a hash of -1 could collide)
+            gram[:, k[row] < 0] = 0.0
+            ctxc[:, k < 0] = 0.0
+            ctxt[:, k < 0] = 0.0
+        return (gram, ctxc, ctxt) if types else (gram, ctxc)
 
     def backoff_scores(
         self,
@@ -364,6 +421,36 @@ class NgramCounts:
                 lp = np.log(g / np.maximum(ctxc[k - 1], 1.0)) + above * la
             out = np.where(hit, lp, out)
         return out
+
+
+def discounted_logp(
+    gram: npt.NDArray[np.float64],
+    ctxc: npt.NDArray[np.float64],
+    types: npt.NDArray[np.float64],
+    n_cand: npt.NDArray[np.float64],
+    *,
+    discount: float = 0.75,
+) -> npt.NDArray[np.float64]:
+    """``log P_k(cand | ctx_k)`` for ``k = 1..K``: interpolated absolute discounting.
+
+    ``gram [K, P]``, ``ctxc [K, P]`` and ``types [K, P]`` (distinct continuations) of the
+    contiguous orders ``1..K`` per candidate, ``n_cand [P]`` the number of candidates of its
+    row. ``P_0`` is uniform over the candidates and
+    ``P_k = (max(c(ctx_k, w) - D, 0) + D N1+(ctx_k, .) P_{k-1}) / c(ctx_k)`` where the context
+    was seen, else ``P_{k-1}`` (Kneser-Ney's interpolation with raw lower-order counts and a
+    uniform base over the successors; written out here because it runs on the hashed count
+    tables, which no language-model library reads).
+    """
+    p = 1.0 / np.maximum(n_cand, 1.0)
+    out = np.zeros(gram.shape, np.float64)
+    for k in range(gram.shape[0]):
+        c = ctxc[k]
+        seen = c > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pk = (np.maximum(gram[k] - discount, 0.0) + discount * types[k] * p) / c
+        p = np.where(seen, pk, p)
+        out[k] = np.log(np.maximum(p, 1e-12))
+    return out
 
 
 # --------------------------------------------------------------------------- folds

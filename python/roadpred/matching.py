@@ -805,6 +805,9 @@ class MatchResult:
     vehicle_ids: npt.NDArray[Any] | None = None
     #: Trips whose input rows were not in time order (matched sorted by time).
     time_sorted_trips: int = 0
+    #: Seconds since 1970-01-01 UTC of each point (grouped by trip, as ``point_offsets``),
+    #: when the input has a time column; written as the ``t`` list column of :meth:`to_arrow`.
+    times: npt.NDArray[np.float64] | None = None
     #: How shortest paths were found: ``mode`` ("table" or "on_demand"), ``reason``,
     #: ``seconds`` to get the table (or make the on-demand store), ``delta_m``, ``sources`` and
     #: ``rows`` (on demand: computed for this job), ``bytes``, ``mapped``.
@@ -887,6 +890,12 @@ class MatchResult:
         }
         if self.vehicle_ids is not None:
             cols["vehicle_id"] = pa.array(self.vehicle_ids[trip])
+        extra: dict[str, pa.Array] = {}
+        if self.times is not None:
+            # each matched point's time, for time-of-day features of the windows built on it
+            base = self.point_offsets[:-1].astype(np.int64)[r["piece_trip"].astype(np.int64)]
+            pt = np.repeat(base, np.diff(po)) + r["point_index"].astype(np.int64)
+            extra["t"] = lists(po, self.times[pt] if len(pt) else np.zeros(0))
         return pa.table(
             {
                 **cols,
@@ -900,6 +909,7 @@ class MatchResult:
                 "ep": lists(po, r["ep"]),
                 "tp": lists(po, r["tp"]),
                 "status": pa.array([PIECE_END[int(e)] for e in r["piece_end"]], pa.string()),
+                **extra,
             }
         )
 
@@ -1042,4 +1052,5 @@ def match_trips(
         seconds=seconds,
         vehicle_ids=batch.vehicle_ids,
         time_sorted_trips=batch.time_sorted_trips,
+        times=batch.t,
     )

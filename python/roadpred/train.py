@@ -505,10 +505,15 @@ def _epoch(
             step=step,
         )
     else:
-        fit_kw = {}
-        if "groups" in inspect.signature(run.model.fit).parameters:
+        fit_kw: dict[str, Any] = {}
+        params = inspect.signature(run.model.fit).parameters
+        train_rows = run.data.split == 0
+        if "groups" in params:
             # out-of-fold statistics by trip (the successor model's count features)
-            fit_kw["groups"] = run.data.trip[run.data.split == 0][: len(src_all)]
+            fit_kw["groups"] = run.data.trip[train_rows][: len(src_all)]
+        for name in ("vehicle", "time"):  # what is known beside the path (successor model)
+            if name in params:
+                fit_kw[name] = getattr(run.data, name)[train_rows][: len(src_all)]
         run.model.fit(src_all, tgt_all, **fit_kw)
         mean_loss, n_skipped = float("nan"), 0
     train_seconds = time.perf_counter() - t0

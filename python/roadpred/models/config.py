@@ -58,6 +58,9 @@ class ModelConfig:
     succ_batch: int = option(1024, "successor: windows per batch")
     succ_lr: float = option(3e-3, "successor: peak AdamW learning rate")
     succ_folds: int = option(5, "successor: folds over trips for out-of-fold counts")
+    succ_vehicle_orders: int = option(
+        2, "successor: vehicle-conditioned counts of the orders 1..k (the 'vehicle' group)"
+    )
     succ_decoder: str = option("mbr", "successor: greedy | beam | mbr")
     succ_beam: int = option(8, "successor: beam width of beam / mbr decoding")
 
@@ -85,6 +88,12 @@ class ModelConfig:
         check(self.gat_heads >= 1, "gat_heads", self.gat_heads, "must be >= 1")
         check(self.gat_layers >= 1, "gat_layers", self.gat_layers, "must be >= 1")
         check(self.edge_dim >= 1, "edge_dim", self.edge_dim, "must be >= 1")
+        check(
+            self.succ_vehicle_orders >= 1,
+            "succ_vehicle_orders",
+            self.succ_vehicle_orders,
+            "must be >= 1",
+        )
 
     def resolved(self, *, n_segments: int, l_in: int, l_out: int) -> ModelConfig:
         """A copy with the dataset's sizes filled in (a non-zero value that disagrees: error)."""

@@ -25,6 +25,18 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
 * ``context`` — a small MLP over the last eight segments of the path (headings relative to the
   previous segment, lengths, classes) whose output joins every candidate's features.
 * ``id`` — an optional embedding of the candidate's segment id (``succ_id_dim > 0``).
+* ``vehicle`` — vehicle-conditioned counts: ``log P(cand | last k segments, same vehicle)`` for
+  ``k = 1..succ_vehicle_orders`` with their gram / context counts, and whether the vehicle is
+  known. Out of fold like ``counts`` (the folds are over trips, so a training window sees the
+  counts of its vehicle's *other* trips only); a window without a vehicle (-1, e.g. live input
+  without an id, or a vehicle with no training trips) gets zeros: "no vehicle history".
+* ``time`` — time of day and day of week (UTC, cyclic) of the window's last input segment, and
+  whether it is known.
+* ``smooth`` — interpolated absolute-discounting (Kneser-Ney style) probabilities of the orders
+  ``1..succ_orders`` (:func:`roadpred.features.discounted_logp`) and the number of distinct
+  continuations of each context.
+* ``gru`` — a GRU over the last eight segments (relative heading, length, class, location) whose
+  final state joins every candidate's features (beside or instead of ``context``).
 
 Scoring: an MLP per candidate; decoding: greedy, beam search over candidates, or minimum Bayes
 risk over the final beam (the hypothesis maximising the sum over positions of the posterior
@@ -40,7 +52,7 @@ travel in the checkpoint (extra state).
 from __future__ import annotations
 
 import math
-import time
+import time as _time
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,13 +69,16 @@ from roadpred.features import (
     NgramCounts,
     SegmentAttributes,
     chain_groups,
+    discounted_logp,
     fold_of_rows,
     graph_attributes,
     segment_attributes,
 )
 from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
 
-GROUPS = ("counts", "geom", "road", "fourier", "context", "id")
+GROUPS = ("counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru")
+GRU_IN = 6
+GRU_DIM = 32
 N_FREQ = 6
 CTX_LAST = 8
 #: skip-gram contexts (distances back, oldest first) counted beside the contiguous orders
@@ -79,6 +94,31 @@ class Features:
     col: npt.NDArray[np.int64]  # [P] its column in cand
     feats: npt.NDArray[np.float32]  # [P, F]
     ctx: npt.NDArray[np.float32]  # [M, Fc] per-path context inputs
+    path: npt.NDArray[np.float32]  # [M, CTX_LAST, GRU_IN] per-segment inputs of the GRU
+
+
+@dataclass
+class Side:
+    """What is known about each path beside its segments (one entry per path)."""
+
+    vehicle: npt.NDArray[np.int64]  # [M] vehicle number of the dataset, -1 = unknown
+    time: npt.NDArray[np.float64]  # [M] seconds since 1970-01-01 UTC, NaN = unknown
+
+    @classmethod
+    def unknown(cls, m: int) -> Side:
+        return cls(np.full(m, -1, np.int64), np.full(m, np.nan, np.float64))
+
+    @classmethod
+    def of(cls, m: int, vehicle: Any = None, time: Any = None) -> Side:
+        s = cls.unknown(m)
+        if vehicle is not None:
+            s.vehicle = np.asarray(vehicle, np.int64).reshape(m)
+        if time is not None:
+            s.time = np.asarray(time, np.float64).reshape(m)
+        return s
+
+    def take(self, rows: npt.NDArray[np.int64]) -> Side:
+        return Side(self.vehicle[rows], self.time[rows])
 
 
 def parse_groups(spec: str) -> tuple[str, ...]:
@@ -118,6 +158,8 @@ class SuccessorModel(PredictionModel):
         self.n_orders = config.succ_orders
         self.skips = SKIP_PATTERNS if config.succ_skipgrams else ()
         self.counts = NgramCounts(v, self.n_orders, self.skips)
+        self.v_orders = config.succ_vehicle_orders
+        self.vcounts = NgramCounts(v, self.v_orders, keyed=True)
 
         self.n_feat = self._n_features()
         h = config.succ_hidden
@@ -129,8 +171,10 @@ class SuccessorModel(PredictionModel):
         )
         self.id_dim = config.succ_id_dim if "id" in self.groups else 0
         self.emb = nn.Embedding(v, self.id_dim) if self.id_dim else None
+        self.gru_dim = GRU_DIM if "gru" in self.groups else 0
+        self.gru = nn.GRU(GRU_IN, GRU_DIM, batch_first=True) if self.gru_dim else None
         self.scorer = nn.Sequential(
-            nn.Linear(self.n_feat + self.ctx_dim + self.id_dim, h),
+            nn.Linear(self.n_feat + self.ctx_dim + self.id_dim + self.gru_dim, h),
             nn.ReLU(),
             nn.Dropout(config.dropout),
             nn.Linear(h, h),
@@ -149,6 +193,12 @@ class SuccessorModel(PredictionModel):
             n += N_CLASSES + 9
         if "fourier" in self.groups:
             n += 2 * 2 * N_FREQ
+        if "vehicle" in self.groups:
+            n += 5 * self.v_orders + 1
+        if "time" in self.groups:
+            n += 5
+        if "smooth" in self.groups:
+            n += 2 * self.n_orders
         return n
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -159,8 +209,17 @@ class SuccessorModel(PredictionModel):
         pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
         return keys[pos] == q
 
-    def features(self, seq: npt.NDArray[np.int64], counts: NgramCounts) -> Features:
+    def features(
+        self,
+        seq: npt.NDArray[np.int64],
+        counts: NgramCounts,
+        side: Side | None = None,
+        vcounts: NgramCounts | None = None,
+    ) -> Features:
         """Candidates and their features after the paths ``seq [M, T]`` (``T >= l_in``).
+
+        ``side``: vehicle and time of each path (unknown if None); ``vcounts``: the keyed
+        vehicle counts to use (default: the model's, of all training windows).
 
         Features are computed for the valid candidates only, flat (``P`` = number of
         (row, candidate) pairs; a padded ``[M, C]`` layout would cost ``C_max / mean degree``,
@@ -168,6 +227,8 @@ class SuccessorModel(PredictionModel):
         """
         a = self.attrs
         m, t_len = seq.shape
+        side = side if side is not None else Side.unknown(m)
+        vcounts = vcounts if vcounts is not None else self.vcounts
         prev = seq[:, -1]
         c = max(int(self._deg[prev].max()) if m else 1, 1)
         cand = self._cand[prev, :c]
@@ -185,9 +246,13 @@ class SuccessorModel(PredictionModel):
         onehot[:, step] = 1.0
         parts.append(onehot)
 
-        if "counts" in self.groups:
-            gram, ctxr = counts.lookup_flat(seq, row, cf)
+        if "counts" in self.groups or "smooth" in self.groups:
+            if "smooth" in self.groups:
+                gram, ctxr, typr = counts.lookup_flat(seq, row, cf, types=True)
+            else:
+                gram, ctxr = counts.lookup_flat(seq, row, cf)
             ctxc = ctxr[:, row]  # [K, P]
+        if "counts" in self.groups:
             hit_level = np.zeros(p, np.int64)
             for k in range(1, counts.n_tables + 1):
                 g, cx = gram[k - 1], ctxc[k - 1]
@@ -253,6 +318,34 @@ class SuccessorModel(PredictionModel):
             ang = a.loc[cf][:, :, None] * freqs  # [P, 2, N]
             parts.append(np.sin(ang).reshape(p, -1))
             parts.append(np.cos(ang).reshape(p, -1))
+        if "vehicle" in self.groups:
+            vg, vc = vcounts.lookup_flat(seq, row, cf, key=side.vehicle)
+            for k in range(vcounts.n_tables):
+                g, cx = vg[k], vc[k][row]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
+                col(lp / 5.0)
+                col(g > 0)
+                col(np.log1p(g) / 5.0)
+                col(np.log1p(cx) / 5.0)
+                col(cx > 0)
+            col((side.vehicle >= 0)[row])
+        if "time" in self.groups:
+            t = side.time[row]
+            known = np.isfinite(t)
+            t = np.where(known, t, 0.0)
+            day = 2.0 * math.pi * np.mod(t, 86400.0) / 86400.0
+            week = 2.0 * math.pi * np.mod(t / 86400.0 + 3.0, 7.0) / 7.0  # 0 = Monday (UTC)
+            for x in (np.cos(day), np.sin(day), np.cos(week), np.sin(week)):
+                col(np.where(known, x, 0.0))
+            col(known)
+        if "smooth" in self.groups:
+            kn = self.n_orders
+            typc = typr[:kn][:, row]
+            lp = discounted_logp(gram[:kn], ctxc[:kn], typc, self._deg[pv].astype(np.float64))
+            for k in range(kn):
+                col(np.maximum(lp[k], -25.0) / 5.0)
+                col(np.log1p(typc[k]) / 3.0)
         feats = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
 
         if "context" in self.groups:
@@ -274,7 +367,27 @@ class SuccessorModel(PredictionModel):
             ).astype(np.float32)
         else:
             ctx = np.zeros((m, 0), np.float32)
-        return Features(cand, row, colix, feats, ctx)
+        if "gru" in self.groups:
+            last = seq[:, -CTX_LAST:]
+            if last.shape[1] < CTX_LAST:
+                last = np.concatenate(
+                    [np.repeat(last[:, :1], CTX_LAST - last.shape[1], axis=1), last], axis=1
+                )
+            rel = a.head[last] - a.head_out[prev][:, None]
+            path = np.stack(
+                [
+                    np.cos(rel),
+                    np.sin(rel),
+                    np.log1p(a.length[last]) / 5.0,
+                    a.klass[last] / float(N_CLASSES),
+                    a.loc[last][:, :, 0],
+                    a.loc[last][:, :, 1],
+                ],
+                axis=2,
+            ).astype(np.float32)
+        else:
+            path = np.zeros((m, 0, GRU_IN), np.float32)
+        return Features(cand, row, colix, feats, ctx, path)
 
     def score(self, f: Features) -> torch.Tensor:
         """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding)."""
@@ -286,6 +399,9 @@ class SuccessorModel(PredictionModel):
             pieces.append(self.ctx_mlp(torch.from_numpy(f.ctx).to(dev))[row])
         if self.emb is not None:
             pieces.append(self.emb(torch.from_numpy(f.cand[f.row, f.col]).to(dev)))
+        if self.gru is not None:
+            _, h_n = self.gru(torch.from_numpy(f.path).to(dev))
+            pieces.append(h_n[-1][row])
         z = self.scorer(torch.cat(pieces, dim=1)).squeeze(1)
         full = torch.full(f.cand.shape, float("-inf"), device=dev, dtype=z.dtype)
         full = full.index_put((row, torch.from_numpy(f.col).to(dev)), z)
@@ -298,12 +414,15 @@ class SuccessorModel(PredictionModel):
         tgt: npt.NDArray[np.int64],
         groups: npt.NDArray[np.int64] | None = None,
         *,
+        vehicle: npt.NDArray[np.int64] | None = None,
+        time: npt.NDArray[np.float64] | None = None,
         log: Any = None,
     ) -> None:
         """Count, then train the scorer on out-of-fold counts (see the module docstring).
 
         ``groups`` (e.g. trip ids per window) define the folds; without them the windows are
-        grouped by matched piece (:func:`roadpred.features.chain_groups`).
+        grouped by matched piece (:func:`roadpred.features.chain_groups`). ``vehicle`` /
+        ``time``: per training window (the ``vehicle`` and ``time`` groups; unknown if None).
         """
         cfg = self.config
         src = np.asarray(src, np.int64)
@@ -320,18 +439,14 @@ class SuccessorModel(PredictionModel):
                     f"the dataset {v}"
                 )
             self.attrs = segment_attributes(net, self.graph)
-        t0 = time.perf_counter()
-        self.counts = NgramCounts.from_windows(seqs, v, self.n_orders, self.skips)
+        t0 = _time.perf_counter()
+        side = Side.of(len(src), vehicle, time)
         if groups is None:
             groups = chain_groups(src, tgt)
         k = max(cfg.succ_folds, 2)
-        fold = fold_of_rows(np.asarray(groups), k, seed=0)
-        fold_counts = [
-            NgramCounts.from_windows(seqs[fold != f], v, self.n_orders, self.skips)
-            for f in range(k)
-        ]
+        fold, fold_counts, fold_vcounts = self.count_folds(seqs, np.asarray(groups), side, k)
         if log:
-            log(f"counts: {time.perf_counter() - t0:.1f} s ({k} folds)")
+            log(f"counts: {_time.perf_counter() - t0:.1f} s ({k} folds)")
 
         opt = torch.optim.AdamW(self.parameters(), lr=cfg.succ_lr, weight_decay=1e-4)
         bs = cfg.succ_batch
@@ -349,7 +464,7 @@ class SuccessorModel(PredictionModel):
         rng = np.random.default_rng(torch.initial_seed() % 2**32)  # torch.manual_seed(seed)
         self.train()
         for epoch in range(cfg.succ_epochs):
-            t1 = time.perf_counter()
+            t1 = _time.perf_counter()
             batches = []
             for f, r in enumerate(fold_rows):
                 p = rng.permutation(r)
@@ -358,7 +473,9 @@ class SuccessorModel(PredictionModel):
             tot, nb = 0.0, 0
             for bi in order:
                 f, idx = batches[bi]
-                loss = self._batch_loss(src[idx], tgt[idx], fold_counts[f])
+                loss = self._batch_loss(
+                    src[idx], tgt[idx], fold_counts[f], side.take(idx), fold_vcounts[f]
+                )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.parameters(), 1.0)
@@ -369,17 +486,48 @@ class SuccessorModel(PredictionModel):
             if log:
                 log(
                     f"epoch {epoch + 1}/{cfg.succ_epochs}: loss {tot / max(nb, 1):.4f}, "
-                    f"{time.perf_counter() - t1:.1f} s"
+                    f"{_time.perf_counter() - t1:.1f} s"
                 )
         self.eval()
 
+    def count_folds(
+        self, seqs: npt.NDArray[np.int64], groups: npt.NDArray[np.int64], side: Side, k: int
+    ) -> tuple[npt.NDArray[np.int64], list[NgramCounts], list[NgramCounts]]:
+        """Count all windows ``seqs`` (the model's tables) and, for each of ``k`` folds over
+        ``groups``, the windows outside the fold: ``(fold [N], counts, vehicle counts)``.
+
+        A training window of fold ``f`` is scored with the tables of fold ``f``, which never
+        hold its own group (trip): the vehicle tables then hold its vehicle's other trips only.
+        """
+        v = self.graph.n_segments
+        self.counts = NgramCounts.from_windows(seqs, v, self.n_orders, self.skips)
+        use_v = "vehicle" in self.groups
+        if use_v:
+            self.vcounts = NgramCounts.from_windows(seqs, v, self.v_orders, key=side.vehicle)
+        fold = fold_of_rows(groups, k, seed=0)
+        fold_counts, fold_vcounts = [], []
+        for f in range(k):
+            out = fold != f
+            fold_counts.append(NgramCounts.from_windows(seqs[out], v, self.n_orders, self.skips))
+            fold_vcounts.append(
+                NgramCounts.from_windows(seqs[out], v, self.v_orders, key=side.vehicle[out])
+                if use_v
+                else self.vcounts
+            )
+        return fold, fold_counts, fold_vcounts
+
     def _batch_loss(
-        self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64], counts: NgramCounts
+        self,
+        src: npt.NDArray[np.int64],
+        tgt: npt.NDArray[np.int64],
+        counts: NgramCounts,
+        side: Side | None = None,
+        vcounts: NgramCounts | None = None,
     ) -> torch.Tensor:
         losses = []
         for t in range(tgt.shape[1]):
             seq = np.concatenate([src, tgt[:, :t]], axis=1)
-            f = self.features(seq, counts)
+            f = self.features(seq, counts, side, vcounts)
             hit = f.cand == tgt[:, t : t + 1]
             ok = hit.any(axis=1)
             if not ok.any():
@@ -397,6 +545,9 @@ class SuccessorModel(PredictionModel):
             st[f"attr_{name}"] = torch.as_tensor(np.asarray(val))
         for name, val in self.counts.state().items():
             st[f"count_{name}"] = torch.from_numpy(np.ascontiguousarray(val))
+        if "vehicle" in self.groups:
+            for name, val in self.vcounts.state().items():
+                st[f"vcount_{name}"] = torch.from_numpy(np.ascontiguousarray(val))
         return st
 
     def set_extra_state(self, state: Any) -> None:
@@ -407,6 +558,9 @@ class SuccessorModel(PredictionModel):
         cnt = {k[6:]: v.numpy() for k, v in state.items() if k.startswith("count_")}
         if cnt:
             self.counts = NgramCounts.from_state(cnt)
+        vcnt = {k[7:]: v.numpy() for k, v in state.items() if k.startswith("vcount_")}
+        if vcnt:
+            self.vcounts = NgramCounts.from_state(vcnt)
 
     # ------------------------------------------------------------------ decoding
     def encode(self, src: torch.Tensor) -> torch.Tensor:
@@ -441,12 +595,15 @@ class SuccessorModel(PredictionModel):
         top_k: int = 5,
         decoder: str | None = None,
         batch_size: int = 4096,
+        vehicle: npt.NDArray[np.int64] | None = None,
+        time: npt.NDArray[np.float64] | None = None,
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
         """Decode ``src [N, L_in]`` over candidates: ``(pred [N, L_out], topk_first [N, top_k])``.
 
         ``decoder``: ``greedy`` | ``beam`` | ``mbr`` (default: ``succ_decoder``; ``beam > 1``
         with the default greedy means beam search). Beam width: ``beam`` if > 1 else
-        ``succ_beam``.
+        ``succ_beam``. ``vehicle`` / ``time``: per window (the ``vehicle`` / ``time`` groups;
+        unknown if None).
         """
         from roadpred.candidates import candidate_decode
 
@@ -456,14 +613,27 @@ class SuccessorModel(PredictionModel):
             dec = "beam"
         width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
 
-        def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
-            f = self.features(seq, self.counts)
-            return f.cand, self.score(f).cpu().numpy().astype(np.float64)
+        src = np.asarray(src, np.int64)
+        side = Side.of(len(src), vehicle, time)
+        preds, tops = [], []
+        for i in range(0, len(src), batch_size):
+            # beam rows are laid out window by window, so row r of a step is window r // width
+            chunk = side.take(np.arange(i, min(i + batch_size, len(src))))
 
-        return candidate_decode(
-            step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k,
-            batch_size=batch_size,
-        )  # fmt: skip
+            def step(seq: npt.NDArray[np.int64], chunk: Side = chunk) -> tuple[Any, Any]:
+                per = len(seq) // len(chunk.vehicle)
+                f = self.features(seq, self.counts, chunk.take(np.arange(len(seq)) // per))
+                return f.cand, self.score(f).cpu().numpy().astype(np.float64)
+
+            p, t = candidate_decode(
+                step, src[i : i + batch_size], l_out=l_out, width=width, mbr=dec == "mbr",
+                top_k=top_k, batch_size=batch_size,
+            )  # fmt: skip
+            preds.append(p)
+            tops.append(t)
+        if not preds:
+            return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
+        return np.concatenate(preds), np.concatenate(tops)
 
     def extra_repr(self) -> str:
         return (
