@@ -38,6 +38,8 @@ def test_labels_follow_the_paper() -> None:
     assert label("lstm", True) == "LSTM-ED+Filter" and label("lstm", False) == "LSTM-ED"
     assert label("statvtpred", True) == "STATVTPred"
     assert label("statvtpred", False) == "STATVTPred-Filter"
+    # connected by construction: one name whatever the Filter setting
+    assert label("successor", True) == label("successor", False) == "Successor"
     assert {r["method"] for r in PAPER["tab:duibi"]["rows"]} == {
         "LSTM-ED",
         "LSTM-ED+Filter",

@@ -14,10 +14,11 @@ On a fresh machine, with nothing but the installed wheels, it runs the whole pip
 5. cut ``L_in -> L_out`` windows (8 -> 4) with a trip-disjoint split by default (the random
    split of the paper lets near-identical windows of one trip fall on both sides; its overlap is
    reported beside the chosen split's);
-6. train the Markov chain, LSTM-ED, Transformer and STATVTPred through
+6. train the Markov chain, LSTM-ED, Transformer, STATVTPred and the successor model through
    :func:`roadpred.experiments.train_and_evaluate` (the same function the experiments use) and
    evaluate LSTM-ED, Transformer and STATVTPred with and without the Filter (a decoding option:
-   trained once, evaluated twice);
+   trained once, evaluated twice); every result splits the test windows by whether their input
+   occurs in training (AMR on seen and unseen inputs, and the seen share);
 7. write ``report.md``, ``metrics.json``, ``convergence.png`` (fig:7) and ``predictions.png``
    (fig:roadPred) into ``--out``.
 
@@ -75,7 +76,7 @@ class DemoConfig:
     """Options of ``roadpred demo``: the pipeline's stage configs with the demo's values.
 
     The values that differ from each stage's defaults are set here, once, for one reason: the
-    whole demo fits 10 minutes on 2 CPU cores (report.md, "Chosen sizes and why"). ``seed`` and
+    whole demo fits 5 minutes on 2 CPU cores (report.md, "Chosen sizes and why"). ``seed`` and
     ``threads`` go to every stage that has them.
     """
 
