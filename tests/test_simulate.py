@@ -158,9 +158,9 @@ def _inputs_seen_share(net, sim, config) -> tuple[float, int]:  # type: ignore[n
     graph = SegmentGraph.from_network(net)
     paths = [net.index_of(np.asarray(p)) for p in sim.paths.path]
     offsets = np.r_[0, np.cumsum([len(p) for p in paths])]
-    windows, piece, _ = cut_windows(
+    windows, piece = cut_windows(
         np.concatenate(paths), offsets, graph, l_in=config.l_in, l_out=config.l_out
-    )
+    )[:2]
     split = split_windows(len(windows), groups=piece, config=config)
     src = windows[:, : config.l_in]
     return float(rows_in(src[split == 2], src[split == 0]).mean()), len(windows)
@@ -181,17 +181,20 @@ def test_cruising_and_habits_give_varied_routes(helsinki) -> None:  # type: igno
     seen_routed, n_routed = _inputs_seen_share(helsinki, routed, demo.dataset)
     assert n_varied > 2000 and n_routed > 2000
     # measured (seed 0, true paths): 0.52 against 0.84 (seeds 1, 2: 0.58, 0.62)
-    assert seen_varied < 0.7 and seen_routed > seen_varied + 0.1
-    # distinct 8-segment inputs per window: routes that repeat a few paths would score low
-    for sim, low in ((varied, 0.35), (routed, 0.0)):
+    assert seen_varied < 0.6 and seen_routed > seen_varied + 0.2
+
+    # distinct 8-segment paths per window, and the share of the network driven: routes that
+    # repeat a few paths score low (measured, seed 0: 0.54 and 0.92 against 0.24 and 0.62)
+    def spread(sim) -> tuple[float, float]:  # type: ignore[no-untyped-def]
         paths = [helsinki.index_of(np.asarray(p)) for p in sim.paths.path]
         grams = {tuple(p[i : i + 8]) for p in paths for i in range(len(p) - 7)}
         n = sum(max(len(p) - 7, 0) for p in paths)
-        assert len(grams) / n > low
-    covered = np.unique(
-        np.concatenate([helsinki.index_of(np.asarray(p)) for p in varied.paths.path])
-    )
-    assert len(covered) > 0.8 * helsinki.n_segments
+        covered = len(np.unique(np.concatenate(paths))) / helsinki.n_segments
+        return len(grams) / n, covered
+
+    (grams_varied, cover_varied), (grams_routed, cover_routed) = spread(varied), spread(routed)
+    assert grams_varied > 0.45 and grams_routed < 0.35
+    assert cover_varied > 0.8 and cover_varied > cover_routed + 0.15
 
 
 def test_cruising_turns_by_angle_and_avoids_uturns(helsinki) -> None:  # type: ignore[no-untyped-def]
