@@ -4,21 +4,41 @@
 Both work on any :class:`roadpred.models.base.SequenceModel`. With the Filter, step 1 is
 restricted to successors of the last input segment and step ``t`` to successors of the output
 of step ``t - 1`` (:class:`roadpred.nn.filter.SuccessorFilter`). Beam search with width 1 is
-greedy decoding (tested).
+greedy decoding (one search, :func:`beam_search`).
+
+How a step is scored (the same predictions as masking the full ``[B, V]`` log-softmax, tested):
+
+* A :class:`~roadpred.models.base.Seq2SeqModel` decodes incrementally
+  (``decoder_start`` / ``decoder_step``: the LSTM carries its state, the Transformers a key /
+  value cache) and keeps the hidden state apart from its output layer. With the Filter only the
+  successors' rows of the output layer are used (``[B, D, d] x [B, d]``, ``D`` = max
+  out-degree), and the log-softmax is over those successors, as the masked full row gives.
+  Without the Filter (and for a dead end, whose row the Filter leaves unmasked) the logits are
+  one ``[rows, V]`` matmul in chunks of :data:`FULL_CHUNK` rows; each row keeps only its ``k``
+  best entries and its log-normaliser.
+* Any other model gives full logits ``[B, V]`` through ``decode_step`` over the prefix; the
+  Filter masks them.
+
+Every row then carries its ``k`` best (token, log-probability) pairs, ``k`` the beam width
+(and ``top_k`` at step 1): the next beam can only come from those.
 
 Shapes: ``src [B, L_in]`` in; predictions ``[B, L_out]`` out.
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-from roadpred.models.base import SequenceModel
+from roadpred.models.base import Seq2SeqModel, SequenceModel
 from roadpred.nn.filter import SuccessorFilter
+
+#: rows per ``[rows, V]`` logits block when a step scores every segment
+FULL_CHUNK = 512
 
 
 @dataclass
@@ -30,7 +50,8 @@ class Decoded:
     pred
         ``[B, L_out]`` predicted segments.
     topk_first
-        ``[B, k]`` the ``k`` best candidates of step 1 (after the Filter, when used).
+        ``[B, k]`` the ``k`` best candidates of step 1 (after the Filter, when used); ``-1``
+        where fewer than ``k`` segments are allowed.
     score
         ``[B]`` log-probability of ``pred`` under the (filtered) model.
     """
@@ -40,42 +61,76 @@ class Decoded:
     score: torch.Tensor
 
 
-def _step_logits(
-    model: SequenceModel,
-    memory: object,
-    src: torch.Tensor,
-    prefix: torch.Tensor,
+def _best_of(
+    logp: torch.Tensor, tokens: torch.Tensor | None, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` best entries of each row of ``logp [R, C]``, best first: ``(token [R, k],
+    logp [R, k])`` (``tokens [R, C]`` names the columns; ``None``: the column is the token);
+    ``k`` is capped at ``C``. Equal scores among the chosen keep the lower column first (for
+    ``k = 1`` the first maximum, as ``argmax``)."""
+    k = min(k, logp.shape[1])
+    if k == 1:
+        val, col = logp.max(dim=1, keepdim=True)
+    else:
+        val, col = logp.topk(k, dim=1)
+        col, by_col = col.sort(dim=1)
+        val = val.gather(1, by_col)
+        order = (-val).sort(dim=1, stable=True).indices
+        val, col = val.gather(1, order), col.gather(1, order)
+    return (col if tokens is None else tokens.gather(1, col)), val
+
+
+def _full_rows(
+    model: Seq2SeqModel, hidden: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` best segments of every row over the whole network and their log-probabilities,
+    ``[rows, V]`` logits in chunks of :data:`FULL_CHUNK` rows."""
+    toks, vals = [], []
+    for h in hidden.split(FULL_CHUNK):
+        logits = model.project(h).float()
+        tok, val = _best_of(logits, None, k)
+        toks.append(tok)
+        vals.append(val - torch.logsumexp(logits, dim=1, keepdim=True))
+    return torch.cat(toks), torch.cat(vals)
+
+
+def _hidden_step(
+    model: Seq2SeqModel,
+    hidden: torch.Tensor,
+    prev: torch.Tensor,
     filt: SuccessorFilter | None,
-) -> torch.Tensor:
-    logits = model.decode_step(memory, src, prefix)
-    if filt is not None:
-        prev = src[:, -1] if prefix.shape[1] == 0 else prefix[:, -1]
-        logits = filt(logits, prev)
-    return logits
+    k: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(token [R, k'], logp [R, k'])`` of one step from the hidden states ``[R, d]``
+    (``-1`` / ``-inf`` where a row has fewer than ``k'`` allowed segments)."""
+    if filt is None:
+        return _full_rows(model, hidden, k)
+    v = filt.n_segments
+    cand = filt.succ_table[prev]  # [R, D], padding == V
+    valid = cand < v
+    safe = cand.clamp(max=v - 1)
+    w = model.head.weight[safe]  # [R, D, d]
+    logits = torch.bmm(w, hidden.unsqueeze(2)).squeeze(2)
+    if model.head.bias is not None:
+        logits = logits + model.head.bias[safe]
+    logits = logits.float().masked_fill(~valid, float("-inf"))
+    tok, val = _best_of(torch.log_softmax(logits, dim=1), cand, k)
+    tok = tok.masked_fill(val == float("-inf"), -1)
+    dead = filt.dead_end[prev]
+    if bool(dead.any()):  # the Filter leaves a dead end's row unmasked: every segment
+        rows = dead.nonzero().squeeze(1)
+        d_tok, d_val = _full_rows(model, hidden[rows], k)
+        width = max(tok.shape[1], d_tok.shape[1])
+        tok, val = _pad(tok, width, -1), _pad(val, width, float("-inf"))
+        tok[rows] = _pad(d_tok, width, -1)
+        val[rows] = _pad(d_val, width, float("-inf"))
+    return tok, val
 
 
-@torch.no_grad()
-def greedy_decode(
-    model: SequenceModel,
-    src: torch.Tensor,
-    *,
-    l_out: int,
-    filt: SuccessorFilter | None = None,
-    top_k: int = 5,
-) -> Decoded:
-    """Pick the most likely segment at each of ``l_out`` steps (the paper's decoding)."""
-    memory = model.encode(src)
-    prefix = src.new_zeros((src.shape[0], 0))
-    score = torch.zeros(src.shape[0], device=src.device)
-    topk_first = src.new_zeros((src.shape[0], 0))
-    for t in range(l_out):
-        logp = torch.log_softmax(_step_logits(model, memory, src, prefix, filt).float(), -1)
-        if t == 0:
-            topk_first = logp.topk(min(top_k, logp.shape[1]), dim=-1).indices
-        best = logp.argmax(-1)
-        score = score + logp.gather(1, best.unsqueeze(1)).squeeze(1)
-        prefix = torch.cat([prefix, best.unsqueeze(1)], dim=1)
-    return Decoded(prefix, topk_first, score)
+def _pad(x: torch.Tensor, width: int, fill: float) -> torch.Tensor:
+    if x.shape[1] >= width:
+        return x
+    return torch.cat([x, x.new_full((x.shape[0], width - x.shape[1]), fill)], dim=1)
 
 
 @torch.no_grad()
@@ -90,37 +145,66 @@ def beam_search(
 ) -> Decoded:
     """Keep the ``beam`` best partial sequences per example (sum of log-probabilities).
 
-    With the Filter this is a constrained search over connected paths only. ``beam = 1`` gives
-    exactly :func:`greedy_decode`.
+    With the Filter this is a constrained search over connected paths only. ``beam = 1`` is
+    greedy decoding (:func:`greedy_decode`).
     """
     if beam < 1:
         raise ValueError(f"beam = {beam} is invalid: must be >= 1")
     b = src.shape[0]
+    dev = src.device
     memory = model.encode(src)
-    index = torch.arange(b, device=src.device).repeat_interleave(beam)
-    memory = model.select(memory, index)
-    src_w = src.index_select(0, index)  # [B*W, L_in]
-    prefix = src.new_zeros((b * beam, 0))
-    # only the first beam of each example is alive at the start
-    score = torch.full((b, beam), float("-inf"), device=src.device)
-    score[:, 0] = 0.0
-    score = score.reshape(-1)
-    topk_first = src.new_zeros((b, 0))
+    seq2seq = model if isinstance(model, Seq2SeqModel) else None
+    state = seq2seq.decoder_start(memory, src) if seq2seq is not None else None
+    src_w, prefix = src, src[:, :0]  # rows of the generic (full-logits) models
+    prev = src[:, -1]
+    score = torch.zeros(b, 1, device=dev)
+    w_cur = 1  # live beams per example: only one before the first step
+    seqs = src[:, :0]
+    topk_first = src.new_full((b, top_k), -1)
     for t in range(l_out):
-        logp = torch.log_softmax(_step_logits(model, memory, src_w, prefix, filt).float(), -1)
-        v = logp.shape[1]
+        k = max(beam, top_k) if t == 0 else beam
+        if seq2seq is not None:
+            hidden, state = seq2seq.decoder_step(state, prev)
+            tok, lp = _hidden_step(seq2seq, hidden, prev, filt, k)
+        else:
+            logits = model.decode_step(memory, src_w, prefix)
+            if filt is not None:
+                logits = filt(logits, prev)
+            tok, lp = _best_of(torch.log_softmax(logits.float(), dim=-1), None, k)
         if t == 0:
-            topk_first = logp.view(b, beam, v)[:, 0].topk(min(top_k, v), dim=-1).indices
-        total = (score.unsqueeze(1) + logp).view(b, beam * v)
-        top_score, top_idx = total.topk(beam, dim=-1)  # [B, W]
-        src_beam = torch.div(top_idx, v, rounding_mode="floor")
-        token = top_idx % v
-        rows = (torch.arange(b, device=src.device).unsqueeze(1) * beam + src_beam).reshape(-1)
-        prefix = torch.cat([prefix.index_select(0, rows), token.reshape(-1, 1)], dim=1)
-        score = top_score.reshape(-1)
-    # beams are sorted best-first by topk
-    pred = prefix.view(b, beam, l_out)[:, 0]
-    return Decoded(pred, topk_first, score.view(b, beam)[:, 0])
+            first = tok[:, :top_k].masked_fill(lp[:, :top_k] == float("-inf"), -1)
+            topk_first[:, : first.shape[1]] = first
+        c = tok.shape[1]
+        total = (score.unsqueeze(2) + lp.view(b, w_cur, c)).view(b, w_cur * c)
+        w_new = min(beam, w_cur * c)
+        top_idx, top_score = _best_of(total, None, w_new)  # [B, W]
+        rows = (torch.arange(b, device=dev).unsqueeze(1) * w_cur + top_idx // c).reshape(-1)
+        # -1: no segment (a beam padded with a -inf score when fewer paths exist); it never wins
+        prev = tok.view(b, w_cur * c).gather(1, top_idx).reshape(-1).clamp(min=0)
+        seqs = torch.cat([seqs.index_select(0, rows), prev.unsqueeze(1)], dim=1)
+        score = top_score
+        w_cur = w_new
+        if t + 1 < l_out:
+            if seq2seq is not None:
+                state = seq2seq.select(state, rows)
+            else:
+                memory = model.select(memory, rows)
+                src_w = src_w.index_select(0, rows)
+                prefix = seqs
+    # beams are sorted best-first
+    return Decoded(seqs.view(b, w_cur, l_out)[:, 0], topk_first, score[:, 0])
+
+
+def greedy_decode(
+    model: SequenceModel,
+    src: torch.Tensor,
+    *,
+    l_out: int,
+    filt: SuccessorFilter | None = None,
+    top_k: int = 5,
+) -> Decoded:
+    """Pick the most likely segment at each of ``l_out`` steps (the paper's decoding)."""
+    return beam_search(model, src, l_out=l_out, beam=1, filt=filt, top_k=top_k)
 
 
 def decode(
@@ -133,8 +217,6 @@ def decode(
     top_k: int = 5,
 ) -> Decoded:
     """Greedy decoding for ``beam == 1``, beam search otherwise."""
-    if beam == 1:
-        return greedy_decode(model, src, l_out=l_out, filt=filt, top_k=top_k)
     return beam_search(model, src, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
 
 
@@ -152,20 +234,26 @@ def predict(
     """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``."""
     if isinstance(model, torch.nn.Module):
         model.eval()
-    # models that decode over candidate sets: the successor model, the Markov chain with the Filter
+    # models that decode over candidate sets: the successor model, the Markov chain
     fast = getattr(model, "predict_fast", None)
-    if fast is not None and (filt is not None or getattr(model, "structural_filter", False)):
+    filtered = filt is not None or getattr(model, "structural_filter", False)
+    if fast is not None and (filtered or getattr(model, "unfiltered_fast", False)):
+        extra = {} if filtered else {"filtered": False}
         try:
-            pred, top = fast(np.asarray(src, np.int64), l_out=l_out, beam=beam, top_k=top_k)
+            pred, top = fast(
+                np.asarray(src, np.int64), l_out=l_out, beam=beam, top_k=top_k, **extra
+            )
             return np.asarray(pred, np.int64), np.asarray(top, np.int64)
         except NotImplementedError:
             pass
-    preds, tops = [], []
-    for i in range(0, len(src), batch_size):
-        s = torch.as_tensor(src[i : i + batch_size], dtype=torch.int64, device=device)
-        out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
-        preds.append(out.pred.cpu().numpy())
-        tops.append(out.topk_first.cpu().numpy())
-    if not preds:
+    if len(src) == 0:
         return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
+    preds, tops = [], []
+    every = torch.as_tensor(np.asarray(src), dtype=torch.int64, device=device)
+    decoding = getattr(model, "decoding", None)
+    with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
+        for s in every.split(batch_size):
+            out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
+            preds.append(out.pred.cpu().numpy())
+            tops.append(out.topk_first.cpu().numpy())
     return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)

@@ -68,6 +68,7 @@ class EvalConfig:
     filter: str = option("run", "connectivity Filter: run (as trained) | on | off")
     batch_size: int = option(500, "windows per decoding batch")
     device: str = option("auto", "auto | cpu | cuda | cuda:N")
+    threads: int = option(0, "torch CPU threads (0: leave torch's default)")
     max_windows: int = option(0, "evaluate at most this many windows (0: all), the first ones")
     checkpoint: str = option("best", "best (highest val AMR) | last")
     predictions: str = option(
@@ -82,6 +83,7 @@ class EvalConfig:
         check(self.beam >= 1, "beam", self.beam, "must be >= 1")
         check(self.filter in ("run", "on", "off"), "filter", self.filter, "run | on | off")
         check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
+        check(self.threads >= 0, "threads", self.threads, "must be >= 0")
         check(self.max_windows >= 0, "max_windows", self.max_windows, "must be >= 0")
         check(self.checkpoint in ("best", "last"), "checkpoint", self.checkpoint, "best | last")
         check(
@@ -135,6 +137,10 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
 
     config = config or EvalConfig()
     config.validate()
+    if config.threads:
+        import torch
+
+        torch.set_num_threads(config.threads)
     run_dir = Path(run_dir)
     run = load_run(run_dir, checkpoint=config.checkpoint, device=resolve_device(config.device))
     use_filter = run.train_config.filter if config.filter == "run" else config.filter == "on"

@@ -46,8 +46,10 @@ defaults (they become ``roadpred train`` options automatically).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
@@ -139,9 +141,12 @@ def build_model(config: ModelConfig, graph: SegmentGraph) -> PredictionModel:
 
 
 def select_batch(memory: Any, index: torch.Tensor) -> Any:
-    """``index_select`` along dim 0 of every tensor in a (nested) tuple / list / dict."""
+    """``index_select`` along dim 0 of every tensor in a (nested) tuple / list / dict (a plain
+    number or string in it has no batch dimension and is kept)."""
     if isinstance(memory, torch.Tensor):
         return memory.index_select(0, index)
+    if isinstance(memory, int | float | str):
+        return memory
     if isinstance(memory, tuple | list):
         return type(memory)(select_batch(m, index) for m in memory)
     if isinstance(memory, dict):
@@ -187,6 +192,12 @@ class PredictionModel(nn.Module):
         """Reorder / repeat the batch dimension of ``memory`` (beam search)."""
         return select_batch(memory, index)
 
+    def decoding(self, src: torch.Tensor) -> AbstractContextManager[None]:
+        """A context in which the model decodes the windows ``src [N, L_in]`` (all of one
+        evaluation): a model computes there, once, what does not depend on the window
+        (STATVTPred: the spatial features of every input segment). Nothing by default."""
+        return contextlib.nullcontext()
+
 
 class Seq2SeqModel(PredictionModel):
     """Base class of the neural encoder–decoder models (see the module docstring).
@@ -208,6 +219,24 @@ class Seq2SeqModel(PredictionModel):
 
     def decode_step(self, memory: Any, src: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
         return self.project(self.decode_hidden(memory, src, prefix)[:, -1])
+
+    def decoder_start(self, memory: Any, src: torch.Tensor) -> Any:
+        """The decoder state before the first step of incremental decoding
+        (:meth:`decoder_step`); batch first in every tensor, so :meth:`select` reorders it."""
+        return (memory, src, src[:, :0])
+
+    def decoder_step(self, state: Any, token: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """Feed the next decoder input ``token [B]`` (the last input segment at the first step,
+        then each decoded segment): the hidden state ``[B, d_model]`` that predicts the next
+        output, and the new state.
+
+        This default runs :meth:`decode_hidden` over the whole prefix again at every step (the
+        reference); the built-in models override it with a cached step that gives the same
+        hidden states (tested).
+        """
+        memory, src, fed = state
+        fed = torch.cat([fed, token.unsqueeze(1)], dim=1)
+        return self.decode_hidden(memory, src, fed[:, 1:])[:, -1], (memory, src, fed)
 
     def forward(self, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
         """Teacher forcing: hidden states ``[B, L_out, d_model]`` for targets ``tgt [B, L_out]``."""

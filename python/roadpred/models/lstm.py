@@ -9,6 +9,7 @@ Shapes
 ------
 * ``src [B, L_in]`` -> memory ``(h, c)``, each ``[B, n_layers, d_model]``
 * ``decode_hidden(memory, src, prefix [B, t]) -> [B, t + 1, d_model]``
+* ``decoder_step((h, c), token [B]) -> ([B, d_model], (h, c))``: one step (decoding)
 """
 
 from __future__ import annotations
@@ -45,3 +46,19 @@ class LSTMSeq2Seq(Seq2SeqModel):
         state = (h.transpose(0, 1).contiguous(), c.transpose(0, 1).contiguous())
         out, _ = self.decoder(self.drop(self.embed(inp)), state)
         return self.drop(out)
+
+    def decoder_start(
+        self, memory: tuple[torch.Tensor, torch.Tensor], src: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return memory
+
+    def decoder_step(
+        self, state: tuple[torch.Tensor, torch.Tensor], token: torch.Tensor
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """One LSTM step from the carried ``(h, c)`` (``[B, n_layers, d]`` each)."""
+        h, c = state
+        x = self.drop(self.embed(token.unsqueeze(1)))
+        out, (h2, c2) = self.decoder(
+            x, (h.transpose(0, 1).contiguous(), c.transpose(0, 1).contiguous())
+        )
+        return self.drop(out[:, 0]), (h2.transpose(0, 1), c2.transpose(0, 1))

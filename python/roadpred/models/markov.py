@@ -27,11 +27,20 @@ import torch
 from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
 
 
+def _pad(x: npt.NDArray[Any], width: int, fill: float) -> npt.NDArray[Any]:
+    """``x [M, C]`` padded with ``fill`` to ``width`` columns."""
+    if x.shape[1] >= width:
+        return x.copy()
+    return np.concatenate([x, np.full((len(x), width - x.shape[1]), fill, x.dtype)], axis=1)
+
+
 @register_model("markov")
 class MarkovChain(PredictionModel):
     """Back-off Markov chain over dense segment indices (see the module docstring)."""
 
     trainable = False
+    #: :meth:`predict_fast` also decodes without the Filter (``filtered=False``)
+    unfiltered_fast = True
 
     def __init__(self, config: ModelConfig, graph: SegmentGraph | None = None) -> None:
         super().__init__(config)
@@ -140,16 +149,78 @@ class MarkovChain(PredictionModel):
         beam: int = 1,
         top_k: int = 5,
         graph: SegmentGraph | None = None,
+        filtered: bool = True,
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-        """Decoding with the Filter, vectorised over candidates (the successors of the previous
-        segment): the same scores as :meth:`decode_step` + the Filter, without a ``[B, V]`` row
-        per window (``roadpred.evaluate`` uses it whenever the Filter is on)."""
-        from roadpred.candidates import candidate_decode, candidate_table, log_softmax_rows
-        from roadpred.features import NgramCounts
+        """Decoding vectorised over candidates: the same scores as :meth:`decode_step` (+ the
+        Filter), without a ``[B, V]`` row per window (``roadpred.decode.predict`` uses it).
 
+        With the Filter the candidates are the successors of the previous segment. Without it
+        a row differs from ``log unigram + (seen orders) x log alpha`` only at the segments that
+        followed the previous segment in training (every higher-order gram ends in one of them),
+        so the candidates are those followers and the ``max(beam, top_k)`` most frequent
+        segments besides them: no other segment can rank higher. The log-normaliser over all
+        ``V`` segments is exact: ``alpha^seen x (1 - unigram mass of the followers)`` plus the
+        followers' own scores.
+        """
+        from roadpred.candidates import candidate_decode, candidate_table, log_softmax_rows
+
+        counts = self._ngram_counts()
+        fol, n_fol = self._followers()
+        # the most frequent segments, ties by index (as argmax over a full row breaks them)
+        n_top = int(n_fol.max(initial=0)) + max(beam, top_k)
+        frequent = np.argsort(-self._unigram, kind="stable")[:n_top]
+        log_alpha = float(np.log(self.alpha))
+
+        def step_all(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
+            prev = seq[:, -1]
+            f = fol[prev, : max(int(n_fol[prev].max()), 1)]  # [M, F], -1 = padding
+            u = np.broadcast_to(frequent, (len(seq), len(frequent)))
+            u = np.where((u[:, :, None] == f[:, None, :]).any(axis=2), -1, u)
+            cand = np.concatenate([f, u], axis=1)
+            gram, ctxc = counts.lookup(seq, cand)
+            s = counts.backoff_scores(
+                gram, ctxc, np.maximum(cand, 0), order=self.order, alpha=self.alpha
+            )
+            s = np.where(cand >= 0, s, -np.inf)
+            seen = (ctxc[: self.order] > 0).sum(axis=0)  # [M] orders whose context was seen
+            ok = f >= 0
+            rest = 1.0 - np.where(ok, self._unigram[np.maximum(f, 0)], 0.0).sum(axis=1)
+            z = np.exp(seen * log_alpha) * np.maximum(rest, 0.0)
+            z = z + np.where(ok, np.exp(s[:, : f.shape[1]]), 0.0).sum(axis=1)
+            return cand, s - np.log(z)[:, None]
+
+        if not filtered:
+            return candidate_decode(step_all, src, l_out=l_out, width=beam, top_k=top_k)
         graph = graph if graph is not None else self._graph
         if graph is None:
             raise ValueError("predict_fast needs the segment graph")
+        off = np.asarray(graph.succ_offsets, np.int64)
+        table, deg = candidate_table(graph)
+        dead_end = off[1:] == off[:-1]
+
+        def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
+            prev = seq[:, -1]
+            cand = table[prev, : int(deg[prev].max())]
+            gram, ctxc = counts.lookup(seq, cand)
+            s = counts.backoff_scores(
+                gram, ctxc, np.maximum(cand, 0), order=self.order, alpha=self.alpha
+            )
+            logp = log_softmax_rows(np.where(cand >= 0, s, -np.inf))
+            dead = np.flatnonzero(dead_end[prev])
+            if len(dead):  # the Filter leaves a dead end's row unmasked: every segment
+                d_cand, d_logp = step_all(seq[dead])
+                width = max(cand.shape[1], d_cand.shape[1])
+                cand = _pad(cand, width, -1)
+                logp = _pad(logp, width, -np.inf)
+                cand[dead], logp[dead] = _pad(d_cand, width, -1), _pad(d_logp, width, -np.inf)
+            return cand, logp
+
+        return candidate_decode(step, src, l_out=l_out, width=beam, top_k=top_k)
+
+    def _ngram_counts(self) -> Any:
+        """The counts as :class:`roadpred.features.NgramCounts` (built once)."""
+        from roadpred.features import NgramCounts
+
         if self._counts is None:
             grams = {
                 k: (self._state[f"grams{k}"].numpy(), self._state[f"counts{k}"].numpy())
@@ -159,21 +230,23 @@ class MarkovChain(PredictionModel):
             uni = self._state.get("unigram")
             c = np.zeros(self.config.n_segments) if uni is None else uni.numpy()
             self._counts = NgramCounts.from_grams(self.config.n_segments, self.order, c, grams)
-        counts = self._counts
-        if counts.order < self.order:
-            raise NotImplementedError(f"order {self.order} > {counts.order} packed in 64 bits")
-        table, deg = candidate_table(graph)
-
-        def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
-            prev = seq[:, -1]
-            cand = table[prev, : int(deg[prev].max())]
-            gram, ctxc = counts.lookup(seq, cand)
-            s = counts.backoff_scores(
-                gram, ctxc, np.maximum(cand, 0), order=self.order, alpha=self.alpha
+        if self._counts.order < self.order:
+            raise NotImplementedError(
+                f"order {self.order} > {self._counts.order} packed in 64 bits"
             )
-            return cand, log_softmax_rows(np.where(cand >= 0, s, -np.inf))
+        return self._counts
 
-        return candidate_decode(step, src, l_out=l_out, width=beam, top_k=top_k)
+    def _followers(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """``(table [V, F], n [V])``: the segments that followed each segment in training
+        (ascending, ``-1`` padding) and their number."""
+        v = self.config.n_segments
+        grams = self._state.get("grams1")
+        rows = np.zeros((0, 2), np.int64) if grams is None else grams.numpy()
+        n = np.bincount(rows[:, 0], minlength=v).astype(np.int64)
+        table = np.full((v, max(int(n.max(initial=0)), 1)), -1, np.int64)
+        first = np.concatenate([[0], np.cumsum(n)[:-1]])
+        table[rows[:, 0], np.arange(len(rows)) - first[rows[:, 0]]] = rows[:, 1]
+        return table, n
 
     def extra_repr(self) -> str:
         return f"order={self.order}, alpha={self.alpha}, n_segments={self.config.n_segments}"

@@ -11,9 +11,11 @@ decoding option of the shared decoding code, so "STATVTPred" and "STATVTPred wit
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -29,10 +31,19 @@ from roadpred.nn.graph import (
     csr_to_tensors,
     local_graph,
 )
-from roadpred.nn.transformer import sinusoidal_positions, transformer_decoder, transformer_encoder
+from roadpred.nn.transformer import (
+    decoder_cache,
+    decoder_step,
+    sinusoidal_positions,
+    transformer_decoder,
+    transformer_encoder,
+)
 from roadpred.segment_graph import predecessors_csr
 
 __all__ = ["GraphCSR", "STATVTPred", "StatvtpredConfig"]
+
+#: segments per graph-attention call when :meth:`STATVTPred.decoding` precomputes them
+SPATIAL_CHUNK = 8192
 
 
 class GraphCSR(Protocol):
@@ -250,15 +261,37 @@ class STATVTPred(Seq2SeqModel):
         self.dropout = nn.Dropout(arch.dropout)
         self.head = nn.Linear(m, arch.n_segments)
         nn.init.normal_(self.embedding.weight, std=m**-0.5)
+        self._spatial_table: torch.Tensor | None = None  # set inside decoding()
 
     # ---- spatial / temporal branches -------------------------------------------------------
 
     def spatial(self, src: torch.Tensor) -> torch.Tensor:
         """Spatial feature of every input position, ``[B, L_in] -> [B, L_in, M]``."""
+        if self._spatial_table is not None:  # inside decoding(): computed once
+            return self._spatial_table[src]
         uniq, inverse = torch.unique(src, return_inverse=True)
         g = local_graph(uniq, self.succ_offsets, self.succ, self.pred_offsets, self.pred)
         h = self.gat(self.embedding(g.segment), g)[g.center]
         return self.spatial_norm(h)[inverse]
+
+    @contextlib.contextmanager
+    def decoding(self, src: torch.Tensor) -> Iterator[None]:
+        """Decode with the spatial features of the distinct segments of ``src [N, L_in]``
+        computed once (they depend on the segment only, not on the window), in chunks of
+        :data:`SPATIAL_CHUNK` segments; rows of other segments stay zero, so ``src`` must hold
+        every window decoded inside. Only in eval mode (dropout would make them random)."""
+        if self.training:
+            yield
+            return
+        uniq = torch.unique(src.to(self.succ.device))
+        table = self.embedding.weight.new_zeros(self.arch.n_segments, self.arch.d_model)
+        for chunk in uniq.split(SPATIAL_CHUNK):
+            table[chunk] = self.spatial(chunk.unsqueeze(0))[0]
+        self._spatial_table = table
+        try:
+            yield
+        finally:
+            self._spatial_table = None
 
     def _positions(self, x: torch.Tensor, start: int = 0) -> torch.Tensor:
         pe = sinusoidal_positions(start + x.shape[1], x.shape[2], device=x.device)
@@ -291,6 +324,20 @@ class STATVTPred(Seq2SeqModel):
         mask = nn.Transformer.generate_square_subsequent_mask(t, device=x.device, dtype=x.dtype)
         out: torch.Tensor = self.decoder(x, memory, tgt_mask=mask, tgt_is_causal=True)
         return out
+
+    def decoder_start(self, memory: torch.Tensor, src: torch.Tensor) -> dict[str, Any]:
+        return {"layers": decoder_cache(self.decoder, memory), "start": src.shape[1] - 1}
+
+    def decoder_step(
+        self, state: dict[str, Any], token: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, Any]]:
+        """One decoder position from the key / value cache
+        (:func:`roadpred.nn.transformer.decoder_step`)."""
+        t = state["layers"][0]["self_k"].shape[2]  # positions decoded so far
+        x = self.embedding(token.unsqueeze(1)) * math.sqrt(self.arch.d_model)
+        x = self.dropout(self._positions(x, start=state["start"] + t))[:, 0]
+        out, layers = decoder_step(self.decoder, x, state["layers"])
+        return out, {**state, "layers": layers}
 
     # ---- helpers ---------------------------------------------------------------------------
 

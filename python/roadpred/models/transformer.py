@@ -15,12 +15,19 @@ Shapes
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
 
 from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, register_model
-from roadpred.nn.transformer import PositionalEncoding, transformer_decoder, transformer_encoder
+from roadpred.nn.transformer import (
+    PositionalEncoding,
+    decoder_cache,
+    decoder_step,
+    transformer_decoder,
+    transformer_encoder,
+)
 
 
 @register_model("transformer")
@@ -53,3 +60,16 @@ class TransformerSeq2Seq(Seq2SeqModel):
         mask = nn.Transformer.generate_square_subsequent_mask(t, device=src.device, dtype=x.dtype)
         out: torch.Tensor = self.decoder(x, memory, tgt_mask=mask, tgt_is_causal=True)
         return out
+
+    def decoder_start(self, memory: torch.Tensor, src: torch.Tensor) -> list[dict[str, Any]]:
+        return decoder_cache(self.decoder, memory)
+
+    def decoder_step(
+        self, state: list[dict[str, Any]], token: torch.Tensor
+    ) -> tuple[torch.Tensor, list[dict[str, Any]]]:
+        """One decoder position from the key / value cache
+        (:func:`roadpred.nn.transformer.decoder_step`)."""
+        t = state[0]["self_k"].shape[2]  # positions decoded so far
+        x = self.embed(token.unsqueeze(1)) * self._scale
+        x = self.drop(self.pos(x, start=self.config.l_in - 1 + t))[:, 0]
+        return decoder_step(self.decoder, x, state)

@@ -1,0 +1,178 @@
+"""The fast decoding path gives the predictions of the obviously-correct one.
+
+The reference (tests/decode_reference.py, the decoding before the fast path) is the
+specification: at every step run the model over the whole prefix (``decode_step``), mask the
+full ``[B, V]`` row with the Filter, log-softmax, and take the best ``beam`` of ``beam x V``
+continuations. ``roadpred.decode`` decodes incrementally (cached decoder
+states), scores only the successors' rows of the output layer with the Filter and keeps a few
+best entries per row; greedy must give exactly the same sequences, beam search the same scores.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+import decode_reference as ref
+from roadpred.decode import beam_search, predict
+from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, build_model
+from roadpred.nn.filter import SuccessorFilter
+
+NEURAL = ("lstm", "transformer", "statvtpred")
+
+
+def _sequence_logp(
+    model: Any, src: torch.Tensor, seq: torch.Tensor, filt: SuccessorFilter | None
+) -> torch.Tensor:
+    """Log-probability of the given outputs ``seq [B, L_out]`` under the reference."""
+    memory = model.encode(src)
+    total = torch.zeros(src.shape[0])
+    for t in range(seq.shape[1]):
+        logits = model.decode_step(memory, src, seq[:, :t])
+        if filt is not None:
+            logits = filt(logits, src[:, -1] if t == 0 else seq[:, t - 1])
+        total += torch.log_softmax(logits.float(), -1).gather(1, seq[:, t : t + 1]).squeeze(1)
+    return total
+
+
+def _graph(n: int = 40, seed: int = 0) -> SegmentGraph:
+    """A random directed graph with out-degrees 0..4 (so a few dead ends)."""
+    rng = np.random.default_rng(seed)
+    deg = rng.choice([0, 1, 2, 3, 4], size=n, p=[0.1, 0.2, 0.3, 0.25, 0.15])
+    succ = np.concatenate([np.sort(rng.choice(n, size=d, replace=False)) for d in deg])
+    return SegmentGraph.from_csr(np.concatenate([[0], np.cumsum(deg)]), succ)
+
+
+def _model(kind: str, g: SegmentGraph, l_in: int = 5, l_out: int = 4) -> Seq2SeqModel:
+    torch.manual_seed(0)
+    mc = ModelConfig(
+        kind=kind, n_segments=g.n_segments, l_in=l_in, l_out=l_out, d_model=16, n_heads=2,
+        d_ff=32, gat_heads=2, edge_dim=4,
+    )  # fmt: skip
+    model = build_model(mc, g).eval()
+    with torch.no_grad():  # spread the logits out, as a trained model's are
+        model.head.weight.mul_(8.0)
+    assert isinstance(model, Seq2SeqModel)
+    return model
+
+
+def _src(g: SegmentGraph, n: int = 96, l_in: int = 5, seed: int = 1) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    src = torch.randint(0, g.n_segments, (n, l_in), generator=gen)
+    dead = np.flatnonzero(g.out_degree() == 0)
+    src[:8, -1] = torch.as_tensor(dead[np.arange(8) % len(dead)])  # decoding from a dead end
+    return src
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+def test_incremental_step_gives_the_hidden_states_of_the_full_prefix(kind: str) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    tgt = torch.randint(0, g.n_segments, (src.shape[0], 4), generator=torch.Generator())
+    with torch.no_grad():
+        memory = model.encode(src)
+        full = model.decode_hidden(memory, src, tgt[:, :-1])  # [B, 4, d]
+        state = model.decoder_start(memory, src)
+        for t, token in enumerate(torch.cat([src[:, -1:], tgt[:, :-1]], dim=1).T):
+            hidden, state = model.decoder_step(state, token)
+            torch.testing.assert_close(hidden, full[:, t], atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+@pytest.mark.parametrize("use_filter", [True, False])
+def test_greedy_gives_the_reference_predictions(kind: str, use_filter: bool) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    filt = SuccessorFilter(g) if use_filter else None
+    want = ref.greedy_decode(model, src, l_out=4, filt=filt)
+    with torch.no_grad():
+        out = beam_search(model, src, l_out=4, beam=1, filt=filt)
+    assert torch.equal(out.pred, want.pred)
+    torch.testing.assert_close(out.score, want.score, atol=1e-4, rtol=1e-4)
+    # top-5 of step 1: the reference's allowed entries, -1 where fewer are allowed (the
+    # reference lists arbitrary -inf segments there)
+    n_allowed = torch.full((src.shape[0],), g.n_segments)
+    if use_filter:
+        deg = torch.as_tensor(g.out_degree())[src[:, -1]]
+        n_allowed = torch.where(deg > 0, deg, g.n_segments)
+    allowed = torch.arange(5).unsqueeze(0) < n_allowed.unsqueeze(1)
+    assert torch.equal(out.topk_first, torch.where(allowed, want.topk_first, -1))
+    if use_filter:  # some rows have fewer than 5 successors, the dead ends all V
+        assert bool((out.topk_first == -1).any()) and bool((out.topk_first[:8] >= 0).all())
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+@pytest.mark.parametrize("use_filter", [True, False])
+def test_beam_search_gives_the_reference_scores(kind: str, use_filter: bool) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    filt = SuccessorFilter(g) if use_filter else None
+    want = ref.beam_search(model, src, l_out=4, beam=3, filt=filt)
+    with torch.no_grad():
+        out = beam_search(model, src, l_out=4, beam=3, filt=filt)
+        own = _sequence_logp(model, src, out.pred, filt)
+    torch.testing.assert_close(out.score, want.score, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(own, out.score, atol=1e-4, rtol=1e-4)  # the score is its own
+    assert (out.pred == want.pred).all(dim=1).float().mean() >= 0.95  # up to tie order
+
+
+def test_statvtpred_decoding_context_gives_the_same_memory() -> None:
+    g = _graph()
+    model, src = _model("statvtpred", g), _src(g)
+    with torch.no_grad():
+        plain = model.encode(src)
+        with model.decoding(src):
+            assert model._spatial_table is not None
+            cached = model.encode(src)
+        assert model._spatial_table is None
+    torch.testing.assert_close(cached, plain, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+def test_predict_batches_give_the_reference(kind: str) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    filt = SuccessorFilter(g)
+    want, _ = ref.reference_predict(model, src.numpy(), l_out=4, filt=filt)
+    pred, top = predict(model, src.numpy(), l_out=4, filt=filt, batch_size=7)
+    assert np.array_equal(pred, want)
+    assert top.shape == (src.shape[0], 5)
+
+
+def _walks(g: SegmentGraph, n: int, length: int, seed: int) -> np.ndarray:
+    """Random walks over ``g`` (a dead end repeats itself)."""
+    rng = np.random.default_rng(seed)
+    off, succ = np.asarray(g.succ_offsets, np.int64), np.asarray(g.succ, np.int64)
+    cur = rng.integers(0, g.n_segments, n)
+    out = [cur]
+    for _ in range(length - 1):
+        deg = off[cur + 1] - off[cur]
+        pick = off[cur] + rng.integers(0, 1 << 30, n) % np.maximum(deg, 1)
+        cur = np.where(deg > 0, succ[np.minimum(pick, len(succ) - 1)], cur)
+        out.append(cur)
+    return np.stack(out, axis=1)
+
+
+@pytest.mark.parametrize("use_filter", [True, False])
+@pytest.mark.parametrize("beam", [1, 4])
+def test_markov_candidate_path_gives_the_reference(use_filter: bool, beam: int) -> None:
+    g = _graph(60, seed=3)
+    mc = ModelConfig(kind="markov", n_segments=g.n_segments, l_in=5, l_out=4, markov_order=2)
+    model = build_model(mc, g)
+    train = _walks(g, 400, 9, seed=4)
+    model.fit(train[:, :5], train[:, 5:])
+    src = np.concatenate([_walks(g, 150, 5, seed=5), _src(g, 50).numpy()])  # seen and random
+    filt = SuccessorFilter(g) if use_filter else None
+    want, want_top = ref.reference_predict(model, src, l_out=4, filt=filt, beam=beam)
+    pred, top = predict(model, src, l_out=4, filt=filt, beam=beam)
+    same = (pred == want).all(axis=1).mean()
+    if beam == 1:
+        assert same == 1.0
+        # the best of step 1 heads the top-5 (the reference's topk lists equal scores in any order)
+        assert np.array_equal(top[:, 0], pred[:, 0])
+        assert (top[:, 0] == want_top[:, 0]).mean() >= 0.9
+    else:
+        assert same >= 0.95  # up to tie order (the chain has many equal scores)
