@@ -132,10 +132,11 @@ def test_statvtpred_decoding_context_gives_the_same_memory() -> None:
 
 
 @pytest.mark.parametrize("kind", NEURAL)
-def test_predict_batches_give_the_reference(kind: str) -> None:
+@pytest.mark.parametrize("use_filter", [True, False])
+def test_predict_batches_give_the_reference(kind: str, use_filter: bool) -> None:
     g = _graph()
     model, src = _model(kind, g), _src(g)
-    filt = SuccessorFilter(g)
+    filt = SuccessorFilter(g) if use_filter else None
     want, _ = ref.reference_predict(model, src.numpy(), l_out=4, filt=filt)
     pred, top = predict(model, src.numpy(), l_out=4, filt=filt, batch_size=7)
     assert np.array_equal(pred, want)

@@ -81,16 +81,18 @@ def _best_of(
 
 
 def _full_rows(
-    model: Seq2SeqModel, hidden: torch.Tensor, k: int
+    model: Seq2SeqModel, hidden: torch.Tensor, k: int, normalise: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` best segments of every row over the whole network and their log-probabilities,
-    ``[rows, V]`` logits in chunks of :data:`FULL_CHUNK` rows."""
+    """The ``k`` best segments of every row over the whole network and their log-probabilities
+    (``normalise=False``: their logits, which rank them alike and spare the ``[rows, V]``
+    log-sum-exp, as costly as the matmul), ``[rows, V]`` logits in chunks of
+    :data:`FULL_CHUNK` rows."""
     toks, vals = [], []
     for h in hidden.split(FULL_CHUNK):
         logits = model.project(h).float()
         tok, val = _best_of(logits, None, k)
         toks.append(tok)
-        vals.append(val - torch.logsumexp(logits, dim=1, keepdim=True))
+        vals.append(val - torch.logsumexp(logits, dim=1, keepdim=True) if normalise else val)
     return torch.cat(toks), torch.cat(vals)
 
 
@@ -100,11 +102,12 @@ def _hidden_step(
     prev: torch.Tensor,
     filt: SuccessorFilter | None,
     k: int,
+    normalise: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(token [R, k'], logp [R, k'])`` of one step from the hidden states ``[R, d]``
     (``-1`` / ``-inf`` where a row has fewer than ``k'`` allowed segments)."""
     if filt is None:
-        return _full_rows(model, hidden, k)
+        return _full_rows(model, hidden, k, normalise)
     v = filt.n_segments
     cand = filt.succ_table[prev]  # [R, D], padding == V
     valid = cand < v
@@ -119,7 +122,7 @@ def _hidden_step(
     dead = filt.dead_end[prev]
     if bool(dead.any()):  # the Filter leaves a dead end's row unmasked: every segment
         rows = dead.nonzero().squeeze(1)
-        d_tok, d_val = _full_rows(model, hidden[rows], k)
+        d_tok, d_val = _full_rows(model, hidden[rows], k, normalise=True)
         width = max(tok.shape[1], d_tok.shape[1])
         tok, val = _pad(tok, width, -1), _pad(val, width, float("-inf"))
         tok[rows] = _pad(d_tok, width, -1)
@@ -142,11 +145,13 @@ def beam_search(
     beam: int,
     filt: SuccessorFilter | None = None,
     top_k: int = 5,
+    scores: bool = True,
 ) -> Decoded:
     """Keep the ``beam`` best partial sequences per example (sum of log-probabilities).
 
     With the Filter this is a constrained search over connected paths only. ``beam = 1`` is
-    greedy decoding (:func:`greedy_decode`).
+    greedy decoding (:func:`greedy_decode`). ``scores=False`` (greedy only): ``score`` is
+    NaN, which spares a full-network log-softmax per step without the Filter.
     """
     if beam < 1:
         raise ValueError(f"beam = {beam} is invalid: must be >= 1")
@@ -165,7 +170,7 @@ def beam_search(
         k = max(beam, top_k) if t == 0 else beam
         if seq2seq is not None:
             hidden, state = seq2seq.decoder_step(state, prev)
-            tok, lp = _hidden_step(seq2seq, hidden, prev, filt, k)
+            tok, lp = _hidden_step(seq2seq, hidden, prev, filt, k, normalise=scores or beam > 1)
         else:
             logits = model.decode_step(memory, src_w, prefix)
             if filt is not None:
@@ -184,15 +189,16 @@ def beam_search(
         seqs = torch.cat([seqs.index_select(0, rows), prev.unsqueeze(1)], dim=1)
         score = top_score
         w_cur = w_new
-        if t + 1 < l_out:
+        prefix = seqs
+        if t + 1 < l_out and beam > 1:  # greedy: rows == arange(B), nothing to reorder
             if seq2seq is not None:
                 state = seq2seq.select(state, rows)
             else:
                 memory = model.select(memory, rows)
                 src_w = src_w.index_select(0, rows)
-                prefix = seqs
     # beams are sorted best-first
-    return Decoded(seqs.view(b, w_cur, l_out)[:, 0], topk_first, score[:, 0])
+    best = score[:, 0] if scores or beam > 1 else torch.full_like(score[:, 0], float("nan"))
+    return Decoded(seqs.view(b, w_cur, l_out)[:, 0], topk_first, best)
 
 
 def greedy_decode(
@@ -202,9 +208,10 @@ def greedy_decode(
     l_out: int,
     filt: SuccessorFilter | None = None,
     top_k: int = 5,
+    scores: bool = True,
 ) -> Decoded:
     """Pick the most likely segment at each of ``l_out`` steps (the paper's decoding)."""
-    return beam_search(model, src, l_out=l_out, beam=1, filt=filt, top_k=top_k)
+    return beam_search(model, src, l_out=l_out, beam=1, filt=filt, top_k=top_k, scores=scores)
 
 
 def decode(
@@ -215,9 +222,10 @@ def decode(
     beam: int = 1,
     filt: SuccessorFilter | None = None,
     top_k: int = 5,
+    scores: bool = True,
 ) -> Decoded:
     """Greedy decoding for ``beam == 1``, beam search otherwise."""
-    return beam_search(model, src, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
+    return beam_search(model, src, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=scores)
 
 
 def predict(
@@ -253,7 +261,7 @@ def predict(
     decoding = getattr(model, "decoding", None)
     with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
         for s in every.split(batch_size):
-            out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k)
+            out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=False)
             preds.append(out.pred.cpu().numpy())
             tops.append(out.topk_first.cpu().numpy())
     return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)

@@ -123,10 +123,12 @@ def _attend(
     d, h = attn.embed_dim, attn.num_heads
     w_q = attn.in_proj_weight[:d]
     b_q = attn.in_proj_bias[:d] if attn.in_proj_bias is not None else None
-    q = _heads(torch.nn.functional.linear(q_in, w_q, b_q), h)
-    o = torch.nn.functional.scaled_dot_product_attention(q, k, v)  # [B, H, 1, d / H]
-    o = o.transpose(1, 2).reshape(q_in.shape[0], 1, d)
-    out: torch.Tensor = attn.out_proj(o)
+    q = _heads(torch.nn.functional.linear(q_in, w_q, b_q), h)  # [B, H, 1, d / H]
+    # one query: broadcast products, not a batched matmul of B x H tiny matrices (which
+    # scaled_dot_product_attention runs ~20x slower on CPU at B = 2000)
+    w = torch.softmax((q * k).sum(-1) * (d // h) ** -0.5, dim=-1)  # [B, H, T]
+    o = (w.unsqueeze(-1) * v).sum(2)  # [B, H, d / H]
+    out: torch.Tensor = attn.out_proj(o.reshape(q_in.shape[0], 1, d))
     return out
 
 
