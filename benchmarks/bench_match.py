@@ -154,7 +154,10 @@ def run_roadpred(
     from roadpred.matching import MatchConfig
 
     over = {k: float(v) for k, v in (kv.split("=") for kv in filter(None, options.split(",")))}
-    cfg = MatchConfig(**over) if defaults else MatchConfig(fmm_exact=True, fallback_delta_m=0.0)
+    exact = MatchConfig(
+        fmm_exact=True, fallback_delta_m=0.0, reverse_tolerance_m=PARAMS["reverse_tolerance_m"]
+    )
+    cfg = MatchConfig(**over) if defaults else exact
     speeds = np.full(len(d["u_idx"]), 50 / 3.6) if defaults else None
 
     base = rss_mb()
@@ -176,11 +179,12 @@ def run_roadpred(
             k=PARAMS["k"],
             radius_m=PARAMS["radius_m"],
             gps_error_m=PARAMS["gps_error_m"],
-            reverse_tolerance_m=PARAMS["reverse_tolerance_m"],
+            reverse_tolerance_m=cfg.reverse_tolerance_m,
             max_speed_mps=0.0,
             fallback_delta_m=cfg.fallback_delta_m,
             **cfg.scoring(),
             route_time_min_gap_m=cfg.route_time_min_gap_m,
+            heading_max_gap_m=cfg.heading_max_gap_m,
             road_speed_mps=speeds,
             threads=threads,
             chunk=4096,

@@ -290,12 +290,15 @@ SCORING = (
     "uturn_penalty",
     "speed_weight",
     "route_time_weight",
+    "transition_beta_gap",
+    "heading_max_gap_m",
+    "class_prior_weight",
 )
 
 
 def _scoring(args: argparse.Namespace) -> dict[str, Any]:
     """The options beyond FMM given on the command line (the rest keep MatchConfig's defaults)."""
-    names = (*SCORING, "fallback_delta_m")
+    names = (*SCORING, "fallback_delta_m", "reverse_tolerance_m")
     out: dict[str, Any] = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
     if args.fmm_exact:
         out["fmm_exact"] = True
@@ -327,7 +330,6 @@ def run_kubicka(args: argparse.Namespace) -> None:
             **{
                 **base,
                 "delta_m": 1000.0 if r == 1 else 3000.0,
-                "reverse_tolerance_m": args.reverse_tolerance_m,
                 **_scoring(args),
                 **kv,
             }
@@ -376,6 +378,71 @@ def run_kubicka(args: argparse.Namespace) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
 
+def beijing_truth(cases: list[dict[str, Any]], net: Any) -> tuple[list[set[int]], dict[str, Any]]:
+    """The true edge set of every case (on the network), checked against its input.
+
+    * True edges the drivable network leaves out (cycleway, footway, platform) cannot be
+      matched: they are not in the true sets (as before) and their length is reported
+      (``absent_m``) rather than silently dropped.
+    * A case whose fixes run against its true path (the order of their projections along the
+      path falls, while the fixes' timestamps in ``sparse_trajectories/`` rise) is listed in
+      ``against`` with the share of its true edges whose reverse exists: where it is small the
+      path is one-way against the fixes, so no matcher that follows them can reach the truth.
+    """
+    import pandas as pd
+    from shapely.geometry import LineString, Point
+
+    table = pd.read_csv(
+        BEIJING / "edges.csv.gz", usecols=["edge_id", "src_node_id", "dst_node_id", "length_m"]
+    )
+    pairs = set(zip(table.src_node_id, table.dst_node_id, strict=True))
+    ends = {
+        int(e): (int(a), int(b))
+        for e, a, b in zip(table.edge_id, table.src_node_id, table.dst_node_id, strict=True)
+    }
+    full_len = dict(zip(table.edge_id.tolist(), table.length_m.tolist(), strict=True))
+    nodes = pd.read_csv(BEIJING / "nodes.csv.gz", usecols=["node_id", "lon", "lat"])
+    nxy = dict(
+        zip(nodes.node_id, zip(*net.to_metric(nodes.lon, nodes.lat), strict=True), strict=True)
+    )
+    in_net = set(net.edge_id.tolist())
+    truths: list[set[int]] = []
+    info: dict[str, Any] = {"against": [], "absent_m": 0.0, "absent_cases": {}}
+    for i, c in enumerate(cases):
+        edges = [e for e in c["true_path_edge_ids"] if e is not None]
+        line = LineString([nxy[n] for n in c["true_path_node_ids"]])
+        x, y = net.to_metric(*np.array(c["sparse_points_lonlat"]).T)
+        along = [line.project(Point(a, b)) for a, b in zip(x, y, strict=True)]
+        order = float(np.corrcoef(np.arange(len(along)), along)[0, 1])
+        if order < -0.5:
+            two_way = sum((ends[e][1], ends[e][0]) in pairs for e in edges)
+            info["against"].append((i, round(order, 2), f"{two_way}/{len(edges)} two-way"))
+        absent = [e for e in edges if e not in in_net]
+        if absent:
+            info["absent_cases"][i] = round(sum(full_len[e] for e in absent))
+            info["absent_m"] += sum(full_len[e] for e in absent)
+        truths.append({e for e in edges if e in in_net})
+    return truths, info
+
+
+def beijing_times(cases: list[dict[str, Any]]) -> list[float]:
+    """The fixes' timestamps (s), from the source files (``trajectories_lonlat.csv``; the
+    cases leave them out). The ``sparse`` set is every 60 s; ``set60`` has real gaps,
+    duplicate times among them (the matcher skips those points as duplicates)."""
+    import pandas as pd
+
+    tab = pd.read_csv(BEIJING / "trajectories_lonlat.csv")
+    out: list[float] = []
+    for c in cases:
+        f = f"sparse_trajectories/heavyTraj_{c['set']}.coor.txt"
+        rows = tab[(tab.file == f) & (tab.traj_index == c["traj_index"])]
+        pts = np.array(c["sparse_points_lonlat"])
+        if len(rows) != len(pts) or not np.allclose(rows[["lon", "lat"]].to_numpy(), pts):
+            raise SystemExit(f"{f} trajectory {c['traj_index']}: fixes differ from the case's")
+        out += rows.timestamp_or_placeholder.astype(float).tolist()
+    return out
+
+
 def run_beijing(args: argparse.Namespace) -> None:
     net = network_from_table(
         BEIJING / "edges.csv.gz",
@@ -404,35 +471,43 @@ def run_beijing(args: argparse.Namespace) -> None:
         ids += [i] * len(pts)
         lon += pts[:, 0].tolist()
         lat += pts[:, 1].tolist()
+    trips: dict[str, Any] = {"trip_id": ids, "lon": lon, "lat": lat}
+    if args.times:
+        trips["t"] = beijing_times(cases)
     length = dict(zip(net.edge_id.tolist(), net.length_m.tolist(), strict=True))
+    truths, info = beijing_truth(cases, net)
+    true_m = sum(length[e] for t in truths for e in t)
+    print(
+        f"true paths: {true_m / 1000:.1f} km on the network; {info['absent_m']:.0f} m on classes "
+        f"the drivable network leaves out (by case: {info['absent_cases']}), not counted; "
+        f"cases whose fixes run against their true path (case, order, two-way true edges), "
+        f"left out of the last two columns: {info['against']}"
+    )
+    against = {i for i, *_ in info["against"]}
     print(
         "| variant | splits | precision (mean / length-weighted) "
-        "| recall (mean / length-weighted) |"
+        "| recall (mean / length-weighted) | the same without the cases against their path | |"
     )
-    print("|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     for name, kv in _variants(args):
         cfg = MatchConfig(**{**base, **kv})
-        res = match_trips(net, {"trip_id": ids, "lon": lon, "lat": lat}, cfg, ubodt=ub)
+        res = match_trips(net, trips, cfg, ubodt=ub)
         matched: dict[int, set[int]] = {i: set() for i in range(len(cases))}
         for p in res:
             matched[int(p.trip_id)].update(p.cpath.tolist())
-        tp = mm = tt = 0.0
         per = []
-        for i, c in enumerate(cases):
-            truth = {e for e in c["true_path_edge_ids"] if e is not None}
+        for i, truth in enumerate(truths):
             got = matched[i]
-            inter = sum(length.get(e, 0.0) for e in got & truth)
-            m = sum(length.get(e, 0.0) for e in got)
-            t = sum(length.get(e, 0.0) for e in truth)
-            tp, mm, tt = tp + inter, mm + m, tt + t
-            per.append((inter / m if m else 0.0, inter / t if t else 0.0))
-        pr = np.array(per)
-        s = res.summary()
-        print(
-            f"| {name} | {s['splits']} | {pr[:, 0].mean():.4f} / {tp / mm:.4f} | "
-            f"{pr[:, 1].mean():.4f} / {tp / tt:.4f} |",
-            flush=True,
-        )
+            inter = sum(length[e] for e in got & truth)
+            per.append((inter, sum(length[e] for e in got), sum(length[e] for e in truth)))
+        cells = []
+        for sel in (range(len(cases)), [i for i in range(len(cases)) if i not in against]):
+            a = np.array([per[i] for i in sel])
+            p = np.where(a[:, 1] > 0, a[:, 0] / np.maximum(a[:, 1], 1e-9), 0.0)
+            r = np.where(a[:, 2] > 0, a[:, 0] / np.maximum(a[:, 2], 1e-9), 0.0)
+            tp, mm, tt = a.sum(0)
+            cells += [f"{p.mean():.4f} / {tp / mm:.4f}", f"{r.mean():.4f} / {tp / tt:.4f}"]
+        print(f"| {name} | {res.summary()['splits']} | " + " | ".join(cells) + " |", flush=True)
 
 
 def main() -> None:
@@ -444,13 +519,18 @@ def main() -> None:
     ap.add_argument("--radius-m", type=float, default=300.0)
     ap.add_argument("--gps-error-m", type=float, default=50.0)
     ap.add_argument("--delta-m", type=float, default=3000.0, help="Beijing only")
-    ap.add_argument("--reverse-tolerance-m", type=float, default=0.0)
+    ap.add_argument(
+        "--reverse-tolerance-m", type=float, default=None, help="default: MatchConfig's"
+    )
     ap.add_argument("--fallback-delta-m", type=float, default=None)
     for n in SCORING:
         ap.add_argument("--" + n.replace("_", "-"), type=float, default=None)
     ap.add_argument("--fmm-exact", action="store_true", help="score exactly as FMM")
     ap.add_argument("--variants", default="", help="name:opt=v,opt=v ... (space-separated)")
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--times", action="store_true", help="Beijing: give the fixes' timestamps to the matcher"
+    )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(
         "--fastmm", action="store_true", help="Kubicka: also score fastmm, same options"

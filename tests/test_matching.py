@@ -36,7 +36,10 @@ from tests._matchnet import ALL, SHARED, lattice, toy_network
 
 TOY = SHARED / "fmm_example_data" / "toy_network"
 # FMM-exact mode: today's matcher, as FMM scores (its toy example's exact cpaths).
-TOY_CFG = MatchConfig(k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3, fmm_exact=True)
+# FMM's example settings (its reverse tolerance is 0: the network's units are not metres).
+TOY_CFG = MatchConfig(
+    k=4, radius_m=0.4, gps_error_m=0.5, delta_m=3, reverse_tolerance_m=0.0, fmm_exact=True
+)
 TOY_EXPECTED = {1: [2, 5, 13, 14, 23], 2: [25, 4, 3, 5, 17, 19], 3: [8, 11, 13, 18, 20, 24]}
 
 
@@ -306,6 +309,9 @@ def test_speed_bound_splits() -> None:
         ("route_time_weight", 1.5),
         ("heading_weight", -1.0),
         ("route_time_min_gap_m", -1.0),
+        ("transition_beta_gap", -0.1),
+        ("heading_max_gap_m", float("inf")),
+        ("class_prior_weight", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

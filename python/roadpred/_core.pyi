@@ -122,6 +122,9 @@ def match_batch(
     threads: int,
     progress: Callable[[int], object] | None = None,
     chunk: int,
+    transition_beta_gap: float = 0.0,
+    heading_max_gap_m: float = 0.0,
+    class_prior_weight: float = 0.0,
 ) -> dict[str, npt.NDArray[Any]]: ...
 
 @final

@@ -93,7 +93,10 @@ class MatchConfig:
     gps_error_m: float = option(50.0, "GPS error standard deviation for the emission (m).")
     delta_m: float = option(3000.0, "UBODT bound: longest precomputed network distance (m).")
     reverse_tolerance_m: float = option(
-        0.0, "Backward move allowed along one segment at no cost (m), for GPS jitter."
+        10.0,
+        "Backward move allowed along one segment at no cost (m), for GPS jitter (FMM's own "
+        "option; FMM's default is 0, which explains a fix a metre behind the last by a loop "
+        "around the block).",
     )
     max_speed_kmh: float = option(
         0.0, "Reject transitions faster than this given timestamps (km/h); 0 = off."
@@ -107,8 +110,9 @@ class MatchConfig:
     # are measured (docs/benchmarks.md, "Transition model beyond FMM").
     fmm_exact: bool = option(
         False,
-        "Match exactly as FMM (the matcher before these options): the five terms below and "
-        "fallback_delta_m are ignored.",
+        "Score exactly as FMM (the matcher before these options): the terms below and "
+        "fallback_delta_m are ignored; FMM's own options (k, radius, GPS error, delta, reverse "
+        "tolerance) apply as given (the matcher before: also --reverse-tolerance-m 0).",
     )
     transition_beta_m: float = option(
         0.0,
@@ -141,6 +145,20 @@ class MatchConfig:
         500.0,
         "Use route_time_weight only between fixes at least this far apart (straight line, m): "
         "at dense rates a time cost only biases the candidates towards fast roads.",
+    )
+    transition_beta_gap: float = option(
+        0.0,
+        "Newson & Krumm beta scaled with the gap: beta = max(transition_beta_m, this x the "
+        "straight line between the fixes), so one setting suits every sampling rate; 0 = off.",
+    )
+    heading_max_gap_m: float = option(
+        0.0,
+        "The heading term acts only between fixes at most this far apart (m); 0 = every gap.",
+    )
+    class_prior_weight: float = option(
+        0.0,
+        "Road-class prior on each candidate: weight * ln(v_road / v_fastest) in log space "
+        "(road speeds from maxspeed or class), preferring the arterial of two near roads; 0 = off.",
     )
     ubodt_mode: str = option(
         "auto",
@@ -204,6 +222,11 @@ class MatchConfig:
         for name in _SCORING[:4]:
             v = getattr(self, name)
             check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
+        for name in _SCORING[5:]:
+            v = getattr(self, name)
+            check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
+        h = self.heading_max_gap_m
+        check(h >= 0 and np.isfinite(h), "heading_max_gap_m", h, ">= 0 (0 = every gap)")
         w = self.route_time_weight
         check(0 <= w <= 1, "route_time_weight", w, "between 0 (distance) and 1 (time)")
         g = self.route_time_min_gap_m
@@ -263,6 +286,8 @@ _SCORING = (
     "uturn_penalty",
     "speed_weight",
     "route_time_weight",
+    "transition_beta_gap",
+    "class_prior_weight",
 )
 
 
@@ -991,7 +1016,9 @@ def match_trips(
             user(n, n_trips)
 
     scoring = cfg.scoring()
-    needs_speeds = scoring["speed_weight"] > 0 or scoring["route_time_weight"] > 0
+    needs_speeds = any(
+        scoring[n] > 0 for n in ("speed_weight", "route_time_weight", "class_prior_weight")
+    )
     speeds = road_speeds_mps(net) if needs_speeds else None
     start = time.perf_counter()
     try:
@@ -1014,6 +1041,9 @@ def match_trips(
             speed_weight=scoring["speed_weight"],
             route_time_weight=scoring["route_time_weight"],
             route_time_min_gap_m=cfg.route_time_min_gap_m,
+            transition_beta_gap=scoring["transition_beta_gap"],
+            heading_max_gap_m=cfg.heading_max_gap_m,
+            class_prior_weight=scoring["class_prior_weight"],
             road_speed_mps=speeds,
             threads=cfg.threads,
             progress=cb,

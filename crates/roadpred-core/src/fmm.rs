@@ -76,6 +76,18 @@ pub struct Scoring {
     /// far apart (straight line): at dense rates the route is a segment or two, and a time
     /// cost would only act as a road-class prior on the candidates.
     pub route_time_min_gap_m: f64,
+    /// Newson & Krumm's beta scaled with the gap: `beta = max(transition_beta_m,
+    /// transition_beta_gap * straight)` (their fitted beta grows with the sampling interval, so
+    /// one fixed beta suits one rate only); 0 = the fixed `transition_beta_m`.
+    pub transition_beta_gap: f64,
+    /// The heading term acts only between fixes at most this far apart (straight line, m);
+    /// beyond it the direction of the displacement says little about the road at either
+    /// fix. 0 = every gap.
+    pub heading_max_gap_m: f64,
+    /// Road-class prior on each candidate (given road speeds): `class_prior_weight *
+    /// ln(v_road / v_max)`, so that of two equally near roads the faster (the arterial) is
+    /// preferred; 0 = off.
+    pub class_prior_weight: f64,
 }
 
 impl Scoring {
@@ -84,8 +96,14 @@ impl Scoring {
     pub fn is_fmm(&self) -> bool {
         Self {
             route_time_min_gap_m: 0.0,
+            heading_max_gap_m: 0.0,
             ..*self
         } == Self::default()
+    }
+
+    /// Newson & Krumm's beta for fixes `eu` apart (0 = FMM's ratio).
+    fn beta(&self, eu: f64) -> f64 {
+        self.transition_beta_m.max(self.transition_beta_gap * eu)
     }
 }
 
@@ -162,6 +180,24 @@ impl MatchConfig {
                 self.scoring.route_time_min_gap_m,
                 true,
                 "must be >= 0",
+            ),
+            (
+                "transition_beta_gap",
+                self.scoring.transition_beta_gap,
+                true,
+                "must be >= 0 (0 = off)",
+            ),
+            (
+                "heading_max_gap_m",
+                self.scoring.heading_max_gap_m,
+                true,
+                "must be >= 0 (0 = every gap)",
+            ),
+            (
+                "class_prior_weight",
+                self.scoring.class_prior_weight,
+                true,
+                "must be >= 0 (0 = off)",
             ),
         ];
         let w = self.scoring.route_time_weight;
@@ -324,6 +360,8 @@ pub struct Matcher<'a> {
     road_speed_mps: Option<&'a [f64]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
     cost_per_m: Option<Vec<f64>>,
+    /// The fastest road speed (m/s) when speeds are known.
+    v_max: f64,
 }
 
 const NO_PREV: u32 = u32::MAX;
@@ -386,6 +424,7 @@ impl<'a> Matcher<'a> {
             cfg,
             road_speed_mps: None,
             cost_per_m: None,
+            v_max: 0.0,
         })
     }
 
@@ -415,9 +454,10 @@ impl<'a> Matcher<'a> {
             ));
         }
         self.road_speed_mps = Some(road_speed_mps);
+        let v_max = road_speed_mps.iter().fold(0.0f64, |m, &v| m.max(v));
+        self.v_max = v_max;
         let w = self.cfg.scoring.route_time_weight;
         if w > 0.0 {
-            let v_max = road_speed_mps.iter().fold(0.0f64, |m, &v| m.max(v));
             self.cost_per_m = Some(
                 road_speed_mps
                     .iter()
@@ -578,6 +618,7 @@ impl<'a> Matcher<'a> {
     /// into its fix from the previous kept fix (for the first fix: out of it to the next).
     fn heading_priors(&self, traj: Trajectory<'_>, ws: &mut Workspace) {
         let w = self.cfg.scoring.heading_weight;
+        let max_gap = self.cfg.scoring.heading_max_gap_m;
         let n_layers = ws.kept.len();
         if w <= 0.0 || n_layers < 2 {
             return;
@@ -590,15 +631,27 @@ impl<'a> Matcher<'a> {
             };
             let d = [traj.x[ib] - traj.x[ia], traj.y[ib] - traj.y[ia]];
             let l = d[0].hypot(d[1]);
-            if l <= self.cfg.gps_error_m {
+            if l <= self.cfg.gps_error_m || (max_gap > 0.0 && l > max_gap) {
                 continue;
             }
             for s in ws.layer_off[j]..ws.layer_off[j + 1] {
                 let c = ws.states[s].c;
                 let dir = self.direction_at(c.edge, c.offset);
                 let cos = (d[0] * dir[0] + d[1] * dir[1]) / l;
-                ws.states[s].prior = w * (cos - 1.0);
+                ws.states[s].prior += w * (cos - 1.0);
             }
+        }
+    }
+
+    /// The road-class prior of every candidate ([`Scoring::class_prior_weight`]).
+    fn class_priors(&self, ws: &mut Workspace) {
+        let w = self.cfg.scoring.class_prior_weight;
+        let (Some(v), true) = (self.road_speed_mps, w > 0.0) else {
+            return;
+        };
+        let v_max = self.v_max;
+        for st in ws.states.iter_mut() {
+            st.prior += w * (v[st.c.edge as usize] / v_max).ln();
         }
     }
 
@@ -620,8 +673,9 @@ impl<'a> Matcher<'a> {
         last_edge: u32,
     ) -> f64 {
         let sc = &self.cfg.scoring;
-        let mut l = if sc.transition_beta_m > 0.0 {
-            -(sp - eu).abs() / sc.transition_beta_m
+        let beta = sc.beta(eu);
+        let mut l = if beta > 0.0 {
+            -(sp - eu).abs() / beta
         } else if eu >= sp {
             0.0
         } else {
@@ -866,6 +920,7 @@ impl<'a> Matcher<'a> {
             return MatchResult { pieces, status };
         }
         self.heading_priors(traj, ws);
+        self.class_priors(ws);
         let mut piece_start = 0usize;
         for s in ws.layer_off[0]..ws.layer_off[1] {
             ws.states[s].score = ws.states[s].log_ep + ws.states[s].prior;
@@ -1429,6 +1484,104 @@ mod tests {
             .unwrap()
             .with_road_speeds(&speeds[1..])
             .is_err());
+    }
+
+    #[test]
+    fn gap_scaled_beta_is_the_fixed_beta_of_that_gap() {
+        let f = fix(1000.0);
+        let (x, y) = ([50.0, 650.0], [1.0, 1.0]); // 600 m apart
+        let with = |s: Scoring| {
+            let c = MatchConfig {
+                scoring: s,
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+            m.match_one(xy(&x, &y), &mut Workspace::default())
+        };
+        let gap = with(Scoring {
+            transition_beta_gap: 0.5,
+            ..Scoring::default()
+        });
+        let fixed = with(Scoring {
+            transition_beta_m: 300.0,
+            ..Scoring::default()
+        });
+        assert_eq!(format!("{gap:?}"), format!("{fixed:?}"));
+        // The floor: transition_beta_m wins when larger than the scaled gap.
+        let floor = with(Scoring {
+            transition_beta_m: 300.0,
+            transition_beta_gap: 0.1,
+            ..Scoring::default()
+        });
+        assert_eq!(format!("{floor:?}"), format!("{fixed:?}"));
+        let s = Scoring {
+            transition_beta_m: 50.0,
+            transition_beta_gap: 0.2,
+            ..Scoring::default()
+        };
+        assert_eq!((s.beta(1000.0), s.beta(100.0)), (200.0, 50.0));
+    }
+
+    #[test]
+    fn heading_term_is_off_beyond_its_gap() {
+        let f = fix(1000.0);
+        // Fixes 130 m apart going east along y = 103; candidates on the north-south streets
+        // disagree with that heading.
+        let x = [101.0, 231.0, 361.0];
+        let y = [103.0, 103.0, 103.0];
+        let priors = |max_gap: f64| {
+            let c = MatchConfig {
+                scoring: Scoring {
+                    heading_weight: 1.0,
+                    heading_max_gap_m: max_gap,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+            let mut ws = Workspace::default();
+            m.match_one(xy(&x, &y), &mut ws);
+            ws.states.iter().map(|s| s.prior).collect::<Vec<_>>()
+        };
+        assert!(priors(0.0).iter().any(|&p| p < -0.5));
+        assert_eq!(priors(200.0), priors(0.0));
+        assert!(priors(100.0).iter().all(|&p| p == 0.0));
+    }
+
+    #[test]
+    fn class_prior_prefers_the_faster_of_two_equally_near_roads() {
+        let f = fix(1000.0);
+        // Row y = 100 is fast; a fix at the centre of a cell is 50 m from four streets.
+        let speeds: Vec<f64> = (0..f.g.n_segments())
+            .map(|e| {
+                let (u, v) = (f.g.u()[e], f.g.v()[e]);
+                if (8..16).contains(&u) && (8..16).contains(&v) {
+                    30.0
+                } else {
+                    5.0
+                }
+            })
+            .collect();
+        let c = MatchConfig {
+            k: 8,
+            radius_m: 60.0,
+            scoring: Scoring {
+                class_prior_weight: 1.0,
+                ..Scoring::default()
+            },
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
+            .unwrap()
+            .with_road_speeds(&speeds)
+            .unwrap();
+        let r = m.match_one(xy(&[50.0], &[50.0]), &mut Workspace::default());
+        assert_eq!(speeds[r.pieces[0].opath[0] as usize], 30.0);
+        // Without speeds the term is off (every candidate scores the same).
+        let r = Matcher::new(&f.g, &f.idx, &f.ub, m.config().clone())
+            .unwrap()
+            .match_one(xy(&[50.0], &[50.0]), &mut Workspace::default());
+        assert_eq!(r.pieces[0].ep[0], (-0.5f64 * 25.0).exp());
     }
 
     #[test]

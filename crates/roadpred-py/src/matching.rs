@@ -324,7 +324,8 @@ impl Columns {
 #[pyo3(signature = (
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
-    speed_weight, route_time_weight, route_time_min_gap_m, road_speed_mps, threads, progress = None, chunk
+    speed_weight, route_time_weight, route_time_min_gap_m, road_speed_mps, threads, progress = None, chunk,
+    transition_beta_gap = 0.0, heading_max_gap_m = 0.0, class_prior_weight = 0.0
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -351,6 +352,9 @@ fn match_batch<'py>(
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
+    transition_beta_gap: f64,
+    heading_max_gap_m: f64,
+    class_prior_weight: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cfg = MatchConfig {
         k,
@@ -366,6 +370,9 @@ fn match_batch<'py>(
             speed_weight,
             route_time_weight,
             route_time_min_gap_m,
+            transition_beta_gap,
+            heading_max_gap_m,
+            class_prior_weight,
         },
     };
     let (g, idx) = (network.graph().clone(), network.index().clone());
