@@ -6,7 +6,11 @@
   first merged into segments (matching works on intersections; the UBODT would otherwise hold
   every shape point); matched segments are expanded back to arcs for scoring.
 * Beijing sparse taxi (``../shared/data/beijing_sparsetaxi_mapmatching_groundtruth``): 34 sparse
-  trajectories (10-28 points, hundreds of metres apart) with their true edge paths.
+  trajectories (10-28 points, hundreds of metres apart) with their true edge paths. True edges
+  off the drivable network are reported, and a case whose fixes run against its true path
+  (case 6: its timestamps rise from the end of the hand-traced path to its start, which is
+  mostly one-way the other way) is scored both with and without it (``beijing_truth``).
+* ``sim``: the simulator's own truth (``roadpred.simulate_eval``), fixes every 10 s.
 
 Scores are length-weighted route precision (true length of the matched arcs / matched length)
 and recall (matched length of the true arcs / true length), per track and overall.
@@ -14,7 +18,8 @@ and recall (matched length of the true arcs / true length), per track and overal
 Usage::
 
     python benchmarks/bench_match_accuracy.py kubicka [--tracks 0-49] [--rates 1,30,60]
-    python benchmarks/bench_match_accuracy.py beijing
+    python benchmarks/bench_match_accuracy.py beijing [--times]
+    python benchmarks/bench_match_accuracy.py sim
 """
 
 from __future__ import annotations
@@ -188,9 +193,17 @@ def _planar(net: Any, e: int) -> float:
 
 
 def kubicka_track(
-    tid: str, cfgs: dict[tuple[str, int], MatchConfig], *, with_fastmm: bool = False
+    tid: str,
+    cfgs: dict[tuple[str, int], MatchConfig],
+    *,
+    with_fastmm: bool = False,
+    keep_last: bool = False,
 ) -> list[dict[str, Any]]:
-    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared)."""
+    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared).
+
+    Subsampling keeps the first fix of every ``rate``-second window; ``keep_last`` keeps the
+    track's last fix too, so the subsampled trace ends where the true route does (without it
+    up to ``rate`` seconds of the route after the last kept fix are never observed)."""
     d = KUBICKA / tid
     nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
     arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
@@ -226,6 +239,7 @@ def kubicka_track(
         if rate > 1:
             bins = np.floor((t - t[0]) / rate)
             keep = np.concatenate([[True], bins[1:] != bins[:-1]])
+            keep[-1] |= keep_last
         else:
             keep = np.ones(len(t), bool)
         pts = track[keep]
@@ -345,7 +359,9 @@ def run_kubicka(args: argparse.Namespace) -> None:
     for i in range(lo, hi + 1):
         if args.max_nodes and n_nodes.get(f"{i:08d}", 0) > args.max_nodes:
             continue
-        for row in kubicka_track(f"{i:08d}", cfgs, with_fastmm=args.fastmm):
+        for row in kubicka_track(
+            f"{i:08d}", cfgs, with_fastmm=args.fastmm, keep_last=args.keep_last
+        ):
             rows.append(row)
             print(
                 json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}),
@@ -457,6 +473,7 @@ def run_beijing(args: argparse.Namespace) -> None:
         radius_m=args.radius_m,
         gps_error_m=args.gps_error_m,
         delta_m=args.delta_m,
+        threads=args.threads,
         **_scoring(args),
     )
     t0 = time.perf_counter()
@@ -486,9 +503,10 @@ def run_beijing(args: argparse.Namespace) -> None:
     against = {i for i, *_ in info["against"]}
     print(
         "| variant | splits | precision (mean / length-weighted) "
-        "| recall (mean / length-weighted) | the same without the cases against their path | |"
+        "| recall (mean / length-weighted) | the same without the cases against their path | "
+        f"| points/s ({args.threads or 'all'} threads) |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for name, kv in _variants(args):
         cfg = MatchConfig(**{**base, **kv})
         res = match_trips(net, trips, cfg, ubodt=ub)
@@ -507,12 +525,43 @@ def run_beijing(args: argparse.Namespace) -> None:
             r = np.where(a[:, 2] > 0, a[:, 0] / np.maximum(a[:, 2], 1e-9), 0.0)
             tp, mm, tt = a.sum(0)
             cells += [f"{p.mean():.4f} / {tp / mm:.4f}", f"{r.mean():.4f} / {tp / tt:.4f}"]
+        cells.append(f"{len(ids) / res.seconds:,.0f}")
         print(f"| {name} | {res.summary()['splits']} | " + " | ".join(cells) + " |", flush=True)
+
+
+def run_sim(args: argparse.Namespace) -> None:
+    """The simulator's truth (the setting of ``tests/test_simulate_eval.py``: Helsinki, 3
+    vehicles x 0.5 h, a fix every 10 s, seed 2, cleaned; radius 150 m, GPS error 20 m)."""
+    import pandas as pd
+
+    from roadpred.cleaning import clean_trips
+    from roadpred.network import default_network
+    from roadpred.simulate import SimConfig, read_truth, simulate
+    from roadpred.simulate_eval import matching_accuracy
+
+    net = default_network()
+    with tempfile.TemporaryDirectory() as tmp:
+        sim = Path(tmp) / "sim"
+        simulate(net, sim, config=SimConfig(vehicles=3, hours=0.5, interval_s=10.0, seed=2))
+        cleaned, _ = clean_trips(pd.read_parquet(sim / "trips.parquet"))
+        paths, fixes = read_truth(sim)
+    print("| variant | fix-segment accuracy % | route precision % | route recall % |")
+    print("|---|---|---|---|")
+    for name, kv in _variants(args):
+        opts = {"radius_m": 150.0, "gps_error_m": 20.0, "threads": 1, **_scoring(args), **kv}
+        res = match_trips(net, cleaned, MatchConfig(**opts))
+        acc = matching_accuracy(net, res, cleaned, paths, fixes)
+        print(
+            f"| {name} | {acc['fix_segment_accuracy_pct']:.2f} | "
+            f"{acc['route_precision_pct']['overall']:.2f} | "
+            f"{acc['route_recall_pct']['overall']:.2f} |",
+            flush=True,
+        )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("dataset", choices=["kubicka", "beijing"])
+    ap.add_argument("dataset", choices=["kubicka", "beijing", "sim"])
     ap.add_argument("--tracks", default="0-49")
     ap.add_argument("--rates", default="1,30,60")
     ap.add_argument("--k", type=int, default=8)
@@ -529,6 +578,12 @@ def main() -> None:
     ap.add_argument("--variants", default="", help="name:opt=v,opt=v ... (space-separated)")
     ap.add_argument("--json", default=None)
     ap.add_argument(
+        "--keep-last",
+        action="store_true",
+        help="Kubicka: subsampled traces keep the track's last fix (they end where the route does)",
+    )
+    ap.add_argument("--threads", type=int, default=0, help="Beijing: matcher threads (0 = all)")
+    ap.add_argument(
         "--times", action="store_true", help="Beijing: give the fixes' timestamps to the matcher"
     )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
@@ -538,6 +593,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.dataset == "kubicka":
         run_kubicka(args)
+    elif args.dataset == "sim":
+        run_sim(args)
     else:
         run_beijing(args)
 

@@ -93,7 +93,7 @@ class MatchConfig:
     gps_error_m: float = option(50.0, "GPS error standard deviation for the emission (m).")
     delta_m: float = option(3000.0, "UBODT bound: longest precomputed network distance (m).")
     reverse_tolerance_m: float = option(
-        10.0,
+        20.0,
         "Backward move allowed along one segment at no cost (m), for GPS jitter (FMM's own "
         "option; FMM's default is 0, which explains a fix a metre behind the last by a loop "
         "around the block).",
