@@ -351,6 +351,9 @@ def run_kubicka(args: argparse.Namespace) -> None:
         for name, kv in _variants(args)
         for r in rates
     }
+    if args.fastmm and any(c.reverse_tolerance_m for c in cfgs.values()):
+        # fastmm's reverse_tolerance is a fraction of the edge, ours metres: compare at 0 only.
+        raise SystemExit("--fastmm: pass --reverse-tolerance-m 0 (fastmm's unit differs)")
     rows = []
     import csv
 
