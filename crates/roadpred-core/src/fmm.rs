@@ -314,7 +314,7 @@ pub struct Trajectory<'a> {
 struct State {
     c: Candidate,
     log_ep: f64,
-    /// Per-candidate terms beyond FMM (heading); 0 in FMM-exact mode.
+    /// Per-candidate terms beyond FMM (heading, road-class prior); 0 in FMM-exact mode.
     prior: f64,
     /// The transition into this state was scored on a min-cost route (not the UBODT's).
     via_cost: bool,
