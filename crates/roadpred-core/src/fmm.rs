@@ -35,7 +35,8 @@ pub struct MatchConfig {
     pub radius_m: f64,
     /// Standard deviation of the GPS error (emission).
     pub gps_error_m: f64,
-    /// Backward move allowed on one segment (distance along it) at no cost.
+    /// Backward move on one segment (distance along it) read as GPS jitter, not as a U-turn;
+    /// outside FMM-exact scoring it costs what the emission charges for that much noise.
     pub reverse_tolerance_m: f64,
     /// Reject transitions implying a network speed above this (m/s); 0 disables the bound.
     /// Used only when timestamps are given.
@@ -681,6 +682,14 @@ impl<'a> Matcher<'a> {
         } else {
             (eu / sp).ln()
         };
+        if stays && a.offset > b.offset {
+            // A backward step within `reverse_tolerance_m` is read as GPS jitter: the fixes
+            // moved `back` metres that the vehicle did not drive, which the emission's Gaussian
+            // prices at -0.5 (back / gps_error_m)^2. Without it, staying put and driving ahead
+            // on the reverse segment score alike (FMM's ratio is 1 for both) on a two-way road.
+            let back = (a.offset - b.offset) / self.cfg.gps_error_m;
+            l -= 0.5 * back * back;
+        }
         if sc.uturn_penalty > 0.0
             && !stays
             && (a.edge == b.edge
