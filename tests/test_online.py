@@ -32,11 +32,13 @@ def _batch_pieces(net, trips: pd.DataFrame, cfg: MatchConfig) -> dict[object, li
     return out
 
 
+@pytest.mark.parametrize("fmm_exact", [False, True], ids=["defaults", "fmm_exact"])
 @pytest.mark.parametrize("lag", [4096, 4])
-def test_online_path_equals_batch_path(fleet, lag: int) -> None:  # type: ignore[no-untyped-def]
+def test_online_path_equals_batch_path(fleet, lag: int, fmm_exact: bool) -> None:  # type: ignore[no-untyped-def]
     net, trips = fleet
-    # The online matcher scores as FMM: compare with the batch matcher in FMM-exact mode.
-    cfg = MatchConfig(radius_m=100.0, gps_error_m=15.0, max_speed_kmh=150.0, fmm_exact=True)
+    # The same MatchConfig for both: its default transition terms (U-turn penalty, route time,
+    # fallback search), or FMM exactly.
+    cfg = MatchConfig(radius_m=100.0, gps_error_m=15.0, max_speed_kmh=150.0, fmm_exact=fmm_exact)
     batch = _batch_pieces(net, trips, cfg)
     om = OnlineMatcher(
         net,

@@ -139,6 +139,13 @@ class OnlineMatcher:
         reverse_tolerance_m: float,
         max_speed_mps: float,
         fallback_delta_m: float,
+        transition_beta_m: float,
+        heading_weight: float,
+        uturn_penalty: float,
+        speed_weight: float,
+        route_time_weight: float,
+        route_time_min_gap_m: float,
+        road_speed_mps: npt.NDArray[np.float64] | None,
         lag: int,
         keep_segments: int,
     ) -> OnlineMatcher: ...

@@ -19,7 +19,7 @@ import numpy.typing as npt
 from roadpred import _core
 from roadpred._errors import MatchError
 from roadpred.config import check, option
-from roadpred.matching import MatchConfig, NetworkLike
+from roadpred.matching import MatchConfig, NetworkLike, road_speeds_mps
 
 __all__ = ["OnlineConfig", "OnlineMatcher", "OnlineTrace"]
 
@@ -38,8 +38,11 @@ class OnlineConfig:
         check(self.keep_segments >= 0, "keep_segments", self.keep_segments, ">= 0 (0 = all)")
 
 
-def _match_kwargs(cfg: MatchConfig) -> dict[str, Any]:
-    """The core's keyword arguments of a :class:`MatchConfig` (metres, m/s)."""
+def _match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
+    """The core's keyword arguments of a :class:`MatchConfig` (metres, m/s), the transition
+    terms and the road speeds they need included: the online matcher scores as the batch one."""
+    scoring = cfg.scoring()
+    needs_speeds = scoring["speed_weight"] > 0 or scoring["route_time_weight"] > 0
     return {
         "k": cfg.k,
         "radius_m": cfg.radius_m,
@@ -47,6 +50,9 @@ def _match_kwargs(cfg: MatchConfig) -> dict[str, Any]:
         "reverse_tolerance_m": cfg.reverse_tolerance_m,
         "max_speed_mps": cfg.max_speed_kmh / 3.6,
         "fallback_delta_m": 0.0 if cfg.fmm_exact else cfg.fallback_delta_m,
+        **scoring,
+        "route_time_min_gap_m": cfg.route_time_min_gap_m,
+        "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
     }
 
 
@@ -130,7 +136,7 @@ class OnlineMatcher:
                 ubodt,
                 lag=self.online.lag,
                 keep_segments=self.online.keep_segments,
-                **_match_kwargs(self.config),
+                **_match_kwargs(self.config, net),
             )
         except ValueError as e:
             raise MatchError(str(e)) from e

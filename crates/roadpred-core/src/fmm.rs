@@ -16,6 +16,7 @@
 //! transitions faster than `max_speed_mps` given timestamps. A batch of trajectories runs in parallel
 //! (rayon) and the result does not depend on the number of threads.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 
 use rayon::prelude::*;
@@ -274,25 +275,44 @@ pub struct Trajectory<'a> {
     pub t: Option<&'a [f64]>,
 }
 
+/// One candidate of one fix in the Viterbi lattice (shared with [`crate::online`]).
 #[derive(Clone, Copy)]
-struct State {
-    c: Candidate,
-    log_ep: f64,
+pub(crate) struct State {
+    pub(crate) c: Candidate,
+    pub(crate) log_ep: f64,
     /// Per-candidate terms beyond FMM (heading); 0 in FMM-exact mode.
-    prior: f64,
+    pub(crate) prior: f64,
     /// The transition into this state was scored on a min-cost route (not the UBODT's).
-    via_cost: bool,
-    score: f64,
-    prev: u32,
-    tp: f64,
+    pub(crate) via_cost: bool,
+    pub(crate) score: f64,
+    /// The predecessor: an index into the caller's state storage (`NO_PREV` when none).
+    pub(crate) prev: u32,
+    pub(crate) tp: f64,
+}
+
+/// What the transition model needs to know of two consecutive kept fixes.
+#[derive(Clone, Copy)]
+pub(crate) struct Gap {
+    /// Straight-line distance between them.
+    eu: f64,
+    /// Seconds between them (0 when untimed).
+    dt: f64,
+    /// The longest route the speed bound allows (infinite when off or untimed).
+    max_sp: f64,
 }
 
 /// Per-thread scratch space, reused across trajectories.
 #[derive(Default)]
 pub struct Workspace {
-    states: Vec<State>,
+    pub(crate) states: Vec<State>,
     layer_off: Vec<usize>,
     kept: Vec<u32>,
+    pub(crate) step: StepScratch,
+}
+
+/// The scratch space and caches of one Viterbi step (batch and online).
+#[derive(Default)]
+pub(crate) struct StepScratch {
     best: Vec<(f64, u32, f64)>,
     lane_t: Vec<u32>,
     lane_q: Vec<u32>,
@@ -305,12 +325,21 @@ pub struct Workspace {
     cost_rows: HashMap<u32, (f64, Vec<CostRow>)>,
 }
 
-impl Workspace {
-    /// Forget the cached fallback searches when more than `max` sources are cached (a
-    /// long-lived online session would otherwise keep every one).
-    pub(crate) fn trim_fallback(&mut self, max: usize) {
+impl StepScratch {
+    #[cfg(test)]
+    pub(crate) fn cost_rows_mut(&mut self) -> &mut HashMap<u32, (f64, Vec<CostRow>)> {
+        &mut self.cost_rows
+    }
+
+    /// Forget the cached fallback and min-cost searches when more than `max` sources are
+    /// cached (a long-lived online session would otherwise keep every one). A dropped row is
+    /// searched again when needed, with the same result.
+    pub(crate) fn trim(&mut self, max: usize) {
         if self.fallback.len() > max {
             self.fallback.clear();
+        }
+        if self.cost_rows.len() > max {
+            self.cost_rows.clear();
         }
     }
 }
@@ -323,10 +352,10 @@ pub struct Matcher<'a> {
     cfg: MatchConfig,
     road_speed_mps: Option<&'a [f64]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
-    cost_per_m: Option<Vec<f64>>,
+    cost_per_m: Option<Cow<'a, [f64]>>,
 }
 
-const NO_PREV: u32 = u32::MAX;
+pub(crate) const NO_PREV: u32 = u32::MAX;
 const NO_ROW: u32 = u32::MAX;
 const NO_EDGE: u32 = u32::MAX;
 /// Beyond FMM, a route between two fixes may cost at most this many times the straight line
@@ -418,14 +447,33 @@ impl<'a> Matcher<'a> {
         let w = self.cfg.scoring.route_time_weight;
         if w > 0.0 {
             let v_max = road_speed_mps.iter().fold(0.0f64, |m, &v| m.max(v));
-            self.cost_per_m = Some(
+            self.cost_per_m = Some(Cow::Owned(
                 road_speed_mps
                     .iter()
                     .map(|&v| (1.0 - w) + w * v_max / v)
                     .collect(),
-            );
+            ));
         }
         Ok(self)
+    }
+
+    /// The per-metre route costs [`Self::with_road_speeds`] derived (with `route_time_weight`).
+    pub fn route_costs(&self) -> Option<&[f64]> {
+        self.cost_per_m.as_deref()
+    }
+
+    /// [`Self::with_road_speeds`] for speeds it has already checked and the costs it derived
+    /// ([`Self::route_costs`]) under the same config: O(1), for a matcher rebuilt per call
+    /// (an online session's).
+    pub fn with_checked_speeds(
+        mut self,
+        road_speed_mps: &'a [f64],
+        costs: Option<&'a [f64]>,
+    ) -> Self {
+        debug_assert_eq!(road_speed_mps.len(), self.g.n_segments());
+        self.road_speed_mps = Some(road_speed_mps);
+        self.cost_per_m = costs.map(Cow::Borrowed);
+        self
     }
 
     /// The min-cost row of `source` covering costs up to `bound` (cached per trajectory; a
@@ -450,35 +498,28 @@ impl<'a> Matcher<'a> {
 
     /// Viterbi step into layer `j` over min-cost routes ([`Scoring::route_time_weight`]).
     /// Returns `(connected, reachable)`; the states of layer `j` are set when connected.
-    #[allow(clippy::too_many_arguments)]
     fn cost_pass(
         &self,
         cost_per_m: &[f64],
-        j: usize,
-        eu: f64,
-        dt: f64,
-        max_sp: f64,
-        ws: &mut Workspace,
+        a_states: &[State],
+        a_base: u32,
+        b_states: &mut [State],
+        gap: Gap,
+        sc: &mut StepScratch,
     ) -> (bool, bool) {
         let (lengths, us, vs) = (self.g.length_m(), self.g.u(), self.g.v());
-        let (a0, a1) = (ws.layer_off[j - 1], ws.layer_off[j]);
-        let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
-        // A true route between two fixes is rarely longer than a few straight lines between
-        // them (plus the GPS error at both ends); bounding the search there keeps it local.
-        let cap = self.routes.delta_m().max(self.cfg.fallback_delta_m);
-        let bound = (DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m)).min(cap);
-        let Workspace {
-            states,
+        let Gap { eu, dt, max_sp } = gap;
+        let bound = self.cost_bound(eu);
+        let StepScratch {
             best,
             cost_dijkstra,
             cost_rows,
             ..
-        } = ws;
+        } = sc;
         best.clear();
-        best.resize(b1 - b0, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         let mut reachable = false;
-        for a in a0..a1 {
-            let sa = states[a];
+        for (a, sa) in a_states.iter().enumerate() {
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
@@ -486,9 +527,8 @@ impl<'a> Matcher<'a> {
             let src = vs[ea];
             let rest = lengths[ea] - sa.c.offset;
             let row = self.cost_row(src, bound, cost_per_m, cost_dijkstra, cost_rows);
-            for b in b0..b1 {
-                let sb = states[b];
-                if sa.score + sb.log_ep + sb.prior < best[b - b0].0 {
+            for (b, sb) in b_states.iter().enumerate() {
+                if sa.score + sb.log_ep + sb.prior < best[b].0 {
                     continue; // tp <= 1: `a` cannot win for `b`
                 }
                 let cb = sb.c;
@@ -518,23 +558,15 @@ impl<'a> Matcher<'a> {
                 }
                 let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
                 let score = sa.score + l + sb.log_ep + sb.prior;
-                let bb = &mut best[b - b0];
+                let bb = &mut best[b];
                 if score >= bb.0 && score > f64::NEG_INFINITY {
-                    *bb = (score, a as u32, l.exp());
+                    *bb = (score, a_base + a as u32, l.exp());
                 }
             }
         }
-        let mut connected = false;
-        for b in b0..b1 {
-            let bb = best[b - b0];
-            if bb.1 != NO_PREV {
-                connected = true;
-            }
-        }
+        let connected = best.iter().any(|bb| bb.1 != NO_PREV);
         if connected {
-            for b in b0..b1 {
-                let bb = best[b - b0];
-                let st = &mut states[b];
+            for (st, bb) in b_states.iter_mut().zip(best.iter()) {
                 st.score = bb.0;
                 st.prev = bb.1;
                 st.tp = bb.2;
@@ -542,6 +574,18 @@ impl<'a> Matcher<'a> {
             }
         }
         (connected, reachable)
+    }
+
+    /// The bound of the min-cost search between fixes `eu` apart: a true route between two
+    /// fixes is rarely longer than a few straight lines between them (plus the GPS error at
+    /// both ends); bounding the search there keeps it local.
+    fn cost_bound(&self, eu: f64) -> f64 {
+        (DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m)).min(self.cost_cap())
+    }
+
+    /// The largest bound of a min-cost search (a row run with it serves any gap).
+    fn cost_cap(&self) -> f64 {
+        self.routes.delta_m().max(self.cfg.fallback_delta_m)
     }
 
     fn is_reverse(&self, a: u32, b: u32) -> bool {
@@ -589,16 +633,50 @@ impl<'a> Matcher<'a> {
                 (ws.kept[j - 1] as usize, ws.kept[j] as usize)
             };
             let d = [traj.x[ib] - traj.x[ia], traj.y[ib] - traj.y[ia]];
-            let l = d[0].hypot(d[1]);
-            if l <= self.cfg.gps_error_m {
-                continue;
-            }
             for s in ws.layer_off[j]..ws.layer_off[j + 1] {
-                let c = ws.states[s].c;
-                let dir = self.direction_at(c.edge, c.offset);
-                let cos = (d[0] * dir[0] + d[1] * dir[1]) / l;
-                ws.states[s].prior = w * (cos - 1.0);
+                ws.states[s].prior = self.heading_prior(&ws.states[s].c, d);
             }
+        }
+    }
+
+    /// The heading term of candidate `c` for the displacement `d` between two consecutive
+    /// kept fixes (0 when the term is off or the displacement within the GPS error).
+    pub(crate) fn heading_prior(&self, c: &Candidate, d: [f64; 2]) -> f64 {
+        let w = self.cfg.scoring.heading_weight;
+        let l = d[0].hypot(d[1]);
+        if w <= 0.0 || l <= self.cfg.gps_error_m {
+            return 0.0;
+        }
+        let dir = self.direction_at(c.edge, c.offset);
+        let cos = (d[0] * dir[0] + d[1] * dir[1]) / l;
+        w * (cos - 1.0)
+    }
+
+    /// The lattice state of candidate `c` before any transition (emission only).
+    pub(crate) fn state(&self, c: Candidate) -> State {
+        let ln_norm = -0.5 / (self.cfg.gps_error_m * self.cfg.gps_error_m);
+        State {
+            c,
+            log_ep: ln_norm * c.dist * c.dist,
+            prior: 0.0,
+            via_cost: false,
+            score: f64::NEG_INFINITY,
+            prev: NO_PREV,
+            tp: f64::NAN,
+        }
+    }
+
+    /// The [`Gap`] between kept fixes at `pa` and `pb` (times `ta`, `tb` when timed).
+    pub(crate) fn gap(&self, pa: [f64; 2], pb: [f64; 2], t: Option<(f64, f64)>) -> Gap {
+        let eu = ((pb[0] - pa[0]).powi(2) + (pb[1] - pa[1]).powi(2)).sqrt();
+        let max_sp = match t {
+            Some((ta, tb)) if self.cfg.max_speed_mps > 0.0 => self.cfg.max_speed_mps * (tb - ta),
+            _ => f64::INFINITY,
+        };
+        Gap {
+            eu,
+            dt: t.map_or(0.0, |(ta, tb)| tb - ta),
+            max_sp,
         }
     }
 
@@ -657,7 +735,7 @@ impl<'a> Matcher<'a> {
 
     /// Network distance from node `s` to node `t` through the UBODT, or (when `fallback`) an
     /// on-the-fly bounded Dijkstra cached per source in `ws`.
-    fn node_dist(&self, s: u32, t: u32, fallback: bool, ws: &mut Workspace) -> Option<f64> {
+    fn node_dist(&self, s: u32, t: u32, fallback: bool, ws: &mut StepScratch) -> Option<f64> {
         if s == t {
             return Some(0.0);
         }
@@ -674,10 +752,10 @@ impl<'a> Matcher<'a> {
             .map(|i| settled[i].1)
     }
 
-    fn fallback_row<'w>(&self, s: u32, ws: &'w mut Workspace) -> &'w Settled {
+    fn fallback_row<'w>(&self, s: u32, ws: &'w mut StepScratch) -> &'w Settled {
         let g = self.g;
         let bound = self.cfg.fallback_delta_m;
-        let Workspace {
+        let StepScratch {
             dijkstra, fallback, ..
         } = ws;
         fallback.entry(s).or_insert_with(|| {
@@ -695,7 +773,7 @@ impl<'a> Matcher<'a> {
         a: &Candidate,
         b: &Candidate,
         fallback: bool,
-        ws: &mut Workspace,
+        ws: &mut StepScratch,
     ) -> f64 {
         let g = self.g;
         if a.edge == b.edge {
@@ -719,12 +797,12 @@ impl<'a> Matcher<'a> {
     }
 
     /// [`Self::connect`], or along the min-cost route when the transition was scored on one.
-    fn connect_via(
+    pub(crate) fn connect_via(
         &self,
         a: &Candidate,
         b: &Candidate,
         via_cost: bool,
-        ws: &mut Workspace,
+        ws: &mut StepScratch,
         out: &mut Vec<u32>,
     ) -> bool {
         if via_cost {
@@ -741,7 +819,7 @@ impl<'a> Matcher<'a> {
         &self,
         a: &Candidate,
         b: &Candidate,
-        ws: &mut Workspace,
+        ws: &mut StepScratch,
         out: &mut Vec<u32>,
     ) -> bool {
         let g = self.g;
@@ -775,18 +853,25 @@ impl<'a> Matcher<'a> {
         false
     }
 
-    /// Append the min-cost route from node `s` to node `t` (cached row of `s`), then `last`.
+    /// Append the min-cost route from node `s` to node `t` (the row of `s`, cached or searched
+    /// again with the largest bound: the same route), then `last`.
     fn connect_min_cost(
         &self,
         s: u32,
         t: u32,
         last: u32,
-        ws: &Workspace,
+        ws: &mut StepScratch,
         out: &mut Vec<u32>,
     ) -> bool {
         let start = out.len();
-        let Some((_, row)) = ws.cost_rows.get(&s) else {
+        let Some(w) = self.cost_per_m.as_deref() else {
             return false;
+        };
+        let row = if ws.cost_rows.contains_key(&s) {
+            &ws.cost_rows[&s].1
+        } else {
+            let cap = self.cost_cap();
+            self.cost_row(s, cap, w, &mut ws.cost_dijkstra, &mut ws.cost_rows)
         };
         let us = self.g.u();
         let mut cur = t;
@@ -816,10 +901,9 @@ impl<'a> Matcher<'a> {
         ws.states.clear();
         ws.layer_off.clear();
         ws.kept.clear();
-        ws.fallback.clear();
-        ws.cost_rows.clear();
+        ws.step.fallback.clear();
+        ws.step.cost_rows.clear();
         ws.layer_off.push(0);
-        let ln_norm = -0.5 / (self.cfg.gps_error_m * self.cfg.gps_error_m);
         let mut last_t = f64::NEG_INFINITY;
         for i in 0..n {
             let p = [traj.x[i], traj.y[i]];
@@ -844,18 +928,7 @@ impl<'a> Matcher<'a> {
                 status[i] = PointStatus::NoCandidate;
                 continue;
             }
-            for c in cands {
-                let log_ep = ln_norm * c.dist * c.dist;
-                ws.states.push(State {
-                    c,
-                    log_ep,
-                    prior: 0.0,
-                    via_cost: false,
-                    score: f64::NEG_INFINITY,
-                    prev: NO_PREV,
-                    tp: f64::NAN,
-                });
-            }
+            ws.states.extend(cands.into_iter().map(|c| self.state(c)));
             ws.layer_off.push(ws.states.len());
             ws.kept.push(i as u32);
         }
@@ -890,12 +963,36 @@ impl<'a> Matcher<'a> {
     /// Viterbi step into layer `j`. Returns why the piece must end before `j`, if it must.
     fn update_layer(&self, traj: Trajectory<'_>, j: usize, ws: &mut Workspace) -> Option<PieceEnd> {
         let (ia, ib) = (ws.kept[j - 1] as usize, ws.kept[j] as usize);
-        let eu = ((traj.x[ib] - traj.x[ia]).powi(2) + (traj.y[ib] - traj.y[ia]).powi(2)).sqrt();
-        let max_sp = match traj.t {
-            Some(t) if self.cfg.max_speed_mps > 0.0 => self.cfg.max_speed_mps * (t[ib] - t[ia]),
-            _ => f64::INFINITY,
-        };
-        let dt = traj.t.map_or(0.0, |t| t[ib] - t[ia]);
+        let gap = self.gap(
+            [traj.x[ia], traj.y[ia]],
+            [traj.x[ib], traj.y[ib]],
+            traj.t.map(|t| (t[ia], t[ib])),
+        );
+        let (a0, b0, b1) = (ws.layer_off[j - 1], ws.layer_off[j], ws.layer_off[j + 1]);
+        let (head, tail) = ws.states.split_at_mut(b0);
+        self.step(
+            &head[a0..],
+            a0 as u32,
+            &mut tail[..b1 - b0],
+            gap,
+            &mut ws.step,
+        )
+    }
+
+    /// One Viterbi step from the states of one kept fix into those of the next (`b`), for the
+    /// batch matcher and [`crate::online`] alike: the min-cost pass when route costs are on and
+    /// the fixes far enough apart, the table pass, and the fallback search only when the table
+    /// leaves `b` unreachable. A predecessor is recorded as `a_base` + its index in `a`.
+    /// Returns why the piece must end before `b`, if it must.
+    pub(crate) fn step(
+        &self,
+        a_states: &[State],
+        a_base: u32,
+        b_states: &mut [State],
+        gap: Gap,
+        sc: &mut StepScratch,
+    ) -> Option<PieceEnd> {
+        let Gap { eu, dt, max_sp } = gap;
         let fmm = self.cfg.scoring.is_fmm();
         // The route's last segment is only needed for the U-turn penalty.
         let want_last = self.cfg.scoring.uturn_penalty > 0.0;
@@ -905,29 +1002,29 @@ impl<'a> Matcher<'a> {
             .as_deref()
             .filter(|_| eu >= self.cfg.scoring.route_time_min_gap_m)
         {
-            let (connected, reachable) = self.cost_pass(w, j, eu, dt, max_sp, ws);
+            let (connected, reachable) = self.cost_pass(w, a_states, a_base, b_states, gap, sc);
             if connected {
                 return None;
             }
             // Nothing within the search bound: the distance table (and fallback) decide.
             cost_reachable = reachable;
         }
-        let (a0, a1) = (ws.layer_off[j - 1], ws.layer_off[j]);
-        let (b0, b1) = (ws.layer_off[j], ws.layer_off[j + 1]);
         let mut reachable = false;
         let mut connected = false;
         // Table pass, source row outermost: the targets `u(b)` of all candidates of the layer
         // are looked up in the row of `v(a)` together, one binary-search step for every lane at
         // a time, so that their cache misses overlap instead of queueing.
         let (lengths, us, vs) = (self.g.length_m(), self.g.u(), self.g.v());
-        let nb = b1 - b0;
-        ws.best.clear();
-        ws.best.resize(nb, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
-        ws.lane_t.clear();
-        ws.lane_t
-            .extend((b0..b1).map(|b| self.routes.key_of(us[ws.states[b].c.edge as usize])));
-        for a in a0..a1 {
-            let sa = ws.states[a];
+        let nb = b_states.len();
+        sc.best.clear();
+        sc.best.resize(nb, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        sc.lane_t.clear();
+        sc.lane_t.extend(
+            b_states
+                .iter()
+                .map(|b| self.routes.key_of(us[b.c.edge as usize])),
+        );
+        for (a, sa) in a_states.iter().enumerate() {
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
@@ -939,19 +1036,18 @@ impl<'a> Matcher<'a> {
             let (row_t, row_d) = (row.key, row.dist);
             // Prune: tp <= 1, so `b` cannot reach (or tie) its best score through `a` when even
             // tp = 1 falls short; those lookups are skipped (the result is unchanged).
-            ws.lane_sel.clear();
-            ws.lane_q.clear();
-            for l in 0..nb {
-                let sb = &ws.states[b0 + l];
-                if sa.score + sb.log_ep + sb.prior >= ws.best[l].0 {
-                    ws.lane_sel.push(l as u32);
-                    ws.lane_q.push(ws.lane_t[l]);
+            sc.lane_sel.clear();
+            sc.lane_q.clear();
+            for (l, sb) in b_states.iter().enumerate() {
+                if sa.score + sb.log_ep + sb.prior >= sc.best[l].0 {
+                    sc.lane_sel.push(l as u32);
+                    sc.lane_q.push(sc.lane_t[l]);
                 }
             }
-            batch_search(row_t, &ws.lane_q, &mut ws.lane_i);
-            for j in 0..ws.lane_sel.len() {
-                let b = b0 + ws.lane_sel[j] as usize;
-                let cb = ws.states[b].c;
+            batch_search(row_t, &sc.lane_q, &mut sc.lane_i);
+            for j in 0..sc.lane_sel.len() {
+                let b = sc.lane_sel[j] as usize;
+                let cb = b_states[b].c;
                 let stays = sa.c.edge == cb.edge
                     && (sa.c.offset <= cb.offset
                         || sa.c.offset - cb.offset <= self.cfg.reverse_tolerance_m);
@@ -959,10 +1055,10 @@ impl<'a> Matcher<'a> {
                 let sp = if stays {
                     (cb.offset - sa.c.offset).max(0.0)
                 } else {
-                    let d = if ws.lane_q[j] == src_key {
+                    let d = if sc.lane_q[j] == src_key {
                         0.0
                     } else {
-                        match ws.lane_i[j] {
+                        match sc.lane_i[j] {
                             NO_ROW => continue,
                             i => {
                                 if want_last {
@@ -989,18 +1085,16 @@ impl<'a> Matcher<'a> {
                 } else {
                     (eu / sp, (eu / sp).ln())
                 };
-                let sb = &ws.states[b];
+                let sb = &b_states[b];
                 let score = sa.score + log_tp + sb.log_ep + sb.prior;
-                let best = &mut ws.best[b - b0];
+                let best = &mut sc.best[b];
                 // `>=` as FMM: among equal scores the later predecessor wins.
                 if score >= best.0 && score > f64::NEG_INFINITY {
-                    *best = (score, a as u32, tp);
+                    *best = (score, a_base + a as u32, tp);
                 }
             }
         }
-        for b in b0..b1 {
-            let best = ws.best[b - b0];
-            let st = &mut ws.states[b];
+        for (st, &best) in b_states.iter_mut().zip(sc.best.iter()) {
             st.score = best.0;
             st.prev = best.1;
             st.tp = best.2;
@@ -1011,16 +1105,15 @@ impl<'a> Matcher<'a> {
         // Fallback pass: only when the table left the layer unreachable.
         if !connected && self.cfg.fallback_delta_m > self.routes.delta_m() {
             let detour_bound = DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m);
-            for b in b0..b1 {
-                let cb = ws.states[b].c;
-                let log_ep = ws.states[b].log_ep + ws.states[b].prior;
+            for st in b_states.iter_mut() {
+                let cb = st.c;
+                let log_ep = st.log_ep + st.prior;
                 let mut best = (f64::NEG_INFINITY, NO_PREV, f64::NAN);
-                for a in a0..a1 {
-                    let sa = ws.states[a];
+                for (a, sa) in a_states.iter().enumerate() {
                     if sa.score == f64::NEG_INFINITY {
                         continue;
                     }
-                    let sp = self.sp_dist(&sa.c, &cb, true, ws);
+                    let sp = self.sp_dist(&sa.c, &cb, true, sc);
                     // Beyond FMM the fallback has a cost bound relative to the gap, as the
                     // min-cost search: a 1 km route between fixes 30 m apart is a GPS jump,
                     // better split than joined by a detour.
@@ -1041,10 +1134,9 @@ impl<'a> Matcher<'a> {
                     };
                     let score = sa.score + log_tp + log_ep;
                     if score >= best.0 && score > f64::NEG_INFINITY {
-                        best = (score, a as u32, tp);
+                        best = (score, a_base + a as u32, tp);
                     }
                 }
-                let st = &mut ws.states[b];
                 st.score = best.0;
                 st.prev = best.1;
                 st.tp = best.2;
@@ -1110,7 +1202,7 @@ impl<'a> Matcher<'a> {
                 Some(a) if self.stays(&a, &st.c) => {}
                 Some(a) => {
                     let mut seg = std::mem::take(&mut piece.cpath);
-                    let ok = self.connect_via(&a, &st.c, st.via_cost, ws, &mut seg);
+                    let ok = self.connect_via(&a, &st.c, st.via_cost, &mut ws.step, &mut seg);
                     piece.cpath = seg;
                     if !ok {
                         // Only a table inconsistent with its own distances gets here; a wrong

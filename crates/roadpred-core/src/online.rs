@@ -1,9 +1,11 @@
 //! Online map matching: an incremental Viterbi that takes one GPS fix at a time.
 //!
-//! The HMM is the one of [`crate::fmm`] (same candidates, emission and transition, same tie
-//! rules), but the lattice is kept only for a bounded window of recent fixes, as online
-//! matchers in the Barefoot style do. Each [`OnlineMatch::push`] costs one Viterbi step (the
-//! transitions from the previous fix's candidates into the new fix's), not a re-match.
+//! The HMM is the one of [`crate::fmm`] under the same [`MatchConfig`](crate::fmm::MatchConfig)
+//! (same candidates, emission, heading term, transition terms and tie rules: the Viterbi step
+//! is the batch matcher's own [`Matcher::step`]), but the lattice is kept only for a bounded
+//! window of recent fixes, as online matchers in the Barefoot style do. Each
+//! [`OnlineMatch::push`] costs one Viterbi step (the transitions from the previous fix's
+//! candidates into the new fix's), not a re-match.
 //!
 //! A fix is *decided* (its segment and the `cpath` up to it are final) in one of two ways:
 //!
@@ -59,7 +61,7 @@
 use std::collections::VecDeque;
 
 use crate::error::{Error, ErrorKind, Result};
-use crate::fmm::{Matcher, Piece, PieceEnd, PointStatus, Workspace};
+use crate::fmm::{Matcher, Piece, PieceEnd, PointStatus, State, StepScratch, NO_PREV};
 use crate::spatial::Candidate;
 
 /// Options of an online session.
@@ -86,18 +88,8 @@ impl OnlineConfig {
     }
 }
 
-const NO_PREV: u32 = u32::MAX;
-/// Fallback searches cached per session before the cache is dropped.
-const MAX_FALLBACK_ROWS: usize = 64;
-
-#[derive(Clone, Copy)]
-struct State {
-    c: Candidate,
-    log_ep: f64,
-    score: f64,
-    prev: u32,
-    tp: f64,
-}
+/// Fallback and min-cost searches cached per session before the cache is dropped.
+const MAX_CACHED_ROWS: usize = 64;
 
 struct Layer {
     point: u32,
@@ -122,7 +114,10 @@ pub struct OnlineMatch {
     last_t: f64,
     timed: Option<bool>,
     forced: u64,
-    ws: Workspace,
+    /// Position of the last fix that had candidates (the heading term's displacement), and
+    /// whether it was the first such fix (its heading term waits for the next one).
+    prev_kept: Option<([f64; 2], bool)>,
+    ws: StepScratch,
 }
 
 impl OnlineMatch {
@@ -139,7 +134,8 @@ impl OnlineMatch {
             last_t: f64::NEG_INFINITY,
             timed: None,
             forced: 0,
-            ws: Workspace::default(),
+            prev_kept: None,
+            ws: StepScratch::default(),
         })
     }
 
@@ -200,31 +196,38 @@ impl OnlineMatch {
         if cands.is_empty() {
             return PointStatus::NoCandidate;
         }
-        let ln_norm = -0.5 / (cfg.gps_error_m * cfg.gps_error_m);
-        let states = cands
-            .into_iter()
-            .map(|c| {
-                let log_ep = ln_norm * c.dist * c.dist;
-                State {
-                    c,
-                    log_ep,
-                    score: log_ep,
-                    prev: NO_PREV,
-                    tp: f64::NAN,
-                }
-            })
-            .collect();
         let mut layer = Layer {
             point,
             p: [x, y],
             t,
-            states,
+            states: cands.into_iter().map(|c| m.state(c)).collect(),
         };
+        // The heading term, as the batch matcher: the displacement from the previous kept fix
+        // (for the very first kept fix: to the next one, so its term is set now).
+        if let Some((q, first)) = self.prev_kept {
+            let d = [x - q[0], y - q[1]];
+            for st in &mut layer.states {
+                st.prior = m.heading_prior(&st.c, d);
+            }
+            if first {
+                if let Some(l0) = self.window.front_mut().filter(|l| l.p == q) {
+                    for st in &mut l0.states {
+                        st.prior = m.heading_prior(&st.c, d);
+                        st.score = st.log_ep + st.prior;
+                    }
+                }
+            }
+        }
+        self.prev_kept = Some(([x, y], self.prev_kept.is_none()));
+        for st in &mut layer.states {
+            st.score = st.log_ep + st.prior;
+        }
         if let Some(prev) = self.window.back() {
-            if let Some(end) = step(m, &mut self.ws, prev, &mut layer) {
+            let gap = m.gap(prev.p, layer.p, prev.t.zip(layer.t));
+            if let Some(end) = m.step(&prev.states, 0, &mut layer.states, gap, &mut self.ws) {
                 self.decide_all(m, end);
                 for st in &mut layer.states {
-                    st.score = st.log_ep;
+                    st.score = st.log_ep + st.prior;
                     st.prev = NO_PREV;
                     st.tp = f64::NAN;
                 }
@@ -239,7 +242,7 @@ impl OnlineMatch {
             let best = self.best_newest();
             self.decide_upto(m, upto, best);
         }
-        self.ws.trim_fallback(MAX_FALLBACK_ROWS);
+        self.ws.trim(MAX_CACHED_ROWS);
         self.trim();
         PointStatus::Matched
     }
@@ -357,7 +360,7 @@ impl OnlineMatch {
             (true, Some(a)) => {
                 let piece = self.pieces.last_mut().expect("open piece");
                 let mut seg = std::mem::take(&mut piece.cpath);
-                let ok = m.connect(&a, &st.c, &mut self.ws, &mut seg);
+                let ok = m.connect_via(&a, &st.c, st.via_cost, &mut self.ws, &mut seg);
                 piece.cpath = seg;
                 if !ok {
                     piece.end = PieceEnd::Unreachable;
@@ -463,11 +466,15 @@ impl OnlineMatch {
         }
         let mut last = if self.anchored { self.last } else { None };
         for (j, &s) in chain.iter().enumerate().skip(usize::from(self.anchored)) {
-            let c = self.window[j].states[s as usize].c;
+            let st = self.window[j].states[s as usize];
+            let c = st.c;
             match last {
                 None => out.push(c.edge),
                 // Only an inconsistent table fails to connect: the tail then starts afresh.
-                Some(a) if !m.stays(&a, &c) && !m.connect(&a, &c, &mut self.ws, &mut out) => {
+                Some(a)
+                    if !m.stays(&a, &c)
+                        && !m.connect_via(&a, &c, st.via_cost, &mut self.ws, &mut out) =>
+                {
                     out.push(c.edge)
                 }
                 _ => {}
@@ -484,103 +491,10 @@ impl OnlineMatch {
     }
 }
 
-/// One Viterbi step from `a` into `b`, with the rules of the batch matcher (the table pass
-/// first, the fallback search only when the table leaves `b` unreachable). Returns why the
-/// piece must end before `b`, if it must.
-fn step(m: &Matcher<'_>, ws: &mut Workspace, a: &Layer, b: &mut Layer) -> Option<PieceEnd> {
-    let cfg = m.config();
-    let (g, _, ub) = m.parts();
-    let (lengths, us, vs) = (g.length_m(), g.u(), g.v());
-    let eu = ((b.p[0] - a.p[0]).powi(2) + (b.p[1] - a.p[1]).powi(2)).sqrt();
-    let max_sp = match (a.t, b.t) {
-        (Some(ta), Some(tb)) if cfg.max_speed_mps > 0.0 => cfg.max_speed_mps * (tb - ta),
-        _ => f64::INFINITY,
-    };
-    let mut reachable = false;
-    let mut best = vec![(f64::NEG_INFINITY, NO_PREV, f64::NAN); b.states.len()];
-    for (ai, sa) in a.states.iter().enumerate() {
-        if sa.score == f64::NEG_INFINITY {
-            continue;
-        }
-        let src = vs[sa.c.edge as usize];
-        let rest_a = lengths[sa.c.edge as usize] - sa.c.offset;
-        for (bi, sb) in b.states.iter().enumerate() {
-            let cb = sb.c;
-            let sp = if m.stays(&sa.c, &cb) {
-                (cb.offset - sa.c.offset).max(0.0)
-            } else {
-                let dst = us[cb.edge as usize];
-                let d = if src == dst {
-                    0.0
-                } else {
-                    match ub.get(g, src, dst) {
-                        Some(r) => r.dist,
-                        None => continue,
-                    }
-                };
-                d + rest_a + cb.offset
-            };
-            reachable = true;
-            if sp > max_sp {
-                continue;
-            }
-            let (tp, log_tp) = if eu >= sp {
-                (1.0, 0.0)
-            } else {
-                (eu / sp, (eu / sp).ln())
-            };
-            let score = sa.score + log_tp + sb.log_ep;
-            let bb = &mut best[bi];
-            if score >= bb.0 && score > f64::NEG_INFINITY {
-                *bb = (score, ai as u32, tp);
-            }
-        }
-    }
-    let mut connected = best.iter().any(|bb| bb.1 != NO_PREV);
-    if !connected && cfg.fallback_delta_m > ub.delta_m() {
-        for bb in best.iter_mut() {
-            *bb = (f64::NEG_INFINITY, NO_PREV, f64::NAN);
-        }
-        for (bi, sb) in b.states.iter().enumerate() {
-            for (ai, sa) in a.states.iter().enumerate() {
-                if sa.score == f64::NEG_INFINITY {
-                    continue;
-                }
-                let sp = m.sp_dist(&sa.c, &sb.c, true, ws);
-                if !sp.is_finite() {
-                    continue;
-                }
-                reachable = true;
-                if sp > max_sp {
-                    continue;
-                }
-                let tp = if eu >= sp { 1.0 } else { eu / sp };
-                let score = sa.score + tp.ln() + sb.log_ep;
-                if score >= best[bi].0 && score > f64::NEG_INFINITY {
-                    best[bi] = (score, ai as u32, tp);
-                }
-            }
-        }
-        connected = best.iter().any(|bb| bb.1 != NO_PREV);
-    }
-    for (st, bb) in b.states.iter_mut().zip(best) {
-        st.score = bb.0;
-        st.prev = bb.1;
-        st.tp = bb.2;
-    }
-    if connected {
-        None
-    } else if reachable {
-        Some(PieceEnd::TooFast)
-    } else {
-        Some(PieceEnd::Unreachable)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fmm::{MatchConfig, Trajectory};
+    use crate::fmm::{MatchConfig, Scoring, Trajectory, Workspace};
     use crate::graph::Graph;
     use crate::spatial::SegmentIndex;
     use crate::testutil::lattice;
@@ -654,9 +568,19 @@ mod tests {
     }
 
     fn online_pieces(m: &Matcher<'_>, c: OnlineConfig, x: &[f64], y: &[f64]) -> (Vec<Piece>, u64) {
+        online_timed(m, c, x, y, None)
+    }
+
+    fn online_timed(
+        m: &Matcher<'_>,
+        c: OnlineConfig,
+        x: &[f64],
+        y: &[f64],
+        t: Option<&[f64]>,
+    ) -> (Vec<Piece>, u64) {
         let mut o = OnlineMatch::new(c).unwrap();
-        for (&a, &b) in x.iter().zip(y) {
-            o.push(m, a, b, None);
+        for i in 0..x.len() {
+            o.push(m, x[i], y[i], t.map(|t| t[i]));
             assert!(o.window_len() <= o.config().lag + 1);
         }
         let forced = o.forced();
@@ -700,6 +624,143 @@ mod tests {
             breaks > 10,
             "the traces should break now and then ({breaks})"
         );
+    }
+
+    /// Road speeds of the lattice: three classes, so that min-cost routes differ from the
+    /// shortest ones.
+    fn speeds(g: &Graph) -> Vec<f64> {
+        (0..g.n_segments())
+            .map(|e| [8.0, 14.0, 25.0][e % 3])
+            .collect()
+    }
+
+    #[test]
+    fn online_equals_batch_under_every_transition_term() {
+        // Each term of issue 14 alone, then all together as the defaults of
+        // `roadpred.matching.MatchConfig` are (U-turn penalty, route time with a minimum gap,
+        // fallback), the heading and speed terms on top; timed traces for the speed terms.
+        let base = MatchConfig {
+            fallback_delta_m: 2000.0,
+            max_speed_mps: 40.0,
+            ..cfg()
+        };
+        let terms = [
+            Scoring {
+                transition_beta_m: 40.0,
+                ..Default::default()
+            },
+            Scoring {
+                heading_weight: 1.5,
+                ..Default::default()
+            },
+            Scoring {
+                uturn_penalty: 3.0,
+                ..Default::default()
+            },
+            Scoring {
+                speed_weight: 2.0,
+                ..Default::default()
+            },
+            Scoring {
+                route_time_weight: 0.5,
+                route_time_min_gap_m: 30.0,
+                ..Default::default()
+            },
+            Scoring {
+                transition_beta_m: 0.0,
+                heading_weight: 1.0,
+                uturn_penalty: 3.0,
+                speed_weight: 1.0,
+                route_time_weight: 0.5,
+                route_time_min_gap_m: 40.0,
+            },
+        ];
+        let (mut via_cost, mut breaks, mut differ_from_fmm) = (0, 0, 0);
+        for (n_case, scoring) in terms.into_iter().enumerate() {
+            let f = fix(250.0);
+            let v = speeds(&f.g);
+            let c = MatchConfig {
+                scoring,
+                ..base.clone()
+            };
+            let fmm = Matcher::new(&f.g, &f.idx, &f.ub, base.clone()).unwrap();
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
+                .unwrap()
+                .with_road_speeds(&v)
+                .unwrap();
+            let mut rng = Rng(100 + n_case as u64);
+            let mut ws = Workspace::default();
+            for _ in 0..60 {
+                let n = 1 + (rng.next() * 60.0) as usize;
+                let (x, y, t) = drive(&mut rng, n, 30.0);
+                let traj = Trajectory {
+                    x: &x,
+                    y: &y,
+                    t: Some(&t),
+                };
+                let batch = m.match_one(traj, &mut ws);
+                via_cost += ws.states.iter().filter(|s| s.via_cost).count();
+                breaks += batch.pieces.len() - 1;
+                let plain = fmm.match_one(traj, &mut ws);
+                differ_from_fmm += usize::from(plain.pieces != batch.pieces);
+                let lag = OnlineConfig {
+                    lag: 100,
+                    keep_segments: 0,
+                };
+                let (online, forced) = online_timed(&m, lag, &x, &y, Some(&t));
+                assert_eq!(forced, 0);
+                assert_eq!(
+                    format!("{online:?}"),
+                    format!("{:?}", batch.pieces),
+                    "case {n_case}: {scoring:?}"
+                );
+            }
+        }
+        // The cases must exercise what they claim: min-cost routes, breaks, a different path.
+        assert!(via_cost > 20, "via_cost {via_cost}");
+        assert!(breaks > 10, "breaks {breaks}");
+        assert!(differ_from_fmm > 20, "differ_from_fmm {differ_from_fmm}");
+    }
+
+    #[test]
+    fn a_dropped_min_cost_row_is_searched_again_with_the_same_route() {
+        // A session's row caches are trimmed; the route of a decided transition must not
+        // depend on whether its row survived.
+        let f = fix(250.0);
+        let v = speeds(&f.g);
+        let c = MatchConfig {
+            scoring: Scoring {
+                route_time_weight: 0.8,
+                route_time_min_gap_m: 0.0,
+                ..Default::default()
+            },
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
+            .unwrap()
+            .with_road_speeds(&v)
+            .unwrap();
+        let mut rng = Rng(9);
+        let (x, y, _) = drive(&mut rng, 200, 10.0);
+        let mut ws = Workspace::default();
+        let batch = m.match_one(
+            Trajectory {
+                x: &x,
+                y: &y,
+                t: None,
+            },
+            &mut ws,
+        );
+        let mut o = OnlineMatch::new(OnlineConfig {
+            lag: 300,
+            keep_segments: 0,
+        })
+        .unwrap();
+        for i in 0..x.len() {
+            o.push(&m, x[i], y[i], None);
+            o.ws.cost_rows_mut().clear(); // as if every row had been trimmed
+        }
+        assert_eq!(format!("{:?}", o.finish(&m)), format!("{:?}", batch.pieces));
     }
 
     #[test]

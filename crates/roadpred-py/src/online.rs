@@ -21,17 +21,24 @@ struct Inner {
     ubodt: Rows,
     cfg: MatchConfig,
     online: OnlineConfig,
+    /// Road speeds (checked) and the route costs derived from them, when given.
+    speeds: Option<(Vec<f64>, Option<Vec<f64>>)>,
 }
 
 impl Inner {
+    /// The matcher of one call (cheap: the speeds were checked and the costs derived once).
     fn matcher(&self) -> Matcher<'_> {
-        Matcher::new(
+        let m = Matcher::new(
             &self.graph,
             &self.index,
             self.ubodt.routes(),
             self.cfg.clone(),
         )
-        .expect("validated when the OnlineMatcher was made")
+        .expect("validated when the OnlineMatcher was made");
+        match &self.speeds {
+            Some((v, costs)) => m.with_checked_speeds(v, costs.as_deref()),
+            None => m,
+        }
     }
 }
 
@@ -46,7 +53,8 @@ impl OnlineMatcher {
     #[new]
     #[pyo3(signature = (
         network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
-        fallback_delta_m, lag, keep_segments
+        fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty, speed_weight,
+        route_time_weight, route_time_min_gap_m, road_speed_mps, lag, keep_segments
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -58,10 +66,17 @@ impl OnlineMatcher {
         reverse_tolerance_m: f64,
         max_speed_mps: f64,
         fallback_delta_m: f64,
+        transition_beta_m: f64,
+        heading_weight: f64,
+        uturn_penalty: f64,
+        speed_weight: f64,
+        route_time_weight: f64,
+        route_time_min_gap_m: f64,
+        road_speed_mps: Option<PyReadonlyArray1<'_, f64>>,
         lag: usize,
         keep_segments: usize,
     ) -> PyResult<Self> {
-        let inner = Inner {
+        let mut inner = Inner {
             graph: network.graph().clone(),
             index: network.index().clone(),
             ubodt: ubodt.inner().clone(),
@@ -72,18 +87,32 @@ impl OnlineMatcher {
                 reverse_tolerance_m,
                 max_speed_mps,
                 fallback_delta_m,
-                // The online matcher scores as FMM: the terms of issue 14 are not wired in.
-                scoring: Scoring::default(),
+                // The batch matcher's transition model (the same Viterbi step).
+                scoring: Scoring {
+                    transition_beta_m,
+                    heading_weight,
+                    uturn_penalty,
+                    speed_weight,
+                    route_time_weight,
+                    route_time_min_gap_m,
+                },
             },
             online: OnlineConfig { lag, keep_segments },
+            speeds: None,
         };
-        Matcher::new(
+        let m = Matcher::new(
             &inner.graph,
             &inner.index,
             inner.ubodt.routes(),
             inner.cfg.clone(),
         )
         .map_err(CoreError)?;
+        if let Some(v) = &road_speed_mps {
+            let v = v.as_slice()?;
+            let m = m.with_road_speeds(v).map_err(CoreError)?;
+            let costs = m.route_costs().map(<[f64]>::to_vec);
+            inner.speeds = Some((v.to_vec(), costs));
+        }
         inner.online.validate().map_err(CoreError)?;
         Ok(Self {
             inner: Arc::new(inner),

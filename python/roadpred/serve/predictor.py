@@ -194,17 +194,7 @@ class Predictor:
         counts = [len(np.asarray(a)) for a, _, _ in traces]
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint64)
         t = np.concatenate([np.asarray(c, np.float64) for _, _, c in traces]) if timed[0] else None
-        # The online matcher scores as FMM (issue 14's terms are not wired into it), so the
-        # batch path of the service does too.
-        kw = _match_kwargs(self.match_config) | {
-            "transition_beta_m": 0.0,
-            "heading_weight": 0.0,
-            "uturn_penalty": 0.0,
-            "speed_weight": 0.0,
-            "route_time_weight": 0.0,
-            "route_time_min_gap_m": 0.0,
-            "road_speed_mps": None,
-        }
+        kw = _match_kwargs(self.match_config, self.net)
         raw = _core.match_batch(
             self.net.core,
             self.ubodt,
