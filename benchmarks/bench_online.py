@@ -34,7 +34,7 @@ def main() -> None:
     sim = simulate_fleet(net, SimConfig(vehicles=args.vehicles, hours=0.5, interval_s=10.0, seed=1))
     trips = sim.trips.dropna(subset=["lon", "lat"])
     groups = [g for _, g in trips.groupby("trip_id", sort=True)]
-    out: dict[str, object] = {"loadavg_1m": os.getloadavg()[0], "fixes": int(len(trips))}
+    out: dict[str, object] = {"loadavg_1m": os.getloadavg()[0], "fixes": len(trips)}
     for name, cfg in (("defaults", MatchConfig()), ("fmm_exact", MatchConfig(fmm_exact=True))):
         ub = ubodt_cached(net, delta_m=cfg.delta_m, cache_dir=None)
         om = OnlineMatcher(net, ub, config=cfg, online=OnlineConfig())

@@ -53,7 +53,8 @@ def test_predict_matches_and_forecasts(url: str, trip: pd.DataFrame, predictor: 
     conts = out["continuations"]
     assert 1 <= len(conts) <= 3
     probs = [c["probability"] for c in conts]
-    assert probs == sorted(probs, reverse=True) and 0 < sum(probs) <= 1 + 1e-6
+    # The top-1 is the evaluate decoder's (greedy here); the others are beams, best first.
+    assert probs[1:] == sorted(probs[1:], reverse=True) and 0 < sum(probs) <= 1 + 1e-6
     for c in conts:  # every continuation is connected to the end of the history
         seq = predictor.to_dense([out["cpath"][-1], *c["segments"]])
         assert all(predictor.net.v_idx[seq[:-1]] == predictor.net.u_idx[seq[1:]])
@@ -227,3 +228,83 @@ def test_serve_command_refuses_an_open_bind_without_token(sample: SampleRun) -> 
     res = CliRunner().invoke(cli_app, ["serve", str(sample.run_dir), "--host", "0.0.0.0"])
     assert res.exit_code != 0
     assert "token" in str(res.exception) + res.output
+
+
+@pytest.mark.parametrize("beam", [1, 3])
+def test_service_top1_is_what_evaluate_predicts(
+    sample: SampleRun, predictor: Predictor, tmp_path: Path, beam: int
+) -> None:
+    """The service's (and `roadpred predict`'s) top-1 on a split's windows equals the
+    prediction `roadpred evaluate --beam B --filter on` writes for them."""
+    from roadpred.evaluate import EvalConfig, evaluate_run
+
+    out = tmp_path / "eval.parquet"
+    cfg = EvalConfig(split="test", filter="on", beam=beam, predictions=str(out))
+    evaluate_run(sample.run_dir, config=cfg)
+    ev = pd.read_parquet(out)
+    src = predictor.to_dense(np.stack(ev["input"].to_numpy()).ravel()).reshape(len(ev), -1)
+    p = Predictor(sample.run_dir, network=sample.network_dir, beam=beam)
+    got = p.forecast(src, top_k=3)
+    top1 = [predictor.edge_ids(c[0].segments) for c in got]
+    assert top1 == [list(x) for x in ev["prediction"]]
+    # The other continuations are distinct from the top-1 and no more likely than each other's
+    # predecessors; each probability is the path's probability under the decoder.
+    from roadpred.decode import path_logp
+
+    for cs, w in zip(got[:50], src[:50], strict=True):
+        segs = np.stack([c.segments for c in cs])
+        assert len({tuple(x) for x in segs.tolist()}) == len(cs)
+        lp = path_logp(p.model, np.repeat(w[None], len(cs), 0), segs, filt=p.filt)
+        assert np.allclose(np.exp(lp), [c.probability for c in cs])
+
+
+@pytest.mark.slow
+def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.DataFrame) -> None:
+    """`roadpred serve --workers 2`: both workers answer, and a vehicle fed one fix per new
+    connection (so its requests land on either worker) ends in the state a single process
+    gives, for vehicles owned by either worker."""
+    import subprocess
+    import sys
+    import time
+
+    from _serving import free_port
+    from roadpred.serve.workers import owner_of
+
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    cmd = [sys.executable, "-m", "roadpred", "serve", str(sample.run_dir), "--network"]
+    cmd += [str(sample.network_dir), "--port", str(port), "--workers", "2"]
+    proc = subprocess.Popen(cmd)
+    try:
+        deadline = time.monotonic() + 180
+        while True:
+            try:
+                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline and proc.poll() is None, "server did not start"
+            time.sleep(0.3)
+        pts = _points(trip, timed=True)
+        vids = ["car-0", "car-1", "car-4", "car-5"]
+        assert {owner_of(v, 2) for v in vids} == {0, 1}
+        seen: set[str] = set()
+        for p in pts:
+            for v in vids:
+                r = httpx.post(f"{url}/v1/vehicles/{v}/fixes", json={"fixes": [p]})
+                assert r.status_code == 200, r.text
+                seen.add(r.headers["x-roadpred-worker"])
+        assert seen == {"0", "1"}  # requests were answered by both workers
+        want = httpx.post(f"{url}/v1/predict", json={"points": pts, "top_k": 2}).json()
+        for v in vids:
+            fc = httpx.get(f"{url}/v1/vehicles/{v}/forecast", params={"top_k": 2}).json()
+            assert fc["last_fix"]["lon"] == pytest.approx(pts[-1]["lon"])
+            if fc["forced"] == 0:
+                assert fc["cpath"] == want["cpath"]
+                assert fc["continuations"] == want["continuations"]
+            assert httpx.delete(f"{url}/v1/vehicles/{v}").status_code == 204
+            assert httpx.get(f"{url}/v1/vehicles/{v}/forecast").status_code == 404
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    assert proc.returncode == 0

@@ -18,7 +18,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["StepFn", "candidate_decode"]
+__all__ = ["StepFn", "candidate_beams", "candidate_decode"]
 
 StepFn = Callable[[npt.NDArray[np.int64]], tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]
 
@@ -45,6 +45,27 @@ def candidate_decode(
     return np.concatenate(preds), np.concatenate(tops)
 
 
+def candidate_beams(
+    step: StepFn,
+    src: npt.NDArray[np.int64],
+    *,
+    l_out: int,
+    width: int,
+    batch_size: int = 8192,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """The final beams of a width-``width`` beam search, best first: ``(paths [N, width,
+    L_out], logp [N, width])``, ``-inf`` (and padding segments) where fewer paths exist. Its
+    first path is :func:`candidate_decode`'s prediction with ``mbr`` off."""
+    src = np.asarray(src, np.int64)
+    paths = np.full((len(src), width, l_out), -1, np.int64)
+    logp = np.full((len(src), width), -np.inf)
+    for i in range(0, len(src), batch_size):
+        h, sc, _ = _search(step, src[i : i + batch_size], l_out, width, 1)
+        paths[i : i + len(h), : h.shape[1]] = h
+        logp[i : i + len(h), : h.shape[1]] = sc
+    return paths, logp
+
+
 def _decode_batch(
     step: StepFn,
     src: npt.NDArray[np.int64],
@@ -53,6 +74,30 @@ def _decode_batch(
     mbr: bool,
     top_k: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    n = len(src)
+    hyps, sc, top = _search(step, src, l_out, width, top_k)
+    w_cur = hyps.shape[1]
+    if mbr and w_cur > 1:
+        fin = np.isfinite(sc)
+        post = np.exp(np.where(fin, sc, -np.inf) - sc.max(axis=1, keepdims=True))
+        post = post / post.sum(axis=1, keepdims=True)
+        agree = hyps[:, :, None, :] == hyps[:, None, :, :]  # [N, W, W, L]
+        gain = (agree * post[:, None, :, None]).sum(axis=(2, 3))
+        pick = np.where(fin, gain, -1.0).argmax(axis=1)
+    else:
+        pick = np.zeros(n, np.int64)  # beams are sorted best first
+    return hyps[np.arange(n), pick].astype(np.int64), top
+
+
+def _search(
+    step: StepFn,
+    src: npt.NDArray[np.int64],
+    l_out: int,
+    width: int,
+    top_k: int,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """Beam search: ``(hyps [N, W, L_out], score [N, W], topk_first [N, top_k])``, beams
+    best first (``W <= width`` when fewer paths exist)."""
     n = len(src)
     seq = src
     score = np.zeros(n, np.float64)
@@ -78,18 +123,7 @@ def _decode_batch(
         score = np.take_along_axis(tot, best, axis=1).ravel()
         seq = np.concatenate([seq[rows], nxt[:, None]], axis=1)
         w_cur = w_new
-    hyps = seq[:, -l_out:].reshape(n, w_cur, l_out)
-    sc = score.reshape(n, w_cur)
-    if mbr and w_cur > 1:
-        fin = np.isfinite(sc)
-        post = np.exp(np.where(fin, sc, -np.inf) - sc.max(axis=1, keepdims=True))
-        post = post / post.sum(axis=1, keepdims=True)
-        agree = hyps[:, :, None, :] == hyps[:, None, :, :]  # [N, W, W, L]
-        gain = (agree * post[:, None, :, None]).sum(axis=(2, 3))
-        pick = np.where(fin, gain, -1.0).argmax(axis=1)
-    else:
-        pick = np.zeros(n, np.int64)  # beams are sorted best first
-    return hyps[np.arange(n), pick].astype(np.int64), top
+    return seq[:, -l_out:].reshape(n, w_cur, l_out), score.reshape(n, w_cur), top
 
 
 def candidate_table(graph: object) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:

@@ -33,11 +33,16 @@ class Decoded:
         ``[B, k]`` the ``k`` best candidates of step 1 (after the Filter, when used).
     score
         ``[B]`` log-probability of ``pred`` under the (filtered) model.
+    beams, beam_score
+        Beam search only: ``[B, beam, L_out]`` the final beams, best first, and ``[B, beam]``
+        their log-probabilities (``-inf`` for a beam that found no path).
     """
 
     pred: torch.Tensor
     topk_first: torch.Tensor
     score: torch.Tensor
+    beams: torch.Tensor | None = None
+    beam_score: torch.Tensor | None = None
 
 
 def _step_logits(
@@ -119,8 +124,9 @@ def beam_search(
         prefix = torch.cat([prefix.index_select(0, rows), token.reshape(-1, 1)], dim=1)
         score = top_score.reshape(-1)
     # beams are sorted best-first by topk
-    pred = prefix.view(b, beam, l_out)[:, 0]
-    return Decoded(pred, topk_first, score.view(b, beam)[:, 0])
+    beams = prefix.view(b, beam, l_out)
+    scores = score.view(b, beam)
+    return Decoded(beams[:, 0], topk_first, scores[:, 0], beams, scores)
 
 
 def decode(
@@ -169,3 +175,81 @@ def predict(
     if not preds:
         return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
     return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
+
+
+def _candidate_step(model: SequenceModel, filt: SuccessorFilter | None) -> object | None:
+    """The candidate-set step function :func:`predict` decodes with, or None (generic path)."""
+    if filt is None and not getattr(model, "structural_filter", False):
+        return None
+    make = getattr(model, "candidate_step", None)
+    if make is None:
+        return None
+    try:
+        return make()
+    except NotImplementedError:
+        return None
+
+
+def predict_topk(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    *,
+    l_out: int,
+    k: int,
+    filt: SuccessorFilter | None = None,
+    batch_size: int = 500,
+    device: torch.device | str = "cpu",
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """The ``k`` most likely continuations of every row of ``src [N, L_in]`` (the final beams
+    of a width-``k`` beam search, best first) and their log-probabilities: ``(paths [N, k,
+    L_out], logp [N, k])``, ``logp = -inf`` where fewer than ``k`` paths exist. The same search
+    as :func:`predict` with ``beam = k`` (the candidate-set path where :func:`predict` takes
+    it), so ``paths[:, 0]`` is its prediction unless the model's own decoder is MBR."""
+    from roadpred.candidates import candidate_beams
+
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    step = _candidate_step(model, filt)
+    if step is not None:
+        return candidate_beams(step, np.asarray(src, np.int64), l_out=l_out, width=k)  # type: ignore[arg-type]
+    paths = np.full((len(src), k, l_out), -1, np.int64)
+    logp = np.full((len(src), k), -np.inf)
+    for i in range(0, len(src), batch_size):
+        s = torch.as_tensor(src[i : i + batch_size], dtype=torch.int64, device=device)
+        out = beam_search(model, s, l_out=l_out, beam=k, filt=filt, top_k=1)
+        assert out.beams is not None and out.beam_score is not None
+        paths[i : i + len(s)] = out.beams.cpu().numpy()
+        logp[i : i + len(s)] = out.beam_score.cpu().numpy()
+    return paths, logp
+
+
+@torch.no_grad()
+def path_logp(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    paths: npt.NDArray[np.int64],
+    *,
+    filt: SuccessorFilter | None = None,
+    device: torch.device | str = "cpu",
+) -> npt.NDArray[np.float64]:
+    """Log-probability ``[N]`` of each continuation ``paths [N, L_out]`` of ``src [N, L_in]``
+    under the model as :func:`predict` decodes it (``-inf`` for a path it cannot produce)."""
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    src = np.asarray(src, np.int64)
+    paths = np.asarray(paths, np.int64)
+    total = np.zeros(len(src))
+    step = _candidate_step(model, filt)
+    if step is not None:
+        for t in range(paths.shape[1]):
+            cand, lp = step(np.concatenate([src, paths[:, :t]], axis=1))  # type: ignore[operator]
+            hit = cand == paths[:, t : t + 1]
+            total += np.where(hit.any(axis=1), np.where(hit, lp, 0.0).sum(axis=1), -np.inf)
+        return total
+    s = torch.as_tensor(src, dtype=torch.int64, device=device)
+    p = torch.as_tensor(paths, dtype=torch.int64, device=device)
+    memory = model.encode(s)
+    for t in range(p.shape[1]):
+        logp = torch.log_softmax(_step_logits(model, memory, s, p[:, :t], filt).float(), -1)
+        total += logp.gather(1, p[:, t : t + 1]).squeeze(1).cpu().numpy()
+    return total

@@ -18,13 +18,16 @@ the neural models; the chain has no parameters and is not trained by gradient
 from __future__ import annotations
 
 import itertools
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
 from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
+
+if TYPE_CHECKING:
+    from roadpred.candidates import StepFn
 
 
 @register_model("markov")
@@ -43,6 +46,7 @@ class MarkovChain(PredictionModel):
         self._state: dict[str, torch.Tensor] = {}
         self._graph = graph
         self._counts: Any = None  # roadpred.features.NgramCounts, built on first predict_fast
+        self._cand_table: Any = None  # (graph, candidate table, degrees), built once per graph
 
     # ------------------------------------------------------------------ fitting
     def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> None:
@@ -144,7 +148,15 @@ class MarkovChain(PredictionModel):
         """Decoding with the Filter, vectorised over candidates (the successors of the previous
         segment): the same scores as :meth:`decode_step` + the Filter, without a ``[B, V]`` row
         per window (``roadpred.evaluate`` uses it whenever the Filter is on)."""
-        from roadpred.candidates import candidate_decode, candidate_table, log_softmax_rows
+        from roadpred.candidates import candidate_decode
+
+        step = self.candidate_step(graph)
+        return candidate_decode(step, src, l_out=l_out, width=beam, top_k=top_k)
+
+    def candidate_step(self, graph: SegmentGraph | None = None) -> StepFn:
+        """The step function of :mod:`roadpred.candidates` (the scores of :meth:`decode_step`
+        + the Filter, over the successors of the previous segment only)."""
+        from roadpred.candidates import candidate_table, log_softmax_rows
         from roadpred.features import NgramCounts
 
         graph = graph if graph is not None else self._graph
@@ -162,7 +174,9 @@ class MarkovChain(PredictionModel):
         counts = self._counts
         if counts.order < self.order:
             raise NotImplementedError(f"order {self.order} > {counts.order} packed in 64 bits")
-        table, deg = candidate_table(graph)
+        if self._cand_table is None or self._cand_table[0] is not graph:
+            self._cand_table = (graph, *candidate_table(graph))
+        table, deg = self._cand_table[1], self._cand_table[2]
 
         def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
             prev = seq[:, -1]
@@ -173,7 +187,7 @@ class MarkovChain(PredictionModel):
             )
             return cand, log_softmax_rows(np.where(cand >= 0, s, -np.inf))
 
-        return candidate_decode(step, src, l_out=l_out, width=beam, top_k=top_k)
+        return step
 
     def extra_repr(self) -> str:
         return f"order={self.order}, alpha={self.alpha}, n_segments={self.config.n_segments}"

@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from roadpred._errors import ConfigError
-from roadpred.candidates import candidate_table, log_softmax_rows
+from roadpred.candidates import StepFn, candidate_table, log_softmax_rows
 from roadpred.features import (
     N_CLASSES,
     NgramCounts,
@@ -456,14 +456,21 @@ class SuccessorModel(PredictionModel):
             dec = "beam"
         width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
 
+        return candidate_decode(
+            self.candidate_step(), src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k,
+            batch_size=batch_size,
+        )  # fmt: skip
+
+    def candidate_step(self) -> StepFn:
+        """The step function of :mod:`roadpred.candidates`: the candidates' log-probabilities."""
+        self.eval()
+
+        @torch.no_grad()
         def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
             f = self.features(seq, self.counts)
             return f.cand, self.score(f).cpu().numpy().astype(np.float64)
 
-        return candidate_decode(
-            step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k,
-            batch_size=batch_size,
-        )  # fmt: skip
+        return step
 
     def extra_repr(self) -> str:
         return (

@@ -7,7 +7,14 @@ request but ``/healthz`` must carry ``Authorization: Bearer TOKEN``.
 
 The endpoints are ``async``: their work is CPU-bound and short, and running it on the event
 loop in arrival order keeps the tail latency under concurrency lower than a thread pool
-contending for the GIL.
+contending for the GIL. Responses of the hot endpoints are built as plain JSON (their models
+document the schema; validating our own output again would cost more than the JSON itself),
+and the guard (token, metrics, routing of live vehicles between workers) is a plain ASGI
+middleware rather than Starlette's ``BaseHTTPMiddleware``, which runs each request through an
+extra task and memory stream.
+
+With ``--workers N`` (:mod:`roadpred.serve.workers`) each worker runs this app; a live
+vehicle's requests are forwarded to the worker that keeps it.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ if TYPE_CHECKING:
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
     from roadpred.serve.predictor import Continuation, Predictor
+    from roadpred.serve.workers import Router
 
 __all__ = ["ServeConfig", "create_app"]
 
@@ -61,7 +69,11 @@ class ServeConfig:
     max_vehicles: int = option(10000, "live vehicles kept (least recently updated dropped)")
     vehicle_ttl_s: float = option(3600.0, "drop a vehicle this long after its last fix (s)")
     state: str | None = option(None, "keep live vehicles across restarts: sqlite:PATH")
+    workers: int = option(
+        1, "server processes on the port; a live vehicle's requests go to one of them (by id)"
+    )
     torch_threads: int = option(1, "torch threads of the server (1: best latency, shared cores)")
+    beam: int = option(1, "beam width of the top-1 continuation (as roadpred evaluate --beam)")
 
     def validate(self) -> None:
         check(0 < self.port < 65536, "port", self.port, "must be in 1..65535")
@@ -79,6 +91,8 @@ class ServeConfig:
             "must be sqlite:PATH",
         )
         check(self.torch_threads >= 1, "torch_threads", self.torch_threads, ">= 1")
+        check(self.beam >= 1, "beam", self.beam, ">= 1")
+        check(1 <= self.workers <= 64, "workers", self.workers, "in 1..64")
         loopback = self.host in {"127.0.0.1", "localhost", "::1"}
         check(
             loopback or bool(self.token or os.environ.get("ROADPRED_TOKEN")),
@@ -207,9 +221,90 @@ class _TooLarge(Exception):
     pass
 
 
+class _Guard:
+    """Bearer token (every path but ``/healthz``), request metrics, and with several workers
+    the forwarding of a live vehicle's requests to the worker that keeps it."""
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        token: str | None,
+        requests: Any,
+        latency: Any,
+        router: Router | None,
+    ) -> None:
+        self.app, self.token, self.router = app, token, router
+        self.requests, self.latency = requests, latency
+        self.want = f"Bearer {token}".encode() if token else b""
+        worker = b"0" if router is None else str(router.index).encode()
+        self.worker_header = (b"x-roadpred-worker", worker)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        method = scope["method"]
+        if self.token and scope["path"] != "/healthz":
+            got = next((v for k, v in scope["headers"] if k == b"authorization"), b"")
+            if not secrets.compare_digest(got, self.want):
+                self.requests.labels("auth", method, "401").inc()
+                resp = JSONResponse({"detail": "missing or wrong bearer token"}, 401)
+                await resp(scope, receive, send)
+                return
+        r = self.router
+        owner = None if r is None else r.owner(scope["path"])
+        if (
+            r is not None
+            and owner is not None
+            and owner != r.index
+            and not r.is_forwarded(scope["headers"])
+        ):
+            await self._forward(r, owner, scope, receive, send, start)
+            return
+        status = ["500"]
+        wh = self.worker_header
+
+        async def send_status(msg: Message) -> None:
+            if msg["type"] == "http.response.start":
+                status[0] = str(msg["status"])
+                msg = {**msg, "headers": [*msg.get("headers", []), wh]}
+            await send(msg)
+
+        await self.app(scope, receive, send_status)
+        route = scope.get("route")
+        name = getattr(route, "path", "other")
+        self.requests.labels(name, method, status[0]).inc()
+        self.latency.labels(name).observe(time.perf_counter() - start)
+
+    async def _forward(
+        self, r: Router, owner: int, scope: Scope, receive: Receive, send: Send, start: float
+    ) -> None:
+        chunks = []
+        more = True
+        while more:
+            msg = await receive()
+            chunks.append(msg.get("body", b""))
+            more = msg.get("more_body", False)
+        try:
+            status, headers, body = await r.forward(owner, dict(scope), b"".join(chunks))
+        except (OSError, ConnectionError, ValueError) as e:
+            status, headers = 503, [(b"content-type", b"application/json")]
+            body = json.dumps({"detail": f"worker {owner} is unreachable: {e}"}).encode()
+        headers = [*headers, (b"content-length", str(len(body)).encode())]
+        await send({"type": "http.response.start", "status": status, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+        self.requests.labels("forwarded", scope["method"], str(status)).inc()
+        self.latency.labels("forwarded").observe(time.perf_counter() - start)
+
+
 # --------------------------------------------------------------------------- the app
-def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastAPI:
-    """The FastAPI application serving ``predictor`` with the limits of ``config``."""
+def create_app(
+    predictor: Predictor, config: ServeConfig | None = None, *, router: Router | None = None
+) -> FastAPI:
+    """The FastAPI application serving ``predictor`` with the limits of ``config``; ``router``
+    when it is one of several workers (:mod:`roadpred.serve.workers`)."""
     from prometheus_client import (
         CONTENT_TYPE_LATEST,
         CollectorRegistry,
@@ -245,7 +340,14 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
     live.set_function(lambda: len(store))
     info = Info("roadpred_model", "the served model", registry=registry)
     info.info(
-        {"model": p.model_name, "version": __version__, "run": p.run_dir.name, "l_in": str(p.l_in)}
+        {
+            "model": p.model_name,
+            "version": __version__,
+            "run": p.run_dir.name,
+            "l_in": str(p.l_in),
+            "worker": str(0 if router is None else router.index),
+            "workers": str(1 if router is None else router.n_workers),
+        }
     )
 
     @contextlib.asynccontextmanager
@@ -260,24 +362,6 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         description="Where does the vehicle go next: map matching + next-segment prediction.",
     )
     app.state.predictor, app.state.store, app.state.config = p, store, cfg
-    token = cfg.token
-
-    @app.middleware("http")
-    async def _guard(request: Request, call_next: Any) -> Response:
-        route = request.scope.get("route")
-        start = time.perf_counter()
-        if token and request.url.path != "/healthz":
-            got = request.headers.get("authorization", "")
-            if not secrets.compare_digest(got.encode(), f"Bearer {token}".encode()):
-                resp: Response = JSONResponse({"detail": "missing or wrong bearer token"}, 401)
-                requests.labels("auth", request.method, "401").inc()
-                return resp
-        resp = await call_next(request)
-        route = request.scope.get("route")
-        name = getattr(route, "path", "other")
-        requests.labels(name, request.method, str(resp.status_code)).inc()
-        latency.labels(name).observe(time.perf_counter() - start)
-        return resp
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -302,10 +386,9 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
             raise _validation_error(loc, f"top_k must be at most {cfg.max_top_k}")
         return k
 
-    def conts(cs: list[Continuation]) -> list[ContinuationOut]:
+    def conts(cs: list[Continuation]) -> list[dict[str, Any]]:
         return [
-            ContinuationOut(segments=p.edge_ids(c.segments), probability=round(c.probability, 6))
-            for c in cs
+            {"segments": p.edge_ids(c.segments), "probability": round(c.probability, 6)} for c in cs
         ]
 
     def geojson(history: list[int], cs: list[Continuation], extra: dict[str, Any]) -> Any:
@@ -346,22 +429,22 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
     @app.post("/v1/predict", response_model=PredictResponse)
     async def predict(
         body: PredictRequest, format: Literal["json", "geojson"] = "json"
-    ) -> PredictResponse | JSONResponse:
+    ) -> JSONResponse:
         """Match a GPS trace and predict the next ``L_out`` segments (top-k, with probabilities)."""
         k = k_of(body.top_k, ("body", "top_k"))
         (res,) = p.predict_traces([trace_of(body.points, ("body", "points"))], top_k=k)
         cps = res.cpath.tolist()
-        out = PredictResponse(
-            cpath=p.edge_ids(cps),
-            status=res.status,
-            continuations=conts(res.continuations),
-            model=p.model_name,
-            l_in=p.l_in,
-            l_out=p.l_out,
-        )
         if format == "geojson":
             return geojson(cps, res.continuations, {"model": p.model_name})
-        return out
+        out = {
+            "cpath": p.edge_ids(cps),
+            "status": res.status,
+            "continuations": conts(res.continuations),
+            "model": p.model_name,
+            "l_in": p.l_in,
+            "l_out": p.l_out,
+        }
+        return JSONResponse(out)
 
     @app.post("/v1/predict/batch", response_model=BatchResponse)
     async def predict_batch(body: BatchRequest) -> JSONResponse:
@@ -392,7 +475,7 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         return JSONResponse({"predictions": preds})
 
     @app.post("/v1/vehicles/{vehicle_id}/fixes", response_model=FixesResponse)
-    async def add_fixes(vehicle_id: VehicleId, body: FixesRequest) -> FixesResponse:
+    async def add_fixes(vehicle_id: VehicleId, body: FixesRequest) -> JSONResponse:
         """Append fixes to a live vehicle (created on its first fix); one Viterbi step each."""
         lon, lat, t = trace_of(body.fixes, ("body", "fixes"))
         fixes = list(zip(lon, lat, t or [None] * len(lon), strict=True))
@@ -400,19 +483,20 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         from roadpred.matching import POINT_STATUS
 
         names = [POINT_STATUS[s] for s in status]
-        return FixesResponse(
-            vehicle=vehicle_id,
-            accepted=sum(s == "matched" for s in names),
-            status=names,
-            n_points=v.trace.n_points,
-        )
+        out = {
+            "vehicle": vehicle_id,
+            "accepted": sum(s == "matched" for s in names),
+            "status": names,
+            "n_points": v.trace.n_points,
+        }
+        return JSONResponse(out)
 
     @app.get("/v1/vehicles/{vehicle_id}/forecast", response_model=ForecastResponse)
     async def forecast(
         vehicle_id: VehicleId,
         top_k: Annotated[int | None, Query(ge=1, le=100)] = None,
         format: Literal["json", "geojson"] = "json",
-    ) -> ForecastResponse | JSONResponse:
+    ) -> JSONResponse:
         """The vehicle's current path and its top-k continuations, from the online state."""
         k = k_of(top_k, ("query", "top_k"))
         v = store.get(vehicle_id)
@@ -425,14 +509,15 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         cs = p.forecast(p.windows([cp]), top_k=k)[0] if len(cp) else []
         if format == "geojson":
             return geojson(cp.tolist(), cs, {"vehicle": vehicle_id, "decided": decided})
-        return ForecastResponse(
-            vehicle=vehicle_id,
-            cpath=p.edge_ids(cp),
-            decided=decided,
-            continuations=conts(cs),
-            last_fix=None if last is None else Fix(lon=last[0], lat=last[1], t=last[2]),
-            forced=forced,
-        )
+        out = {
+            "vehicle": vehicle_id,
+            "cpath": p.edge_ids(cp),
+            "decided": decided,
+            "continuations": conts(cs),
+            "last_fix": None if last is None else {"lon": last[0], "lat": last[1], "t": last[2]},
+            "forced": forced,
+        }
+        return JSONResponse(out)
 
     @app.delete("/v1/vehicles/{vehicle_id}", status_code=204)
     def delete_vehicle(vehicle_id: VehicleId) -> Response:
@@ -494,11 +579,9 @@ def create_app(predictor: Predictor, config: ServeConfig | None = None) -> FastA
         return HTMLResponse(static.joinpath("index.html").read_text(encoding="utf-8"))
 
     app.mount("/static", StaticFiles(directory=str(static)), name="static")
-    return _wrap(app, cfg.max_body_bytes)
-
-
-def _wrap(app: FastAPI, limit: int) -> FastAPI:
-    app.add_middleware(_BodyLimit, limit=limit)
+    # Starlette applies the last added outermost: the body limit first, then the guard.
+    app.add_middleware(_Guard, token=cfg.token, requests=requests, latency=latency, router=router)
+    app.add_middleware(_BodyLimit, limit=cfg.max_body_bytes)
     return app
 
 

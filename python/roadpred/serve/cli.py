@@ -37,7 +37,8 @@ def register(app: typer.Typer) -> None:
         online: OnlineConfig,
         match: MatchConfig,
     ) -> None:
-        """Serve predictions over HTTP (FastAPI + uvicorn); the map page is at /."""
+        """Serve predictions over HTTP (FastAPI + uvicorn); the map page is at /. With
+        --workers N, N processes share the port and each live vehicle is kept by one of them."""
         import uvicorn
 
         from roadpred.serve.app import create_app
@@ -46,10 +47,15 @@ def register(app: typer.Typer) -> None:
         if config.token is None and os.environ.get("ROADPRED_TOKEN"):
             config.token = os.environ["ROADPRED_TOKEN"]
             config.validate()
+        if config.workers > 1:
+            from roadpred.serve.workers import serve_workers
+
+            serve_workers(run, network, config=config, online=online, match=match)
+            return
         import torch
 
         torch.set_num_threads(config.torch_threads)  # this process is the server: its setting
-        pred = Predictor(run, network=network, match=match, online=online)
+        pred = Predictor(run, network=network, match=match, online=online, beam=config.beam)
         uvicorn.run(
             create_app(pred, config),
             host=config.host,
@@ -68,6 +74,9 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Option("-o", "--out", help="output Parquet file")],
         network: NetworkDir = None,
         top_k: Annotated[int, typer.Option("--top-k", help="continuations per trip")] = 3,
+        beam: Annotated[
+            int, typer.Option("--beam", help="beam width of the top-1 (as evaluate --beam)")
+        ] = 1,
         *,
         match: MatchConfig,
     ) -> None:
@@ -76,6 +85,6 @@ def register(app: typer.Typer) -> None:
 
         from roadpred.serve.predictor import Predictor, predict_file
 
-        pred = Predictor(run, network=network, match=match)
+        pred = Predictor(run, network=network, match=match, beam=beam)
         n = predict_file(pred, trips, out, top_k=top_k)
         Console(stderr=True).print(f"{n} trips -> {out}")

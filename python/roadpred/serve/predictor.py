@@ -1,9 +1,13 @@
 """The prediction code path shared by ``roadpred serve`` and ``roadpred predict``.
 
-GPS trace -> Fast Map Matching (Rust core, the batch matcher) -> the last ``L_in`` segments of
-the trace's last matched piece -> beam search over connected continuations (the Filter always
+GPS trace -> map matching (Rust core, the batch matcher's model) -> the last ``L_in`` segments
+of the trace's last matched piece -> the decoders of :mod:`roadpred.decode` (the Filter always
 on) -> the top-k continuations of ``L_out`` segments with their probabilities under the model.
 A history shorter than ``L_in`` is left-padded with its first segment.
+
+The top-1 continuation is :func:`roadpred.decode.predict`'s prediction with ``beam`` (what
+``roadpred evaluate --beam`` predicts on the same window); the others are the next most likely
+paths of a width-``top_k`` beam search (:func:`roadpred.decode.predict_topk`).
 """
 
 from __future__ import annotations
@@ -23,8 +27,6 @@ from roadpred.matching import POINT_STATUS, MatchConfig, ubodt_cached
 from roadpred.online import OnlineConfig, OnlineMatcher, _match_kwargs
 
 if TYPE_CHECKING:
-    import torch
-
     from roadpred.network import RoadNetwork
 
 __all__ = [
@@ -33,7 +35,6 @@ __all__ = [
     "Trace",
     "TracePrediction",
     "predict_file",
-    "top_continuations",
 ]
 
 #: A GPS trace: ``(lon, lat, t or None)``.
@@ -57,42 +58,6 @@ class TracePrediction:
     continuations: list[Continuation]
 
 
-def top_continuations(
-    model: Any,
-    src: torch.Tensor,
-    *,
-    l_out: int,
-    k: int,
-    filt: Any,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Beam search of width ``k`` keeping every beam: ``(paths [B, k, l_out], logp [B, k])``,
-    best first; a beam that found no connected continuation has ``logp = -inf``."""
-    import torch
-
-    b = src.shape[0]
-    memory = model.encode(src)
-    index = torch.arange(b, device=src.device).repeat_interleave(k)
-    memory = model.select(memory, index)
-    src_w = src.index_select(0, index)
-    prefix = src.new_zeros((b * k, 0))
-    score = torch.full((b, k), float("-inf"), device=src.device)
-    score[:, 0] = 0.0
-    score = score.reshape(-1)
-    for _ in range(l_out):
-        logits = model.decode_step(memory, src_w, prefix)
-        prev = src_w[:, -1] if prefix.shape[1] == 0 else prefix[:, -1]
-        logp = torch.log_softmax(filt(logits, prev).float(), -1)
-        v = logp.shape[1]
-        total = (score.unsqueeze(1) + logp).view(b, k * v)
-        top_score, top_idx = total.topk(k, dim=-1)
-        beam = torch.div(top_idx, v, rounding_mode="floor")
-        token = top_idx % v
-        rows = (torch.arange(b, device=src.device).unsqueeze(1) * k + beam).reshape(-1)
-        prefix = torch.cat([prefix.index_select(0, rows), token.reshape(-1, 1)], dim=1)
-        score = top_score.reshape(-1)
-    return prefix.view(b, k, l_out), score.view(b, k)
-
-
 def _load_run(run_dir: Path) -> Any:
     try:  # the run loader is moving to its own module
         from roadpred.runs import load_run  # type: ignore[import-not-found,unused-ignore]
@@ -113,6 +78,8 @@ class Predictor:
         default: the built-in network, if it is the one the run was trained on.
     match, online
         Options of the batch and the online matcher.
+    beam
+        Beam width of the top-1 continuation (as ``roadpred evaluate --beam``).
     """
 
     def __init__(
@@ -122,6 +89,7 @@ class Predictor:
         network: str | Path | RoadNetwork | None = None,
         match: MatchConfig | None = None,
         online: OnlineConfig | None = None,
+        beam: int = 1,
     ) -> None:
         import torch
 
@@ -165,6 +133,9 @@ class Predictor:
         self.l_in = int(self.run.dataset.l_in)
         self.l_out = int(self.run.dataset.l_out)
         self.model_name = str(self.run.model_config.kind)
+        if beam < 1:
+            raise ConfigError(f"beam = {beam} is invalid: must be >= 1")
+        self.beam = beam
         self._torch = torch
         self._lock = threading.Lock()  # models are not guaranteed to be re-entrant
         self._midpoints = self._segment_midpoints()
@@ -246,22 +217,36 @@ class Predictor:
     def forecast(
         self, src: npt.NDArray[np.int64], *, top_k: int, batch_size: int = 512
     ) -> list[list[Continuation]]:
-        """Top-k connected continuations of each window ``src [N, L_in]`` (dense)."""
-        torch = self._torch
+        """Top-k connected continuations of each window ``src [N, L_in]`` (dense), best first:
+        the top-1 of :func:`roadpred.decode.predict`, then the other beams of
+        :func:`roadpred.decode.predict_topk`."""
+        from roadpred.decode import path_logp, predict, predict_topk
+
         out: list[list[Continuation]] = []
+        m, lo = self.model, self.l_out
         for i in range(0, len(src), batch_size):
-            s = torch.as_tensor(src[i : i + batch_size], dtype=torch.int64)
-            with self._lock, torch.no_grad():
-                paths, logp = top_continuations(
-                    self.model, s, l_out=self.l_out, k=top_k, filt=self.filt
-                )
-            paths_np, prob = paths.numpy(), torch.exp(logp).numpy()
+            s = np.asarray(src[i : i + batch_size], np.int64)
+            with self._lock, self._torch.no_grad():
+                best, _ = predict(m, s, l_out=lo, filt=self.filt, beam=self.beam, top_k=1)
+                paths, logp = predict_topk(m, s, l_out=lo, k=top_k, filt=self.filt)
+                same = (paths == best[:, None, :]).all(axis=2) & np.isfinite(logp)
+                found = same.any(axis=1)
+                best_lp = np.where(found, np.where(same, logp, 0.0).sum(axis=1), np.nan)
+                if not found.all():
+                    miss = np.flatnonzero(~found)
+                    best_lp[miss] = path_logp(self.model, s[miss], best[miss], filt=self.filt)
             for r in range(len(s)):
+                row = [] if not np.isfinite(best_lp[r]) else [(best[r], best_lp[r])]
+                row += [
+                    (paths[r, j], logp[r, j])
+                    for j in range(top_k)
+                    if np.isfinite(logp[r, j]) and not same[r, j]
+                ]
                 out.append(
                     [
-                        Continuation(paths_np[r, j].astype(np.int64), float(prob[r, j]))
-                        for j in range(top_k)
-                        if np.isfinite(logp[r, j].item()) and prob[r, j] > 0
+                        Continuation(seg.astype(np.int64), float(np.exp(lp)))
+                        for seg, lp in row[:top_k]
+                        if np.exp(lp) > 0
                     ]
                 )
         return out
