@@ -1,8 +1,11 @@
 """Serving latency and throughput on loopback: ``roadpred serve`` in a subprocess, an httpx
 load generator (bounded request counts) in this one.
 
-Measures: p50/p99 of ``POST /v1/predict`` with a 20-point trace (match + L_out-segment top-k
-prediction) at concurrency 1 and 8; p50 of one new fix for a live vehicle; windows/s of
+Measures: p50/p99 and throughput of ``POST /v1/predict`` with a 20-point trace (match +
+L_out-segment top-k prediction) at concurrency 1 and 8, for each ``--workers`` count in the same
+run (the load generator's own CPU per request beside the server's: both share the machine's
+cores); p50 of one new fix for a live vehicle (per worker count: with 2 workers half the
+vehicle requests are forwarded to the other worker); windows/s of
 ``POST /v1/predict/batch``; the server's memory growth for 1,000 vehicles x 10 fixes, with the
 LRU above and below 1,000 vehicles. The machine may be shared: the server's CPU time per
 request is reported beside the wall-clock figures, and the load average with them.
@@ -10,6 +13,7 @@ request is reported beside the wall-clock figures, and the load average with the
     .venv/bin/python benchmarks/bench_serve.py               # the sample deployment (grid)
     .venv/bin/python benchmarks/bench_serve.py --helsinki    # the same on the built-in network
     .venv/bin/python benchmarks/bench_serve.py --run RUN --network NET   # a run of yours
+    .venv/bin/python benchmarks/bench_serve.py --workers 1,2 --requests 2000  # the figures
 """
 
 from __future__ import annotations
@@ -70,9 +74,22 @@ class Server:
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 raise RuntimeError("server did not start")
             time.sleep(0.2)
+        # With --workers, wait until every worker answers (fresh connections reach any of them).
+        n = int(extra[extra.index("--workers") + 1]) if "--workers" in extra else 1
+        seen: set[str] = set()
+        while len(seen) < n:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"only workers {sorted(seen)} of {n} answered")
+            seen.add(httpx.get(self.url + "/healthz", timeout=5).headers["x-roadpred-worker"])
+
+    def pids(self) -> list[int]:
+        """The server's processes: the parent and, with --workers, its worker children."""
+        kids = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
+        found = [int(x) for x in kids.read_text().split()] if kids.exists() else []
+        return [self.proc.pid, *found]
 
     def cpu(self) -> float:
-        return _cpu_s(self.proc.pid)
+        return sum(_cpu_s(p) for p in self.pids())
 
     def rss(self) -> float:
         return _rss_mib(self.proc.pid)
@@ -91,6 +108,7 @@ def _pct(xs: list[float]) -> dict[str, float]:
 
 
 async def _load(url: str, body: dict, n: int, conc: int) -> list[float]:
+    """``n`` requests from ``conc`` closed-loop clients, each on its own connection."""
     lat: list[float] = []
     async with httpx.AsyncClient(base_url=url, timeout=30) as c:
 
@@ -114,6 +132,8 @@ def main() -> None:
     ap.add_argument("--trips", type=Path, help="GPS trips to take traces from")
     ap.add_argument("--helsinki", action="store_true", help="sample on the built-in network")
     ap.add_argument("--requests", type=int, default=400)
+    ap.add_argument("--workers", default="1", help="worker counts to measure, e.g. 1,2")
+    ap.add_argument("--no-fleet", action="store_true", help="skip the 2 x 1,000-vehicle phase")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
     if args.run is None:
@@ -136,36 +156,51 @@ def main() -> None:
     fixes = [{"lon": a, "lat": b} for a, b in zip(trips["lon"], trips["lat"], strict=True)]
     out: dict[str, object] = {"cpu_count": os.cpu_count(), "loadavg_1m": os.getloadavg()[0]}
 
-    srv = Server(args.run, args.network, "--max-vehicles", "100000")
-    try:
-        for conc in (1, 8):
-            cpu0 = srv.cpu()
-            lat = asyncio.run(_load(srv.url, body, args.requests, conc))
-            cpu_ms = (srv.cpu() - cpu0) / (len(lat) + 10) * 1000
-            out[f"predict_c{conc}"] = {
-                **_pct(lat),
-                "n": len(lat),
-                "server_cpu_ms": round(cpu_ms, 2),
-            }
-        with httpx.Client(base_url=srv.url, timeout=30) as c:
-            lat = []
-            cpu0 = srv.cpu()
-            for i in range(500):
-                t0 = time.perf_counter()
-                c.post("/v1/vehicles/bench/fixes", json={"fixes": [fixes[i % len(fixes)]]})
-                lat.append(time.perf_counter() - t0)
-            cpu_ms = (srv.cpu() - cpu0) / len(lat) * 1000
-            out["live_fix"] = {**_pct(lat), "n": len(lat), "server_cpu_ms": round(cpu_ms, 2)}
-            wins = {"windows": _windows(args.run, 5000), "top_k": 1}
-            c.post("/v1/predict/batch", json={"windows": wins["windows"][:100]}).raise_for_status()
-            t0, cpu0 = time.perf_counter(), srv.cpu()
-            for _ in range(3):
-                c.post("/v1/predict/batch", json=wins).raise_for_status()
-            out["batch_windows_per_s"] = round(3 * 5000 / (time.perf_counter() - t0))
-            out["batch_windows_per_server_cpu_s"] = round(3 * 5000 / (srv.cpu() - cpu0))
-    finally:
-        srv.close()
-    for lru in (100_000, 200):  # a fresh server per case: earlier phases leave freed heap behind
+    for w in [int(x) for x in args.workers.split(",")]:
+        more = ["--workers", str(w)] if w != 1 else []  # (a checkout without --workers runs too)
+        srv = Server(args.run, args.network, "--max-vehicles", "100000", *more)
+        tag = f"w{w}_"
+        try:
+            for conc in (1, 8):
+                cpu0, own0, t0 = srv.cpu(), time.process_time(), time.perf_counter()
+                lat = asyncio.run(_load(srv.url, body, args.requests, conc))
+                wall = time.perf_counter() - t0
+                n_req = len(lat) + 10
+                out[f"{tag}predict_c{conc}"] = {
+                    **_pct(lat),
+                    "n": len(lat),
+                    "req_per_s": round(n_req / wall),
+                    "server_cpu_ms": round((srv.cpu() - cpu0) / n_req * 1000, 2),
+                    "client_cpu_ms": round((time.process_time() - own0) / n_req * 1000, 2),
+                }
+            with httpx.Client(base_url=srv.url, timeout=30) as c:
+                lat = []
+                cpu0 = srv.cpu()
+                for i in range(500):
+                    t0 = time.perf_counter()
+                    vid = f"bench-{i % 4}"  # 4 vehicles: with 2 workers, on both of them
+                    c.post(f"/v1/vehicles/{vid}/fixes", json={"fixes": [fixes[i % len(fixes)]]})
+                    lat.append(time.perf_counter() - t0)
+                cpu_ms = (srv.cpu() - cpu0) / len(lat) * 1000
+                out[f"{tag}live_fix"] = {
+                    **_pct(lat),
+                    "n": len(lat),
+                    "server_cpu_ms": round(cpu_ms, 2),
+                }
+                if w != 1:
+                    continue
+                wins = {"windows": _windows(args.run, 5000), "top_k": 1}
+                first = {"windows": wins["windows"][:100]}
+                c.post("/v1/predict/batch", json=first).raise_for_status()
+                t0, cpu0 = time.perf_counter(), srv.cpu()
+                for _ in range(3):
+                    c.post("/v1/predict/batch", json=wins).raise_for_status()
+                out["batch_windows_per_s"] = round(3 * 5000 / (time.perf_counter() - t0))
+                out["batch_windows_per_server_cpu_s"] = round(3 * 5000 / (srv.cpu() - cpu0))
+        finally:
+            srv.close()
+    # a fresh server per case: earlier phases leave freed heap behind
+    for lru in () if args.no_fleet else (100_000, 200):
         srv = Server(args.run, args.network, "--max-vehicles", str(lru))
         try:
             with httpx.Client(base_url=srv.url, timeout=30) as c:
