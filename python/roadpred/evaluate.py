@@ -18,7 +18,7 @@ import numpy.typing as npt
 from roadpred._errors import ConfigError
 from roadpred._io import atomic_path, write_json
 from roadpred.config import check, option
-from roadpred.dataset import rows_in
+from roadpred.dataset import SPLITS, rows_in
 from roadpred.metrics import adjacent_in, context_breakdown, sequence_metrics
 from roadpred.segment_graph import SegmentGraph
 
@@ -68,6 +68,7 @@ class EvalConfig:
     filter: str = option("run", "connectivity Filter: run (as trained) | on | off")
     batch_size: int = option(500, "windows per decoding batch")
     device: str = option("auto", "auto | cpu | cuda | cuda:N")
+    threads: int = option(0, "torch CPU threads (0: leave torch's default)")
     max_windows: int = option(0, "evaluate at most this many windows (0: all), the first ones")
     checkpoint: str = option("best", "best (highest val AMR) | last")
     predictions: str = option(
@@ -82,6 +83,7 @@ class EvalConfig:
         check(self.beam >= 1, "beam", self.beam, "must be >= 1")
         check(self.filter in ("run", "on", "off"), "filter", self.filter, "run | on | off")
         check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
+        check(self.threads >= 0, "threads", self.threads, "must be >= 0")
         check(self.max_windows >= 0, "max_windows", self.max_windows, "must be >= 0")
         check(self.checkpoint in ("best", "last"), "checkpoint", self.checkpoint, "best | last")
         check(
@@ -135,12 +137,19 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
 
     config = config or EvalConfig()
     config.validate()
+    if config.threads:
+        import torch
+
+        torch.set_num_threads(config.threads)
     run_dir = Path(run_dir)
     run = load_run(run_dir, checkpoint=config.checkpoint, device=resolve_device(config.device))
     use_filter = run.train_config.filter if config.filter == "run" else config.filter == "on"
     src, tgt = run.dataset.part(config.split)
+    rows = run.dataset.split == SPLITS.index(config.split)
+    side = {"vehicle": run.dataset.vehicle[rows], "time": run.dataset.time[rows]}
     if config.max_windows:
         src, tgt = src[: config.max_windows], tgt[: config.max_windows]
+        side = {k: v[: config.max_windows] for k, v in side.items()}
     if len(src) == 0:
         raise ConfigError(f"split = {config.split!r} of {run.dataset_dir} holds no windows")
     filt = SuccessorFilter(run.dataset.graph).to(run.device) if use_filter else None
@@ -163,6 +172,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         beam=config.beam,
         batch_size=batch_size,
         device=run.device,
+        side=side,
     )
     seconds = time.perf_counter() - t0
     metrics = sequence_metrics(pred, tgt, src=src, graph=run.dataset.graph, topk_first=top)
