@@ -77,7 +77,7 @@ class Server:
         # With --workers, wait until every worker answers (fresh connections reach any of them).
         n = int(extra[extra.index("--workers") + 1]) if "--workers" in extra else 1
         seen: set[str] = set()
-        while len(seen) < n:
+        while n > 1 and len(seen) < n:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"only workers {sorted(seen)} of {n} answered")
             seen.add(httpx.get(self.url + "/healthz", timeout=5).headers["x-roadpred-worker"])
