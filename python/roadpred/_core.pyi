@@ -118,13 +118,13 @@ def match_batch(
     speed_weight: float,
     route_time_weight: float,
     route_time_min_gap_m: float,
+    transition_beta_gap: float,
+    heading_max_gap_m: float,
+    class_prior_weight: float,
     road_speed_mps: npt.NDArray[np.float64] | None,
     threads: int,
     progress: Callable[[int], object] | None = None,
     chunk: int,
-    transition_beta_gap: float = 0.0,
-    heading_max_gap_m: float = 0.0,
-    class_prior_weight: float = 0.0,
 ) -> dict[str, npt.NDArray[Any]]: ...
 
 @final
@@ -142,6 +142,16 @@ class OnlineMatcher:
         reverse_tolerance_m: float,
         max_speed_mps: float,
         fallback_delta_m: float,
+        transition_beta_m: float,
+        heading_weight: float,
+        uturn_penalty: float,
+        speed_weight: float,
+        route_time_weight: float,
+        route_time_min_gap_m: float,
+        transition_beta_gap: float,
+        heading_max_gap_m: float,
+        class_prior_weight: float,
+        road_speed_mps: npt.NDArray[np.float64] | None,
         lag: int,
         keep_segments: int,
     ) -> OnlineMatcher: ...

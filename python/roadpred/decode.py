@@ -56,11 +56,16 @@ class Decoded:
         where fewer than ``k`` segments are allowed.
     score
         ``[B]`` log-probability of ``pred`` under the (filtered) model.
+    beams, beam_score
+        ``[B, W, L_out]`` the final beams, best first, and ``[B, W]`` their log-probabilities
+        (``W <= beam``; ``-inf`` for a beam that found no path).
     """
 
     pred: torch.Tensor
     topk_first: torch.Tensor
     score: torch.Tensor
+    beams: torch.Tensor | None = None
+    beam_score: torch.Tensor | None = None
 
 
 def _best_of(
@@ -200,7 +205,8 @@ def beam_search(
                 src_w = src_w.index_select(0, rows)
     # beams are sorted best-first
     best = score[:, 0] if scores or beam > 1 else torch.full_like(score[:, 0], float("nan"))
-    return Decoded(seqs.view(b, w_cur, l_out)[:, 0], topk_first, best)
+    beams = seqs.view(b, w_cur, l_out)
+    return Decoded(beams[:, 0], topk_first, best, beams, score)
 
 
 def greedy_decode(
@@ -273,3 +279,58 @@ def predict(
             preds.append(out.pred.cpu().numpy())
             tops.append(out.topk_first.cpu().numpy())
     return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
+
+
+def predict_topk(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    *,
+    l_out: int,
+    k: int,
+    filt: SuccessorFilter | None = None,
+    batch_size: int = 500,
+    device: torch.device | str = "cpu",
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """The ``k`` most likely continuations of every row of ``src [N, L_in]``: the final beams
+    of :func:`beam_search` with width ``k``, best first, and their log-probabilities (``paths
+    [N, k, L_out]``, ``logp [N, k]``; ``-inf`` where fewer than ``k`` paths exist)."""
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    paths = np.full((len(src), k, l_out), -1, np.int64)
+    logp = np.full((len(src), k), -np.inf)
+    every = torch.as_tensor(np.asarray(src), dtype=torch.int64, device=device)
+    with torch.inference_mode():
+        for i, s in zip(range(0, len(src), batch_size), every.split(batch_size), strict=True):
+            out = beam_search(model, s, l_out=l_out, beam=k, filt=filt, top_k=1)
+            assert out.beams is not None and out.beam_score is not None
+            w = out.beams.shape[1]
+            paths[i : i + len(s), :w] = out.beams.cpu().numpy()
+            logp[i : i + len(s), :w] = out.beam_score.cpu().numpy()
+    return paths, logp
+
+
+@torch.no_grad()
+def path_logp(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    paths: npt.NDArray[np.int64],
+    *,
+    filt: SuccessorFilter | None = None,
+    device: torch.device | str = "cpu",
+) -> npt.NDArray[np.float64]:
+    """Log-probability ``[N]`` of each continuation ``paths [N, L_out]`` of ``src [N, L_in]``
+    under the (filtered) model, step by step as :func:`beam_search` scores it (``-inf`` for a
+    path the Filter forbids)."""
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    s = torch.as_tensor(np.asarray(src), dtype=torch.int64, device=device)
+    p = torch.as_tensor(np.asarray(paths), dtype=torch.int64, device=device)
+    memory = model.encode(s)
+    total = torch.zeros(len(s), dtype=torch.float64, device=device)
+    for t in range(p.shape[1]):
+        logits = model.decode_step(memory, s, p[:, :t])
+        if filt is not None:
+            logits = filt(logits, s[:, -1] if t == 0 else p[:, t - 1])
+        lp = torch.log_softmax(logits.float(), dim=-1)
+        total += lp.gather(1, p[:, t : t + 1]).squeeze(1).double()
+    return total.cpu().numpy()

@@ -291,6 +291,28 @@ _SCORING = (
 )
 
 
+def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
+    """The Rust core's keyword arguments of a :class:`MatchConfig` (metres, m/s): the emission,
+    the transition terms and the road speeds they need. The batch matcher, the online matcher
+    and the service all pass these, so they score alike."""
+    scoring = cfg.scoring()
+    needs_speeds = any(
+        scoring[n] > 0 for n in ("speed_weight", "route_time_weight", "class_prior_weight")
+    )
+    return {
+        "k": cfg.k,
+        "radius_m": cfg.radius_m,
+        "gps_error_m": cfg.gps_error_m,
+        "reverse_tolerance_m": cfg.reverse_tolerance_m,
+        "max_speed_mps": cfg.max_speed_kmh / 3.6,
+        "fallback_delta_m": 0.0 if cfg.fmm_exact else cfg.fallback_delta_m,
+        **scoring,
+        "route_time_min_gap_m": cfg.route_time_min_gap_m,
+        "heading_max_gap_m": cfg.heading_max_gap_m,
+        "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
+    }
+
+
 #: Road speed (km/h) of a segment without ``maxspeed``, by OSM ``highway`` class (urban
 #: defaults of the kind Valhalla and OSRM's car profile use); other classes get ``_SPEED_OTHER``.
 _SPEED_BY_CLASS = {
@@ -1025,11 +1047,6 @@ def match_trips(
         def cb(n: int) -> None:
             user(n, n_trips)
 
-    scoring = cfg.scoring()
-    needs_speeds = any(
-        scoring[n] > 0 for n in ("speed_weight", "route_time_weight", "class_prior_weight")
-    )
-    speeds = road_speeds_mps(net) if needs_speeds else None
     start = time.perf_counter()
     try:
         raw = _core.match_batch(
@@ -1039,22 +1056,7 @@ def match_trips(
             batch.y,
             batch.offsets,
             batch.t,
-            k=cfg.k,
-            radius_m=cfg.radius_m,
-            gps_error_m=cfg.gps_error_m,
-            reverse_tolerance_m=cfg.reverse_tolerance_m,
-            max_speed_mps=cfg.max_speed_kmh / 3.6,
-            fallback_delta_m=0.0 if cfg.fmm_exact else cfg.fallback_delta_m,
-            transition_beta_m=scoring["transition_beta_m"],
-            heading_weight=scoring["heading_weight"],
-            uturn_penalty=scoring["uturn_penalty"],
-            speed_weight=scoring["speed_weight"],
-            route_time_weight=scoring["route_time_weight"],
-            route_time_min_gap_m=cfg.route_time_min_gap_m,
-            transition_beta_gap=scoring["transition_beta_gap"],
-            heading_max_gap_m=cfg.heading_max_gap_m,
-            class_prior_weight=scoring["class_prior_weight"],
-            road_speed_mps=speeds,
+            **core_match_kwargs(cfg, net),
             threads=cfg.threads,
             progress=cb,
             chunk=_CHUNK,

@@ -19,7 +19,7 @@ import numpy.typing as npt
 from roadpred import _core
 from roadpred._errors import MatchError
 from roadpred.config import check, option
-from roadpred.matching import MatchConfig, NetworkLike
+from roadpred.matching import MatchConfig, NetworkLike, core_match_kwargs
 
 __all__ = ["OnlineConfig", "OnlineMatcher", "OnlineTrace"]
 
@@ -36,18 +36,6 @@ class OnlineConfig:
     def validate(self) -> None:
         check(1 <= self.lag <= 4096, "lag", self.lag, "must be between 1 and 4096")
         check(self.keep_segments >= 0, "keep_segments", self.keep_segments, ">= 0 (0 = all)")
-
-
-def _match_kwargs(cfg: MatchConfig) -> dict[str, Any]:
-    """The core's keyword arguments of a :class:`MatchConfig` (metres, m/s)."""
-    return {
-        "k": cfg.k,
-        "radius_m": cfg.radius_m,
-        "gps_error_m": cfg.gps_error_m,
-        "reverse_tolerance_m": cfg.reverse_tolerance_m,
-        "max_speed_mps": cfg.max_speed_kmh / 3.6,
-        "fallback_delta_m": 0.0 if cfg.fmm_exact else cfg.fallback_delta_m,
-    }
 
 
 class OnlineTrace:
@@ -130,7 +118,7 @@ class OnlineMatcher:
                 ubodt,
                 lag=self.online.lag,
                 keep_segments=self.online.keep_segments,
-                **_match_kwargs(self.config),
+                **core_match_kwargs(self.config, net),
             )
         except ValueError as e:
             raise MatchError(str(e)) from e
