@@ -23,8 +23,7 @@ import numpy.typing as npt
 
 from roadpred import _core
 from roadpred._errors import ConfigError, MatchError
-from roadpred.matching import POINT_STATUS, MatchConfig, ubodt_cached
-from roadpred.matching import core_match_kwargs
+from roadpred.matching import POINT_STATUS, MatchConfig, core_match_kwargs, ubodt_cached
 from roadpred.online import OnlineConfig, OnlineMatcher
 
 if TYPE_CHECKING:
