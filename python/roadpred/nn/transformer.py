@@ -4,6 +4,8 @@
   al. (2017): ``PE[p, 2i] = sin(p / 10000^(2i/d))``, ``PE[p, 2i + 1] = cos(p / 10000^(2i/d))``.
 * :func:`transformer_encoder` / :func:`transformer_decoder` — PyTorch's post-norm layers with
   ReLU feed-forward sublayers (paper Table I), batch dimension first.
+* :func:`decoder_cache` / :func:`decoder_step` — incremental decoding with such a decoder: one
+  new position per call from cached self-attention keys / values (inference).
 
 Shapes: ``x [B, T, d]`` throughout.
 """
