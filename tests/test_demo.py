@@ -46,7 +46,7 @@ def test_demo_options_keep_their_short_names() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(420)  # two quick runs of 8 models: ~40 s each idle, 100+ s on shared cores
 def test_demo_quick_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "demo"
 
@@ -55,7 +55,7 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
             [sys.executable, "-m", "roadpred", "demo", "--quick", "--out", str(out), "--seed", "1"],
             capture_output=True,
             text=True,
-            timeout=110,
+            timeout=200,
         )
         assert r.returncode == 0, r.stderr[-3000:]
         return dict(json.loads((out / "metrics.json").read_text()))
