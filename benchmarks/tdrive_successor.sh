@@ -2,7 +2,9 @@
 # The issue-11 runs of docs/results.md: the successor model against the order-2 Markov chain on
 # T-Drive + Beijing (every training window, the whole test split), one run per line.
 # usage: R=runs/tdrive benchmarks/tdrive_successor.sh STEP...
-#   STEP = main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
+#   STEP = data                                       (builds $R/beijing, $R/matched.parquet, $R/data_*)
+#        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
+#        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -14,6 +16,26 @@ run() {  # OUT [options]
 }
 for step in "$@"; do
   case $step in
+    data)  # the matcher's defaults (issue 14); match writes each fix's time (column t)
+      B=../shared/data/beijing_sparsetaxi_mapmatching_groundtruth/derived_lonlat/edges.csv.gz
+      T=../shared/data/tdrive_beijing_taxi_1hour_subset/taxi_log_2008_by_id_subset.tar.gz
+      mkdir -p "$R"
+      [ -d "$R/beijing" ] || nice -n 10 .venv/bin/roadpred network build $B --id edge_id \
+          --source src_node_id --target dst_node_id -o "$R/beijing"
+      [ -f "$R/trips.parquet" ] || { nice -n 10 .venv/bin/roadpred gps import $T -o "$R/raw.parquet" &&
+          nice -n 10 .venv/bin/roadpred gps clean "$R/raw.parquet" -o "$R/trips.parquet" \
+              --bbox 116.14,39.74,116.80,40.10; }
+      [ -f "$R/matched.parquet" ] || nice -n 10 .venv/bin/roadpred match "$R/beijing" "$R/trips.parquet" \
+          -o "$R/matched.parquet" --delta-m 5000 --threads 2
+      for s in trip vehicle random; do
+        nice -n 10 .venv/bin/roadpred dataset build "$R/matched.parquet" --network "$R/beijing" \
+            -o "$R/data_$s" --split $s
+      done ;;
+    new)  # the reference is step main (same data); greedy and MBR decoding
+      run succ_trip_s0 "$R/data_trip" --seed 0 --decoders greedy,mbr
+      run new_vsg_trip_s0 "$R/data_trip" --seed 0 --groups +vehicle,smooth,gru --no-markov \
+          --decoders greedy,mbr
+      run new_v_trip_s0 "$R/data_trip" --seed 0 --groups +vehicle --no-markov --decoders greedy ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
