@@ -623,3 +623,21 @@ def test_output_carries_each_matched_fix_time() -> None:
     assert [len(t) for t in got.values()] == [len(p) for p in tab.column("point_index").to_pylist()]
     untimed = trips.drop(columns="t")
     assert "t" not in match_trips(net, untimed, MatchConfig(radius_m=30)).to_arrow().column_names
+
+
+@pytest.mark.parametrize("unit", ["s", "ms", "us", "ns"])
+def test_datetime_times_are_read_as_seconds(unit: str) -> None:
+    """`gps clean` writes timestamp[ms]: its fixes' times (and the speed bound) are in seconds,
+    whatever the datetime unit, not in ticks of the unit."""
+    net = grid()
+    t0 = pd.Timestamp("2008-02-02 16:00:00", tz="UTC")
+    t = pd.Series([t0 + pd.Timedelta(seconds=s) for s in (0, 2, 4)]).astype(
+        f"datetime64[{unit}, UTC]"
+    )
+    trips = pd.DataFrame({"trip_id": [1] * 3, "x": [20.0, 60.0, 100.0], "y": [1.0] * 3, "t": t})
+    tab = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5)).to_arrow()
+    first = t0.timestamp()
+    assert tab.column("t").to_pylist() == [[first, first + 2.0, first + 4.0]]
+    # 40 m in 2 s is 72 km/h: a 50 km/h bound cuts every step when the times are in seconds
+    cut = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5, max_speed_kmh=50))
+    assert len(cut) != 1 or len(cut.to_arrow().column("cpath").to_pylist()[0]) < 2

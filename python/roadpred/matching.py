@@ -657,6 +657,12 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
     """Timestamps as float seconds (numbers as they are; datetimes and ISO strings since 1970)."""
     import pandas as pd
 
+    if pd.api.types.is_datetime64_any_dtype(col):
+        # before pd.to_numeric, which turns datetimes into ticks of their unit (ms for the
+        # timestamp[ms] columns `gps clean` writes), not seconds
+        ts = pd.to_datetime(col, utc=True)
+        secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
+        return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
     num = pd.to_numeric(col, errors="coerce")
