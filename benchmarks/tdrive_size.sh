@@ -9,9 +9,8 @@
 # benchmarks/tdrive_size.py; STAGES: a subset of "single dask dataset compare" (default: all).
 # Results: WORK_DIR/stages.jsonl (one line per stage) and WORK_DIR/compare.txt.
 #
-# dataset build runs on the matched trips with trip_id < DATASET_TRIPS (env, default 46370:
-# a tenth of the cleaned trips): the full matched output gives ~73 M windows, which the
-# in-memory dataset format (windows + the train/test overlap sets) cannot hold in 8 GB.
+# dataset build runs on all matched trips (~73 M windows; dataset format 2 keeps it within
+# 8 GB), or on those with trip_id < DATASET_TRIPS (env) when set, e.g. 46370 for a tenth.
 #
 # The single-process clean runs with --memory-rows 20000000 (one part, the reference the Dask
 # output equals); `single-clean-parts` times the default 4 M-row parts, whose trip numbering
@@ -21,7 +20,7 @@ NET=${1:?network dir}
 IN=${2:?T-Drive folder}
 W=${3:?work dir}
 STAGES=${4:-single dask dataset compare}
-DATASET_TRIPS=${DATASET_TRIPS:-46370}
+DATASET_TRIPS=${DATASET_TRIPS:-}
 R=.venv/bin/roadpred
 P=(.venv/bin/python benchmarks/peak.py --log "$W/stages.jsonl")
 MATCH=(--delta-m 3000 --max-speed-kmh 150)
@@ -49,13 +48,17 @@ if [[ $STAGES == *dask* ]]; then
     "${MATCH[@]}" --dask local:2
 fi
 if [[ $STAGES == *dataset* ]]; then
-  .venv/bin/python -c "
+  M=$W/single/matched.parquet
+  if [[ -n $DATASET_TRIPS ]]; then
+    M=$W/matched_part.parquet
+    .venv/bin/python -c "
 import pyarrow.compute as pc, pyarrow.parquet as pq
 t = pq.read_table('$W/single/matched.parquet')
-pq.write_table(t.filter(pc.less(t['trip_id'], $DATASET_TRIPS)), '$W/matched_part.parquet')"
-  "${P[@]}" single-dataset -- $R dataset build "$W/matched_part.parquet" --network "$NET" \
+pq.write_table(t.filter(pc.less(t['trip_id'], $DATASET_TRIPS)), '$M')"
+  fi
+  "${P[@]}" single-dataset -- $R dataset build "$M" --network "$NET" \
     -o "$W/single/data" --split trip
-  "${P[@]}" dask-dataset -- $R dataset build "$W/matched_part.parquet" --network "$NET" \
+  "${P[@]}" dask-dataset -- $R dataset build "$M" --network "$NET" \
     -o "$W/dask/data" --split trip --dask local:2
 fi
 if [[ $STAGES == *compare* ]]; then
@@ -68,7 +71,8 @@ if [[ $STAGES == *compare* ]]; then
 import numpy as np
 from roadpred.dataset import dataset_load
 a, b = dataset_load('$W/single/data'), dataset_load('$W/dask/data')
-same = all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ('windows', 'split', 'trip', 'piece'))
-print('dataset:', 'same' if same else 'different', len(a.windows), 'windows', a.manifest['sizes'])"
+keys = ('segments', 'start', 'split', 'trip', 'piece')
+same = all(np.array_equal(getattr(a, k), getattr(b, k)) for k in keys)
+print('dataset:', 'same' if same else 'different', len(a), 'windows', a.manifest['sizes'])"
   } | tee "$W/compare.txt"
 fi

@@ -219,3 +219,76 @@ def test_windows_are_connected_paths(
         for row, p in zip(w.tolist(), piece.tolist(), strict=True):
             src = [x for i, x in enumerate(pieces[p]) if i == 0 or x != pieces[p][i - 1]]
             assert any(src[i : i + len(row)] == row for i in range(len(src)))
+
+
+# --------------------------------------------------------------------------- format 2 (issue 13)
+
+
+def test_streamed_cut_equals_one_chunk(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Cutting in chunks of pieces gives the windows, pieces and counts of one pass."""
+    import roadpred.dataset as dsmod
+
+    g = _ring(7)
+    rng = np.random.default_rng(1)
+    for stride in (1, 2, 3):
+        lens = rng.integers(0, 15, 60)
+        offsets = np.concatenate([[0], np.cumsum(lens)])
+        # mostly successors (i + 1), with repeats and jumps
+        steps = rng.choice([0, 1, 1, 1, 1, 3], size=int(offsets[-1]))
+        values = np.cumsum(steps) % 7
+        whole = dsmod.cut_runs(values, offsets, g, l_in=3, l_out=2, stride=stride)
+        monkeypatch.setattr(dsmod, "CHUNK_SEGMENTS", 9)
+        parts = dsmod.cut_runs(values, offsets, g, l_in=3, l_out=2, stride=stride)
+        monkeypatch.setattr(dsmod, "CHUNK_SEGMENTS", 1 << 22)
+        assert len(whole.start) > 20
+        for a, b in ((whole, parts),):
+            assert np.array_equal(
+                dsmod.materialise(a.segments, a.start, 5), dsmod.materialise(b.segments, b.start, 5)
+            )
+            assert np.array_equal(a.piece, b.piece) and a.stats == b.stats
+        w, piece, stats = cut_windows(values, offsets, g, l_in=3, l_out=2, stride=stride)
+        assert np.array_equal(w, dsmod.materialise(whole.segments, whole.start, 5))
+        assert np.array_equal(piece, whole.piece) and stats == whole.stats
+
+
+def test_group_split_without_sorting_equals_unique() -> None:
+    """The bincount path for dense group codes gives np.unique's split exactly."""
+    rng = np.random.default_rng(2)
+    groups = rng.integers(0, 300, 5000)
+    groups[groups % 7 == 0] += 1  # some codes absent
+    cfg = DatasetConfig(split="trip", seed=5)
+    dense = split_windows(len(groups), groups=groups, config=cfg)
+    sparse = split_windows(len(groups), groups=groups * 10**9 - 7, config=cfg)  # np.unique
+    assert np.array_equal(dense, sparse)
+
+
+def test_hashed_overlap_equals_exact_sets() -> None:
+    rng = np.random.default_rng(3)
+    w = rng.integers(0, 4, size=(3000, 5))  # few distinct rows: many repeats
+    split = rng.choice([0, 1, 2], size=3000, p=[0.6, 0.2, 0.2]).astype(np.uint8)
+    train = {tuple(r) for r in w[split == 0].tolist()}
+    want = {
+        name: 100.0 * np.mean([tuple(r) in train for r in w[split == code].tolist()])
+        for code, name in ((1, "val"), (2, "test"))
+    }
+    got = overlap_share(w, split)
+    assert got == pytest.approx(want, abs=1e-12) and 0 < got["test"] < 100
+
+
+def test_compact_storage_and_old_format_refused(tmp_path: Path, grid: FakeNetwork) -> None:
+    import json
+
+    m = _matched(tmp_path, grid)
+    out = tmp_path / "d"
+    ds = dataset_build(m, grid, out_dir=out, config=DatasetConfig(split="trip"))
+    with np.load(out / "windows.npz") as z:
+        assert sorted(z.files) == ["piece", "segments", "split", "start", "trip"]
+        assert z["segments"].dtype == np.int32 and len(z["segments"]) < ds.windows.size
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["format"] = 1
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="rebuild"):
+        dataset_load(out)
+    again = dataset_build(m, grid, out_dir=out, config=DatasetConfig(split="trip"))  # rebuilt
+    assert again.manifest["format"] == 2 and np.array_equal(again.windows, ds.windows)
+    assert np.array_equal(again.split, ds.split)

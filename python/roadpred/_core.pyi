@@ -119,10 +119,11 @@ def match_batch(
     route_time_weight: float,
     route_time_min_gap_m: float,
     road_speed_mps: npt.NDArray[np.float64] | None,
+    route_cache_bytes: int = 0,
     threads: int,
     progress: Callable[[int], object] | None = None,
     chunk: int,
-) -> dict[str, npt.NDArray[Any]]: ...
+) -> dict[str, Any]: ...
 
 @final
 class OnlineMatcher:

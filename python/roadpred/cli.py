@@ -308,6 +308,14 @@ def _match(
             + (", memory-mapped" if u["mapped"] else "")
             + f", {u['seconds']:.2f} s"
         )
+    r = s.get("routes")
+    if r:
+        print(
+            f"time-weighted routes: {r['searches']:,} searches "
+            f"({r['settled'] / max(r['searches'], 1):,.0f} nodes settled each), "
+            f"{r['hits'] / r['lookups']:.1%} of {r['lookups']:,} rows from the shared cache"
+            + (f", {r['evictions']:,} evictions" if r["evictions"] else "")
+        )
 
 
 # --------------------------------------------------------------------------- gps

@@ -20,18 +20,29 @@ sequence (input + target) also occurs in the training split — the leakage the 
 protocol lets in — so every table can state it (``overlap_with_train_pct``; and, under
 ``overlap_with_train_pct_by_split``, the same figure for every split kind the input allows).
 
-Storage (``out_dir``): ``windows.npz`` (``windows [N, L_in + L_out]``, ``split [N]`` with
-0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``), ``graph.npz`` (the segment graph: successor
-CSR + external ids; dense index = network index = model vocabulary) and ``manifest.json``
-(config, network fingerprint, input hash, cache key, sizes, overlap shares), written last, so a
-directory with a manifest is complete. :func:`dataset_build` reuses the directory when the cache
-key (input file hash + config + network fingerprint) is unchanged.
+Storage (``out_dir``, format 2): ``windows.npz`` holds ``segments`` (``int32 [S]``: the cleaned
+pieces' connected runs laid end to end, dense segment indices) and one array per window:
+``start [N]`` (window ``i`` is ``segments[start[i] : start[i] + L_in + L_out]``), ``split [N]``
+with 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``; another per-window column is one more
+array of length ``N``. Windows overlap by ``L - stride`` segments, so this is about ``L`` times
+smaller than the ``[N, L]`` matrix (format 1), which :attr:`WindowDataset.windows` materialises
+on demand. ``graph.npz`` (the segment graph: successor CSR + external ids; dense index = network
+index = model vocabulary) and ``manifest.json`` (config, network fingerprint, input hash, cache
+key, sizes, overlap shares), written last, so a directory with a manifest is complete.
+:func:`dataset_build` reuses the directory when the cache key (input file hash + config +
+network fingerprint + format) is unchanged, and rebuilds an older format's directory;
+:func:`dataset_load` refuses one, saying to rebuild it.
+
+The build is streamed in chunks of pieces (segment ids to dense int32, cutting, the 64-bit
+window hashes of the overlap shares), so its memory is a few bytes per segment and per window
+rather than the ``[N, L]`` matrix and sets of rows.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import logging
 import time
@@ -48,7 +59,7 @@ from roadpred._io import atomic_path, read_json, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.segment_graph import SegmentGraph
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 SPLITS = ("train", "val", "test")
 SPLIT_KINDS = ("random", "trip", "vehicle")
 
@@ -87,8 +98,11 @@ class WindowDataset:
 
     Attributes
     ----------
-    windows
-        ``int64 [N, L_in + L_out]`` dense segment indices.
+    segments
+        ``int32 [S]``: dense segment indices of the connected runs, end to end.
+    start
+        ``int64 [N]``: window ``i`` is ``segments[start[i] : start[i] + L_in + L_out]``
+        (:attr:`windows` and :meth:`rows` materialise them).
     split
         ``uint8 [N]``: 0 train, 1 val, 2 test.
     trip, piece
@@ -99,7 +113,8 @@ class WindowDataset:
         Everything recorded about the build (config, sizes, overlap shares, ...).
     """
 
-    windows: npt.NDArray[np.int64]
+    segments: npt.NDArray[np.int32]
+    start: npt.NDArray[np.int64]
     split: npt.NDArray[np.uint8]
     trip: npt.NDArray[np.int64]
     piece: npt.NDArray[np.int64]
@@ -119,11 +134,25 @@ class WindowDataset:
     def n_segments(self) -> int:
         return self.graph.n_segments
 
+    def __len__(self) -> int:
+        return len(self.start)
+
+    def rows(self, which: Any = None) -> npt.NDArray[np.int64]:
+        """``int64 [n, L_in + L_out]`` windows ``which`` (an index or mask; None = all)."""
+        start = self.start if which is None else self.start[which]
+        return materialise(self.segments, start, self.l_in + self.l_out)
+
+    @property
+    def windows(self) -> npt.NDArray[np.int64]:
+        """``int64 [N, L_in + L_out]`` dense segment indices, materialised on each access
+        (``N x L x 8`` bytes: prefer :meth:`part` or :meth:`rows` on a large dataset)."""
+        return self.rows()
+
     def part(self, name: str) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
         """``(src [n, L_in], tgt [n, L_out])`` of split ``name`` (train / val / test)."""
         if name not in SPLITS:
             raise DatasetError(f"split = {name!r} is invalid: must be one of {SPLITS}")
-        rows = self.windows[self.split == SPLITS.index(name)]
+        rows = self.rows(self.split == SPLITS.index(name))
         return rows[:, : self.l_in], rows[:, self.l_in :]
 
     def sizes(self) -> dict[str, int]:
@@ -198,29 +227,103 @@ def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
 # --------------------------------------------------------------------------- windows
 
 
-def cut_windows(
-    values: npt.NDArray[np.int64],
-    offsets: npt.NDArray[np.int64],
+#: Segments per chunk of the streamed build (cutting, id lookup, hashing): bounds its
+#: temporary arrays to some tens of MB whatever the input size.
+CHUNK_SEGMENTS = 1 << 22
+
+
+def materialise(
+    segments: npt.NDArray[np.integer], start: npt.NDArray[np.integer], length: int
+) -> npt.NDArray[np.int64]:
+    """``int64 [len(start), length]``: the windows ``segments[start[i] : start[i] + length]``."""
+    start = np.asarray(start, dtype=np.int64)
+    if len(start) == 0:
+        return np.zeros((0, length), dtype=np.int64)
+    return segments[start[:, None] + np.arange(length)[None, :]].astype(np.int64)
+
+
+@dataclass
+class Runs:
+    """Windows as :func:`cut_runs` cuts them: ``segments [S]`` and, per window, ``start`` into
+    it and the ``piece`` it came from; ``stats`` counts what cleaning did."""
+
+    segments: npt.NDArray[np.int32]
+    start: npt.NDArray[np.int64]
+    piece: npt.NDArray[np.int64]
+    stats: dict[str, int]
+
+    @staticmethod
+    def concat(parts: list[Runs], piece_offsets: list[int]) -> Runs:
+        """Runs of consecutive chunks of pieces, chunk ``i`` starting at piece
+        ``piece_offsets[i]`` (counts add up: no run crosses a piece)."""
+        seg_off = np.cumsum([0] + [len(p.segments) for p in parts])
+        stats: dict[str, int] = {}
+        for p in parts:
+            for k, v in p.stats.items():
+                stats[k] = stats.get(k, 0) + v
+        return Runs(
+            np.concatenate([p.segments for p in parts]).astype(np.int32, copy=False)
+            if parts
+            else np.zeros(0, np.int32),
+            np.concatenate([p.start + o for p, o in zip(parts, seg_off, strict=False)])
+            if parts
+            else np.zeros(0, np.int64),
+            np.concatenate([p.piece + o for p, o in zip(parts, piece_offsets, strict=True)])
+            if parts
+            else np.zeros(0, np.int64),
+            stats,
+        )
+
+
+def cut_runs(
+    values: npt.NDArray[np.integer],
+    offsets: npt.NDArray[np.integer],
     graph: SegmentGraph,
     *,
     l_in: int,
     l_out: int,
     stride: int = 1,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int]]:
-    """Windows of ``l_in + l_out`` dense segments from pieces ``values[offsets[p]:offsets[p+1]]``.
+) -> Runs:
+    """The windows of :func:`cut_windows`, as connected runs plus window starts (not copied).
 
-    Consecutive duplicates are collapsed and a piece is cut where two consecutive segments are
-    not successors, so every window is a connected path.
-
-    Returns
-    -------
-    windows, piece, stats
-        ``[N, L]`` windows, the piece each came from, and counts (collapsed duplicates,
-        connectivity cuts, pieces too short for one window).
+    Cut in chunks of whole pieces (:data:`CHUNK_SEGMENTS`), so the temporary arrays stay small.
     """
-    length = l_in + l_out
+    offsets = np.asarray(offsets).astype(np.int64, copy=False)
     n_pieces = len(offsets) - 1
-    piece_of = np.repeat(np.arange(n_pieces, dtype=np.int64), np.diff(offsets))
+    bounds = [0]
+    while bounds[-1] < n_pieces:
+        a = bounds[-1]
+        b = int(np.searchsorted(offsets, offsets[a] + CHUNK_SEGMENTS, side="right")) - 1
+        bounds.append(min(max(b, a + 1), n_pieces))
+    parts = [
+        _cut_chunk(
+            values[offsets[a] : offsets[b]],
+            offsets[a : b + 1] - offsets[a],
+            graph,
+            length=l_in + l_out,
+            stride=stride,
+        )
+        for a, b in itertools.pairwise(bounds)
+    ]
+    if not parts:
+        parts = [
+            _cut_chunk(np.zeros(0, np.int32), np.zeros(1, np.int64), graph, l_in + l_out, stride)
+        ]
+        bounds = [0, 0]
+    return Runs.concat(parts, bounds[:-1])
+
+
+def _cut_chunk(
+    values: npt.NDArray[np.integer],
+    offsets: npt.NDArray[np.int64],
+    graph: SegmentGraph,
+    length: int,
+    stride: int,
+) -> Runs:
+    values32: npt.NDArray[np.int32] = np.asarray(values).astype(np.int32, copy=False)
+    values = values32
+    n_pieces = len(offsets) - 1
+    piece_of = np.repeat(np.arange(n_pieces, dtype=np.int32), np.diff(offsets))
     same_piece = np.zeros(len(values), dtype=bool)
     same_piece[1:] = piece_of[1:] == piece_of[:-1]
     dup = same_piece.copy()
@@ -241,12 +344,7 @@ def cut_windows(
     total = int(n_win.sum())
     first = np.repeat(starts, n_win)
     k = np.arange(total) - np.repeat(np.cumsum(n_win) - n_win, n_win)
-    win_start = first + k * stride
-    windows = (
-        vals[win_start[:, None] + np.arange(length)[None, :]]
-        if total
-        else np.zeros((0, length), dtype=np.int64)
-    )
+    win_start = (first + k * stride).astype(np.int64)
     stats = {
         "n_pieces": n_pieces,
         "n_segments_in": len(values),
@@ -256,7 +354,31 @@ def cut_windows(
         "n_runs_too_short": int((run_len < length).sum()),
         "n_windows": total,
     }
-    return windows.astype(np.int64), piece_of[win_start].astype(np.int64), stats
+    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats)
+
+
+def cut_windows(
+    values: npt.NDArray[np.int64],
+    offsets: npt.NDArray[np.int64],
+    graph: SegmentGraph,
+    *,
+    l_in: int,
+    l_out: int,
+    stride: int = 1,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int]]:
+    """Windows of ``l_in + l_out`` dense segments from pieces ``values[offsets[p]:offsets[p+1]]``.
+
+    Consecutive duplicates are collapsed and a piece is cut where two consecutive segments are
+    not successors, so every window is a connected path.
+
+    Returns
+    -------
+    windows, piece, stats
+        ``[N, L]`` windows, the piece each came from, and counts (collapsed duplicates,
+        connectivity cuts, pieces too short for one window).
+    """
+    r = cut_runs(values, offsets, graph, l_in=l_in, l_out=l_out, stride=stride)
+    return materialise(r.segments, r.start, l_in + l_out), r.piece, r.stats
 
 
 def split_windows(
@@ -278,7 +400,16 @@ def split_windows(
         out[perm[n_train : n_train + n_val]] = 1
         out[perm[n_train + n_val :]] = 2
         return out
-    uniq, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
+    groups = np.asarray(groups)
+    dense = bool(len(groups)) and groups.min() >= 0 and groups.max() < 4 * len(groups) + 1024
+    if dense:
+        # Group codes (0..G-1, as built here): np.unique's sorted groups, counts and inverse
+        # from a bincount, without sorting N values.
+        all_counts = np.bincount(groups)
+        uniq = np.nonzero(all_counts)[0]
+        counts = all_counts[uniq]
+    else:
+        uniq, inverse, counts = np.unique(groups, return_inverse=True, return_counts=True)
     order = rng.permutation(len(uniq))
     middle = np.cumsum(counts[order]) - counts[order] / 2.0
     code = np.where(
@@ -288,6 +419,10 @@ def split_windows(
     ).astype(np.uint8)
     group_code = np.empty(len(uniq), dtype=np.uint8)
     group_code[order] = code
+    if dense:
+        lut = np.zeros(len(all_counts), dtype=np.uint8)
+        lut[uniq] = group_code
+        return lut[groups]
     return group_code[inverse]
 
 
@@ -307,16 +442,50 @@ def rows_in(
     return np.fromiter((k in ref for k in row_keys(rows).tolist()), bool, len(rows))
 
 
-def overlap_share(windows: npt.NDArray[np.int64], split: npt.NDArray[np.uint8]) -> dict[str, float]:
-    """Share (in %) of val / test windows whose whole sequence also occurs in the training split."""
-    key = row_keys(windows)
-    train = set(key[split == 0].tolist())
+def window_hashes(
+    segments: npt.NDArray[np.integer], start: npt.NDArray[np.integer], length: int
+) -> npt.NDArray[np.uint64]:
+    """``uint64 [N]``: a 64-bit hash of each window's segment sequence, computed in chunks.
+
+    pandas' row hash (SipHash-style mixing of each value, combined across columns in order), so
+    equal windows hash equal and different ones collide with probability ~2^-64 per pair (for
+    the 73 M windows of a T-Drive-sized input: ~1e-4 that any pair of them does).
+    """
+    import pandas as pd
+
+    out = np.empty(len(start), dtype=np.uint64)
+    step = max(1, CHUNK_SEGMENTS // length)
+    for a in range(0, len(start), step):
+        rows = materialise(segments, start[a : a + step], length)
+        out[a : a + step] = pd.util.hash_pandas_object(pd.DataFrame(rows), index=False).to_numpy()
+    return out
+
+
+def overlap_of_hashes(
+    keys: npt.NDArray[np.uint64], split: npt.NDArray[np.uint8]
+) -> dict[str, float]:
+    """:func:`overlap_share` from the windows' :func:`window_hashes`."""
+    train = np.unique(keys[split == 0])
     out = {}
     for code, name in ((1, "val"), (2, "test")):
-        part = key[split == code]
-        hits = sum(1 for k in part.tolist() if k in train)
-        out[name] = 100.0 * hits / len(part) if len(part) else float("nan")
+        part = keys[split == code]
+        if len(part) == 0:
+            out[name] = float("nan")
+            continue
+        if len(train) == 0:
+            out[name] = 0.0
+            continue
+        pos = np.minimum(np.searchsorted(train, part), len(train) - 1)
+        out[name] = 100.0 * int((train[pos] == part).sum()) / len(part)
     return out
+
+
+def overlap_share(windows: npt.NDArray[np.int64], split: npt.NDArray[np.uint8]) -> dict[str, float]:
+    """Share (in %) of val / test windows whose whole sequence also occurs in the training split."""
+    windows = np.asarray(windows)
+    length = windows.shape[1]
+    keys = window_hashes(windows.ravel(), np.arange(len(windows)) * length, length)
+    return overlap_of_hashes(keys, split)
 
 
 # --------------------------------------------------------------------------- build / load
@@ -366,19 +535,20 @@ def load_network_graph(path: str | Path) -> SegmentGraph:
     return SegmentGraph.from_network(network_load(path))
 
 
+def _dense_ids(graph: SegmentGraph, values: npt.NDArray[np.int64]) -> npt.NDArray[np.int32]:
+    """Dense ``int32`` indices of external segment ids (``-1`` when unknown), in chunks."""
+    out = np.empty(len(values), dtype=np.int32)
+    for a in range(0, len(values), CHUNK_SEGMENTS):
+        out[a : a + CHUNK_SEGMENTS] = graph.index_of(values[a : a + CHUNK_SEGMENTS])
+    return out
+
+
 def _windows_of(
     matched: Path, graph: SegmentGraph, config: DatasetConfig
-) -> tuple[
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64] | None,
-    int,
-    dict[str, int],
-]:
-    """(windows, piece, trip, vehicle, n_trips, stats) of the matched pieces in ``matched``."""
+) -> tuple[Runs, npt.NDArray[np.int64], npt.NDArray[np.int64] | None, int]:
+    """(runs, trip, vehicle, n_trips) of the matched pieces in ``matched``."""
     pieces = _read_cpaths(matched)
-    dense = graph.index_of(pieces.values)
+    dense = _dense_ids(graph, pieces.values)
     if (dense < 0).any():
         bad = int(np.nonzero(dense < 0)[0][0])
         row = int(np.searchsorted(pieces.offsets, bad, side="right") - 1)
@@ -388,11 +558,18 @@ def _windows_of(
             f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
             "build the dataset with the network the paths were matched on"
         )
-    windows, piece, stats = cut_windows(
-        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+    offsets, trip_of, vehicle_of, n_trips = (
+        pieces.offsets,
+        pieces.trip,
+        pieces.vehicle,
+        len(pieces.trip_ids),
     )
-    vehicle = None if pieces.vehicle is None else pieces.vehicle[piece]
-    return windows, piece, pieces.trip[piece], vehicle, len(pieces.trip_ids), stats
+    del pieces  # the int64 ids: only the dense int32 copy is needed from here
+    runs = cut_runs(
+        dense, offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+    )
+    vehicle = None if vehicle_of is None else vehicle_of[runs.piece]
+    return runs, trip_of[runs.piece], vehicle, n_trips
 
 
 def dataset_build(
@@ -444,12 +621,13 @@ def dataset_build(
 
     t0 = time.perf_counter()
     if client is None:
-        windows, piece, trip, vehicle, n_trips, stats = _windows_of(matched, graph, config)
+        runs, trip, vehicle, n_trips = _windows_of(matched, graph, config)
     else:
         from roadpred.distributed import windows_dask
 
-        windows, piece, trip, vehicle, n_trips, stats = windows_dask(client, matched, graph, config)
-    if len(windows) == 0:
+        runs, trip, vehicle, n_trips = windows_dask(client, matched, graph, config)
+    stats, n = runs.stats, len(runs.start)
+    if n == 0:
         raise DatasetError(
             f"{matched}: no window of {config.l_in}+{config.l_out} connected segments "
             f"({stats['n_runs']} connected runs, all shorter); lower --l-in / --l-out"
@@ -464,8 +642,9 @@ def dataset_build(
                 f"{matched}: split = 'vehicle' needs a vehicle_id column; use --split trip"
             )
         groups = vehicle
-    split = split_windows(len(windows), groups=groups, config=config)
-    overlap = overlap_share(windows, split)
+    split = split_windows(n, groups=groups, config=config)
+    keys = window_hashes(runs.segments, runs.start, config.l_in + config.l_out)
+    overlap = overlap_of_hashes(keys, split)
     # the same leakage figure under every split kind this input allows, for the report
     overlap_by_kind = {}
     for kind in SPLIT_KINDS:
@@ -475,10 +654,10 @@ def dataset_build(
             g = None if kind == "random" else trip
             if kind == "vehicle" and vehicle is not None:
                 g = vehicle
-            alt = split_windows(
-                len(windows), groups=g, config=dataclasses.replace(config, split=kind)
-            )
-            overlap_by_kind[kind] = overlap_share(windows, alt)
+            alt = split_windows(n, groups=g, config=dataclasses.replace(config, split=kind))
+            overlap_by_kind[kind] = overlap_of_hashes(keys, alt)
+            del alt
+    del keys
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -486,7 +665,12 @@ def dataset_build(
     manifest_path.unlink(missing_ok=True)
     with atomic_path(out_dir / "windows.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
-            f, windows=windows.astype(np.int32), split=split, trip=trip, piece=piece
+            f,
+            segments=runs.segments,
+            start=runs.start,
+            split=split,
+            trip=_compact(trip),
+            piece=_compact(runs.piece),
         )
     with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
@@ -508,7 +692,16 @@ def dataset_build(
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
     write_json(manifest_path, manifest)
-    return WindowDataset(windows, split, trip, piece, graph, config, manifest)
+    return WindowDataset(
+        runs.segments, runs.start, split, trip, runs.piece, graph, config, manifest
+    )
+
+
+def _compact(a: npt.NDArray[np.int64]) -> npt.NDArray[np.signedinteger[Any]]:
+    """``a`` as int32 when its values fit (stored so; read back as int64)."""
+    if len(a) == 0 or (a.min() >= np.iinfo(np.int32).min and a.max() <= np.iinfo(np.int32).max):
+        return a.astype(np.int32)
+    return a
 
 
 def dataset_load(path: str | Path) -> WindowDataset:
@@ -532,13 +725,19 @@ def dataset_load(path: str | Path) -> WindowDataset:
                 manifest["network_fingerprint"],
             )
         with (path / "windows.npz").open("rb") as fh, np.load(fh) as w:
-            windows = w["windows"].astype(np.int64)
-            split = w["split"].astype(np.uint8)
+            segments = w["segments"].astype(np.int32, copy=False)
+            start = w["start"].astype(np.int64, copy=False)
+            split = w["split"].astype(np.uint8, copy=False)
             trip = w["trip"].astype(np.int64)
             piece = w["piece"].astype(np.int64)
+        n, length = len(start), config.l_in + config.l_out
+        if not (len(split) == len(trip) == len(piece) == n):
+            raise ValueError(f"per-window arrays of different lengths (start has {n})")
+        if n and (start.min() < 0 or start.max() + length > len(segments)):
+            raise ValueError(f"window starts outside the {len(segments)} segments")
     except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
         raise DatasetError(
             f"{path}: the dataset files are damaged ({type(e).__name__}: {e}); rebuild with "
             "`roadpred dataset build ... --force`"
         ) from None
-    return WindowDataset(windows, split, trip, piece, graph, config, manifest)
+    return WindowDataset(segments, start, split, trip, piece, graph, config, manifest)

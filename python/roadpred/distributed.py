@@ -50,7 +50,7 @@ if TYPE_CHECKING:
     from distributed import Client, Worker
 
     from roadpred.cleaning import CleanConfig, CleanReport
-    from roadpred.dataset import DatasetConfig
+    from roadpred.dataset import DatasetConfig, Runs
     from roadpred.matching import MatchConfig
     from roadpred.readers import ImportConfig, ImportReport
     from roadpred.segment_graph import SegmentGraph
@@ -265,6 +265,10 @@ def _add_summary(total: dict[str, Any], s: dict[str, Any]) -> None:
         elif k == "ubodt":
             if v is not None and total.get(k) is None:
                 total[k] = {**v, "reason": "--dask: one per worker, loaded once"}
+        elif k == "routes":
+            if v is not None:
+                t = total.get(k) or {}
+                total[k] = {n: t.get(n, 0) + c for n, c in v.items()}
         elif k in ("points_per_s",):
             continue
         else:
@@ -333,7 +337,7 @@ def match_dask(
     import dask
 
     tasks = [dask.delayed(_match_part)(p, plugin.name, cfg) for p in parts]
-    total: dict[str, Any] = {"skipped_by_reason": {}, "ubodt": None}
+    total: dict[str, Any] = {"skipped_by_reason": {}, "ubodt": None, "routes": None}
     ranges = []
     with atomic_path(output) as tmp:
         writer: pq.ParquetWriter | None = None
@@ -576,10 +580,10 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
     import pandas as pd
     import pyarrow as pa
 
-    from roadpred.dataset import _pieces_of_table, cut_windows
+    from roadpred.dataset import _dense_ids, _pieces_of_table, cut_runs
 
     pieces = _pieces_of_table(pa.Table.from_pandas(df, preserve_index=False))
-    dense = graph.index_of(pieces.values)
+    dense = _dense_ids(graph, pieces.values)
     out: dict[str, Any] = {"n_rows": len(df), "trip_ids": pieces.trip_ids}
     if (dense < 0).any():
         bad = int(np.nonzero(dense < 0)[0][0])
@@ -587,10 +591,11 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
         out["bad"] = (row, pieces.trip_ids[pieces.trip[row]], int(pieces.values[bad]))
         out["n_bad"] = int((dense < 0).sum())
         return out
-    windows, piece, stats = cut_windows(
+    runs = cut_runs(
         dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
     )
-    out.update(windows=windows, piece=piece, trip=pieces.trip[piece], stats=stats)
+    piece = runs.piece
+    out.update(runs=runs, trip=pieces.trip[piece])
     if pieces.vehicle is not None:
         codes, uniq = pd.factorize(df["vehicle_id"].to_numpy(), use_na_sentinel=False)
         out["vehicle_ids"] = np.asarray(uniq)
@@ -600,14 +605,7 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
 
 def windows_dask(
     client: Client, matched: Path, graph: SegmentGraph, config: DatasetConfig
-) -> tuple[
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64] | None,
-    int,
-    dict[str, int],
-]:
+) -> tuple[Runs, npt.NDArray[np.int64], npt.NDArray[np.int64] | None, int]:
     """Windows of the matched pieces in ``matched``, cut on the workers partition by partition.
 
     Windows never cross a piece (one input row), so row partitions of the Parquet are cut
@@ -616,12 +614,14 @@ def windows_dask(
 
     Returns
     -------
-    windows, piece, trip, vehicle, n_trips, stats
+    runs, trip, vehicle, n_trips
         As the single-process build computes them before the split.
     """
     import dask
     import dask.dataframe as dd
     import pyarrow.parquet as pq
+
+    from roadpred.dataset import Runs
 
     names = pq.read_schema(matched).names
     missing = [c for c in ("trip_id", "cpath") if c not in names]
@@ -637,8 +637,9 @@ def windows_dask(
     tasks = [dask.delayed(_cut_part)(p, graph_f, config) for p in ddf.to_delayed()]
     trip_code: dict[Any, int] = {}
     veh_code: dict[Any, int] = {}
-    wins, pieces, trips, vehs = [], [], [], []
-    stats: dict[str, int] = {}
+    parts: list[Runs] = []
+    piece0: list[int] = []
+    trips, vehs = [], []
     row0 = 0
     for part in _in_order(client, tasks):
         if "bad" in part:
@@ -649,23 +650,17 @@ def windows_dask(
                 "build the dataset with the network the paths were matched on"
             )
         remap = np.array([trip_code.setdefault(k, len(trip_code)) for k in part["trip_ids"]])
-        wins.append(part["windows"])
-        pieces.append(part["piece"] + row0)
+        parts.append(part["runs"])
+        piece0.append(row0)
         trips.append(remap[part["trip"]] if len(part["trip"]) else part["trip"])
         if "vehicle" in part:
             vmap = np.array([veh_code.setdefault(k, len(veh_code)) for k in part["vehicle_ids"]])
             vehs.append(vmap[part["vehicle"]] if len(part["vehicle"]) else part["vehicle"])
-        for k, v in part["stats"].items():
-            stats[k] = stats.get(k, 0) + v
         row0 += part["n_rows"]
-    length = config.l_in + config.l_out
-    windows = np.concatenate(wins) if wins else np.zeros((0, length), np.int64)
     vehicle = np.concatenate(vehs).astype(np.int64) if "vehicle_id" in cols else None
     return (
-        windows.astype(np.int64),
-        np.concatenate(pieces).astype(np.int64) if pieces else np.zeros(0, np.int64),
+        Runs.concat(parts, piece0),
         np.concatenate(trips).astype(np.int64) if trips else np.zeros(0, np.int64),
         vehicle,
         len(trip_code),
-        stats,
     )

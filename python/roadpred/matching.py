@@ -142,6 +142,11 @@ class MatchConfig:
         "Use route_time_weight only between fixes at least this far apart (straight line, m): "
         "at dense rates a time cost only biases the candidates towards fast roads.",
     )
+    route_cache_mb: float = option(
+        1024.0,
+        "Memory for the min-cost rows of route_time_weight shared by all trips of a job (MB; "
+        "the same results, fewer searches on large jobs); 0 = each trip searches its own.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -208,6 +213,8 @@ class MatchConfig:
         check(0 <= w <= 1, "route_time_weight", w, "between 0 (distance) and 1 (time)")
         g = self.route_time_min_gap_m
         check(g >= 0 and np.isfinite(g), "route_time_min_gap_m", g, ">= 0")
+        c = self.route_cache_mb
+        check(c >= 0 and np.isfinite(c), "route_cache_mb", c, ">= 0 (0 = per trip only)")
         check(
             self.ubodt_mode in UBODT_MODES,
             "ubodt_mode",
@@ -809,6 +816,11 @@ class MatchResult:
     #: ``seconds`` to get the table (or make the on-demand store), ``delta_m``, ``sources`` and
     #: ``rows`` (on demand: computed for this job), ``bytes``, ``mapped``.
     ubodt: dict[str, Any] | None = None
+    #: The min-cost searches of ``route_time_weight`` (None when there were none):
+    #: ``lookups`` (rows a trip needed beyond its own), ``hits`` (answered by the job's shared
+    #: rows, ``route_cache_mb``), ``searches`` (Dijkstra runs), ``settled`` (nodes settled by
+    #: them) and ``evictions`` (times part of the shared rows was dropped to stay in budget).
+    routes: dict[str, int] | None = None
 
     @property
     def n_pieces(self) -> int:
@@ -864,6 +876,7 @@ class MatchResult:
             "points_per_s": round(n_points / self.seconds, 1) if self.seconds > 0 else None,
             "time_sorted_trips": self.time_sorted_trips,
             "ubodt": self.ubodt,
+            "routes": self.routes,
         }
 
     def to_arrow(self) -> pa.Table:
@@ -1015,6 +1028,7 @@ def match_trips(
             route_time_weight=scoring["route_time_weight"],
             route_time_min_gap_m=cfg.route_time_min_gap_m,
             road_speed_mps=speeds,
+            route_cache_bytes=int(cfg.route_cache_mb * 2**20),
             threads=cfg.threads,
             progress=cb,
             chunk=_CHUNK,
@@ -1032,8 +1046,10 @@ def match_trips(
         bytes=ubodt.memory_bytes,
         mapped=ubodt.mapped,
     )
+    routes = raw.pop("route_stats")
     return MatchResult(
         ubodt=choice,
+        routes=routes if routes["lookups"] else None,
         trip_ids=batch.trip_ids,
         raw=raw,
         edge_id=np.asarray(net.edge_id, dtype=np.int64),

@@ -17,12 +17,14 @@
 //! (rayon) and the result does not depend on the number of threads.
 
 use std::collections::HashMap;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
 use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
-use crate::route_cost::{CostDijkstra, CostRow};
+use crate::route_cost::{CostCache, CostDijkstra, CostRow, CostRows, CostStats};
 use crate::spatial::{Candidate, SegmentIndex};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
@@ -301,8 +303,8 @@ pub struct Workspace {
     dijkstra: Option<Dijkstra>,
     fallback: HashMap<u32, Settled>,
     cost_dijkstra: Option<CostDijkstra>,
-    /// Min-cost rows of this trajectory by source node, with the bound they were run with.
-    cost_rows: HashMap<u32, (f64, Vec<CostRow>)>,
+    /// Min-cost rows of this trajectory by source node (shared with the job's cache, if any).
+    cost_rows: HashMap<u32, Arc<CostRows>>,
 }
 
 impl Workspace {
@@ -324,6 +326,9 @@ pub struct Matcher<'a> {
     road_speed_mps: Option<&'a [f64]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
     cost_per_m: Option<Vec<f64>>,
+    /// Min-cost rows shared across the trajectories of a job ([`Matcher::with_route_cache`]).
+    cost_cache: Option<CostCache>,
+    cost_stats: CostStats,
 }
 
 const NO_PREV: u32 = u32::MAX;
@@ -386,6 +391,8 @@ impl<'a> Matcher<'a> {
             cfg,
             road_speed_mps: None,
             cost_per_m: None,
+            cost_cache: None,
+            cost_stats: CostStats::default(),
         })
     }
 
@@ -428,24 +435,65 @@ impl<'a> Matcher<'a> {
         Ok(self)
     }
 
-    /// The min-cost row of `source` covering costs up to `bound` (cached per trajectory; a
-    /// row run with a larger bound serves, its entries beyond `bound` are ignored by callers).
+    /// Share the min-cost rows of [`Scoring::route_time_weight`] across the trajectories of
+    /// every batch this matcher runs, in at most `max_bytes` ([`CostCache`]); a missing row is
+    /// searched with its bound rounded up to a multiple of `quantum` (cost units), so that
+    /// later, slightly larger requests reuse it. The result is the same with or without.
+    pub fn with_route_cache(mut self, max_bytes: usize, quantum: f64) -> Self {
+        let cap = self.routes.delta_m().max(self.cfg.fallback_delta_m);
+        self.cost_cache = (max_bytes > 0).then(|| CostCache::new(max_bytes, quantum, cap));
+        self
+    }
+
+    /// Counters of the min-cost searches so far: `(lookups, cache hits, searches, settled
+    /// nodes, cache evictions)` ([`CostStats`]).
+    pub fn route_stats(&self) -> [u64; 5] {
+        self.cost_stats.snapshot()
+    }
+
+    /// The min-cost row of `source` covering costs up to `bound`: the trajectory's own, else
+    /// the job's cache, else a search (a row run with a larger bound serves, its entries
+    /// beyond `bound` are ignored by callers).
     fn cost_row<'w>(
         &self,
         source: u32,
         bound: f64,
         cost_per_m: &[f64],
         dj: &mut Option<CostDijkstra>,
-        rows: &'w mut HashMap<u32, (f64, Vec<CostRow>)>,
+        rows: &'w mut HashMap<u32, Arc<CostRows>>,
     ) -> &'w [CostRow] {
         let g = self.g;
-        let entry = rows.entry(source).or_insert((-1.0, Vec::new()));
-        if entry.0 < bound {
-            let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
-            dj.run(g, cost_per_m, source, bound, &mut entry.1);
-            entry.0 = bound;
+        let st = &self.cost_stats;
+        let fresh = rows.get(&source).is_none_or(|r| r.bound < bound);
+        if fresh {
+            st.lookups.fetch_add(1, Relaxed);
+            let cached = self.cost_cache.as_ref().and_then(|c| c.get(source, bound));
+            let row = if let Some(r) = cached {
+                st.hits.fetch_add(1, Relaxed);
+                r
+            } else {
+                let b = self
+                    .cost_cache
+                    .as_ref()
+                    .map_or(bound, |c| c.search_bound(bound));
+                let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
+                let mut out = Vec::new();
+                dj.run(g, cost_per_m, source, b, &mut out);
+                out.shrink_to_fit();
+                st.searches.fetch_add(1, Relaxed);
+                st.settled.fetch_add(out.len() as u64 + 1, Relaxed);
+                let r = Arc::new(CostRows {
+                    bound: b,
+                    rows: out,
+                });
+                if let Some(c) = &self.cost_cache {
+                    c.insert(source, r.clone(), st);
+                }
+                r
+            };
+            rows.insert(source, row);
         }
-        &entry.1
+        &rows[&source].rows
     }
 
     /// Viterbi step into layer `j` over min-cost routes ([`Scoring::route_time_weight`]).
@@ -785,9 +833,10 @@ impl<'a> Matcher<'a> {
         out: &mut Vec<u32>,
     ) -> bool {
         let start = out.len();
-        let Some((_, row)) = ws.cost_rows.get(&s) else {
+        let Some(row) = ws.cost_rows.get(&s) else {
             return false;
         };
+        let row = &row.rows;
         let us = self.g.u();
         let mut cur = t;
         for _ in 0..=row.len() {
@@ -1513,6 +1562,74 @@ mod tests {
             }
             // Only the sources the job needed were computed.
             assert!(od.n_sources() <= g.n_nodes());
+        }
+    }
+
+    #[test]
+    fn shared_route_cache_gives_the_same_result_on_sparse_fixes() {
+        use crate::testutil::{random_network, Rng};
+        let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+        for round in 0..8 {
+            let g = random_network(14, 12, 100.0, &mut rng);
+            let idx = SegmentIndex::new(&g);
+            let ub = Ubodt::build(&g, 400.0, "r").unwrap();
+            let speeds: Vec<f64> = (0..g.n_segments()).map(|_| 3.0 + 27.0 * rng.f()).collect();
+            // Sparse fixes with timestamps: steps of 150-650 m, so that both the time-weighted
+            // routes (>= min gap) and the distance table run, and bounds vary step to step.
+            let (mut x, mut y, mut t, mut off) = (vec![], vec![], vec![], vec![0usize]);
+            for _ in 0..30 {
+                let (mut px, mut py, mut pt) = (rng.f() * 1300.0, rng.f() * 1100.0, 0.0);
+                for _ in 0..(2.0 + rng.f() * 12.0) as usize {
+                    let (step, angle) = (150.0 + 500.0 * rng.f(), rng.f() * std::f64::consts::TAU);
+                    px = (px + step * angle.cos()).clamp(0.0, 1300.0);
+                    py = (py + step * angle.sin()).clamp(0.0, 1100.0);
+                    pt += 20.0 + 60.0 * rng.f();
+                    x.push(px);
+                    y.push(py);
+                    t.push(pt);
+                }
+                off.push(x.len());
+            }
+            let c = MatchConfig {
+                k: 2 + (rng.f() * 6.0) as usize,
+                radius_m: 150.0,
+                gps_error_m: 20.0 + rng.f() * 30.0,
+                reverse_tolerance_m: 0.0,
+                max_speed_mps: 0.0,
+                fallback_delta_m: if round % 2 == 0 { 1500.0 } else { 0.0 },
+                scoring: Scoring {
+                    uturn_penalty: 3.0,
+                    route_time_weight: 0.2 + 0.8 * rng.f(),
+                    route_time_min_gap_m: 300.0,
+                    ..Scoring::default()
+                },
+            };
+            let m = |bytes: usize, quantum: f64| {
+                Matcher::new(&g, &idx, &ub, c.clone())
+                    .unwrap()
+                    .with_road_speeds(&speeds)
+                    .unwrap()
+                    .with_route_cache(bytes, quantum)
+            };
+            let plain = m(0, 0.0);
+            let want = format!("{:?}", plain.match_batch(&x, &y, Some(&t), &off).unwrap());
+            assert!(
+                plain.route_stats()[2] > 0,
+                "round {round}: no min-cost search ran"
+            );
+            // A large cache with rounded bounds, and one small enough to be emptied often.
+            for (bytes, quantum) in [(1 << 30, 500.0), (1 << 30, 0.0), (64 * 16384, 250.0)] {
+                let shared = m(bytes, quantum);
+                let got = shared.match_batch(&x, &y, Some(&t), &off).unwrap();
+                // Debug text, not `==`: `tp` starts every piece with NaN.
+                assert_eq!(format!("{got:?}"), want, "round {round}, cache {bytes} B");
+                let [lookups, hits, searches, ..] = shared.route_stats();
+                assert!(
+                    hits > 0 && searches < plain.route_stats()[2],
+                    "round {round}"
+                );
+                assert_eq!(lookups, hits + searches);
+            }
         }
     }
 

@@ -7,7 +7,9 @@
 //! double the UBODT's memory, and the rows are only needed around the fixes actually matched.
 
 use std::cmp::Ordering;
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, HashMap};
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, Mutex};
 
 use crate::graph::Graph;
 
@@ -107,6 +109,120 @@ impl CostDijkstra {
         self.touched.clear();
         out.sort_unstable_by_key(|r| r.0);
     }
+}
+
+/// The min-cost rows of one source node, complete for every node whose cost is `<= bound`.
+pub struct CostRows {
+    pub bound: f64,
+    pub rows: Vec<CostRow>,
+}
+
+/// Counters of the min-cost searches of one job (all threads).
+#[derive(Default)]
+pub struct CostStats {
+    /// Rows asked for (a source and a bound) beyond the trajectory's own rows.
+    pub lookups: AtomicU64,
+    /// Of those, answered by the shared cache.
+    pub hits: AtomicU64,
+    /// Dijkstra searches run.
+    pub searches: AtomicU64,
+    /// Nodes settled by those searches.
+    pub settled: AtomicU64,
+    /// Times a shard of the cache was dropped to stay within its memory budget.
+    pub evictions: AtomicU64,
+}
+
+impl CostStats {
+    /// `(lookups, hits, searches, settled, evictions)`.
+    pub fn snapshot(&self) -> [u64; 5] {
+        [
+            self.lookups.load(Relaxed),
+            self.hits.load(Relaxed),
+            self.searches.load(Relaxed),
+            self.settled.load(Relaxed),
+            self.evictions.load(Relaxed),
+        ]
+    }
+}
+
+const SHARDS: usize = 64;
+
+/// Min-cost rows shared by all trajectories (and threads) of a job, keyed by source node.
+///
+/// A row searched with a larger bound answers a smaller one exactly: Dijkstra settles nodes in
+/// the same (cost, node) order whatever the bound, so every node within the smaller bound gets
+/// the same cost, length and last segment. A missing row is therefore searched with the
+/// requested bound rounded up to a multiple of `quantum` (at most `cap`), so that later steps
+/// with slightly larger gaps reuse it. Memory stays under `max_bytes`: a shard whose insert
+/// would pass its share is emptied first (the rows a trajectory holds stay alive through their
+/// `Arc` until it is done). Results never depend on what the cache holds.
+///
+/// Hand-written rather than an LRU crate: the entries are keyed by source but valid per bound,
+/// and a shard-clear keeps the lock short; an LRU's recency order buys little here.
+pub struct CostCache {
+    shards: Vec<Mutex<(usize, HashMap<u32, Arc<CostRows>>)>>,
+    shard_bytes: usize,
+    quantum: f64,
+    cap: f64,
+}
+
+impl CostCache {
+    pub fn new(max_bytes: usize, quantum: f64, cap: f64) -> Self {
+        Self {
+            shards: (0..SHARDS)
+                .map(|_| Mutex::new((0, HashMap::new())))
+                .collect(),
+            shard_bytes: max_bytes / SHARDS,
+            quantum,
+            cap,
+        }
+    }
+
+    fn shard(&self, source: u32) -> &Mutex<(usize, HashMap<u32, Arc<CostRows>>)> {
+        &self.shards[(source as usize).wrapping_mul(0x9E37_79B9) % SHARDS]
+    }
+
+    /// The bound a missing row is searched with when `bound` is asked for.
+    pub fn search_bound(&self, bound: f64) -> f64 {
+        if self.quantum > 0.0 {
+            ((bound / self.quantum).ceil() * self.quantum)
+                .min(self.cap)
+                .max(bound)
+        } else {
+            bound
+        }
+    }
+
+    pub fn get(&self, source: u32, bound: f64) -> Option<Arc<CostRows>> {
+        let s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
+        s.1.get(&source).filter(|r| r.bound >= bound).cloned()
+    }
+
+    pub fn insert(&self, source: u32, rows: Arc<CostRows>, stats: &CostStats) {
+        let size = rows_bytes(&rows);
+        if size > self.shard_bytes {
+            return;
+        }
+        let mut s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
+        let (used, map) = &mut *s;
+        if let Some(old) = map.get(&source) {
+            if old.bound >= rows.bound {
+                return; // another thread was first with a row at least as large
+            }
+            *used -= rows_bytes(old);
+        }
+        if *used + size > self.shard_bytes {
+            map.clear();
+            *used = 0;
+            stats.evictions.fetch_add(1, Relaxed);
+        }
+        *used += size;
+        map.insert(source, rows);
+    }
+}
+
+fn rows_bytes(r: &CostRows) -> usize {
+    r.rows.capacity() * std::mem::size_of::<CostRow>() + 64
 }
 
 #[cfg(test)]

@@ -318,13 +318,19 @@ impl Columns {
     }
 }
 
+/// Bound quantum of the shared min-cost rows (cost units; metres at the fastest road speed):
+/// a missing row is searched up to the next multiple, so that steps with slightly larger gaps
+/// reuse it (measured on the T-Drive-size benchmark, docs/benchmarks.md).
+const ROUTE_CACHE_QUANTUM: f64 = 1000.0;
+
 /// Match a batch of trajectories (trajectory `i` is `offsets[i]:offsets[i + 1]` of the
 /// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
 #[pyfunction]
 #[pyo3(signature = (
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
-    speed_weight, route_time_weight, route_time_min_gap_m, road_speed_mps, threads, progress = None, chunk
+    speed_weight, route_time_weight, route_time_min_gap_m, road_speed_mps, route_cache_bytes = 0,
+    threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -348,6 +354,7 @@ fn match_batch<'py>(
     route_time_weight: f64,
     route_time_min_gap_m: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
+    route_cache_bytes: usize,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
@@ -377,6 +384,10 @@ fn match_batch<'py>(
     if let Some(v) = speeds {
         matcher = matcher.with_road_speeds(v).map_err(CoreError)?;
     }
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(ROUTE_CACHE_QUANTUM); // TMP
+    let matcher = matcher.with_route_cache(route_cache_bytes, ROUTE_CACHE_QUANTUM);
     let x = x.as_slice()?;
     let y = y.as_slice()?;
     let t = match &t {
@@ -432,6 +443,14 @@ fn match_batch<'py>(
     d.set_item("cpath_index", cols.cpath_index.into_pyarray(py))?;
     d.set_item("cpath", cols.cpath.into_pyarray(py))?;
     d.set_item("status", cols.status.into_pyarray(py))?;
+    let [lookups, hits, searches, settled, evictions] = matcher.route_stats();
+    let stats = PyDict::new(py);
+    stats.set_item("lookups", lookups)?;
+    stats.set_item("hits", hits)?;
+    stats.set_item("searches", searches)?;
+    stats.set_item("settled", settled)?;
+    stats.set_item("evictions", evictions)?;
+    d.set_item("route_stats", stats)?;
     Ok(d)
 }
 
