@@ -24,7 +24,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
-use crate::route_cost::{CostCache, CostDijkstra, CostRow, CostRows, CostStats};
+use crate::route_cost::{CostCache, CostDijkstra, CostRow, CostRows, CostStats, Stop};
 use crate::spatial::{Candidate, SegmentIndex};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
@@ -328,6 +328,8 @@ pub struct Matcher<'a> {
     cost_per_m: Option<Vec<f64>>,
     /// Min-cost rows shared across the trajectories of a job ([`Matcher::with_route_cache`]).
     cost_cache: Option<CostCache>,
+    /// When a min-cost search stops ([`Matcher::with_route_cache`]).
+    cost_stop: Stop,
     cost_stats: CostStats,
 }
 
@@ -392,6 +394,7 @@ impl<'a> Matcher<'a> {
             road_speed_mps: None,
             cost_per_m: None,
             cost_cache: None,
+            cost_stop: Stop::Bound,
             cost_stats: CostStats::default(),
         })
     }
@@ -436,12 +439,12 @@ impl<'a> Matcher<'a> {
     }
 
     /// Share the min-cost rows of [`Scoring::route_time_weight`] across the trajectories of
-    /// every batch this matcher runs, in at most `max_bytes` ([`CostCache`]); a missing row is
-    /// searched with its bound rounded up to a multiple of `quantum` (cost units), so that
-    /// later, slightly larger requests reuse it. The result is the same with or without.
-    pub fn with_route_cache(mut self, max_bytes: usize, quantum: f64) -> Self {
-        let cap = self.routes.delta_m().max(self.cfg.fallback_delta_m);
-        self.cost_cache = (max_bytes > 0).then(|| CostCache::new(max_bytes, quantum, cap));
+    /// every batch this matcher runs, in at most `max_bytes` ([`CostCache`]; 0 = each
+    /// trajectory its own), and stop each search as `stop` says (by default at the bound).
+    /// The result is the same whatever the two.
+    pub fn with_route_cache(mut self, max_bytes: usize, stop: Stop) -> Self {
+        self.cost_cache = (max_bytes > 0).then(|| CostCache::new(max_bytes));
+        self.cost_stop = stop;
         self
     }
 
@@ -451,45 +454,56 @@ impl<'a> Matcher<'a> {
         self.cost_stats.snapshot()
     }
 
-    /// The min-cost row of `source` covering costs up to `bound`: the trajectory's own, else
-    /// the job's cache, else a search (a row run with a larger bound serves, its entries
-    /// beyond `bound` are ignored by callers).
+    /// The min-cost row of `source` answering costs up to `bound` for `targets` (sorted,
+    /// distinct; [`CostRows::answers`]): the trajectory's own, else the job's cache, else a
+    /// search (callers ignore entries beyond `bound`).
+    #[allow(clippy::too_many_arguments)]
     fn cost_row<'w>(
         &self,
         source: u32,
         bound: f64,
+        targets: &[u32],
         cost_per_m: &[f64],
         dj: &mut Option<CostDijkstra>,
         rows: &'w mut HashMap<u32, Arc<CostRows>>,
     ) -> &'w [CostRow] {
         let g = self.g;
         let st = &self.cost_stats;
-        let fresh = rows.get(&source).is_none_or(|r| r.bound < bound);
-        if fresh {
+        let own = rows.get(&source);
+        if !own.is_some_and(|r| r.answers(source, bound, targets)) {
             st.lookups.fetch_add(1, Relaxed);
-            let cached = self.cost_cache.as_ref().and_then(|c| c.get(source, bound));
-            let row = if let Some(r) = cached {
-                st.hits.fetch_add(1, Relaxed);
-                r
-            } else {
-                let b = self
-                    .cost_cache
-                    .as_ref()
-                    .map_or(bound, |c| c.search_bound(bound));
-                let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
-                let mut out = Vec::new();
-                dj.run(g, cost_per_m, source, b, &mut out);
-                out.shrink_to_fit();
-                st.searches.fetch_add(1, Relaxed);
-                st.settled.fetch_add(out.len() as u64 + 1, Relaxed);
-                let r = Arc::new(CostRows {
-                    bound: b,
-                    rows: out,
-                });
-                if let Some(c) = &self.cost_cache {
-                    c.insert(source, r.clone(), st);
+            let mut at_least = own.map_or(0.0, |r| r.bound);
+            let cached = match &self.cost_cache {
+                Some(c) => c.get(source, bound, targets),
+                None => Err(0.0),
+            };
+            let row = match cached {
+                Ok(r) => {
+                    st.hits.fetch_add(1, Relaxed);
+                    r
                 }
-                r
+                Err(went) => {
+                    at_least = at_least.max(went);
+                    let stop = match self.cost_stop {
+                        Stop::Bound => Stop::Bound,
+                        Stop::Targets { slack, .. } => Stop::Targets { at_least, slack },
+                    };
+                    let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
+                    let mut out = Vec::new();
+                    let complete =
+                        dj.run_until(g, cost_per_m, source, bound, targets, stop, &mut out);
+                    out.shrink_to_fit();
+                    st.searches.fetch_add(1, Relaxed);
+                    st.settled.fetch_add(out.len() as u64 + 1, Relaxed);
+                    let r = Arc::new(CostRows {
+                        bound: complete,
+                        rows: out,
+                    });
+                    if let Some(c) = &self.cost_cache {
+                        c.insert(source, r.clone(), st);
+                    }
+                    r
+                }
             };
             rows.insert(source, row);
         }
@@ -520,8 +534,14 @@ impl<'a> Matcher<'a> {
             best,
             cost_dijkstra,
             cost_rows,
+            lane_t: targets,
             ..
         } = ws;
+        // The start nodes of the layer's candidates: a search may stop once all are settled.
+        targets.clear();
+        targets.extend((b0..b1).map(|b| us[states[b].c.edge as usize]));
+        targets.sort_unstable();
+        targets.dedup();
         best.clear();
         best.resize(b1 - b0, (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         let mut reachable = false;
@@ -533,7 +553,14 @@ impl<'a> Matcher<'a> {
             let ea = sa.c.edge as usize;
             let src = vs[ea];
             let rest = lengths[ea] - sa.c.offset;
-            let row = self.cost_row(src, bound, cost_per_m, cost_dijkstra, cost_rows);
+            let row = self.cost_row(
+                src,
+                bound,
+                &targets[..],
+                cost_per_m,
+                cost_dijkstra,
+                cost_rows,
+            );
             for b in b0..b1 {
                 let sb = states[b];
                 if sa.score + sb.log_ep + sb.prior < best[b - b0].0 {
@@ -1566,9 +1593,10 @@ mod tests {
     }
 
     #[test]
-    fn shared_route_cache_gives_the_same_result_on_sparse_fixes() {
+    fn shared_rows_and_early_stops_give_the_same_result_on_sparse_fixes() {
         use crate::testutil::{random_network, Rng};
         let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+        let mut settled_sum = [0u64; 2];
         for round in 0..8 {
             let g = random_network(14, 12, 100.0, &mut rng);
             let idx = SegmentIndex::new(&g);
@@ -1604,33 +1632,50 @@ mod tests {
                     ..Scoring::default()
                 },
             };
-            let m = |bytes: usize, quantum: f64| {
+            let m = |bytes: usize, stop: Stop| {
                 Matcher::new(&g, &idx, &ub, c.clone())
                     .unwrap()
                     .with_road_speeds(&speeds)
                     .unwrap()
-                    .with_route_cache(bytes, quantum)
+                    .with_route_cache(bytes, stop)
             };
-            let plain = m(0, 0.0);
+            // Today's path: every search to its bound, rows per trajectory.
+            let plain = m(0, Stop::Bound);
             let want = format!("{:?}", plain.match_batch(&x, &y, Some(&t), &off).unwrap());
-            assert!(
-                plain.route_stats()[2] > 0,
-                "round {round}: no min-cost search ran"
-            );
-            // A large cache with rounded bounds, and one small enough to be emptied often.
-            for (bytes, quantum) in [(1 << 30, 500.0), (1 << 30, 0.0), (64 * 16384, 250.0)] {
-                let shared = m(bytes, quantum);
-                let got = shared.match_batch(&x, &y, Some(&t), &off).unwrap();
+            let [_, _, n_plain, settled_plain, _] = plain.route_stats();
+            assert!(n_plain > 0, "round {round}: no min-cost search ran");
+            let early = |slack| Stop::Targets {
+                at_least: 0.0,
+                slack,
+            };
+            // Early stops alone, with a large shared cache, and with one small enough to be
+            // emptied often.
+            for (bytes, stop) in [
+                (0, early(1.0)),
+                (1 << 30, Stop::Bound),
+                (1 << 30, early(1.25)),
+                (64 * 16384, early(1.5)),
+            ] {
+                let fast = m(bytes, stop);
+                let got = fast.match_batch(&x, &y, Some(&t), &off).unwrap();
                 // Debug text, not `==`: `tp` starts every piece with NaN.
-                assert_eq!(format!("{got:?}"), want, "round {round}, cache {bytes} B");
-                let [lookups, hits, searches, ..] = shared.route_stats();
-                assert!(
-                    hits > 0 && searches < plain.route_stats()[2],
-                    "round {round}"
+                assert_eq!(
+                    format!("{got:?}"),
+                    want,
+                    "round {round}, {bytes} B, {stop:?}"
                 );
+                let [lookups, hits, searches, settled, _] = fast.route_stats();
                 assert_eq!(lookups, hits + searches);
+                if bytes > 0 {
+                    assert!(hits > 0 && searches < n_plain, "round {round}");
+                }
+                if bytes == 0 {
+                    settled_sum[0] += settled_plain;
+                    settled_sum[1] += settled;
+                }
             }
         }
+        assert!(settled_sum[1] < settled_sum[0], "no search stopped early");
     }
 
     #[test]

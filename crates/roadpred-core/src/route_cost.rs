@@ -67,7 +67,35 @@ impl CostDijkstra {
         bound: f64,
         out: &mut Vec<CostRow>,
     ) {
+        self.run_until(g, cost_per_m, source, bound, &[], Stop::Bound, out);
+    }
+
+    /// As [`Self::run`], but stopping early once every node of `targets` (sorted, distinct) is
+    /// settled, as `stop` says. Returns the cost up to which `out` is complete (every node
+    /// costing at most that is in it): `bound` when the search ran to the bound.
+    ///
+    /// Stopping early changes no entry: Dijkstra settles nodes in the same (cost, node) order
+    /// whatever the bound, so each settled node has the cost, length and last segment of the
+    /// full search.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_until(
+        &mut self,
+        g: &Graph,
+        cost_per_m: &[f64],
+        source: u32,
+        bound: f64,
+        targets: &[u32],
+        stop: Stop,
+        out: &mut Vec<CostRow>,
+    ) -> f64 {
         out.clear();
+        let mut left = targets.iter().filter(|&&t| t != source).count();
+        let stop_after = |c: f64| match stop {
+            Stop::Bound => bound,
+            Stop::Targets { at_least, slack } => bound.min(at_least.max(slack * c)),
+        };
+        let mut stop_at = if left == 0 { stop_after(0.0) } else { bound };
+        let mut complete = bound;
         let (lengths, vs) = (g.length_m(), g.v());
         self.cost[source as usize] = 0.0;
         self.dist[source as usize] = 0.0;
@@ -80,9 +108,19 @@ impl CostDijkstra {
             if cost > self.cost[node as usize] {
                 continue; // stale entry
             }
+            if cost > stop_at {
+                complete = cost.next_down(); // every node cheaper than `cost` is settled
+                break;
+            }
             let d = self.dist[node as usize];
             if node != source {
                 out.push((node, cost, d, self.prev[node as usize]));
+                if left > 0 && targets.binary_search(&node).is_ok() {
+                    left -= 1;
+                    if left == 0 {
+                        stop_at = stop_after(cost);
+                    }
+                }
             }
             for &e in g.out_segments(node) {
                 let len = lengths[e as usize];
@@ -107,14 +145,38 @@ impl CostDijkstra {
             self.prev[t as usize] = u32::MAX;
         }
         self.touched.clear();
+        self.heap.clear();
         out.sort_unstable_by_key(|r| r.0);
+        complete
     }
+}
+
+/// When [`CostDijkstra::run_until`] stops.
+#[derive(Clone, Copy, Debug)]
+pub enum Stop {
+    /// At the bound.
+    Bound,
+    /// Once every target is settled, after settling every node up to `at_least` and up to
+    /// `slack` times the cost of the last target (so that a later, slightly larger request
+    /// for the same source is answered from the row too); at the bound at the latest.
+    Targets { at_least: f64, slack: f64 },
 }
 
 /// The min-cost rows of one source node, complete for every node whose cost is `<= bound`.
 pub struct CostRows {
     pub bound: f64,
     pub rows: Vec<CostRow>,
+}
+
+impl CostRows {
+    /// Whether these rows answer a request up to `bound` for `targets` exactly: complete to
+    /// the bound, or holding every target (its cost then is exact, within the bound or not).
+    pub fn answers(&self, source: u32, bound: f64, targets: &[u32]) -> bool {
+        self.bound >= bound
+            || targets
+                .iter()
+                .all(|&t| t == source || self.rows.binary_search_by_key(&t, |r| r.0).is_ok())
+    }
 }
 
 /// Counters of the min-cost searches of one job (all threads).
@@ -149,32 +211,27 @@ const SHARDS: usize = 64;
 
 /// Min-cost rows shared by all trajectories (and threads) of a job, keyed by source node.
 ///
-/// A row searched with a larger bound answers a smaller one exactly: Dijkstra settles nodes in
-/// the same (cost, node) order whatever the bound, so every node within the smaller bound gets
-/// the same cost, length and last segment. A missing row is therefore searched with the
-/// requested bound rounded up to a multiple of `quantum` (at most `cap`), so that later steps
-/// with slightly larger gaps reuse it. Memory stays under `max_bytes`: a shard whose insert
-/// would pass its share is emptied first (the rows a trajectory holds stay alive through their
-/// `Arc` until it is done). Results never depend on what the cache holds.
+/// A row searched further answers a smaller request exactly (see [`CostDijkstra::run_until`]),
+/// so a row serves every later request it [`CostRows::answers`], and a request it does not
+/// answer is searched at least as far as the row went, replacing it. Memory stays under
+/// `max_bytes`: a shard whose insert would pass its share is emptied first (the rows a
+/// trajectory holds stay alive through their `Arc` until it is done). Results never depend on
+/// what the cache holds.
 ///
 /// Hand-written rather than an LRU crate: the entries are keyed by source but valid per bound,
 /// and a shard-clear keeps the lock short; an LRU's recency order buys little here.
 pub struct CostCache {
     shards: Vec<Mutex<(usize, HashMap<u32, Arc<CostRows>>)>>,
     shard_bytes: usize,
-    quantum: f64,
-    cap: f64,
 }
 
 impl CostCache {
-    pub fn new(max_bytes: usize, quantum: f64, cap: f64) -> Self {
+    pub fn new(max_bytes: usize) -> Self {
         Self {
             shards: (0..SHARDS)
                 .map(|_| Mutex::new((0, HashMap::new())))
                 .collect(),
             shard_bytes: max_bytes / SHARDS,
-            quantum,
-            cap,
         }
     }
 
@@ -182,20 +239,15 @@ impl CostCache {
         &self.shards[(source as usize).wrapping_mul(0x9E37_79B9) % SHARDS]
     }
 
-    /// The bound a missing row is searched with when `bound` is asked for.
-    pub fn search_bound(&self, bound: f64) -> f64 {
-        if self.quantum > 0.0 {
-            ((bound / self.quantum).ceil() * self.quantum)
-                .min(self.cap)
-                .max(bound)
-        } else {
-            bound
-        }
-    }
-
-    pub fn get(&self, source: u32, bound: f64) -> Option<Arc<CostRows>> {
+    /// The cached row of `source`: `Ok` when it answers the request, else `Err` with how far
+    /// the cached row (if any) went, for the new search to go at least as far.
+    pub fn get(&self, source: u32, bound: f64, targets: &[u32]) -> Result<Arc<CostRows>, f64> {
         let s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
-        s.1.get(&source).filter(|r| r.bound >= bound).cloned()
+        match s.1.get(&source) {
+            Some(r) if r.answers(source, bound, targets) => Ok(r.clone()),
+            Some(r) => Err(r.bound),
+            None => Err(0.0),
+        }
     }
 
     pub fn insert(&self, source: u32, rows: Arc<CostRows>, stats: &CostStats) {

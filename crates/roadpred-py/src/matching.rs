@@ -11,6 +11,7 @@ use pyo3::types::PyDict;
 
 use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher, Scoring};
 use roadpred_core::graph::Graph;
+use roadpred_core::route_cost::Stop;
 use roadpred_core::ubodt::{OnDemand, Routes, Ubodt as CoreUbodt};
 use roadpred_core::{Error, ErrorKind};
 
@@ -318,10 +319,10 @@ impl Columns {
     }
 }
 
-/// Bound quantum of the shared min-cost rows (cost units; metres at the fastest road speed):
-/// a missing row is searched up to the next multiple, so that steps with slightly larger gaps
-/// reuse it (measured on the T-Drive-size benchmark, docs/benchmarks.md).
-const ROUTE_CACHE_QUANTUM: f64 = 1000.0;
+/// A min-cost search stops once the candidates of the next fix are settled and the costs
+/// reach this many times the last one's, so that its row also answers later requests of the
+/// same source a little further away (measured on the T-Drive benchmarks, docs/benchmarks.md).
+const ROUTE_SEARCH_SLACK: f64 = 1.25;
 
 /// Match a batch of trajectories (trajectory `i` is `offsets[i]:offsets[i + 1]` of the
 /// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
@@ -384,10 +385,11 @@ fn match_batch<'py>(
     if let Some(v) = speeds {
         matcher = matcher.with_road_speeds(v).map_err(CoreError)?;
     }
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(ROUTE_CACHE_QUANTUM); // TMP
-    let matcher = matcher.with_route_cache(route_cache_bytes, ROUTE_CACHE_QUANTUM);
+    let stop = Stop::Targets {
+        at_least: 0.0,
+        slack: ROUTE_SEARCH_SLACK,
+    };
+    let matcher = matcher.with_route_cache(route_cache_bytes, stop);
     let x = x.as_slice()?;
     let y = y.as_slice()?;
     let t = match &t {
