@@ -144,8 +144,9 @@ class MatchConfig:
     )
     route_cache_mb: float = option(
         1024.0,
-        "Memory for the min-cost rows of route_time_weight shared by all trips of a job (MB; "
-        "the same results, fewer searches on large jobs); 0 = each trip searches its own.",
+        "Memory for the min-cost rows of route_time_weight shared by all trips of a job, each "
+        "search stopping once the next fix's candidates are reached (MB; the same results, "
+        "fewer searches); 0 = each trip searches its own rows to the bound (as before).",
     )
     ubodt_mode: str = option(
         "auto",

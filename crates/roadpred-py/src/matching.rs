@@ -385,9 +385,14 @@ fn match_batch<'py>(
     if let Some(v) = speeds {
         matcher = matcher.with_road_speeds(v).map_err(CoreError)?;
     }
-    let stop = Stop::Targets {
-        at_least: 0.0,
-        slack: ROUTE_SEARCH_SLACK,
+    // Without the shared rows, each search runs to its bound: the matcher before issue 13.
+    let stop = if route_cache_bytes > 0 {
+        Stop::Targets {
+            at_least: 0.0,
+            slack: ROUTE_SEARCH_SLACK,
+        }
+    } else {
+        Stop::Bound
     };
     let matcher = matcher.with_route_cache(route_cache_bytes, stop);
     let x = x.as_slice()?;
