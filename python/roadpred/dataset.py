@@ -20,15 +20,18 @@ sequence (input + target) also occurs in the training split — the leakage the 
 protocol lets in — so every table can state it (``overlap_with_train_pct``; and, under
 ``overlap_with_train_pct_by_split``, the same figure for every split kind the input allows).
 
-Storage (``out_dir``, format 2): ``windows.npz`` holds ``segments`` (``int32 [S]``: the cleaned
+Storage (``out_dir``, format 3): ``windows.npz`` holds ``segments`` (``int32 [S]``: the cleaned
 pieces' connected runs laid end to end, dense segment indices) and one array per window:
 ``start [N]`` (window ``i`` is ``segments[start[i] : start[i] + L_in + L_out]``), ``split [N]``
-with 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``; another per-window column is one more
-array of length ``N``. Windows overlap by ``L - stride`` segments, so this is about ``L`` times
-smaller than the ``[N, L]`` matrix (format 1), which :attr:`WindowDataset.windows` materialises
-on demand. ``graph.npz`` (the segment graph: successor CSR + external ids; dense index = network
-index = model vocabulary) and ``manifest.json`` (config, network fingerprint, input hash, cache
-key, sizes, overlap shares), written last, so a directory with a manifest is complete.
+with 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``, ``vehicle [N]`` (-1 without a
+``vehicle_id`` column) and ``time [N]`` (seconds since 1970-01-01 UTC at the window's last input
+segment, interpolated between the matched fixes' times, the matcher's ``t`` column; NaN without
+one); another per-window column is one more array of length ``N``. Windows overlap by
+``L - stride`` segments, so this is about ``L`` times smaller than the ``[N, L]`` matrix
+(formats 1-2), which :attr:`WindowDataset.windows` materialises on demand. ``graph.npz`` (the
+segment graph: successor CSR + external ids; dense index = network index = model vocabulary)
+and ``manifest.json`` (config, network fingerprint, input hash, cache key, sizes, overlap
+shares), written last, so a directory with a manifest is complete.
 :func:`dataset_build` reuses the directory when the cache key (input file hash + config +
 network fingerprint + format) is unchanged, and rebuilds an older format's directory;
 :func:`dataset_load` refuses one, saying to rebuild it.
@@ -59,7 +62,9 @@ from roadpred._io import atomic_path, read_json, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.segment_graph import SegmentGraph
 
-FORMAT_VERSION = 2
+#: 2: windows.npz carries ``vehicle`` and ``time`` per window (1 had neither); 3: windows as
+#: ``segments`` + ``start`` instead of the ``[N, L]`` matrix. Older: refused (load), rebuilt.
+FORMAT_VERSION = 3
 SPLITS = ("train", "val", "test")
 SPLIT_KINDS = ("random", "trip", "vehicle")
 
@@ -107,6 +112,10 @@ class WindowDataset:
         ``uint8 [N]``: 0 train, 1 val, 2 test.
     trip, piece
         ``int64 [N]``: trip number (in the order of first appearance) and piece (input row).
+    vehicle
+        ``int64 [N]``: vehicle number (order of first appearance), -1 when the input had none.
+    time
+        ``float64 [N]``: seconds since 1970-01-01 UTC at the last input segment (NaN: unknown).
     graph
         The network's segment graph (successors, external ids, fingerprint).
     manifest
@@ -121,6 +130,15 @@ class WindowDataset:
     graph: SegmentGraph
     config: DatasetConfig
     manifest: dict[str, Any] = field(default_factory=dict)
+    vehicle: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    time: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(0, np.float64))
+
+    def __post_init__(self) -> None:  # not given: unknown vehicles (-1) and times (NaN)
+        n = len(self.start)
+        if n and not len(self.vehicle):
+            self.vehicle = np.full(n, -1, np.int64)
+        if n and not len(self.time):
+            self.time = np.full(n, np.nan, np.float64)
 
     @property
     def l_in(self) -> int:
@@ -169,6 +187,7 @@ class _Pieces:
     offsets: npt.NDArray[np.int64]  # [P + 1] into values
     values: npt.NDArray[np.int64]  # external segment ids
     trip_ids: npt.NDArray[Any]
+    times: npt.NDArray[np.float64] | None = None  # per value: time at the segment (NaN: unknown)
 
 
 def _read_cpaths(path: Path) -> _Pieces:
@@ -187,8 +206,50 @@ def _read_cpaths(path: Path) -> _Pieces:
             f"{path}: missing column(s) {missing}; expected trip_id, cpath (list of segment ids) "
             f"and optionally vehicle_id, as written by `roadpred match` (found {schema.names})"
         )
-    cols = ["trip_id", "cpath"] + (["vehicle_id"] if "vehicle_id" in schema.names else [])
+    cols = ["trip_id", "cpath"] + [c for c in OPTIONAL_COLUMNS if c in schema.names]
     return _pieces_of_table(pq.read_table(path, columns=cols), where=str(path))
+
+
+#: columns of the matcher's output the windows use when present (vehicle; fix times, positions)
+OPTIONAL_COLUMNS = ("vehicle_id", "t", "cpath_index")
+
+
+def segment_times(
+    offsets: npt.NDArray[np.int64],
+    fix_offsets: npt.NDArray[np.int64],
+    fix_pos: npt.NDArray[np.int64],
+    fix_t: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """Time at every cpath position, interpolated linearly between the matched fixes.
+
+    Piece ``p`` owns positions ``offsets[p]:offsets[p + 1]`` and fixes
+    ``fix_offsets[p]:fix_offsets[p + 1]``; fix ``j`` lies on position ``fix_pos[j]`` (the
+    matcher's ``cpath_index``) at time ``fix_t[j]``. Positions before the first / after the last
+    fix of their piece take that fix's time; a piece without a timed fix gets NaN.
+    """
+    n = int(offsets[-1]) if len(offsets) else 0
+    out = np.full(n, np.nan, np.float64)
+    ok = np.isfinite(fix_t)
+    n_fix = np.diff(fix_offsets)
+    piece_of_fix = np.repeat(np.arange(len(n_fix)), n_fix)
+    gpos = (offsets[:-1][piece_of_fix] + fix_pos).astype(np.float64)
+    piece_of_fix, gpos, ft = piece_of_fix[ok], gpos[ok], fix_t[ok]
+    if not len(ft):
+        return out
+    # one interpolation over all pieces (positions are increasing piece by piece); the clamp to
+    # each piece's own first / last fix keeps a piece from reading its neighbour's times
+    order = np.lexsort((gpos, piece_of_fix))
+    piece_of_fix, gpos, ft = piece_of_fix[order], gpos[order], ft[order]
+    first = np.searchsorted(piece_of_fix, np.arange(len(n_fix)), side="left")
+    last = np.searchsorted(piece_of_fix, np.arange(len(n_fix)), side="right") - 1
+    piece_of_pos = np.repeat(np.arange(len(n_fix)), np.diff(offsets))
+    has = last >= first
+    pos = np.arange(n, dtype=np.float64)
+    top = len(gpos) - 1  # pieces without a timed fix: any index, masked by ``has`` below
+    lo, hi = np.clip(first, 0, top), np.clip(last, 0, top)
+    clamped = np.clip(pos, gpos[lo][piece_of_pos], gpos[hi][piece_of_pos])
+    vals = np.interp(clamped, gpos, ft)
+    return np.where(has[piece_of_pos], vals, np.nan)
 
 
 def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
@@ -219,9 +280,39 @@ def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
     if "vehicle_id" in table.column_names:
         vehicle, _ = pd.factorize(table.column("vehicle_id").to_numpy(), use_na_sentinel=False)
         vehicle = np.asarray(vehicle, dtype=np.int64)
+    times = None
+    if "t" in table.column_names and "cpath_index" in table.column_names:
+        ft = _flat_list(table, "t", where)
+        fp = _flat_list(table, "cpath_index", where)
+        if not np.array_equal(ft[0], fp[0]):
+            raise DatasetError(
+                f"{where}: columns t and cpath_index differ in length on some row (one entry "
+                "per matched fix each); write them with `roadpred match`"
+            )
+        times = segment_times(offsets, ft[0], fp[1].astype(np.int64), ft[1].astype(np.float64))
     return _Pieces(
-        np.asarray(trip_codes, dtype=np.int64), vehicle, offsets, values, np.asarray(trip_ids)
+        np.asarray(trip_codes, dtype=np.int64),
+        vehicle,
+        offsets,
+        values,
+        np.asarray(trip_ids),
+        times,
     )
+
+
+def _flat_list(table: Any, name: str, where: str) -> tuple[npt.NDArray[np.int64], Any]:
+    """``(offsets [R + 1], values)`` of list column ``name`` (nulls: empty lists / NaN)."""
+    import pyarrow as pa
+
+    col = table.column(name).combine_chunks()
+    if not (pa.types.is_list(col.type) or pa.types.is_large_list(col.type)):
+        raise DatasetError(f"{where}: column {name} has type {col.type}, expected a list")
+    if col.null_count:
+        col = col.fill_null(pa.scalar([], type=col.type))
+    off = np.asarray(col.offsets.to_numpy(), dtype=np.int64)
+    vals = col.values.slice(int(off[0]), int(off[-1] - off[0]))
+    arr = np.asarray(vals.to_numpy(zero_copy_only=False), dtype=np.float64)
+    return off - off[0], arr
 
 
 # --------------------------------------------------------------------------- windows
@@ -251,6 +342,8 @@ class Runs:
     start: npt.NDArray[np.int64]
     piece: npt.NDArray[np.int64]
     stats: dict[str, int]
+    #: per window: the time at its last input segment (NaN: unknown)
+    time: npt.NDArray[np.float64]
 
     @staticmethod
     def concat(parts: list[Runs], piece_offsets: list[int]) -> Runs:
@@ -272,6 +365,7 @@ class Runs:
             if parts
             else np.zeros(0, np.int64),
             stats,
+            np.concatenate([p.time for p in parts]) if parts else np.zeros(0, np.float64),
         )
 
 
@@ -283,6 +377,7 @@ def cut_runs(
     l_in: int,
     l_out: int,
     stride: int = 1,
+    times: npt.NDArray[np.float64] | None = None,
 ) -> Runs:
     """The windows of :func:`cut_windows`, as connected runs plus window starts (not copied).
 
@@ -300,14 +395,18 @@ def cut_runs(
             values[offsets[a] : offsets[b]],
             offsets[a : b + 1] - offsets[a],
             graph,
+            l_in=l_in,
             length=l_in + l_out,
             stride=stride,
+            times=None if times is None else times[offsets[a] : offsets[b]],
         )
         for a, b in itertools.pairwise(bounds)
     ]
     if not parts:
         parts = [
-            _cut_chunk(np.zeros(0, np.int32), np.zeros(1, np.int64), graph, l_in + l_out, stride)
+            _cut_chunk(
+                np.zeros(0, np.int32), np.zeros(1, np.int64), graph, l_in, l_in + l_out, stride
+            )
         ]
         bounds = [0, 0]
     return Runs.concat(parts, bounds[:-1])
@@ -317,8 +416,10 @@ def _cut_chunk(
     values: npt.NDArray[np.integer],
     offsets: npt.NDArray[np.int64],
     graph: SegmentGraph,
+    l_in: int,
     length: int,
     stride: int,
+    times: npt.NDArray[np.float64] | None = None,
 ) -> Runs:
     values32: npt.NDArray[np.int32] = np.asarray(values).astype(np.int32, copy=False)
     values = values32
@@ -354,7 +455,12 @@ def _cut_chunk(
         "n_runs_too_short": int((run_len < length).sum()),
         "n_windows": total,
     }
-    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats)
+    if times is None:
+        time = np.full(total, np.nan, np.float64)
+    else:
+        # the first of a run of duplicates is kept: its time is when the path entered the segment
+        time = np.asarray(times, np.float64)[keep][win_start + l_in - 1]
+    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats, time)
 
 
 def cut_windows(
@@ -365,7 +471,8 @@ def cut_windows(
     l_in: int,
     l_out: int,
     stride: int = 1,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int]]:
+    times: npt.NDArray[np.float64] | None = None,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], dict[str, int], npt.NDArray[np.float64]]:
     """Windows of ``l_in + l_out`` dense segments from pieces ``values[offsets[p]:offsets[p+1]]``.
 
     Consecutive duplicates are collapsed and a piece is cut where two consecutive segments are
@@ -373,12 +480,14 @@ def cut_windows(
 
     Returns
     -------
-    windows, piece, stats
-        ``[N, L]`` windows, the piece each came from, and counts (collapsed duplicates,
-        connectivity cuts, pieces too short for one window).
+    windows, piece, stats, time
+        ``[N, L]`` windows, the piece each came from, counts (collapsed duplicates,
+        connectivity cuts, pieces too short for one window) and each window's time at its last
+        input segment (``float64 [N]``, from ``times``, one per value as
+        :func:`segment_times` gives them; NaN without ``times``).
     """
-    r = cut_runs(values, offsets, graph, l_in=l_in, l_out=l_out, stride=stride)
-    return materialise(r.segments, r.start, l_in + l_out), r.piece, r.stats
+    r = cut_runs(values, offsets, graph, l_in=l_in, l_out=l_out, stride=stride, times=times)
+    return materialise(r.segments, r.start, l_in + l_out), r.piece, r.stats, r.time
 
 
 def split_windows(
@@ -558,15 +667,22 @@ def _windows_of(
             f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
             "build the dataset with the network the paths were matched on"
         )
-    offsets, trip_of, vehicle_of, n_trips = (
+    offsets, trip_of, vehicle_of, n_trips, times = (
         pieces.offsets,
         pieces.trip,
         pieces.vehicle,
         len(pieces.trip_ids),
+        pieces.times,
     )
     del pieces  # the int64 ids: only the dense int32 copy is needed from here
     runs = cut_runs(
-        dense, offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+        dense,
+        offsets,
+        graph,
+        l_in=config.l_in,
+        l_out=config.l_out,
+        stride=config.stride,
+        times=times,
     )
     vehicle = None if vehicle_of is None else vehicle_of[runs.piece]
     return runs, trip_of[runs.piece], vehicle, n_trips
@@ -659,6 +775,7 @@ def dataset_build(
             del alt
     del keys
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
+    vehicle_col = np.full(n, -1, np.int64) if vehicle is None else vehicle
 
     out_dir.mkdir(parents=True, exist_ok=True)
     # the manifest marks a complete directory: drop a stale one before replacing the arrays
@@ -671,6 +788,8 @@ def dataset_build(
             split=split,
             trip=_compact(trip),
             piece=_compact(runs.piece),
+            vehicle=_compact(vehicle_col),
+            time=runs.time,
         )
     with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
@@ -689,11 +808,22 @@ def dataset_build(
         "overlap_with_train_pct": overlap,
         "overlap_with_train_pct_by_split": overlap_by_kind,
         "stats": stats,
+        "windows_with_vehicle": int((vehicle_col >= 0).sum()),
+        "windows_with_time": int(np.isfinite(runs.time).sum()),
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
     write_json(manifest_path, manifest)
     return WindowDataset(
-        runs.segments, runs.start, split, trip, runs.piece, graph, config, manifest
+        runs.segments,
+        runs.start,
+        split,
+        trip,
+        runs.piece,
+        graph,
+        config,
+        manifest,
+        vehicle_col,
+        runs.time,
     )
 
 
@@ -730,8 +860,10 @@ def dataset_load(path: str | Path) -> WindowDataset:
             split = w["split"].astype(np.uint8, copy=False)
             trip = w["trip"].astype(np.int64)
             piece = w["piece"].astype(np.int64)
+            vehicle = w["vehicle"].astype(np.int64)
+            wtime = w["time"].astype(np.float64, copy=False)
         n, length = len(start), config.l_in + config.l_out
-        if not (len(split) == len(trip) == len(piece) == n):
+        if not (len(split) == len(trip) == len(piece) == len(vehicle) == len(wtime) == n):
             raise ValueError(f"per-window arrays of different lengths (start has {n})")
         if n and (start.min() < 0 or start.max() + length > len(segments)):
             raise ValueError(f"window starts outside the {len(segments)} segments")
@@ -740,4 +872,6 @@ def dataset_load(path: str | Path) -> WindowDataset:
             f"{path}: the dataset files are damaged ({type(e).__name__}: {e}); rebuild with "
             "`roadpred dataset build ... --force`"
         ) from None
-    return WindowDataset(segments, start, split, trip, piece, graph, config, manifest)
+    return WindowDataset(
+        segments, start, split, trip, piece, graph, config, manifest, vehicle, wtime
+    )

@@ -381,14 +381,11 @@ def _clean_part(
 ) -> tuple[pa.Table, dict[str, int], tuple[Any, Any] | None]:
     import pyarrow as pa
 
-    from roadpred.cleaning import clean_trips
-    from roadpred.trips import trips_schema
+    from roadpred.cleaning import clean_trips, cleaned_schema
 
     df = df.drop(columns="_row").reset_index(drop=True)
     out, report = clean_trips(df, config)
-    schema = trips_schema(occupied="occupied" in out.columns).append(
-        pa.field("source_trip_id", pa.int64())
-    )
+    schema = cleaned_schema(out)
     table = pa.Table.from_pandas(out, schema=schema, preserve_index=False)
     return table, report.counts, _key_range(df, "trip_id")
 
@@ -592,7 +589,13 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
         out["n_bad"] = int((dense < 0).sum())
         return out
     runs = cut_runs(
-        dense, pieces.offsets, graph, l_in=config.l_in, l_out=config.l_out, stride=config.stride
+        dense,
+        pieces.offsets,
+        graph,
+        l_in=config.l_in,
+        l_out=config.l_out,
+        stride=config.stride,
+        times=pieces.times,
     )
     piece = runs.piece
     out.update(runs=runs, trip=pieces.trip[piece])
@@ -621,7 +624,7 @@ def windows_dask(
     import dask.dataframe as dd
     import pyarrow.parquet as pq
 
-    from roadpred.dataset import Runs
+    from roadpred.dataset import OPTIONAL_COLUMNS, Runs
 
     names = pq.read_schema(matched).names
     missing = [c for c in ("trip_id", "cpath") if c not in names]
@@ -630,7 +633,7 @@ def windows_dask(
             f"{matched}: missing column(s) {missing}; expected trip_id, cpath (list of segment "
             f"ids) and optionally vehicle_id, as written by `roadpred match` (found {names})"
         )
-    cols = ["trip_id", "cpath"] + (["vehicle_id"] if "vehicle_id" in names else [])
+    cols = ["trip_id", "cpath"] + [c for c in OPTIONAL_COLUMNS if c in names]
     ddf = dd.read_parquet(str(matched), columns=cols, split_row_groups=True)
     ddf = ddf.repartition(npartitions=max(ddf.npartitions, 2 * _total_threads(client)))
     graph_f = client.scatter(graph, broadcast=True)
