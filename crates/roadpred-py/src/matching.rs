@@ -331,7 +331,8 @@ const ROUTE_SEARCH_SLACK: f64 = 1.25;
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
     speed_weight, route_time_weight, route_time_min_gap_m, road_speed_mps, route_cache_bytes = 0,
-    threads, progress = None, chunk
+    threads, progress = None, chunk, transition_beta_gap = 0.0, heading_max_gap_m = 0.0,
+    class_prior_weight = 0.0
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -359,6 +360,9 @@ fn match_batch<'py>(
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
+    transition_beta_gap: f64,
+    heading_max_gap_m: f64,
+    class_prior_weight: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cfg = MatchConfig {
         k,
@@ -374,6 +378,9 @@ fn match_batch<'py>(
             speed_weight,
             route_time_weight,
             route_time_min_gap_m,
+            transition_beta_gap,
+            heading_max_gap_m,
+            class_prior_weight,
         },
     };
     let (g, idx) = (network.graph().clone(), network.index().clone());
