@@ -209,6 +209,9 @@ impl CostStats {
 
 const SHARDS: usize = 64;
 
+/// One shard of [`CostCache`]: its bytes in use and its rows by source node.
+type Shard = Mutex<(usize, HashMap<u32, Arc<CostRows>>)>;
+
 /// Min-cost rows shared by all trajectories (and threads) of a job, keyed by source node.
 ///
 /// A row searched further answers a smaller request exactly (see [`CostDijkstra::run_until`]),
@@ -221,7 +224,7 @@ const SHARDS: usize = 64;
 /// Hand-written rather than an LRU crate: the entries are keyed by source but valid per bound,
 /// and a shard-clear keeps the lock short; an LRU's recency order buys little here.
 pub struct CostCache {
-    shards: Vec<Mutex<(usize, HashMap<u32, Arc<CostRows>>)>>,
+    shards: Vec<Shard>,
     shard_bytes: usize,
 }
 
@@ -235,7 +238,7 @@ impl CostCache {
         }
     }
 
-    fn shard(&self, source: u32) -> &Mutex<(usize, HashMap<u32, Arc<CostRows>>)> {
+    fn shard(&self, source: u32) -> &Shard {
         &self.shards[(source as usize).wrapping_mul(0x9E37_79B9) % SHARDS]
     }
 
