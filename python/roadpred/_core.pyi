@@ -122,10 +122,11 @@ def match_batch(
     heading_max_gap_m: float,
     class_prior_weight: float,
     road_speed_mps: npt.NDArray[np.float64] | None,
+    route_cache_bytes: int,
     threads: int,
     progress: Callable[[int], object] | None = None,
     chunk: int,
-) -> dict[str, npt.NDArray[Any]]: ...
+) -> dict[str, Any]: ...
 
 @final
 class OnlineMatcher:

@@ -146,6 +146,12 @@ class MatchConfig:
         "Use route_time_weight only between fixes at least this far apart (straight line, m): "
         "at dense rates a time cost only biases the candidates towards fast roads.",
     )
+    route_cache_mb: float = option(
+        1024.0,
+        "Memory for the min-cost rows of route_time_weight shared by all trips of a job, each "
+        "search stopping once the next fix's candidates are reached (MB; the same results, "
+        "fewer searches); 0 = each trip searches its own rows to the bound (as before).",
+    )
     transition_beta_gap: float = option(
         0.0,
         "Newson & Krumm beta scaled with the gap: beta = max(transition_beta_m, this x the "
@@ -231,6 +237,8 @@ class MatchConfig:
         check(0 <= w <= 1, "route_time_weight", w, "between 0 (distance) and 1 (time)")
         g = self.route_time_min_gap_m
         check(g >= 0 and np.isfinite(g), "route_time_min_gap_m", g, ">= 0")
+        c = self.route_cache_mb
+        check(c >= 0 and np.isfinite(c), "route_cache_mb", c, ">= 0 (0 = per trip only)")
         check(
             self.ubodt_mode in UBODT_MODES,
             "ubodt_mode",
@@ -865,6 +873,11 @@ class MatchResult:
     #: ``seconds`` to get the table (or make the on-demand store), ``delta_m``, ``sources`` and
     #: ``rows`` (on demand: computed for this job), ``bytes``, ``mapped``.
     ubodt: dict[str, Any] | None = None
+    #: The min-cost searches of ``route_time_weight`` (None when there were none):
+    #: ``lookups`` (rows a trip needed beyond its own), ``hits`` (answered by the job's shared
+    #: rows, ``route_cache_mb``), ``searches`` (Dijkstra runs), ``settled`` (nodes settled by
+    #: them) and ``evictions`` (times part of the shared rows was dropped to stay in budget).
+    routes: dict[str, int] | None = None
 
     @property
     def n_pieces(self) -> int:
@@ -920,6 +933,7 @@ class MatchResult:
             "points_per_s": round(n_points / self.seconds, 1) if self.seconds > 0 else None,
             "time_sorted_trips": self.time_sorted_trips,
             "ubodt": self.ubodt,
+            "routes": self.routes,
         }
 
     def to_arrow(self) -> pa.Table:
@@ -1063,6 +1077,7 @@ def match_trips(
             batch.offsets,
             batch.t,
             **core_match_kwargs(cfg, net),
+            route_cache_bytes=int(cfg.route_cache_mb * 2**20),
             threads=cfg.threads,
             progress=cb,
             chunk=_CHUNK,
@@ -1080,8 +1095,10 @@ def match_trips(
         bytes=ubodt.memory_bytes,
         mapped=ubodt.mapped,
     )
+    routes = raw.pop("route_stats")
     return MatchResult(
         ubodt=choice,
+        routes=routes if routes["lookups"] else None,
         trip_ids=batch.trip_ids,
         raw=raw,
         edge_id=np.asarray(net.edge_id, dtype=np.int64),

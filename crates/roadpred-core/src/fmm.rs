@@ -18,12 +18,14 @@
 
 use std::borrow::Cow;
 use std::collections::HashMap;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
 use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
-use crate::route_cost::{CostDijkstra, CostRow};
+use crate::route_cost::{CostCache, CostDijkstra, CostRow, CostRows, CostStats, Stop};
 use crate::spatial::{Candidate, SegmentIndex};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
@@ -358,13 +360,13 @@ pub(crate) struct StepScratch {
     dijkstra: Option<Dijkstra>,
     fallback: HashMap<u32, Settled>,
     cost_dijkstra: Option<CostDijkstra>,
-    /// Min-cost rows of this trajectory by source node, with the bound they were run with.
-    cost_rows: HashMap<u32, (f64, Vec<CostRow>)>,
+    /// Min-cost rows of this trajectory by source node (shared with the job's cache, if any).
+    cost_rows: HashMap<u32, Arc<CostRows>>,
 }
 
 impl StepScratch {
     #[cfg(test)]
-    pub(crate) fn cost_rows_mut(&mut self) -> &mut HashMap<u32, (f64, Vec<CostRow>)> {
+    pub(crate) fn cost_rows_mut(&mut self) -> &mut HashMap<u32, Arc<CostRows>> {
         &mut self.cost_rows
     }
 
@@ -390,6 +392,11 @@ pub struct Matcher<'a> {
     road_speed_mps: Option<&'a [f64]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
     cost_per_m: Option<Cow<'a, [f64]>>,
+    /// Min-cost rows shared across the trajectories of a job ([`Matcher::with_route_cache`]).
+    cost_cache: Option<CostCache>,
+    /// When a min-cost search stops ([`Matcher::with_route_cache`]).
+    cost_stop: Stop,
+    cost_stats: CostStats,
     /// The fastest road speed (m/s) when speeds are known.
     v_max: f64,
 }
@@ -454,6 +461,9 @@ impl<'a> Matcher<'a> {
             cfg,
             road_speed_mps: None,
             cost_per_m: None,
+            cost_cache: None,
+            cost_stop: Stop::Bound,
+            cost_stats: CostStats::default(),
             v_max: 0.0,
         })
     }
@@ -517,24 +527,76 @@ impl<'a> Matcher<'a> {
         self
     }
 
-    /// The min-cost row of `source` covering costs up to `bound` (cached per trajectory; a
-    /// row run with a larger bound serves, its entries beyond `bound` are ignored by callers).
+    /// Share the min-cost rows of [`Scoring::route_time_weight`] across the trajectories of
+    /// every batch this matcher runs, in at most `max_bytes` ([`CostCache`]; 0 = each
+    /// trajectory its own), and stop each search as `stop` says (by default at the bound).
+    /// The result is the same whatever the two.
+    pub fn with_route_cache(mut self, max_bytes: usize, stop: Stop) -> Self {
+        self.cost_cache = (max_bytes > 0).then(|| CostCache::new(max_bytes));
+        self.cost_stop = stop;
+        self
+    }
+
+    /// Counters of the min-cost searches so far: `(lookups, cache hits, searches, settled
+    /// nodes, cache evictions)` ([`CostStats`]).
+    pub fn route_stats(&self) -> [u64; 5] {
+        self.cost_stats.snapshot()
+    }
+
+    /// The min-cost row of `source` answering costs up to `bound` for `targets` (sorted,
+    /// distinct; [`CostRows::answers`]): the trajectory's own, else the job's cache, else a
+    /// search (callers ignore entries beyond `bound`).
+    #[allow(clippy::too_many_arguments)]
     fn cost_row<'w>(
         &self,
         source: u32,
         bound: f64,
+        targets: &[u32],
         cost_per_m: &[f64],
         dj: &mut Option<CostDijkstra>,
-        rows: &'w mut HashMap<u32, (f64, Vec<CostRow>)>,
+        rows: &'w mut HashMap<u32, Arc<CostRows>>,
     ) -> &'w [CostRow] {
         let g = self.g;
-        let entry = rows.entry(source).or_insert((-1.0, Vec::new()));
-        if entry.0 < bound {
-            let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
-            dj.run(g, cost_per_m, source, bound, &mut entry.1);
-            entry.0 = bound;
+        let st = &self.cost_stats;
+        let own = rows.get(&source);
+        if !own.is_some_and(|r| r.answers(source, bound, targets)) {
+            st.lookups.fetch_add(1, Relaxed);
+            let mut at_least = own.map_or(0.0, |r| r.bound);
+            let cached = match &self.cost_cache {
+                Some(c) => c.get(source, bound, targets),
+                None => Err(0.0),
+            };
+            let row = match cached {
+                Ok(r) => {
+                    st.hits.fetch_add(1, Relaxed);
+                    r
+                }
+                Err(went) => {
+                    at_least = at_least.max(went);
+                    let stop = match self.cost_stop {
+                        Stop::Bound => Stop::Bound,
+                        Stop::Targets { slack, .. } => Stop::Targets { at_least, slack },
+                    };
+                    let dj = dj.get_or_insert_with(|| CostDijkstra::new(g.n_nodes()));
+                    let mut out = Vec::new();
+                    let complete =
+                        dj.run_until(g, cost_per_m, source, bound, targets, stop, &mut out);
+                    out.shrink_to_fit();
+                    st.searches.fetch_add(1, Relaxed);
+                    st.settled.fetch_add(out.len() as u64 + 1, Relaxed);
+                    let r = Arc::new(CostRows {
+                        bound: complete,
+                        rows: out,
+                    });
+                    if let Some(c) = &self.cost_cache {
+                        c.insert(source, r.clone(), st);
+                    }
+                    r
+                }
+            };
+            rows.insert(source, row);
         }
-        &entry.1
+        &rows[&source].rows
     }
 
     /// Viterbi step into layer `j` over min-cost routes ([`Scoring::route_time_weight`]).
@@ -555,8 +617,14 @@ impl<'a> Matcher<'a> {
             best,
             cost_dijkstra,
             cost_rows,
+            lane_t: targets,
             ..
         } = sc;
+        // The start nodes of the layer's candidates: a search may stop once all are settled.
+        targets.clear();
+        targets.extend(b_states.iter().map(|s| us[s.c.edge as usize]));
+        targets.sort_unstable();
+        targets.dedup();
         best.clear();
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         let mut reachable = false;
@@ -567,7 +635,14 @@ impl<'a> Matcher<'a> {
             let ea = sa.c.edge as usize;
             let src = vs[ea];
             let rest = lengths[ea] - sa.c.offset;
-            let row = self.cost_row(src, bound, cost_per_m, cost_dijkstra, cost_rows);
+            let row = self.cost_row(
+                src,
+                bound,
+                &targets[..],
+                cost_per_m,
+                cost_dijkstra,
+                cost_rows,
+            );
             for (b, sb) in b_states.iter().enumerate() {
                 if sa.score + sb.log_ep + sb.prior < best[b].0 {
                     continue; // tp <= 1: `a` cannot win for `b`
@@ -930,12 +1005,10 @@ impl<'a> Matcher<'a> {
         let Some(w) = self.cost_per_m.as_deref() else {
             return false;
         };
-        let row = if ws.cost_rows.contains_key(&s) {
-            &ws.cost_rows[&s].1
-        } else {
-            let cap = self.cost_cap();
-            self.cost_row(s, cap, w, &mut ws.cost_dijkstra, &mut ws.cost_rows)
-        };
+        // The row the transition was scored on (it holds `t`), or, where an online session
+        // dropped it, the same search again.
+        let cap = self.cost_cap();
+        let row = self.cost_row(s, cap, &[t], w, &mut ws.cost_dijkstra, &mut ws.cost_rows);
         let us = self.g.u();
         let mut cur = t;
         for _ in 0..=row.len() {
@@ -1767,6 +1840,92 @@ mod tests {
             // Only the sources the job needed were computed.
             assert!(od.n_sources() <= g.n_nodes());
         }
+    }
+
+    #[test]
+    fn shared_rows_and_early_stops_give_the_same_result_on_sparse_fixes() {
+        use crate::testutil::{random_network, Rng};
+        let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+        let mut settled_sum = [0u64; 2];
+        for round in 0..8 {
+            let g = random_network(14, 12, 100.0, &mut rng);
+            let idx = SegmentIndex::new(&g);
+            let ub = Ubodt::build(&g, 400.0, "r").unwrap();
+            let speeds: Vec<f64> = (0..g.n_segments()).map(|_| 3.0 + 27.0 * rng.f()).collect();
+            // Sparse fixes with timestamps: steps of 150-650 m, so that both the time-weighted
+            // routes (>= min gap) and the distance table run, and bounds vary step to step.
+            let (mut x, mut y, mut t, mut off) = (vec![], vec![], vec![], vec![0usize]);
+            for _ in 0..30 {
+                let (mut px, mut py, mut pt) = (rng.f() * 1300.0, rng.f() * 1100.0, 0.0);
+                for _ in 0..(2.0 + rng.f() * 12.0) as usize {
+                    let (step, angle) = (150.0 + 500.0 * rng.f(), rng.f() * std::f64::consts::TAU);
+                    px = (px + step * angle.cos()).clamp(0.0, 1300.0);
+                    py = (py + step * angle.sin()).clamp(0.0, 1100.0);
+                    pt += 20.0 + 60.0 * rng.f();
+                    x.push(px);
+                    y.push(py);
+                    t.push(pt);
+                }
+                off.push(x.len());
+            }
+            let c = MatchConfig {
+                k: 2 + (rng.f() * 6.0) as usize,
+                radius_m: 150.0,
+                gps_error_m: 20.0 + rng.f() * 30.0,
+                reverse_tolerance_m: 0.0,
+                max_speed_mps: 0.0,
+                fallback_delta_m: if round % 2 == 0 { 1500.0 } else { 0.0 },
+                scoring: Scoring {
+                    uturn_penalty: 3.0,
+                    route_time_weight: 0.2 + 0.8 * rng.f(),
+                    route_time_min_gap_m: 300.0,
+                    ..Scoring::default()
+                },
+            };
+            let m = |bytes: usize, stop: Stop| {
+                Matcher::new(&g, &idx, &ub, c.clone())
+                    .unwrap()
+                    .with_road_speeds(&speeds)
+                    .unwrap()
+                    .with_route_cache(bytes, stop)
+            };
+            // Today's path: every search to its bound, rows per trajectory.
+            let plain = m(0, Stop::Bound);
+            let want = format!("{:?}", plain.match_batch(&x, &y, Some(&t), &off).unwrap());
+            let [_, _, n_plain, settled_plain, _] = plain.route_stats();
+            assert!(n_plain > 0, "round {round}: no min-cost search ran");
+            let early = |slack| Stop::Targets {
+                at_least: 0.0,
+                slack,
+            };
+            // Early stops alone, with a large shared cache, and with one small enough to be
+            // emptied often.
+            for (bytes, stop) in [
+                (0, early(1.0)),
+                (1 << 30, Stop::Bound),
+                (1 << 30, early(1.25)),
+                (64 * 16384, early(1.5)),
+            ] {
+                let fast = m(bytes, stop);
+                let got = fast.match_batch(&x, &y, Some(&t), &off).unwrap();
+                // Debug text, not `==`: `tp` starts every piece with NaN.
+                assert_eq!(
+                    format!("{got:?}"),
+                    want,
+                    "round {round}, {bytes} B, {stop:?}"
+                );
+                let [lookups, hits, searches, settled, _] = fast.route_stats();
+                assert_eq!(lookups, hits + searches);
+                if bytes > 0 {
+                    assert!(hits > 0 && searches < n_plain, "round {round}");
+                }
+                if bytes == 0 {
+                    settled_sum[0] += settled_plain;
+                    settled_sum[1] += settled;
+                }
+            }
+        }
+        assert!(settled_sum[1] < settled_sum[0], "no search stopped early");
     }
 
     #[test]

@@ -11,6 +11,7 @@ use pyo3::types::PyDict;
 
 use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher, Scoring};
 use roadpred_core::graph::Graph;
+use roadpred_core::route_cost::Stop;
 use roadpred_core::ubodt::{OnDemand, Routes, Ubodt as CoreUbodt};
 use roadpred_core::{Error, ErrorKind};
 
@@ -318,6 +319,11 @@ impl Columns {
     }
 }
 
+/// A min-cost search stops once the candidates of the next fix are settled and the costs
+/// reach this many times the last one's, so that its row also answers later requests of the
+/// same source a little further away (measured on the T-Drive benchmarks, docs/benchmarks.md).
+const ROUTE_SEARCH_SLACK: f64 = 1.25;
+
 /// Match a batch of trajectories (trajectory `i` is `offsets[i]:offsets[i + 1]` of the
 /// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
 #[pyfunction]
@@ -325,7 +331,7 @@ impl Columns {
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
     speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
-    class_prior_weight, road_speed_mps, threads, progress = None, chunk
+    class_prior_weight, road_speed_mps, route_cache_bytes, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -352,6 +358,7 @@ fn match_batch<'py>(
     heading_max_gap_m: f64,
     class_prior_weight: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
+    route_cache_bytes: usize,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
@@ -384,6 +391,16 @@ fn match_batch<'py>(
     if let Some(v) = speeds {
         matcher = matcher.with_road_speeds(v).map_err(CoreError)?;
     }
+    // Without the shared rows, each search runs to its bound: the matcher before issue 13.
+    let stop = if route_cache_bytes > 0 {
+        Stop::Targets {
+            at_least: 0.0,
+            slack: ROUTE_SEARCH_SLACK,
+        }
+    } else {
+        Stop::Bound
+    };
+    let matcher = matcher.with_route_cache(route_cache_bytes, stop);
     let x = x.as_slice()?;
     let y = y.as_slice()?;
     let t = match &t {
@@ -439,6 +456,14 @@ fn match_batch<'py>(
     d.set_item("cpath_index", cols.cpath_index.into_pyarray(py))?;
     d.set_item("cpath", cols.cpath.into_pyarray(py))?;
     d.set_item("status", cols.status.into_pyarray(py))?;
+    let [lookups, hits, searches, settled, evictions] = matcher.route_stats();
+    let stats = PyDict::new(py);
+    stats.set_item("lookups", lookups)?;
+    stats.set_item("hits", hits)?;
+    stats.set_item("searches", searches)?;
+    stats.set_item("settled", settled)?;
+    stats.set_item("evictions", evictions)?;
+    d.set_item("route_stats", stats)?;
     Ok(d)
 }
 

@@ -173,6 +173,7 @@ class Predictor:
             np.ascontiguousarray(y, np.float64),
             offsets,
             t,
+            route_cache_bytes=0,  # one request: its own rows only
             threads=1,
             chunk=4096,
             **kw,
