@@ -100,11 +100,12 @@ class DemoConfig:
     # recur in training and the demo cannot rank models. So the fleet is small, trips are short
     # (many trips: a stable trip-disjoint split), most legs are vacant cruising (turns drawn at
     # each junction) and drivers have their own route habits; destinations are mostly anywhere
-    # on the network. Then about 55 % of the test inputs occur in training (52 / 58 / 62 % on the
-    # true paths with seeds 0 / 1 / 2; the matched figure is in report.md).
+    # on the network. 12 taxis: with the matcher's defaults of issue 14 (more consistent paths)
+    # 16 taxis gave 67 % of the test inputs seen in training (seed 0); 12 give 57.9 / 52.2 /
+    # 54.0 % with seeds 0 / 1 / 2 (matched paths; the figure is in report.md).
     sim: SimConfig = stage(
         lambda: SimConfig(
-            vehicles=16,
+            vehicles=12,
             hours=0.5,
             interval_s=10.0,
             trip_minutes=4.0,
