@@ -348,13 +348,16 @@ class SuccessorModel(PredictionModel):
                 col(np.log1p(typc[k]) / 3.0)
         feats = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
 
-        if "context" in self.groups:
+        if "context" in self.groups or "gru" in self.groups:
+            # the last CTX_LAST segments (the first repeated on short inputs) and their headings
+            # against the previous segment's exit, for the context MLP and the GRU alike
             last = seq[:, -CTX_LAST:]
             if last.shape[1] < CTX_LAST:
                 last = np.concatenate(
                     [np.repeat(last[:, :1], CTX_LAST - last.shape[1], axis=1), last], axis=1
                 )
             rel = a.head[last] - a.head_out[prev][:, None]
+        if "context" in self.groups:
             ctx = np.concatenate(
                 [
                     np.cos(rel),
@@ -368,12 +371,6 @@ class SuccessorModel(PredictionModel):
         else:
             ctx = np.zeros((m, 0), np.float32)
         if "gru" in self.groups:
-            last = seq[:, -CTX_LAST:]
-            if last.shape[1] < CTX_LAST:
-                last = np.concatenate(
-                    [np.repeat(last[:, :1], CTX_LAST - last.shape[1], axis=1), last], axis=1
-                )
-            rel = a.head[last] - a.head_out[prev][:, None]
             path = np.stack(
                 [
                     np.cos(rel),
