@@ -308,3 +308,38 @@ def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.Data
         proc.terminate()
         proc.wait(30)
     assert proc.returncode == 0
+
+
+def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:
+    """`serve --workers N` binds every worker's Unix socket before any worker starts, so a
+    request forwarded to a peer still loading its run waits in the socket's backlog and is
+    answered once the peer serves (it failed with 'No such file' when each worker bound its
+    own socket after loading)."""
+    import asyncio
+    import socket
+
+    from roadpred.serve.workers import Router
+
+    path = str(tmp_path / "w1.sock")
+    uds = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    uds.bind(path)
+    uds.listen(8)
+
+    async def answer(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.readuntil(b"\r\n\r\n")
+        writer.write(b"HTTP/1.1 200 OK\r\nconnection: close\r\ncontent-length: 2\r\n\r\nok")
+        await writer.drain()
+        writer.close()
+
+    async def main() -> tuple[int, bytes]:
+        router = Router(0, 2, ["unused", path], "s3cret")
+        scope = {"method": "GET", "path": "/v1/vehicles/x/forecast", "headers": []}
+        sent = asyncio.create_task(router.forward(1, scope, b""))
+        await asyncio.sleep(0.3)  # the peer is still "loading": nothing accepts yet
+        assert not sent.done()
+        server = await asyncio.start_unix_server(answer, sock=uds)
+        async with server:
+            status, _, body = await asyncio.wait_for(sent, 10)
+        return status, body
+
+    assert asyncio.run(main()) == (200, b"ok")

@@ -150,6 +150,7 @@ def _worker(
     index: int,
     n_workers: int,
     sock: socket.socket,
+    uds: socket.socket,
     uds_paths: list[str],
     secret: str,
     run: Path,
@@ -172,9 +173,6 @@ def _worker(
     pred = Predictor(run, network=network, match=match, online=online, beam=config.beam)
     router = Router(index, n_workers, uds_paths, secret)
     app = create_app(pred, cfg, router=router)
-    uds = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    uds.bind(uds_paths[index])
-    uds.listen(128)
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
     server.run(sockets=[sock, uds])
 
@@ -200,10 +198,21 @@ def serve_workers(
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="roadpred-serve-") as tmp:
         uds_paths = [str(Path(tmp) / f"w{i}.sock") for i in range(n)]
+        # The parent binds every worker's Unix socket before any worker starts: a worker
+        # that is up first may forward a vehicle request to a peer still loading its run,
+        # and the connection then waits in that socket's backlog instead of failing.
+        uds_socks = []
+        for path in uds_paths:
+            uds = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            uds.bind(path)
+            uds.listen(128)
+            uds.set_inheritable(True)
+            uds_socks.append(uds)
+        shared = (uds_paths, secret, run, network, config, online, match)
         procs = [
             ctx.Process(
                 target=_worker,
-                args=(i, n, sock, uds_paths, secret, run, network, config, online, match),
+                args=(i, n, sock, uds_socks[i], *shared),
                 name=f"roadpred-serve-{i}",
             )
             for i in range(n)
@@ -234,6 +243,8 @@ def serve_workers(
             for s, h in old.items():
                 signal.signal(s, h)
             sock.close()
+            for uds in uds_socks:
+                uds.close()
     if not stop["signal"]:
         dead = [p.name for p in procs if p.exitcode not in (0, None)]
         raise SystemExit(f"roadpred serve: worker {', '.join(dead) or '?'} stopped; shut down")
