@@ -321,12 +321,17 @@ def _match(
             + f", {u['seconds']:.2f} s"
         )
     r = s.get("routes")
-    if r:
+    if r and r["lookups"]:
         print(
             f"time-weighted routes: {r['searches']:,} searches "
             f"({r['settled'] / max(r['searches'], 1):,.0f} nodes settled each), "
             f"{r['hits'] / r['lookups']:.1%} of {r['lookups']:,} rows from the shared cache"
             + (f", {r['evictions']:,} evictions" if r["evictions"] else "")
+        )
+    if r and r["fallback_lookups"]:
+        n, hits = r["fallback_lookups"], r["fallback_hits"]
+        print(
+            f"fallback searches: {n - hits:,}, {hits / n:.1%} of {n:,} rows from the shared cache"
         )
 
 

@@ -148,9 +148,10 @@ class MatchConfig:
     )
     route_cache_mb: float = option(
         1024.0,
-        "Memory for the min-cost rows of route_time_weight shared by all trips of a job, each "
-        "search stopping once the next fix's candidates are reached (MB; the same results, "
-        "fewer searches); 0 = each trip searches its own rows to the bound (as before).",
+        "Memory for the route rows shared by all trips of a job: the min-cost rows of "
+        "route_time_weight, each search stopping once the next fix's candidates are reached, and "
+        "the fallback search's rows (MB; the same results, fewer searches); 0 = each trip "
+        "searches its own rows to the bound (as before).",
     )
     transition_beta_gap: float = option(
         0.0,
@@ -876,7 +877,9 @@ class MatchResult:
     #: The min-cost searches of ``route_time_weight`` (None when there were none):
     #: ``lookups`` (rows a trip needed beyond its own), ``hits`` (answered by the job's shared
     #: rows, ``route_cache_mb``), ``searches`` (Dijkstra runs), ``settled`` (nodes settled by
-    #: them) and ``evictions`` (times part of the shared rows was dropped to stay in budget).
+    #: them), ``evictions`` (times part of the shared rows was dropped to stay in budget), and
+    #: for the fallback search beyond ``delta_m``: ``fallback_lookups`` (rows a trip needed
+    #: beyond its own) and ``fallback_hits`` (answered by the shared rows; the rest searched).
     routes: dict[str, int] | None = None
 
     @property
@@ -1098,7 +1101,7 @@ def match_trips(
     routes = raw.pop("route_stats")
     return MatchResult(
         ubodt=choice,
-        routes=routes if routes["lookups"] else None,
+        routes=routes if routes["lookups"] or routes["fallback_lookups"] else None,
         trip_ids=batch.trip_ids,
         raw=raw,
         edge_id=np.asarray(net.edge_id, dtype=np.int64),

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
-use crate::route_cost::{CostCache, CostDijkstra, CostRow, CostRows, CostStats, Stop};
+use crate::route_cost::{CostCache, CostDijkstra, CostRows, CostStats, Stop};
 use crate::spatial::{Candidate, SegmentIndex};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
@@ -340,6 +340,10 @@ pub(crate) struct Gap {
     max_sp: f64,
 }
 
+/// A trajectory's own rows by source node (FxHash: node ids, looked up once per candidate and
+/// step, where SipHash's cost showed in profiles).
+type RowMap<R> = HashMap<u32, Arc<R>, rustc_hash::FxBuildHasher>;
+
 /// Per-thread scratch space, reused across trajectories.
 #[derive(Default)]
 pub struct Workspace {
@@ -358,15 +362,16 @@ pub(crate) struct StepScratch {
     lane_sel: Vec<u32>,
     lane_i: Vec<u32>,
     dijkstra: Option<Dijkstra>,
-    fallback: HashMap<u32, Settled>,
+    /// Fallback rows of this trajectory by source node (shared with the job's cache, if any).
+    fallback: RowMap<Settled>,
     cost_dijkstra: Option<CostDijkstra>,
     /// Min-cost rows of this trajectory by source node (shared with the job's cache, if any).
-    cost_rows: HashMap<u32, Arc<CostRows>>,
+    cost_rows: RowMap<CostRows>,
 }
 
 impl StepScratch {
     #[cfg(test)]
-    pub(crate) fn cost_rows_mut(&mut self) -> &mut HashMap<u32, Arc<CostRows>> {
+    pub(crate) fn cost_rows_mut(&mut self) -> &mut RowMap<CostRows> {
         &mut self.cost_rows
     }
 
@@ -538,8 +543,8 @@ impl<'a> Matcher<'a> {
     }
 
     /// Counters of the min-cost searches so far: `(lookups, cache hits, searches, settled
-    /// nodes, cache evictions)` ([`CostStats`]).
-    pub fn route_stats(&self) -> [u64; 5] {
+    /// nodes, cache evictions, fallback lookups, fallback cache hits)` ([`CostStats`]).
+    pub fn route_stats(&self) -> [u64; 7] {
         self.cost_stats.snapshot()
     }
 
@@ -554,8 +559,8 @@ impl<'a> Matcher<'a> {
         targets: &[u32],
         cost_per_m: &[f64],
         dj: &mut Option<CostDijkstra>,
-        rows: &'w mut HashMap<u32, Arc<CostRows>>,
-    ) -> &'w [CostRow] {
+        rows: &'w mut RowMap<CostRows>,
+    ) -> &'w CostRows {
         let g = self.g;
         let st = &self.cost_stats;
         let own = rows.get(&source);
@@ -581,13 +586,9 @@ impl<'a> Matcher<'a> {
                     let mut out = Vec::new();
                     let complete =
                         dj.run_until(g, cost_per_m, source, bound, targets, stop, &mut out);
-                    out.shrink_to_fit();
                     st.searches.fetch_add(1, Relaxed);
                     st.settled.fetch_add(out.len() as u64 + 1, Relaxed);
-                    let r = Arc::new(CostRows {
-                        bound: complete,
-                        rows: out,
-                    });
+                    let r = Arc::new(CostRows::new(complete, &out));
                     if let Some(c) = &self.cost_cache {
                         c.insert(source, r.clone(), st);
                     }
@@ -596,7 +597,7 @@ impl<'a> Matcher<'a> {
             };
             rows.insert(source, row);
         }
-        &rows[&source].rows
+        &rows[&source]
     }
 
     /// Viterbi step into layer `j` over min-cost routes ([`Scoring::route_time_weight`]).
@@ -618,6 +619,8 @@ impl<'a> Matcher<'a> {
             cost_dijkstra,
             cost_rows,
             lane_t: targets,
+            lane_q: target_of,
+            lane_i: found,
             ..
         } = sc;
         // The start nodes of the layer's candidates: a search may stop once all are settled.
@@ -625,6 +628,13 @@ impl<'a> Matcher<'a> {
         targets.extend(b_states.iter().map(|s| us[s.c.edge as usize]));
         targets.sort_unstable();
         targets.dedup();
+        // Each candidate's start node as an index into `targets`; the nodes are then looked
+        // up in each row once and together (`batch_search`), not once per candidate pair.
+        target_of.clear();
+        target_of.extend(b_states.iter().map(|s| {
+            let t = us[s.c.edge as usize];
+            targets.partition_point(|&x| x < t) as u32
+        }));
         best.clear();
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         let mut reachable = false;
@@ -643,6 +653,7 @@ impl<'a> Matcher<'a> {
                 cost_dijkstra,
                 cost_rows,
             );
+            batch_search(&row.node, targets, found);
             for (b, sb) in b_states.iter().enumerate() {
                 if sa.score + sb.log_ep + sb.prior < best[b].0 {
                     continue; // tp <= 1: `a` cannot win for `b`
@@ -657,8 +668,12 @@ impl<'a> Matcher<'a> {
                     let (c, d, last) = if us[eb] == src {
                         (0.0, 0.0, NO_EDGE)
                     } else {
-                        match row.binary_search_by_key(&us[eb], |r| r.0) {
-                            Ok(i) if row[i].1 <= bound => (row[i].1, row[i].2, row[i].3),
+                        match found[target_of[b] as usize] {
+                            NO_ROW => continue,
+                            i if row.cost[i as usize] <= bound => {
+                                let i = i as usize;
+                                (row.cost[i], row.dist[i], row.last[i])
+                            }
                             _ => continue,
                         }
                     };
@@ -897,11 +912,24 @@ impl<'a> Matcher<'a> {
             dijkstra, fallback, ..
         } = ws;
         fallback.entry(s).or_insert_with(|| {
+            // The same search (source, bound) gives the same row whatever the trajectory, so
+            // the job's cache shares it (`with_route_cache`).
+            let st = &self.cost_stats;
+            st.fallback_lookups.fetch_add(1, Relaxed);
+            if let Some(r) = self.cost_cache.as_ref().and_then(|c| c.get_dist(s)) {
+                st.fallback_hits.fetch_add(1, Relaxed);
+                return r;
+            }
             let dj = dijkstra.get_or_insert_with(|| Dijkstra::new(g.n_nodes()));
             let mut out = Settled::new();
             dj.run(g, s, bound, &mut out);
             out.sort_unstable_by_key(|r| r.0);
-            out
+            out.shrink_to_fit();
+            let r = Arc::new(out);
+            if let Some(c) = &self.cost_cache {
+                c.insert_dist(s, r.clone(), st);
+            }
+            r
         })
     }
 
@@ -1011,18 +1039,18 @@ impl<'a> Matcher<'a> {
         let row = self.cost_row(s, cap, &[t], w, &mut ws.cost_dijkstra, &mut ws.cost_rows);
         let us = self.g.u();
         let mut cur = t;
-        for _ in 0..=row.len() {
+        for _ in 0..=row.node.len() {
             if cur == s {
                 out[start..].reverse();
                 out.push(last);
                 return true;
             }
-            match row.binary_search_by_key(&cur, |r| r.0) {
-                Ok(i) => {
-                    out.push(row[i].3);
-                    cur = us[row[i].3 as usize];
+            match row.find(cur) {
+                Some(i) => {
+                    out.push(row.last[i]);
+                    cur = us[row.last[i] as usize];
                 }
-                Err(_) => break,
+                None => break,
             }
         }
         out.truncate(start);
@@ -1847,6 +1875,7 @@ mod tests {
         use crate::testutil::{random_network, Rng};
         let mut rng = Rng(0x2545_f491_4f6c_dd1d);
         let mut settled_sum = [0u64; 2];
+        let mut fallback_shared = 0;
         for round in 0..8 {
             let g = random_network(14, 12, 100.0, &mut rng);
             let idx = SegmentIndex::new(&g);
@@ -1892,7 +1921,7 @@ mod tests {
             // Today's path: every search to its bound, rows per trajectory.
             let plain = m(0, Stop::Bound);
             let want = format!("{:?}", plain.match_batch(&x, &y, Some(&t), &off).unwrap());
-            let [_, _, n_plain, settled_plain, _] = plain.route_stats();
+            let [_, _, n_plain, settled_plain, ..] = plain.route_stats();
             assert!(n_plain > 0, "round {round}: no min-cost search ran");
             let early = |slack| Stop::Targets {
                 at_least: 0.0,
@@ -1914,8 +1943,9 @@ mod tests {
                     want,
                     "round {round}, {bytes} B, {stop:?}"
                 );
-                let [lookups, hits, searches, settled, _] = fast.route_stats();
+                let [lookups, hits, searches, settled, _, _, fallback_hits] = fast.route_stats();
                 assert_eq!(lookups, hits + searches);
+                fallback_shared += fallback_hits;
                 if bytes > 0 {
                     assert!(hits > 0 && searches < n_plain, "round {round}");
                 }
@@ -1926,6 +1956,10 @@ mod tests {
             }
         }
         assert!(settled_sum[1] < settled_sum[0], "no search stopped early");
+        assert!(
+            fallback_shared > 0,
+            "no fallback row came from the shared cache"
+        );
     }
 
     #[test]

@@ -11,7 +11,10 @@ use std::collections::{BinaryHeap, HashMap};
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
 
+use rustc_hash::FxBuildHasher;
+
 use crate::graph::Graph;
+use crate::ubodt::Settled;
 
 /// One settled node: `(node, cost, distance in metres, last segment)`.
 pub type CostRow = (u32, f64, f64, u32);
@@ -162,20 +165,50 @@ pub enum Stop {
     Targets { at_least: f64, slack: f64 },
 }
 
-/// The min-cost rows of one source node, complete for every node whose cost is `<= bound`.
+/// The min-cost rows of one source node, complete for every node whose cost is `<= bound`:
+/// one column per field of [`CostRow`], sorted by node. Columns rather than rows: the matcher
+/// looks nodes up by binary search, which then probes 4-byte keys instead of 24-byte rows
+/// (fewer cache misses; the lookups were the largest cost of a T-Drive-sized job).
 pub struct CostRows {
     pub bound: f64,
-    pub rows: Vec<CostRow>,
+    pub node: Vec<u32>,
+    pub cost: Vec<f64>,
+    pub dist: Vec<f64>,
+    pub last: Vec<u32>,
 }
 
 impl CostRows {
+    /// The columns of `rows` (sorted by node, as [`CostDijkstra::run_until`] returns them).
+    pub fn new(bound: f64, rows: &[CostRow]) -> Self {
+        Self {
+            bound,
+            node: rows.iter().map(|r| r.0).collect(),
+            cost: rows.iter().map(|r| r.1).collect(),
+            dist: rows.iter().map(|r| r.2).collect(),
+            last: rows.iter().map(|r| r.3).collect(),
+        }
+    }
+
+    /// The position of `node` in the columns, if settled.
+    pub fn find(&self, node: u32) -> Option<usize> {
+        self.node.binary_search(&node).ok()
+    }
+
     /// Whether these rows answer a request up to `bound` for `targets` exactly: complete to
     /// the bound, or holding every target (its cost then is exact, within the bound or not).
     pub fn answers(&self, source: u32, bound: f64, targets: &[u32]) -> bool {
         self.bound >= bound
             || targets
                 .iter()
-                .all(|&t| t == source || self.rows.binary_search_by_key(&t, |r| r.0).is_ok())
+                .all(|&t| t == source || self.find(t).is_some())
+    }
+
+    fn bytes(&self) -> usize {
+        self.node.capacity() * 4
+            + self.cost.capacity() * 8
+            + self.dist.capacity() * 8
+            + self.last.capacity() * 4
+            + 128
     }
 }
 
@@ -192,31 +225,62 @@ pub struct CostStats {
     pub settled: AtomicU64,
     /// Times a shard of the cache was dropped to stay within its memory budget.
     pub evictions: AtomicU64,
+    /// Fallback (distance) rows a trajectory asked for beyond its own.
+    pub fallback_lookups: AtomicU64,
+    /// Of those, answered by the shared cache (the others were searched).
+    pub fallback_hits: AtomicU64,
 }
 
 impl CostStats {
-    /// `(lookups, hits, searches, settled, evictions)`.
-    pub fn snapshot(&self) -> [u64; 5] {
+    /// `(lookups, hits, searches, settled, evictions, fallback lookups, fallback hits)`.
+    pub fn snapshot(&self) -> [u64; 7] {
         [
             self.lookups.load(Relaxed),
             self.hits.load(Relaxed),
             self.searches.load(Relaxed),
             self.settled.load(Relaxed),
             self.evictions.load(Relaxed),
+            self.fallback_lookups.load(Relaxed),
+            self.fallback_hits.load(Relaxed),
         ]
     }
 }
 
 const SHARDS: usize = 64;
 
-/// One shard of [`CostCache`]: its bytes in use and its rows by source node.
-type Shard = Mutex<(usize, HashMap<u32, Arc<CostRows>>)>;
+/// A row of [`CostCache`]: a min-cost row, or a distance row of the matcher's fallback search
+/// (`(node, metres, last segment)` sorted by node, complete to `fallback_delta_m`).
+enum Entry {
+    Cost(Arc<CostRows>),
+    Dist(Arc<Settled>),
+}
 
-/// Min-cost rows shared by all trajectories (and threads) of a job, keyed by source node.
+impl Entry {
+    fn bytes(&self) -> usize {
+        match self {
+            Entry::Cost(r) => r.bytes(),
+            Entry::Dist(r) => r.capacity() * std::mem::size_of::<(u32, f64, u32)>() + 64,
+        }
+    }
+}
+
+/// Key of the cache: the source node, and which kind of row (one bit above the node).
+fn key(source: u32, dist: bool) -> u64 {
+    u64::from(source) | (u64::from(dist) << 32)
+}
+
+/// One shard of [`CostCache`]: its bytes in use and its rows by [`key`]. FxHash rather than
+/// the default SipHash: the keys are node ids (no untrusted input), and the lookup runs once
+/// per candidate and step.
+type Shard = Mutex<(usize, HashMap<u64, Entry, FxBuildHasher>)>;
+
+/// Rows shared by all trajectories (and threads) of a job, keyed by source node: min-cost rows
+/// and the fallback search's distance rows.
 ///
-/// A row searched further answers a smaller request exactly (see [`CostDijkstra::run_until`]),
-/// so a row serves every later request it [`CostRows::answers`], and a request it does not
-/// answer is searched at least as far as the row went, replacing it. Memory stays under
+/// A min-cost row searched further answers a smaller request exactly (see
+/// [`CostDijkstra::run_until`]), so a row serves every later request it [`CostRows::answers`],
+/// and a request it does not answer is searched at least as far as the row went, replacing
+/// it. A distance row always runs to the same bound, so any serves. Memory stays under
 /// `max_bytes`: a shard whose insert would pass its share is emptied first (the rows a
 /// trajectory holds stay alive through their `Arc` until it is done). Results never depend on
 /// what the cache holds.
@@ -232,7 +296,7 @@ impl CostCache {
     pub fn new(max_bytes: usize) -> Self {
         Self {
             shards: (0..SHARDS)
-                .map(|_| Mutex::new((0, HashMap::new())))
+                .map(|_| Mutex::new((0, HashMap::default())))
                 .collect(),
             shard_bytes: max_bytes / SHARDS,
         }
@@ -246,25 +310,47 @@ impl CostCache {
     /// the cached row (if any) went, for the new search to go at least as far.
     pub fn get(&self, source: u32, bound: f64, targets: &[u32]) -> Result<Arc<CostRows>, f64> {
         let s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
-        match s.1.get(&source) {
-            Some(r) if r.answers(source, bound, targets) => Ok(r.clone()),
-            Some(r) => Err(r.bound),
-            None => Err(0.0),
+        match s.1.get(&key(source, false)) {
+            Some(Entry::Cost(r)) if r.answers(source, bound, targets) => Ok(r.clone()),
+            Some(Entry::Cost(r)) => Err(r.bound),
+            _ => Err(0.0),
         }
     }
 
     pub fn insert(&self, source: u32, rows: Arc<CostRows>, stats: &CostStats) {
-        let size = rows_bytes(&rows);
+        self.put(source, Entry::Cost(rows), stats);
+    }
+
+    /// The cached fallback (distance) row of `source`, if any.
+    pub fn get_dist(&self, source: u32) -> Option<Arc<Settled>> {
+        let s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
+        match s.1.get(&key(source, true)) {
+            Some(Entry::Dist(r)) => Some(r.clone()),
+            _ => None,
+        }
+    }
+
+    pub fn insert_dist(&self, source: u32, rows: Arc<Settled>, stats: &CostStats) {
+        self.put(source, Entry::Dist(rows), stats);
+    }
+
+    fn put(&self, source: u32, entry: Entry, stats: &CostStats) {
+        let size = entry.bytes();
         if size > self.shard_bytes {
             return;
         }
+        let k = key(source, matches!(entry, Entry::Dist(_)));
         let mut s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
         let (used, map) = &mut *s;
-        if let Some(old) = map.get(&source) {
-            if old.bound >= rows.bound {
+        if let Some(old) = map.get(&k) {
+            let keep_old = match (old, &entry) {
+                (Entry::Cost(o), Entry::Cost(n)) => o.bound >= n.bound,
+                _ => true, // distance rows all run to the same bound
+            };
+            if keep_old {
                 return; // another thread was first with a row at least as large
             }
-            *used -= rows_bytes(old);
+            *used -= old.bytes();
         }
         if *used + size > self.shard_bytes {
             map.clear();
@@ -272,12 +358,8 @@ impl CostCache {
             stats.evictions.fetch_add(1, Relaxed);
         }
         *used += size;
-        map.insert(source, rows);
+        map.insert(k, entry);
     }
-}
-
-fn rows_bytes(r: &CostRows) -> usize {
-    r.rows.capacity() * std::mem::size_of::<CostRow>() + 64
 }
 
 #[cfg(test)]

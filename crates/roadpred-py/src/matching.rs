@@ -456,13 +456,16 @@ fn match_batch<'py>(
     d.set_item("cpath_index", cols.cpath_index.into_pyarray(py))?;
     d.set_item("cpath", cols.cpath.into_pyarray(py))?;
     d.set_item("status", cols.status.into_pyarray(py))?;
-    let [lookups, hits, searches, settled, evictions] = matcher.route_stats();
+    let [lookups, hits, searches, settled, evictions, fallback_lookups, fallback_hits] =
+        matcher.route_stats();
     let stats = PyDict::new(py);
     stats.set_item("lookups", lookups)?;
     stats.set_item("hits", hits)?;
     stats.set_item("searches", searches)?;
     stats.set_item("settled", settled)?;
     stats.set_item("evictions", evictions)?;
+    stats.set_item("fallback_lookups", fallback_lookups)?;
+    stats.set_item("fallback_hits", fallback_hits)?;
     d.set_item("route_stats", stats)?;
     Ok(d)
 }
