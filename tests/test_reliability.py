@@ -331,6 +331,7 @@ def test_train_demo_experiments_refuse_a_foreign_directory(
     cfg = tmp_path / "exp.toml"
     cfg.write_text(f'kind = "methods"\ndataset_dir = "{pipeline / "data"}"\n')
     for args in (
+        ("dataset", "build", pipeline / "m.parquet", "--network", pipeline / "net", "-o", d),
         ("train", pipeline / "data", "-o", d, "--model", "markov", "--no-progress"),
         ("demo", "--out", d, "--quick"),
         ("experiments", cfg, "-o", d),
@@ -342,6 +343,13 @@ def test_train_demo_experiments_refuse_a_foreign_directory(
     assert r.code == 0, r.err
     assert (d / "keep.txt").read_text() == "x" and (d / "best.pt").is_file()
     assert (d / ".roadpred").is_file()
+    # a dataset directory is marked; one written before the marker is still the tool's own
+    data = tmp_path / "data"
+    build = ("dataset", "build", pipeline / "m.parquet", "--network", pipeline / "net", "-o", data)
+    assert roadpred(*build).code == 0 and (data / ".roadpred").is_file()
+    (data / ".roadpred").unlink()
+    r = roadpred(*build, "--l-in", "3")  # another key: rebuilt in place, no --force needed
+    assert r.code == 0, r.err
     # a fresh run directory is marked too: its next use needs no --force
     run = tmp_path / "own"
     assert roadpred("train", pipeline / "data", "-o", run, "--model", "markov").code == 0

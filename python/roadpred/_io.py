@@ -54,6 +54,8 @@ def _is_tool_dir(path: Path) -> bool:
             return True
     except (OSError, ValueError):
         pass
+    if (path / "windows.npz").is_file() and (path / "manifest.json").is_file():
+        return True  # a dataset (`roadpred dataset build`) written before the marker
     if (path / "config.json").is_file() and (
         (path / "truth.parquet").is_file()  # a simulation
         or (path / "last.pt").is_file()  # a training run

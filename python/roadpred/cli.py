@@ -469,7 +469,12 @@ def _dataset_build(
     ],
     out: Annotated[Path, typer.Option("-o", "--out", help="output dataset directory")],
     force: Annotated[
-        bool, typer.Option("--force", help="rebuild even when the cache is valid")
+        bool,
+        typer.Option(
+            "--force",
+            help="rebuild even when the cache is valid; write into a non-empty directory "
+            "that roadpred did not write (its windows.npz, graph.npz, manifest.json are replaced)",
+        ),
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the manifest as JSON")] = False,
     dask: DaskOption = "",
@@ -479,7 +484,7 @@ def _dataset_build(
     """Cut L_in -> L_out windows from matched cpaths, split them and store them (cached)."""
     from roadpred.dataset import dataset_build
 
-    check_output(out, inputs=[matched, network], kind="into")
+    check_output(out, inputs=[matched, network], kind="own", force=force)
     graph = _load_network(network)
     if dask:
         from roadpred.distributed import dask_client

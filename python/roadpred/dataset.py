@@ -58,7 +58,7 @@ import numpy as np
 import numpy.typing as npt
 
 from roadpred._errors import DatasetError
-from roadpred._io import atomic_path, read_json, read_versioned, write_json
+from roadpred._io import atomic_path, mark_dir, read_json, read_versioned, write_json
 from roadpred.config import check, option
 from roadpred.segment_graph import SegmentGraph
 
@@ -777,7 +777,7 @@ def dataset_build(
     sizes = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
     vehicle_col = np.full(n, -1, np.int64) if vehicle is None else vehicle
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    mark_dir(out_dir)
     # the manifest marks a complete directory: drop a stale one before replacing the arrays
     manifest_path.unlink(missing_ok=True)
     with atomic_path(out_dir / "windows.npz") as tmp, tmp.open("wb") as f:
