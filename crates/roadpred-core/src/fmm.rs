@@ -407,7 +407,7 @@ pub struct Matcher<'a> {
 }
 
 pub(crate) const NO_PREV: u32 = u32::MAX;
-const NO_ROW: u32 = u32::MAX;
+pub(crate) const NO_ROW: u32 = u32::MAX;
 const NO_EDGE: u32 = u32::MAX;
 /// Beyond FMM, a route between two fixes may cost at most this many times the straight line
 /// between them plus twice the GPS error (metres, or cost units of the min-cost search:
@@ -417,7 +417,7 @@ const DETOUR_FACTOR: f64 = 3.0;
 /// Find each of `targets` in the sorted `row`: `out[l]` is its position, or `NO_ROW`.
 /// All lanes step through the same halving sequence with branch-free updates, so the loads
 /// of different lanes are independent and the CPU overlaps their cache misses.
-fn batch_search(row: &[u32], targets: &[u32], out: &mut Vec<u32>) {
+pub(crate) fn batch_search(row: &[u32], targets: &[u32], out: &mut Vec<u32>) {
     out.clear();
     if row.is_empty() {
         out.resize(targets.len(), NO_ROW);
@@ -550,13 +550,15 @@ impl<'a> Matcher<'a> {
 
     /// The min-cost row of `source` answering costs up to `bound` for `targets` (sorted,
     /// distinct; [`CostRows::answers`]): the trajectory's own, else the job's cache, else a
-    /// search (callers ignore entries beyond `bound`).
+    /// search (callers ignore entries beyond `bound`). `found[i]` is then the position of
+    /// `targets[i]` in the row, or `NO_ROW` ([`CostRows::locate`]).
     #[allow(clippy::too_many_arguments)]
     fn cost_row<'w>(
         &self,
         source: u32,
         bound: f64,
         targets: &[u32],
+        found: &mut Vec<u32>,
         cost_per_m: &[f64],
         dj: &mut Option<CostDijkstra>,
         rows: &'w mut RowMap<CostRows>,
@@ -564,11 +566,11 @@ impl<'a> Matcher<'a> {
         let g = self.g;
         let st = &self.cost_stats;
         let own = rows.get(&source);
-        if !own.is_some_and(|r| r.answers(source, bound, targets)) {
+        if !own.is_some_and(|r| r.locate(source, bound, targets, found)) {
             st.lookups.fetch_add(1, Relaxed);
             let mut at_least = own.map_or(0.0, |r| r.bound);
             let cached = match &self.cost_cache {
-                Some(c) => c.get(source, bound, targets),
+                Some(c) => c.get(source, bound, targets, found),
                 None => Err(0.0),
             };
             let row = match cached {
@@ -589,6 +591,7 @@ impl<'a> Matcher<'a> {
                     st.searches.fetch_add(1, Relaxed);
                     st.settled.fetch_add(out.len() as u64 + 1, Relaxed);
                     let r = Arc::new(CostRows::new(complete, &out));
+                    batch_search(&r.node, targets, found);
                     if let Some(c) = &self.cost_cache {
                         c.insert(source, r.clone(), st);
                     }
@@ -649,11 +652,11 @@ impl<'a> Matcher<'a> {
                 src,
                 bound,
                 &targets[..],
+                found,
                 cost_per_m,
                 cost_dijkstra,
                 cost_rows,
             );
-            batch_search(&row.node, targets, found);
             for (b, sb) in b_states.iter().enumerate() {
                 if sa.score + sb.log_ep + sb.prior < best[b].0 {
                     continue; // tp <= 1: `a` cannot win for `b`
@@ -1036,7 +1039,9 @@ impl<'a> Matcher<'a> {
         // The row the transition was scored on (it holds `t`), or, where an online session
         // dropped it, the same search again.
         let cap = self.cost_cap();
-        let row = self.cost_row(s, cap, &[t], w, &mut ws.cost_dijkstra, &mut ws.cost_rows);
+        let found = &mut ws.lane_i;
+        let (dj, rows) = (&mut ws.cost_dijkstra, &mut ws.cost_rows);
+        let row = self.cost_row(s, cap, &[t], found, w, dj, rows);
         let us = self.g.u();
         let mut cur = t;
         for _ in 0..=row.node.len() {

@@ -13,6 +13,7 @@ use std::sync::{Arc, Mutex};
 
 use rustc_hash::FxBuildHasher;
 
+use crate::fmm::{batch_search, NO_ROW};
 use crate::graph::Graph;
 use crate::ubodt::Settled;
 
@@ -197,10 +198,18 @@ impl CostRows {
     /// Whether these rows answer a request up to `bound` for `targets` exactly: complete to
     /// the bound, or holding every target (its cost then is exact, within the bound or not).
     pub fn answers(&self, source: u32, bound: f64, targets: &[u32]) -> bool {
+        self.locate(source, bound, targets, &mut Vec::new())
+    }
+
+    /// [`Self::answers`], finding every target on the way: `found[i]` is the position of
+    /// `targets[i]`, or [`NO_ROW`] (one search for the check and the caller's lookups).
+    pub fn locate(&self, source: u32, bound: f64, targets: &[u32], found: &mut Vec<u32>) -> bool {
+        batch_search(&self.node, targets, found);
         self.bound >= bound
             || targets
                 .iter()
-                .all(|&t| t == source || self.find(t).is_some())
+                .zip(found.iter())
+                .all(|(&t, &i)| t == source || i != NO_ROW)
     }
 
     fn bytes(&self) -> usize {
@@ -306,12 +315,19 @@ impl CostCache {
         &self.shards[(source as usize).wrapping_mul(0x9E37_79B9) % SHARDS]
     }
 
-    /// The cached row of `source`: `Ok` when it answers the request, else `Err` with how far
-    /// the cached row (if any) went, for the new search to go at least as far.
-    pub fn get(&self, source: u32, bound: f64, targets: &[u32]) -> Result<Arc<CostRows>, f64> {
+    /// The cached row of `source`: `Ok` when it answers the request (`found` then holds the
+    /// targets' positions in it, [`CostRows::locate`]), else `Err` with how far the cached row
+    /// (if any) went, for the new search to go at least as far.
+    pub fn get(
+        &self,
+        source: u32,
+        bound: f64,
+        targets: &[u32],
+        found: &mut Vec<u32>,
+    ) -> Result<Arc<CostRows>, f64> {
         let s = self.shard(source).lock().unwrap_or_else(|e| e.into_inner());
         match s.1.get(&key(source, false)) {
-            Some(Entry::Cost(r)) if r.answers(source, bound, targets) => Ok(r.clone()),
+            Some(Entry::Cost(r)) if r.locate(source, bound, targets, found) => Ok(r.clone()),
             Some(Entry::Cost(r)) => Err(r.bound),
             _ => Err(0.0),
         }
