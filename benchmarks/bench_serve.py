@@ -137,16 +137,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
     if args.run is None:
-        from roadpred.serve.sample import build_sample_run
+        from roadpred.serve.sample import build_sample_run, sample_format
 
         net = None
         if args.helsinki:
             from roadpred.network import default_network
 
             net = default_network()
-        name = "roadpred-bench-serve" + ("-helsinki" if args.helsinki else "")
+        # keyed by the formats: a sample of an older roadpred is never reused (nor deleted)
+        name = "roadpred-bench-serve" + ("-helsinki" if args.helsinki else "") + "-"
         s = build_sample_run(
-            Path(tempfile.gettempdir()) / name, network=net, vehicles=20 if args.helsinki else 8
+            Path(tempfile.gettempdir()) / (name + sample_format()),
+            network=net,
+            vehicles=20 if args.helsinki else 8,
         )
         args.run, args.network, args.trips = s.run_dir, s.network_dir, s.trips
     trips = pd.read_parquet(args.trips)

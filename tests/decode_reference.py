@@ -8,6 +8,8 @@ At every step it runs the model over the whole prefix (``decode_step``), masks t
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -123,3 +125,29 @@ def reference_predict(
         preds.append(out.pred.numpy())
         tops.append(out.topk_first.numpy())
     return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
+
+
+def two_searches(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    *,
+    l_out: int,
+    k: int,
+    beam: int,
+    filt: SuccessorFilter | None,
+) -> tuple[Any, Any, Any, Any]:
+    """The service's decoding before :func:`roadpred.decode.predict_with_topk` (main at
+    1318f88, ``Predictor.forecast``): ``decode.predict`` for the top-1, then a second search,
+    ``decode.predict_topk``, for the width-``k`` beams; the top-1's log-probability from the
+    beams or ``decode.path_logp``. ``(best, best_logp, paths, logp)``."""
+    from roadpred.decode import path_logp, predict, predict_topk
+
+    best, _ = predict(model, src, l_out=l_out, filt=filt, beam=beam, top_k=1)
+    paths, logp = predict_topk(model, src, l_out=l_out, k=k, filt=filt)
+    same = (paths == best[:, None, :]).all(axis=2) & np.isfinite(logp)
+    found = same.any(axis=1)
+    best_lp = np.where(found, np.where(same, logp, 0.0).sum(axis=1), np.nan)
+    if not found.all():
+        miss = np.flatnonzero(~found)
+        best_lp[miss] = path_logp(model, src[miss], best[miss], filt=filt)
+    return best, best_lp, paths, logp

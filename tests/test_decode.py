@@ -177,3 +177,46 @@ def test_markov_candidate_path_gives_the_reference(use_filter: bool, beam: int) 
         assert (top[:, 0] == want_top[:, 0]).mean() >= 0.9
     else:
         assert same >= 0.95  # up to tie order (the chain has many equal scores)
+
+
+@pytest.mark.parametrize("kind", [*NEURAL, "markov"])
+@pytest.mark.parametrize("use_filter", [True, False])
+@pytest.mark.parametrize("beam", [1, 3, 4])
+def test_one_search_gives_what_the_two_searches_gave(
+    kind: str, use_filter: bool, beam: int
+) -> None:
+    """`predict_with_topk` (one search) against `predict` + `predict_topk` (two, the service
+    before): the top-1 exactly; for the neural models the beams and their log-probabilities
+    too. The Markov chain's beams now come from its candidate-set search (the search
+    `evaluate --beam` runs, float64) instead of the generic one over `[B, V]` float32 rows:
+    they differ only where partial paths tie (the chain has many equal scores, and float32
+    breaks some of those ties), so there each beam's log-probability is its path's."""
+    from roadpred.decode import path_logp, predict_with_topk
+
+    g = _graph(60, seed=3)
+    if kind == "markov":
+        mc = ModelConfig(kind="markov", n_segments=g.n_segments, l_in=5, l_out=4, markov_order=2)
+        model: Any = build_model(mc, g)
+        train = _walks(g, 400, 9, seed=4)
+        model.fit(train[:, :5], train[:, 5:])
+        src = np.concatenate([_walks(g, 150, 5, seed=5), _src(g, 50).numpy()])
+    else:
+        model, src = _model(kind, g), _src(g).numpy()
+    filt = SuccessorFilter(g) if use_filter else None
+    best, best_lp, paths, logp = ref.two_searches(model, src, l_out=4, k=3, beam=beam, filt=filt)
+    got = predict_with_topk(model, src, l_out=4, k=3, beam=beam, filt=filt, batch_size=37)
+    assert np.array_equal(got.best, best)
+    np.testing.assert_allclose(got.best_logp, best_lp, rtol=1e-5, atol=1e-5)
+    if beam == 3:  # the same width: the top-1 is the best beam
+        assert np.array_equal(got.paths[:, 0], got.best)
+    if kind != "markov":
+        assert np.array_equal(got.paths, paths)
+        np.testing.assert_allclose(got.logp, logp, rtol=1e-5, atol=1e-5)
+        return
+    same = (got.paths == paths).all(axis=(1, 2)) & np.isclose(got.logp, logp, atol=1e-5).all(1)
+    assert same.mean() >= 0.9
+    ok = np.isfinite(got.logp)
+    assert (np.diff(got.logp, axis=1)[ok[:, 1:]] <= 1e-9).all()  # best first
+    rows, cols = np.nonzero(ok)
+    own = path_logp(model, src[rows], got.paths[rows, cols], filt=filt)
+    np.testing.assert_allclose(own, got.logp[rows, cols], rtol=1e-5, atol=1e-5)

@@ -153,12 +153,18 @@ def beam_search(
     filt: SuccessorFilter | None = None,
     top_k: int = 5,
     scores: bool = True,
+    width: torch.Tensor | None = None,
 ) -> Decoded:
     """Keep the ``beam`` best partial sequences per example (sum of log-probabilities).
 
     With the Filter this is a constrained search over connected paths only. ``beam = 1`` is
     greedy decoding (:func:`greedy_decode`). ``scores=False`` (greedy only): ``score`` is
     NaN, which spares a full-network log-softmax per step without the Filter.
+
+    ``width [B]`` (each ``<= beam``): example ``i`` keeps only its ``width[i]`` best; the
+    others' scores are ``-inf`` after every step, so they never win and example ``i`` gets
+    the beams of a search of width ``width[i]`` (searches of several widths in one batch,
+    :func:`predict_with_topk`).
     """
     if beam < 1:
         raise ValueError(f"beam = {beam} is invalid: must be >= 1")
@@ -190,6 +196,9 @@ def beam_search(
         total = (score.unsqueeze(2) + lp.view(b, w_cur, c)).view(b, w_cur * c)
         w_new = min(beam, w_cur * c)
         top_idx, top_score = _best_of(total, None, w_new)  # [B, W]
+        if width is not None:
+            beyond = torch.arange(w_new, device=dev).unsqueeze(0) >= width.unsqueeze(1)
+            top_score = top_score.masked_fill(beyond, float("-inf"))
         rows = (torch.arange(b, device=dev).unsqueeze(1) * w_cur + top_idx // c).reshape(-1)
         # -1: no segment (a beam padded with a -inf score when fewer paths exist); it never wins
         prev = tok.view(b, w_cur * c).gather(1, top_idx).reshape(-1).clamp(min=0)
@@ -307,6 +316,93 @@ def predict_topk(
             paths[i : i + len(s), :w] = out.beams.cpu().numpy()
             logp[i : i + len(s), :w] = out.beam_score.cpu().numpy()
     return paths, logp
+
+
+@dataclass
+class TopK:
+    """What :func:`predict_with_topk` returns: ``best [N, L_out]`` (what :func:`predict`
+    predicts with the same ``beam``) and its log-probability ``best_logp [N]``; ``paths [N, k,
+    L_out]`` and ``logp [N, k]``: the final beams of a width-``k`` search, best first (``-inf``
+    where fewer than ``k`` paths exist)."""
+
+    best: npt.NDArray[np.int64]
+    best_logp: npt.NDArray[np.float64]
+    paths: npt.NDArray[np.int64]
+    logp: npt.NDArray[np.float64]
+
+
+def predict_with_topk(
+    model: SequenceModel,
+    src: npt.NDArray[np.int64],
+    *,
+    l_out: int,
+    k: int,
+    beam: int = 1,
+    filt: SuccessorFilter | None = None,
+    batch_size: int = 500,
+    device: torch.device | str = "cpu",
+) -> TopK:
+    """:func:`predict`'s prediction with ``beam`` and the ``k`` most likely continuations of
+    every row of ``src [N, L_in]``, in one search where the model allows (one model step per
+    position serves both searches; each keeps its own hypotheses):
+
+    * a model with a candidate-set search (``predict_fast_search``, the Markov chain): that
+      search, the one :func:`predict` runs, with the width-``k`` beams carried along;
+    * any other model without a fast path: :func:`beam_search` over the windows twice (widths
+      ``beam`` and ``k``, ``width=``) in one batch, or once when ``beam == k``;
+    * a model with another fast path (the successor model): :func:`predict`, then
+      :func:`predict_topk` (the top-1's probability from the beams or :func:`path_logp`).
+    """
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    src = np.asarray(src, np.int64)
+    filtered = filt is not None or getattr(model, "structural_filter", False)
+    search = getattr(model, "predict_fast_search", None)
+    if search is not None and (filtered or getattr(model, "unfiltered_fast", False)):
+        kw = {} if filtered else {"filtered": False}
+        try:
+            out = search(src, l_out=l_out, beam=beam, top_k=1, beams=k, **kw)
+            return TopK(out.pred, out.score, out.beams, out.beam_score)
+        except NotImplementedError:
+            pass
+    elif getattr(model, "predict_fast", None) is not None:
+        best, _ = predict(
+            model, src, l_out=l_out, filt=filt, beam=beam, batch_size=batch_size, device=device
+        )
+        paths, logp = predict_topk(
+            model, src, l_out=l_out, k=k, filt=filt, batch_size=batch_size, device=device
+        )
+        same = (paths == best[:, None, :]).all(axis=2) & np.isfinite(logp)
+        found = same.any(axis=1)
+        best_lp = np.where(same, logp, 0.0).sum(axis=1)
+        if not found.all():
+            miss = np.flatnonzero(~found)
+            best_lp[miss] = path_logp(model, src[miss], best[miss], filt=filt, device=device)
+        return TopK(best, best_lp, paths, logp)
+    n_all, w = len(src), max(beam, k)
+    best = np.zeros((n_all, l_out), np.int64)
+    best_lp = np.full(n_all, -np.inf)
+    paths = np.full((n_all, k, l_out), -1, np.int64)
+    logp = np.full((n_all, k), -np.inf)
+    every = torch.as_tensor(src, dtype=torch.int64, device=device)
+    decoding = getattr(model, "decoding", None)
+    with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
+        for i, s in zip(range(0, n_all, batch_size), every.split(batch_size), strict=True):
+            n, rows = len(s), slice(i, i + len(s))
+            if beam == k:
+                out = beam_search(model, s, l_out=l_out, beam=k, filt=filt, top_k=1)
+                a = b = slice(0, n)
+            else:  # the rows twice: the first n keep `beam` beams, the others `k`
+                width = torch.tensor([beam] * n + [k] * n, device=s.device)
+                two = torch.cat([s, s])
+                out = beam_search(model, two, l_out=l_out, beam=w, filt=filt, top_k=1, width=width)
+                a, b = slice(0, n), slice(n, 2 * n)
+            assert out.beams is not None and out.beam_score is not None
+            beams, score = out.beams.cpu().numpy(), out.beam_score.cpu().numpy()
+            best[rows], best_lp[rows] = beams[a, 0], score[a, 0]
+            kk = min(k, beams.shape[1])
+            paths[rows, :kk], logp[rows, :kk] = beams[b, :kk], score[b, :kk]
+    return TopK(best, best_lp, paths, logp)
 
 
 @torch.no_grad()

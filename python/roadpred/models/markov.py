@@ -52,6 +52,11 @@ class MarkovChain(PredictionModel):
         self._state: dict[str, torch.Tensor] = {}
         self._graph = graph
         self._counts: Any = None  # roadpred.features.NgramCounts, built on first predict_fast
+        # built on first predict_fast too (a served request decodes one window: rebuilding
+        # them per call cost more than its search): followers, segments by frequency, and
+        # the graph's successor table with its degrees and dead ends
+        self._fast: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._succ_tables: tuple[Any, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ fitting
     def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> None:
@@ -84,6 +89,7 @@ class MarkovChain(PredictionModel):
             self._log_unigram32 = np.log(self._unigram).astype(np.float32)
         self._tables = {}
         self._counts = None
+        self._fast = None
         for k in range(1, self.order + 1):
             if f"grams{k}" not in self._state:
                 continue
@@ -162,13 +168,32 @@ class MarkovChain(PredictionModel):
         ``V`` segments is exact: ``alpha^seen x (1 - unigram mass of the followers)`` plus the
         followers' own scores.
         """
-        from roadpred.candidates import candidate_decode, candidate_table, log_softmax_rows
+        out = self.predict_fast_search(
+            src, l_out=l_out, beam=beam, top_k=top_k, graph=graph, filtered=filtered
+        )
+        return out.pred, out.topk_first
+
+    def predict_fast_search(
+        self,
+        src: npt.NDArray[np.int64],
+        *,
+        l_out: int,
+        beam: int = 1,
+        top_k: int = 5,
+        beams: int = 0,
+        graph: SegmentGraph | None = None,
+        filtered: bool = True,
+    ) -> Any:
+        """:meth:`predict_fast` as a :class:`roadpred.candidates.CandidateSearch`: the search
+        of width ``beam``, its scores and, with ``beams > 0``, the final beams of a width-
+        ``beams`` search run in the same step calls (``roadpred.decode.predict_with_topk``)."""
+        from roadpred.candidates import candidate_search, candidate_table, log_softmax_rows
 
         counts = self._ngram_counts()
-        fol, n_fol = self._followers()
+        fol, n_fol, by_freq = self._fast_tables()
         # the most frequent segments, ties by index (as argmax over a full row breaks them)
-        n_top = int(n_fol.max(initial=0)) + max(beam, top_k)
-        frequent = np.argsort(-self._unigram, kind="stable")[:n_top]
+        n_top = int(n_fol.max(initial=0)) + max(beam, top_k, beams)
+        frequent = by_freq[:n_top]
         log_alpha = float(np.log(self.alpha))
 
         def step_all(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
@@ -190,13 +215,16 @@ class MarkovChain(PredictionModel):
             return cand, s - np.log(z)[:, None]
 
         if not filtered:
-            return candidate_decode(step_all, src, l_out=l_out, width=beam, top_k=top_k)
+            return candidate_search(
+                step_all, src, l_out=l_out, width=beam, top_k=top_k, beams=beams
+            )
         graph = graph if graph is not None else self._graph
         if graph is None:
             raise ValueError("predict_fast needs the segment graph")
-        off = np.asarray(graph.succ_offsets, np.int64)
-        table, deg = candidate_table(graph)
-        dead_end = off[1:] == off[:-1]
+        if self._succ_tables is None or self._succ_tables[0] is not graph:
+            off = np.asarray(graph.succ_offsets, np.int64)
+            self._succ_tables = (graph, *candidate_table(graph), off[1:] == off[:-1])
+        _, table, deg, dead_end = self._succ_tables
 
         def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
             prev = seq[:, -1]
@@ -215,7 +243,7 @@ class MarkovChain(PredictionModel):
                 cand[dead], logp[dead] = _pad(d_cand, width, -1), _pad(d_logp, width, -np.inf)
             return cand, logp
 
-        return candidate_decode(step, src, l_out=l_out, width=beam, top_k=top_k)
+        return candidate_search(step, src, l_out=l_out, width=beam, top_k=top_k, beams=beams)
 
     def _ngram_counts(self) -> Any:
         """The counts as :class:`roadpred.features.NgramCounts` (built once)."""
@@ -235,6 +263,14 @@ class MarkovChain(PredictionModel):
                 f"order {self.order} > {self._counts.order} packed in 64 bits"
             )
         return self._counts
+
+    def _fast_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_followers` and the segments by decreasing frequency (ties by index),
+        computed once per state."""
+        if self._fast is None:
+            fol, n_fol = self._followers()
+            self._fast = (fol, n_fol, np.argsort(-self._unigram, kind="stable"))
+        return self._fast
 
     def _followers(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
         """``(table [V, F], n [V])``: the segments that followed each segment in training

@@ -7,7 +7,8 @@ A history shorter than ``L_in`` is left-padded with its first segment.
 
 The top-1 continuation is :func:`roadpred.decode.predict`'s prediction with ``beam`` (what
 ``roadpred evaluate --beam`` predicts on the same window); the others are the next most likely
-paths of a width-``top_k`` beam search (:func:`roadpred.decode.predict_topk`).
+paths of a width-``top_k`` beam search, both from one search
+(:func:`roadpred.decode.predict_with_topk`).
 """
 
 from __future__ import annotations
@@ -219,37 +220,27 @@ class Predictor:
         self, src: npt.NDArray[np.int64], *, top_k: int, batch_size: int = 512
     ) -> list[list[Continuation]]:
         """Top-k connected continuations of each window ``src [N, L_in]`` (dense), best first:
-        the top-1 of :func:`roadpred.decode.predict`, then the other beams of
-        :func:`roadpred.decode.predict_topk`."""
-        from roadpred.decode import path_logp, predict, predict_topk
+        the top-1 of :func:`roadpred.decode.predict`, then the other beams of a width-``top_k``
+        search, from one search (:func:`roadpred.decode.predict_with_topk`)."""
+        from roadpred.decode import predict_with_topk
 
         out: list[list[Continuation]] = []
-        m, lo = self.model, self.l_out
         for i in range(0, len(src), batch_size):
             s = np.asarray(src[i : i + batch_size], np.int64)
             with self._lock, self._torch.no_grad():
-                best, _ = predict(m, s, l_out=lo, filt=self.filt, beam=self.beam, top_k=1)
-                paths, logp = predict_topk(m, s, l_out=lo, k=top_k, filt=self.filt)
-                same = (paths == best[:, None, :]).all(axis=2) & np.isfinite(logp)
-                found = same.any(axis=1)
-                best_lp = np.where(found, np.where(same, logp, 0.0).sum(axis=1), np.nan)
-                if not found.all():
-                    miss = np.flatnonzero(~found)
-                    best_lp[miss] = path_logp(self.model, s[miss], best[miss], filt=self.filt)
-            for r in range(len(s)):
-                row = [] if not np.isfinite(best_lp[r]) else [(best[r], best_lp[r])]
-                row += [
-                    (paths[r, j], logp[r, j])
-                    for j in range(top_k)
-                    if np.isfinite(logp[r, j]) and not same[r, j]
-                ]
-                out.append(
-                    [
-                        Continuation(seg.astype(np.int64), float(np.exp(lp)))
-                        for seg, lp in row[:top_k]
-                        if np.exp(lp) > 0
-                    ]
+                r = predict_with_topk(
+                    self.model, s, l_out=self.l_out, k=top_k, beam=self.beam, filt=self.filt
                 )
+            same = (r.paths == r.best[:, None, :]).all(axis=2) & np.isfinite(r.logp)
+            # plain floats and lists: cheaper to turn into JSON than numpy scalars
+            best_p, p = np.exp(r.best_logp).tolist(), np.exp(r.logp).tolist()
+            fin_best, fin = np.isfinite(r.best_logp), np.isfinite(r.logp)
+            for j in range(len(s)):
+                row = [(r.best[j], best_p[j])] if fin_best[j] else []
+                row += [
+                    (r.paths[j, c], p[j][c]) for c in range(top_k) if fin[j, c] and not same[j, c]
+                ]
+                out.append([Continuation(seg, prob) for seg, prob in row[:top_k] if prob > 0])
         return out
 
     def predict_traces(

@@ -13,7 +13,17 @@ import numpy as np
 
 from roadpred.network import RoadNetwork
 
-__all__ = ["SampleRun", "build_sample_run", "sample_network"]
+__all__ = ["SampleRun", "build_sample_run", "sample_format", "sample_network"]
+
+
+def sample_format() -> str:
+    """The formats a sample is stored in (network, dataset, checkpoint), e.g. ``n1-d3-c1``: a
+    sample built with other formats cannot be loaded (a cache directory can be keyed by it)."""
+    from roadpred.dataset import FORMAT_VERSION as DATASET
+    from roadpred.network import FORMAT_VERSION as NETWORK
+    from roadpred.train import CHECKPOINT_FORMAT
+
+    return f"n{NETWORK}-d{DATASET}-c{CHECKPOINT_FORMAT}"
 
 
 def sample_network(
@@ -73,9 +83,18 @@ def build_sample_run(
     network: RoadNetwork | None = None,
 ) -> SampleRun:
     """Build (or reuse) the sample deployment under ``out``; returns its paths. ``network``
-    replaces the grid (e.g. :func:`roadpred.network.default_network`, Helsinki)."""
+    replaces the grid (e.g. :func:`roadpred.network.default_network`, Helsinki).
+
+    A sample is reused only when its ``sample.json`` names this code's formats
+    (:func:`sample_format`); one of other formats (or from before ``sample.json``) is refused
+    with a :class:`~roadpred._errors.ConfigError`, never used nor deleted.
+    """
+    import json
+
     import pandas as pd
 
+    from roadpred._errors import ConfigError
+    from roadpred._io import atomic_path
     from roadpred.dataset import DatasetConfig, dataset_build
     from roadpred.matching import MatchConfig, match_trips
     from roadpred.models.config import ModelConfig
@@ -90,8 +109,19 @@ def build_sample_run(
         root / "truth.parquet",
         root / "run",
     )
+    stamp = root / "sample.json"
+    fmt = sample_format()
     if (res.run_dir / "best.pt").exists() and res.truth.exists():
-        return res
+        try:
+            got = json.loads(stamp.read_text()).get("format")
+        except (OSError, ValueError, AttributeError):
+            got = None
+        if got == fmt:
+            return res
+        raise ConfigError(
+            f"{root}: holds a sample of format {got or 'unknown (no sample.json)'}, not {fmt} "
+            "(built by another roadpred); delete it or build the sample in another directory"
+        )
     root.mkdir(parents=True, exist_ok=True)
     net = network if network is not None else sample_network()
     net.save(res.network_dir)
@@ -134,4 +164,6 @@ def build_sample_run(
         config=TrainConfig(epochs=1, progress=False, threads=1),
         model_config=ModelConfig(kind="markov"),
     )
+    with atomic_path(stamp) as tmp:
+        tmp.write_text(json.dumps({"format": fmt}))
     return res

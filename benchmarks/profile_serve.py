@@ -1,0 +1,185 @@
+"""Where one ``POST /v1/predict`` request's server CPU goes, in-process (no load generator).
+
+The request of ``bench_serve.py`` (the first 20-point trace of the sample deployment, top-3) is
+timed part by part, each part repeated ``--repeat`` times on the same input (CPU time of this
+process, ``time.process_time``, so other processes on the machine do not count):
+
+* ``parse``: the body's JSON -> ``PredictRequest`` (pydantic, as FastAPI validates it);
+* ``match``: :meth:`Predictor.match` of the trace (the Rust online matcher, one call);
+* ``forecast``: :meth:`Predictor.forecast` of the window (the decoders), and, when the checkout
+  has them, the decoder calls it makes, each alone;
+* ``respond``: the response dict (external ids) rendered by ``JSONResponse``;
+* ``asgi``: the whole request through the FastAPI app as an ASGI call (routing, validation,
+  the endpoint, the middleware, the response), without HTTP parsing or sockets.
+
+The rest of what ``bench_serve.py`` measures per request (its ``server_cpu_ms``) is uvicorn's
+HTTP and socket work. ``--cprofile N`` prints the top functions of N ASGI calls.
+
+    .venv/bin/python benchmarks/profile_serve.py [--helsinki] [--repeat 300] [--cprofile 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import cProfile
+import json
+import os
+import pstats
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+
+def _cpu_ms(fn: Callable[[], object], repeat: int) -> float:
+    fn()  # warm-up
+    t0 = time.process_time()
+    for _ in range(repeat):
+        fn()
+    return round((time.process_time() - t0) / repeat * 1000, 3)
+
+
+def _asgi_call(app: Any, body: bytes) -> Callable[[], object]:
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/v1/predict",
+        "raw_path": b"/v1/predict",
+        "query_string": b"",
+        "root_path": "",
+        "headers": [
+            (b"host", b"127.0.0.1"),
+            (b"content-type", b"application/json"),
+            (b"content-length", str(len(body)).encode()),
+        ],
+        "client": ("127.0.0.1", 1),
+        "server": ("127.0.0.1", 8000),
+        "state": {},
+    }
+    loop = asyncio.new_event_loop()
+
+    async def call() -> None:
+        sent = False
+        status = []
+
+        async def receive() -> dict[str, Any]:
+            nonlocal sent
+            if sent:
+                await asyncio.sleep(3600)
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(msg: dict[str, Any]) -> None:
+            if msg["type"] == "http.response.start":
+                status.append(msg["status"])
+
+        await app(dict(scope), receive, send)
+        assert status == [200], status
+
+    return lambda: loop.run_until_complete(call())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--helsinki", action="store_true", help="sample on the built-in network")
+    ap.add_argument("--repeat", type=int, default=300)
+    ap.add_argument("--cprofile", type=int, default=0, help="profile N ASGI calls")
+    ap.add_argument("--sample", type=Path, default=None, help="where the sample is (built)")
+    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    from fastapi.responses import JSONResponse
+
+    from roadpred.serve.app import PredictRequest, ServeConfig, create_app
+    from roadpred.serve.predictor import Predictor
+    from roadpred.serve.sample import build_sample_run
+
+    net = None
+    if args.helsinki:
+        from roadpred.network import default_network
+
+        net = default_network()
+    root = args.sample
+    if root is None:  # keyed by the formats, as bench_serve.py's
+        from roadpred.serve.sample import sample_format
+
+        name = "roadpred-bench-serve" + ("-helsinki" if args.helsinki else "") + "-"
+        root = Path(tempfile.gettempdir()) / (name + sample_format())
+    s = build_sample_run(root, network=net, vehicles=20 if args.helsinki else 8)
+    trips = pd.read_parquet(s.trips)
+    sizes = trips.groupby("trip_id").size()
+    trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
+    pts = [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]
+    body = json.dumps({"points": pts}).encode()
+
+    p = Predictor(s.run_dir, network=s.network_dir)
+    app = create_app(p, ServeConfig())
+    req = PredictRequest.model_validate_json(body)
+    trace = ([f.lon for f in req.points], [f.lat for f in req.points], None)
+    ((cp, _),) = p.match([trace])
+    src = p.windows([cp])
+    (conts,) = p.forecast(src, top_k=3)
+
+    def respond() -> object:
+        out = {
+            "cpath": p.edge_ids(cp.tolist()),
+            "status": ["matched"] * len(pts),
+            "continuations": [
+                {"segments": p.edge_ids(c.segments), "probability": round(c.probability, 6)}
+                for c in conts
+            ],
+            "model": p.model_name,
+            "l_in": p.l_in,
+            "l_out": p.l_out,
+        }
+        return JSONResponse(out).body
+
+    r = args.repeat
+    out: dict[str, Any] = {"loadavg_1m": os.getloadavg()[0], "repeat": r}
+    out["parse_ms"] = _cpu_ms(lambda: PredictRequest.model_validate_json(body), r)
+    out["match_ms"] = _cpu_ms(lambda: p.match([trace]), r)
+    out["forecast_ms"] = _cpu_ms(lambda: p.forecast(src, top_k=3), r)
+    from roadpred import decode
+
+    f, kw = p.filt, {"l_out": p.l_out}
+    parts: dict[str, Callable[[], object]] = {
+        "decode.predict (greedy top-1)": lambda: decode.predict(
+            p.model, src, filt=f, beam=1, top_k=1, **kw
+        ),
+        "decode.predict_topk (width-3 beams)": lambda: decode.predict_topk(
+            p.model, src, k=3, filt=f, **kw
+        ),
+    }
+    if hasattr(decode, "predict_with_topk"):
+        parts["decode.predict_with_topk (both, one search)"] = lambda: decode.predict_with_topk(
+            p.model, src, k=3, filt=f, beam=1, **kw
+        )
+    out["decoders_ms"] = {k: _cpu_ms(fn, r) for k, fn in parts.items()}
+    out["respond_ms"] = _cpu_ms(respond, r)
+    call = _asgi_call(app, body)
+    out["asgi_ms"] = _cpu_ms(call, r)
+    out["loadavg_1m_end"] = os.getloadavg()[0]
+    print(json.dumps(out, indent=2))
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=2))
+    if args.cprofile:
+        prof = cProfile.Profile()
+        prof.enable()
+        for _ in range(args.cprofile):
+            call()
+        prof.disable()
+        pstats.Stats(prof).sort_stats("cumulative").print_stats(45)
+
+
+if __name__ == "__main__":
+    main()
