@@ -35,12 +35,18 @@ from typing import Any
 import pandas as pd
 
 
-def _cpu_ms(fn: Callable[[], object], repeat: int) -> float:
-    fn()  # warm-up
-    t0 = time.process_time()
+def _cpu_ms(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
+    """Mean CPU ms per call of each function, the functions interleaved (one call of each per
+    round, ``repeat`` rounds) so that they see the same machine load."""
+    total = dict.fromkeys(fns, 0.0)
+    for fn in fns.values():
+        fn()  # warm-up
     for _ in range(repeat):
-        fn()
-    return round((time.process_time() - t0) / repeat * 1000, 3)
+        for name, fn in fns.items():
+            t0 = time.process_time()
+            fn()
+            total[name] += time.process_time() - t0
+    return {k: round(v / repeat * 1000, 3) for k, v in total.items()}
 
 
 def _asgi_call(app: Any, body: bytes) -> Callable[[], object]:
@@ -145,14 +151,15 @@ def main() -> None:
         return JSONResponse(out).body
 
     r = args.repeat
-    out: dict[str, Any] = {"loadavg_1m": os.getloadavg()[0], "repeat": r}
-    out["parse_ms"] = _cpu_ms(lambda: PredictRequest.model_validate_json(body), r)
-    out["match_ms"] = _cpu_ms(lambda: p.match([trace]), r)
-    out["forecast_ms"] = _cpu_ms(lambda: p.forecast(src, top_k=3), r)
     from roadpred import decode
 
     f, kw = p.filt, {"l_out": p.l_out}
     parts: dict[str, Callable[[], object]] = {
+        "parse": lambda: PredictRequest.model_validate_json(body),
+        "match": lambda: p.match([trace]),
+        "forecast": lambda: p.forecast(src, top_k=3),
+        "respond": respond,
+        "asgi": _asgi_call(app, body),
         "decode.predict (greedy top-1)": lambda: decode.predict(
             p.model, src, filt=f, beam=1, top_k=1, **kw
         ),
@@ -164,10 +171,8 @@ def main() -> None:
         parts["decode.predict_with_topk (both, one search)"] = lambda: decode.predict_with_topk(
             p.model, src, k=3, filt=f, beam=1, **kw
         )
-    out["decoders_ms"] = {k: _cpu_ms(fn, r) for k, fn in parts.items()}
-    out["respond_ms"] = _cpu_ms(respond, r)
-    call = _asgi_call(app, body)
-    out["asgi_ms"] = _cpu_ms(call, r)
+    out: dict[str, Any] = {"loadavg_1m": os.getloadavg()[0], "repeat": r}
+    out["cpu_ms"] = _cpu_ms(parts, r)
     out["loadavg_1m_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))
     if args.out:
@@ -176,7 +181,7 @@ def main() -> None:
         prof = cProfile.Profile()
         prof.enable()
         for _ in range(args.cprofile):
-            call()
+            parts["asgi"]()
         prof.disable()
         pstats.Stats(prof).sort_stats("cumulative").print_stats(45)
 
