@@ -258,6 +258,35 @@ def test_service_top1_is_what_evaluate_predicts(
         assert np.allclose(np.exp(lp), [c.probability for c in cs])
 
 
+def test_forecast_is_the_former_two_searches_in_one(predictor: Predictor) -> None:
+    """`Predictor.forecast` (one search, `decode.predict_with_topk`) answers what it answered
+    with two searches (`decode.predict`, then `decode.predict_topk`) on every window of the
+    sample run: the same top-1 and the same probabilities; the paths too but for the order of
+    equally probable ones (the Markov chain's beams now come from its float64 candidate-set
+    search, the one `evaluate --beam` runs, not the float32 `[B, V]` one)."""
+    import decode_reference as ref
+
+    p = predictor
+    src = np.concatenate([p.run.dataset.part(x)[0] for x in ("test", "val", "train")])
+    src = src.astype(np.int64)
+    got = p.forecast(src, top_k=3)
+    best, best_lp, paths, logp = ref.two_searches(
+        p.model, src, l_out=p.l_out, k=3, beam=1, filt=p.filt
+    )
+    n_same = 0
+    for r, cs in enumerate(got):
+        assert np.array_equal(cs[0].segments, best[r])
+        old = [(best[r], best_lp[r])] + [
+            (paths[r, j], logp[r, j])
+            for j in range(3)
+            if np.isfinite(logp[r, j]) and not np.array_equal(paths[r, j], best[r])
+        ]
+        old = [(seg, float(np.exp(lp))) for seg, lp in old[:3] if np.exp(lp) > 0]
+        assert np.allclose([c.probability for c in cs], [q for _, q in old], rtol=1e-5)
+        n_same += all(np.array_equal(c.segments, seg) for c, (seg, _) in zip(cs, old, strict=True))
+    assert n_same >= 0.95 * len(got)  # measured: 161 of 166
+
+
 @pytest.mark.slow
 def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.DataFrame) -> None:
     """`roadpred serve --workers 2`: both workers answer, and a vehicle fed one fix per new
