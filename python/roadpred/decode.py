@@ -352,6 +352,10 @@ def predict_with_topk(
       ``beam`` and ``k``, ``width=``) in one batch, or once when ``beam == k``;
     * a model with another fast path (the successor model): :func:`predict`, then
       :func:`predict_topk` (the top-1's probability from the beams or :func:`path_logp`).
+
+    (The top-1 search scores log-probabilities here where :func:`predict`'s greedy one ranks
+    raw logits over every segment without the Filter or at a dead end: the same order, up to
+    two logits that round to one log-probability.)
     """
     if isinstance(model, torch.nn.Module):
         model.eval()
