@@ -372,3 +372,21 @@ def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:
         return status, body
 
     assert asyncio.run(main()) == (200, b"ok")
+
+
+def test_a_sample_of_other_formats_is_refused_not_reused(sample: SampleRun, tmp_path: Path) -> None:
+    """`build_sample_run` reuses a sample of this code's formats and refuses, by name, one of
+    other formats (or from before sample.json) instead of loading it; it deletes nothing."""
+    from roadpred.serve.sample import build_sample_run, sample_format
+
+    assert build_sample_run(sample.root) == sample  # ours: reused as it is
+    root = tmp_path / "old"
+    (root / "run").mkdir(parents=True)
+    (root / "run" / "best.pt").write_bytes(b"")
+    (root / "truth.parquet").write_bytes(b"")
+    with pytest.raises(ConfigError, match=r"no sample\.json.*delete it"):
+        build_sample_run(root)
+    (root / "sample.json").write_text('{"format": "n1-d1-c1"}')
+    with pytest.raises(ConfigError, match=f"format n1-d1-c1, not {sample_format()}"):
+        build_sample_run(root)
+    assert (root / "run" / "best.pt").exists() and (root / "truth.parquet").exists()
