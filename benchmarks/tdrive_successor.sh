@@ -5,6 +5,7 @@
 #   STEP = data                                       (builds $R/beijing, $R/matched.parquet, $R/data_*)
 #        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
+#        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -36,6 +37,10 @@ for step in "$@"; do
       run new_vsg_trip_s0 "$R/data_trip" --seed 0 --groups +vehicle,smooth,gru --no-markov \
           --decoders greedy,mbr
       run new_v_trip_s0 "$R/data_trip" --seed 0 --groups +vehicle --no-markov --decoders greedy ;;
+    third)  # after the re-match (/work/tdrive); seeds 1, 2: step seeds
+      for s in trip vehicle random; do
+        run "succ_${s}_s0" "$R/data_$s" --seed 0 --decoders greedy,mbr
+      done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
