@@ -18,13 +18,21 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["StepFn", "candidate_decode"]
+__all__ = ["LiveStepFn", "StepFn", "candidate_decode"]
 
 StepFn = Callable[[npt.NDArray[np.int64]], tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]
+#: ``step(seq [M, T], live [M] | None)``: as :data:`StepFn`, but the log-probabilities of the rows
+#: with ``live[r] == False`` are not used (their hypothesis scores ``-inf``: a beam that a window
+#: with fewer continuations than the beam width leaves empty), so the step may skip scoring them
+#: and return ``-inf`` there; ``cand`` is still needed for every row.
+LiveStepFn = Callable[
+    [npt.NDArray[np.int64], npt.NDArray[np.bool_] | None],
+    tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]],
+]
 
 
 def candidate_decode(
-    step: StepFn,
+    step: StepFn | LiveStepFn,
     src: npt.NDArray[np.int64],
     *,
     l_out: int,
@@ -32,12 +40,18 @@ def candidate_decode(
     mbr: bool = False,
     top_k: int = 5,
     batch_size: int = 8192,
+    live: bool = False,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """``(pred [N, L_out], topk_first [N, top_k])``; ``width 1`` is greedy decoding."""
+    """``(pred [N, L_out], topk_first [N, top_k])``; ``width 1`` is greedy decoding.
+
+    ``live``: ``step`` is a :data:`LiveStepFn` and gets the mask of the rows whose hypothesis
+    is alive (``None`` when all are): the same predictions, as a dead hypothesis (score
+    ``-inf``) stays ``-inf`` whatever its row scores.
+    """
     preds, tops = [], []
     src = np.asarray(src, np.int64)
     for i in range(0, len(src), batch_size):
-        p, t = _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k)
+        p, t = _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, live)
         preds.append(p)
         tops.append(t)
     if not preds:
@@ -46,12 +60,13 @@ def candidate_decode(
 
 
 def _decode_batch(
-    step: StepFn,
+    step: StepFn | LiveStepFn,
     src: npt.NDArray[np.int64],
     l_out: int,
     width: int,
     mbr: bool,
     top_k: int,
+    live: bool = False,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     n = len(src)
     seq = src
@@ -60,7 +75,11 @@ def _decode_batch(
     top = np.full((n, top_k), -1, np.int64)
     ar = np.arange(n)[:, None]
     for t in range(l_out):
-        cand, logp = step(seq)
+        if live:
+            alive = np.isfinite(score)
+            cand, logp = step(seq, None if alive.all() else alive)  # type: ignore[call-arg]
+        else:
+            cand, logp = step(seq)  # type: ignore[call-arg]
         c = cand.shape[1]
         if t == 0:
             order = np.argsort(-logp, axis=1, kind="stable")[:, :top_k]

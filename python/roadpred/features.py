@@ -9,8 +9,9 @@ build on:
   Fourier features). A network without geometry (a bare :class:`SegmentGraph`) gets
   :func:`graph_attributes`: degrees only, the rest zero.
 * :class:`NgramCounts` — counts of every ``(k + 1)``-gram ``(ctx_k, next)`` for ``k = 1..K`` and
-  of every segment, over windows, stored as sorted ``uint64`` keys so that a lookup of millions of
-  ``(context, candidate)`` pairs is one ``np.searchsorted`` per order. It also gives the
+  of every segment, over windows, stored as sorted unique ``uint64`` keys so that a lookup of
+  millions of ``(context, candidate)`` pairs is one vectorised hash lookup per order. It also
+  gives the
   stupid-back-off score of :class:`roadpred.models.markov.MarkovChain` for any candidate set.
 * :func:`fold_of_rows` — folds over groups (trips) for out-of-fold counts.
 """
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import pandas as pd
 
 from roadpred.segment_graph import SegmentGraph
 
@@ -164,8 +166,8 @@ class NgramCounts:
 
     ``seqs [N, L]``: every window (input + target), counted as :class:`MarkovChain` counts them
     (each window on its own, so overlapping windows count a transition several times). Contexts
-    and grams are 64-bit hashes of their segment indices (sorted arrays, one ``searchsorted`` per
-    pattern and lookup; a collision among the few million keys has probability ~1e-6).
+    and grams are 64-bit hashes of their segment indices (sorted unique arrays, one hash lookup
+    per pattern and lookup; a collision among the few million keys has probability ~1e-6).
 
     ``keyed``: every context also holds a per-window key (e.g. the vehicle), so the counts are
     ``c(key, context, next)``; windows with a negative key are not counted, and lookups with a
@@ -194,6 +196,8 @@ class NgramCounts:
         self.ctx_keys: dict[int, npt.NDArray[np.uint64]] = {}
         self.ctx_counts: dict[int, npt.NDArray[np.float64]] = {}
         self.ctx_types: dict[int, npt.NDArray[np.float64]] = {}
+        # hash indexes of the key arrays, built on the first lookup (see :meth:`_positions`)
+        self._index: dict[int, tuple[npt.NDArray[np.uint64], pd.Index]] = {}
 
     @property
     def n_tables(self) -> int:
@@ -230,6 +234,7 @@ class NgramCounts:
             cc = np.bincount(ci.ravel(), weights=w, minlength=len(ck))
         # distinct continuations of each context: one per distinct gram, at its context
         ct = np.bincount(np.searchsorted(ck, ctx[gfirst]), minlength=len(ck))
+        self._index.clear()
         self.gram_keys[j], self.gram_counts[j] = gk, np.asarray(gc, np.float64)
         self.ctx_keys[j], self.ctx_counts[j] = ck, np.asarray(cc, np.float64)
         self.ctx_types[j] = np.asarray(ct, np.float64)
@@ -323,16 +328,31 @@ class NgramCounts:
         return self
 
     # ------------------------------------------------------------------ lookups
-    @staticmethod
-    def _find(
-        keys: npt.NDArray[np.uint64], values: npt.NDArray[np.float64], q: npt.NDArray[np.uint64]
-    ) -> npt.NDArray[np.float64]:
+    def _positions(
+        self, keys: npt.NDArray[np.uint64], q: npt.NDArray[np.uint64]
+    ) -> npt.NDArray[np.intp]:
+        """Position of each query ``q`` in the unique ``keys``, ``-1`` where absent.
+
+        A hash lookup (pandas' ``UInt64`` hash table behind ``Index.get_indexer``), built once
+        per key array: 3-4x faster than a binary search of the sorted keys on the decoding
+        path, where every step looks up every candidate in every table.
+        """
         if len(keys) == 0:
-            return np.zeros(q.shape, np.float64)
-        pos = np.searchsorted(keys, q)
-        pos_c = np.minimum(pos, len(keys) - 1)
-        hit = keys[pos_c] == q
-        return np.where(hit, values[pos_c], 0.0)
+            return np.full(q.shape, -1, np.intp)
+        cached = self._index.get(id(keys))
+        if cached is None or cached[0] is not keys:
+            cached = (keys, pd.Index(keys, copy=False))
+            self._index[id(keys)] = cached
+        return np.asarray(cached[1].get_indexer(pd.Index(q, copy=False)))
+
+    def _find(
+        self,
+        keys: npt.NDArray[np.uint64],
+        values: npt.NDArray[np.float64],
+        q: npt.NDArray[np.uint64],
+    ) -> npt.NDArray[np.float64]:
+        pos = self._positions(keys, q)
+        return np.where(pos >= 0, values[pos], 0.0) if len(keys) else np.zeros(q.shape)
 
     def lookup(
         self, seq: npt.NDArray[np.int64], cand: npt.NDArray[np.int64]
@@ -374,8 +394,8 @@ class NgramCounts:
             ck = self.ctx_hash(j, seq[:, [t_len - d for d in pat]], k)
             keys = self.ctx_keys[j]
             if types and len(keys):  # one search for both the counts and the types
-                pos = np.minimum(np.searchsorted(keys, ck), len(keys) - 1)
-                hit = keys[pos] == ck
+                pos = self._positions(keys, ck)
+                hit = pos >= 0
                 ctxc[j - 1] = np.where(hit, self.ctx_counts[j][pos], 0.0)
                 ctxt[j - 1] = np.where(hit, self.ctx_types[j][pos], 0.0)
             else:

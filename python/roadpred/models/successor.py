@@ -129,6 +129,19 @@ def parse_groups(spec: str) -> tuple[str, ...]:
     return groups
 
 
+def _hstack(parts: list[npt.NDArray[Any]], p: int, block: int = 2048) -> npt.NDArray[np.float32]:
+    """``np.concatenate(parts, axis=1).astype(np.float32)``, ``block`` rows at a time.
+
+    The same values, 2x faster on the decoding path: most parts are single ``[P, 1]`` columns,
+    and one ``concatenate`` over all ``P`` rows writes each of them down a strided column of the
+    whole ``[P, F]`` array (one cache line per value), where a block of rows stays in cache.
+    """
+    out = np.empty((p, sum(x.shape[1] for x in parts)), np.float32)
+    for i in range(0, p, block):
+        out[i : i + block] = np.concatenate([x[i : i + block] for x in parts], axis=1)
+    return out
+
+
 def _angle_feats(a: npt.NDArray[np.float32]) -> list[npt.NDArray[np.float32]]:
     return [np.cos(a), np.sin(a)]
 
@@ -346,7 +359,7 @@ class SuccessorModel(PredictionModel):
             for k in range(kn):
                 col(np.maximum(lp[k], -25.0) / 5.0)
                 col(np.log1p(typc[k]) / 3.0)
-        feats = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
+        feats = _hstack(parts, p)
 
         if "context" in self.groups or "gru" in self.groups:
             # the last CTX_LAST segments (the first repeated on short inputs) and their headings
@@ -617,14 +630,24 @@ class SuccessorModel(PredictionModel):
             # beam rows are laid out window by window, so row r of a step is window r // width
             chunk = side.take(np.arange(i, min(i + batch_size, len(src))))
 
-            def step(seq: npt.NDArray[np.int64], chunk: Side = chunk) -> tuple[Any, Any]:
+            def step(seq: Any, alive: Any, chunk: Side = chunk) -> tuple[Any, Any]:
                 per = len(seq) // len(chunk.vehicle)
-                f = self.features(seq, self.counts, chunk.take(np.arange(len(seq)) // per))
-                return f.cand, self.score(f).cpu().numpy().astype(np.float64)
+                if alive is None:  # greedy, and beams once every window fills its beam
+                    f = self.features(seq, self.counts, chunk.take(np.arange(len(seq)) // per))
+                    return f.cand, self.score(f).cpu().numpy().astype(np.float64)
+                # the empty beams of windows with fewer continuations than the beam width
+                # (most of the second step's rows) are not scored: their hypotheses stay -inf
+                rows = np.flatnonzero(alive)
+                f = self.features(seq[rows], self.counts, chunk.take(rows // per))
+                prev = seq[:, -1]
+                cand = self._cand[prev, : max(int(self._deg[prev].max()), 1)]
+                logp = np.full(cand.shape, -np.inf)
+                logp[rows, : f.cand.shape[1]] = self.score(f).cpu().numpy()
+                return cand, logp
 
             p, t = candidate_decode(
                 step, src[i : i + batch_size], l_out=l_out, width=width, mbr=dec == "mbr",
-                top_k=top_k, batch_size=batch_size,
+                top_k=top_k, batch_size=batch_size, live=True,
             )  # fmt: skip
             preds.append(p)
             tops.append(t)

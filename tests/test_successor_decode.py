@@ -1,0 +1,115 @@
+"""The successor model's fast decoding gives the predictions of main's (issue 11, third session).
+
+The reference (tests/successor_reference.py) is main's ``predict_fast`` with main's lookups
+(binary search) and feature assembly (one concatenate), scoring every beam row. The fast path
+looks the counts up in hash tables, assembles the features by blocks of rows and skips the
+empty beams; the features must be bit-identical, so greedy, beam and MBR decoding give the same
+sequences and top-k.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import successor_reference as ref
+from roadpred.features import NgramCounts
+from roadpred.models.base import ModelConfig, SegmentGraph, build_model
+from synth import random_walks
+from test_successor import _planar_grid
+
+GROUPS = "counts,geom,road,fourier,context,id,vehicle,time,smooth,gru"
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """A successor model with every feature group, fitted briefly on walks over a grid, and
+    held-out windows with their vehicles and times."""
+    net = _planar_grid(5)
+    d = tmp_path_factory.mktemp("succ") / "net"
+    net.save(d)
+    g = SegmentGraph.from_network(net)
+    walks = random_walks(net, n_trips=80, length=14, seed=3, n_vehicles=6)
+    seqs, trip, veh = [], [], []
+    for t, p in enumerate(walks["cpath"]):
+        p = g.index_of(p)
+        for s in range(0, len(p) - 11, 2):
+            seqs.append(p[s : s + 12])
+            trip.append(t)
+            veh.append(int(walks["vehicle_id"][t]))
+    seqs_a, trip_a, veh_a = np.array(seqs), np.array(trip), np.array(veh)
+    tim = 1.2e9 + 600.0 * trip_a
+    cfg = ModelConfig(
+        kind="successor", succ_network=str(d), succ_groups=GROUPS, succ_id_dim=4,
+        succ_epochs=1, succ_batch=64, succ_beam=8,
+    ).resolved(n_segments=g.n_segments, l_in=8, l_out=4)  # fmt: skip
+    model = build_model(cfg, g)
+    train = trip_a < 60
+    model.fit(  # type: ignore[operator]
+        seqs_a[train, :8], seqs_a[train, 8:], trip_a[train], vehicle=veh_a[train], time=tim[train]
+    )
+    test = ~train
+    veh_t = veh_a[test].copy()
+    veh_t[::3] = -1  # some windows without a vehicle
+    return model, seqs_a[test, :8], veh_t, tim[test]
+
+
+def test_hash_lookups_equal_the_binary_search() -> None:
+    rng = np.random.default_rng(0)
+    keys = np.unique(rng.integers(0, 2**64 - 1, 5000, dtype=np.uint64, endpoint=True))
+    keys = np.concatenate([keys, np.array([2**64 - 1], np.uint64)])  # the largest key
+    keys = np.unique(keys)
+    q = np.concatenate([rng.choice(keys, 3000), rng.integers(0, 2**63, 3000).astype(np.uint64)])
+    c = NgramCounts(10, 1)
+    got = c._positions(keys, q)
+    want = ref._positions_by_binary_search(c, keys, q)
+    np.testing.assert_array_equal(got, want)
+    assert (got >= 0).sum() >= 3000 and (got == -1).any()
+    assert (c._positions(keys, q) == got).all()  # the cached index
+    assert (c._positions(np.zeros(0, np.uint64), q) == -1).all()
+
+
+def test_features_are_bit_identical_to_the_reference(fitted) -> None:  # type: ignore[no-untyped-def]
+    from roadpred.models.successor import Side
+
+    model, src, veh, tim = fitted
+    for t in (0, 2, 4):  # after the input, and after two / four predicted segments
+        seq = np.concatenate([src, src[:, :t]], axis=1)
+        side = Side.of(len(seq), veh, tim)
+        new = model.features(seq, model.counts, side)
+        with ref.reference_primitives():
+            old = model.features(seq, model.counts, side)
+        for name in ("cand", "row", "col", "feats", "ctx", "path"):
+            np.testing.assert_array_equal(getattr(new, name), getattr(old, name), err_msg=name)
+        assert new.feats.dtype == old.feats.dtype == np.float32
+
+
+@pytest.mark.parametrize("decoder", ["greedy", "beam", "mbr"])
+def test_predict_fast_equals_the_reference(fitted, decoder: str) -> None:  # type: ignore[no-untyped-def]
+    model, src, veh, tim = fitted
+    # the grid's segments have at most 4 successors, fewer than the beam's 8: after the first
+    # step most beams of every window are empty, the rows the fast path skips
+    assert model.c_max < model.config.succ_beam
+    kw = dict(l_out=4, decoder=decoder, vehicle=veh, time=tim, batch_size=37)
+    pred, top = model.predict_fast(src, **kw)
+    want, want_top = ref.reference_predict_fast(model, src, **kw)
+    np.testing.assert_array_equal(pred, want)
+    np.testing.assert_array_equal(top, want_top)
+    assert (pred >= 0).all()  # never an empty beam's padding
+
+
+def test_model_reloads_after_hash_lookups(fitted, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """The cached hash indexes are not state: a reloaded model decodes the same."""
+    import torch
+
+    model, src, veh, tim = fitted
+    model.predict_fast(src, l_out=4)
+    torch.save(model.state_dict(), tmp_path / "m.pt")
+    again = build_model(model.config, model.graph)
+    again.load_state_dict(torch.load(tmp_path / "m.pt", weights_only=True))
+    for dec in ("greedy", "mbr"):
+        a, _ = again.predict_fast(src, l_out=4, decoder=dec, vehicle=veh, time=tim)  # type: ignore[operator]
+        b, _ = model.predict_fast(src, l_out=4, decoder=dec, vehicle=veh, time=tim)
+        np.testing.assert_array_equal(a, b)
