@@ -88,9 +88,69 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
         import matplotlib.image
 
         assert matplotlib.image.imread(out / png).ndim == 3
+    models = metrics["models"]
+    best = max(models, key=lambda k: models[k]["amr"])  # the first of equals, as the report's
+    assert metrics["prediction_map"]["model"] == best
     report = (out / "report.md").read_text()
+    assert f"Predictions on the map: {best}, the best test AMR" in report
     for name in LABELS:
         assert f"| {name} |" in report
     assert "trip split" in report and "route precision" in report
     assert f"occurs in training **{seen.pop():.1f} %**" in report
     assert "| AMR % input seen | AMR % input unseen |" in report
+
+
+def test_prediction_map_draws_the_best_model_by_amr(tmp_path: Path, monkeypatch: Any) -> None:
+    """The map shows the run and Filter setting of the best test AMR, and says which."""
+    import numpy as np
+
+    import roadpred.plots
+    from roadpred.dataset import DatasetConfig, dataset_build, dataset_load
+    from roadpred.demo import _prediction_map, best_by_amr
+    from roadpred.experiments import ModelRun
+    from roadpred.models.config import ModelConfig
+    from roadpred.train import TrainConfig, train
+    from synth import random_walks, write_matched
+    from test_successor import _planar_grid
+
+    net = _planar_grid()
+    m = write_matched(random_walks(net, n_trips=30, length=14, seed=0), tmp_path / "m.parquet")
+    dataset_build(m, net, out_dir=tmp_path / "data", config=DatasetConfig(l_in=5, l_out=3))
+    ds = dataset_load(tmp_path / "data")
+    for order in (1, 2):
+        train(
+            tmp_path / "data", out_dir=tmp_path / f"mc{order}", config=TrainConfig(progress=False),
+            model_config=ModelConfig(kind="markov", markov_order=order),
+        )  # fmt: skip
+
+    def run(order: int, *results: tuple[str, float, bool]) -> ModelRun:
+        res = [{"label": lb, "amr": a, "filter": f} for lb, a, f in results]
+        return ModelRun("markov", tmp_path / f"mc{order}", [], res, 0.0, 1, 1)
+
+    runs = [
+        run(1, ("first", 40.0, False), ("first+Filter", 55.0, True)),
+        run(2, ("second", 55.0, False), ("second+Filter", 60.0, True)),
+        run(1, ("third", 60.0, False)),  # equal to the best: the first of equals wins
+    ]
+    best, res = best_by_amr(runs)
+    assert best is runs[1] and res["label"] == "second+Filter"
+    drawn: dict[str, Any] = {}
+
+    def plot(net: Any, src: Any, tgt: Any, pred: Any, path: Path, *, title: str) -> None:
+        drawn.update(pred=pred, title=title, path=path)
+
+    monkeypatch.setattr(roadpred.plots, "plot_predictions", plot)
+    info = _prediction_map(net, runs, ds, DemoConfig(map_trips=3), tmp_path)  # type: ignore[arg-type]
+    assert info["model"] == "second+Filter" and info["amr"] == 60.0
+    assert drawn["title"].startswith("second+Filter (the best test AMR, 60.00 %)")
+    assert "STATVTPred" not in drawn["title"]
+    from roadpred.decode import predict
+    from roadpred.nn.filter import SuccessorFilter
+    from roadpred.train import load_run
+
+    src, _ = ds.part("test")
+    want, _ = predict(
+        load_run(tmp_path / "mc2").model, src[info["windows"]], l_out=3,
+        filt=SuccessorFilter(ds.graph),
+    )  # fmt: skip
+    np.testing.assert_array_equal(drawn["pred"], want)  # the best run, decoded with its Filter

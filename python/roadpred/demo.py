@@ -20,7 +20,7 @@ On a fresh machine, with nothing but the installed wheels, it runs the whole pip
    trained once, evaluated twice); every result splits the test windows by whether their input
    occurs in training (AMR on seen and unseen inputs, and the seen share);
 7. write ``report.md``, ``metrics.json``, ``convergence.png`` (fig:7) and ``predictions.png``
-   (fig:roadPred) into ``--out``.
+   (fig:roadPred, drawn with the model of the best test AMR, named in its title) into ``--out``.
 
 :class:`DemoConfig` is a preset: the stage configs of the pipeline with the demo's values, each
 written once there with its reason. Every stage writes its artifact atomically. The network, the
@@ -452,10 +452,17 @@ def run_demo(config: DemoConfig | None = None, *, console: Console | None = None
     return metrics
 
 
+def best_by_amr(runs: list[ModelRun]) -> tuple[ModelRun, dict[str, Any]]:
+    """The run and the evaluation (Filter setting) with the highest test AMR: the first of
+    equals, as the report's "Best"."""
+    return max(((run, r) for run in runs for r in run.results), key=lambda p: float(p[1]["amr"]))
+
+
 def _prediction_map(
     net: RoadNetwork, runs: list[ModelRun], ds: WindowDataset, cfg: DemoConfig, out: Path
 ) -> dict[str, Any]:
-    """Draw STATVTPred's (filtered) predictions of the first test windows of distinct trips."""
+    """Draw the predictions of the best model by test AMR (:func:`best_by_amr`, decoded as it
+    was evaluated) on the first test windows of distinct trips."""
     from roadpred.decode import predict
     from roadpred.nn.filter import SuccessorFilter
     from roadpred.plots import plot_predictions
@@ -463,22 +470,35 @@ def _prediction_map(
 
     if cfg.map_trips == 0:
         return {}
-    stat = next(r for r in runs if r.model == "statvtpred")
-    loaded = load_run(stat.run_dir)
+    best, res = best_by_amr(runs)
+    loaded = load_run(best.run_dir)
     src, tgt = ds.part("test")
-    trips = ds.trip[ds.split == 2]
+    test = ds.split == 2
+    trips = ds.trip[test]
     _, first = np.unique(trips, return_index=True)
     idx = np.sort(first)[: cfg.map_trips]
-    pred, _ = predict(loaded.model, src[idx], l_out=ds.l_out, filt=SuccessorFilter(ds.graph))
+    pred, _ = predict(
+        loaded.model,
+        src[idx],
+        l_out=ds.l_out,
+        filt=SuccessorFilter(ds.graph) if res["filter"] else None,
+        side={"vehicle": ds.vehicle[test][idx], "time": ds.time[test][idx]},
+    )
     plot_predictions(
         net,
         src[idx],
         tgt[idx],
         pred,
         out / "predictions.png",
-        title="STATVTPred on test windows: history (purple), truth (green), prediction (red)",
+        title=f"{res['label']} (the best test AMR, {res['amr']:.2f} %) on test windows: "
+        "history (purple), truth (green), prediction (red)",
     )
-    return {"windows": idx.tolist(), "correct_segments": int((pred == tgt[idx]).sum())}
+    return {
+        "model": res["label"],
+        "amr": res["amr"],
+        "windows": idx.tolist(),
+        "correct_segments": int((pred == tgt[idx]).sum()),
+    }
 
 
 def _machine() -> dict[str, Any]:

@@ -142,6 +142,11 @@ def demo_report(metrics: dict[str, Any]) -> str:
         "",
         "![predictions](predictions.png)",
         "",
+        *(
+            [f"Predictions on the map: {pm['model']}, the best test AMR ({pm['amr']:.2f} %).", ""]
+            if (pm := metrics.get("prediction_map"))
+            else []
+        ),
         "## Map matching against the simulator's truth",
         "",
         f"{sim['vehicles']} vehicles, {sim['trips']} trips, {sim['fixes']:,} fixes every "
