@@ -14,9 +14,12 @@ Every row times :func:`roadpred.decode.predict` on the loaded run over the test 
 each ``--threads``. The baseline is the decoding before the fast path
 (``tests/decode_reference.py``: the full prefix re-run and a masked ``[B, V]`` softmax at every
 step) on the first ``--baseline-windows`` test windows, in the same run at 1 thread; ``same %``
-is the share of those windows whose predicted sequence is identical on both paths. The Markov
-chain's and the successor model's candidate paths with the Filter were already the fast path
-before (no baseline row).
+is the share of those windows whose predicted sequence is identical on both paths. The
+successor model's baseline is its decoding before the third session's speed-ups
+(``tests/successor_reference.py``). The Markov chain's candidate path with the Filter was
+already the fast path before (no baseline row). ``--process-time`` times CPU seconds of this
+process instead of wall seconds (on a machine shared with other jobs, wall time mostly measures
+the load; the ratio to the baseline is then less noisy).
 """
 
 from __future__ import annotations
@@ -63,16 +66,20 @@ def train_missing(work: Path, kinds: list[str], max_train: int, threads: int) ->
         print(f"trained {kind} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
 
+CLOCK = time.perf_counter  # or time.process_time (--process-time)
+
+
 def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0
+    return out, CLOCK() - t0
 
 
 def bench_model(
     work: Path, kind: str, threads: list[int], n_base: int, max_windows: int
 ) -> list[dict[str, Any]]:
     import decode_reference as ref
+    import successor_reference as succ_ref
     from roadpred.decode import predict
     from roadpred.evaluate import EvalConfig, decode_batch_size
     from roadpred.nn.filter import SuccessorFilter
@@ -112,14 +119,19 @@ def bench_model(
             torch.set_num_threads(t)
             _, sec = timed(fast, src)
             row[f"fast_{t}t"] = len(src) / sec
-        old_path = not (kind == "successor" or (kind == "markov" and use_filter))
+        old_path = not (kind == "markov" and use_filter)
         if n_base and old_path:
             torch.set_num_threads(1)
             sub = src[:n_base]
-            (want, _), sec = timed(
-                ref.reference_predict,
-                run.model, sub, l_out=l_out, filt=f, beam=beam, batch_size=min(bs, 500),
-            )  # fmt: skip
+            if kind == "successor":  # main's predict_fast (tests/successor_reference.py)
+                (want, _), sec = timed(
+                    succ_ref.reference_predict_fast, run.model, sub, l_out=l_out, decoder=name
+                )
+            else:
+                (want, _), sec = timed(
+                    ref.reference_predict,
+                    run.model, sub, l_out=l_out, filt=f, beam=beam, batch_size=min(bs, 500),
+                )  # fmt: skip
             row["base_windows"] = len(sub)
             row["base_1t"] = len(sub) / sec
             got, _ = fast(sub)
@@ -158,7 +170,11 @@ def main() -> None:
     ap.add_argument("--baseline-windows", type=int, default=3000)
     ap.add_argument("--max-windows", type=int, default=0, help="test windows (0: all)")
     ap.add_argument("--max-train-windows", type=int, default=20000)
+    ap.add_argument("--process-time", action="store_true", help="time CPU, not wall, seconds")
     args = ap.parse_args()
+    global CLOCK
+    if args.process_time:
+        CLOCK = time.process_time
     kinds = [k for k in args.models.split(",") if k]
     threads = [int(t) for t in args.threads.split(",")]
     train_missing(args.work, kinds, args.max_train_windows, threads[0])
@@ -167,7 +183,10 @@ def main() -> None:
     for kind in kinds:
         rows += bench_model(args.work, kind, threads, args.baseline_windows, args.max_windows)
     load1 = os.getloadavg()
-    out = {"rows": rows, "load_before": load0, "load_after": load1, "torch": torch.__version__}
+    out = {
+        "rows": rows, "load_before": load0, "load_after": load1, "torch": torch.__version__,
+        "clock": "process_time" if args.process_time else "wall",
+    }  # fmt: skip
     (args.work / "bench_decode.json").write_text(json.dumps(out, indent=1))
     print(table(rows, threads))
     print(f"\nload average before {load0[0]:.1f}, after {load1[0]:.1f}")

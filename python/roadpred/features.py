@@ -345,6 +345,13 @@ class NgramCounts:
             self._index[id(keys)] = cached
         return np.asarray(cached[1].get_indexer(pd.Index(q, copy=False)))
 
+    def build_index(self) -> NgramCounts:
+        """Build the hash indexes of every table now (else on the first lookup of each): a
+        model does it once when loaded, not in its first decoding."""
+        for keys in (*self.gram_keys.values(), *self.ctx_keys.values()):
+            self._positions(keys, keys[:1])
+        return self
+
     def _find(
         self,
         keys: npt.NDArray[np.uint64],

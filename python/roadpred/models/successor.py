@@ -499,6 +499,8 @@ class SuccessorModel(PredictionModel):
                     f"{_time.perf_counter() - t1:.1f} s"
                 )
         self.eval()
+        self.counts.build_index()
+        self.vcounts.build_index()
 
     def count_folds(
         self, seqs: npt.NDArray[np.int64], groups: npt.NDArray[np.int64], side: Side, k: int
@@ -571,6 +573,8 @@ class SuccessorModel(PredictionModel):
         vcnt = {k[7:]: v.numpy() for k, v in state.items() if k.startswith("vcount_")}
         if vcnt:
             self.vcounts = NgramCounts.from_state(vcnt)
+        self.counts.build_index()  # decoding looks every candidate up in them
+        self.vcounts.build_index()
 
     # ------------------------------------------------------------------ decoding
     def encode(self, src: torch.Tensor) -> torch.Tensor:
