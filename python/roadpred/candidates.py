@@ -15,17 +15,26 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["CandidateSearch", "StepFn", "candidate_decode", "candidate_search"]
+__all__ = ["CandidateSearch", "LiveStepFn", "StepFn", "candidate_decode", "candidate_search"]
 
 StepFn = Callable[[npt.NDArray[np.int64]], tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]
+#: ``step(seq [M, T], live [M] | None)``: as :data:`StepFn`, but the log-probabilities of the rows
+#: with ``live[r] == False`` are not used (their hypothesis scores ``-inf``: a beam that a window
+#: with fewer continuations than the beam width leaves empty), so the step may skip scoring them
+#: and return ``-inf`` there; ``cand`` is still needed for every row.
+LiveStepFn = Callable[
+    [npt.NDArray[np.int64], npt.NDArray[np.bool_] | None],
+    tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]],
+]
 
 
 def candidate_decode(
-    step: StepFn,
+    step: StepFn | LiveStepFn,
     src: npt.NDArray[np.int64],
     *,
     l_out: int,
@@ -33,11 +42,18 @@ def candidate_decode(
     mbr: bool = False,
     top_k: int = 5,
     batch_size: int = 8192,
+    live: bool = False,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-    """``(pred [N, L_out], topk_first [N, top_k])``; ``width 1`` is greedy decoding."""
+    """``(pred [N, L_out], topk_first [N, top_k])``; ``width 1`` is greedy decoding.
+
+    ``live``: ``step`` is a :data:`LiveStepFn` and gets the mask of the rows whose hypothesis
+    is alive (``None`` when all are): the same predictions, as a dead hypothesis (score
+    ``-inf``) stays ``-inf`` whatever its row scores.
+    """
     out = candidate_search(
-        step, src, l_out=l_out, width=width, mbr=mbr, top_k=top_k, batch_size=batch_size
-    )
+        step, src, l_out=l_out, width=width, mbr=mbr, top_k=top_k, batch_size=batch_size,
+        live=live,
+    )  # fmt: skip
     return out.pred, out.topk_first
 
 
@@ -58,7 +74,7 @@ class CandidateSearch:
 
 
 def candidate_search(
-    step: StepFn,
+    step: StepFn | LiveStepFn,
     src: npt.NDArray[np.int64],
     *,
     l_out: int,
@@ -67,6 +83,7 @@ def candidate_search(
     top_k: int = 5,
     beams: int = 0,
     batch_size: int = 8192,
+    live: bool = False,
 ) -> CandidateSearch:
     """The search of :func:`candidate_decode` and, with ``beams > 0``, a second beam search of
     width ``beams`` carried along: one ``step`` call per position scores the paths of both
@@ -74,7 +91,7 @@ def candidate_search(
     gives alone; ``step`` scores every row independently of the others)."""
     src = np.asarray(src, np.int64)
     parts = [
-        _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, beams)
+        _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, beams, live)
         for i in range(0, len(src), batch_size)
     ]
     if not parts:
@@ -115,13 +132,14 @@ def _select(
 
 
 def _decode_batch(
-    step: StepFn,
+    step: StepFn | LiveStepFn,
     src: npt.NDArray[np.int64],
     l_out: int,
     width: int,
     mbr: bool,
     top_k: int,
     beams: int = 0,
+    live: bool = False,
 ) -> tuple[
     npt.NDArray[np.int64],
     npt.NDArray[np.float64],
@@ -134,14 +152,23 @@ def _decode_batch(
     score, score_b = np.zeros(n, np.float64), np.zeros(n, np.float64)
     w_cur = w_b = 1
     top = np.full((n, top_k), -1, np.int64)
+
+    def call(seqs: npt.NDArray[np.int64], scores: npt.NDArray[np.float64]) -> tuple[Any, Any]:
+        if live:  # the rows of empty beams (-inf) need no scores
+            alive = np.isfinite(scores)
+            return step(seqs, None if alive.all() else alive)  # type: ignore[call-arg]
+        return step(seqs)  # type: ignore[call-arg]
+
     for t in range(l_out):
         if beams:  # both searches' paths in one call; rows are scored independently
-            cand_all, logp_all = step(np.concatenate([seq, seq_b]))
+            cand_all, logp_all = call(
+                np.concatenate([seq, seq_b]), np.concatenate([score, score_b])
+            )
             m = len(seq)
             cand, logp = cand_all[:m], logp_all[:m]
             score_b, seq_b, w_b = _select(score_b, seq_b, cand_all[m:], logp_all[m:], w_b, beams)
         else:
-            cand, logp = step(seq)
+            cand, logp = call(seq, score)
         if t == 0:
             order = np.argsort(-logp, axis=1, kind="stable")[:, :top_k]
             tk = np.take_along_axis(cand, order, axis=1)
