@@ -153,7 +153,8 @@ def run_roadpred(
     from roadpred import _core
     from roadpred.matching import MatchConfig
 
-    over = {k: float(v) for k, v in (kv.split("=") for kv in filter(None, options.split(",")))}
+    pairs = (kv.split("=") for kv in filter(None, options.split(",")))
+    over = {k: int(v) if k == "sparse_k" else float(v) for k, v in pairs}
     exact = MatchConfig(
         fmm_exact=True, fallback_delta_m=0.0, reverse_tolerance_m=PARAMS["reverse_tolerance_m"]
     )
@@ -185,6 +186,7 @@ def run_roadpred(
             **cfg.scoring(),
             route_time_min_gap_m=cfg.route_time_min_gap_m,
             heading_max_gap_m=cfg.heading_max_gap_m,
+            sparse_gap_m=cfg.sparse_gap_m,
             road_speed_mps=speeds,
             route_cache_bytes=int(cfg.route_cache_mb * 2**20),
             threads=threads,

@@ -192,12 +192,90 @@ def _planar(net: Any, e: int) -> float:
     return float(np.hypot(*np.diff(xy, axis=0).T).sum())
 
 
+#: The causes of a wrongly matched arc (``_diagnose``), worst first.
+CAUSES = ("reverse", "off_radius", "k", "choice", "route")
+
+
+def _diagnose(
+    net: Any,
+    pts: np.ndarray,
+    res: Any,
+    chains: list[list[int]],
+    arc_len: np.ndarray,
+    truth: set[int],
+    arc_ends: tuple[np.ndarray, np.ndarray],
+    cfg: MatchConfig,
+) -> dict[str, Any]:
+    """Why each wrongly matched arc is wrong, in metres per cause (``CAUSES``).
+
+    Every position of a piece's ``cpath`` belongs to the transition between two consecutive
+    matched fixes. A wrong arc there is ``reverse`` when its reverse arc is true (the right
+    road, the wrong direction); else ``route`` when both fixes were matched to true segments
+    (the route between right candidates is wrong); else, for the wrongly matched fix(es):
+    ``choice`` when a true segment was among its candidates (k nearest within the radius:
+    the scores chose another), ``k`` when a true segment lies within the radius but beyond
+    the k nearest (too few candidates), ``off_radius`` when no true segment lies within the
+    radius (the car off the mapped roads, or a GPS error beyond the radius). Also the rank of
+    the nearest true segment among each matched fix's candidates (what an oracle candidate set
+    would need)."""
+    src, dst = arc_ends
+    true_seg = np.array([any(a in truth for a in ch) for ch in chains])
+    rev = {(int(a), int(b)): e for e, (a, b) in enumerate(zip(src, dst, strict=True))}
+    x, y = net.to_metric(pts[:, 0], pts[:, 1])
+    pi, seg, _d, *_ = net.core.nearest(
+        np.asarray(x, np.float64), np.asarray(y, np.float64), k=1024, radius_m=cfg.radius_m
+    )
+    rank = np.full(len(pts), -1)  # rank of the nearest true segment (-1: none within radius)
+    for i in range(len(pts)):
+        hit = np.flatnonzero(true_seg[seg[pi == i]])
+        if len(hit):
+            rank[i] = int(hit[0])
+
+    def fix_cause(i: int) -> str:
+        if rank[i] < 0:
+            return "off_radius"
+        return "choice" if rank[i] < cfg.k else "k"
+
+    out = dict.fromkeys(CAUSES, 0.0)
+    ranks: list[int] = []
+    for p in res:
+        cp, ci, op, pts_i = p.cpath.tolist(), p.cpath_index.tolist(), p.opath.tolist(), p.points
+        ranks += [int(rank[j]) for j in pts_i]
+        lo, hi = p.offset[0], p.offset[-1]
+        for j, s in enumerate(cp):
+            arcs = _arcs_of(
+                [s], lo if j == 0 else -np.inf, hi if j == len(cp) - 1 else np.inf, chains, arc_len
+            )
+            wrong = [a for a in arcs if a not in truth]
+            if not wrong:
+                continue
+            # the transition (i, i + 1) whose route holds position j
+            i = max(0, min(int(np.searchsorted(ci, j, side="right")) - 1, len(ci) - 2))
+            ends = [i] if len(ci) == 1 else [i, i + 1]
+            bad = [e for e in ends if not true_seg[op[e]]]
+            for a in wrong:
+                if (int(dst[a]), int(src[a])) in rev and rev[(int(dst[a]), int(src[a]))] in truth:
+                    c = "reverse"
+                elif not bad:
+                    c = "route"
+                else:
+                    c = min((fix_cause(int(pts_i[e])) for e in bad), key=CAUSES.index)
+                out[c] += float(arc_len[a])
+    r = np.array(ranks)
+    out["fixes"] = len(r)
+    out["true_cand_share"] = float(np.mean((r >= 0) & (r < cfg.k))) if len(r) else 0.0
+    out["true_beyond_k"] = int(np.sum(r >= cfg.k))
+    out["true_off_radius"] = int(np.sum(r < 0))
+    return out
+
+
 def kubicka_track(
     tid: str,
     cfgs: dict[tuple[str, int], MatchConfig],
     *,
     with_fastmm: bool = False,
     keep_last: bool = False,
+    diagnose: bool = False,
 ) -> list[dict[str, Any]]:
     """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared).
 
@@ -264,6 +342,8 @@ def kubicka_track(
         prec, rec = score(matched, truth, arc_len)
         s = res.summary()
         extra: dict[str, Any] = {}
+        if diagnose:
+            extra = _diagnose(net, pts, res, chains, arc_len, truth, (src, dst), cfg)
         if with_fastmm:
             import fastmm
 
@@ -276,7 +356,7 @@ def kubicka_track(
                 )
             got = _fastmm_arcs(net, pts, cfg, fmm_matchers[cfg.delta_m], chains, arc_len)
             fp, fr = score(got, truth, arc_len)
-            extra = {"fastmm_precision": fp, "fastmm_recall": fr}
+            extra |= {"fastmm_precision": fp, "fastmm_recall": fr}
         out.append(
             {
                 **extra,
@@ -307,6 +387,9 @@ SCORING = (
     "transition_beta_gap",
     "heading_max_gap_m",
     "class_prior_weight",
+    "sparse_radius_m",
+    "sparse_gap_m",
+    "turn_cost_m",
 )
 
 
@@ -317,6 +400,10 @@ def _scoring(args: argparse.Namespace) -> dict[str, Any]:
     if args.fmm_exact:
         out["fmm_exact"] = True
     return out
+
+
+#: Options of ``--variants`` that are integers.
+INTS = ("k", "sparse_k")
 
 
 def _variants(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
@@ -330,7 +417,7 @@ def _variants(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
         kv: dict[str, Any] = {}
         for pair in filter(None, opts.split(",")):
             k, _, v = pair.partition("=")
-            kv[k] = bool(int(v)) if k == "fmm_exact" else float(v)
+            kv[k] = bool(int(v)) if k == "fmm_exact" else int(v) if k in INTS else float(v)
         out.append((name, kv))
     return out
 
@@ -363,7 +450,11 @@ def run_kubicka(args: argparse.Namespace) -> None:
         if args.max_nodes and n_nodes.get(f"{i:08d}", 0) > args.max_nodes:
             continue
         for row in kubicka_track(
-            f"{i:08d}", cfgs, with_fastmm=args.fastmm, keep_last=args.keep_last
+            f"{i:08d}",
+            cfgs,
+            with_fastmm=args.fastmm,
+            keep_last=args.keep_last,
+            diagnose=args.diagnose,
         ):
             rows.append(row)
             print(
@@ -393,8 +484,33 @@ def run_kubicka(args: argparse.Namespace) -> None:
                 f"| {r} s fastmm | {len(sel)} | {fp.mean():.4f} | {fc.mean():.4f} | "
                 f"{np.average(fp, weights=w):.4f} | {np.average(fc, weights=w):.4f} | |"
             )
+    if args.diagnose:
+        _print_causes(rows, [*cfgs])
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
+
+
+def _print_causes(rows: list[dict[str, Any]], keys: list[tuple[str, int]]) -> None:
+    """The ``--diagnose`` table: wrongly matched km by cause, and the tracks that hold most."""
+    print(
+        "\n| variant | rate | wrong km | " + " | ".join(CAUSES) + " | fixes with a true candidate "
+        "| true beyond k | no true within radius | worst tracks (wrong km) |"
+    )
+    print("|---|---|---|" + "---|" * len(CAUSES) + "---|---|---|---|")
+    for name, r in keys:
+        sel = [x for x in rows if x["rate_s"] == r and x["variant"] == name]
+        km = {c: sum(x[c] for x in sel) / 1000 for c in CAUSES}
+        tot = sum(km.values())
+        n = sum(x["fixes"] for x in sel)
+        share = sum(x["true_cand_share"] * x["fixes"] for x in sel) / max(n, 1)
+        per = sorted(((sum(x[c] for c in CAUSES) / 1000, x["track"]) for x in sel), reverse=True)
+        worst = ", ".join(f"{t[-2:]} {w:.1f}" for w, t in per[:6])
+        cells = " | ".join(f"{km[c]:.1f} ({km[c] / max(tot, 1e-9):.0%})" for c in CAUSES)
+        print(
+            f"| {name} | {r} s | {tot:.1f} | {cells} | {share:.1%} | "
+            f"{sum(x['true_beyond_k'] for x in sel)} | {sum(x['true_off_radius'] for x in sel)} "
+            f"| {worst} |"
+        )
 
 
 def beijing_truth(cases: list[dict[str, Any]], net: Any) -> tuple[list[set[int]], dict[str, Any]]:
@@ -588,6 +704,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="Beijing: matcher threads (0 = all)")
     ap.add_argument(
         "--times", action="store_true", help="Beijing: give the fixes' timestamps to the matcher"
+    )
+    ap.add_argument(
+        "--diagnose",
+        action="store_true",
+        help="Kubicka: wrongly matched length by cause (reverse, off radius, k, choice, route)",
     )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(

@@ -312,12 +312,39 @@ def test_speed_bound_splits() -> None:
         ("transition_beta_gap", -0.1),
         ("heading_max_gap_m", float("inf")),
         ("class_prior_weight", -1.0),
+        ("sparse_k", -1),
+        ("sparse_k", 2000),
+        ("sparse_radius_m", -1.0),
+        ("sparse_gap_m", float("nan")),
+        ("turn_cost_m", -0.1),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
     cfg = MatchConfig(**{field: value})
     with pytest.raises(ConfigError, match=field):
         cfg.validate()
+
+
+def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> None:
+    # From the street x = 0 heading north to the row y = 300 heading east: every route is 5
+    # blocks; the turn cost takes the only one with a single turn (as the Rust test).
+    net = grid()
+    trips = {"trip_id": [1, 1], "x": [1.0, 350.0], "y": [50.0, 301.0]}
+    base = {"radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    plain = next(iter(match_trips(net, trips, MatchConfig(fmm_exact=True, **base))))
+    turned = next(
+        iter(match_trips(net, trips, MatchConfig(turn_cost_m=50.0, route_time_min_gap_m=0, **base)))
+    )
+    assert len(turned.cpath) == len(plain.cpath) == 7
+    idx = net.index_of(turned.cpath)
+    heads = [
+        tuple(np.round(net.xy[net.geom_offsets[e + 1] - 1] - net.xy[net.geom_offsets[e]]))
+        for e in idx
+    ]
+    assert sum(a != b for a, b in itertools.pairwise(heads)) == 1, heads
+    off = MatchConfig(fmm_exact=True, turn_cost_m=50.0, sparse_k=16, sparse_radius_m=500, **base)
+    again = next(iter(match_trips(net, trips, off)))
+    assert again.cpath.tolist() == plain.cpath.tolist()
 
 
 # ------------------------------------------------------------------------- UBODT files

@@ -166,6 +166,28 @@ class MatchConfig:
         "Road-class prior on each candidate: weight * ln(v_road / v_fastest) in log space "
         "(road speeds from maxspeed or class), preferring the arterial of two near roads; 0 = off.",
     )
+    sparse_k: int = option(
+        0,
+        "Adaptive candidates: a fix at least sparse_gap_m from the previous kept one gets "
+        "max(k, this) candidates (the route between far fixes may leave either on more roads "
+        "than the k nearest); 0 = always k.",
+    )
+    sparse_radius_m: float = option(
+        0.0,
+        "... and its candidates are searched within max(radius_m, this) (m); 0 = radius_m.",
+    )
+    sparse_gap_m: float = option(
+        500.0,
+        "The straight-line gap from the previous kept fix (m) from which sparse_k and "
+        "sparse_radius_m apply.",
+    )
+    turn_cost_m: float = option(
+        0.0,
+        "Turn cost along the route (Valhalla / Barefoot-style): between fixes at least "
+        "route_time_min_gap_m apart, routes come from an edge-based search adding this many "
+        "metres per radian of heading change at each junction, so the straighter of two "
+        "similar routes is taken; 0 = off.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -233,6 +255,9 @@ class MatchConfig:
             check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
         h = self.heading_max_gap_m
         check(h >= 0 and np.isfinite(h), "heading_max_gap_m", h, ">= 0 (0 = every gap)")
+        check(0 <= self.sparse_k <= 1024, "sparse_k", self.sparse_k, "between 0 (off) and 1024")
+        g = self.sparse_gap_m
+        check(g >= 0 and np.isfinite(g), "sparse_gap_m", g, ">= 0")
         w = self.route_time_weight
         check(0 <= w <= 1, "route_time_weight", w, "between 0 (distance) and 1 (time)")
         g = self.route_time_min_gap_m
@@ -262,7 +287,8 @@ class MatchConfig:
 
     def scoring(self) -> dict[str, float]:
         """The terms beyond FMM as the core takes them (all 0 when ``fmm_exact``)."""
-        return {n: 0.0 if self.fmm_exact else float(getattr(self, n)) for n in _SCORING}
+        out = {n: 0.0 if self.fmm_exact else float(getattr(self, n)) for n in _SCORING}
+        return out | {"sparse_k": 0 if self.fmm_exact else self.sparse_k}
 
 
 #: Bytes the matcher keeps per candidate of a trip's lattice (a Viterbi state: the candidate,
@@ -296,6 +322,8 @@ _SCORING = (
     "route_time_weight",
     "transition_beta_gap",
     "class_prior_weight",
+    "sparse_radius_m",
+    "turn_cost_m",
 )
 
 
@@ -317,6 +345,7 @@ def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
         **scoring,
         "route_time_min_gap_m": cfg.route_time_min_gap_m,
         "heading_max_gap_m": cfg.heading_max_gap_m,
+        "sparse_gap_m": cfg.sparse_gap_m,
         "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
     }
 

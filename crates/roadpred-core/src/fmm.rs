@@ -27,6 +27,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
 use crate::route_cost::{CostCache, CostDijkstra, CostRow, CostRows, CostStats, Stop};
 use crate::spatial::{Candidate, SegmentIndex};
+use crate::turn_route::{self, TurnRows};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
 /// Matching parameters, in the network's metric units (metres) and seconds.
@@ -92,6 +93,21 @@ pub struct Scoring {
     /// ln(v_road / v_max)`, so that of two equally near roads the faster (the arterial) is
     /// preferred; 0 = off.
     pub class_prior_weight: f64,
+    /// Adaptive candidates: a fix at least [`Self::sparse_gap_m`] from the previous kept fix
+    /// gets `max(k, sparse_k)` candidates (the route between far fixes can leave either on
+    /// more roads than the few nearest); 0 = always `k`.
+    pub sparse_k: usize,
+    /// ... and its candidates are searched within `max(radius_m, sparse_radius_m)`; 0 = off.
+    pub sparse_radius_m: f64,
+    /// The straight-line gap from the previous kept fix beyond which `sparse_k` and
+    /// `sparse_radius_m` apply (0 = every fix but the first).
+    pub sparse_gap_m: f64,
+    /// Turn cost along the route (Valhalla / Barefoot-style): between fixes at least
+    /// `route_time_min_gap_m` apart, routes come from an edge-based search
+    /// ([`crate::turn_route`]) that adds this many metres (cost units) per radian of heading
+    /// change at every junction, so that of two routes of similar length the straighter is
+    /// taken and scored; 0 = off.
+    pub turn_cost_m: f64,
 }
 
 impl Scoring {
@@ -101,6 +117,7 @@ impl Scoring {
         Self {
             route_time_min_gap_m: 0.0,
             heading_max_gap_m: 0.0,
+            sparse_gap_m: 0.0,
             ..*self
         } == Self::default()
     }
@@ -122,6 +139,13 @@ impl MatchConfig {
         };
         if self.k == 0 || self.k > 1024 {
             return bad("k", self.k as f64, "must be between 1 and 1024");
+        }
+        if self.scoring.sparse_k > 1024 {
+            return bad(
+                "sparse_k",
+                self.scoring.sparse_k as f64,
+                "must be between 0 (off) and 1024",
+            );
         }
         // (field, value, zero allowed, rule)
         let distances = [
@@ -200,6 +224,24 @@ impl MatchConfig {
             (
                 "class_prior_weight",
                 self.scoring.class_prior_weight,
+                true,
+                "must be >= 0 (0 = off)",
+            ),
+            (
+                "sparse_radius_m",
+                self.scoring.sparse_radius_m,
+                true,
+                "must be >= 0 (0 = radius_m)",
+            ),
+            (
+                "sparse_gap_m",
+                self.scoring.sparse_gap_m,
+                true,
+                "must be >= 0",
+            ),
+            (
+                "turn_cost_m",
+                self.scoring.turn_cost_m,
                 true,
                 "must be >= 0 (0 = off)",
             ),
@@ -362,6 +404,8 @@ pub(crate) struct StepScratch {
     cost_dijkstra: Option<CostDijkstra>,
     /// Min-cost rows of this trajectory by source node (shared with the job's cache, if any).
     cost_rows: HashMap<u32, Arc<CostRows>>,
+    /// Turn-priced rows of this trajectory by source segment ([`Scoring::turn_cost_m`]).
+    turn_rows: HashMap<u32, TurnRows>,
 }
 
 impl StepScratch {
@@ -379,6 +423,9 @@ impl StepScratch {
         }
         if self.cost_rows.len() > max {
             self.cost_rows.clear();
+        }
+        if self.turn_rows.len() > max {
+            self.turn_rows.clear();
         }
     }
 }
@@ -408,6 +455,28 @@ const NO_EDGE: u32 = u32::MAX;
 /// between them plus twice the GPS error (metres, or cost units of the min-cost search:
 /// metres at the fastest road speed); it bounds the min-cost search and the fallback.
 const DETOUR_FACTOR: f64 = 3.0;
+
+/// Append the segments of the min-cost route from node `s` to node `t` held by `row` (its
+/// predecessor links); `false` (appending nothing) when `row` does not lead back to `s`.
+fn walk_cost_row(row: &[CostRow], us: &[u32], s: u32, t: u32, out: &mut Vec<u32>) -> bool {
+    let start = out.len();
+    let mut cur = t;
+    for _ in 0..=row.len() {
+        if cur == s {
+            out[start..].reverse();
+            return true;
+        }
+        match row.binary_search_by_key(&cur, |r| r.0) {
+            Ok(i) => {
+                out.push(row[i].3);
+                cur = us[row[i].3 as usize];
+            }
+            Err(_) => break,
+        }
+    }
+    out.truncate(start);
+    false
+}
 
 /// Find each of `targets` in the sorted `row`: `out[l]` is its position, or `NO_ROW`.
 /// All lanes step through the same halving sequence with branch-free updates, so the loads
@@ -692,6 +761,116 @@ impl<'a> Matcher<'a> {
         (connected, reachable)
     }
 
+    /// The turn-priced row of segment `source` answering costs up to `bound`: the
+    /// trajectory's own, else a search ([`crate::turn_route::search`]).
+    fn turn_row<'w>(
+        &self,
+        source: u32,
+        bound: f64,
+        rows: &'w mut HashMap<u32, TurnRows>,
+    ) -> &'w TurnRows {
+        if !rows.get(&source).is_some_and(|r| r.bound >= bound) {
+            let c = self.cost_per_m.as_deref();
+            let r = turn_route::search(self.g, c, self.cfg.scoring.turn_cost_m, source, bound);
+            rows.insert(source, r);
+        }
+        &rows[&source]
+    }
+
+    /// Viterbi step into layer `j` over turn-priced routes ([`Scoring::turn_cost_m`]), as
+    /// [`Self::cost_pass`]. Returns `(connected, reachable)`.
+    fn turn_pass(
+        &self,
+        a_states: &[State],
+        a_base: u32,
+        b_states: &mut [State],
+        gap: Gap,
+        sc: &mut StepScratch,
+    ) -> (bool, bool) {
+        let lengths = self.g.length_m();
+        let Gap { eu, dt, max_sp } = gap;
+        let bound = self.cost_bound(eu);
+        let w = |e: u32| self.cost_per_m.as_deref().map_or(1.0, |c| c[e as usize]);
+        let StepScratch {
+            best, turn_rows, ..
+        } = sc;
+        best.clear();
+        best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        let mut reachable = false;
+        for (a, sa) in a_states.iter().enumerate() {
+            if sa.score == f64::NEG_INFINITY {
+                continue;
+            }
+            let ea = sa.c.edge;
+            let rest = lengths[ea as usize] - sa.c.offset;
+            let row = self.turn_row(ea, bound, turn_rows);
+            for (b, sb) in b_states.iter().enumerate() {
+                if sa.score + sb.log_ep + sb.prior < best[b].0 {
+                    continue; // tp <= 1: `a` cannot win for `b`
+                }
+                let cb = sb.c;
+                let stays = self.stays(&sa.c, &cb);
+                let (cost, dist, last) = if stays {
+                    let d = (cb.offset - sa.c.offset).max(0.0);
+                    (d * w(ea), d, NO_EDGE)
+                } else {
+                    match row.get(cb.edge) {
+                        Some(&(_, c, d, prev)) if c <= bound => (
+                            c + rest * w(ea) + cb.offset * w(cb.edge),
+                            d + rest + cb.offset,
+                            prev,
+                        ),
+                        _ => continue,
+                    }
+                };
+                reachable = true;
+                if dist > max_sp {
+                    continue;
+                }
+                let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
+                let score = sa.score + l + sb.log_ep + sb.prior;
+                let bb = &mut best[b];
+                if score >= bb.0 && score > f64::NEG_INFINITY {
+                    *bb = (score, a_base + a as u32, l.exp());
+                }
+            }
+        }
+        let connected = best.iter().any(|bb| bb.1 != NO_PREV);
+        if connected {
+            for (st, bb) in b_states.iter_mut().zip(best.iter()) {
+                st.score = bb.0;
+                st.prev = bb.1;
+                st.tp = bb.2;
+                st.via_cost = true;
+            }
+        }
+        (connected, reachable)
+    }
+
+    /// Append the turn-priced route from `a` to `b` (excluding `a`, including `b`): the row the
+    /// transition was scored on, or the same search again with the largest bound.
+    fn connect_turn(
+        &self,
+        a: &Candidate,
+        b: &Candidate,
+        ws: &mut StepScratch,
+        out: &mut Vec<u32>,
+    ) -> bool {
+        let cap = self.cost_cap();
+        let (ea, eb) = (a.edge, b.edge);
+        let have = ws.turn_rows.get(&ea).is_some_and(|r| r.get(eb).is_some());
+        let row = if have {
+            &ws.turn_rows[&ea]
+        } else {
+            self.turn_row(ea, cap, &mut ws.turn_rows)
+        };
+        if row.path(ea, eb, out) {
+            out.push(eb);
+            return true;
+        }
+        false
+    }
+
     /// The bound of the min-cost search between fixes `eu` apart: a true route between two
     /// fixes is rarely longer than a few straight lines between them (plus the GPS error at
     /// both ends); bounding the search there keeps it local.
@@ -780,6 +959,20 @@ impl<'a> Matcher<'a> {
         w * (cos - 1.0)
     }
 
+    /// The candidates of a fix at `p`, `prev` the previous kept fix (none for the first):
+    /// `k` within `radius_m`, or more and wider beyond [`Scoring::sparse_gap_m`].
+    pub(crate) fn candidates(&self, prev: Option<[f64; 2]>, p: [f64; 2]) -> Vec<Candidate> {
+        let (cfg, sc) = (&self.cfg, &self.cfg.scoring);
+        let sparse = (sc.sparse_k > cfg.k || sc.sparse_radius_m > cfg.radius_m)
+            && prev.is_some_and(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= sc.sparse_gap_m);
+        if sparse {
+            let r = cfg.radius_m.max(sc.sparse_radius_m);
+            self.index.nearest(self.g, p, cfg.k.max(sc.sparse_k), r)
+        } else {
+            self.index.nearest(self.g, p, cfg.k, cfg.radius_m)
+        }
+    }
+
     /// The lattice state of candidate `c` before any transition: its emission and road-class
     /// prior (the heading term, which needs the neighbouring fix, is added to `prior` later).
     pub(crate) fn state(&self, c: Candidate) -> State {
@@ -865,12 +1058,6 @@ impl<'a> Matcher<'a> {
         &self.cfg
     }
 
-    /// The graph, spatial index and shortest-path rows (UBODT table or on-demand) this matcher
-    /// works on (for [`crate::online`]).
-    pub(crate) fn parts(&self) -> (&'a Graph, &'a SegmentIndex, Routes<'a>) {
-        (self.g, self.index, self.routes)
-    }
-
     /// Network distance from node `s` to node `t` through the UBODT, or (when `fallback`) an
     /// on-the-fly bounded Dijkstra cached per source in `ws`.
     fn node_dist(&self, s: u32, t: u32, fallback: bool, ws: &mut StepScratch) -> Option<f64> {
@@ -943,6 +1130,9 @@ impl<'a> Matcher<'a> {
         ws: &mut StepScratch,
         out: &mut Vec<u32>,
     ) -> bool {
+        if via_cost && self.cfg.scoring.turn_cost_m > 0.0 {
+            return self.connect_turn(a, b, ws, out);
+        }
         if via_cost {
             let g = self.g;
             let (s, t) = (g.v()[a.edge as usize], g.u()[b.edge as usize]);
@@ -1009,21 +1199,9 @@ impl<'a> Matcher<'a> {
         // dropped it, the same search again.
         let cap = self.cost_cap();
         let row = self.cost_row(s, cap, &[t], w, &mut ws.cost_dijkstra, &mut ws.cost_rows);
-        let us = self.g.u();
-        let mut cur = t;
-        for _ in 0..=row.len() {
-            if cur == s {
-                out[start..].reverse();
-                out.push(last);
-                return true;
-            }
-            match row.binary_search_by_key(&cur, |r| r.0) {
-                Ok(i) => {
-                    out.push(row[i].3);
-                    cur = us[row[i].3 as usize];
-                }
-                Err(_) => break,
-            }
+        if walk_cost_row(row, self.g.u(), s, t, out) {
+            out.push(last);
+            return true;
         }
         out.truncate(start);
         false
@@ -1039,6 +1217,7 @@ impl<'a> Matcher<'a> {
         ws.kept.clear();
         ws.step.fallback.clear();
         ws.step.cost_rows.clear();
+        ws.step.turn_rows.clear();
         ws.layer_off.push(0);
         let mut last_t = f64::NEG_INFINITY;
         for i in 0..n {
@@ -1059,7 +1238,11 @@ impl<'a> Matcher<'a> {
                 }
                 last_t = ti;
             }
-            let cands = self.index.nearest(self.g, p, self.cfg.k, self.cfg.radius_m);
+            let prev = ws
+                .kept
+                .last()
+                .map(|&q| [traj.x[q as usize], traj.y[q as usize]]);
+            let cands = self.candidates(prev, p);
             if cands.is_empty() {
                 status[i] = PointStatus::NoCandidate;
                 continue;
@@ -1133,11 +1316,14 @@ impl<'a> Matcher<'a> {
         // The route's last segment is only needed for the U-turn penalty.
         let want_last = self.cfg.scoring.uturn_penalty > 0.0;
         let mut cost_reachable = false;
-        if let Some(w) = self
-            .cost_per_m
-            .as_deref()
-            .filter(|_| eu >= self.cfg.scoring.route_time_min_gap_m)
-        {
+        let far = eu >= self.cfg.scoring.route_time_min_gap_m;
+        if far && self.cfg.scoring.turn_cost_m > 0.0 {
+            let (connected, reachable) = self.turn_pass(a_states, a_base, b_states, gap, sc);
+            if connected {
+                return None;
+            }
+            cost_reachable = reachable;
+        } else if let Some(w) = self.cost_per_m.as_deref().filter(|_| far) {
             let (connected, reachable) = self.cost_pass(w, a_states, a_base, b_states, gap, sc);
             if connected {
                 return None;
@@ -1660,6 +1846,87 @@ mod tests {
     }
 
     #[test]
+    fn turn_cost_takes_the_route_with_one_turn_among_equal_lengths() {
+        // From the street x = 0 heading north to the row y = 300 heading east: every route of
+        // the lattice between them is 500 m; only north-then-east has a single (right-angle)
+        // turn, and the shortest-path tie-break takes another.
+        let f = fix(1000.0);
+        let (x, y) = ([1.0, 350.0], [50.0, 301.0]);
+        let mut want = vec![edge(&f.g, 0, 8), edge(&f.g, 8, 16), edge(&f.g, 16, 24)];
+        want.extend((24..28).map(|a| edge(&f.g, a, a + 1)));
+        let speeds = vec![10.0; f.g.n_segments()];
+        let mut ws = Workspace::default();
+        let exact = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let plain = exact.match_one(xy(&x, &y), &mut ws);
+        assert_eq!(plain.pieces[0].cpath.len(), want.len());
+        assert_ne!(
+            plain.pieces[0].cpath, want,
+            "the tie-break alone finds it: a weak test"
+        );
+        for route_time_weight in [0.0, 0.5] {
+            let c = MatchConfig {
+                scoring: Scoring {
+                    turn_cost_m: 50.0,
+                    route_time_weight,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
+                .unwrap()
+                .with_road_speeds(&speeds)
+                .unwrap();
+            let r = m.match_one(xy(&x, &y), &mut ws);
+            assert_eq!(
+                r.pieces[0].cpath, want,
+                "route_time_weight {route_time_weight}"
+            );
+            assert_connected(&f.g, &r);
+            let turns: f64 = want
+                .windows(2)
+                .map(|w| turn_route::turn_angle(&f.g, w[0], w[1]))
+                .sum();
+            assert!(
+                (turns - std::f64::consts::FRAC_PI_2).abs() < 1e-9,
+                "{turns}"
+            );
+        }
+    }
+
+    #[test]
+    fn sparse_candidates_only_beyond_their_gap() {
+        let f = fix(1000.0);
+        let c = MatchConfig {
+            k: 1,
+            scoring: Scoring {
+                sparse_k: 4,
+                sparse_radius_m: 60.0,
+                sparse_gap_m: 200.0,
+                ..Scoring::default()
+            },
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+        let junction = [105.0, 5.0]; // six segments within 40 m
+        let block = [250.0, 250.0]; // 50 m from every street
+        let far = Some([600.0, 5.0]);
+        assert_eq!(m.candidates(None, junction).len(), 1);
+        assert_eq!(m.candidates(Some([150.0, 5.0]), junction).len(), 1);
+        assert_eq!(m.candidates(far, junction).len(), 4);
+        assert!(m.candidates(Some([250.0, 150.0]), block).is_empty());
+        assert_eq!(m.candidates(far, block).len(), 4);
+        let bad = MatchConfig {
+            scoring: Scoring {
+                sparse_k: 2000,
+                ..Scoring::default()
+            },
+            ..cfg()
+        };
+        let e = Matcher::new(&f.g, &f.idx, &f.ub, bad).err().unwrap();
+        assert!(e.to_string().contains("sparse_k = 2000"), "{e}");
+    }
+
+    #[test]
     fn gap_scaled_beta_is_the_fixed_beta_of_that_gap() {
         let f = fix(1000.0);
         let (x, y) = ([50.0, 650.0], [1.0, 1.0]); // 600 m apart
@@ -1947,6 +2214,33 @@ mod tests {
             },
         ] {
             assert!(Matcher::new(&f.g, &f.idx, &f.ub, c).is_err());
+        }
+        for (name, scoring) in [
+            (
+                "turn_cost_m",
+                Scoring {
+                    turn_cost_m: -0.5,
+                    ..Scoring::default()
+                },
+            ),
+            (
+                "sparse_radius_m",
+                Scoring {
+                    sparse_radius_m: f64::NAN,
+                    ..Scoring::default()
+                },
+            ),
+            (
+                "sparse_gap_m",
+                Scoring {
+                    sparse_gap_m: -1.0,
+                    ..Scoring::default()
+                },
+            ),
+        ] {
+            let c = MatchConfig { scoring, ..cfg() };
+            let e = Matcher::new(&f.g, &f.idx, &f.ub, c).err().unwrap();
+            assert!(e.to_string().starts_with(name), "{e}");
         }
         let other = lattice(3, 3, 10.0);
         let ub = Ubodt::build(&other, 10.0, "o").unwrap();

@@ -32,6 +32,7 @@ pub mod route_cost;
 pub mod spatial;
 #[cfg(test)]
 mod testutil;
+pub mod turn_route;
 pub mod ubodt;
 
 pub use error::{Error, ErrorKind, Result};

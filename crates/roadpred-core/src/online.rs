@@ -190,9 +190,7 @@ impl OnlineMatch {
         if let Some(ti) = t {
             self.last_t = ti;
         }
-        let cfg = m.config();
-        let (g, index, _) = m.parts();
-        let cands = index.nearest(g, [x, y], cfg.k, cfg.radius_m);
+        let cands = m.candidates(self.prev_kept.map(|(q, _)| q), [x, y]);
         if cands.is_empty() {
             return PointStatus::NoCandidate;
         }
@@ -680,6 +678,22 @@ mod tests {
                 ..Default::default()
             },
             Scoring {
+                sparse_k: 9,
+                sparse_radius_m: 70.0,
+                sparse_gap_m: 40.0,
+                ..Default::default()
+            },
+            Scoring {
+                turn_cost_m: 40.0,
+                ..Default::default()
+            },
+            Scoring {
+                turn_cost_m: 40.0,
+                route_time_weight: 0.5,
+                route_time_min_gap_m: 30.0,
+                ..Default::default()
+            },
+            Scoring {
                 transition_beta_m: 0.0,
                 heading_weight: 1.0,
                 uturn_penalty: 3.0,
@@ -689,6 +703,10 @@ mod tests {
                 transition_beta_gap: 0.0,
                 heading_max_gap_m: 0.0,
                 class_prior_weight: 0.5,
+                sparse_k: 8,
+                sparse_radius_m: 60.0,
+                sparse_gap_m: 45.0,
+                turn_cost_m: 30.0,
             },
         ];
         let (mut via_cost, mut breaks, mut differ_from_fmm) = (0, 0, 0);

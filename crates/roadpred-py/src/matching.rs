@@ -331,7 +331,8 @@ const ROUTE_SEARCH_SLACK: f64 = 1.25;
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
     speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
-    class_prior_weight, road_speed_mps, route_cache_bytes, threads, progress = None, chunk
+    class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m, road_speed_mps,
+    route_cache_bytes, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -357,6 +358,10 @@ fn match_batch<'py>(
     transition_beta_gap: f64,
     heading_max_gap_m: f64,
     class_prior_weight: f64,
+    sparse_k: usize,
+    sparse_radius_m: f64,
+    sparse_gap_m: f64,
+    turn_cost_m: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
     route_cache_bytes: usize,
     threads: usize,
@@ -380,6 +385,10 @@ fn match_batch<'py>(
             transition_beta_gap,
             heading_max_gap_m,
             class_prior_weight,
+            sparse_k,
+            sparse_radius_m,
+            sparse_gap_m,
+            turn_cost_m,
         },
     };
     let (g, idx) = (network.graph().clone(), network.index().clone());

@@ -55,7 +55,8 @@ impl OnlineMatcher {
         network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
         fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty, speed_weight,
         route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
-        class_prior_weight, road_speed_mps, lag, keep_segments
+        class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m, road_speed_mps,
+        lag, keep_segments
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -76,6 +77,10 @@ impl OnlineMatcher {
         transition_beta_gap: f64,
         heading_max_gap_m: f64,
         class_prior_weight: f64,
+        sparse_k: usize,
+        sparse_radius_m: f64,
+        sparse_gap_m: f64,
+        turn_cost_m: f64,
         road_speed_mps: Option<PyReadonlyArray1<'_, f64>>,
         lag: usize,
         keep_segments: usize,
@@ -102,6 +107,10 @@ impl OnlineMatcher {
                     transition_beta_gap,
                     heading_max_gap_m,
                     class_prior_weight,
+                    sparse_k,
+                    sparse_radius_m,
+                    sparse_gap_m,
+                    turn_cost_m,
                 },
             },
             online: OnlineConfig { lag, keep_segments },
