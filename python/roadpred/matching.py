@@ -174,7 +174,8 @@ class MatchConfig:
     )
     sparse_radius_m: float = option(
         0.0,
-        "... and its candidates are searched within max(radius_m, this) (m); 0 = radius_m.",
+        "Adaptive candidates: a fix at least sparse_gap_m from the previous kept one is "
+        "searched within max(radius_m, this) (m); 0 = radius_m.",
     )
     sparse_gap_m: float = option(
         500.0,

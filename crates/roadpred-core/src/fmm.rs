@@ -97,7 +97,8 @@ pub struct Scoring {
     /// gets `max(k, sparse_k)` candidates (the route between far fixes can leave either on
     /// more roads than the few nearest); 0 = always `k`.
     pub sparse_k: usize,
-    /// ... and its candidates are searched within `max(radius_m, sparse_radius_m)`; 0 = off.
+    /// Adaptive candidates: such a fix is searched within `max(radius_m, sparse_radius_m)`;
+    /// 0 = `radius_m`.
     pub sparse_radius_m: f64,
     /// The straight-line gap from the previous kept fix beyond which `sparse_k` and
     /// `sparse_radius_m` apply (0 = every fix but the first).
