@@ -183,7 +183,7 @@ class MatchConfig:
         "sparse_radius_m apply.",
     )
     turn_cost_m: float = option(
-        0.0,
+        100.0,
         "Turn cost along the route (Valhalla / Barefoot-style): between fixes at least "
         "route_time_min_gap_m apart, routes come from an edge-based search adding this many "
         "metres per radian of heading change at each junction, so the straighter of two "

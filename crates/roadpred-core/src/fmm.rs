@@ -762,17 +762,19 @@ impl<'a> Matcher<'a> {
         (connected, reachable)
     }
 
-    /// The turn-priced row of segment `source` answering costs up to `bound`: the
-    /// trajectory's own, else a search ([`crate::turn_route::search`]).
+    /// The turn-priced row of segment `source` answering costs up to `bound` for `targets`:
+    /// the trajectory's own, else a search stopping at them ([`crate::turn_route::search`]).
     fn turn_row<'w>(
         &self,
         source: u32,
         bound: f64,
+        targets: &[u32],
         rows: &'w mut HashMap<u32, TurnRows>,
     ) -> &'w TurnRows {
-        if !rows.get(&source).is_some_and(|r| r.bound >= bound) {
+        if !rows.get(&source).is_some_and(|r| r.answers(bound, targets)) {
             let c = self.cost_per_m.as_deref();
-            let r = turn_route::search(self.g, c, self.cfg.scoring.turn_cost_m, source, bound);
+            let tc = self.cfg.scoring.turn_cost_m;
+            let r = turn_route::search(self.g, c, tc, source, bound, targets);
             rows.insert(source, r);
         }
         &rows[&source]
@@ -793,8 +795,15 @@ impl<'a> Matcher<'a> {
         let bound = self.cost_bound(eu);
         let w = |e: u32| self.cost_per_m.as_deref().map_or(1.0, |c| c[e as usize]);
         let StepScratch {
-            best, turn_rows, ..
+            best,
+            turn_rows,
+            lane_t: targets,
+            ..
         } = sc;
+        targets.clear();
+        targets.extend(b_states.iter().map(|s| s.c.edge));
+        targets.sort_unstable();
+        targets.dedup();
         best.clear();
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         let mut reachable = false;
@@ -804,7 +813,7 @@ impl<'a> Matcher<'a> {
             }
             let ea = sa.c.edge;
             let rest = lengths[ea as usize] - sa.c.offset;
-            let row = self.turn_row(ea, bound, turn_rows);
+            let row = self.turn_row(ea, bound, targets, turn_rows);
             for (b, sb) in b_states.iter().enumerate() {
                 if sa.score + sb.log_ep + sb.prior < best[b].0 {
                     continue; // tp <= 1: `a` cannot win for `b`
@@ -859,12 +868,7 @@ impl<'a> Matcher<'a> {
     ) -> bool {
         let cap = self.cost_cap();
         let (ea, eb) = (a.edge, b.edge);
-        let have = ws.turn_rows.get(&ea).is_some_and(|r| r.get(eb).is_some());
-        let row = if have {
-            &ws.turn_rows[&ea]
-        } else {
-            self.turn_row(ea, cap, &mut ws.turn_rows)
-        };
+        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows);
         if row.path(ea, eb, out) {
             out.push(eb);
             return true;

@@ -19,14 +19,20 @@ use crate::graph::Graph;
 /// metres to its start, the segment before it)`, sorted by segment.
 pub type TurnRow = (u32, f64, f64, u32);
 
-/// The settled segments of one search and the bound it ran to.
+/// The settled segments of one search: every segment whose route costs less than `reach`
+/// (infinite when the search ran to its bound; less when it stopped at its targets).
 #[derive(Debug, Clone, Default)]
 pub struct TurnRows {
-    pub bound: f64,
+    pub reach: f64,
     pub rows: Vec<TurnRow>,
 }
 
 impl TurnRows {
+    /// True when this row gives the same answer as a search to `bound` for each of `targets`.
+    pub fn answers(&self, bound: f64, targets: &[u32]) -> bool {
+        bound < self.reach || targets.iter().all(|&t| self.get(t).is_some())
+    }
+
     /// The entry of segment `e`, if settled.
     pub fn get(&self, e: u32) -> Option<&TurnRow> {
         self.rows
@@ -92,15 +98,23 @@ impl PartialOrd for Item {
 }
 
 /// Every segment whose turn-priced route from the end of `source` costs at most `bound`
-/// (`cost_per_m[e]` per metre of segment `e`, 1 when `None`; `turn_cost_m` per radian). The
-/// source itself is settled only when a loop leads back to it.
+/// (`cost_per_m[e]` per metre of segment `e`, 1 when `None`; `turn_cost_m` per radian), or
+/// fewer: the search stops once every one of `targets` is settled (an empty list: at the
+/// bound). The source itself is settled only when a loop leads back to it. Settling runs in
+/// (cost, segment) order, so a search that stops earlier gives the same entries, routes
+/// included, for what it settled.
 pub fn search(
     g: &Graph,
     cost_per_m: Option<&[f64]>,
     turn_cost_m: f64,
     source: u32,
     bound: f64,
+    targets: &[u32],
 ) -> TurnRows {
+    let mut left: Vec<u32> = targets.to_vec();
+    left.sort_unstable();
+    left.dedup();
+    let mut n_left = left.len();
     let lengths = g.length_m();
     let mut best: HashMap<u32, (f64, f64, u32, bool)> = HashMap::new();
     let mut heap = BinaryHeap::new();
@@ -137,13 +151,23 @@ pub fn search(
             break;
         };
         settled.push((seg, c, d, prev));
+        if n_left > 0 && left.binary_search(&seg).is_ok() {
+            n_left -= 1;
+            if n_left == 0 {
+                settled.sort_unstable_by_key(|r| r.0);
+                return TurnRows {
+                    reach: c,
+                    rows: settled,
+                };
+            }
+        }
         let len = lengths[seg as usize];
         let w = cost_per_m.map_or(1.0, |cw| cw[seg as usize]);
         (from, base, dist) = (seg, c + len * w, d + len);
     }
     settled.sort_unstable_by_key(|r| r.0);
     TurnRows {
-        bound,
+        reach: f64::INFINITY,
         rows: settled,
     }
 }
@@ -163,8 +187,8 @@ mod tests {
                 .unwrap()
         };
         let (a, b) = (seg(0, 4), seg(7, 11)); // north on x = 0; north on x = 300
-        let plain = search(&g, None, 0.0, a, 1000.0);
-        let turned = search(&g, None, 100.0, a, 1000.0);
+        let plain = search(&g, None, 0.0, a, 1000.0, &[]);
+        let turned = search(&g, None, 100.0, a, 1000.0, &[]);
         // Without turn costs: 300 m from the end of a (node 4) to the start of b (node 7).
         let r = plain.get(b).unwrap();
         assert!(
@@ -187,5 +211,12 @@ mod tests {
             turned.rows.len() < plain.rows.len(),
             "turns make routes dearer"
         );
+        // Stopped at its target: fewer segments, the same entries for those it settled.
+        let early = search(&g, None, 100.0, a, 1000.0, &[b]);
+        assert!(early.rows.len() < turned.rows.len() && early.answers(1000.0, &[b]));
+        assert!(!early.answers(1000.0, &[seg(15, 14)]));
+        for r in &early.rows {
+            assert_eq!(Some(r), turned.get(r.0));
+        }
     }
 }
