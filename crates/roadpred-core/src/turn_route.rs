@@ -19,18 +19,21 @@ use crate::graph::Graph;
 /// metres to its start, the segment before it)`, sorted by segment.
 pub type TurnRow = (u32, f64, f64, u32);
 
-/// The settled segments of one search: every segment whose route costs less than `reach`
-/// (infinite when the search ran to its bound; less when it stopped at its targets).
+/// The settled segments of one search: every segment whose route costs at most `reach` when
+/// the search ran to its bound (`complete`), less than `reach` when it stopped at its targets.
 #[derive(Debug, Clone, Default)]
 pub struct TurnRows {
     pub reach: f64,
+    pub complete: bool,
     pub rows: Vec<TurnRow>,
 }
 
 impl TurnRows {
     /// True when this row gives the same answer as a search to `bound` for each of `targets`.
     pub fn answers(&self, bound: f64, targets: &[u32]) -> bool {
-        bound < self.reach || targets.iter().all(|&t| self.get(t).is_some())
+        bound < self.reach
+            || (self.complete && bound <= self.reach)
+            || targets.iter().all(|&t| self.get(t).is_some())
     }
 
     /// The entry of segment `e`, if settled.
@@ -157,6 +160,7 @@ pub fn search(
                 settled.sort_unstable_by_key(|r| r.0);
                 return TurnRows {
                     reach: c,
+                    complete: false,
                     rows: settled,
                 };
             }
@@ -167,7 +171,8 @@ pub fn search(
     }
     settled.sort_unstable_by_key(|r| r.0);
     TurnRows {
-        reach: f64::INFINITY,
+        reach: bound,
+        complete: true,
         rows: settled,
     }
 }
@@ -215,6 +220,11 @@ mod tests {
         let early = search(&g, None, 100.0, a, 1000.0, &[b]);
         assert!(early.rows.len() < turned.rows.len() && early.answers(1000.0, &[b]));
         assert!(!early.answers(1000.0, &[seg(15, 14)]));
+        // A complete search answers up to its bound, not beyond.
+        let short = search(&g, None, 100.0, a, 350.0, &[]);
+        let far = seg(15, 14);
+        assert!(short.get(far).is_none() && turned.get(far).is_some());
+        assert!(short.answers(350.0, &[far]) && !short.answers(1000.0, &[far]));
         for r in &early.rows {
             assert_eq!(Some(r), turned.get(r.0));
         }
