@@ -35,6 +35,7 @@ def main() -> None:
     ap.add_argument("-o", "--out", type=Path, required=True)
     ap.add_argument("--groups", default=DEFAULT_GROUPS, help="groups, or +groups to add")
     ap.add_argument("--vehicle-orders", type=int, default=2)
+    ap.add_argument("--ahead-orders", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--orders", type=int, default=6)
     ap.add_argument("--no-skipgrams", action="store_true")
@@ -78,6 +79,39 @@ def main() -> None:
         tveh, ttim = tveh[: args.max_test], ttim[: args.max_test]
     seen = rows_in(ts, src)
     adjacent = adjacent_in(ts, tt, src, tgt)
+    # where the errors are (step 1, whose previous segment is the last input one for every
+    # model): the junction's number of successors and whether the true next segment was ever
+    # counted after the last two input segments (order 2) / the last one (order 1)
+    from roadpred.features import NgramCounts
+
+    c2 = NgramCounts.from_windows(np.concatenate([src, tgt], axis=1), d.n_segments, 2)
+    g2, x2 = c2.lookup_flat(ts, np.arange(len(ts)), tt[:, 0])
+    deg = d.graph.out_degree()[ts[:, -1]]
+    cells = {
+        "deg1": deg == 1,
+        "deg2": deg == 2,
+        "deg3+": deg >= 3,
+        "true_o2_count0_ctx_seen": (g2[1] == 0) & (x2[1] > 0),
+        "o2_ctx_unseen": x2[1] == 0,
+        "true_o1_count0": g2[0] == 0,
+    }
+    novel = ~seen & ~adjacent
+
+    def step1(pred: Any) -> dict[str, Any]:
+        ok = pred[:, 0] == tt[:, 0]
+        out: dict[str, Any] = {}
+        for part, sel in (("all", np.ones(len(ts), bool)), ("novel", novel)):
+            out[part] = {
+                name: {
+                    "n": int((sel & m).sum()),
+                    "step1_acc": round(100.0 * float(ok[sel & m].mean()), 2)
+                    if (sel & m).any()
+                    else None,
+                }
+                for name, m in cells.items()
+            }
+        return out
+
     result: dict[str, Any] = {
         "data": str(args.data),
         "split_kind": d.config.split,
@@ -101,6 +135,14 @@ def main() -> None:
             "per_position_accuracy": m["per_position_accuracy"],
             "connected_pct": m["connected_pct"],
             "by_context": context_breakdown(pred, tt, seen, adjacent),
+            "step1_by_cell": step1(pred),
+            # P(step t right | steps 1..t-1 right): flat if the errors do not compound beyond
+            # the divergence itself (no exposure bias to remove)
+            "conditional_step_acc": [
+                round(100.0 * float((pred[:, t] == tt[:, t])[pre].mean()), 2)
+                for t in range(tt.shape[1])
+                for pre in [(pred[:, :t] == tt[:, :t]).all(axis=1)]
+            ],
             "decode_seconds": round(seconds, 2),
             "windows_per_s": round(len(ts) / max(seconds, 1e-9), 1),
             **extra,
@@ -129,6 +171,7 @@ def main() -> None:
         succ_folds=args.folds,
         succ_beam=args.beam,
         succ_vehicle_orders=args.vehicle_orders,
+        succ_ahead_orders=args.ahead_orders,
     ).resolved(n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out)
     model = build_model(cfg, d.graph)
     t0 = time.perf_counter()

@@ -216,3 +216,54 @@ def test_discounted_probabilities_sum_to_one_over_the_candidates() -> None:
     np.testing.assert_allclose(p1, [(6.25 + 0.5) / 10, (2.25 + 0.5) / 10, 0.5 / 10])
     np.testing.assert_allclose(p1.sum(), 1.0)
     np.testing.assert_allclose(lp[1], lp[0])  # unseen order 2: order 1's estimate
+
+
+def test_ahead_features_are_out_of_fold_by_trip(grid: FakeNetwork) -> None:
+    """The lookahead counts of a training window come from the other folds' trips only: the
+    best ``log P(n | last, cand)`` over the candidate's successors ``n`` equals a brute-force
+    count over the windows of the other folds, and differs from the all-windows table (where
+    the window's own trip leaks in)."""
+    g = SegmentGraph.from_network(grid)
+    walks = random_walks(grid, n_trips=60, length=14, seed=5)
+    paths = [g.index_of(p) for p in walks["cpath"]]
+    seqs, trip = [], []
+    for t, p in enumerate(paths):
+        for s in range(len(p) - 11):
+            seqs.append(p[s : s + 12])
+            trip.append(t)
+    seqs_a, trip_a = np.array(seqs), np.array(trip)
+    cfg = ModelConfig(kind="successor", succ_groups="ahead", succ_ahead_orders=2)
+    model = build_model(cfg.resolved(n_segments=g.n_segments, l_in=8, l_out=4), g)
+    from roadpred.models.successor import Side
+
+    fold, folds, _ = model.count_folds(seqs_a, trip_a, Side.unknown(len(seqs_a)), 3)  # type: ignore[operator]
+    col = 4 + 4  # after the step one-hot: order 1 (4 columns), then order 2's best log P
+    rows = np.arange(len(seqs_a))
+    leaked = 0
+    for i in rows[:: max(1, len(rows) // 40)]:
+        src = seqs_a[i : i + 1, :8]
+        f = model.features(src, folds[fold[i]])  # type: ignore[operator]
+        full = model.features(src, model.counts)  # type: ignore[operator]
+        other = seqs_a[fold != fold[i]]
+        last = src[0, -1]
+        for j, c in enumerate(f.cand[0, f.col]):
+            best = -np.inf
+            ctx = sum(
+                int(np.sum((other[:, p - 2] == last) & (other[:, p - 1] == c)))
+                for p in range(2, 12)
+            )
+            for n in g.successors(int(c)):
+                gram = sum(
+                    int(
+                        np.sum(
+                            (other[:, p - 2] == last) & (other[:, p - 1] == c) & (other[:, p] == n)
+                        )
+                    )
+                    for p in range(2, 12)
+                )
+                if gram:
+                    best = max(best, np.log(gram / ctx))
+            want = (best if np.isfinite(best) else -10.0) / 5.0
+            np.testing.assert_allclose(f.feats[j, col], want, rtol=1e-5, atol=1e-6)
+            leaked += int(full.feats[j, col] != f.feats[j, col])
+    assert leaked > 0  # the all-windows table does see the window's own trip

@@ -49,7 +49,7 @@ class ModelConfig:
     succ_network: str = option("", "successor: network directory for segment attributes")
     succ_groups: str = option(
         "counts,geom,road,fourier,context",
-        "successor: feature groups (optional: id, vehicle, time, smooth, gru)",
+        "successor: feature groups (optional: id, vehicle, time, smooth, gru, ahead)",
     )
     succ_orders: int = option(6, "successor: count features of the orders 1..k")
     succ_skipgrams: bool = option(True, "successor: also skip-gram counts (8,1) and (5,1)")
@@ -61,6 +61,9 @@ class ModelConfig:
     succ_folds: int = option(5, "successor: folds over trips for out-of-fold counts")
     succ_vehicle_orders: int = option(
         2, "successor: vehicle-conditioned counts of the orders 1..k (the 'vehicle' group)"
+    )
+    succ_ahead_orders: int = option(
+        3, "successor: lookahead counts of the orders 1..k (the 'ahead' group)"
     )
     succ_decoder: str = option("mbr", "successor: greedy | beam | mbr")
     succ_beam: int = option(8, "successor: beam width of beam / mbr decoding")
@@ -93,6 +96,12 @@ class ModelConfig:
             self.succ_vehicle_orders >= 1,
             "succ_vehicle_orders",
             self.succ_vehicle_orders,
+            "must be >= 1",
+        )
+        check(
+            self.succ_ahead_orders >= 1,
+            "succ_ahead_orders",
+            self.succ_ahead_orders,
             "must be >= 1",
         )
 

@@ -37,6 +37,13 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
   continuations of each context.
 * ``gru`` — a GRU over the last eight segments (relative heading, length, class, location) whose
   final state joins every candidate's features (beside or instead of ``context``).
+* ``ahead`` — lookahead: what can follow the candidate ``c``. For the contexts "the last
+  ``k - 1`` segments + ``c``", ``k = 1..succ_ahead_orders``, the best ``log P(n | context)`` over
+  ``c``'s successors ``n`` (how surely the path goes on from ``c``), the context's count, whether
+  it was seen, and how many successors were seen after it; and the geometry one step further:
+  the straightest turn from ``c`` to a successor, the best progress along the overall bearing
+  after it, ``c``'s dead end / U-turn-only flags. The counts are the same tables as ``counts``
+  (out of fold for training windows).
 
 Scoring: an MLP per candidate; decoding: greedy, beam search over candidates, or minimum Bayes
 risk over the final beam (the hypothesis maximising the sum over positions of the posterior
@@ -76,7 +83,10 @@ from roadpred.features import (
 )
 from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
 
-GROUPS = ("counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru")
+GROUPS = (
+    "counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
+    "ahead",
+)  # fmt: skip
 GRU_IN = 6
 GRU_DIM = 32
 N_FREQ = 6
@@ -160,6 +170,7 @@ class SuccessorModel(PredictionModel):
         self.counts = NgramCounts(v, self.n_orders, self.skips)
         self.v_orders = config.succ_vehicle_orders
         self.vcounts = NgramCounts(v, self.v_orders, keyed=True)
+        self.ahead_orders = min(config.succ_ahead_orders, self.n_orders)
 
         self.n_feat = self._n_features()
         h = config.succ_hidden
@@ -199,6 +210,8 @@ class SuccessorModel(PredictionModel):
             n += 5
         if "smooth" in self.groups:
             n += 2 * self.n_orders
+        if "ahead" in self.groups:
+            n += 4 * self.ahead_orders + 5
         return n
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -346,6 +359,8 @@ class SuccessorModel(PredictionModel):
             for k in range(kn):
                 col(np.maximum(lp[k], -25.0) / 5.0)
                 col(np.log1p(typc[k]) / 3.0)
+        if "ahead" in self.groups:
+            parts.append(self._ahead(seq, row, cf, counts, pe, dvec, dist))
         feats = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
 
         if "context" in self.groups or "gru" in self.groups:
@@ -385,6 +400,64 @@ class SuccessorModel(PredictionModel):
         else:
             path = np.zeros((m, 0, GRU_IN), np.float32)
         return Features(cand, row, colix, feats, ctx, path)
+
+    def _ahead(
+        self,
+        seq: npt.NDArray[np.int64],
+        row: npt.NDArray[np.int64],
+        cf: npt.NDArray[np.int64],
+        counts: NgramCounts,
+        pe: npt.NDArray[np.float32],
+        dvec: npt.NDArray[np.float32],
+        dist: npt.NDArray[np.float32],
+    ) -> npt.NDArray[np.float32]:
+        """The ``ahead`` group ``[P, 4 * ahead_orders + 5]`` (module docstring): each candidate
+        ``cf[i]`` appended to the last ``ahead_orders - 1`` segments of path ``row[i]``, and the
+        counts / geometry of its own successors."""
+        a = self.attrs
+        p = len(cf)
+        ko = self.ahead_orders
+        out = np.zeros((p, 4 * ko + 5), np.float32)
+        if p == 0:
+            return out
+        # the extended paths: only their last ko columns, so lookup_flat uses the contiguous
+        # orders 1..ko and skips every pattern (order or skip-gram) that reaches further back
+        tail = seq[row, seq.shape[1] - (ko - 1) :] if ko > 1 else np.zeros((p, 0), np.int64)
+        ext = np.concatenate([tail, cf[:, None]], axis=1)
+        cn = max(int(self._deg[cf].max()), 1)
+        nxt = self._cand[cf, :cn]  # [P, Cn] successors of each candidate, -1 = padding
+        r2, c2 = np.nonzero(nxt >= 0)
+        nf = nxt[r2, c2]
+        gram, ctxc = counts.lookup_flat(ext, r2, nf)
+        for k in range(ko):
+            g, cx = gram[k], ctxc[k]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lp = np.where(g > 0, np.log(g / np.maximum(cx[r2], 1.0)), -np.inf)
+            best = np.full(p, -np.inf)
+            np.maximum.at(best, r2, lp)
+            seen_n = np.bincount(r2, weights=(g > 0).astype(np.float64), minlength=p)
+            out[:, 4 * k] = np.where(np.isfinite(best), best, -10.0) / 5.0
+            out[:, 4 * k + 1] = np.log1p(cx) / 5.0
+            out[:, 4 * k + 2] = cx > 0
+            out[:, 4 * k + 3] = seen_n / 4.0
+        # one step of geometry further: the straightest continuation, the best progress
+        turn = a.head_in[nf] - a.head_out[cf[r2]]
+        straight = np.full(p, -1.0)
+        np.maximum.at(straight, r2, np.cos(turn))
+        unit = dvec / np.maximum(dist, 1.0)[:, None]
+        prog = ((a.end[nf] - pe[row[r2]]) * unit[row[r2]]).sum(-1) / 200.0
+        best_prog = np.full(p, -5.0)
+        np.maximum.at(best_prog, r2, np.clip(prog, -5, 5))
+        uturn = self._is_succ(nf, cf[r2])  # n leads straight back into c: c's reverse
+        n_fwd = np.bincount(r2, weights=(~uturn).astype(np.float64), minlength=p)
+        j = 4 * ko
+        out[:, j] = straight
+        out[:, j + 1] = best_prog
+        dead = a.out_deg[cf] == 0  # (the candidate table gives a dead end itself as successor)
+        out[:, j + 2] = dead
+        out[:, j + 3] = ~dead & (n_fwd == 0)
+        out[:, j + 4] = n_fwd / 4.0
+        return out
 
     def score(self, f: Features) -> torch.Tensor:
         """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding)."""
