@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--groups", default=DEFAULT_GROUPS, help="groups, or +groups to add")
     ap.add_argument("--vehicle-orders", type=int, default=2)
     ap.add_argument("--ahead-orders", type=int, default=3)
+    ap.add_argument("--heads", type=int, default=1)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--orders", type=int, default=6)
     ap.add_argument("--no-skipgrams", action="store_true")
@@ -172,6 +173,7 @@ def main() -> None:
         succ_beam=args.beam,
         succ_vehicle_orders=args.vehicle_orders,
         succ_ahead_orders=args.ahead_orders,
+        succ_heads=args.heads,
     ).resolved(n_segments=d.n_segments, l_in=d.l_in, l_out=d.l_out)
     model = build_model(cfg, d.graph)
     t0 = time.perf_counter()

@@ -267,3 +267,27 @@ def test_ahead_features_are_out_of_fold_by_trip(grid: FakeNetwork) -> None:
             np.testing.assert_allclose(f.feats[j, col], want, rtol=1e-5, atol=1e-6)
             leaked += int(full.feats[j, col] != f.feats[j, col])
     assert leaked > 0  # the all-windows table does see the window's own trip
+
+
+def test_ensemble_heads_average_probabilities(grid: FakeNetwork) -> None:
+    """``succ_heads``: every head trains on its own loss; the model's distribution is the mean of
+    the heads' probabilities (normalised over the candidates)."""
+    g = SegmentGraph.from_network(grid)
+    walks = random_walks(grid, n_trips=30, length=12, seed=6)
+    seqs = np.array([g.index_of(p) for p in walks["cpath"]])
+    cfg = ModelConfig(kind="successor", succ_groups="counts,geom", succ_heads=3, succ_epochs=1)
+    torch.manual_seed(0)
+    model = build_model(cfg.resolved(n_segments=g.n_segments, l_in=8, l_out=4), g)
+    model.fit(seqs[:, :8], seqs[:, 8:], np.arange(len(seqs)))  # type: ignore[operator]
+    f = model.features(seqs[:, :8], model.counts)  # type: ignore[operator]
+    with torch.no_grad():
+        heads = model.score(f, per_head=True)  # type: ignore[operator]
+        mixed = model.score(f)  # type: ignore[operator]
+    assert heads.shape == (3, *f.cand.shape)
+    want = torch.log(torch.exp(heads).mean(dim=0))
+    ok = torch.from_numpy(f.cand >= 0)
+    torch.testing.assert_close(mixed[ok], want[ok])
+    torch.testing.assert_close(
+        torch.exp(mixed).sum(dim=1), torch.ones(len(seqs), dtype=mixed.dtype)
+    )
+    assert not torch.allclose(heads[0][ok], heads[1][ok])  # different initialisations

@@ -65,6 +65,9 @@ class ModelConfig:
     succ_ahead_orders: int = option(
         3, "successor: lookahead counts of the orders 1..k (the 'ahead' group)"
     )
+    succ_heads: int = option(
+        1, "successor: candidate MLPs in the ensemble (probabilities averaged)"
+    )
     succ_decoder: str = option("mbr", "successor: greedy | beam | mbr")
     succ_beam: int = option(8, "successor: beam width of beam / mbr decoding")
 
@@ -98,6 +101,7 @@ class ModelConfig:
             self.succ_vehicle_orders,
             "must be >= 1",
         )
+        check(self.succ_heads >= 1, "succ_heads", self.succ_heads, "must be >= 1")
         check(
             self.succ_ahead_orders >= 1,
             "succ_ahead_orders",

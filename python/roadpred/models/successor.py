@@ -45,9 +45,11 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
   after it, ``c``'s dead end / U-turn-only flags. The counts are the same tables as ``counts``
   (out of fold for training windows).
 
-Scoring: an MLP per candidate; decoding: greedy, beam search over candidates, or minimum Bayes
-risk over the final beam (the hypothesis maximising the sum over positions of the posterior
-probability that the position is right, which is what AMR counts): ``succ_decoder``.
+Scoring: an MLP per candidate (``succ_heads`` of them: an ensemble over the same features,
+each trained on its own loss, their probabilities averaged); decoding: greedy, beam search over
+candidates, or minimum Bayes risk over the final beam (the hypothesis maximising the sum over
+positions of the posterior probability that the position is right, which is what AMR counts):
+``succ_decoder``.
 
 Segment attributes come from the network directory ``succ_network`` (from ``network build``); with
 none, the geometric and road features are zero and only degrees and counts remain. The model is
@@ -184,14 +186,23 @@ class SuccessorModel(PredictionModel):
         self.emb = nn.Embedding(v, self.id_dim) if self.id_dim else None
         self.gru_dim = GRU_DIM if "gru" in self.groups else 0
         self.gru = nn.GRU(GRU_IN, GRU_DIM, batch_first=True) if self.gru_dim else None
-        self.scorer = nn.Sequential(
-            nn.Linear(self.n_feat + self.ctx_dim + self.id_dim + self.gru_dim, h),
-            nn.ReLU(),
-            nn.Dropout(config.dropout),
-            nn.Linear(h, h),
-            nn.ReLU(),
-            nn.Linear(h, 1),
-        )
+        n_in = self.n_feat + self.ctx_dim + self.id_dim + self.gru_dim
+
+        def mlp() -> nn.Sequential:
+            return nn.Sequential(
+                nn.Linear(n_in, h),
+                nn.ReLU(),
+                nn.Dropout(config.dropout),
+                nn.Linear(h, h),
+                nn.ReLU(),
+                nn.Linear(h, 1),
+            )
+
+        self.scorer = mlp()
+        # succ_heads > 1: an ensemble of candidate MLPs over the same features (each trained on
+        # its own loss, their probabilities averaged); the first stays `scorer` so checkpoints
+        # of one head load as before
+        self.more_scorers = nn.ModuleList(mlp() for _ in range(max(config.succ_heads, 1) - 1))
 
     # ------------------------------------------------------------------ features
     def _n_features(self) -> int:
@@ -459,8 +470,10 @@ class SuccessorModel(PredictionModel):
         out[:, j + 4] = n_fwd / 4.0
         return out
 
-    def score(self, f: Features) -> torch.Tensor:
-        """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding)."""
+    def score(self, f: Features, *, per_head: bool = False) -> torch.Tensor:
+        """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding): with
+        ``succ_heads > 1`` the log of the heads' mean probability, or with ``per_head`` each
+        head's ``[H, M, C]``."""
         dev = next(self.parameters()).device
         x = torch.from_numpy(f.feats).to(dev)
         row = torch.from_numpy(f.row).to(dev)
@@ -472,10 +485,18 @@ class SuccessorModel(PredictionModel):
         if self.gru is not None:
             _, h_n = self.gru(torch.from_numpy(f.path).to(dev))
             pieces.append(h_n[-1][row])
-        z = self.scorer(torch.cat(pieces, dim=1)).squeeze(1)
-        full = torch.full(f.cand.shape, float("-inf"), device=dev, dtype=z.dtype)
-        full = full.index_put((row, torch.from_numpy(f.col).to(dev)), z)
-        return F.log_softmax(full, dim=1)
+        xin = torch.cat(pieces, dim=1)
+        col = torch.from_numpy(f.col).to(dev)
+        heads = []
+        for scorer in [self.scorer, *self.more_scorers]:
+            z = scorer(xin).squeeze(1)
+            full = torch.full(f.cand.shape, float("-inf"), device=dev, dtype=z.dtype)
+            heads.append(F.log_softmax(full.index_put((row, col), z), dim=1))
+        if per_head:
+            return torch.stack(heads)
+        if len(heads) == 1:
+            return heads[0]
+        return torch.logsumexp(torch.stack(heads), dim=0) - math.log(len(heads))
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -602,9 +623,10 @@ class SuccessorModel(PredictionModel):
             ok = hit.any(axis=1)
             if not ok.any():
                 continue
-            logp = self.score(f)[torch.from_numpy(ok)]
+            logp = self.score(f, per_head=True)[:, torch.from_numpy(ok)]  # [H, M_ok, C]
             target = torch.from_numpy(hit[ok].argmax(axis=1)).to(logp.device)
-            losses.append(F.nll_loss(logp, target, reduction="sum"))
+            h = logp.shape[0]
+            losses.append(F.nll_loss(logp.flatten(0, 1), target.repeat(h), reduction="sum") / h)
         n = tgt.size
         return torch.stack(losses).sum() / n
 
@@ -708,5 +730,6 @@ class SuccessorModel(PredictionModel):
     def extra_repr(self) -> str:
         return (
             f"groups={','.join(self.groups)}, n_features={self.n_feat}, "
-            f"hidden={self.config.succ_hidden}, c_max={self.c_max}"
+            f"hidden={self.config.succ_hidden}, heads={1 + len(self.more_scorers)}, "
+            f"c_max={self.c_max}"
         )
