@@ -5,6 +5,7 @@
 #   STEP = data                                       (builds $R/beijing, $R/matched.parquet, $R/data_*)
 #        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
+#        | screen3 | third         (the third session: lookahead, ensemble heads; screen = 120k windows, 1 epoch)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -36,6 +37,15 @@ for step in "$@"; do
       run new_vsg_trip_s0 "$R/data_trip" --seed 0 --groups +vehicle,smooth,gru --no-markov \
           --decoders greedy,mbr
       run new_v_trip_s0 "$R/data_trip" --seed 0 --groups +vehicle --no-markov --decoders greedy ;;
+    screen3)  # cheap screens against the default at the same budget: first 120k training windows, 1 epoch
+      for g in counts,geom,road,fourier,context +ahead; do
+        run "screen3_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --max-train 120000 --epochs 1 \
+            --no-markov --decoders greedy
+      done
+      run screen3_heads4 "$R/data_trip" --seed 0 --heads 4 --max-train 120000 --epochs 1 --no-markov \
+          --decoders greedy ;;
+    third)  # full runs; the reference (default, seed 0, with the chain) is step main on the same data
+      run ahead_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --no-markov --decoders greedy,mbr ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
