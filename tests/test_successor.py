@@ -178,7 +178,7 @@ def test_new_groups_train_reload_and_degrade_without_vehicle(tmp_path: Path) -> 
     dataset_build(m, net, out_dir=tmp_path / "data", config=dcfg)
     mcfg = ModelConfig(
         kind="successor", succ_network=str(tmp_path / "net"), succ_epochs=1, succ_batch=64,
-        succ_groups="counts,geom,vehicle,time,smooth,gru",
+        succ_groups="counts,geom,vehicle,time,smooth,gru,ahead", succ_heads=2,
     )  # fmt: skip
     run = tmp_path / "run"
     train(tmp_path / "data", out_dir=run, model_config=mcfg, config=TrainConfig(progress=False))
