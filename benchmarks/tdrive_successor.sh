@@ -45,7 +45,9 @@ for step in "$@"; do
       run screen3_heads4 "$R/data_trip" --seed 0 --heads 4 --max-train 120000 --epochs 1 --no-markov \
           --decoders greedy ;;
     third)  # full runs; the reference (default, seed 0, with the chain) is step main on the same data
-      run ahead_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --no-markov --decoders greedy,mbr ;;
+      run ahead_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --no-markov --decoders greedy,mbr
+      run combo_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --heads 4 --folds 10 --no-markov \
+          --decoders greedy,mbr ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
