@@ -6,6 +6,7 @@
 #        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 #        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
+#        | screen3 | third_new     (the third session: lookahead, ensemble heads; screen = 120k windows, 1 epoch)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -41,6 +42,17 @@ for step in "$@"; do
       for s in trip vehicle random; do
         run "succ_${s}_s0" "$R/data_$s" --seed 0 --decoders greedy,mbr
       done ;;
+    screen3)  # cheap screens against the default at the same budget: first 120k training windows, 1 epoch
+      for g in counts,geom,road,fourier,context +ahead; do
+        run "screen3_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --max-train 120000 --epochs 1 \
+            --no-markov --decoders greedy
+      done
+      run screen3_heads4 "$R/data_trip" --seed 0 --heads 4 --max-train 120000 --epochs 1 --no-markov \
+          --decoders greedy ;;
+    third_new)  # full runs; the reference (default, seed 0, with the chain) is step third (succ_trip_s0)
+      run ahead_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --no-markov --decoders greedy,mbr
+      run combo_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --heads 4 --folds 10 --no-markov \
+          --decoders greedy,mbr ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
