@@ -69,6 +69,18 @@ def test_hash_lookups_equal_the_binary_search() -> None:
     assert (got >= 0).sum() >= 3000 and (got == -1).any()
     assert (c._positions(keys, q) == got).all()  # the cached index
     assert (c._positions(np.zeros(0, np.uint64), q) == -1).all()
+    # small queries (a served request) take the binary search: the same positions
+    from roadpred.features import HASH_MIN_QUERIES
+
+    for n in (1, 7, HASH_MIN_QUERIES - 1):
+        small = q[rng.choice(len(q), n)]
+        assert small.size < HASH_MIN_QUERIES
+        np.testing.assert_array_equal(c._positions(keys, small), want_of(small, keys))
+
+
+def want_of(q: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    where = {int(k): i for i, k in enumerate(keys)}
+    return np.array([where.get(int(x), -1) for x in q], np.intp)
 
 
 def test_features_are_bit_identical_to_the_reference(fitted) -> None:  # type: ignore[no-untyped-def]

@@ -156,6 +156,11 @@ def contiguous_patterns(order: int) -> list[tuple[int, ...]]:
     return [tuple(range(k, 0, -1)) for k in range(1, order + 1)]
 
 
+#: Below this many queries :meth:`NgramCounts._positions` binary-searches the sorted keys
+#: rather than building pandas indexes for the query (their fixed cost is ~0.1 ms a call).
+HASH_MIN_QUERIES = 512
+
+
 class NgramCounts:
     """Counts of ``(context, next)`` over windows, for context *patterns*, and of segments.
 
@@ -335,10 +340,16 @@ class NgramCounts:
 
         A hash lookup (pandas' ``UInt64`` hash table behind ``Index.get_indexer``), built once
         per key array: 3-4x faster than a binary search of the sorted keys on the decoding
-        path, where every step looks up every candidate in every table.
+        path, where every step looks up every candidate in every table. Below
+        :data:`HASH_MIN_QUERIES` queries (a served request: one window, a few candidates) the
+        two pandas ``Index`` objects per call cost more than they save, and the binary search
+        of the sorted keys answers instead (the same positions: the keys are unique).
         """
         if len(keys) == 0:
             return np.full(q.shape, -1, np.intp)
+        if q.size < HASH_MIN_QUERIES:
+            pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+            return np.where(keys[pos] == q, pos, -1).astype(np.intp, copy=False)
         cached = self._index.get(id(keys))
         if cached is None or cached[0] is not keys:
             cached = (keys, pd.Index(keys, copy=False))
