@@ -662,9 +662,8 @@ impl<'a> Matcher<'a> {
         gap: Gap,
         sc: &mut StepScratch,
     ) -> (bool, bool) {
-        let (lengths, us, vs) = (self.g.length_m(), self.g.u(), self.g.v());
-        let Gap { eu, dt, max_sp } = gap;
-        let bound = self.cost_bound(eu);
+        let (us, vs) = (self.g.u(), self.g.v());
+        let bound = self.cost_bound(gap.eu);
         let StepScratch {
             best,
             cost_dijkstra,
@@ -688,14 +687,13 @@ impl<'a> Matcher<'a> {
         }));
         best.clear();
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        let w = |e: u32| cost_per_m[e as usize];
         let mut reachable = false;
         for (a, sa) in a_states.iter().enumerate() {
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
-            let ea = sa.c.edge as usize;
-            let src = vs[ea];
-            let rest = lengths[ea] - sa.c.offset;
+            let src = vs[sa.c.edge as usize];
             let row = self.cost_row(
                 src,
                 bound,
@@ -705,47 +703,80 @@ impl<'a> Matcher<'a> {
                 cost_dijkstra,
                 cost_rows,
             );
-            for (b, sb) in b_states.iter().enumerate() {
-                if sa.score + sb.log_ep + sb.prior < best[b].0 {
-                    continue; // tp <= 1: `a` cannot win for `b`
+            let route = |b: usize, sb: &State| {
+                if us[sb.c.edge as usize] == src {
+                    return Some((0.0, 0.0, NO_EDGE));
                 }
-                let cb = sb.c;
-                let eb = cb.edge as usize;
-                let stays = self.stays(&sa.c, &cb);
-                let (cost, dist, last) = if stays {
-                    let d = (cb.offset - sa.c.offset).max(0.0);
-                    (d * cost_per_m[ea], d, NO_EDGE)
-                } else {
-                    let (c, d, last) = if us[eb] == src {
-                        (0.0, 0.0, NO_EDGE)
-                    } else {
-                        match found[target_of[b] as usize] {
-                            NO_ROW => continue,
-                            i if row.cost[i as usize] <= bound => {
-                                let i = i as usize;
-                                (row.cost[i], row.dist[i], row.last[i])
-                            }
-                            _ => continue,
-                        }
-                    };
-                    (
-                        c + rest * cost_per_m[ea] + cb.offset * cost_per_m[eb],
-                        d + rest + cb.offset,
-                        last,
-                    )
-                };
-                reachable = true;
-                if dist > max_sp {
+                match found[target_of[b] as usize] {
+                    NO_ROW => None,
+                    i if row.cost[i as usize] <= bound => {
+                        let i = i as usize;
+                        Some((row.cost[i], row.dist[i], row.last[i]))
+                    }
+                    _ => None,
+                }
+            };
+            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, w, route);
+        }
+        (Self::commit(b_states, best), reachable)
+    }
+
+    /// The pair loop shared by the min-cost passes: scores every move from `sa` (state index
+    /// `a_at`) into the candidates `b_states`, keeping the best per target in `best`. `w` is the
+    /// cost per metre of a segment; `route(b, sb)` gives the network part of a move that leaves
+    /// `sa`'s segment, `(cost, metres, last segment before b's)` from the end of `sa`'s segment to
+    /// the start of `sb`'s, or `None` when out of reach. Returns whether any move was in reach.
+    #[allow(clippy::too_many_arguments)]
+    fn relax_from(
+        &self,
+        a_at: u32,
+        sa: &State,
+        b_states: &[State],
+        gap: Gap,
+        best: &mut [(f64, u32, f64)],
+        w: impl Fn(u32) -> f64,
+        route: impl Fn(usize, &State) -> Option<(f64, f64, u32)>,
+    ) -> bool {
+        let Gap { eu, dt, max_sp } = gap;
+        let ea = sa.c.edge;
+        let rest = self.g.length_m()[ea as usize] - sa.c.offset;
+        let mut reachable = false;
+        for (b, sb) in b_states.iter().enumerate() {
+            if sa.score + sb.log_ep + sb.prior < best[b].0 {
+                continue; // tp <= 1: `a` cannot win for `b`
+            }
+            let cb = sb.c;
+            let stays = self.stays(&sa.c, &cb);
+            let (cost, dist, last) = if stays {
+                let d = (cb.offset - sa.c.offset).max(0.0);
+                (d * w(ea), d, NO_EDGE)
+            } else {
+                let Some((c, d, last)) = route(b, sb) else {
                     continue;
-                }
-                let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
-                let score = sa.score + l + sb.log_ep + sb.prior;
-                let bb = &mut best[b];
-                if score >= bb.0 && score > f64::NEG_INFINITY {
-                    *bb = (score, a_base + a as u32, l.exp());
-                }
+                };
+                (
+                    c + rest * w(ea) + cb.offset * w(cb.edge),
+                    d + rest + cb.offset,
+                    last,
+                )
+            };
+            reachable = true;
+            if dist > max_sp {
+                continue;
+            }
+            let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
+            let score = sa.score + l + sb.log_ep + sb.prior;
+            let bb = &mut best[b];
+            if score >= bb.0 && score > f64::NEG_INFINITY {
+                *bb = (score, a_at, l.exp());
             }
         }
+        reachable
+    }
+
+    /// Writes the best moves of a min-cost pass into its layer when any candidate was reached;
+    /// returns whether one was (the layer is connected).
+    fn commit(b_states: &mut [State], best: &[(f64, u32, f64)]) -> bool {
         let connected = best.iter().any(|bb| bb.1 != NO_PREV);
         if connected {
             for (st, bb) in b_states.iter_mut().zip(best.iter()) {
@@ -755,7 +786,7 @@ impl<'a> Matcher<'a> {
                 st.via_cost = true;
             }
         }
-        (connected, reachable)
+        connected
     }
 
     /// The turn-priced row of segment `source` answering costs up to `bound` for `targets`:
@@ -786,9 +817,7 @@ impl<'a> Matcher<'a> {
         gap: Gap,
         sc: &mut StepScratch,
     ) -> (bool, bool) {
-        let lengths = self.g.length_m();
-        let Gap { eu, dt, max_sp } = gap;
-        let bound = self.cost_bound(eu);
+        let bound = self.cost_bound(gap.eu);
         let w = |e: u32| self.cost_per_m.as_deref().map_or(1.0, |c| c[e as usize]);
         let StepScratch {
             best,
@@ -807,50 +836,14 @@ impl<'a> Matcher<'a> {
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
-            let ea = sa.c.edge;
-            let rest = lengths[ea as usize] - sa.c.offset;
-            let row = self.turn_row(ea, bound, targets, turn_rows);
-            for (b, sb) in b_states.iter().enumerate() {
-                if sa.score + sb.log_ep + sb.prior < best[b].0 {
-                    continue; // tp <= 1: `a` cannot win for `b`
-                }
-                let cb = sb.c;
-                let stays = self.stays(&sa.c, &cb);
-                let (cost, dist, last) = if stays {
-                    let d = (cb.offset - sa.c.offset).max(0.0);
-                    (d * w(ea), d, NO_EDGE)
-                } else {
-                    match row.get(cb.edge) {
-                        Some(&(_, c, d, prev)) if c <= bound => (
-                            c + rest * w(ea) + cb.offset * w(cb.edge),
-                            d + rest + cb.offset,
-                            prev,
-                        ),
-                        _ => continue,
-                    }
-                };
-                reachable = true;
-                if dist > max_sp {
-                    continue;
-                }
-                let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
-                let score = sa.score + l + sb.log_ep + sb.prior;
-                let bb = &mut best[b];
-                if score >= bb.0 && score > f64::NEG_INFINITY {
-                    *bb = (score, a_base + a as u32, l.exp());
-                }
-            }
+            let row = self.turn_row(sa.c.edge, bound, targets, turn_rows);
+            let route = |_: usize, sb: &State| match row.get(sb.c.edge) {
+                Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
+                _ => None,
+            };
+            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, w, route);
         }
-        let connected = best.iter().any(|bb| bb.1 != NO_PREV);
-        if connected {
-            for (st, bb) in b_states.iter_mut().zip(best.iter()) {
-                st.score = bb.0;
-                st.prev = bb.1;
-                st.tp = bb.2;
-                st.via_cost = true;
-            }
-        }
-        (connected, reachable)
+        (Self::commit(b_states, best), reachable)
     }
 
     /// Append the turn-priced route from `a` to `b` (excluding `a`, including `b`): the row the
