@@ -333,6 +333,12 @@ def _match(
         print(
             f"fallback searches: {n - hits:,}, {hits / n:.1%} of {n:,} rows from the shared cache"
         )
+    if r and r["turn_lookups"]:
+        n = r["turn_searches"]
+        print(
+            f"turn-priced routes: {n:,} searches ({r['turn_settled'] / max(n, 1):,.0f} segments "
+            f"settled each) for {r['turn_lookups']:,} rows"
+        )
 
 
 # --------------------------------------------------------------------------- gps

@@ -909,7 +909,10 @@ class MatchResult:
     #: rows, ``route_cache_mb``), ``searches`` (Dijkstra runs), ``settled`` (nodes settled by
     #: them), ``evictions`` (times part of the shared rows was dropped to stay in budget), and
     #: for the fallback search beyond ``delta_m``: ``fallback_lookups`` (rows a trip needed
-    #: beyond its own) and ``fallback_hits`` (answered by the shared rows; the rest searched).
+    #: beyond its own) and ``fallback_hits`` (answered by the shared rows; the rest searched);
+    #: for the turn-priced routes of ``turn_cost_m``: ``turn_lookups`` (rows asked for),
+    #: ``turn_searches`` (searches run, the rest answered by the trip's own rows) and
+    #: ``turn_settled`` (segments settled by them).
     routes: dict[str, int] | None = None
 
     @property
@@ -1131,7 +1134,9 @@ def match_trips(
     routes = raw.pop("route_stats")
     return MatchResult(
         ubodt=choice,
-        routes=routes if routes["lookups"] or routes["fallback_lookups"] else None,
+        routes=routes
+        if routes["lookups"] or routes["fallback_lookups"] or routes["turn_lookups"]
+        else None,
         trip_ids=batch.trip_ids,
         raw=raw,
         edge_id=np.asarray(net.edge_id, dtype=np.int64),

@@ -19,7 +19,7 @@
 use std::borrow::Cow;
 use std::collections::HashMap;
 use std::sync::atomic::Ordering::Relaxed;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use rayon::prelude::*;
 
@@ -27,7 +27,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
 use crate::route_cost::{CostCache, CostDijkstra, CostRows, CostStats, Stop};
 use crate::spatial::{Candidate, SegmentIndex};
-use crate::turn_route::{self, TurnRows};
+use crate::turn_route::{self, TurnRows, TurnSearch};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
 /// Matching parameters, in the network's metric units (metres) and seconds.
@@ -412,6 +412,7 @@ pub(crate) struct StepScratch {
     cost_rows: RowMap<CostRows>,
     /// Turn-priced rows of this trajectory by source segment ([`Scoring::turn_cost_m`]).
     turn_rows: HashMap<u32, TurnRows>,
+    turn_search: Option<TurnSearch>,
 }
 
 impl StepScratch {
@@ -445,6 +446,8 @@ pub struct Matcher<'a> {
     road_speed_mps: Option<&'a [f64]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
     cost_per_m: Option<Cow<'a, [f64]>>,
+    /// The least of `cost_per_m` (1 without), for the turn-priced search's lower bound.
+    least_cost_per_m: OnceLock<f64>,
     /// Min-cost rows shared across the trajectories of a job ([`Matcher::with_route_cache`]).
     cost_cache: Option<CostCache>,
     /// When a min-cost search stops ([`Matcher::with_route_cache`]).
@@ -514,6 +517,7 @@ impl<'a> Matcher<'a> {
             cfg,
             road_speed_mps: None,
             cost_per_m: None,
+            least_cost_per_m: OnceLock::new(),
             cost_cache: None,
             cost_stop: Stop::Bound,
             cost_stats: CostStats::default(),
@@ -557,6 +561,7 @@ impl<'a> Matcher<'a> {
                     .map(|&v| (1.0 - w) + w * v_max / v)
                     .collect(),
             ));
+            self.least_cost_per_m = OnceLock::new();
         }
         Ok(self)
     }
@@ -577,6 +582,7 @@ impl<'a> Matcher<'a> {
         debug_assert_eq!(road_speed_mps.len(), self.g.n_segments());
         self.road_speed_mps = Some(road_speed_mps);
         self.cost_per_m = costs.map(Cow::Borrowed);
+        self.least_cost_per_m = OnceLock::new();
         self
     }
 
@@ -591,8 +597,9 @@ impl<'a> Matcher<'a> {
     }
 
     /// Counters of the min-cost searches so far: `(lookups, cache hits, searches, settled
-    /// nodes, cache evictions, fallback lookups, fallback cache hits)` ([`CostStats`]).
-    pub fn route_stats(&self) -> [u64; 7] {
+    /// nodes, cache evictions, fallback lookups, fallback cache hits, turn-priced lookups,
+    /// turn-priced searches, segments they settled)` ([`CostStats`]).
+    pub fn route_stats(&self) -> [u64; 10] {
         self.cost_stats.snapshot()
     }
 
@@ -797,11 +804,29 @@ impl<'a> Matcher<'a> {
         bound: f64,
         targets: &[u32],
         rows: &'w mut HashMap<u32, TurnRows>,
+        search: &mut Option<TurnSearch>,
     ) -> &'w TurnRows {
+        let st = &self.cost_stats;
+        st.turn_lookups.fetch_add(1, Relaxed);
         if !rows.get(&source).is_some_and(|r| r.answers(bound, targets)) {
             let c = self.cost_per_m.as_deref();
             let tc = self.cfg.scoring.turn_cost_m;
-            let r = turn_route::search(self.g, c, tc, source, bound, targets);
+            let w = *self
+                .least_cost_per_m
+                .get_or_init(|| turn_route::least_cost_per_m(c));
+            let s = search.get_or_insert_with(|| TurnSearch::new(self.g.n_segments()));
+            let r = s.run(
+                self.g,
+                self.g.turn_tables(),
+                c,
+                w,
+                tc,
+                source,
+                bound,
+                targets,
+            );
+            st.turn_searches.fetch_add(1, Relaxed);
+            st.turn_settled.fetch_add(r.rows.len() as u64, Relaxed);
             rows.insert(source, r);
         }
         &rows[&source]
@@ -822,6 +847,7 @@ impl<'a> Matcher<'a> {
         let StepScratch {
             best,
             turn_rows,
+            turn_search,
             lane_t: targets,
             ..
         } = sc;
@@ -836,7 +862,7 @@ impl<'a> Matcher<'a> {
             if sa.score == f64::NEG_INFINITY {
                 continue;
             }
-            let row = self.turn_row(sa.c.edge, bound, targets, turn_rows);
+            let row = self.turn_row(sa.c.edge, bound, targets, turn_rows, turn_search);
             let route = |_: usize, sb: &State| match row.get(sb.c.edge) {
                 Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
                 _ => None,
@@ -857,7 +883,7 @@ impl<'a> Matcher<'a> {
     ) -> bool {
         let cap = self.cost_cap();
         let (ea, eb) = (a.edge, b.edge);
-        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows);
+        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows, &mut ws.turn_search);
         if row.path(ea, eb, out) {
             out.push(eb);
             return true;
@@ -2203,7 +2229,8 @@ mod tests {
                     want,
                     "round {round}, {bytes} B, {stop:?}"
                 );
-                let [lookups, hits, searches, settled, _, _, fallback_hits] = fast.route_stats();
+                let [lookups, hits, searches, settled, _, _, fallback_hits, ..] =
+                    fast.route_stats();
                 assert_eq!(lookups, hits + searches);
                 fallback_shared += fallback_hits;
                 if bytes > 0 {

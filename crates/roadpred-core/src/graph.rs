@@ -8,7 +8,10 @@
 //! All coordinates here are in a metric, planar CRS (the Python side projects lon/lat to UTM
 //! before building the graph); lengths are metres (or the network's own unit when planar).
 
+use std::sync::OnceLock;
+
 use crate::error::{Error, ErrorKind, Result};
+use crate::turn_route::TurnTables;
 
 /// Everything needed to build a [`Graph`]; indices are dense (`0..n`).
 #[derive(Debug, Clone, Default)]
@@ -47,6 +50,8 @@ pub struct Graph {
     node_out: Vec<u32>,
     node_in_offsets: Vec<u32>,
     node_in: Vec<u32>,
+    /// What the turn-priced search needs, made on its first use.
+    turn: OnceLock<TurnTables>,
 }
 
 fn csr(n_rows: usize, rows: &[u32], cols: &[u32]) -> (Vec<u32>, Vec<u32>) {
@@ -179,6 +184,7 @@ impl Graph {
             node_out,
             node_in_offsets,
             node_in,
+            turn: OnceLock::new(),
         })
     }
 
@@ -233,6 +239,10 @@ impl Graph {
     /// Index of segment `e`'s first vertex in the flat vertex array.
     pub fn geometry_offset(&self, e: u32) -> usize {
         self.geom_offsets[e as usize] as usize
+    }
+    /// The turn angles and lower-bound scale of [`crate::turn_route`], made once per graph.
+    pub fn turn_tables(&self) -> &TurnTables {
+        self.turn.get_or_init(|| TurnTables::new(self))
     }
     pub fn succ_csr(&self) -> (&[u32], &[u32]) {
         (&self.succ_offsets, &self.succ)

@@ -238,11 +238,18 @@ pub struct CostStats {
     pub fallback_lookups: AtomicU64,
     /// Of those, answered by the shared cache (the others were searched).
     pub fallback_hits: AtomicU64,
+    /// Turn-priced rows asked for ([`crate::fmm::Scoring::turn_cost_m`]).
+    pub turn_lookups: AtomicU64,
+    /// Turn-priced searches run (the other lookups were answered by the trajectory's rows).
+    pub turn_searches: AtomicU64,
+    /// Segments settled by those searches.
+    pub turn_settled: AtomicU64,
 }
 
 impl CostStats {
-    /// `(lookups, hits, searches, settled, evictions, fallback lookups, fallback hits)`.
-    pub fn snapshot(&self) -> [u64; 7] {
+    /// `(lookups, hits, searches, settled, evictions, fallback lookups, fallback hits, turn
+    /// lookups, turn searches, turn settled)`.
+    pub fn snapshot(&self) -> [u64; 10] {
         [
             self.lookups.load(Relaxed),
             self.hits.load(Relaxed),
@@ -251,6 +258,9 @@ impl CostStats {
             self.evictions.load(Relaxed),
             self.fallback_lookups.load(Relaxed),
             self.fallback_hits.load(Relaxed),
+            self.turn_lookups.load(Relaxed),
+            self.turn_searches.load(Relaxed),
+            self.turn_settled.load(Relaxed),
         ]
     }
 }

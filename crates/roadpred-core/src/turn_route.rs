@@ -10,8 +10,8 @@
 //! Written by hand: no graph crate in use here does bounded, edge-based searches with a cost
 //! on segment pairs.
 
-use std::cmp::Ordering;
-use std::collections::{BinaryHeap, HashMap};
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 use crate::graph::Graph;
 
@@ -19,11 +19,18 @@ use crate::graph::Graph;
 /// metres to its start, the segment before it)`, sorted by segment.
 pub type TurnRow = (u32, f64, f64, u32);
 
-/// The settled segments of one search: every segment whose route costs at most `reach` when
-/// the search ran to its bound (`complete`), less than `reach` when it stopped at its targets.
+/// The settled segments of one search ([`TurnSearch::run`]). Every settled segment has its
+/// least cost and the route of the plain Dijkstra (the same tie-breaks); which segments are
+/// settled depends on how the search was directed and where it stopped.
 #[derive(Debug, Clone, Default)]
 pub struct TurnRows {
-    pub reach: f64,
+    /// The bound the search ran to.
+    pub bound: f64,
+    /// The targets it ran toward (sorted, distinct); empty: undirected, every segment whose
+    /// route costs at most `bound` is settled when `complete`.
+    pub targets: Vec<u32>,
+    /// True when the search ran out of segments within its bound (it did not stop at its
+    /// targets): a target not settled costs more than `bound`.
     pub complete: bool,
     pub rows: Vec<TurnRow>,
 }
@@ -31,8 +38,12 @@ pub struct TurnRows {
 impl TurnRows {
     /// True when this row gives the same answer as a search to `bound` for each of `targets`.
     pub fn answers(&self, bound: f64, targets: &[u32]) -> bool {
-        bound < self.reach
-            || (self.complete && bound <= self.reach)
+        (self.complete
+            && bound <= self.bound
+            && (self.targets.is_empty()
+                || targets
+                    .iter()
+                    .all(|t| self.targets.binary_search(t).is_ok())))
             || targets.iter().all(|&t| self.get(t).is_some())
     }
 
@@ -79,33 +90,253 @@ pub fn turn_angle(g: &Graph, e: u32, f: u32) -> f64 {
     cross.atan2(dot).abs()
 }
 
-#[derive(Clone, Copy, PartialEq)]
-struct Item {
-    cost: f64,
-    seg: u32,
+/// Kept of the lower bound of [`TurnTables::metres_per_unit`]: what the goal-directed search
+/// gives up so that float rounding can never make it settle in another order than exact
+/// arithmetic would (its keys then grow by at least 0.1 % of every segment's length).
+const HEURISTIC_MARGIN: f64 = 1.0 - 1e-3;
+
+/// What the turn-priced search needs of a graph, computed once per graph
+/// ([`Graph::turn_tables`]).
+#[derive(Debug, Clone)]
+pub struct TurnTables {
+    /// Heading change (radians) of each successor pair, in the order of [`Graph::succ_csr`].
+    angle: Vec<f64>,
+    /// The first vertex of every segment.
+    start: Vec<[f64; 2]>,
+    /// A lower bound, over every successor pair `(e, f)`, of the length of `e` per unit of
+    /// straight-line distance from the start of `e` to the start of `f` (less the margin), so
+    /// that a route from the start of a segment to the start of another is at least this times
+    /// their straight-line distance; 0 when some pair has a zero length over a distance.
+    pub metres_per_unit: f64,
 }
-impl Eq for Item {}
-impl Ord for Item {
-    fn cmp(&self, other: &Self) -> Ordering {
-        // Min-heap on cost, ties by segment index (deterministic settling order).
-        other
-            .cost
-            .total_cmp(&self.cost)
-            .then_with(|| other.seg.cmp(&self.seg))
-    }
-}
-impl PartialOrd for Item {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
+
+impl TurnTables {
+    pub fn new(g: &Graph) -> Self {
+        let (offsets, succ) = g.succ_csr();
+        let start: Vec<[f64; 2]> = (0..g.n_segments() as u32)
+            .map(|e| g.geometry(e)[0])
+            .collect();
+        let lengths = g.length_m();
+        let mut angle = Vec::with_capacity(succ.len());
+        let mut k = f64::INFINITY;
+        for e in 0..g.n_segments() {
+            for &f in &succ[offsets[e] as usize..offsets[e + 1] as usize] {
+                angle.push(turn_angle(g, e as u32, f));
+                let d = distance(start[e], start[f as usize]);
+                if d > 0.0 {
+                    k = k.min(lengths[e] / d);
+                }
+            }
+        }
+        let metres_per_unit = if k.is_finite() {
+            k * HEURISTIC_MARGIN
+        } else {
+            0.0
+        };
+        Self {
+            angle,
+            start,
+            metres_per_unit,
+        }
     }
 }
 
-/// Every segment whose turn-priced route from the end of `source` costs at most `bound`
-/// (`cost_per_m[e]` per metre of segment `e`, 1 when `None`; `turn_cost_m` per radian), or
-/// fewer: the search stops once every one of `targets` is settled (an empty list: at the
-/// bound). The source itself is settled only when a loop leads back to it. Settling runs in
-/// (cost, segment) order, so a search that stops earlier gives the same entries, routes
-/// included, for what it settled.
+fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// The least cost per metre of `cost_per_m` (1 when `None`): with
+/// [`TurnTables::metres_per_unit`], the scale of the search's lower bound.
+pub fn least_cost_per_m(cost_per_m: Option<&[f64]>) -> f64 {
+    cost_per_m.map_or(1.0, |c| {
+        c.iter().fold(f64::INFINITY, |m, &w| m.min(w)).max(0.0)
+    })
+}
+
+#[derive(Clone, Copy)]
+struct Label {
+    cost: f64,
+    dist: f64,
+    prev: u32,
+    /// The cost of `prev` when it was settled (`-inf`: the source, before any settling);
+    /// among equal costs the label from the earliest settled segment wins, as in the plain
+    /// Dijkstra that settles in `(cost, segment)` order.
+    prev_cost: f64,
+    done: bool,
+}
+
+/// Reusable state of the turn-priced search (one per thread): labels by segment, valid for
+/// the current search only (`stamp`), and the heap.
+pub struct TurnSearch {
+    stamp: Vec<u32>,
+    label: Vec<Label>,
+    epoch: u32,
+    /// `(key, cost, segment)` as bits (non-negative `f64`s sort as their bits do).
+    heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
+}
+
+impl TurnSearch {
+    pub fn new(n_segments: usize) -> Self {
+        let blank = Label {
+            cost: 0.0,
+            dist: 0.0,
+            prev: u32::MAX,
+            prev_cost: 0.0,
+            done: false,
+        };
+        Self {
+            stamp: vec![0; n_segments],
+            label: vec![blank; n_segments],
+            epoch: 0,
+            heap: BinaryHeap::new(),
+        }
+    }
+
+    /// The least-cost turn-priced routes from the end of `source` (`cost_per_m[e]` per metre of
+    /// segment `e`, 1 when `None`; `turn_cost_m` per radian) to `targets`, up to `bound`: an
+    /// A* search toward the targets (a lower bound of the cost left: the straight-line distance
+    /// to the circle around their starts, times `least_cost_per_m` (of `cost_per_m`) and
+    /// [`TurnTables::metres_per_unit`]) that stops once every target is settled. With no
+    /// targets, every segment whose route costs at most `bound` is settled (a plain Dijkstra).
+    /// The source itself is settled only when a loop leads back to it.
+    ///
+    /// Whatever the direction and the stop, each settled segment gets what the plain bounded
+    /// Dijkstra settling in `(cost, segment)` order gives it: its least cost, and among routes
+    /// of that cost the one whose segment before it was settled first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &mut self,
+        g: &Graph,
+        tables: &TurnTables,
+        cost_per_m: Option<&[f64]>,
+        least_cost_per_m: f64,
+        turn_cost_m: f64,
+        source: u32,
+        bound: f64,
+        targets: &[u32],
+    ) -> TurnRows {
+        let mut left: Vec<u32> = targets.to_vec();
+        left.sort_unstable();
+        left.dedup();
+        let mut n_left = left.len();
+        // The lower bound: `scale` times the distance from a segment's start to the circle
+        // (`centre`, `radius`) through the farthest target start.
+        let scale = if left.is_empty() {
+            0.0
+        } else {
+            tables.metres_per_unit * least_cost_per_m
+        };
+        let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
+        if scale > 0.0 {
+            for &t in &left {
+                let p = tables.start[t as usize];
+                centre[0] += p[0];
+                centre[1] += p[1];
+            }
+            centre[0] /= left.len() as f64;
+            centre[1] /= left.len() as f64;
+            for &t in &left {
+                radius = radius.max(distance(tables.start[t as usize], centre));
+            }
+        }
+        let h = |e: u32| {
+            if scale > 0.0 {
+                scale * (distance(tables.start[e as usize], centre) - radius).max(0.0)
+            } else {
+                0.0
+            }
+        };
+        self.epoch = self.epoch.wrapping_add(1);
+        if self.epoch == 0 {
+            self.stamp.fill(0);
+            self.epoch = 1;
+        }
+        let epoch = self.epoch;
+        self.heap.clear();
+        let lengths = g.length_m();
+        let (offsets, succ) = g.succ_csr();
+        let mut settled: Vec<TurnRow> = Vec::new();
+        let (mut from, mut from_cost, mut base, mut dist) = (source, f64::NEG_INFINITY, 0.0, 0.0);
+        let complete = loop {
+            let (lo, hi) = (
+                offsets[from as usize] as usize,
+                offsets[from as usize + 1] as usize,
+            );
+            for (&f, &a) in succ[lo..hi].iter().zip(&tables.angle[lo..hi]) {
+                let c = base + turn_cost_m * a;
+                if c > bound {
+                    continue;
+                }
+                let fi = f as usize;
+                let fresh = self.stamp[fi] != epoch;
+                let l = &mut self.label[fi];
+                if fresh {
+                    let key = c + h(f);
+                    if key > bound {
+                        continue; // no target within the bound through `f`
+                    }
+                    self.stamp[fi] = epoch;
+                    *l = Label {
+                        cost: c,
+                        dist,
+                        prev: from,
+                        prev_cost: from_cost,
+                        done: false,
+                    };
+                    self.heap.push(Reverse((key.to_bits(), c.to_bits(), f)));
+                } else if !l.done
+                    && (c < l.cost || (c == l.cost && (from_cost, from) < (l.prev_cost, l.prev)))
+                {
+                    let pushed = c < l.cost;
+                    *l = Label {
+                        cost: c,
+                        dist,
+                        prev: from,
+                        prev_cost: from_cost,
+                        done: false,
+                    };
+                    if pushed {
+                        let key = c + h(f);
+                        self.heap.push(Reverse((key.to_bits(), c.to_bits(), f)));
+                    }
+                }
+            }
+            let next = loop {
+                let Some(Reverse((_, cost, seg))) = self.heap.pop() else {
+                    break None;
+                };
+                let l = &mut self.label[seg as usize];
+                if l.done || f64::from_bits(cost) > l.cost {
+                    continue; // stale
+                }
+                l.done = true;
+                break Some((seg, *l));
+            };
+            let Some((seg, l)) = next else {
+                break true;
+            };
+            settled.push((seg, l.cost, l.dist, l.prev));
+            if n_left > 0 && left.binary_search(&seg).is_ok() {
+                n_left -= 1;
+                if n_left == 0 {
+                    break false;
+                }
+            }
+            let len = lengths[seg as usize];
+            let w = cost_per_m.map_or(1.0, |cw| cw[seg as usize]);
+            (from, from_cost, base, dist) = (seg, l.cost, l.cost + len * w, l.dist + len);
+        };
+        settled.sort_unstable_by_key(|r| r.0);
+        TurnRows {
+            bound,
+            targets: left,
+            complete,
+            rows: settled,
+        }
+    }
+}
+
+/// [`TurnSearch::run`] with a fresh state and the graph's tables (tests and one-off calls).
 pub fn search(
     g: &Graph,
     cost_per_m: Option<&[f64]>,
@@ -114,73 +345,171 @@ pub fn search(
     bound: f64,
     targets: &[u32],
 ) -> TurnRows {
-    let mut left: Vec<u32> = targets.to_vec();
-    left.sort_unstable();
-    left.dedup();
-    let mut n_left = left.len();
-    let lengths = g.length_m();
-    let mut best: HashMap<u32, (f64, f64, u32, bool)> = HashMap::new();
-    let mut heap = BinaryHeap::new();
-    let mut settled: Vec<TurnRow> = Vec::new();
-    let (mut from, mut base, mut dist) = (source, 0.0, 0.0);
-    loop {
-        for &f in g.successors(from) {
-            let c = base + turn_cost_m * turn_angle(g, from, f);
-            if c > bound {
-                continue;
-            }
-            let e = best
-                .entry(f)
-                .or_insert((f64::INFINITY, 0.0, u32::MAX, false));
-            if !e.3 && c < e.0 {
-                *e = (c, dist, from, false);
-                heap.push(Item { cost: c, seg: f });
-            }
-        }
-        let next = loop {
-            match heap.pop() {
-                None => break None,
-                Some(Item { cost, seg }) => {
-                    let e = best.get_mut(&seg).expect("pushed segments have a label");
-                    if e.3 || cost > e.0 {
-                        continue;
-                    }
-                    e.3 = true;
-                    break Some((seg, *e));
-                }
-            }
-        };
-        let Some((seg, (c, d, prev, _))) = next else {
-            break;
-        };
-        settled.push((seg, c, d, prev));
-        if n_left > 0 && left.binary_search(&seg).is_ok() {
-            n_left -= 1;
-            if n_left == 0 {
-                settled.sort_unstable_by_key(|r| r.0);
-                return TurnRows {
-                    reach: c,
-                    complete: false,
-                    rows: settled,
-                };
-            }
-        }
-        let len = lengths[seg as usize];
-        let w = cost_per_m.map_or(1.0, |cw| cw[seg as usize]);
-        (from, base, dist) = (seg, c + len * w, d + len);
-    }
-    settled.sort_unstable_by_key(|r| r.0);
-    TurnRows {
-        reach: bound,
-        complete: true,
-        rows: settled,
-    }
+    let w = least_cost_per_m(cost_per_m);
+    TurnSearch::new(g.n_segments()).run(
+        g,
+        g.turn_tables(),
+        cost_per_m,
+        w,
+        turn_cost_m,
+        source,
+        bound,
+        targets,
+    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::lattice;
+    use crate::testutil::{lattice, random_network, Rng};
+    use std::collections::HashMap;
+
+    /// The search before it was directed (the oracle): a plain bounded Dijkstra over segments
+    /// with a `HashMap` of labels, settling in `(cost, segment)` order, run to its bound.
+    fn plain_dijkstra(
+        g: &Graph,
+        cost_per_m: Option<&[f64]>,
+        turn_cost_m: f64,
+        source: u32,
+        bound: f64,
+    ) -> HashMap<u32, (f64, f64, u32)> {
+        let lengths = g.length_m();
+        let mut best: HashMap<u32, (f64, f64, u32, bool)> = HashMap::new();
+        let mut heap = BinaryHeap::new();
+        let mut out = HashMap::new();
+        let (mut from, mut base, mut dist) = (source, 0.0, 0.0);
+        loop {
+            for &f in g.successors(from) {
+                let c = base + turn_cost_m * turn_angle(g, from, f);
+                if c > bound {
+                    continue;
+                }
+                let e = best
+                    .entry(f)
+                    .or_insert((f64::INFINITY, 0.0, u32::MAX, false));
+                if !e.3 && c < e.0 {
+                    *e = (c, dist, from, false);
+                    heap.push(Reverse((c.to_bits(), f)));
+                }
+            }
+            let next = loop {
+                let Some(Reverse((c, seg))) = heap.pop() else {
+                    break None;
+                };
+                let e = best.get_mut(&seg).unwrap();
+                if e.3 || f64::from_bits(c) > e.0 {
+                    continue;
+                }
+                e.3 = true;
+                break Some((seg, *e));
+            };
+            let Some((seg, (c, d, prev, _))) = next else {
+                return out;
+            };
+            out.insert(seg, (c, d, prev));
+            let len = lengths[seg as usize];
+            let w = cost_per_m.map_or(1.0, |cw| cw[seg as usize]);
+            (from, base, dist) = (seg, c + len * w, d + len);
+        }
+    }
+
+    /// Every segment the directed search settles has the oracle's entry, bit for bit, and
+    /// every target within the bound is settled, with the oracle's route.
+    fn check_against_the_oracle(g: &Graph, cost_per_m: Option<&[f64]>, tc: f64, rng: &mut Rng) {
+        let n = g.n_segments() as u32;
+        let w = least_cost_per_m(cost_per_m);
+        let mut s = TurnSearch::new(g.n_segments());
+        let (mut targets_seen, mut settled_fast, mut settled_plain) = (0, 0, 0);
+        for _ in 0..60 {
+            let source = (rng.f() * n as f64) as u32;
+            let bound = 200.0 + 1500.0 * rng.f();
+            let want = plain_dijkstra(g, cost_per_m, tc, source, bound);
+            // Targets near each other (a layer's candidates: a segment in reach, its
+            // neighbours), and now and then one anywhere (mostly out of reach).
+            let mut settled: Vec<u32> = want.keys().copied().collect();
+            settled.sort_unstable();
+            let centre = match settled.len() {
+                0 => source,
+                m => settled[(rng.f() * m as f64) as usize],
+            };
+            let mut targets = vec![centre];
+            targets.extend(g.successors(centre).iter().take(2));
+            targets.extend(g.predecessors(centre).iter().take(2));
+            if rng.f() < 0.3 {
+                targets.push((rng.f() * n as f64) as u32);
+            }
+            let got = s.run(
+                g,
+                g.turn_tables(),
+                cost_per_m,
+                w,
+                tc,
+                source,
+                bound,
+                &targets,
+            );
+            for r in &got.rows {
+                let &(c, d, prev) = want.get(&r.0).expect("settled by the oracle too");
+                assert_eq!(
+                    (r.1.to_bits(), r.2.to_bits(), r.3),
+                    (c.to_bits(), d.to_bits(), prev),
+                    "segment {} from {source}",
+                    r.0
+                );
+            }
+            for &t in &targets {
+                if let Some(&(c, ..)) = want.get(&t) {
+                    targets_seen += 1;
+                    assert!(
+                        got.get(t).is_some_and(|r| r.1 == c),
+                        "target {t} from {source}"
+                    );
+                    let (mut a, mut b) = (Vec::new(), Vec::new());
+                    assert!(got.path(source, t, &mut a));
+                    let mut cur = t;
+                    while want[&cur].2 != source {
+                        cur = want[&cur].2;
+                        b.push(cur);
+                    }
+                    b.reverse();
+                    assert_eq!(a, b);
+                } else {
+                    assert!(got.get(t).is_none_or(|r| r.1 > bound));
+                }
+            }
+            assert!(got.answers(bound, &targets));
+            settled_fast += got.rows.len();
+            settled_plain += want.len();
+        }
+        assert!(
+            targets_seen > 20,
+            "a weak test: {targets_seen} targets in reach"
+        );
+        assert!(
+            settled_fast < settled_plain,
+            "directed: {settled_fast} settled against {settled_plain}"
+        );
+    }
+
+    #[test]
+    fn the_directed_search_gives_the_plain_dijkstra_entries() {
+        let mut rng = Rng(0x5eed_7a11);
+        // The lattice: equal lengths and right angles, so equal-cost routes are everywhere
+        // and the tie-breaks must agree too.
+        let g = lattice(14, 14, 100.0);
+        for tc in [0.0, 100.0] {
+            check_against_the_oracle(&g, None, tc, &mut rng);
+        }
+        for seed in 1..4u64 {
+            let mut rng = Rng(0x9e37_79b9 * seed);
+            let g = random_network(16, 16, 120.0, &mut rng);
+            let costs: Vec<f64> = (0..g.n_segments()).map(|_| 1.0 + 2.0 * rng.f()).collect();
+            for tc in [0.0, 30.0, 100.0] {
+                check_against_the_oracle(&g, None, tc, &mut rng);
+                check_against_the_oracle(&g, Some(&costs), tc, &mut rng);
+            }
+        }
+    }
 
     #[test]
     fn turns_cost_and_the_straight_route_wins_among_equal_lengths() {

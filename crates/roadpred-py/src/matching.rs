@@ -465,7 +465,7 @@ fn match_batch<'py>(
     d.set_item("cpath_index", cols.cpath_index.into_pyarray(py))?;
     d.set_item("cpath", cols.cpath.into_pyarray(py))?;
     d.set_item("status", cols.status.into_pyarray(py))?;
-    let [lookups, hits, searches, settled, evictions, fallback_lookups, fallback_hits] =
+    let [lookups, hits, searches, settled, evictions, fallback_lookups, fallback_hits, turn_lookups, turn_searches, turn_settled] =
         matcher.route_stats();
     let stats = PyDict::new(py);
     stats.set_item("lookups", lookups)?;
@@ -475,6 +475,9 @@ fn match_batch<'py>(
     stats.set_item("evictions", evictions)?;
     stats.set_item("fallback_lookups", fallback_lookups)?;
     stats.set_item("fallback_hits", fallback_hits)?;
+    stats.set_item("turn_lookups", turn_lookups)?;
+    stats.set_item("turn_searches", turn_searches)?;
+    stats.set_item("turn_settled", turn_settled)?;
     d.set_item("route_stats", stats)?;
     Ok(d)
 }
