@@ -141,8 +141,11 @@ impl TurnTables {
     }
 }
 
+/// Straight-line distance (not `hypot`: libm's is several times slower, and the bound's
+/// margin covers the rounding).
 fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
-    (a[0] - b[0]).hypot(a[1] - b[1])
+    let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
+    (dx * dx + dy * dy).sqrt()
 }
 
 /// The least cost per metre of `cost_per_m` (1 when `None`): with
