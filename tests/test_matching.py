@@ -332,9 +332,12 @@ def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> N
     trips = {"trip_id": [1, 1], "x": [1.0, 350.0], "y": [50.0, 301.0]}
     base = {"radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
     plain = next(iter(match_trips(net, trips, MatchConfig(fmm_exact=True, **base))))
-    turned = next(
-        iter(match_trips(net, trips, MatchConfig(turn_cost_m=50.0, route_time_min_gap_m=0, **base)))
-    )
+    res = match_trips(net, trips, MatchConfig(turn_cost_m=50.0, route_time_min_gap_m=0, **base))
+    turned = next(iter(res))
+    # The turn-priced searches are counted (one per source segment of the first fix, at least).
+    assert res.routes is not None and res.routes["turn_searches"] >= 1
+    assert res.routes["turn_lookups"] >= res.routes["turn_searches"]
+    assert res.routes["turn_settled"] >= 7
     assert len(turned.cpath) == len(plain.cpath) == 7
     idx = net.index_of(turned.cpath)
     heads = [
@@ -343,8 +346,10 @@ def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> N
     ]
     assert sum(a != b for a, b in itertools.pairwise(heads)) == 1, heads
     off = MatchConfig(fmm_exact=True, turn_cost_m=50.0, sparse_k=16, sparse_radius_m=500, **base)
-    again = next(iter(match_trips(net, trips, off)))
+    res = match_trips(net, trips, off)
+    again = next(iter(res))
     assert again.cpath.tolist() == plain.cpath.tolist()
+    assert res.routes is None or res.routes["turn_lookups"] == 0
 
 
 # ------------------------------------------------------------------------- UBODT files
