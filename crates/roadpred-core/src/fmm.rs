@@ -774,7 +774,8 @@ impl<'a> Matcher<'a> {
             let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
             let score = sa.score + l + sb.log_ep + sb.prior;
             let bb = &mut best[b];
-            if score >= bb.0 && score > f64::NEG_INFINITY {
+            // Equal scores: the later state wins, whatever order the sources come in.
+            if (score > bb.0 || (score == bb.0 && a_at > bb.1)) && score > f64::NEG_INFINITY {
                 *bb = (score, a_at, l.exp());
             }
         }
@@ -849,6 +850,7 @@ impl<'a> Matcher<'a> {
             turn_rows,
             turn_search,
             lane_t: targets,
+            lane_q: order,
             ..
         } = sc;
         targets.clear();
@@ -857,9 +859,27 @@ impl<'a> Matcher<'a> {
         targets.dedup();
         best.clear();
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
+        // Best-scored sources first: a source that cannot win any target against the moves
+        // already scored (a transition's log-probability is at most 0, the test of
+        // `relax_from`) needs no search. `relax_from` breaks ties by state index, so the order
+        // does not change the result; and a source is skipped only when every target already
+        // has a move, i.e. when the layer is connected and `reachable` is not used.
+        order.clear();
+        order.extend(
+            (0..a_states.len() as u32).filter(|&a| a_states[a as usize].score != f64::NEG_INFINITY),
+        );
+        order.sort_unstable_by(|&x, &y| {
+            let (sx, sy) = (a_states[x as usize].score, a_states[y as usize].score);
+            sy.total_cmp(&sx).then(x.cmp(&y))
+        });
         let mut reachable = false;
-        for (a, sa) in a_states.iter().enumerate() {
-            if sa.score == f64::NEG_INFINITY {
+        for &a in order.iter() {
+            let sa = &a_states[a as usize];
+            let cannot_win = b_states
+                .iter()
+                .zip(best.iter())
+                .all(|(sb, bb)| sa.score + sb.log_ep + sb.prior < bb.0);
+            if cannot_win {
                 continue;
             }
             let row = self.turn_row(sa.c.edge, bound, targets, turn_rows, turn_search);
@@ -867,7 +887,7 @@ impl<'a> Matcher<'a> {
                 Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
                 _ => None,
             };
-            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, w, route);
+            reachable |= self.relax_from(a_base + a, sa, b_states, gap, best, w, route);
         }
         (Self::commit(b_states, best), reachable)
     }
