@@ -7,7 +7,9 @@ process, ``time.process_time``, so other processes on the machine do not count):
 * ``parse``: the body's JSON -> ``PredictRequest`` (pydantic, as FastAPI validates it);
 * ``match``: :meth:`Predictor.match` of the trace (the Rust online matcher, one call);
 * ``forecast``: :meth:`Predictor.forecast` of the window (the decoders), and, when the checkout
-  has them, the decoder calls it makes, each alone;
+  has them, the decoder calls it makes, each alone, and the forecast with the Markov chain's
+  per-context cache emptied before each call (a window whose contexts were never seen; the
+  other figures repeat one request, so after the warm-up its contexts are all cached);
 * ``respond``: the response dict (external ids) rendered by ``JSONResponse``;
 * ``asgi``: the whole request through the FastAPI app as an ASGI call (routing, validation,
   the endpoint, the middleware, the response), without HTTP parsing or sockets.
@@ -167,6 +169,14 @@ def main() -> None:
             p.model, src, k=3, filt=f, **kw
         ),
     }
+    clear = getattr(p.model, "clear_context_cache", None)
+    if clear is not None:  # the Markov chain's per-context cache: the first time a context comes
+
+        def cold() -> object:
+            clear()
+            return p.forecast(src, top_k=3)
+
+        parts["forecast, context cache emptied first"] = cold
     if hasattr(decode, "predict_with_topk"):
         parts["decode.predict_with_topk (both, one search)"] = lambda: decode.predict_with_topk(
             p.model, src, k=3, filt=f, beam=1, **kw

@@ -220,3 +220,49 @@ def test_one_search_gives_what_the_two_searches_gave(
     rows, cols = np.nonzero(ok)
     own = path_logp(model, src[rows], got.paths[rows, cols], filt=filt)
     np.testing.assert_allclose(own, got.logp[rows, cols], rtol=1e-5, atol=1e-5)
+
+
+def _same_search(got: Any, want: Any) -> None:
+    """Two `CandidateSearch`es agree: the same paths (the finite beams; the others -inf in
+    both), top-k of step 1, and scores to 1e-9."""
+    assert np.array_equal(got.pred, want.pred)
+    assert np.array_equal(got.topk_first, want.topk_first)
+    np.testing.assert_allclose(got.score, want.score, rtol=0, atol=1e-9)
+    fin = np.isfinite(want.beam_score)
+    assert np.array_equal(np.isfinite(got.beam_score), fin)
+    assert np.array_equal(got.beams[fin], want.beams[fin])
+    np.testing.assert_allclose(got.beam_score[fin], want.beam_score[fin], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("use_filter", [True, False])
+@pytest.mark.parametrize("beam", [1, 3])
+def test_markov_small_requests_search_as_the_batch(order: int, use_filter: bool, beam: int) -> None:
+    """A request of at most `SMALL_MAX_WINDOWS` windows is searched per hypothesis over the
+    chain's per-context cache; it gives the vectorised search's paths, top-k and scores, with
+    the cache cold and warm, one window at a time and a few at once (random graphs with dead
+    ends, windows from walks and random ones)."""
+    from roadpred.candidates import SMALL_MAX_WINDOWS
+
+    for seed in (3, 7):
+        g = _graph(60, seed=seed)
+        mc = ModelConfig(
+            kind="markov", n_segments=g.n_segments, l_in=5, l_out=4, markov_order=order
+        )
+        model: Any = build_model(mc, g)
+        train = _walks(g, 400, 9, seed=seed + 1)
+        model.fit(train[:, :5], train[:, 5:])
+        src = np.concatenate([_walks(g, 60, 5, seed=seed + 2), _src(g, 40).numpy()])
+        kw = {"l_out": 4, "beam": beam, "top_k": 3, "beams": 3, "filtered": use_filter}
+        assert len(src) > SMALL_MAX_WINDOWS
+        want = model.predict_fast_search(src, **kw)  # vectorised
+        (cache,) = model._steps.values()
+        assert len(cache) == 0  # the batch search does not fill the cache
+        for n in (1, SMALL_MAX_WINDOWS, 1):  # cold, then warm
+            parts = [
+                vars(model.predict_fast_search(src[i : i + n], **kw)).values()
+                for i in range(0, len(src), n)
+            ]
+            got = type(want)(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+            _same_search(got, want)
+        assert cache.hits > 0 and cache.misses == len(cache)

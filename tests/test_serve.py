@@ -287,6 +287,24 @@ def test_forecast_is_the_former_two_searches_in_one(predictor: Predictor) -> Non
     assert n_same >= 0.95 * len(got)  # measured: 161 of 166
 
 
+def test_one_window_requests_answer_what_the_batch_answers(predictor: Predictor) -> None:
+    """A served request (one window: the Markov chain's per-context search,
+    `candidates._small_search`) gets the continuations and probabilities the vectorised search
+    gives the same window in a batch, on every window of the sample run (cold and warm cache)."""
+    p = predictor
+    src = np.concatenate([p.run.dataset.part(x)[0] for x in ("test", "val", "train")])
+    src = src.astype(np.int64)
+    p.model.clear_context_cache()
+    batch = p.forecast(src, top_k=3)
+    for _ in range(2):
+        for w, want in zip(src, batch, strict=True):
+            (got,) = p.forecast(w[None], top_k=3)
+            assert [c.segments.tolist() for c in got] == [c.segments.tolist() for c in want]
+            np.testing.assert_allclose(
+                [c.probability for c in got], [c.probability for c in want], rtol=1e-9, atol=0
+            )
+
+
 @pytest.mark.slow
 def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.DataFrame) -> None:
     """`roadpred serve --workers 2`: both workers answer, and a vehicle fed one fix per new

@@ -5,6 +5,13 @@ Markov chain with the Filter). ``step(seq [M, T]) -> (cand [M, C], logp [M, C])`
 candidates after each path (``-1`` = padding) and their log-probabilities (``-inf`` on padding);
 nothing here depends on the size of the network.
 
+A request of a few windows (a served one) spends its time in the per-call overhead of the
+step's ~50 small numpy calls, not in the rows; with a :class:`ContextCache` (a step whose rows
+depend only on the last ``context`` segments of the path, the Markov chain) at most
+:data:`SMALL_MAX_WINDOWS` windows are searched hypothesis by hypothesis in plain Python over the
+cached candidate lists (:func:`_small_search`), the vectorised step called only for contexts not
+seen before: the same selections, so the same paths and scores as the batch search (tested).
+
 MBR: AMR counts matches position by position, so instead of the most probable sequence the MBR
 decoder picks, among the final beam, the hypothesis ``h`` that maximises
 ``sum_j sum_h' P(h') [h_j == h'_j]`` with ``P`` the beam's scores renormalised over the beam:
@@ -13,6 +20,7 @@ the expected number of right positions under the model.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -20,7 +28,19 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["CandidateSearch", "LiveStepFn", "StepFn", "candidate_decode", "candidate_search"]
+__all__ = [
+    "SMALL_MAX_WINDOWS",
+    "CandidateSearch",
+    "ContextCache",
+    "LiveStepFn",
+    "StepFn",
+    "candidate_decode",
+    "candidate_search",
+]
+
+#: with a :class:`ContextCache`, a search of at most this many windows runs per hypothesis in
+#: plain Python (:func:`_small_search`); bigger ones run vectorised, as without a cache
+SMALL_MAX_WINDOWS = 8
 
 StepFn = Callable[[npt.NDArray[np.int64]], tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]
 #: ``step(seq [M, T], live [M] | None)``: as :data:`StepFn`, but the log-probabilities of the rows
@@ -73,8 +93,58 @@ class CandidateSearch:
     beam_score: npt.NDArray[np.float64]
 
 
+class ContextCache:
+    """A :data:`StepFn` whose rows depend only on the last ``context`` segments of each path
+    (the Markov chain of order ``context``), with its answers kept per context: a context once
+    scored is a dict lookup afterwards. Called as a :data:`StepFn` it is ``step`` itself (big
+    batches stay vectorised); :func:`candidate_search` searches at most
+    :data:`SMALL_MAX_WINDOWS` windows over :meth:`rows`. At most ``limit`` contexts are kept
+    (then it starts again empty); ``hits`` / ``misses`` count the contexts looked up."""
+
+    def __init__(self, step: StepFn, context: int, *, limit: int = 100_000) -> None:
+        if context < 1:
+            raise ValueError(f"context = {context} is invalid: must be >= 1")
+        if limit < 1:
+            raise ValueError(f"limit = {limit} is invalid: must be >= 1")
+        self.step, self.context, self.limit = step, context, limit
+        self._rows: dict[tuple[int, ...], tuple[list[int], list[float]]] = {}
+        self.hits = self.misses = 0
+
+    def __call__(
+        self, seq: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        return self.step(seq)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def clear(self) -> None:
+        self._rows.clear()
+
+    def rows(self, paths: list[tuple[int, ...]]) -> list[tuple[list[int], list[float]]]:
+        """Per path (all of one length): its candidates with a finite log-probability, in the
+        step's column order, and those log-probabilities; the paths whose context is new are
+        scored in one call of the step."""
+        if len(self._rows) >= self.limit:
+            self._rows.clear()
+        known, c = self._rows, self.context
+        keys = [p[-c:] for p in paths]
+        new: dict[tuple[int, ...], tuple[int, ...]] = {}
+        for p, k in zip(paths, keys, strict=True):
+            if k not in known and k not in new:
+                new[k] = p
+        self.misses += len(new)
+        self.hits += len(keys) - len(new)
+        if new:
+            cand, logp = self.step(np.array(list(new.values()), np.int64))
+            for k, cr, lr in zip(new, cand.tolist(), logp.tolist(), strict=True):
+                ok = [j for j, v in enumerate(lr) if v > -math.inf]
+                known[k] = ([cr[j] for j in ok], [lr[j] for j in ok])
+        return [known[k] for k in keys]
+
+
 def candidate_search(
-    step: StepFn | LiveStepFn,
+    step: StepFn | LiveStepFn | ContextCache,
     src: npt.NDArray[np.int64],
     *,
     l_out: int,
@@ -88,21 +158,112 @@ def candidate_search(
     """The search of :func:`candidate_decode` and, with ``beams > 0``, a second beam search of
     width ``beams`` carried along: one ``step`` call per position scores the paths of both
     (each search keeps its own hypotheses and selects as it would alone, so each gives what it
-    gives alone; ``step`` scores every row independently of the others)."""
+    gives alone; ``step`` scores every row independently of the others).
+
+    ``step`` a :class:`ContextCache` and at most :data:`SMALL_MAX_WINDOWS` windows (no MBR):
+    the search runs per hypothesis over the cached rows (:func:`_small_search`), the same
+    selections as the vectorised one."""
     src = np.asarray(src, np.int64)
+    if isinstance(step, ContextCache) and not mbr and not live and len(src) <= SMALL_MAX_WINDOWS:
+        return CandidateSearch(*_small_search(step, src, l_out, width, top_k, beams))
     parts = [
         _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, beams, live)
         for i in range(0, len(src), batch_size)
     ]
     if not parts:
-        return CandidateSearch(
-            np.zeros((0, l_out), np.int64),
-            np.zeros(0),
-            np.zeros((0, top_k), np.int64),
-            np.zeros((0, beams, l_out), np.int64),
-            np.zeros((0, beams)),
-        )
+        return CandidateSearch(*_results(0, l_out, top_k, beams))
     return CandidateSearch(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+
+
+_Results = tuple[
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float64],
+]
+
+
+def _results(n: int, l_out: int, top_k: int, beams: int) -> _Results:
+    """The arrays of a :class:`CandidateSearch` of ``n`` windows, empty: ``pred`` ``-1``,
+    ``score`` ``-inf``, ``topk_first`` ``-1``, ``beams`` ``-1``, ``beam_score`` ``-inf``."""
+    return (
+        np.full((n, l_out), -1, np.int64),
+        np.full(n, -np.inf),
+        np.full((n, top_k), -1, np.int64),
+        np.full((n, beams, l_out), -1, np.int64),
+        np.full((n, beams), -np.inf),
+    )
+
+
+_Hyps = list[tuple[float, tuple[int, ...]]]
+
+
+def _extend(hyps: _Hyps, rows: list[tuple[list[int], list[float]]], width: int) -> _Hyps:
+    """:func:`_select` for one window's live hypotheses (best first) and their rows: the
+    ``width`` best extensions, equal totals in hypothesis-then-candidate order (a stable sort,
+    as ``_select``'s; ``width`` 1: the first maximum, as its ``argmax``)."""
+    tot = [
+        (s + v, (*p, c))
+        for (s, p), (cs, vs) in zip(hyps, rows, strict=True)
+        for c, v in zip(cs, vs, strict=True)
+    ]
+    if width == 1:
+        best: _Hyps = []
+        for x in tot:
+            if not best or x[0] > best[0][0]:
+                best = [x]
+        return best
+    return sorted(tot, key=lambda x: -x[0])[:width]
+
+
+def _small_search(
+    cache: ContextCache,
+    src: npt.NDArray[np.int64],
+    l_out: int,
+    width: int,
+    top_k: int,
+    beams: int,
+) -> _Results:
+    """:func:`_decode_batch` (no MBR) hypothesis by hypothesis over ``cache``'s rows: one
+    vectorised step call per position for the contexts not seen before, the rest plain Python.
+    Only finite hypotheses are kept (a ``-inf`` one of the vectorised search never outranks a
+    finite one); a window left without any is searched by :func:`_decode_batch`."""
+    n = len(src)
+    pred, score, top, b_hyps, b_score = _results(n, l_out, top_k, beams)
+    start = [(0.0, tuple(row)) for row in src.tolist()]
+    hyp: list[_Hyps] = [[h] for h in start]
+    hyp_b: list[_Hyps] = [[h] for h in start] if beams else [[] for _ in start]
+    for t in range(l_out):
+        paths = [p for hs in (*hyp, *hyp_b) for _, p in hs]
+        got = cache.rows(paths)
+        at = 0
+        for i in range(n):
+            rows = got[at : at + len(hyp[i])]
+            at += len(hyp[i])
+            if t == 0 and rows:
+                cs, vs = rows[0]
+                order = sorted(range(len(vs)), key=lambda j: -vs[j])[:top_k]
+                top[i, : len(order)] = [cs[j] for j in order]
+            hyp[i] = _extend(hyp[i], rows, width)
+        for i in range(n):
+            rows = got[at : at + len(hyp_b[i])]
+            at += len(hyp_b[i])
+            hyp_b[i] = _extend(hyp_b[i], rows, beams) if beams else []
+    lost = [i for i in range(n) if not hyp[i] or (beams and not hyp_b[i])]
+    for i in range(n):
+        if i in lost:
+            continue
+        pred[i] = hyp[i][0][1][-l_out:]
+        score[i] = hyp[i][0][0]
+        for j, (s, p) in enumerate(hyp_b[i]):
+            b_hyps[i, j] = p[-l_out:]
+            b_score[i, j] = s
+    if lost:
+        again = _decode_batch(cache, src[lost], l_out, width, False, top_k, beams)
+        for arr, part in zip((pred, score, top, b_hyps, b_score), again, strict=True):
+            arr[lost] = part
+    return pred, score, top, b_hyps, b_score
 
 
 def _select(
@@ -140,18 +301,12 @@ def _decode_batch(
     top_k: int,
     beams: int = 0,
     live: bool = False,
-) -> tuple[
-    npt.NDArray[np.int64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int64],
-    npt.NDArray[np.float64],
-]:
+) -> _Results:
     n = len(src)
+    _, _, top, b_hyps, b_score = _results(n, l_out, top_k, beams)
     seq, seq_b = src, src
     score, score_b = np.zeros(n, np.float64), np.zeros(n, np.float64)
     w_cur = w_b = 1
-    top = np.full((n, top_k), -1, np.int64)
 
     def call(seqs: npt.NDArray[np.int64], scores: npt.NDArray[np.float64]) -> tuple[Any, Any]:
         if live:  # the rows of empty beams (-inf) need no scores
@@ -187,8 +342,6 @@ def _decode_batch(
     else:
         pick = np.zeros(n, np.int64)  # beams are sorted best first
     ar = np.arange(n)
-    b_hyps = np.full((n, beams, l_out), -1, np.int64)
-    b_score = np.full((n, beams), -np.inf)
     if beams:
         b_hyps[:, :w_b] = seq_b[:, -l_out:].reshape(n, w_b, l_out)
         b_score[:, :w_b] = score_b.reshape(n, w_b)

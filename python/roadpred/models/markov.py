@@ -57,6 +57,8 @@ class MarkovChain(PredictionModel):
         # the graph's successor table with its degrees and dead ends
         self._fast: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._succ_tables: tuple[Any, np.ndarray, np.ndarray, np.ndarray] | None = None
+        # the steps of predict_fast_search with their per-context caches, by (filtered, n_top)
+        self._steps: dict[tuple[bool, int], Any] = {}
 
     # ------------------------------------------------------------------ fitting
     def fit(self, src: npt.NDArray[np.int64], tgt: npt.NDArray[np.int64]) -> None:
@@ -90,6 +92,7 @@ class MarkovChain(PredictionModel):
         self._tables = {}
         self._counts = None
         self._fast = None
+        self._steps = {}
         for k in range(1, self.order + 1):
             if f"grams{k}" not in self._state:
                 continue
@@ -187,12 +190,33 @@ class MarkovChain(PredictionModel):
         """:meth:`predict_fast` as a :class:`roadpred.candidates.CandidateSearch`: the search
         of width ``beam``, its scores and, with ``beams > 0``, the final beams of a width-
         ``beams`` search run in the same step calls (``roadpred.decode.predict_with_topk``)."""
-        from roadpred.candidates import candidate_search, candidate_table, log_softmax_rows
+        from roadpred.candidates import candidate_search
 
+        # the most frequent segments, ties by index (as argmax over a full row breaks them)
+        n_top = int(self._fast_tables()[1].max(initial=0)) + max(beam, top_k, beams)
+        step = self._search_step(n_top, graph if filtered else None, filtered=filtered)
+        return candidate_search(step, src, l_out=l_out, width=beam, top_k=top_k, beams=beams)
+
+    def _search_step(self, n_top: int, graph: SegmentGraph | None, *, filtered: bool) -> Any:
+        """The step of :meth:`predict_fast_search` (``n_top`` frequent segments besides the
+        followers without the Filter) as a :class:`roadpred.candidates.ContextCache` of the
+        last ``order`` segments, built once per state, graph and ``n_top``: a served request
+        then finds the rows of the contexts it has seen in a dict."""
+        from roadpred.candidates import ContextCache, candidate_table, log_softmax_rows
+
+        if filtered:
+            graph = graph if graph is not None else self._graph
+            if graph is None:
+                raise ValueError("predict_fast needs the segment graph")
+            if self._succ_tables is None or self._succ_tables[0] is not graph:
+                off = np.asarray(graph.succ_offsets, np.int64)
+                self._succ_tables = (graph, *candidate_table(graph), off[1:] == off[:-1])
+                self._steps = {}
+        key = (filtered, n_top)
+        if key in self._steps:
+            return self._steps[key]
         counts = self._ngram_counts()
         fol, n_fol, by_freq = self._fast_tables()
-        # the most frequent segments, ties by index (as argmax over a full row breaks them)
-        n_top = int(n_fol.max(initial=0)) + max(beam, top_k, beams)
         frequent = by_freq[:n_top]
         log_alpha = float(np.log(self.alpha))
 
@@ -215,15 +239,9 @@ class MarkovChain(PredictionModel):
             return cand, s - np.log(z)[:, None]
 
         if not filtered:
-            return candidate_search(
-                step_all, src, l_out=l_out, width=beam, top_k=top_k, beams=beams
-            )
-        graph = graph if graph is not None else self._graph
-        if graph is None:
-            raise ValueError("predict_fast needs the segment graph")
-        if self._succ_tables is None or self._succ_tables[0] is not graph:
-            off = np.asarray(graph.succ_offsets, np.int64)
-            self._succ_tables = (graph, *candidate_table(graph), off[1:] == off[:-1])
+            self._steps[key] = ContextCache(step_all, self.order)
+            return self._steps[key]
+        assert self._succ_tables is not None
         _, table, deg, dead_end = self._succ_tables
 
         def step(seq: npt.NDArray[np.int64]) -> tuple[Any, Any]:
@@ -243,7 +261,14 @@ class MarkovChain(PredictionModel):
                 cand[dead], logp[dead] = _pad(d_cand, width, -1), _pad(d_logp, width, -np.inf)
             return cand, logp
 
-        return candidate_search(step, src, l_out=l_out, width=beam, top_k=top_k, beams=beams)
+        self._steps[key] = ContextCache(step, self.order)
+        return self._steps[key]
+
+    def clear_context_cache(self) -> None:
+        """Empty the per-context caches of :meth:`predict_fast_search` (they refill as small
+        requests come; for measuring the cold path)."""
+        for cache in self._steps.values():
+            cache.clear()
 
     def _ngram_counts(self) -> Any:
         """The counts as :class:`roadpred.features.NgramCounts` (built once)."""
