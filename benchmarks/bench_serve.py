@@ -1,5 +1,5 @@
-"""Serving latency and throughput on loopback: ``roadpred serve`` in a subprocess, an httpx
-load generator (bounded request counts) in this one.
+"""Serving latency and throughput on loopback: ``roadpred serve`` in a subprocess, a load
+generator (bounded request counts) in this one.
 
 Measures: p50/p99 and throughput of ``POST /v1/predict`` with a 20-point trace (match +
 L_out-segment top-k prediction) at concurrency 1 and 8, for each ``--workers`` count in the same
@@ -10,10 +10,19 @@ vehicle requests are forwarded to the other worker); windows/s of
 LRU above and below 1,000 vehicles. The machine may be shared: the server's CPU time per
 request is reported beside the wall-clock figures, and the load average with them.
 
+The ``/v1/predict`` load generator (``--client``): ``raw`` (default) is a plain asyncio HTTP/1.1
+client, one keep-alive connection per closed-loop client, sending the request's bytes built once
+and reading each response by its ``Content-Length`` (status 200 checked on every response, the
+JSON parsed and checked on every 20th); ``httpx`` is ``httpx.AsyncClient``. Both are real HTTP
+requests over loopback to the uvicorn server; they share the machine's cores with it, so each
+one's CPU per request is reported (``client_cpu_ms``): httpx's costs about as much as the
+server's whole request.
+
     .venv/bin/python benchmarks/bench_serve.py               # the sample deployment (grid)
     .venv/bin/python benchmarks/bench_serve.py --helsinki    # the same on the built-in network
     .venv/bin/python benchmarks/bench_serve.py --run RUN --network NET   # a run of yours
     .venv/bin/python benchmarks/bench_serve.py --workers 1,2 --requests 2000  # the figures
+    .venv/bin/python benchmarks/bench_serve.py --client httpx   # the httpx load generator
 """
 
 from __future__ import annotations
@@ -108,7 +117,7 @@ def _pct(xs: list[float]) -> dict[str, float]:
 
 
 async def _load(url: str, body: dict, n: int, conc: int) -> list[float]:
-    """``n`` requests from ``conc`` closed-loop clients, each on its own connection."""
+    """``n`` requests from ``conc`` closed-loop httpx clients (one ``AsyncClient``, its pool)."""
     lat: list[float] = []
     async with httpx.AsyncClient(base_url=url, timeout=30) as c:
 
@@ -125,6 +134,61 @@ async def _load(url: str, body: dict, n: int, conc: int) -> list[float]:
     return lat
 
 
+#: the raw client parses and checks the JSON of every this many responses
+CHECK_EVERY = 20
+
+
+async def _raw_exchange(
+    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes, check: bool
+) -> None:
+    """Send one pre-built HTTP/1.1 request and read its response (status 200, a
+    ``Content-Length`` body; with ``check`` the body must be the JSON of a prediction)."""
+    writer.write(request)
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.split(b"\r\n")
+    status = lines[0].split(b" ", 2)
+    length = None
+    for line in lines[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            length = int(value)
+    if length is None:
+        raise RuntimeError(f"response without Content-Length: {head!r}")
+    data = await reader.readexactly(length)
+    if len(status) < 2 or status[1] != b"200":
+        raise RuntimeError(f"HTTP {lines[0]!r}: {data[:200]!r}")
+    if check and "continuations" not in json.loads(data):
+        raise RuntimeError(f"not a prediction: {data[:200]!r}")
+
+
+async def _raw_load(url: str, body: dict, n: int, conc: int) -> list[float]:
+    """``n`` requests from ``conc`` closed-loop raw HTTP/1.1 clients, each on its own
+    keep-alive connection (see the module docstring)."""
+    host, port = url.removeprefix("http://").rsplit(":", 1)
+    payload = json.dumps(body).encode()
+    request = (
+        f"POST /v1/predict HTTP/1.1\r\nhost: {host}:{port}\r\n"
+        f"content-type: application/json\r\ncontent-length: {len(payload)}\r\n\r\n"
+    ).encode() + payload
+    lat: list[float] = []
+
+    async def worker(k: int) -> None:
+        reader, writer = await asyncio.open_connection(host, int(port))
+        try:
+            for i in range(k):
+                t0 = time.perf_counter()
+                await _raw_exchange(reader, writer, request, i % CHECK_EVERY == 0)
+                lat.append(time.perf_counter() - t0)
+        finally:
+            writer.close()
+
+    await asyncio.wait_for(worker(10), 60)  # warm-up
+    del lat[:]
+    # one bound for the whole run (a timer per request would cost the client CPU)
+    await asyncio.wait_for(asyncio.gather(*[worker(n // conc) for _ in range(conc)]), 60 + n)
+    return lat
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--run", type=Path)
@@ -134,6 +198,12 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--workers", default="1", help="worker counts to measure, e.g. 1,2")
     ap.add_argument("--no-fleet", action="store_true", help="skip the 2 x 1,000-vehicle phase")
+    ap.add_argument(
+        "--client",
+        choices=("raw", "httpx"),
+        default="raw",
+        help="the /v1/predict load generator (default raw: see above)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
     if args.run is None:
@@ -157,7 +227,11 @@ def main() -> None:
     trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
     body = {"points": [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]}
     fixes = [{"lon": a, "lat": b} for a, b in zip(trips["lon"], trips["lat"], strict=True)]
-    out: dict[str, object] = {"cpu_count": os.cpu_count(), "loadavg_1m": os.getloadavg()[0]}
+    out: dict[str, object] = {
+        "cpu_count": os.cpu_count(),
+        "loadavg_1m": os.getloadavg()[0],
+        "client": args.client,
+    }
 
     for w in [int(x) for x in args.workers.split(",")]:
         more = ["--workers", str(w)] if w != 1 else []  # (a checkout without --workers runs too)
@@ -166,7 +240,8 @@ def main() -> None:
         try:
             for conc in (1, 8):
                 cpu0, own0, t0 = srv.cpu(), time.process_time(), time.perf_counter()
-                lat = asyncio.run(_load(srv.url, body, args.requests, conc))
+                load = _raw_load if args.client == "raw" else _load
+                lat = asyncio.run(load(srv.url, body, args.requests, conc))
                 wall = time.perf_counter() - t0
                 n_req = len(lat) + 10
                 out[f"{tag}predict_c{conc}"] = {

@@ -64,6 +64,21 @@ def test_predict_matches_and_forecasts(url: str, trip: pd.DataFrame, predictor: 
     assert roles.count("history") == len(out["cpath"]) and "prediction" in roles
 
 
+def test_the_benchmarks_raw_client_sends_real_checked_requests(
+    url: str, trip: pd.DataFrame
+) -> None:
+    """`benchmarks/bench_serve.py --client raw` (pre-built HTTP/1.1 bytes on keep-alive
+    connections): every request is answered 200 and a request the server refuses fails it."""
+    import asyncio
+
+    from benchmarks.bench_serve import _raw_load
+
+    lat = asyncio.run(_raw_load(url, {"points": _points(trip)}, 16, 4))
+    assert len(lat) == 16 and all(x > 0 for x in lat)
+    with pytest.raises(RuntimeError, match="422"):
+        asyncio.run(_raw_load(url, {"points": []}, 4, 2))
+
+
 def test_batch_equals_single_predictions(url: str, trip: pd.DataFrame) -> None:
     one = httpx.post(f"{url}/v1/predict", json={"points": _points(trip), "top_k": 2}).json()
     win = one["cpath"][-8:]
