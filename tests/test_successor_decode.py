@@ -125,3 +125,45 @@ def test_model_reloads_after_hash_lookups(fitted, tmp_path: Path) -> None:  # ty
         a, _ = again.predict_fast(src, l_out=4, decoder=dec, vehicle=veh, time=tim)  # type: ignore[operator]
         b, _ = model.predict_fast(src, l_out=4, decoder=dec, vehicle=veh, time=tim)
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("decoder", ["greedy", "mbr"])
+def test_one_search_sees_each_rows_window(fitted, decoder: str) -> None:  # type: ignore[no-untyped-def]
+    """With a width-3 beam search carried along (`beams`, the service's one search) every row of
+    a step is scored with its own window's vehicle and time: the batch gives what each window
+    searched alone gives, and the main search what `predict_fast` gives. (Mapping rows to
+    windows by `len(seq) // n`, as `predict_fast` did, scored the beams' rows with other
+    windows' vehicles: this failed then.)"""
+    model, src, veh, tim = fitted
+    kw = dict(l_out=4, decoder=decoder, top_k=1, beams=3)
+    got = model.predict_fast_search(src, vehicle=veh, time=tim, batch_size=37, **kw)
+    pred, _ = model.predict_fast(src, l_out=4, decoder=decoder, top_k=1, vehicle=veh, time=tim)
+    np.testing.assert_array_equal(got.pred, pred)
+    for i in range(len(src)):
+        one = model.predict_fast_search(
+            src[i : i + 1], vehicle=veh[i : i + 1], time=tim[i : i + 1], **kw
+        )
+        np.testing.assert_array_equal(got.pred[i], one.pred[0])
+        np.testing.assert_array_equal(got.beams[i], one.beams[0])
+        np.testing.assert_allclose(got.beam_score[i], one.beam_score[0], rtol=1e-6, atol=1e-6)
+    assert np.isfinite(got.beam_score).all()
+
+
+def test_service_one_search_is_the_former_two_searches(fitted) -> None:  # type: ignore[no-untyped-def]
+    """`decode.predict_with_topk` on the successor model is now its candidate-set search with
+    the width-3 beams carried along (one search); it answers what the service's two searches
+    (`decode.predict`, then the generic `decode.predict_topk`) answered: the same top-1 (what
+    `roadpred evaluate` predicts) and the same beams, their probabilities to float32
+    rounding (the generic search scores float32 `[B, V]` rows)."""
+    import decode_reference as dref
+    from roadpred.decode import predict_with_topk
+    from roadpred.nn.filter import SuccessorFilter
+
+    model, src, _, _ = fitted
+    filt = SuccessorFilter(model.graph)
+    best, best_lp, paths, logp = dref.two_searches(model, src, l_out=4, k=3, beam=1, filt=filt)
+    got = predict_with_topk(model, src, l_out=4, k=3, beam=1, filt=filt)
+    np.testing.assert_array_equal(got.best, best)
+    np.testing.assert_allclose(got.best_logp, best_lp, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(got.paths, paths)
+    np.testing.assert_allclose(got.logp, logp, rtol=1e-5, atol=1e-5)

@@ -43,12 +43,15 @@ __all__ = [
 SMALL_MAX_WINDOWS = 8
 
 StepFn = Callable[[npt.NDArray[np.int64]], tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]
-#: ``step(seq [M, T], live [M] | None)``: as :data:`StepFn`, but the log-probabilities of the rows
-#: with ``live[r] == False`` are not used (their hypothesis scores ``-inf``: a beam that a window
-#: with fewer continuations than the beam width leaves empty), so the step may skip scoring them
-#: and return ``-inf`` there; ``cand`` is still needed for every row.
+#: ``step(seq [M, T], live [M] | None, window [M])``: as :data:`StepFn`, but the
+#: log-probabilities of the rows with ``live[r] == False`` are not used (their hypothesis scores
+#: ``-inf``: a beam that a window with fewer continuations than the beam width leaves empty), so
+#: the step may skip scoring them and return ``-inf`` there; ``cand`` is still needed for every
+#: row. ``window[r]``: the window (row of ``src``) that path ``r`` continues, for a step whose
+#: scores depend on the window's own data (the successor model's vehicle and time); the rows are
+#: not ``len(seq) // n`` per window when a second search rides along (``beams``).
 LiveStepFn = Callable[
-    [npt.NDArray[np.int64], npt.NDArray[np.bool_] | None],
+    [npt.NDArray[np.int64], npt.NDArray[np.bool_] | None, npt.NDArray[np.int64]],
     tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]],
 ]
 
@@ -67,8 +70,8 @@ def candidate_decode(
     """``(pred [N, L_out], topk_first [N, top_k])``; ``width 1`` is greedy decoding.
 
     ``live``: ``step`` is a :data:`LiveStepFn` and gets the mask of the rows whose hypothesis
-    is alive (``None`` when all are): the same predictions, as a dead hypothesis (score
-    ``-inf``) stays ``-inf`` whatever its row scores.
+    is alive (``None`` when all are), the same predictions, as a dead hypothesis (score
+    ``-inf``) stays ``-inf`` whatever its row scores, and the window of each row.
     """
     out = candidate_search(
         step, src, l_out=l_out, width=width, mbr=mbr, top_k=top_k, batch_size=batch_size,
@@ -167,7 +170,7 @@ def candidate_search(
     if isinstance(step, ContextCache) and not mbr and not live and len(src) <= SMALL_MAX_WINDOWS:
         return CandidateSearch(*_small_search(step, src, l_out, width, top_k, beams))
     parts = [
-        _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, beams, live)
+        _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, beams, live, i)
         for i in range(0, len(src), batch_size)
     ]
     if not parts:
@@ -301,29 +304,38 @@ def _decode_batch(
     top_k: int,
     beams: int = 0,
     live: bool = False,
+    offset: int = 0,
 ) -> _Results:
+    """The search over ``src``, rows ``offset ..`` of the whole ``src`` (the windows that a
+    :data:`LiveStepFn` is told)."""
     n = len(src)
+    windows = np.arange(offset, offset + n)
     _, _, top, b_hyps, b_score = _results(n, l_out, top_k, beams)
     seq, seq_b = src, src
     score, score_b = np.zeros(n, np.float64), np.zeros(n, np.float64)
     w_cur = w_b = 1
 
-    def call(seqs: npt.NDArray[np.int64], scores: npt.NDArray[np.float64]) -> tuple[Any, Any]:
+    def call(
+        seqs: npt.NDArray[np.int64], scores: npt.NDArray[np.float64], per: tuple[int, ...]
+    ) -> tuple[Any, Any]:
+        """``per``: hypotheses per window of each search whose rows ``seqs`` holds, in order
+        (window-major within a search)."""
         if live:  # the rows of empty beams (-inf) need no scores
             alive = np.isfinite(scores)
-            return step(seqs, None if alive.all() else alive)  # type: ignore[call-arg]
+            window = np.concatenate([np.repeat(windows, w) for w in per])
+            return step(seqs, None if alive.all() else alive, window)  # type: ignore[call-arg]
         return step(seqs)  # type: ignore[call-arg]
 
     for t in range(l_out):
         if beams:  # both searches' paths in one call; rows are scored independently
             cand_all, logp_all = call(
-                np.concatenate([seq, seq_b]), np.concatenate([score, score_b])
+                np.concatenate([seq, seq_b]), np.concatenate([score, score_b]), (w_cur, w_b)
             )
             m = len(seq)
             cand, logp = cand_all[:m], logp_all[:m]
             score_b, seq_b, w_b = _select(score_b, seq_b, cand_all[m:], logp_all[m:], w_b, beams)
         else:
-            cand, logp = call(seq, score)
+            cand, logp = call(seq, score, (w_cur,))
         if t == 0:
             order = np.argsort(-logp, axis=1, kind="stable")[:, :top_k]
             tk = np.take_along_axis(cand, order, axis=1)

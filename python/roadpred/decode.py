@@ -346,12 +346,13 @@ def predict_with_topk(
     every row of ``src [N, L_in]``, in one search where the model allows (one model step per
     position serves both searches; each keeps its own hypotheses):
 
-    * a model with a candidate-set search (``predict_fast_search``, the Markov chain): that
-      search, the one :func:`predict` runs, with the width-``k`` beams carried along;
+    * a model with a candidate-set search (``predict_fast_search``: the Markov chain, the
+      successor model): that search, the one :func:`predict` runs, with the width-``k`` beams
+      carried along;
     * any other model without a fast path: :func:`beam_search` over the windows twice (widths
       ``beam`` and ``k``, ``width=``) in one batch, or once when ``beam == k``;
-    * a model with another fast path (the successor model): :func:`predict`, then
-      :func:`predict_topk` (the top-1's probability from the beams or :func:`path_logp`).
+    * a model with a fast path but no ``predict_fast_search`` (none today): :func:`predict`,
+      then :func:`predict_topk` (the top-1's probability from the beams or :func:`path_logp`).
 
     (The top-1 search scores log-probabilities here where :func:`predict`'s greedy one ranks
     raw logits over every segment without the Filter or at a dead end: the same order, up to

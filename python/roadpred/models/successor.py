@@ -714,45 +714,57 @@ class SuccessorModel(PredictionModel):
         ``succ_beam``. ``vehicle`` / ``time``: per window (the ``vehicle`` / ``time`` groups;
         unknown if None).
         """
-        from roadpred.candidates import candidate_decode
+        out = self.predict_fast_search(
+            src, l_out=l_out, beam=beam, top_k=top_k, decoder=decoder, batch_size=batch_size,
+            vehicle=vehicle, time=time,
+        )  # fmt: skip
+        return out.pred, out.topk_first
+
+    @torch.no_grad()
+    def predict_fast_search(
+        self,
+        src: npt.NDArray[np.int64],
+        *,
+        l_out: int,
+        beam: int = 1,
+        top_k: int = 5,
+        beams: int = 0,
+        decoder: str | None = None,
+        batch_size: int = 4096,
+        vehicle: npt.NDArray[np.int64] | None = None,
+        time: npt.NDArray[np.float64] | None = None,
+    ) -> Any:
+        """:meth:`predict_fast` as a :class:`roadpred.candidates.CandidateSearch`: its search,
+        its scores and, with ``beams > 0``, the final beams of a width-``beams`` beam search run
+        in the same step calls (``roadpred.decode.predict_with_topk``)."""
+        from roadpred.candidates import candidate_search
 
         self.eval()
         dec = decoder or self.config.succ_decoder
         if dec == "greedy" and beam > 1:
             dec = "beam"
         width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
-
         src = np.asarray(src, np.int64)
         side = Side.of(len(src), vehicle, time)
-        preds, tops = [], []
-        for i in range(0, len(src), batch_size):
-            # beam rows are laid out window by window, so row r of a step is window r // width
-            chunk = side.take(np.arange(i, min(i + batch_size, len(src))))
 
-            def step(seq: Any, alive: Any, chunk: Side = chunk) -> tuple[Any, Any]:
-                per = len(seq) // len(chunk.vehicle)
-                if alive is None:  # greedy, and beams once every window fills its beam
-                    f = self.features(seq, self.counts, chunk.take(np.arange(len(seq)) // per))
-                    return f.cand, self.score(f).cpu().numpy().astype(np.float64)
-                # the empty beams of windows with fewer continuations than the beam width
-                # (most of the second step's rows) are not scored: their hypotheses stay -inf
-                rows = np.flatnonzero(alive)
-                f = self.features(seq[rows], self.counts, chunk.take(rows // per))
-                prev = seq[:, -1]
-                cand = self._cand[prev, : max(int(self._deg[prev].max()), 1)]
-                logp = np.full(cand.shape, -np.inf)
-                logp[rows, : f.cand.shape[1]] = self.score(f).cpu().numpy()
-                return cand, logp
+        def step(seq: Any, alive: Any, window: Any) -> tuple[Any, Any]:
+            if alive is None:  # greedy, and beams once every window fills its beam
+                f = self.features(seq, self.counts, side.take(window))
+                return f.cand, self.score(f).cpu().numpy().astype(np.float64)
+            # the empty beams of windows with fewer continuations than the beam width
+            # (most of the second step's rows) are not scored: their hypotheses stay -inf
+            rows = np.flatnonzero(alive)
+            f = self.features(seq[rows], self.counts, side.take(window[rows]))
+            prev = seq[:, -1]
+            cand = self._cand[prev, : max(int(self._deg[prev].max()), 1)]
+            logp = np.full(cand.shape, -np.inf)
+            logp[rows, : f.cand.shape[1]] = self.score(f).cpu().numpy()
+            return cand, logp
 
-            p, t = candidate_decode(
-                step, src[i : i + batch_size], l_out=l_out, width=width, mbr=dec == "mbr",
-                top_k=top_k, batch_size=batch_size, live=True,
-            )  # fmt: skip
-            preds.append(p)
-            tops.append(t)
-        if not preds:
-            return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
-        return np.concatenate(preds), np.concatenate(tops)
+        return candidate_search(
+            step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k, beams=beams,
+            batch_size=batch_size, live=True,
+        )  # fmt: skip
 
     def extra_repr(self) -> str:
         return (
