@@ -116,21 +116,22 @@ def _pct(xs: list[float]) -> dict[str, float]:
     }
 
 
-async def _load(url: str, body: dict, n: int, conc: int) -> list[float]:
-    """``n`` requests from ``conc`` closed-loop httpx clients (one ``AsyncClient``, its pool)."""
+async def _load(url: str, bodies: list[dict], n: int, conc: int) -> list[float]:
+    """``n`` requests from ``conc`` closed-loop httpx clients (one ``AsyncClient``, its pool),
+    client ``j``'s request ``i`` the body ``(i + j) % len(bodies)``."""
     lat: list[float] = []
     async with httpx.AsyncClient(base_url=url, timeout=30) as c:
 
-        async def worker(k: int) -> None:
-            for _ in range(k):
+        async def worker(k: int, j: int) -> None:
+            for i in range(k):
                 t0 = time.perf_counter()
-                r = await c.post("/v1/predict", json=body)
+                r = await c.post("/v1/predict", json=bodies[(i + j) % len(bodies)])
                 lat.append(time.perf_counter() - t0)
                 r.raise_for_status()
 
-        for _ in range(10):  # warm-up
-            (await c.post("/v1/predict", json=body)).raise_for_status()
-        await asyncio.gather(*[worker(n // conc) for _ in range(conc)])
+        for i in range(10):  # warm-up
+            (await c.post("/v1/predict", json=bodies[i % len(bodies)])).raise_for_status()
+        await asyncio.gather(*[worker(n // conc, j) for j in range(conc)])
     return lat
 
 
@@ -161,31 +162,37 @@ async def _raw_exchange(
         raise RuntimeError(f"not a prediction: {data[:200]!r}")
 
 
-async def _raw_load(url: str, body: dict, n: int, conc: int) -> list[float]:
+async def _raw_load(url: str, bodies: list[dict], n: int, conc: int) -> list[float]:
     """``n`` requests from ``conc`` closed-loop raw HTTP/1.1 clients, each on its own
-    keep-alive connection (see the module docstring)."""
+    keep-alive connection (see the module docstring); the bodies as :func:`_load`'s."""
     host, port = url.removeprefix("http://").rsplit(":", 1)
-    payload = json.dumps(body).encode()
-    request = (
-        f"POST /v1/predict HTTP/1.1\r\nhost: {host}:{port}\r\n"
-        f"content-type: application/json\r\ncontent-length: {len(payload)}\r\n\r\n"
-    ).encode() + payload
+    requests = []
+    for body in bodies:
+        payload = json.dumps(body).encode()
+        requests.append(
+            (
+                f"POST /v1/predict HTTP/1.1\r\nhost: {host}:{port}\r\n"
+                f"content-type: application/json\r\ncontent-length: {len(payload)}\r\n\r\n"
+            ).encode()
+            + payload
+        )
     lat: list[float] = []
 
-    async def worker(k: int) -> None:
+    async def worker(k: int, j: int) -> None:
         reader, writer = await asyncio.open_connection(host, int(port))
         try:
             for i in range(k):
+                req = requests[(i + j) % len(requests)]
                 t0 = time.perf_counter()
-                await _raw_exchange(reader, writer, request, i % CHECK_EVERY == 0)
+                await _raw_exchange(reader, writer, req, i % CHECK_EVERY == 0)
                 lat.append(time.perf_counter() - t0)
         finally:
             writer.close()
 
-    await asyncio.wait_for(worker(10), 60)  # warm-up
+    await asyncio.wait_for(worker(10, 0), 60)  # warm-up
     del lat[:]
     # one bound for the whole run (a timer per request would cost the client CPU)
-    await asyncio.wait_for(asyncio.gather(*[worker(n // conc) for _ in range(conc)]), 60 + n)
+    await asyncio.wait_for(asyncio.gather(*[worker(n // conc, j) for j in range(conc)]), 60 + n)
     return lat
 
 
@@ -198,6 +205,13 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--workers", default="1", help="worker counts to measure, e.g. 1,2")
     ap.add_argument("--no-fleet", action="store_true", help="skip the 2 x 1,000-vehicle phase")
+    ap.add_argument(
+        "--traces",
+        type=int,
+        default=1,
+        help="/v1/predict cycles over this many different 20-point traces (default 1: the first"
+        " trip's first 20 points, every request the same)",
+    )
     ap.add_argument(
         "--client",
         choices=("raw", "httpx"),
@@ -223,14 +237,13 @@ def main() -> None:
         )
         args.run, args.network, args.trips = s.run_dir, s.network_dir, s.trips
     trips = pd.read_parquet(args.trips)
-    sizes = trips.groupby("trip_id").size()
-    trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
-    body = {"points": [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]}
+    bodies = _traces(trips, args.traces)
     fixes = [{"lon": a, "lat": b} for a, b in zip(trips["lon"], trips["lat"], strict=True)]
     out: dict[str, object] = {
         "cpu_count": os.cpu_count(),
         "loadavg_1m": os.getloadavg()[0],
         "client": args.client,
+        "traces": len(bodies),
     }
 
     for w in [int(x) for x in args.workers.split(",")]:
@@ -241,7 +254,7 @@ def main() -> None:
             for conc in (1, 8):
                 cpu0, own0, t0 = srv.cpu(), time.process_time(), time.perf_counter()
                 load = _raw_load if args.client == "raw" else _load
-                lat = asyncio.run(load(srv.url, body, args.requests, conc))
+                lat = asyncio.run(load(srv.url, bodies, args.requests, conc))
                 wall = time.perf_counter() - t0
                 n_req = len(lat) + 10
                 out[f"{tag}predict_c{conc}"] = {
@@ -289,6 +302,24 @@ def main() -> None:
     print(json.dumps(out, indent=2))
     if args.out:
         args.out.write_text(json.dumps(out, indent=2))
+
+
+def _traces(trips: pd.DataFrame, n: int) -> list[dict]:
+    """``n`` request bodies of 20 consecutive points: the trips of >= 20 points by id, each
+    cut into 20-point pieces, the first ``n`` of those pieces (fewer if there are not so many)."""
+    if n < 1:
+        raise SystemExit(f"--traces {n}: must be >= 1")
+    bodies = []
+    for _, g in trips.groupby("trip_id"):
+        for i in range(0, len(g) - 19, 20):
+            piece = g.iloc[i : i + 20]
+            pts = zip(piece["lon"], piece["lat"], strict=True)
+            bodies.append({"points": [{"lon": a, "lat": b} for a, b in pts]})
+            if len(bodies) == n:
+                return bodies
+    if not bodies:
+        raise SystemExit("no trip of >= 20 points")
+    return bodies
 
 
 def _windows(run: Path, n: int) -> list[list[int]]:

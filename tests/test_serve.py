@@ -73,10 +73,10 @@ def test_the_benchmarks_raw_client_sends_real_checked_requests(
 
     from benchmarks.bench_serve import _raw_load
 
-    lat = asyncio.run(_raw_load(url, {"points": _points(trip)}, 16, 4))
+    lat = asyncio.run(_raw_load(url, [{"points": _points(trip)}], 16, 4))
     assert len(lat) == 16 and all(x > 0 for x in lat)
     with pytest.raises(RuntimeError, match="422"):
-        asyncio.run(_raw_load(url, {"points": []}, 4, 2))
+        asyncio.run(_raw_load(url, [{"points": []}], 4, 2))
 
 
 def test_batch_equals_single_predictions(url: str, trip: pd.DataFrame) -> None:

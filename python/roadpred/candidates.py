@@ -102,9 +102,11 @@ class ContextCache:
     scored is a dict lookup afterwards. Called as a :data:`StepFn` it is ``step`` itself (big
     batches stay vectorised); :func:`candidate_search` searches at most
     :data:`SMALL_MAX_WINDOWS` windows over :meth:`rows`. At most ``limit`` contexts are kept
-    (then it starts again empty); ``hits`` / ``misses`` count the contexts looked up."""
+    (then it starts again empty; a context of the Markov chain on the grid sample takes ~400
+    bytes, so ~20 MB at the default limit); ``hits`` / ``misses`` count the contexts looked
+    up."""
 
-    def __init__(self, step: StepFn, context: int, *, limit: int = 100_000) -> None:
+    def __init__(self, step: StepFn, context: int, *, limit: int = 50_000) -> None:
         if context < 1:
             raise ValueError(f"context = {context} is invalid: must be >= 1")
         if limit < 1:
