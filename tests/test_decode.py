@@ -266,3 +266,26 @@ def test_markov_small_requests_search_as_the_batch(order: int, use_filter: bool,
             got = type(want)(*(np.concatenate(x) for x in zip(*parts, strict=True)))
             _same_search(got, want)
         assert cache.hits > 0 and cache.misses == len(cache)
+
+
+def test_context_cache_scores_each_new_context_once_and_is_bounded() -> None:
+    from roadpred.candidates import ContextCache
+
+    calls: list[int] = []
+
+    def step(seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(len(seq))
+        cand = np.stack([seq[:, -1] + 1, np.full(len(seq), -1)], axis=1)
+        return cand, np.where(cand >= 0, -1.0 * seq[:, -1:], -np.inf)
+
+    c = ContextCache(step, 2, limit=3)
+    assert c.rows([(1, 2), (5, 2)]) == [([3], [-2.0])] * 2
+    assert calls == [2] and len(c) == 2 and (c.hits, c.misses) == (0, 2)
+    assert c.rows([(9, 1, 2)]) == [([3], [-2.0])]  # context (1, 2): known
+    assert calls == [2] and (c.hits, c.misses) == (1, 2)
+    c.rows([(7, 8), (9, 8)])
+    assert len(c) == 4  # the bound is checked before a call: full now
+    c.rows([(1, 2)])
+    assert len(c) == 1 and calls == [2, 2, 1]  # started again empty
+    with pytest.raises(ValueError, match="context = 0"):
+        ContextCache(step, 0)
