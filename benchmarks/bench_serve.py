@@ -15,8 +15,8 @@ client, one keep-alive connection per closed-loop client, sending the request's 
 and reading each response by its ``Content-Length`` (status 200 checked on every response, the
 JSON parsed and checked on every 20th); ``httpx`` is ``httpx.AsyncClient``. Both are real HTTP
 requests over loopback to the uvicorn server; they share the machine's cores with it, so each
-one's CPU per request is reported (``client_cpu_ms``): httpx's costs about as much as the
-server's whole request.
+one's CPU per request is reported (``client_cpu_ms``): httpx's (2-3.5 ms measured) is more
+than the server's whole request, the raw client's ~0.2 ms (docs/benchmarks.md).
 
     .venv/bin/python benchmarks/bench_serve.py               # the sample deployment (grid)
     .venv/bin/python benchmarks/bench_serve.py --helsinki    # the same on the built-in network
