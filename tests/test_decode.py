@@ -289,3 +289,21 @@ def test_context_cache_scores_each_new_context_once_and_is_bounded() -> None:
     assert len(c) == 1 and calls == [2, 2, 1]  # started again empty
     with pytest.raises(ValueError, match="context = 0"):
         ContextCache(step, 0)
+
+
+def test_markov_keeps_a_bounded_number_of_context_caches() -> None:
+    """Every `top_k` a request asks for makes its own candidate count (`n_top`): only the
+    `MAX_CACHED_STEPS` most recently used steps and their caches are kept."""
+    from roadpred.models.markov import MAX_CACHED_STEPS
+
+    g = _graph(60, seed=3)
+    mc = ModelConfig(kind="markov", n_segments=g.n_segments, l_in=5, l_out=4, markov_order=2)
+    model: Any = build_model(mc, g)
+    train = _walks(g, 400, 9, seed=4)
+    model.fit(train[:, :5], train[:, 5:])
+    src = _walks(g, 1, 5, seed=5)
+    for k in (1, 2, 3, 4, 1, 5):
+        model.predict_fast_search(src, l_out=4, top_k=1, beams=k)
+    assert MAX_CACHED_STEPS == 4
+    f = int(model._fast_tables()[1].max())  # n_top = followers + max(beam, top_k, beams)
+    assert [n - f for _, n in model._steps] == [3, 4, 1, 5]  # 1 used again: 2 went first

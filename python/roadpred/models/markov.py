@@ -26,6 +26,10 @@ import torch
 
 from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
 
+#: :meth:`MarkovChain.predict_fast_search` keeps the steps (and their context caches) of at
+#: most this many ``(filtered, n_top)`` at once, least recently used dropped first
+MAX_CACHED_STEPS = 4
+
 
 def _pad(x: npt.NDArray[Any], width: int, fill: float) -> npt.NDArray[Any]:
     """``x [M, C]`` padded with ``fill`` to ``width`` columns."""
@@ -200,8 +204,9 @@ class MarkovChain(PredictionModel):
     def _search_step(self, n_top: int, graph: SegmentGraph | None, *, filtered: bool) -> Any:
         """The step of :meth:`predict_fast_search` (``n_top`` frequent segments besides the
         followers without the Filter) as a :class:`roadpred.candidates.ContextCache` of the
-        last ``order`` segments, built once per state, graph and ``n_top``: a served request
-        then finds the rows of the contexts it has seen in a dict."""
+        last ``order`` segments, built once per state, graph and ``n_top`` (at most
+        :data:`MAX_CACHED_STEPS` kept): a served request then finds the rows of the contexts it
+        has seen in a dict."""
         from roadpred.candidates import ContextCache, candidate_table, log_softmax_rows
 
         if filtered:
@@ -213,8 +218,11 @@ class MarkovChain(PredictionModel):
                 self._succ_tables = (graph, *candidate_table(graph), off[1:] == off[:-1])
                 self._steps = {}
         key = (filtered, n_top)
-        if key in self._steps:
+        if key in self._steps:  # most recently used last
+            self._steps[key] = self._steps.pop(key)
             return self._steps[key]
+        while len(self._steps) >= MAX_CACHED_STEPS:  # each request's top_k makes its own n_top
+            self._steps.pop(next(iter(self._steps)))
         counts = self._ngram_counts()
         fol, n_fol, by_freq = self._fast_tables()
         frequent = by_freq[:n_top]
