@@ -116,10 +116,15 @@ def _pct(xs: list[float]) -> dict[str, float]:
     }
 
 
-async def _load(url: str, bodies: list[dict], n: int, conc: int) -> list[float]:
+Load = tuple[list[float], dict[str, int]]
+
+
+async def _load(url: str, bodies: list[dict], n: int, conc: int) -> Load:
     """``n`` requests from ``conc`` closed-loop httpx clients (one ``AsyncClient``, its pool),
-    client ``j``'s request ``i`` the body ``(i + j) % len(bodies)``."""
+    client ``j``'s request ``i`` the body ``(i + j) % len(bodies)``: the latencies, and how many
+    requests each worker answered (its ``x-roadpred-worker`` header)."""
     lat: list[float] = []
+    by_worker: dict[str, int] = {}
     async with httpx.AsyncClient(base_url=url, timeout=30) as c:
 
         async def worker(k: int, j: int) -> None:
@@ -128,11 +133,13 @@ async def _load(url: str, bodies: list[dict], n: int, conc: int) -> list[float]:
                 r = await c.post("/v1/predict", json=bodies[(i + j) % len(bodies)])
                 lat.append(time.perf_counter() - t0)
                 r.raise_for_status()
+                w = r.headers.get("x-roadpred-worker", "?")
+                by_worker[w] = by_worker.get(w, 0) + 1
 
         for i in range(10):  # warm-up
             (await c.post("/v1/predict", json=bodies[i % len(bodies)])).raise_for_status()
         await asyncio.gather(*[worker(n // conc, j) for j in range(conc)])
-    return lat
+    return lat, by_worker
 
 
 #: the raw client parses and checks the JSON of every this many responses
@@ -141,18 +148,22 @@ CHECK_EVERY = 20
 
 async def _raw_exchange(
     reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes, check: bool
-) -> None:
+) -> str:
     """Send one pre-built HTTP/1.1 request and read its response (status 200, a
-    ``Content-Length`` body; with ``check`` the body must be the JSON of a prediction)."""
+    ``Content-Length`` body; with ``check`` the body must be the JSON of a prediction); the
+    worker that answered (``x-roadpred-worker``, ``?`` if none)."""
     writer.write(request)
     head = await reader.readuntil(b"\r\n\r\n")
     lines = head.split(b"\r\n")
     status = lines[0].split(b" ", 2)
-    length = None
+    length, worker = None, "?"
     for line in lines[1:]:
         name, _, value = line.partition(b":")
-        if name.strip().lower() == b"content-length":
+        name = name.strip().lower()
+        if name == b"content-length":
             length = int(value)
+        elif name == b"x-roadpred-worker":
+            worker = value.strip().decode()
     if length is None:
         raise RuntimeError(f"response without Content-Length: {head!r}")
     data = await reader.readexactly(length)
@@ -160,11 +171,13 @@ async def _raw_exchange(
         raise RuntimeError(f"HTTP {lines[0]!r}: {data[:200]!r}")
     if check and "continuations" not in json.loads(data):
         raise RuntimeError(f"not a prediction: {data[:200]!r}")
+    return worker
 
 
-async def _raw_load(url: str, bodies: list[dict], n: int, conc: int) -> list[float]:
+async def _raw_load(url: str, bodies: list[dict], n: int, conc: int) -> Load:
     """``n`` requests from ``conc`` closed-loop raw HTTP/1.1 clients, each on its own
-    keep-alive connection (see the module docstring); the bodies as :func:`_load`'s."""
+    keep-alive connection (see the module docstring); the bodies and what it returns as
+    :func:`_load`'s."""
     host, port = url.removeprefix("http://").rsplit(":", 1)
     requests = []
     for body in bodies:
@@ -177,6 +190,7 @@ async def _raw_load(url: str, bodies: list[dict], n: int, conc: int) -> list[flo
             + payload
         )
     lat: list[float] = []
+    by_worker: dict[str, int] = {}
 
     async def worker(k: int, j: int) -> None:
         reader, writer = await asyncio.open_connection(host, int(port))
@@ -184,16 +198,18 @@ async def _raw_load(url: str, bodies: list[dict], n: int, conc: int) -> list[flo
             for i in range(k):
                 req = requests[(i + j) % len(requests)]
                 t0 = time.perf_counter()
-                await _raw_exchange(reader, writer, req, i % CHECK_EVERY == 0)
+                w = await _raw_exchange(reader, writer, req, i % CHECK_EVERY == 0)
                 lat.append(time.perf_counter() - t0)
+                by_worker[w] = by_worker.get(w, 0) + 1
         finally:
             writer.close()
 
     await asyncio.wait_for(worker(10, 0), 60)  # warm-up
     del lat[:]
+    by_worker.clear()
     # one bound for the whole run (a timer per request would cost the client CPU)
     await asyncio.wait_for(asyncio.gather(*[worker(n // conc, j) for j in range(conc)]), 60 + n)
-    return lat
+    return lat, by_worker
 
 
 def main() -> None:
@@ -254,7 +270,7 @@ def main() -> None:
             for conc in (1, 8):
                 cpu0, own0, t0 = srv.cpu(), time.process_time(), time.perf_counter()
                 load = _raw_load if args.client == "raw" else _load
-                lat = asyncio.run(load(srv.url, bodies, args.requests, conc))
+                lat, by_worker = asyncio.run(load(srv.url, bodies, args.requests, conc))
                 wall = time.perf_counter() - t0
                 n_req = len(lat) + 10
                 out[f"{tag}predict_c{conc}"] = {
@@ -263,6 +279,7 @@ def main() -> None:
                     "req_per_s": round(n_req / wall),
                     "server_cpu_ms": round((srv.cpu() - cpu0) / n_req * 1000, 2),
                     "client_cpu_ms": round((time.process_time() - own0) / n_req * 1000, 2),
+                    "requests_by_worker": dict(sorted(by_worker.items())),
                 }
             with httpx.Client(base_url=srv.url, timeout=30) as c:
                 lat = []
