@@ -4,8 +4,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import sys
 from pathlib import Path
 
 import httpx
@@ -372,40 +370,6 @@ def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.Data
         proc.terminate()
         proc.wait(30)
     assert proc.returncode == 0
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_REUSEPORT balancing")
-def test_workers_get_their_own_sockets_and_the_port_stays_exclusive() -> None:
-    """`--workers 2` on Linux: one listening socket per worker on one port, and new
-    connections reach both (one shared socket gave a burst of connections to one worker); a
-    port that is in use, also by another `--workers` service, is refused."""
-    import socket
-
-    from roadpred.serve.workers import _listen
-
-    socks = _listen("127.0.0.1", 0, 2)
-    try:
-        assert len({id(x) for x in socks}) == 2
-        port = socks[0].getsockname()[1]
-        assert socks[1].getsockname()[1] == port
-        clients = [socket.create_connection(("127.0.0.1", port)) for _ in range(32)]
-        got = []
-        for sock in socks:
-            sock.setblocking(False)
-            n = 0
-            with contextlib.suppress(BlockingIOError):
-                while True:
-                    sock.accept()[0].close()
-                    n += 1
-            got.append(n)
-        for c in clients:
-            c.close()
-        assert sum(got) == 32 and min(got) > 0, got
-        with pytest.raises(OSError):
-            _listen("127.0.0.1", port, 2)
-    finally:
-        for sock in socks:
-            sock.close()
 
 
 def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:

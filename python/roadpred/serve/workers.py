@@ -1,12 +1,9 @@
 """Several server processes behind one port (``roadpred serve --workers N``).
 
-The parent binds the port and starts ``N`` worker processes (``spawn``), each a uvicorn server
-on its own listening socket of that port and on a private Unix socket. On Linux the workers'
-sockets share the port with ``SO_REUSEPORT``, so the kernel spreads the new connections over
-them; elsewhere all workers accept on one shared socket, as uvicorn's and gunicorn's own
-workers do (there the worker that wakes first accepts every waiting connection: the 8
-keep-alive connections of a closed-loop benchmark all went to one worker). Each worker loads
-the run itself. The stateless endpoints (``/v1/predict``, ``/v1/predict/batch``, the map page)
+The parent binds the TCP socket once and starts ``N`` worker processes (``spawn``), each a
+uvicorn server on that shared socket (the kernel hands each new connection to one of them, as
+uvicorn's and gunicorn's own workers do) and on a private Unix socket. Each worker loads the
+run itself. The stateless endpoints (``/v1/predict``, ``/v1/predict/batch``, the map page)
 are answered by whichever worker accepted the connection.
 
 Live vehicles keep their online matching state in one process: vehicle ``id`` belongs to
@@ -31,7 +28,6 @@ import os
 import secrets
 import signal
 import socket
-import sys
 import tempfile
 import zlib
 from dataclasses import dataclass, field
@@ -181,46 +177,6 @@ def _worker(
     server.run(sockets=[sock, uds])
 
 
-def _listen(host: str, port: int, n: int) -> list[socket.socket]:
-    """The listening TCP socket of each of ``n`` workers on ``host:port``: one per worker with
-    ``SO_REUSEPORT`` on Linux (the kernel balances new connections over them), else one socket
-    shared by all. A port already in use is an error either way: the port is first bound
-    without ``SO_REUSEPORT``, which fails while anyone listens there (also another
-    ``roadpred serve --workers``, whose sockets would otherwise share the port silently)."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-
-    def bound(port: int, reuse_port: bool) -> socket.socket:
-        sock = socket.socket(family, socket.SOCK_STREAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if reuse_port:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-            sock.bind((host, port))
-        except OSError:
-            sock.close()
-            raise
-        return sock
-
-    first = bound(port, reuse_port=False)
-    balanced = n > 1 and sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT")
-    socks = [first]
-    if balanced:
-        port = first.getsockname()[1]  # the port chosen when asked for 0
-        first.close()
-        socks = []
-        try:
-            for _ in range(n):
-                socks.append(bound(port, reuse_port=True))
-        except OSError:
-            for sock in socks:
-                sock.close()
-            raise
-    for sock in socks:
-        sock.listen(2048)
-        sock.set_inheritable(True)
-    return socks if balanced else socks * n
-
-
 def serve_workers(
     run: Path,
     network: Path | None,
@@ -231,8 +187,13 @@ def serve_workers(
 ) -> None:
     """Run ``config.workers`` server processes on ``config.host:config.port`` until
     interrupted (SIGINT/SIGTERM) or until a worker dies (then raise ``SystemExit(1)``)."""
+    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((config.host, config.port))
+    sock.listen(2048)
+    sock.set_inheritable(True)
     n = config.workers
-    socks = _listen(config.host, config.port, n)
     secret = secrets.token_hex(16)
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="roadpred-serve-") as tmp:
@@ -251,7 +212,7 @@ def serve_workers(
         procs = [
             ctx.Process(
                 target=_worker,
-                args=(i, n, socks[i], uds_socks[i], *shared),
+                args=(i, n, sock, uds_socks[i], *shared),
                 name=f"roadpred-serve-{i}",
             )
             for i in range(n)
@@ -281,8 +242,7 @@ def serve_workers(
                     p.join()
             for s, h in old.items():
                 signal.signal(s, h)
-            for sock in socks:
-                sock.close()
+            sock.close()
             for uds in uds_socks:
                 uds.close()
     if not stop["signal"]:
