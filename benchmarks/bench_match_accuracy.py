@@ -390,6 +390,7 @@ SCORING = (
     "sparse_radius_m",
     "sparse_gap_m",
     "turn_cost_m",
+    "posterior_temperature",
 )
 
 

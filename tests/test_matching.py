@@ -317,6 +317,7 @@ def test_speed_bound_splits() -> None:
         ("sparse_radius_m", -1.0),
         ("sparse_gap_m", float("nan")),
         ("turn_cost_m", -0.1),
+        ("posterior_temperature", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
@@ -345,6 +346,26 @@ def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> N
     off = MatchConfig(fmm_exact=True, turn_cost_m=50.0, sparse_k=16, sparse_radius_m=500, **base)
     again = next(iter(match_trips(net, trips, off)))
     assert again.cpath.tolist() == plain.cpath.tolist()
+
+
+def test_posterior_decoding_keeps_the_pieces_and_fmm_exact_turns_it_off() -> None:
+    # The decoder changes which candidate each fix takes within a piece, never the pieces or
+    # the fixes (the Rust tests check the choice against a brute-force posterior).
+    net = grid()
+    trips = noisy_trips(80, 3)
+    base = {"radius_m": 60.0, "gps_error_m": 10.0, "route_time_min_gap_m": 0.0}
+    viterbi = match_trips(net, trips, MatchConfig(**base), ubodt=grid_ubodt())
+    post = match_trips(net, trips, MatchConfig(posterior_temperature=1.0, **base), ubodt=grid_ubodt())
+    assert_connected(net, post)
+    for k in ("piece_trip", "piece_end", "point_index", "status"):
+        np.testing.assert_array_equal(viterbi.raw[k], post.raw[k], err_msg=k)
+    assert not np.array_equal(viterbi.raw["opath"], post.raw["opath"]), "no fix changed"
+    exact = MatchConfig(fmm_exact=True, **base)
+    a = match_trips(net, trips, exact, ubodt=grid_ubodt())
+    b = match_trips(
+        net, trips, dataclasses.replace(exact, posterior_temperature=1.0), ubodt=grid_ubodt()
+    )
+    np.testing.assert_array_equal(a.raw["cpath"], b.raw["cpath"])
 
 
 # ------------------------------------------------------------------------- UBODT files

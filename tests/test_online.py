@@ -89,6 +89,15 @@ def test_current_path_is_connected_and_bounded(fleet) -> None:  # type: ignore[n
         OnlineConfig(lag=0).validate()
 
 
+def test_online_rejects_posterior_decoding(fleet) -> None:  # type: ignore[no-untyped-def]
+    from roadpred._errors import MatchError
+
+    net, _ = fleet
+    ub = ubodt_cached(net, delta_m=1000.0, cache_dir=None)
+    with pytest.raises(MatchError, match="posterior_temperature.*batch matching only"):
+        OnlineMatcher(net, ub, config=MatchConfig(posterior_temperature=1.0))
+
+
 def test_online_rejects_a_foreign_ubodt(fleet, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     from roadpred._errors import MatchError
 

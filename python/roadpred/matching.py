@@ -190,6 +190,13 @@ class MatchConfig:
         "metres per radian of heading change at each junction, so the straighter of two "
         "similar routes is taken; 0 = off.",
     )
+    posterior_temperature: float = option(
+        0.0,
+        "Posterior decoding: after the Viterbi pass a forward-backward pass gives each candidate "
+        "its posterior from the fixes on both sides, and the matched path is the connected "
+        "candidate sequence of the highest summed log posterior, log probabilities divided by "
+        "this temperature (1 = the model's posterior); batch matching only. 0 = Viterbi.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -326,6 +333,7 @@ _SCORING = (
     "class_prior_weight",
     "sparse_radius_m",
     "turn_cost_m",
+    "posterior_temperature",
 )
 
 

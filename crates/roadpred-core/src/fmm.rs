@@ -109,16 +109,25 @@ pub struct Scoring {
     /// change at every junction, so that of two routes of similar length the straighter is
     /// taken and scored; 0 = off.
     pub turn_cost_m: f64,
+    /// Posterior decoding (Rabiner 1989's "individually most likely states", made to form a
+    /// route; Barefoot's filter sums over predecessors the same way): after the Viterbi pass,
+    /// a forward-backward pass over the same lattice gives each candidate's posterior
+    /// probability from the fixes on both sides, and the matched path is the connected
+    /// candidate sequence of the highest summed log posterior. The log probabilities are
+    /// divided by this temperature first (1 = the model's posterior; towards 0 it tends to
+    /// Viterbi's path). Batch matching only: it needs the whole trajectory. 0 = Viterbi.
+    pub posterior_temperature: f64,
 }
 
 impl Scoring {
-    /// True when every term is off (whatever `route_time_min_gap_m`): the matcher then scores
-    /// exactly as FMM.
+    /// True when every term is off (whatever `route_time_min_gap_m`, and whatever the decoder:
+    /// `posterior_temperature`): the matcher then scores exactly as FMM.
     pub fn is_fmm(&self) -> bool {
         Self {
             route_time_min_gap_m: 0.0,
             heading_max_gap_m: 0.0,
             sparse_gap_m: 0.0,
+            posterior_temperature: 0.0,
             ..*self
         } == Self::default()
     }
@@ -245,6 +254,12 @@ impl MatchConfig {
                 self.scoring.turn_cost_m,
                 true,
                 "must be >= 0 (0 = off)",
+            ),
+            (
+                "posterior_temperature",
+                self.scoring.posterior_temperature,
+                true,
+                "must be >= 0 (0 = Viterbi)",
             ),
         ];
         let w = self.scoring.route_time_weight;
@@ -393,6 +408,10 @@ pub struct Workspace {
     pub(crate) states: Vec<State>,
     layer_off: Vec<usize>,
     kept: Vec<u32>,
+    /// Posterior decoding: the log transition of every candidate pair into each layer (the
+    /// step's `pairs`, row-major), from `pairs_off[j]` for layer `j` (empty for a piece's first).
+    pairs: Vec<f64>,
+    pairs_off: Vec<usize>,
     pub(crate) step: StepScratch,
 }
 
@@ -412,6 +431,11 @@ pub(crate) struct StepScratch {
     cost_rows: RowMap<CostRows>,
     /// Turn-priced rows of this trajectory by source segment ([`Scoring::turn_cost_m`]).
     turn_rows: HashMap<u32, TurnRows>,
+    /// When set, a step scores every candidate pair (no pruning) and leaves the log transition
+    /// of pair `(a, b)` in `pairs[a * n_b + b]` (`-inf` where there is none), for posterior
+    /// decoding ([`Scoring::posterior_temperature`]).
+    record: bool,
+    pairs: Vec<f64>,
 }
 
 impl StepScratch {
@@ -671,8 +695,11 @@ impl<'a> Matcher<'a> {
             lane_t: targets,
             lane_q: target_of,
             lane_i: found,
+            record,
+            pairs,
             ..
         } = sc;
+        let nb = b_states.len();
         // The start nodes of the layer's candidates: a search may stop once all are settled.
         targets.clear();
         targets.extend(b_states.iter().map(|s| us[s.c.edge as usize]));
@@ -716,7 +743,8 @@ impl<'a> Matcher<'a> {
                     _ => None,
                 }
             };
-            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, w, route);
+            let rec = record.then(|| &mut pairs[a * nb..(a + 1) * nb]);
+            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, rec, w, route);
         }
         (Self::commit(b_states, best), reachable)
     }
@@ -725,7 +753,9 @@ impl<'a> Matcher<'a> {
     /// `a_at`) into the candidates `b_states`, keeping the best per target in `best`. `w` is the
     /// cost per metre of a segment; `route(b, sb)` gives the network part of a move that leaves
     /// `sa`'s segment, `(cost, metres, last segment before b's)` from the end of `sa`'s segment to
-    /// the start of `sb`'s, or `None` when out of reach. Returns whether any move was in reach.
+    /// the start of `sb`'s, or `None` when out of reach. With `rec` (posterior decoding) every
+    /// move is scored and its log transition written to `rec[b]`. Returns whether any move was
+    /// in reach.
     #[allow(clippy::too_many_arguments)]
     fn relax_from(
         &self,
@@ -734,6 +764,7 @@ impl<'a> Matcher<'a> {
         b_states: &[State],
         gap: Gap,
         best: &mut [(f64, u32, f64)],
+        mut rec: Option<&mut [f64]>,
         w: impl Fn(u32) -> f64,
         route: impl Fn(usize, &State) -> Option<(f64, f64, u32)>,
     ) -> bool {
@@ -742,7 +773,7 @@ impl<'a> Matcher<'a> {
         let rest = self.g.length_m()[ea as usize] - sa.c.offset;
         let mut reachable = false;
         for (b, sb) in b_states.iter().enumerate() {
-            if sa.score + sb.log_ep + sb.prior < best[b].0 {
+            if rec.is_none() && sa.score + sb.log_ep + sb.prior < best[b].0 {
                 continue; // tp <= 1: `a` cannot win for `b`
             }
             let cb = sb.c;
@@ -765,6 +796,9 @@ impl<'a> Matcher<'a> {
                 continue;
             }
             let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
+            if let Some(r) = rec.as_deref_mut() {
+                r[b] = l;
+            }
             let score = sa.score + l + sb.log_ep + sb.prior;
             let bb = &mut best[b];
             if score >= bb.0 && score > f64::NEG_INFINITY {
@@ -823,8 +857,11 @@ impl<'a> Matcher<'a> {
             best,
             turn_rows,
             lane_t: targets,
+            record,
+            pairs,
             ..
         } = sc;
+        let nb = b_states.len();
         targets.clear();
         targets.extend(b_states.iter().map(|s| s.c.edge));
         targets.sort_unstable();
@@ -841,7 +878,8 @@ impl<'a> Matcher<'a> {
                 Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
                 _ => None,
             };
-            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, w, route);
+            let rec = record.then(|| &mut pairs[a * nb..(a + 1) * nb]);
+            reachable |= self.relax_from(a_base + a as u32, sa, b_states, gap, best, rec, w, route);
         }
         (Self::commit(b_states, best), reachable)
     }
@@ -1279,12 +1317,23 @@ impl<'a> Matcher<'a> {
             return MatchResult { pieces, status };
         }
         self.heading_priors(traj, ws);
+        let posterior = self.cfg.scoring.posterior_temperature > 0.0;
+        ws.step.record = posterior;
+        ws.pairs.clear();
+        ws.pairs_off.clear();
+        ws.pairs_off.push(0);
         let mut piece_start = 0usize;
         for s in ws.layer_off[0]..ws.layer_off[1] {
             ws.states[s].score = ws.states[s].log_ep + ws.states[s].prior;
         }
         for j in 1..n_layers {
             let end = self.update_layer(traj, j, ws);
+            if posterior {
+                ws.pairs_off.push(ws.pairs.len());
+                if end.is_none() {
+                    ws.pairs.extend_from_slice(&ws.step.pairs);
+                }
+            }
             if let Some(reason) = end {
                 pieces.extend(self.backtrack(piece_start, j - 1, reason, ws));
                 piece_start = j;
@@ -1337,6 +1386,11 @@ impl<'a> Matcher<'a> {
         // The route's last segment is only needed for the U-turn penalty.
         let want_last = self.cfg.scoring.uturn_penalty > 0.0;
         let mut cost_reachable = false;
+        if sc.record {
+            sc.pairs.clear();
+            sc.pairs
+                .resize(a_states.len() * b_states.len(), f64::NEG_INFINITY);
+        }
         let far = eu >= self.cfg.scoring.route_time_min_gap_m;
         if far && self.cfg.scoring.turn_cost_m > 0.0 {
             let (connected, reachable) = self.turn_pass(a_states, a_base, b_states, gap, sc);
@@ -1382,7 +1436,7 @@ impl<'a> Matcher<'a> {
             sc.lane_sel.clear();
             sc.lane_q.clear();
             for (l, sb) in b_states.iter().enumerate() {
-                if sa.score + sb.log_ep + sb.prior >= sc.best[l].0 {
+                if sc.record || sa.score + sb.log_ep + sb.prior >= sc.best[l].0 {
                     sc.lane_sel.push(l as u32);
                     sc.lane_q.push(sc.lane_t[l]);
                 }
@@ -1428,6 +1482,9 @@ impl<'a> Matcher<'a> {
                 } else {
                     (eu / sp, (eu / sp).ln())
                 };
+                if sc.record {
+                    sc.pairs[a * nb + b] = log_tp;
+                }
                 let sb = &b_states[b];
                 let score = sa.score + log_tp + sb.log_ep + sb.prior;
                 let best = &mut sc.best[b];
@@ -1448,7 +1505,7 @@ impl<'a> Matcher<'a> {
         // Fallback pass: only when the table left the layer unreachable.
         if !connected && self.cfg.fallback_delta_m > self.routes.delta_m() {
             let detour_bound = DETOUR_FACTOR * (eu + 2.0 * self.cfg.gps_error_m);
-            for st in b_states.iter_mut() {
+            for (b, st) in b_states.iter_mut().enumerate() {
                 let cb = st.c;
                 let log_ep = st.log_ep + st.prior;
                 let mut best = (f64::NEG_INFINITY, NO_PREV, f64::NAN);
@@ -1475,6 +1532,9 @@ impl<'a> Matcher<'a> {
                         let l = self.transition_log(&sa.c, &cb, sp, sp, eu, dt, stays, NO_EDGE);
                         (l.exp(), l)
                     };
+                    if sc.record {
+                        sc.pairs[a * nb + b] = log_tp;
+                    }
                     let score = sa.score + log_tp + log_ep;
                     if score >= best.0 && score > f64::NEG_INFINITY {
                         best = (score, a_base + a as u32, tp);
@@ -1495,7 +1555,8 @@ impl<'a> Matcher<'a> {
         }
     }
 
-    /// The best state path through layers `first..=last`, cut into pieces with their `cpath`s.
+    /// The best state path through layers `first..=last` (Viterbi's, or the posterior
+    /// decoder's), cut into pieces with their `cpath`s.
     fn backtrack(
         &self,
         first: usize,
@@ -1503,6 +1564,15 @@ impl<'a> Matcher<'a> {
         end: PieceEnd,
         ws: &mut Workspace,
     ) -> Vec<Piece> {
+        let chain = match self.posterior_chain(first, last, ws) {
+            Some(c) => c,
+            None => Self::viterbi_chain(first, last, ws),
+        };
+        self.pieces_of(&chain, last + 1 - chain.len(), end, ws)
+    }
+
+    /// Viterbi's path through layers `first..=last`: `(state, tp into it)` per layer.
+    fn viterbi_chain(first: usize, last: usize, ws: &Workspace) -> Vec<(u32, f64)> {
         let (l0, l1) = (ws.layer_off[last], ws.layer_off[last + 1]);
         let mut best = l0;
         for s in l0..l1 {
@@ -1514,15 +1584,133 @@ impl<'a> Matcher<'a> {
         let mut chain = Vec::with_capacity(m);
         let mut cur = best as u32;
         for _ in 0..m {
-            chain.push(cur);
-            let p = ws.states[cur as usize].prev;
-            if p == NO_PREV {
+            let st = &ws.states[cur as usize];
+            chain.push((cur, st.tp));
+            if st.prev == NO_PREV {
                 break;
             }
-            cur = p;
+            cur = st.prev;
         }
         chain.reverse();
-        let first = last + 1 - chain.len();
+        chain
+    }
+
+    /// [`Scoring::posterior_temperature`]: the connected path through layers `first..=last`
+    /// (one piece: every layer after the first is connected to the one before) with the
+    /// highest sum of log posteriors, from the pair transitions the Viterbi steps recorded.
+    /// `None` when the decoder is off or no path has a finite posterior (then Viterbi's path
+    /// is used).
+    fn posterior_chain(
+        &self,
+        first: usize,
+        last: usize,
+        ws: &Workspace,
+    ) -> Option<Vec<(u32, f64)>> {
+        let t = self.cfg.scoring.posterior_temperature;
+        if t <= 0.0 {
+            return None;
+        }
+        let ninf = f64::NEG_INFINITY;
+        let lo = ws.layer_off[first];
+        let layer = |j: usize| (ws.layer_off[j] - lo, ws.layer_off[j + 1] - lo);
+        let emit = |s: usize| (ws.states[s + lo].log_ep + ws.states[s + lo].prior) / t;
+        let pairs = |j: usize| &ws.pairs[ws.pairs_off[j]..];
+        let lse = |it: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = it.collect();
+            let m = v.iter().copied().fold(ninf, f64::max);
+            if m == ninf {
+                return ninf;
+            }
+            m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
+        };
+        let n = ws.layer_off[last + 1] - lo;
+        // Forward (sum over predecessors) and backward, in log space.
+        let mut alpha = vec![ninf; n];
+        let (f0, f1) = layer(first);
+        for s in f0..f1 {
+            alpha[s] = emit(s);
+        }
+        for j in first + 1..=last {
+            let ((a0, a1), (b0, b1)) = (layer(j - 1), layer(j));
+            let (nb, m) = (b1 - b0, pairs(j));
+            for b in 0..nb {
+                let acc = lse(&mut (0..a1 - a0).map(|a| alpha[a0 + a] + m[a * nb + b] / t));
+                alpha[b0 + b] = acc + emit(b0 + b);
+            }
+        }
+        let mut beta = vec![ninf; n];
+        let (z0, z1) = layer(last);
+        beta[z0..z1].fill(0.0);
+        for j in (first..last).rev() {
+            let ((a0, a1), (b0, b1)) = (layer(j), layer(j + 1));
+            let (nb, m) = (b1 - b0, pairs(j + 1));
+            for a in 0..a1 - a0 {
+                beta[a0 + a] =
+                    lse(&mut (0..nb).map(|b| m[a * nb + b] / t + emit(b0 + b) + beta[b0 + b]));
+            }
+        }
+        // Log posterior of each state (normalised per layer), then the connected path of the
+        // highest sum.
+        let mut gamma = vec![ninf; n];
+        for j in first..=last {
+            let (s0, s1) = layer(j);
+            let z = lse(&mut (s0..s1).map(|s| alpha[s] + beta[s]));
+            for s in s0..s1 {
+                gamma[s] = alpha[s] + beta[s] - z;
+            }
+        }
+        let mut delta = gamma.clone();
+        let mut back = vec![NO_PREV; n];
+        for j in first + 1..=last {
+            let ((a0, a1), (b0, b1)) = (layer(j - 1), layer(j));
+            let (nb, m) = (b1 - b0, pairs(j));
+            for b in 0..nb {
+                let mut best = (ninf, NO_PREV);
+                for a in 0..a1 - a0 {
+                    let d = delta[a0 + a];
+                    // `>=` as the Viterbi step: among equals the later predecessor wins.
+                    if m[a * nb + b] > ninf && d >= best.0 && d > ninf {
+                        best = (d, (a0 + a) as u32);
+                    }
+                }
+                delta[b0 + b] = if best.1 == NO_PREV {
+                    ninf
+                } else {
+                    best.0 + gamma[b0 + b]
+                };
+                back[b0 + b] = best.1;
+            }
+        }
+        let mut cur = (z0..z1).fold(z0, |bi, s| if delta[s] > delta[bi] { s } else { bi });
+        if delta[cur] == ninf {
+            return None;
+        }
+        let mut chain = Vec::with_capacity(last + 1 - first);
+        for j in (first..=last).rev() {
+            let p = back[cur];
+            let tp = if j == first {
+                f64::NAN
+            } else {
+                let ((a0, _), (b0, b1)) = (layer(j - 1), layer(j));
+                pairs(j)[(p as usize - a0) * (b1 - b0) + (cur - b0)].exp()
+            };
+            chain.push(((cur + lo) as u32, tp));
+            if j > first {
+                cur = p as usize;
+            }
+        }
+        chain.reverse();
+        Some(chain)
+    }
+
+    /// The pieces of a state path `chain` (`(state, tp into it)`) starting at layer `first`.
+    fn pieces_of(
+        &self,
+        chain: &[(u32, f64)],
+        first: usize,
+        end: PieceEnd,
+        ws: &mut Workspace,
+    ) -> Vec<Piece> {
         let new_piece = || Piece {
             points: Vec::new(),
             opath: Vec::new(),
@@ -1537,9 +1725,9 @@ impl<'a> Matcher<'a> {
         let mut pieces = Vec::new();
         let mut piece = new_piece();
         let mut prev: Option<Candidate> = None;
-        for (i, &s) in chain.iter().enumerate() {
+        for (i, &(s, tp)) in chain.iter().enumerate() {
             let st = ws.states[s as usize];
-            let mut tp = if i == 0 { f64::NAN } else { st.tp };
+            let mut tp = if i == 0 { f64::NAN } else { tp };
             match prev {
                 None => piece.cpath.push(st.c.edge),
                 Some(a) if self.stays(&a, &st.c) => {}
@@ -1914,6 +2102,210 @@ mod tests {
         }
     }
 
+    /// Random walks of `n` fixes about `step` m apart on the 8 x 8 lattice (jittered by a
+    /// few metres), as one batch.
+    fn random_walks(
+        seed: u64,
+        trips: usize,
+        n: usize,
+        step: f64,
+    ) -> (Vec<f64>, Vec<f64>, Vec<usize>) {
+        let mut r = crate::testutil::Rng(seed);
+        let (mut x, mut y, mut off) = (Vec::new(), Vec::new(), vec![0usize]);
+        for _ in 0..trips {
+            let (mut px, mut py) = (100.0 + r.f() * 500.0, 100.0 + r.f() * 500.0);
+            let dir = r.f() * std::f64::consts::TAU;
+            for _ in 0..n {
+                let d = dir + (r.f() - 0.5) * 1.5;
+                px = (px + step * d.cos()).clamp(0.0, 700.0);
+                py = (py + step * d.sin()).clamp(0.0, 700.0);
+                x.push(px + (r.f() - 0.5) * 16.0);
+                y.push(py + (r.f() - 0.5) * 16.0);
+            }
+            off.push(x.len());
+        }
+        (x, y, off)
+    }
+
+    /// The posterior decoder's path, by brute force over every path of a one-piece lattice:
+    /// the state marginals from the sum over all paths, then the connected path of the highest
+    /// summed log marginal. Returns the (edge, offset) of each fix.
+    fn brute_posterior(ws: &Workspace, t: f64) -> Vec<(u32, f64)> {
+        let n_layers = ws.layer_off.len() - 1;
+        let size = |j: usize| ws.layer_off[j + 1] - ws.layer_off[j];
+        let emit = |j: usize, s: usize| {
+            let st = &ws.states[ws.layer_off[j] + s];
+            (st.log_ep + st.prior) / t
+        };
+        let pair = |j: usize, a: usize, b: usize| ws.pairs[ws.pairs_off[j] + a * size(j) + b];
+        // Every path (mixed-radix counter), its log weight and whether it is connected.
+        let total: usize = (0..n_layers).map(size).product();
+        let mut paths = Vec::new();
+        for mut code in 0..total {
+            let mut p = Vec::with_capacity(n_layers);
+            for j in 0..n_layers {
+                p.push(code % size(j));
+                code /= size(j);
+            }
+            let mut w = emit(0, p[0]);
+            for j in 1..n_layers {
+                w += pair(j, p[j - 1], p[j]) / t + emit(j, p[j]);
+            }
+            paths.push((p, w));
+        }
+        let mut marg: Vec<Vec<f64>> = (0..n_layers).map(|j| vec![0.0; size(j)]).collect();
+        let top = paths.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+        for (p, w) in &paths {
+            for j in 0..n_layers {
+                marg[j][p[j]] += (w - top).exp();
+            }
+        }
+        let mut best: Option<(&Vec<usize>, f64)> = None;
+        for (p, w) in &paths {
+            if *w == f64::NEG_INFINITY {
+                continue; // not connected
+            }
+            let score: f64 = (0..n_layers).map(|j| marg[j][p[j]].ln()).sum();
+            if best.is_none_or(|b| score > b.1 + 1e-9) {
+                best = Some((p, score));
+            }
+        }
+        let p = best.unwrap().0;
+        (0..n_layers)
+            .map(|j| {
+                let c = ws.states[ws.layer_off[j] + p[j]].c;
+                (c.edge, c.offset)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn posterior_decoding_is_the_brute_force_max_marginal_path() {
+        let f = fix(1000.0);
+        let speeds = vec![10.0; f.g.n_segments()];
+        let (x, y, off) = random_walks(11, 40, 4, 160.0);
+        let mut compared = 0;
+        let mut differ = 0;
+        for (turn_cost_m, t) in [(0.0, 1.0), (0.0, 3.0), (50.0, 1.0)] {
+            let c = MatchConfig {
+                k: 3,
+                scoring: Scoring {
+                    turn_cost_m,
+                    route_time_min_gap_m: 100.0,
+                    uturn_penalty: 2.0,
+                    posterior_temperature: t,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c.clone())
+                .unwrap()
+                .with_road_speeds(&speeds)
+                .unwrap();
+            let viterbi = MatchConfig {
+                scoring: Scoring {
+                    posterior_temperature: 0.0,
+                    ..c.scoring
+                },
+                ..c
+            };
+            let v = Matcher::new(&f.g, &f.idx, &f.ub, viterbi)
+                .unwrap()
+                .with_road_speeds(&speeds)
+                .unwrap();
+            let mut ws = Workspace::default();
+            for i in 0..off.len() - 1 {
+                let tr = xy(&x[off[i]..off[i + 1]], &y[off[i]..off[i + 1]]);
+                let r = m.match_one(tr, &mut ws);
+                assert_connected(&f.g, &r);
+                let rv = v.match_one(tr, &mut Workspace::default());
+                // Same pieces and fixes as Viterbi: only the choice within a piece changes.
+                assert_eq!(r.pieces.len(), rv.pieces.len());
+                for (p, q) in r.pieces.iter().zip(&rv.pieces) {
+                    assert_eq!((&p.points, p.end), (&q.points, q.end));
+                }
+                if r.pieces.len() != 1 || r.pieces[0].points.len() != ws.kept.len() {
+                    continue;
+                }
+                let want = brute_posterior(&ws, t);
+                let p = &r.pieces[0];
+                let got: Vec<(u32, f64)> = p
+                    .opath
+                    .iter()
+                    .copied()
+                    .zip(p.offset.iter().copied())
+                    .collect();
+                assert_eq!(
+                    got, want,
+                    "trip {i}, turn cost {turn_cost_m}, temperature {t}"
+                );
+                compared += 1;
+                differ += usize::from(p.opath != rv.pieces[0].opath);
+            }
+        }
+        assert!(compared >= 60, "{compared} one-piece trips compared");
+        assert!(
+            differ > 0,
+            "the posterior path never differs from Viterbi's: a weak test"
+        );
+    }
+
+    #[test]
+    fn posterior_decoding_tends_to_viterbi_at_low_temperature() {
+        // The recorded pair transitions and the unpruned steps reproduce Viterbi's scores: at a
+        // temperature near 0 the max-marginal path is Viterbi's (table, min-cost and fallback
+        // steps alike).
+        let f = fix(300.0);
+        let speeds = vec![10.0; f.g.n_segments()];
+        let (x, y, off) = random_walks(5, 40, 6, 140.0);
+        for (turn_cost_m, route_time_weight, fallback_delta_m) in [
+            (0.0, 0.0, 0.0),
+            (40.0, 0.0, 0.0),
+            (0.0, 0.5, 0.0),
+            (0.0, 0.0, 2000.0),
+        ] {
+            let scoring = Scoring {
+                turn_cost_m,
+                route_time_weight,
+                route_time_min_gap_m: 100.0,
+                uturn_penalty: 2.0,
+                ..Scoring::default()
+            };
+            let viterbi = MatchConfig {
+                fallback_delta_m,
+                scoring,
+                ..cfg()
+            };
+            let post = MatchConfig {
+                scoring: Scoring {
+                    posterior_temperature: 1e-3,
+                    ..scoring
+                },
+                ..viterbi.clone()
+            };
+            let run = |c: MatchConfig| {
+                let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
+                    .unwrap()
+                    .with_road_speeds(&speeds)
+                    .unwrap();
+                m.match_batch(&x, &y, None, &off).unwrap()
+            };
+            let (a, b) = (run(viterbi), run(post));
+            for (i, (ra, rb)) in a.iter().zip(&b).enumerate() {
+                for (pa, pb) in ra.pieces.iter().zip(&rb.pieces) {
+                    assert_eq!(
+                        pa.cpath, pb.cpath,
+                        "trip {i}, {turn_cost_m} {route_time_weight} {fallback_delta_m}"
+                    );
+                    for (ta, tb) in pa.tp.iter().zip(&pb.tp) {
+                        assert!(ta.is_nan() && tb.is_nan() || (ta - tb).abs() < 1e-12);
+                    }
+                }
+                assert_eq!(ra.pieces.len(), rb.pieces.len());
+            }
+        }
+    }
+
     #[test]
     fn sparse_candidates_only_beyond_their_gap() {
         let f = fix(1000.0);
@@ -2261,6 +2653,13 @@ mod tests {
                 "sparse_gap_m",
                 Scoring {
                     sparse_gap_m: -1.0,
+                    ..Scoring::default()
+                },
+            ),
+            (
+                "posterior_temperature",
+                Scoring {
+                    posterior_temperature: -1.0,
                     ..Scoring::default()
                 },
             ),

@@ -55,7 +55,8 @@ impl OnlineMatcher {
         network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
         fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty, speed_weight,
         route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
-        class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m, road_speed_mps,
+        class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
+        posterior_temperature, road_speed_mps,
         lag, keep_segments
     ))]
     #[allow(clippy::too_many_arguments)]
@@ -81,10 +82,18 @@ impl OnlineMatcher {
         sparse_radius_m: f64,
         sparse_gap_m: f64,
         turn_cost_m: f64,
+        posterior_temperature: f64,
         road_speed_mps: Option<PyReadonlyArray1<'_, f64>>,
         lag: usize,
         keep_segments: usize,
     ) -> PyResult<Self> {
+        if posterior_temperature != 0.0 {
+            return Err(PyValueError::new_err(format!(
+                "posterior_temperature = {posterior_temperature} is invalid here: posterior \
+                 decoding needs the whole trip (batch matching only); an online session decodes \
+                 with Viterbi, so set it to 0"
+            )));
+        }
         let mut inner = Inner {
             graph: network.graph().clone(),
             index: network.index().clone(),
@@ -111,6 +120,7 @@ impl OnlineMatcher {
                     sparse_radius_m,
                     sparse_gap_m,
                     turn_cost_m,
+                    posterior_temperature: 0.0,
                 },
             },
             online: OnlineConfig { lag, keep_segments },
