@@ -192,10 +192,11 @@ class MatchConfig:
     )
     posterior_temperature: float = option(
         0.0,
-        "Posterior decoding: after the Viterbi pass a forward-backward pass gives each candidate "
-        "its posterior from the fixes on both sides, and the matched path is the connected "
-        "candidate sequence of the highest summed log posterior, log probabilities divided by "
-        "this temperature (1 = the model's posterior); batch matching only. 0 = Viterbi.",
+        "Posterior decoding: after the Viterbi pass a forward-backward pass gives each pair of "
+        "consecutive candidates its posterior from the fixes on both sides, and the matched "
+        "path is the one of the highest summed log pairwise posterior (Viterbi's score plus "
+        "each inner fix's log posterior), log probabilities divided by this temperature "
+        "(1 = the model's posterior); batch matching only. 0 = Viterbi.",
     )
     ubodt_mode: str = option(
         "auto",

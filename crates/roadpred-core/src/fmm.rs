@@ -109,13 +109,14 @@ pub struct Scoring {
     /// change at every junction, so that of two routes of similar length the straighter is
     /// taken and scored; 0 = off.
     pub turn_cost_m: f64,
-    /// Posterior decoding (Rabiner 1989's "individually most likely states", made to form a
-    /// route; Barefoot's filter sums over predecessors the same way): after the Viterbi pass,
-    /// a forward-backward pass over the same lattice gives each candidate's posterior
-    /// probability from the fixes on both sides, and the matched path is the connected
-    /// candidate sequence of the highest summed log posterior. The log probabilities are
-    /// divided by this temperature first (1 = the model's posterior; towards 0 it tends to
-    /// Viterbi's path). Batch matching only: it needs the whole trajectory. 0 = Viterbi.
+    /// Posterior decoding (forward-backward, Rabiner 1989; Barefoot's filter sums over
+    /// predecessors the same way): after the Viterbi pass, a forward-backward pass over the
+    /// same lattice gives each pair of consecutive candidates its posterior probability from
+    /// the fixes on both sides, and the matched path is the one of the highest summed log
+    /// pairwise posterior: Viterbi's path score plus the log posterior of each inner fix's
+    /// candidate (the path with the most expected right transitions). The log probabilities
+    /// are divided by this temperature first (1 = the model's posterior; towards 0 the path
+    /// tends to Viterbi's). Batch matching only: it needs the whole trajectory. 0 = Viterbi.
     pub posterior_temperature: f64,
 }
 
@@ -1595,11 +1596,10 @@ impl<'a> Matcher<'a> {
         chain
     }
 
-    /// [`Scoring::posterior_temperature`]: the connected path through layers `first..=last`
-    /// (one piece: every layer after the first is connected to the one before) with the
-    /// highest sum of log posteriors, from the pair transitions the Viterbi steps recorded.
-    /// `None` when the decoder is off or no path has a finite posterior (then Viterbi's path
-    /// is used).
+    /// [`Scoring::posterior_temperature`]: the path through layers `first..=last` (one piece:
+    /// every layer after the first is connected to the one before) with the highest sum of
+    /// log pairwise posteriors, from the pair transitions the Viterbi steps recorded. `None`
+    /// when the decoder is off or no path has a finite posterior (then Viterbi's path is used).
     fn posterior_chain(
         &self,
         first: usize,
@@ -1649,17 +1649,18 @@ impl<'a> Matcher<'a> {
                     lse(&mut (0..nb).map(|b| m[a * nb + b] / t + emit(b0 + b) + beta[b0 + b]));
             }
         }
-        // Log posterior of each state (normalised per layer), then the connected path of the
-        // highest sum.
-        let mut gamma = vec![ninf; n];
-        for j in first..=last {
-            let (s0, s1) = layer(j);
-            let z = lse(&mut (s0..s1).map(|s| alpha[s] + beta[s]));
-            for s in s0..s1 {
-                gamma[s] = alpha[s] + beta[s] - z;
-            }
+        // The connected path of the highest sum, over its transitions, of the log pairwise
+        // posterior xi_j(a, b) = alpha_{j-1}(a) + pair(a, b) + emit(b) + beta_j(b) - ln Z: the
+        // path score of Viterbi plus the log posterior of each inner fix's candidate (the
+        // expected number of right transitions). A one-fix piece takes its best emission.
+        let mut delta = vec![ninf; n];
+        for s in f0..f1 {
+            delta[s] = match (first == last, alpha[s] > ninf) {
+                (true, _) => alpha[s],
+                (false, true) => 0.0,
+                (false, false) => ninf,
+            };
         }
-        let mut delta = gamma.clone();
         let mut back = vec![NO_PREV; n];
         for j in first + 1..=last {
             let ((a0, a1), (b0, b1)) = (layer(j - 1), layer(j));
@@ -1667,17 +1668,13 @@ impl<'a> Matcher<'a> {
             for b in 0..nb {
                 let mut best = (ninf, NO_PREV);
                 for a in 0..a1 - a0 {
-                    let d = delta[a0 + a];
+                    let d = delta[a0 + a] + alpha[a0 + a] + m[a * nb + b] / t;
                     // `>=` as the Viterbi step: among equals the later predecessor wins.
-                    if m[a * nb + b] > ninf && d >= best.0 && d > ninf {
+                    if d >= best.0 && d > ninf {
                         best = (d, (a0 + a) as u32);
                     }
                 }
-                delta[b0 + b] = if best.1 == NO_PREV {
-                    ninf
-                } else {
-                    best.0 + gamma[b0 + b]
-                };
+                delta[b0 + b] = best.0 + emit(b0 + b) + beta[b0 + b];
                 back[b0 + b] = best.1;
             }
         }
@@ -2128,8 +2125,8 @@ mod tests {
     }
 
     /// The posterior decoder's path, by brute force over every path of a one-piece lattice:
-    /// the state marginals from the sum over all paths, then the connected path of the highest
-    /// summed log marginal. Returns the (edge, offset) of each fix.
+    /// the pairwise marginals from the sum over all paths, then the connected path of the
+    /// highest summed log pairwise marginal. Returns the (edge, offset) of each fix.
     fn brute_posterior(ws: &Workspace, t: f64) -> Vec<(u32, f64)> {
         let n_layers = ws.layer_off.len() - 1;
         let size = |j: usize| ws.layer_off[j + 1] - ws.layer_off[j];
@@ -2153,11 +2150,16 @@ mod tests {
             }
             paths.push((p, w));
         }
-        let mut marg: Vec<Vec<f64>> = (0..n_layers).map(|j| vec![0.0; size(j)]).collect();
+        // Pairwise marginals `(j, a, b)` of layers j - 1 and j (and, for one layer, the
+        // state marginals as pairs from a dummy state 0).
+        let mut marg: HashMap<(usize, usize, usize), f64> = HashMap::new();
         let top = paths.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
         for (p, w) in &paths {
-            for j in 0..n_layers {
-                marg[j][p[j]] += (w - top).exp();
+            if n_layers == 1 {
+                *marg.entry((0, 0, p[0])).or_default() += (w - top).exp();
+            }
+            for j in 1..n_layers {
+                *marg.entry((j, p[j - 1], p[j])).or_default() += (w - top).exp();
             }
         }
         let mut best: Option<(&Vec<usize>, f64)> = None;
@@ -2165,7 +2167,11 @@ mod tests {
             if *w == f64::NEG_INFINITY {
                 continue; // not connected
             }
-            let score: f64 = (0..n_layers).map(|j| marg[j][p[j]].ln()).sum();
+            let score: f64 = if n_layers == 1 {
+                marg[&(0, 0, p[0])].ln()
+            } else {
+                (1..n_layers).map(|j| marg[&(j, p[j - 1], p[j])].ln()).sum()
+            };
             if best.is_none_or(|b| score > b.1 + 1e-9) {
                 best = Some((p, score));
             }
@@ -2180,7 +2186,7 @@ mod tests {
     }
 
     #[test]
-    fn posterior_decoding_is_the_brute_force_max_marginal_path() {
+    fn posterior_decoding_is_the_brute_force_max_pairwise_marginal_path() {
         let f = fix(1000.0);
         let speeds = vec![10.0; f.g.n_segments()];
         let (x, y, off) = random_walks(11, 40, 4, 160.0);
