@@ -487,6 +487,15 @@ const NO_EDGE: u32 = u32::MAX;
 /// metres at the fastest road speed); it bounds the min-cost search and the fallback.
 const DETOUR_FACTOR: f64 = 3.0;
 
+/// `ln(sum_i exp(f(i)))` over `i < n`, without overflow (`-inf` when every term is).
+fn log_sum_exp(n: usize, f: impl Fn(usize) -> f64) -> f64 {
+    let m = (0..n).map(&f).fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return m;
+    }
+    m + (0..n).map(|i| (f(i) - m).exp()).sum::<f64>().ln()
+}
+
 /// Find each of `targets` in the sorted `row`: `out[l]` is its position, or `NO_ROW`.
 /// All lanes step through the same halving sequence with branch-free updates, so the loads
 /// of different lanes are independent and the CPU overlaps their cache misses.
@@ -1615,14 +1624,6 @@ impl<'a> Matcher<'a> {
         let layer = |j: usize| (ws.layer_off[j] - lo, ws.layer_off[j + 1] - lo);
         let emit = |s: usize| (ws.states[s + lo].log_ep + ws.states[s + lo].prior) / t;
         let pairs = |j: usize| &ws.pairs[ws.pairs_off[j]..];
-        let lse = |it: &mut dyn Iterator<Item = f64>| {
-            let v: Vec<f64> = it.collect();
-            let m = v.iter().copied().fold(ninf, f64::max);
-            if m == ninf {
-                return ninf;
-            }
-            m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
-        };
         let n = ws.layer_off[last + 1] - lo;
         // Forward (sum over predecessors) and backward, in log space.
         let mut alpha = vec![ninf; n];
@@ -1634,7 +1635,7 @@ impl<'a> Matcher<'a> {
             let ((a0, a1), (b0, b1)) = (layer(j - 1), layer(j));
             let (nb, m) = (b1 - b0, pairs(j));
             for b in 0..nb {
-                let acc = lse(&mut (0..a1 - a0).map(|a| alpha[a0 + a] + m[a * nb + b] / t));
+                let acc = log_sum_exp(a1 - a0, |a| alpha[a0 + a] + m[a * nb + b] / t);
                 alpha[b0 + b] = acc + emit(b0 + b);
             }
         }
@@ -1645,8 +1646,7 @@ impl<'a> Matcher<'a> {
             let ((a0, a1), (b0, b1)) = (layer(j), layer(j + 1));
             let (nb, m) = (b1 - b0, pairs(j + 1));
             for a in 0..a1 - a0 {
-                beta[a0 + a] =
-                    lse(&mut (0..nb).map(|b| m[a * nb + b] / t + emit(b0 + b) + beta[b0 + b]));
+                beta[a0 + a] = log_sum_exp(nb, |b| m[a * nb + b] / t + emit(b0 + b) + beta[b0 + b]);
             }
         }
         // The connected path of the highest sum, over its transitions, of the log pairwise
