@@ -318,6 +318,7 @@ def test_speed_bound_splits() -> None:
         ("sparse_gap_m", float("nan")),
         ("turn_cost_m", -0.1),
         ("posterior_temperature", -1.0),
+        ("transition_beta_min_gap_m", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

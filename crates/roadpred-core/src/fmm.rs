@@ -85,6 +85,10 @@ pub struct Scoring {
     /// transition_beta_gap * straight)` (their fitted beta grows with the sampling interval, so
     /// one fixed beta suits one rate only); 0 = the fixed `transition_beta_m`.
     pub transition_beta_gap: f64,
+    /// Newson & Krumm's transition (`transition_beta_m`, `transition_beta_gap`) only between
+    /// fixes at least this far apart (straight line, m); closer fixes keep FMM's ratio (a beta
+    /// fitted to sparse fixes overrules the emission between dense ones). 0 = every gap.
+    pub transition_beta_min_gap_m: f64,
     /// The heading term acts only between fixes at most this far apart (straight line, m);
     /// beyond it the direction of the displacement says little about the road at either
     /// fix. 0 = every gap.
@@ -128,6 +132,7 @@ impl Scoring {
             route_time_min_gap_m: 0.0,
             heading_max_gap_m: 0.0,
             sparse_gap_m: 0.0,
+            transition_beta_min_gap_m: 0.0,
             posterior_temperature: 0.0,
             ..*self
         } == Self::default()
@@ -135,6 +140,9 @@ impl Scoring {
 
     /// Newson & Krumm's beta for fixes `eu` apart (0 = FMM's ratio).
     fn beta(&self, eu: f64) -> f64 {
+        if eu < self.transition_beta_min_gap_m {
+            return 0.0;
+        }
         self.transition_beta_m.max(self.transition_beta_gap * eu)
     }
 }
@@ -255,6 +263,12 @@ impl MatchConfig {
                 self.scoring.turn_cost_m,
                 true,
                 "must be >= 0 (0 = off)",
+            ),
+            (
+                "transition_beta_min_gap_m",
+                self.scoring.transition_beta_min_gap_m,
+                true,
+                "must be >= 0 (0 = every gap)",
             ),
             (
                 "posterior_temperature",
@@ -2379,6 +2393,43 @@ mod tests {
             ..Scoring::default()
         };
         assert_eq!((s.beta(1000.0), s.beta(100.0)), (200.0, 50.0));
+    }
+
+    #[test]
+    fn newson_krumm_only_from_its_minimum_gap() {
+        let f = fix(1000.0);
+        // A route of 400 m between fixes 341 m apart: the two transitions differ.
+        let (x, y) = ([50.0, 102.0], [1.0, 340.0]);
+        let with = |s: Scoring| {
+            let c = MatchConfig {
+                scoring: s,
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+            m.match_one(xy(&x, &y), &mut Workspace::default())
+        };
+        let nk = Scoring {
+            transition_beta_m: 100.0,
+            ..Scoring::default()
+        };
+        let ratio = with(Scoring::default());
+        let all = with(nk);
+        assert_ne!(ratio.pieces[0].tp[1], all.pieces[0].tp[1]);
+        let gated = |g: f64| {
+            with(Scoring {
+                transition_beta_min_gap_m: g,
+                ..nk
+            })
+        };
+        assert_eq!(format!("{:?}", gated(300.0)), format!("{all:?}"));
+        assert_eq!(format!("{:?}", gated(400.0)), format!("{ratio:?}"));
+        let s = Scoring {
+            transition_beta_m: 50.0,
+            transition_beta_gap: 0.2,
+            transition_beta_min_gap_m: 500.0,
+            ..Scoring::default()
+        };
+        assert_eq!((s.beta(1000.0), s.beta(499.0)), (200.0, 0.0));
     }
 
     #[test]

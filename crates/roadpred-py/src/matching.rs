@@ -330,7 +330,8 @@ const ROUTE_SEARCH_SLACK: f64 = 1.25;
 #[pyo3(signature = (
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
-    speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
+    speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, transition_beta_min_gap_m,
+    heading_max_gap_m,
     class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
     posterior_temperature, road_speed_mps,
     route_cache_bytes, threads, progress = None, chunk
@@ -357,6 +358,7 @@ fn match_batch<'py>(
     route_time_weight: f64,
     route_time_min_gap_m: f64,
     transition_beta_gap: f64,
+    transition_beta_min_gap_m: f64,
     heading_max_gap_m: f64,
     class_prior_weight: f64,
     sparse_k: usize,
@@ -385,6 +387,7 @@ fn match_batch<'py>(
             route_time_weight,
             route_time_min_gap_m,
             transition_beta_gap,
+            transition_beta_min_gap_m,
             heading_max_gap_m,
             class_prior_weight,
             sparse_k,

@@ -54,7 +54,8 @@ impl OnlineMatcher {
     #[pyo3(signature = (
         network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
         fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty, speed_weight,
-        route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
+        route_time_weight, route_time_min_gap_m, transition_beta_gap,
+        transition_beta_min_gap_m, heading_max_gap_m,
         class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
         posterior_temperature, road_speed_mps,
         lag, keep_segments
@@ -76,6 +77,7 @@ impl OnlineMatcher {
         route_time_weight: f64,
         route_time_min_gap_m: f64,
         transition_beta_gap: f64,
+        transition_beta_min_gap_m: f64,
         heading_max_gap_m: f64,
         class_prior_weight: f64,
         sparse_k: usize,
@@ -114,6 +116,7 @@ impl OnlineMatcher {
                     route_time_weight,
                     route_time_min_gap_m,
                     transition_beta_gap,
+                    transition_beta_min_gap_m,
                     heading_max_gap_m,
                     class_prior_weight,
                     sparse_k,
