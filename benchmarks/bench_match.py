@@ -187,6 +187,7 @@ def run_roadpred(
             route_time_min_gap_m=cfg.route_time_min_gap_m,
             heading_max_gap_m=cfg.heading_max_gap_m,
             transition_beta_min_gap_m=cfg.transition_beta_min_gap_m,
+            transition_beta_max_gap_m=cfg.transition_beta_max_gap_m,
             sparse_gap_m=cfg.sparse_gap_m,
             road_speed_mps=speeds,
             route_cache_bytes=int(cfg.route_cache_mb * 2**20),

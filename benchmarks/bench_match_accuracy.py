@@ -387,6 +387,7 @@ SCORING = (
     "transition_beta_gap",
     "heading_max_gap_m",
     "transition_beta_min_gap_m",
+    "transition_beta_max_gap_m",
     "class_prior_weight",
     "sparse_radius_m",
     "sparse_gap_m",

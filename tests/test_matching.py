@@ -319,6 +319,7 @@ def test_speed_bound_splits() -> None:
         ("turn_cost_m", -0.1),
         ("posterior_temperature", -1.0),
         ("transition_beta_min_gap_m", -1.0),
+        ("transition_beta_max_gap_m", float("nan")),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

@@ -163,6 +163,11 @@ class MatchConfig:
         "Newson & Krumm's transition (transition_beta_m, transition_beta_gap) only between fixes "
         "at least this far apart (m); closer fixes keep FMM's ratio. 0 = every gap.",
     )
+    transition_beta_max_gap_m: float = option(
+        0.0,
+        "... and only between fixes less than this far apart (m); farther ones keep FMM's "
+        "ratio. 0 = no limit.",
+    )
     heading_max_gap_m: float = option(
         0.0,
         "The heading term acts only between fixes at most this far apart (m); 0 = every gap.",
@@ -270,6 +275,8 @@ class MatchConfig:
             check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
         b = self.transition_beta_min_gap_m
         check(b >= 0 and np.isfinite(b), "transition_beta_min_gap_m", b, ">= 0 (0 = every gap)")
+        b = self.transition_beta_max_gap_m
+        check(b >= 0 and np.isfinite(b), "transition_beta_max_gap_m", b, ">= 0 (0 = no limit)")
         h = self.heading_max_gap_m
         check(h >= 0 and np.isfinite(h), "heading_max_gap_m", h, ">= 0 (0 = every gap)")
         check(0 <= self.sparse_k <= 1024, "sparse_k", self.sparse_k, "between 0 (off) and 1024")
@@ -364,6 +371,7 @@ def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
         "route_time_min_gap_m": cfg.route_time_min_gap_m,
         "heading_max_gap_m": cfg.heading_max_gap_m,
         "transition_beta_min_gap_m": cfg.transition_beta_min_gap_m,
+        "transition_beta_max_gap_m": cfg.transition_beta_max_gap_m,
         "sparse_gap_m": cfg.sparse_gap_m,
         "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
     }

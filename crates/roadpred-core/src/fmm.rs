@@ -89,6 +89,9 @@ pub struct Scoring {
     /// fixes at least this far apart (straight line, m); closer fixes keep FMM's ratio (a beta
     /// fitted to sparse fixes overrules the emission between dense ones). 0 = every gap.
     pub transition_beta_min_gap_m: f64,
+    /// ... and only between fixes less than this far apart (m; 0 = no limit): between far
+    /// fixes the turn-priced routes and their scores may do better without it.
+    pub transition_beta_max_gap_m: f64,
     /// The heading term acts only between fixes at most this far apart (straight line, m);
     /// beyond it the direction of the displacement says little about the road at either
     /// fix. 0 = every gap.
@@ -133,6 +136,7 @@ impl Scoring {
             heading_max_gap_m: 0.0,
             sparse_gap_m: 0.0,
             transition_beta_min_gap_m: 0.0,
+            transition_beta_max_gap_m: 0.0,
             posterior_temperature: 0.0,
             ..*self
         } == Self::default()
@@ -140,7 +144,8 @@ impl Scoring {
 
     /// Newson & Krumm's beta for fixes `eu` apart (0 = FMM's ratio).
     fn beta(&self, eu: f64) -> f64 {
-        if eu < self.transition_beta_min_gap_m {
+        let max = self.transition_beta_max_gap_m;
+        if eu < self.transition_beta_min_gap_m || (max > 0.0 && eu >= max) {
             return 0.0;
         }
         self.transition_beta_m.max(self.transition_beta_gap * eu)
@@ -269,6 +274,12 @@ impl MatchConfig {
                 self.scoring.transition_beta_min_gap_m,
                 true,
                 "must be >= 0 (0 = every gap)",
+            ),
+            (
+                "transition_beta_max_gap_m",
+                self.scoring.transition_beta_max_gap_m,
+                true,
+                "must be >= 0 (0 = no limit)",
             ),
             (
                 "posterior_temperature",
@@ -2430,6 +2441,11 @@ mod tests {
             ..Scoring::default()
         };
         assert_eq!((s.beta(1000.0), s.beta(499.0)), (200.0, 0.0));
+        let band = Scoring {
+            transition_beta_max_gap_m: 1000.0,
+            ..s
+        };
+        assert_eq!((band.beta(999.0), band.beta(1000.0)), (199.8, 0.0));
     }
 
     #[test]

@@ -708,6 +708,7 @@ mod tests {
                 sparse_gap_m: 45.0,
                 turn_cost_m: 30.0,
                 transition_beta_min_gap_m: 0.0,
+                transition_beta_max_gap_m: 0.0,
                 // A decoder of the whole trip, not a term: online sessions decode with Viterbi.
                 posterior_temperature: 0.0,
             },
