@@ -357,7 +357,9 @@ def test_posterior_decoding_keeps_the_pieces_and_fmm_exact_turns_it_off() -> Non
     trips = noisy_trips(80, 3)
     base = {"radius_m": 60.0, "gps_error_m": 10.0, "route_time_min_gap_m": 0.0}
     viterbi = match_trips(net, trips, MatchConfig(**base), ubodt=grid_ubodt())
-    post = match_trips(net, trips, MatchConfig(posterior_temperature=1.0, **base), ubodt=grid_ubodt())
+    post = match_trips(
+        net, trips, MatchConfig(posterior_temperature=1.0, **base), ubodt=grid_ubodt()
+    )
     assert_connected(net, post)
     for k in ("piece_trip", "piece_end", "point_index", "status"):
         np.testing.assert_array_equal(viterbi.raw[k], post.raw[k], err_msg=k)

@@ -94,7 +94,7 @@ def test_online_rejects_posterior_decoding(fleet) -> None:  # type: ignore[no-un
 
     net, _ = fleet
     ub = ubodt_cached(net, delta_m=1000.0, cache_dir=None)
-    with pytest.raises(MatchError, match="posterior_temperature.*batch matching only"):
+    with pytest.raises(MatchError, match=r"posterior_temperature.*batch matching only"):
         OnlineMatcher(net, ub, config=MatchConfig(posterior_temperature=1.0))
 
 

@@ -158,7 +158,7 @@ class OnlineMatcher:
         route_time_min_gap_m: float,
         transition_beta_gap: float,
         transition_beta_min_gap_m: float,
-    transition_beta_max_gap_m: float,
+        transition_beta_max_gap_m: float,
         heading_max_gap_m: float,
         class_prior_weight: float,
         sparse_k: int,

@@ -1653,8 +1653,8 @@ impl<'a> Matcher<'a> {
         // Forward (sum over predecessors) and backward, in log space.
         let mut alpha = vec![ninf; n];
         let (f0, f1) = layer(first);
-        for s in f0..f1 {
-            alpha[s] = emit(s);
+        for (s, a) in alpha[f0..f1].iter_mut().enumerate() {
+            *a = emit(f0 + s);
         }
         for j in first + 1..=last {
             let ((a0, a1), (b0, b1)) = (layer(j - 1), layer(j));
