@@ -1,5 +1,5 @@
-"""Serving latency and throughput on loopback: ``roadpred serve`` in a subprocess, an httpx
-load generator (bounded request counts) in this one.
+"""Serving latency and throughput on loopback: ``roadpred serve`` in a subprocess, a load
+generator (bounded request counts) in this one.
 
 Measures: p50/p99 and throughput of ``POST /v1/predict`` with a 20-point trace (match +
 L_out-segment top-k prediction) at concurrency 1 and 8, for each ``--workers`` count in the same
@@ -10,10 +10,19 @@ vehicle requests are forwarded to the other worker); windows/s of
 LRU above and below 1,000 vehicles. The machine may be shared: the server's CPU time per
 request is reported beside the wall-clock figures, and the load average with them.
 
+The ``/v1/predict`` load generator (``--client``): ``raw`` (default) is a plain asyncio HTTP/1.1
+client, one keep-alive connection per closed-loop client, sending the request's bytes built once
+and reading each response by its ``Content-Length`` (status 200 checked on every response, the
+JSON parsed and checked on every 20th); ``httpx`` is ``httpx.AsyncClient``. Both are real HTTP
+requests over loopback to the uvicorn server; they share the machine's cores with it, so each
+one's CPU per request is reported (``client_cpu_ms``): httpx's (2-3.5 ms measured) is more
+than the server's whole request, the raw client's ~0.2 ms (docs/benchmarks.md).
+
     .venv/bin/python benchmarks/bench_serve.py               # the sample deployment (grid)
     .venv/bin/python benchmarks/bench_serve.py --helsinki    # the same on the built-in network
     .venv/bin/python benchmarks/bench_serve.py --run RUN --network NET   # a run of yours
     .venv/bin/python benchmarks/bench_serve.py --workers 1,2 --requests 2000  # the figures
+    .venv/bin/python benchmarks/bench_serve.py --client httpx   # the httpx load generator
 """
 
 from __future__ import annotations
@@ -107,22 +116,100 @@ def _pct(xs: list[float]) -> dict[str, float]:
     }
 
 
-async def _load(url: str, body: dict, n: int, conc: int) -> list[float]:
-    """``n`` requests from ``conc`` closed-loop clients, each on its own connection."""
+Load = tuple[list[float], dict[str, int]]
+
+
+async def _load(url: str, bodies: list[dict], n: int, conc: int) -> Load:
+    """``n`` requests from ``conc`` closed-loop httpx clients (one ``AsyncClient``, its pool),
+    client ``j``'s request ``i`` the body ``(i + j) % len(bodies)``: the latencies, and how many
+    requests each worker answered (its ``x-roadpred-worker`` header)."""
     lat: list[float] = []
+    by_worker: dict[str, int] = {}
     async with httpx.AsyncClient(base_url=url, timeout=30) as c:
 
-        async def worker(k: int) -> None:
-            for _ in range(k):
+        async def worker(k: int, j: int) -> None:
+            for i in range(k):
                 t0 = time.perf_counter()
-                r = await c.post("/v1/predict", json=body)
+                r = await c.post("/v1/predict", json=bodies[(i + j) % len(bodies)])
                 lat.append(time.perf_counter() - t0)
                 r.raise_for_status()
+                w = r.headers.get("x-roadpred-worker", "?")
+                by_worker[w] = by_worker.get(w, 0) + 1
 
-        for _ in range(10):  # warm-up
-            (await c.post("/v1/predict", json=body)).raise_for_status()
-        await asyncio.gather(*[worker(n // conc) for _ in range(conc)])
-    return lat
+        for i in range(10):  # warm-up
+            (await c.post("/v1/predict", json=bodies[i % len(bodies)])).raise_for_status()
+        await asyncio.gather(*[worker(n // conc, j) for j in range(conc)])
+    return lat, by_worker
+
+
+#: the raw client parses and checks the JSON of every this many responses
+CHECK_EVERY = 20
+
+
+async def _raw_exchange(
+    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes, check: bool
+) -> str:
+    """Send one pre-built HTTP/1.1 request and read its response (status 200, a
+    ``Content-Length`` body; with ``check`` the body must be the JSON of a prediction); the
+    worker that answered (``x-roadpred-worker``, ``?`` if none)."""
+    writer.write(request)
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.split(b"\r\n")
+    status = lines[0].split(b" ", 2)
+    length, worker = None, "?"
+    for line in lines[1:]:
+        name, _, value = line.partition(b":")
+        name = name.strip().lower()
+        if name == b"content-length":
+            length = int(value)
+        elif name == b"x-roadpred-worker":
+            worker = value.strip().decode()
+    if length is None:
+        raise RuntimeError(f"response without Content-Length: {head!r}")
+    data = await reader.readexactly(length)
+    if len(status) < 2 or status[1] != b"200":
+        raise RuntimeError(f"HTTP {lines[0]!r}: {data[:200]!r}")
+    if check and "continuations" not in json.loads(data):
+        raise RuntimeError(f"not a prediction: {data[:200]!r}")
+    return worker
+
+
+async def _raw_load(url: str, bodies: list[dict], n: int, conc: int) -> Load:
+    """``n`` requests from ``conc`` closed-loop raw HTTP/1.1 clients, each on its own
+    keep-alive connection (see the module docstring); the bodies and what it returns as
+    :func:`_load`'s."""
+    host, port = url.removeprefix("http://").rsplit(":", 1)
+    requests = []
+    for body in bodies:
+        payload = json.dumps(body).encode()
+        requests.append(
+            (
+                f"POST /v1/predict HTTP/1.1\r\nhost: {host}:{port}\r\n"
+                f"content-type: application/json\r\ncontent-length: {len(payload)}\r\n\r\n"
+            ).encode()
+            + payload
+        )
+    lat: list[float] = []
+    by_worker: dict[str, int] = {}
+
+    async def worker(k: int, j: int) -> None:
+        reader, writer = await asyncio.open_connection(host, int(port))
+        try:
+            for i in range(k):
+                req = requests[(i + j) % len(requests)]
+                t0 = time.perf_counter()
+                w = await _raw_exchange(reader, writer, req, i % CHECK_EVERY == 0)
+                lat.append(time.perf_counter() - t0)
+                by_worker[w] = by_worker.get(w, 0) + 1
+        finally:
+            writer.close()
+
+    await asyncio.wait_for(worker(10, 0), 60)  # warm-up
+    del lat[:]
+    by_worker.clear()
+    # one bound for the whole run (a timer per request would cost the client CPU)
+    await asyncio.wait_for(asyncio.gather(*[worker(n // conc, j) for j in range(conc)]), 60 + n)
+    return lat, by_worker
 
 
 def main() -> None:
@@ -134,6 +221,19 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--workers", default="1", help="worker counts to measure, e.g. 1,2")
     ap.add_argument("--no-fleet", action="store_true", help="skip the 2 x 1,000-vehicle phase")
+    ap.add_argument(
+        "--traces",
+        type=int,
+        default=1,
+        help="/v1/predict cycles over this many different 20-point traces (default 1: the first"
+        " trip's first 20 points, every request the same)",
+    )
+    ap.add_argument(
+        "--client",
+        choices=("raw", "httpx"),
+        default="raw",
+        help="the /v1/predict load generator (default raw: see above)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
     if args.run is None:
@@ -153,11 +253,14 @@ def main() -> None:
         )
         args.run, args.network, args.trips = s.run_dir, s.network_dir, s.trips
     trips = pd.read_parquet(args.trips)
-    sizes = trips.groupby("trip_id").size()
-    trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
-    body = {"points": [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]}
+    bodies = _traces(trips, args.traces)
     fixes = [{"lon": a, "lat": b} for a, b in zip(trips["lon"], trips["lat"], strict=True)]
-    out: dict[str, object] = {"cpu_count": os.cpu_count(), "loadavg_1m": os.getloadavg()[0]}
+    out: dict[str, object] = {
+        "cpu_count": os.cpu_count(),
+        "loadavg_1m": os.getloadavg()[0],
+        "client": args.client,
+        "traces": len(bodies),
+    }
 
     for w in [int(x) for x in args.workers.split(",")]:
         more = ["--workers", str(w)] if w != 1 else []  # (a checkout without --workers runs too)
@@ -166,7 +269,8 @@ def main() -> None:
         try:
             for conc in (1, 8):
                 cpu0, own0, t0 = srv.cpu(), time.process_time(), time.perf_counter()
-                lat = asyncio.run(_load(srv.url, body, args.requests, conc))
+                load = _raw_load if args.client == "raw" else _load
+                lat, by_worker = asyncio.run(load(srv.url, bodies, args.requests, conc))
                 wall = time.perf_counter() - t0
                 n_req = len(lat) + 10
                 out[f"{tag}predict_c{conc}"] = {
@@ -175,6 +279,7 @@ def main() -> None:
                     "req_per_s": round(n_req / wall),
                     "server_cpu_ms": round((srv.cpu() - cpu0) / n_req * 1000, 2),
                     "client_cpu_ms": round((time.process_time() - own0) / n_req * 1000, 2),
+                    "requests_by_worker": dict(sorted(by_worker.items())),
                 }
             with httpx.Client(base_url=srv.url, timeout=30) as c:
                 lat = []
@@ -214,6 +319,24 @@ def main() -> None:
     print(json.dumps(out, indent=2))
     if args.out:
         args.out.write_text(json.dumps(out, indent=2))
+
+
+def _traces(trips: pd.DataFrame, n: int) -> list[dict]:
+    """``n`` request bodies of 20 consecutive points: the trips of >= 20 points by id, each
+    cut into 20-point pieces, the first ``n`` of those pieces (fewer if there are not so many)."""
+    if n < 1:
+        raise SystemExit(f"--traces {n}: must be >= 1")
+    bodies = []
+    for _, g in trips.groupby("trip_id"):
+        for i in range(0, len(g) - 19, 20):
+            piece = g.iloc[i : i + 20]
+            pts = zip(piece["lon"], piece["lat"], strict=True)
+            bodies.append({"points": [{"lon": a, "lat": b} for a, b in pts]})
+            if len(bodies) == n:
+                return bodies
+    if not bodies:
+        raise SystemExit("no trip of >= 20 points")
+    return bodies
 
 
 def _windows(run: Path, n: int) -> list[list[int]]:

@@ -64,6 +64,21 @@ def test_predict_matches_and_forecasts(url: str, trip: pd.DataFrame, predictor: 
     assert roles.count("history") == len(out["cpath"]) and "prediction" in roles
 
 
+def test_the_benchmarks_raw_client_sends_real_checked_requests(
+    url: str, trip: pd.DataFrame
+) -> None:
+    """`benchmarks/bench_serve.py --client raw` (pre-built HTTP/1.1 bytes on keep-alive
+    connections): every request is answered 200 and a request the server refuses fails it."""
+    import asyncio
+
+    from benchmarks.bench_serve import _raw_load
+
+    lat, by_worker = asyncio.run(_raw_load(url, [{"points": _points(trip)}], 16, 4))
+    assert len(lat) == 16 and all(x > 0 for x in lat) and by_worker == {"0": 16}
+    with pytest.raises(RuntimeError, match="422"):
+        asyncio.run(_raw_load(url, [{"points": []}], 4, 2))
+
+
 def test_batch_equals_single_predictions(url: str, trip: pd.DataFrame) -> None:
     one = httpx.post(f"{url}/v1/predict", json={"points": _points(trip), "top_k": 2}).json()
     win = one["cpath"][-8:]
@@ -285,6 +300,24 @@ def test_forecast_is_the_former_two_searches_in_one(predictor: Predictor) -> Non
         assert np.allclose([c.probability for c in cs], [q for _, q in old], rtol=1e-5)
         n_same += all(np.array_equal(c.segments, seg) for c, (seg, _) in zip(cs, old, strict=True))
     assert n_same >= 0.95 * len(got)  # measured: 161 of 166
+
+
+def test_one_window_requests_answer_what_the_batch_answers(predictor: Predictor) -> None:
+    """A served request (one window: the Markov chain's per-context search,
+    `candidates._small_search`) gets the continuations and probabilities the vectorised search
+    gives the same window in a batch, on every window of the sample run (cold and warm cache)."""
+    p = predictor
+    src = np.concatenate([p.run.dataset.part(x)[0] for x in ("test", "val", "train")])
+    src = src.astype(np.int64)
+    p.model.clear_context_cache()
+    batch = p.forecast(src, top_k=3)
+    for _ in range(2):
+        for w, want in zip(src, batch, strict=True):
+            (got,) = p.forecast(w[None], top_k=3)
+            assert [c.segments.tolist() for c in got] == [c.segments.tolist() for c in want]
+            np.testing.assert_allclose(
+                [c.probability for c in got], [c.probability for c in want], rtol=1e-9, atol=0
+            )
 
 
 @pytest.mark.slow
