@@ -27,7 +27,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::graph::Graph;
 use crate::route_cost::{CostCache, CostDijkstra, CostRows, CostStats, Stop};
 use crate::spatial::{Candidate, SegmentIndex};
-use crate::turn_route::{self, TurnRows, TurnSearch};
+use crate::turn_route::{self, TurnRows};
 use crate::ubodt::{Dijkstra, Routes, Settled};
 
 /// Matching parameters, in the network's metric units (metres) and seconds.
@@ -457,7 +457,6 @@ pub(crate) struct StepScratch {
     cost_rows: RowMap<CostRows>,
     /// Turn-priced rows of this trajectory by source segment ([`Scoring::turn_cost_m`]).
     turn_rows: HashMap<u32, TurnRows>,
-    turn_search: Option<TurnSearch>,
     /// When set, a step scores every candidate pair (no pruning) and leaves the log transition
     /// of pair `(a, b)` in `pairs[a * n_b + b]` (`-inf` where there is none), for posterior
     /// decoding ([`Scoring::posterior_temperature`]).
@@ -874,7 +873,6 @@ impl<'a> Matcher<'a> {
         bound: f64,
         targets: &[u32],
         rows: &'w mut HashMap<u32, TurnRows>,
-        search: &mut Option<TurnSearch>,
     ) -> &'w TurnRows {
         let st = &self.cost_stats;
         st.turn_lookups.fetch_add(1, Relaxed);
@@ -884,17 +882,10 @@ impl<'a> Matcher<'a> {
             let w = *self
                 .least_cost_per_m
                 .get_or_init(|| turn_route::least_cost_per_m(c));
-            let s = search.get_or_insert_with(|| TurnSearch::new(self.g.n_segments()));
-            let r = s.run(
-                self.g,
-                self.g.turn_tables(),
-                c,
-                w,
-                tc,
-                source,
-                bound,
-                targets,
-            );
+            let g = self.g;
+            let r = turn_route::with_search(g.n_segments(), |s| {
+                s.run(g, g.turn_tables(), c, w, tc, source, bound, targets)
+            });
             st.turn_searches.fetch_add(1, Relaxed);
             st.turn_settled.fetch_add(r.rows.len() as u64, Relaxed);
             rows.insert(source, r);
@@ -917,7 +908,6 @@ impl<'a> Matcher<'a> {
         let StepScratch {
             best,
             turn_rows,
-            turn_search,
             lane_t: targets,
             lane_q: order,
             record,
@@ -955,7 +945,7 @@ impl<'a> Matcher<'a> {
             if cannot_win && !*record {
                 continue;
             }
-            let row = self.turn_row(sa.c.edge, bound, targets, turn_rows, turn_search);
+            let row = self.turn_row(sa.c.edge, bound, targets, turn_rows);
             let route = |_: usize, sb: &State| match row.get(sb.c.edge) {
                 Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
                 _ => None,
@@ -978,7 +968,7 @@ impl<'a> Matcher<'a> {
     ) -> bool {
         let cap = self.cost_cap();
         let (ea, eb) = (a.edge, b.edge);
-        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows, &mut ws.turn_search);
+        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows);
         if row.path(ea, eb, out) {
             out.push(eb);
             return true;

@@ -10,6 +10,7 @@
 //! Written by hand: no graph crate in use here does bounded, edge-based searches with a cost
 //! on segment pairs.
 
+use std::cell::RefCell;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
@@ -168,8 +169,8 @@ struct Label {
     done: bool,
 }
 
-/// Reusable state of the turn-priced search (one per thread): labels by segment, valid for
-/// the current search only (`stamp`), and the heap.
+/// Reusable state of the turn-priced search (one per thread, [`with_search`]): labels by
+/// segment, valid for the current search only (`stamp`), and the heap.
 pub struct TurnSearch {
     stamp: Vec<u32>,
     label: Vec<Label>,
@@ -337,6 +338,24 @@ impl TurnSearch {
             rows: settled,
         }
     }
+}
+
+thread_local! {
+    /// The search state of this thread: labels for every segment of the largest graph searched
+    /// here (36 bytes a segment), shared by the trajectories and online sessions the thread
+    /// runs rather than kept per session.
+    static SEARCH: RefCell<TurnSearch> = RefCell::new(TurnSearch::new(0));
+}
+
+/// Run `f` with this thread's [`TurnSearch`], sized for at least `n_segments` (not reentrant).
+pub fn with_search<R>(n_segments: usize, f: impl FnOnce(&mut TurnSearch) -> R) -> R {
+    SEARCH.with(|s| {
+        let mut s = s.borrow_mut();
+        if s.stamp.len() < n_segments {
+            *s = TurnSearch::new(n_segments);
+        }
+        f(&mut s)
+    })
 }
 
 /// [`TurnSearch::run`] with a fresh state and the graph's tables (tests and one-off calls).
