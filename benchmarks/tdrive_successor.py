@@ -69,15 +69,15 @@ def main() -> None:
     d = dataset_load(args.data)
     src, tgt = d.part("train")
     tr, te = d.split == 0, d.split == 2
-    trips, veh, tim = d.trip[tr], d.vehicle[tr], d.time[tr]
+    trips, veh, tim, fix = d.trip[tr], d.vehicle[tr], d.time[tr], d.fix[tr]
     if args.max_train:
         src, tgt, trips = src[: args.max_train], tgt[: args.max_train], trips[: args.max_train]
-        veh, tim = veh[: args.max_train], tim[: args.max_train]
+        veh, tim, fix = veh[: args.max_train], tim[: args.max_train], fix[: args.max_train]
     ts, tt = d.part("test")
-    tveh, ttim = d.vehicle[te], d.time[te]
+    tveh, ttim, tfix = d.vehicle[te], d.time[te], d.fix[te]
     if args.max_test:
         ts, tt = ts[: args.max_test], tt[: args.max_test]
-        tveh, ttim = tveh[: args.max_test], ttim[: args.max_test]
+        tveh, ttim, tfix = tveh[: args.max_test], ttim[: args.max_test], tfix[: args.max_test]
     seen = rows_in(ts, src)
     adjacent = adjacent_in(ts, tt, src, tgt)
     # where the errors are (step 1, whose previous segment is the last input one for every
@@ -122,6 +122,10 @@ def main() -> None:
             100.0 * float(np.isin(tveh[tveh >= 0], veh).sum()) / max(len(tveh), 1), 2
         ),
         "train_time_known_pct": round(100.0 * float(np.isfinite(tim).mean()), 2),
+        # a recent speed from the real fixes (dataset format 4; the `speed` group)
+        "train_fix_speed_known_pct": round(
+            100.0 * float((np.isfinite(fix[:, 2]) & (np.nan_to_num(fix[:, 1]) > 0)).mean()), 2
+        ),
         "args": {k: str(v) for k, v in vars(args).items()},
         "load_before": os.getloadavg(),
         "rows": [],
@@ -182,7 +186,9 @@ def main() -> None:
         model.load_state_dict(saved["state"])
         fit_s = float(saved.get("fit_seconds", float("nan")))
     else:
-        model.fit(src, tgt, trips, vehicle=veh, time=tim, log=lambda s: print(s, flush=True))  # type: ignore[operator]
+        model.fit(  # type: ignore[operator]
+            src, tgt, trips, vehicle=veh, time=tim, fix=fix, log=lambda s: print(s, flush=True)
+        )
         fit_s = time.perf_counter() - t0
         torch.save(
             {"model_config": cfg.__dict__, "state": model.state_dict(), "fit_seconds": fit_s},
@@ -193,7 +199,7 @@ def main() -> None:
     for dec in args.decoders.split(","):
         t0 = time.perf_counter()
         pred, top = model.predict_fast(  # type: ignore[operator]
-            ts, l_out=d.l_out, decoder=dec, vehicle=tveh, time=ttim
+            ts, l_out=d.l_out, decoder=dec, vehicle=tveh, time=ttim, fix=tfix
         )
         report(f"successor {dec}", pred, top, time.perf_counter() - t0, {"fit_s": fit_s})
 

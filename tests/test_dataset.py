@@ -13,9 +13,12 @@ from hypothesis import strategies as st
 from roadpred._errors import ConfigError, DatasetError
 from roadpred.dataset import (
     DatasetConfig,
+    Fixes,
+    cut_runs,
     cut_windows,
     dataset_build,
     dataset_load,
+    fix_track,
     overlap_share,
     segment_times,
     split_windows,
@@ -263,6 +266,108 @@ def test_windows_carry_vehicle_and_time(tmp_path: Path, grid: FakeNetwork) -> No
     assert (b.vehicle == -1).all() and np.isnan(b.time).all()
 
 
+def test_fix_track_uses_only_fixes_at_or_before_each_position() -> None:
+    # piece 0: 6 segments of 100 m, fixes on positions 0 (t 0, 50 m in), 2 (t 20, 0 m in) and
+    # 4 (t 50, 30 m in); piece 1: 3 segments, one fix on position 1 (t 100)
+    offsets = np.array([0, 6, 9])
+    values = np.zeros(9, np.int64)
+    lengths = np.array([100.0])
+
+    def track(t: list[float], off: list[float]) -> np.ndarray:
+        fixes = Fixes(np.array([0, 3, 4]), np.array([0, 2, 4, 1]), np.array(t), np.array(off))
+        return fix_track(offsets, fixes, values, lengths)
+
+    got = track([0.0, 20.0, 50.0, 100.0], [50.0, 0.0, 30.0, 0.0])
+    nan = np.nan
+    want = [  # fix_time, fix_dt, fix_dist, fix_ahead
+        [0, nan, nan, 50],
+        [0, nan, nan, 150],
+        [20, 20, 150, 100],
+        [20, 20, 150, 200],
+        [50, 30, 230, 70],
+        [50, 30, 230, 170],
+        [nan, nan, nan, nan],  # piece 1 before its first fix: never piece 0's fixes
+        [100, nan, nan, 100],
+        [100, nan, nan, 200],
+    ]
+    np.testing.assert_allclose(got, want)
+    # moving the fix on position 4 changes nothing before position 4 (no look ahead) ...
+    later = track([0.0, 20.0, 999.0, 100.0], [50.0, 0.0, 99.0, 0.0])
+    np.testing.assert_array_equal(later[:4], got[:4])
+    assert not np.allclose(later[4:6], got[4:6])
+    # ... and an untimed fix is skipped: position 4 then still sees the fix on position 2
+    untimed = track([0.0, 20.0, nan, 100.0], [50.0, 0.0, 30.0, 0.0])
+    np.testing.assert_allclose(untimed[4], [20, 20, 150, 300])
+    # without segment lengths the distances are unknown, the times not
+    bare = fix_track(
+        offsets,
+        Fixes(
+            np.array([0, 3, 4]),
+            np.array([0, 2, 4, 1]),
+            np.array([0.0, 20.0, 50.0, 100.0]),
+            np.zeros(4),
+        ),
+        values,
+        None,
+    )
+    np.testing.assert_allclose(bare[:, :2], np.asarray(want)[:, :2])
+    assert np.isnan(bare[:, 2:]).all()
+
+
+def test_window_fix_is_taken_after_the_last_input_duplicates() -> None:
+    g = _ring()
+    # 0 0 1 2 3: the duplicate of segment 0 is position 1; with l_in 1 the window [0, 1] ends on
+    # segment 0, whose fixes lie on positions 0 and 1
+    values = np.array([0, 0, 1, 2, 3])
+    fix = np.arange(5, dtype=np.float64)[:, None].repeat(4, axis=1)  # fix row q = q
+    r = cut_runs(values, np.array([0, 5]), g, l_in=1, l_out=1, fix=fix)
+    assert r.fix[:, 0].tolist() == [1.0, 2.0, 3.0]  # windows end on segments 0, 1, 2
+
+
+def test_window_fix_ignores_later_fixes(tmp_path: Path, grid: FakeNetwork) -> None:
+    """A window's fix columns come from fixes at or before its last input segment only: moving
+    every fix after a position leaves the windows ending before it unchanged (the interpolated
+    ``time`` does change: the leak that ``fix`` avoids)."""
+    import copy
+
+    net = copy.copy(grid)
+    net.length_m = np.full(grid.n_segments, 100.0)  # type: ignore[attr-defined]
+    df = random_walks(grid, n_trips=6, length=20, seed=5)
+    n = df["cpath"].map(len)
+    # one fix every third segment, 12 s apart, 40 m into its segment
+    df["cpath_index"] = [list(range(0, k, 3)) for k in n]
+    df["t"] = [[1000.0 + 12.0 * i for i in range(len(range(0, k, 3)))] for k in n]
+    df["offsets"] = [[40.0] * len(range(0, k, 3)) for k in n]
+    cut = 12  # the fixes on positions >= 12 move
+    moved = df.copy()
+    moved["t"] = [[t + (77.0 if p >= cut else 0.0) for t, p in zip(ts, ps, strict=True)]
+                  for ts, ps in zip(df["t"], df["cpath_index"], strict=True)]  # fmt: skip
+    moved["offsets"] = [[90.0 if p >= cut else 40.0 for p in ps] for ps in df["cpath_index"]]
+    a = dataset_build(write_matched(df, tmp_path / "a.parquet"), net, out_dir=tmp_path / "a")
+    b = dataset_build(write_matched(moved, tmp_path / "b.parquet"), net, out_dir=tmp_path / "b")
+    assert np.array_equal(a.windows, b.windows) and np.array_equal(a.piece, b.piece)
+    # walks never repeat a segment: window w of a piece ends on position w + l_in - 1
+    first = np.r_[0, np.flatnonzero(np.diff(a.piece)) + 1]
+    last_pos = np.arange(len(a)) - np.repeat(first, np.diff(np.r_[first, len(a)])) + a.l_in - 1
+    before = last_pos < cut
+    assert before.any() and (~before).any()
+    np.testing.assert_array_equal(a.fix[before], b.fix[before])
+    assert not np.allclose(a.fix[~before], b.fix[~before])
+    assert not np.allclose(a.time[before], b.time[before])  # interpolated towards the next fix
+    # the values themselves: the last fix at or before the last position, the one before it
+    j = last_pos // 3
+    np.testing.assert_allclose(a.fix[:, 0], 1000.0 + 12.0 * j)
+    np.testing.assert_allclose(a.fix[:, 1], 12.0)  # l_in = 8: every window has two fixes
+    np.testing.assert_allclose(a.fix[:, 2], 300.0)
+    np.testing.assert_allclose(a.fix[:, 3], (last_pos + 1) * 100.0 - (300.0 * j + 40.0))
+    back = dataset_load(tmp_path / "a")
+    np.testing.assert_array_equal(back.fix, a.fix)
+    assert back.manifest["windows_with_fix_speed"] == len(a)
+    # over a bare segment graph (no lengths) the distances are unknown, the times are not
+    g = dataset_build(tmp_path / "a.parquet", grid, out_dir=tmp_path / "g")
+    assert np.isnan(g.fix[:, 2:]).all() and np.array_equal(g.fix[:, :2], a.fix[:, :2])
+
+
 def test_older_dataset_format_is_refused(tmp_path: Path, grid: FakeNetwork) -> None:
     import json
 
@@ -271,11 +376,11 @@ def test_older_dataset_format_is_refused(tmp_path: Path, grid: FakeNetwork) -> N
     man = json.loads((tmp_path / "d" / "manifest.json").read_text())
     man["format"] = 1
     (tmp_path / "d" / "manifest.json").write_text(json.dumps(man))
-    with pytest.raises(DatasetError, match=r"format 1 is not format 3; rebuild it"):
+    with pytest.raises(DatasetError, match=r"format 1 is not format 4; rebuild it"):
         dataset_load(tmp_path / "d")
     # building again over it replaces the old directory (the cache key changed with the format)
     again = dataset_build(m, grid, out_dir=tmp_path / "d")
-    assert again.manifest["format"] == 3
+    assert again.manifest["format"] == 4
     assert len(dataset_load(tmp_path / "d").vehicle) == len(again.windows)
 
 
@@ -340,7 +445,16 @@ def test_compact_storage_and_old_format_refused(tmp_path: Path, grid: FakeNetwor
     out = tmp_path / "d"
     ds = dataset_build(m, grid, out_dir=out, config=DatasetConfig(split="trip"))
     with np.load(out / "windows.npz") as z:
-        assert sorted(z.files) == ["piece", "segments", "split", "start", "time", "trip", "vehicle"]
+        assert sorted(z.files) == [
+            "fix",
+            "piece",
+            "segments",
+            "split",
+            "start",
+            "time",
+            "trip",
+            "vehicle",
+        ]
         assert z["segments"].dtype == np.int32 and len(z["segments"]) < ds.windows.size
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["format"] = 1
@@ -348,5 +462,5 @@ def test_compact_storage_and_old_format_refused(tmp_path: Path, grid: FakeNetwor
     with pytest.raises(DatasetError, match="rebuild"):
         dataset_load(out)
     again = dataset_build(m, grid, out_dir=out, config=DatasetConfig(split="trip"))  # rebuilt
-    assert again.manifest["format"] == 3 and np.array_equal(again.windows, ds.windows)
+    assert again.manifest["format"] == 4 and np.array_equal(again.windows, ds.windows)
     assert np.array_equal(again.split, ds.split)

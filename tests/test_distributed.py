@@ -27,7 +27,6 @@ from roadpred.distributed import (
 )
 from roadpred.matching import MatchConfig, match_trips
 from roadpred.readers import ImportConfig, gps_import
-from roadpred.segment_graph import SegmentGraph
 from roadpred.simulate import SimConfig, simulate
 from roadpred.trips import read_trips
 
@@ -93,12 +92,15 @@ def test_match_and_dataset_match_single_process(client, data) -> None:  # type: 
     assert match_dask(client, data["net"], trips, od, cfg_od)["ubodt"]["mode"] == "on_demand"
     assert same(pq.read_table(od), pq.read_table(single))
 
-    graph = SegmentGraph.from_network(net)
     dcfg = DatasetConfig(l_in=4, l_out=2, split="trip")
-    a = dataset_build(single, graph, out_dir=data["dir"] / "ds1", config=dcfg)
-    b = dataset_build(single, graph, out_dir=data["dir"] / "ds2", config=dcfg, client=client)
+    # over the network (its segment lengths give the windows' fix distances)
+    a = dataset_build(single, net, out_dir=data["dir"] / "ds1", config=dcfg)
+    b = dataset_build(single, net, out_dir=data["dir"] / "ds2", config=dcfg, client=client)
     for name in ("windows", "split", "trip", "piece"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    for name in ("time", "fix"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    assert np.isfinite(a.fix[:, 2]).any()
     assert len(a.windows) > 100
     drop = ("build_seconds",)
     assert {k: v for k, v in a.manifest.items() if k not in drop} == {

@@ -291,3 +291,53 @@ def test_ensemble_heads_average_probabilities(grid: FakeNetwork) -> None:
         torch.exp(mixed).sum(dim=1), torch.ones(len(seqs), dtype=mixed.dtype)
     )
     assert not torch.allclose(heads[0][ok], heads[1][ok])  # different initialisations
+
+
+def test_speed_group_uses_the_windows_fixes(tmp_path: Path) -> None:
+    """The ``speed`` group: the speed between the window's last two fixes (dataset ``fix``),
+    the metres past the last fix growing with the predicted steps; unknown without fixes."""
+    from roadpred.models.successor import N_SPEED, Side
+
+    net = _planar_grid()  # 100 m segments, maxspeed 50 km/h
+    net.save(tmp_path / "net")
+    df = random_walks(net, n_trips=30, length=14, seed=1, n_vehicles=3)
+    # a fix every second segment, 10 s apart (20 m/s over 200 m), 25 m into its segment
+    df["cpath_index"] = [list(range(0, len(c), 2)) for c in df["cpath"]]
+    df["t"] = [[1.2e9 + 10.0 * j for j in range(len(p))] for p in df["cpath_index"]]
+    df["offsets"] = [[25.0] * len(p) for p in df["cpath_index"]]
+    m = write_matched(df, tmp_path / "m.parquet")
+    dcfg = DatasetConfig(l_in=5, l_out=3, split="trip")
+    d = dataset_build(m, net, out_dir=tmp_path / "data", config=dcfg)
+    np.testing.assert_allclose(d.fix[:, 1:3], [[10.0, 200.0]] * len(d))
+    mcfg = ModelConfig(
+        kind="successor", succ_network=str(tmp_path / "net"), succ_epochs=1, succ_batch=64,
+        succ_groups="counts,speed",
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train(tmp_path / "data", out_dir=run, model_config=mcfg, config=TrainConfig(progress=False))
+    res = evaluate_run(run, config=EvalConfig(split="test"))
+    assert res["connected_pct"] == 100.0
+    from roadpred.train import load_run
+
+    loaded = load_run(run)
+    model = loaded.model
+    src, tgt = d.part("test")
+    fix = d.fix[d.split == 2]
+    side = Side.of(len(src), fix=fix)
+    f = model.features(src, model.counts, side)  # type: ignore[operator]
+    sp = f.feats[:, -N_SPEED:]
+    np.testing.assert_allclose(sp[:, 0], 1.0)  # known
+    np.testing.assert_allclose(sp[:, 1], 20.0 / 15.0, rtol=1e-6)
+    np.testing.assert_allclose(sp[:, 4], 20.0 / (50.0 / 3.6), rtol=1e-5)
+    ahead = fix[f.row, 3]
+    np.testing.assert_allclose(sp[:, 3], np.log1p(ahead) / 7.0, rtol=1e-5)
+    # one step further: the step's segment (100 m) is added to the metres past the last fix
+    f2 = model.features(np.concatenate([src, tgt[:, :1]], axis=1), model.counts, side)  # type: ignore[operator]
+    np.testing.assert_allclose(
+        f2.feats[:, -N_SPEED + 3], np.log1p(fix[f2.row, 3] + 100.0) / 7.0, rtol=1e-5
+    )
+    # without fixes: the whole group is zero ("unknown")
+    bare = model.features(src, model.counts)  # type: ignore[operator]
+    assert (bare.feats[:, -N_SPEED:] == 0).all()
+    with_fix, _ = model.predict_fast(src, l_out=3, fix=fix)  # type: ignore[operator]
+    assert with_fix.shape == tgt.shape

@@ -458,9 +458,9 @@ app.add_typer(dataset_app, name="dataset")
 
 
 def _load_network(path: Path) -> object:
-    from roadpred.dataset import load_network_graph
+    from roadpred.dataset import load_build_network
 
-    return load_network_graph(path)
+    return load_build_network(path)
 
 
 @dataset_app.command("build")

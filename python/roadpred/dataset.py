@@ -20,13 +20,15 @@ sequence (input + target) also occurs in the training split — the leakage the 
 protocol lets in — so every table can state it (``overlap_with_train_pct``; and, under
 ``overlap_with_train_pct_by_split``, the same figure for every split kind the input allows).
 
-Storage (``out_dir``, format 3): ``windows.npz`` holds ``segments`` (``int32 [S]``: the cleaned
+Storage (``out_dir``, format 4): ``windows.npz`` holds ``segments`` (``int32 [S]``: the cleaned
 pieces' connected runs laid end to end, dense segment indices) and one array per window:
 ``start [N]`` (window ``i`` is ``segments[start[i] : start[i] + L_in + L_out]``), ``split [N]``
 with 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``, ``vehicle [N]`` (-1 without a
-``vehicle_id`` column) and ``time [N]`` (seconds since 1970-01-01 UTC at the window's last input
+``vehicle_id`` column), ``time [N]`` (seconds since 1970-01-01 UTC at the window's last input
 segment, interpolated between the matched fixes' times, the matcher's ``t`` column; NaN without
-one); another per-window column is one more array of length ``N``. Windows overlap by
+one) and ``fix [N, 4]`` (:data:`FIX_FIELDS`: what the real fixes at or before the window's last
+input segment say, with nothing from a later fix; NaN where unknown); another per-window column
+is one more array of length ``N``. Windows overlap by
 ``L - stride`` segments, so this is about ``L`` times smaller than the ``[N, L]`` matrix
 (formats 1-2), which :attr:`WindowDataset.windows` materialises on demand. ``graph.npz`` (the
 segment graph: successor CSR + external ids; dense index = network index = model vocabulary)
@@ -63,8 +65,23 @@ from roadpred.config import check, option
 from roadpred.segment_graph import SegmentGraph
 
 #: 2: windows.npz carries ``vehicle`` and ``time`` per window (1 had neither); 3: windows as
-#: ``segments`` + ``start`` instead of the ``[N, L]`` matrix. Older: refused (load), rebuilt.
-FORMAT_VERSION = 3
+#: ``segments`` + ``start`` instead of the ``[N, L]`` matrix; 4: ``fix`` per window
+#: (:data:`FIX_FIELDS`). Older: refused (load), rebuilt.
+FORMAT_VERSION = 4
+#: The columns of ``fix [N, 4]``: of the last timed fix at or before the window's last input
+#: segment (``j``) and the timed fix before it in the same piece (``j - 1``), never a later one
+#: (so a feature of them is known when the vehicle is on that segment; ``time`` is not: it is
+#: interpolated towards the *next* fix):
+#:
+#: ``fix_time``  time of fix ``j`` (seconds since 1970-01-01 UTC);
+#: ``fix_dt``    ``t[j] - t[j - 1]`` (s);
+#: ``fix_dist``  metres along the matched path from fix ``j - 1`` to fix ``j`` (the matcher's
+#:               ``offsets`` on their segments; a segment's start without that column);
+#: ``fix_ahead`` metres along the path from fix ``j`` to the end of the last input segment.
+#:
+#: NaN where unknown: no timed fix (or no earlier one) in the piece, or, for the distances, no
+#: segment lengths at build (a network without ``length_m``).
+FIX_FIELDS = ("fix_time", "fix_dt", "fix_dist", "fix_ahead")
 SPLITS = ("train", "val", "test")
 SPLIT_KINDS = ("random", "trip", "vehicle")
 
@@ -116,6 +133,9 @@ class WindowDataset:
         ``int64 [N]``: vehicle number (order of first appearance), -1 when the input had none.
     time
         ``float64 [N]``: seconds since 1970-01-01 UTC at the last input segment (NaN: unknown).
+    fix
+        ``float64 [N, 4]``: the real fixes at or before the last input segment
+        (:data:`FIX_FIELDS`; NaN: unknown).
     graph
         The network's segment graph (successors, external ids, fingerprint).
     manifest
@@ -132,13 +152,18 @@ class WindowDataset:
     manifest: dict[str, Any] = field(default_factory=dict)
     vehicle: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     time: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(0, np.float64))
+    fix: npt.NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros((0, len(FIX_FIELDS)), np.float64)
+    )
 
-    def __post_init__(self) -> None:  # not given: unknown vehicles (-1) and times (NaN)
+    def __post_init__(self) -> None:  # not given: unknown vehicles (-1), times and fixes (NaN)
         n = len(self.start)
         if n and not len(self.vehicle):
             self.vehicle = np.full(n, -1, np.int64)
         if n and not len(self.time):
             self.time = np.full(n, np.nan, np.float64)
+        if n and not len(self.fix):
+            self.fix = np.full((n, len(FIX_FIELDS)), np.nan, np.float64)
 
     @property
     def l_in(self) -> int:
@@ -188,6 +213,19 @@ class _Pieces:
     values: npt.NDArray[np.int64]  # external segment ids
     trip_ids: npt.NDArray[Any]
     times: npt.NDArray[np.float64] | None = None  # per value: time at the segment (NaN: unknown)
+    fixes: Fixes | None = None  # the matched fixes (times, positions, offsets)
+
+
+@dataclass
+class Fixes:
+    """The matched fixes of the pieces: piece ``p`` owns fixes ``offsets[p]:offsets[p + 1]``;
+    fix ``j`` lies on cpath position ``pos[j]`` (``cpath_index``), ``off[j]`` metres into that
+    segment (the matcher's ``offsets``; 0 without it), at time ``t[j]`` (NaN: unknown)."""
+
+    offsets: npt.NDArray[np.int64]
+    pos: npt.NDArray[np.int64]
+    t: npt.NDArray[np.float64]
+    off: npt.NDArray[np.float64]
 
 
 def _read_cpaths(path: Path) -> _Pieces:
@@ -210,8 +248,9 @@ def _read_cpaths(path: Path) -> _Pieces:
     return _pieces_of_table(pq.read_table(path, columns=cols), where=str(path))
 
 
-#: columns of the matcher's output the windows use when present (vehicle; fix times, positions)
-OPTIONAL_COLUMNS = ("vehicle_id", "t", "cpath_index")
+#: columns of the matcher's output the windows use when present (vehicle; fix times, positions,
+#: offsets along their segments)
+OPTIONAL_COLUMNS = ("vehicle_id", "t", "cpath_index", "offsets")
 
 
 def segment_times(
@@ -252,6 +291,53 @@ def segment_times(
     return np.where(has[piece_of_pos], vals, np.nan)
 
 
+def fix_track(
+    offsets: npt.NDArray[np.int64],
+    fixes: Fixes,
+    values: npt.NDArray[np.integer],
+    seg_len: npt.NDArray[np.float64] | None,
+) -> npt.NDArray[np.float64]:
+    """``float64 [S, 4]``: :data:`FIX_FIELDS` as a window ending at each cpath position sees them.
+
+    Position ``q`` of piece ``p`` takes the last timed fix ``j`` of ``p`` with
+    ``pos[j] <= q`` and the timed fix before it; a fix on a later position never contributes
+    (the leak of the interpolated ``time``). ``values`` are the positions' dense segments and
+    ``seg_len`` their lengths by dense index (None: the distances are NaN).
+    """
+    n = int(offsets[-1]) if len(offsets) else 0
+    out = np.full((n, len(FIX_FIELDS)), np.nan, np.float64)
+    n_fix = np.diff(fixes.offsets)
+    piece_of_fix = np.repeat(np.arange(len(n_fix)), n_fix)
+    ok = np.isfinite(fixes.t)
+    gpos = offsets[:-1][piece_of_fix][ok] + fixes.pos[ok]
+    pf, ft, fo = piece_of_fix[ok], fixes.t[ok], fixes.off[ok]
+    if not len(ft) or not n:
+        return out
+    order = np.argsort(gpos, kind="stable")  # pieces are laid end to end: by piece, then position
+    gpos, pf, ft, fo = gpos[order], pf[order], ft[order], fo[order]
+    piece_of_pos = np.repeat(np.arange(len(n_fix)), np.diff(offsets))
+    j = np.searchsorted(gpos, np.arange(n), side="right") - 1  # last fix at or before q
+    has = j >= 0
+    has[has] = pf[j[has]] == piece_of_pos[has]
+    j0 = j - 1
+    has0 = has & (j0 >= 0)
+    has0[has0] = pf[j0[has0]] == piece_of_pos[has0]
+    jj, jj0 = np.where(has, j, 0), np.where(has0, j0, 0)
+    out[:, 0] = np.where(has, ft[jj], np.nan)
+    out[:, 1] = np.where(has0, ft[jj] - ft[jj0], np.nan)
+    if seg_len is not None:
+        import pandas as pd
+
+        lens = np.asarray(seg_len, np.float64)[np.asarray(values, np.int64)]
+        # metres from the piece's start to the end of each position, summed piece by piece (the
+        # same bits whichever pieces are cut together, e.g. on dask workers)
+        cum_end = pd.Series(lens).groupby(piece_of_pos).cumsum().to_numpy()
+        along = cum_end[gpos] - lens[gpos] + np.clip(fo, 0.0, lens[gpos])  # each fix's place
+        out[:, 2] = np.where(has0, along[jj] - along[jj0], np.nan)
+        out[:, 3] = np.where(has, cum_end - along[jj], np.nan)
+    return out
+
+
 def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
     """The pieces of an Arrow table with ``trip_id``, ``cpath`` [, ``vehicle_id``]."""
     import pandas as pd
@@ -280,7 +366,7 @@ def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
     if "vehicle_id" in table.column_names:
         vehicle, _ = pd.factorize(table.column("vehicle_id").to_numpy(), use_na_sentinel=False)
         vehicle = np.asarray(vehicle, dtype=np.int64)
-    times = None
+    times, fixes = None, None
     if "t" in table.column_names and "cpath_index" in table.column_names:
         ft = _flat_list(table, "t", where)
         fp = _flat_list(table, "cpath_index", where)
@@ -289,7 +375,28 @@ def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
                 f"{where}: columns t and cpath_index differ in length on some row (one entry "
                 "per matched fix each); write them with `roadpred match`"
             )
-        times = segment_times(offsets, ft[0], fp[1].astype(np.int64), ft[1].astype(np.float64))
+        fpos = fp[1].astype(np.int64)
+        n_pos = np.diff(offsets)[np.repeat(np.arange(len(offsets) - 1), np.diff(ft[0]))]
+        if len(fpos) and ((fpos < 0) | (fpos >= n_pos)).any():
+            bad = int(np.nonzero((fpos < 0) | (fpos >= n_pos))[0][0])
+            row = int(np.searchsorted(ft[0], bad, side="right") - 1)
+            raise DatasetError(
+                f"{where}: row {row}: cpath_index {int(fpos[bad])} is outside its cpath of "
+                f"{int(n_pos[bad])} segments; write the columns with `roadpred match`"
+            )
+        if "offsets" in table.column_names:
+            fo = _flat_list(table, "offsets", where)
+            if not np.array_equal(fo[0], ft[0]):
+                raise DatasetError(
+                    f"{where}: columns offsets and t differ in length on some row (one entry "
+                    "per matched fix each); write them with `roadpred match`"
+                )
+            foff = np.nan_to_num(fo[1].astype(np.float64), nan=0.0)
+        else:
+            foff = np.zeros(len(fpos), np.float64)
+        ftime = ft[1].astype(np.float64)
+        times = segment_times(offsets, ft[0], fpos, ftime)
+        fixes = Fixes(ft[0], fpos, ftime, foff)
     return _Pieces(
         np.asarray(trip_codes, dtype=np.int64),
         vehicle,
@@ -297,6 +404,7 @@ def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
         values,
         np.asarray(trip_ids),
         times,
+        fixes,
     )
 
 
@@ -344,6 +452,8 @@ class Runs:
     stats: dict[str, int]
     #: per window: the time at its last input segment (NaN: unknown)
     time: npt.NDArray[np.float64]
+    #: per window: :data:`FIX_FIELDS` (``[N, 4]``, NaN: unknown)
+    fix: npt.NDArray[np.float64]
 
     @staticmethod
     def concat(parts: list[Runs], piece_offsets: list[int]) -> Runs:
@@ -366,6 +476,9 @@ class Runs:
             else np.zeros(0, np.int64),
             stats,
             np.concatenate([p.time for p in parts]) if parts else np.zeros(0, np.float64),
+            np.concatenate([p.fix for p in parts])
+            if parts
+            else np.zeros((0, len(FIX_FIELDS)), np.float64),
         )
 
 
@@ -378,6 +491,7 @@ def cut_runs(
     l_out: int,
     stride: int = 1,
     times: npt.NDArray[np.float64] | None = None,
+    fix: npt.NDArray[np.float64] | None = None,
 ) -> Runs:
     """The windows of :func:`cut_windows`, as connected runs plus window starts (not copied).
 
@@ -399,6 +513,7 @@ def cut_runs(
             length=l_in + l_out,
             stride=stride,
             times=None if times is None else times[offsets[a] : offsets[b]],
+            fix=None if fix is None else fix[offsets[a] : offsets[b]],
         )
         for a, b in itertools.pairwise(bounds)
     ]
@@ -420,6 +535,7 @@ def _cut_chunk(
     length: int,
     stride: int,
     times: npt.NDArray[np.float64] | None = None,
+    fix: npt.NDArray[np.float64] | None = None,
 ) -> Runs:
     values32: npt.NDArray[np.int32] = np.asarray(values).astype(np.int32, copy=False)
     values = values32
@@ -460,7 +576,15 @@ def _cut_chunk(
     else:
         # the first of a run of duplicates is kept: its time is when the path entered the segment
         time = np.asarray(times, np.float64)[keep][win_start + l_in - 1]
-    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats, time)
+    if fix is None:
+        wfix = np.full((total, len(FIX_FIELDS)), np.nan, np.float64)
+    else:
+        # the fixes on the last input segment's collapsed duplicates lie on that segment too:
+        # each kept value looks from the last position of its run of duplicates
+        kept = np.flatnonzero(keep)
+        last_pos = np.append(kept[1:] - 1, len(keep) - 1)
+        wfix = np.asarray(fix, np.float64)[last_pos[win_start + l_in - 1]]
+    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats, time, wfix)
 
 
 def cut_windows(
@@ -608,13 +732,14 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _cache_key(input_sha: str, config: DatasetConfig, fingerprint: str) -> str:
+def _cache_key(input_sha: str, config: DatasetConfig, fingerprint: str, lengths: bool) -> str:
     blob = json.dumps(
         {
             "format": FORMAT_VERSION,
             "input": input_sha,
             "config": dataclasses.asdict(config),
             "fp": fingerprint,
+            "lengths": lengths,  # the fixes' distances are known (a network with length_m)
         },
         sort_keys=True,
     )
@@ -644,6 +769,18 @@ def load_network_graph(path: str | Path) -> SegmentGraph:
     return SegmentGraph.from_network(network_load(path))
 
 
+def load_build_network(path: str | Path) -> Any:
+    """What :func:`dataset_build` is given for directory ``path``: a network directory's
+    RoadNetwork (its segment lengths give the windows' fix distances), or the graph of a
+    dataset directory (:func:`load_network_graph`; the distances are then NaN)."""
+    path = Path(path)
+    if (path / "graph.npz").exists() and (path / "manifest.json").exists():
+        return dataset_load(path).graph
+    from roadpred.network import network_load
+
+    return network_load(path)
+
+
 def _dense_ids(graph: SegmentGraph, values: npt.NDArray[np.int64]) -> npt.NDArray[np.int32]:
     """Dense ``int32`` indices of external segment ids (``-1`` when unknown), in chunks."""
     out = np.empty(len(values), dtype=np.int32)
@@ -652,8 +789,18 @@ def _dense_ids(graph: SegmentGraph, values: npt.NDArray[np.int64]) -> npt.NDArra
     return out
 
 
+def segment_lengths(network: Any) -> npt.NDArray[np.float64] | None:
+    """Metres per dense segment of a network with ``length_m`` (a RoadNetwork); None for a bare
+    :class:`SegmentGraph` (the fixes' distances of the windows are then unknown)."""
+    lengths = getattr(network, "length_m", None)
+    return None if lengths is None else np.asarray(lengths, np.float64)
+
+
 def _windows_of(
-    matched: Path, graph: SegmentGraph, config: DatasetConfig
+    matched: Path,
+    graph: SegmentGraph,
+    config: DatasetConfig,
+    seg_len: npt.NDArray[np.float64] | None = None,
 ) -> tuple[Runs, npt.NDArray[np.int64], npt.NDArray[np.int64] | None, int]:
     """(runs, trip, vehicle, n_trips) of the matched pieces in ``matched``."""
     pieces = _read_cpaths(matched)
@@ -674,6 +821,7 @@ def _windows_of(
         len(pieces.trip_ids),
         pieces.times,
     )
+    fix = None if pieces.fixes is None else fix_track(offsets, pieces.fixes, dense, seg_len)
     del pieces  # the int64 ids: only the dense int32 copy is needed from here
     runs = cut_runs(
         dense,
@@ -683,6 +831,7 @@ def _windows_of(
         l_out=config.l_out,
         stride=config.stride,
         times=times,
+        fix=fix,
     )
     vehicle = None if vehicle_of is None else vehicle_of[runs.piece]
     return runs, trip_of[runs.piece], vehicle, n_trips
@@ -706,7 +855,8 @@ def dataset_build(
         ``vehicle_id``; one row per matched piece.
     network
         A :class:`roadpred.network.RoadNetwork` (or a :class:`SegmentGraph`) the paths were
-        matched on.
+        matched on; with a bare graph (no ``length_m``) the windows' ``fix_dist`` and
+        ``fix_ahead`` are NaN.
     out_dir
         Output directory; reused as a cache when its key matches (unless ``force``).
     config
@@ -719,10 +869,15 @@ def dataset_build(
     config.validate()
     matched, out_dir = Path(matched), Path(out_dir)
     graph = _as_graph(network)
+    seg_len = segment_lengths(network)
+    if seg_len is not None and len(seg_len) != graph.n_segments:
+        raise DatasetError(
+            f"network length_m has {len(seg_len)} entries for {graph.n_segments} segments"
+        )
     if not matched.exists():
         raise DatasetError(f"{matched}: no such file (expected the matcher's Parquet output)")
     input_sha = _file_sha256(matched)
-    key = _cache_key(input_sha, config, graph.fingerprint)
+    key = _cache_key(input_sha, config, graph.fingerprint, seg_len is not None)
     manifest_path = out_dir / "manifest.json"
     if not force and manifest_path.exists():
         try:
@@ -737,11 +892,11 @@ def dataset_build(
 
     t0 = time.perf_counter()
     if client is None:
-        runs, trip, vehicle, n_trips = _windows_of(matched, graph, config)
+        runs, trip, vehicle, n_trips = _windows_of(matched, graph, config, seg_len)
     else:
         from roadpred.distributed import windows_dask
 
-        runs, trip, vehicle, n_trips = windows_dask(client, matched, graph, config)
+        runs, trip, vehicle, n_trips = windows_dask(client, matched, graph, config, seg_len)
     stats, n = runs.stats, len(runs.start)
     if n == 0:
         raise DatasetError(
@@ -790,6 +945,7 @@ def dataset_build(
             piece=_compact(runs.piece),
             vehicle=_compact(vehicle_col),
             time=runs.time,
+            fix=runs.fix,
         )
     with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
@@ -810,6 +966,10 @@ def dataset_build(
         "stats": stats,
         "windows_with_vehicle": int((vehicle_col >= 0).sum()),
         "windows_with_time": int(np.isfinite(runs.time).sum()),
+        # a recent speed from real fixes (fix_dt > 0 and fix_dist known)
+        "windows_with_fix_speed": int(
+            (np.isfinite(runs.fix[:, 2]) & (np.nan_to_num(runs.fix[:, 1]) > 0)).sum()
+        ),
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
     write_json(manifest_path, manifest)
@@ -824,6 +984,7 @@ def dataset_build(
         manifest,
         vehicle_col,
         runs.time,
+        runs.fix,
     )
 
 
@@ -862,9 +1023,14 @@ def dataset_load(path: str | Path) -> WindowDataset:
             piece = w["piece"].astype(np.int64)
             vehicle = w["vehicle"].astype(np.int64)
             wtime = w["time"].astype(np.float64, copy=False)
+            wfix = w["fix"].astype(np.float64, copy=False)
         n, length = len(start), config.l_in + config.l_out
-        if not (len(split) == len(trip) == len(piece) == len(vehicle) == len(wtime) == n):
+        if not (
+            len(split) == len(trip) == len(piece) == len(vehicle) == len(wtime) == len(wfix) == n
+        ):
             raise ValueError(f"per-window arrays of different lengths (start has {n})")
+        if wfix.shape != (n, len(FIX_FIELDS)):
+            raise ValueError(f"fix has shape {wfix.shape}, expected ({n}, {len(FIX_FIELDS)})")
         if n and (start.min() < 0 or start.max() + length > len(segments)):
             raise ValueError(f"window starts outside the {len(segments)} segments")
     except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
@@ -873,5 +1039,5 @@ def dataset_load(path: str | Path) -> WindowDataset:
             "`roadpred dataset build ... --force`"
         ) from None
     return WindowDataset(
-        segments, start, split, trip, piece, graph, config, manifest, vehicle, wtime
+        segments, start, split, trip, piece, graph, config, manifest, vehicle, wtime, wfix
     )

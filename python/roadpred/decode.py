@@ -259,8 +259,8 @@ def predict(
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``.
 
-    ``side``: per-window arrays beside the path (``vehicle``, ``time``), passed to a model's
-    ``predict_fast`` that takes them (the successor model); other models ignore them.
+    ``side``: per-window arrays beside the path (``vehicle``, ``time``, ``fix``), passed to a
+    model's ``predict_fast`` that takes them (the successor model); other models ignore them.
     """
     if isinstance(model, torch.nn.Module):
         model.eval()

@@ -573,11 +573,16 @@ def import_dask(
 # ------------------------------------------------------------------------------------ windows
 
 
-def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> dict[str, Any]:
+def _cut_part(
+    df: pd.DataFrame,
+    graph: SegmentGraph,
+    config: DatasetConfig,
+    seg_len: npt.NDArray[np.float64] | None = None,
+) -> dict[str, Any]:
     import pandas as pd
     import pyarrow as pa
 
-    from roadpred.dataset import _dense_ids, _pieces_of_table, cut_runs
+    from roadpred.dataset import _dense_ids, _pieces_of_table, cut_runs, fix_track
 
     pieces = _pieces_of_table(pa.Table.from_pandas(df, preserve_index=False))
     dense = _dense_ids(graph, pieces.values)
@@ -596,6 +601,9 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
         l_out=config.l_out,
         stride=config.stride,
         times=pieces.times,
+        fix=None
+        if pieces.fixes is None
+        else fix_track(pieces.offsets, pieces.fixes, dense, seg_len),
     )
     piece = runs.piece
     out.update(runs=runs, trip=pieces.trip[piece])
@@ -607,7 +615,11 @@ def _cut_part(df: pd.DataFrame, graph: SegmentGraph, config: DatasetConfig) -> d
 
 
 def windows_dask(
-    client: Client, matched: Path, graph: SegmentGraph, config: DatasetConfig
+    client: Client,
+    matched: Path,
+    graph: SegmentGraph,
+    config: DatasetConfig,
+    seg_len: npt.NDArray[np.float64] | None = None,
 ) -> tuple[Runs, npt.NDArray[np.int64], npt.NDArray[np.int64] | None, int]:
     """Windows of the matched pieces in ``matched``, cut on the workers partition by partition.
 
@@ -637,7 +649,8 @@ def windows_dask(
     ddf = dd.read_parquet(str(matched), columns=cols, split_row_groups=True)
     ddf = ddf.repartition(npartitions=max(ddf.npartitions, 2 * _total_threads(client)))
     graph_f = client.scatter(graph, broadcast=True)
-    tasks = [dask.delayed(_cut_part)(p, graph_f, config) for p in ddf.to_delayed()]
+    len_f = None if seg_len is None else client.scatter(seg_len, broadcast=True)
+    tasks = [dask.delayed(_cut_part)(p, graph_f, config, len_f) for p in ddf.to_delayed()]
     trip_code: dict[Any, int] = {}
     veh_code: dict[Any, int] = {}
     parts: list[Runs] = []

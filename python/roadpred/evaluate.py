@@ -146,7 +146,11 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
     use_filter = run.train_config.filter if config.filter == "run" else config.filter == "on"
     src, tgt = run.dataset.part(config.split)
     rows = run.dataset.split == SPLITS.index(config.split)
-    side = {"vehicle": run.dataset.vehicle[rows], "time": run.dataset.time[rows]}
+    side = {
+        "vehicle": run.dataset.vehicle[rows],
+        "time": run.dataset.time[rows],
+        "fix": run.dataset.fix[rows],
+    }
     if config.max_windows:
         src, tgt = src[: config.max_windows], tgt[: config.max_windows]
         side = {k: v[: config.max_windows] for k, v in side.items()}

@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 from roadpred._errors import ConfigError
 from roadpred._io import atomic_path, mark_dir, write_json
 from roadpred.config import check, from_dict, option, share_fields, stage
-from roadpred.dataset import DatasetConfig, dataset_build, dataset_load, load_network_graph
+from roadpred.dataset import DatasetConfig, dataset_build, dataset_load, load_build_network
 from roadpred.evaluate import EvalConfig, evaluate_run
 from roadpred.models.config import ModelConfig
 from roadpred.plots import plot_convergence, plot_dimension, plot_lengths
@@ -384,7 +384,7 @@ def _prepare(cfg: ExperimentConfig, out: Path, *, l_in: int, l_out: int) -> Path
     data_dir = out / f"data_{cfg.dataset.split}_{l_in}x{l_out}"
     dataset_build(
         cfg.matched,
-        load_network_graph(cfg.network),
+        load_build_network(cfg.network),
         out_dir=data_dir,
         config=dataclasses.replace(cfg.dataset, l_in=l_in, l_out=l_out),
     )

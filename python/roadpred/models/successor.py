@@ -37,6 +37,12 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
   continuations of each context.
 * ``gru`` — a GRU over the last eight segments (relative heading, length, class, location) whose
   final state joins every candidate's features (beside or instead of ``context``).
+* ``speed`` — the vehicle's recent speed from its real fixes (the dataset's ``fix`` columns,
+  :data:`roadpred.dataset.FIX_FIELDS`: the last fix at or before the last input segment and
+  the one before it, nothing later, so nothing leaks from the future as a speed from the
+  interpolated ``time`` would): whether it is known, the speed, the fix interval, the metres
+  the path has gone past the last fix (the predicted steps included), the speed against the
+  candidate's speed limit, and the speed times the turn onto the candidate.
 * ``ahead`` — lookahead: what can follow the candidate ``c``. For the contexts "the last
   ``k - 1`` segments + ``c``", ``k = 1..succ_ahead_orders``, the best ``log P(n | context)`` over
   ``c``'s successors ``n`` (how surely the path goes on from ``c``), the context's count, whether
@@ -73,6 +79,7 @@ from torch import nn
 
 from roadpred._errors import ConfigError
 from roadpred.candidates import candidate_table, log_softmax_rows
+from roadpred.dataset import FIX_FIELDS
 from roadpred.features import (
     N_CLASSES,
     NgramCounts,
@@ -87,8 +94,12 @@ from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, reg
 
 GROUPS = (
     "counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
-    "ahead",
+    "ahead", "speed",
 )  # fmt: skip
+#: the ``speed`` group's columns; speeds are clipped to 0..SPEED_MAX m/s (a matcher's detour
+#: between two fixes can give any figure)
+N_SPEED = 8
+SPEED_MAX = 40.0
 GRU_IN = 6
 GRU_DIM = 32
 N_FREQ = 6
@@ -115,22 +126,29 @@ class Side:
 
     vehicle: npt.NDArray[np.int64]  # [M] vehicle number of the dataset, -1 = unknown
     time: npt.NDArray[np.float64]  # [M] seconds since 1970-01-01 UTC, NaN = unknown
+    fix: npt.NDArray[np.float64]  # [M, 4] the dataset's FIX_FIELDS, NaN = unknown
 
     @classmethod
     def unknown(cls, m: int) -> Side:
-        return cls(np.full(m, -1, np.int64), np.full(m, np.nan, np.float64))
+        return cls(
+            np.full(m, -1, np.int64),
+            np.full(m, np.nan, np.float64),
+            np.full((m, len(FIX_FIELDS)), np.nan, np.float64),
+        )
 
     @classmethod
-    def of(cls, m: int, vehicle: Any = None, time: Any = None) -> Side:
+    def of(cls, m: int, vehicle: Any = None, time: Any = None, fix: Any = None) -> Side:
         s = cls.unknown(m)
         if vehicle is not None:
             s.vehicle = np.asarray(vehicle, np.int64).reshape(m)
         if time is not None:
             s.time = np.asarray(time, np.float64).reshape(m)
+        if fix is not None:
+            s.fix = np.asarray(fix, np.float64).reshape(m, len(FIX_FIELDS))
         return s
 
     def take(self, rows: npt.NDArray[np.int64]) -> Side:
-        return Side(self.vehicle[rows], self.time[rows])
+        return Side(self.vehicle[rows], self.time[rows], self.fix[rows])
 
 
 def parse_groups(spec: str) -> tuple[str, ...]:
@@ -236,6 +254,8 @@ class SuccessorModel(PredictionModel):
             n += 2 * self.n_orders
         if "ahead" in self.groups:
             n += 4 * self.ahead_orders + 5
+        if "speed" in self.groups:
+            n += N_SPEED
         return n
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -385,6 +405,8 @@ class SuccessorModel(PredictionModel):
                 col(np.log1p(typc[k]) / 3.0)
         if "ahead" in self.groups:
             parts.append(self._ahead(seq, row, cf, counts, pe, dvec, dist))
+        if "speed" in self.groups:
+            parts.append(self._speed(seq, row, cf, pv, side))
         feats = _hstack(parts, p)
 
         if "context" in self.groups or "gru" in self.groups:
@@ -483,6 +505,42 @@ class SuccessorModel(PredictionModel):
         out[:, j + 4] = n_fwd / 4.0
         return out
 
+    def _speed(
+        self,
+        seq: npt.NDArray[np.int64],
+        row: npt.NDArray[np.int64],
+        cf: npt.NDArray[np.int64],
+        pv: npt.NDArray[np.int64],
+        side: Side,
+    ) -> npt.NDArray[np.float32]:
+        """The ``speed`` group ``[P, N_SPEED]`` (module docstring) from ``side.fix``: the
+        fixes at or before the last *input* segment; the output steps so far only add their
+        lengths to the metres past the last fix."""
+        a = self.attrs
+        fix = side.fix
+        dt, dist, ahead = fix[:, 1], fix[:, 2], fix[:, 3]
+        known = np.isfinite(dt) & np.isfinite(dist) & (np.nan_to_num(dt) > 0)
+        speed = np.nan_to_num(dist) / np.where(known, dt, 1.0)
+        v = np.where(known, np.clip(speed, 0.0, SPEED_MAX), 0.0)
+        past = seq[:, self.config.l_in :]
+        gone = np.nan_to_num(ahead) + a.length[past].astype(np.float64).sum(axis=1)
+        has_ahead = np.isfinite(ahead)
+        out = np.zeros((len(cf), N_SPEED), np.float32)
+        if not len(cf):
+            return out
+        kr, vr = known[row], v[row]
+        ms = a.maxspeed[cf].astype(np.float64) / 3.6  # m/s; 0 = unknown
+        turn = a.head_in[cf] - a.head_out[pv]
+        out[:, 0] = kr
+        out[:, 1] = vr / 15.0
+        out[:, 2] = np.where(kr, np.log1p(np.nan_to_num(dt)[row]) / 5.0, 0.0)
+        out[:, 3] = np.where(has_ahead[row], np.log1p(np.maximum(gone[row], 0.0)) / 7.0, 0.0)
+        out[:, 4] = np.where(kr & (ms > 0), np.clip(vr / np.maximum(ms, 1e-3), 0, 3), 0.0)
+        out[:, 5] = kr & (ms > 0)
+        out[:, 6] = vr / 15.0 * np.cos(turn)
+        out[:, 7] = vr / 15.0 * np.abs(np.sin(turn))
+        return out
+
     def score(self, f: Features, *, per_head: bool = False) -> torch.Tensor:
         """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding): with
         ``succ_heads > 1`` the log of the heads' mean probability, or with ``per_head`` each
@@ -520,13 +578,15 @@ class SuccessorModel(PredictionModel):
         *,
         vehicle: npt.NDArray[np.int64] | None = None,
         time: npt.NDArray[np.float64] | None = None,
+        fix: npt.NDArray[np.float64] | None = None,
         log: Any = None,
     ) -> None:
         """Count, then train the scorer on out-of-fold counts (see the module docstring).
 
         ``groups`` (e.g. trip ids per window) define the folds; without them the windows are
         grouped by matched piece (:func:`roadpred.features.chain_groups`). ``vehicle`` /
-        ``time``: per training window (the ``vehicle`` and ``time`` groups; unknown if None).
+        ``time`` / ``fix``: per training window (the ``vehicle``, ``time`` and ``speed``
+        groups; unknown if None).
         """
         cfg = self.config
         src = np.asarray(src, np.int64)
@@ -544,7 +604,7 @@ class SuccessorModel(PredictionModel):
                 )
             self.attrs = segment_attributes(net, self.graph)
         t0 = _time.perf_counter()
-        side = Side.of(len(src), vehicle, time)
+        side = Side.of(len(src), vehicle, time, fix)
         if groups is None:
             groups = chain_groups(src, tgt)
         k = max(cfg.succ_folds, 2)
@@ -706,13 +766,14 @@ class SuccessorModel(PredictionModel):
         batch_size: int = 4096,
         vehicle: npt.NDArray[np.int64] | None = None,
         time: npt.NDArray[np.float64] | None = None,
+        fix: npt.NDArray[np.float64] | None = None,
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
         """Decode ``src [N, L_in]`` over candidates: ``(pred [N, L_out], topk_first [N, top_k])``.
 
         ``decoder``: ``greedy`` | ``beam`` | ``mbr`` (default: ``succ_decoder``; ``beam > 1``
         with the default greedy means beam search). Beam width: ``beam`` if > 1 else
-        ``succ_beam``. ``vehicle`` / ``time``: per window (the ``vehicle`` / ``time`` groups;
-        unknown if None).
+        ``succ_beam``. ``vehicle`` / ``time`` / ``fix``: per window (the ``vehicle`` / ``time``
+        / ``speed`` groups; unknown if None).
         """
         from roadpred.candidates import candidate_decode
 
@@ -723,7 +784,7 @@ class SuccessorModel(PredictionModel):
         width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
 
         src = np.asarray(src, np.int64)
-        side = Side.of(len(src), vehicle, time)
+        side = Side.of(len(src), vehicle, time, fix)
         preds, tops = [], []
         for i in range(0, len(src), batch_size):
             # beam rows are laid out window by window, so row r of a step is window r // width
