@@ -11,9 +11,11 @@ AMR / DE with the seen / adjacent / novel breakdown of ``roadpred evaluate`` to 
         -o $R/succ_trip_s0 --seed 0 --threads 1
 
 ``--groups counts,geom`` etc. gives the ablation rows; ``--groups +vehicle,smooth`` adds groups
-to the default. The windows' vehicle and time (dataset format 2) are passed to the model (the
-``vehicle`` / ``time`` groups); ``result.json`` also records how many test windows have a
-vehicle with training windows (``test_vehicle_in_train_pct``).
+to the default. The windows' vehicle and time (dataset format 2) and their real fixes (format
+4) are passed to the model (the ``vehicle`` / ``time`` / ``speed`` groups); ``result.json`` also
+records how many test windows have a vehicle with training windows
+(``test_vehicle_in_train_pct``) and how many training windows have a speed from their fixes
+(``train_fix_speed_known_pct``).
 """
 
 from __future__ import annotations

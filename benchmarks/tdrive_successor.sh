@@ -7,6 +7,8 @@
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 #        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
 #        | screen3 | third_new     (the third session: lookahead, ensemble heads; screen = 120k windows, 1 epoch)
+#        | fourth                (the fourth session, after the turn-cost re-match: third + seeds)
+#        | screen4 | speed4      (the fourth session: the leak-free speed group, dataset format 4)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -16,9 +18,10 @@ run() {  # OUT [options]
   nice -n 10 .venv/bin/python benchmarks/tdrive_successor.py "$@" --network "$R/beijing" \
       --threads 1 -o "$R/$o" > "$R/$o.log" 2>&1
 }
-for step in "$@"; do
-  case $step in
-    data)  # the matcher's defaults (issue 14); match writes each fix's time (column t)
+step() {
+  case $1 in
+    data)  # the matcher's defaults (issue 14); match writes each fix's time (column t); the
+           # datasets (format 4) carry each window's real fixes (the speed group)
       B=../shared/data/beijing_sparsetaxi_mapmatching_groundtruth/derived_lonlat/edges.csv.gz
       T=../shared/data/tdrive_beijing_taxi_1hour_subset/taxi_log_2008_by_id_subset.tar.gz
       mkdir -p "$R"
@@ -53,6 +56,17 @@ for step in "$@"; do
       run ahead_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --no-markov --decoders greedy,mbr
       run combo_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --heads 4 --folds 10 --no-markov \
           --decoders greedy,mbr ;;
+    fourth)  # the reference on the turn-cost data (matcher defaults of issue 14), three seeds
+      step third; step seeds ;;
+    screen4)  # the speed group (the windows' real fixes) against the default, seeds 0-2
+      for seed in 0 1 2; do
+        for g in counts,geom,road,fourier,context +speed; do
+          run "screen4_${g//,/+}_s$seed" "$R/data_trip" --seed $seed --groups "$g" \
+              --max-train 120000 --epochs 1 --no-markov --decoders greedy
+        done
+      done ;;
+    speed4) run speed_trip_s0 "$R/data_trip" --seed 0 --groups +speed --no-markov \
+              --decoders greedy,mbr ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
@@ -70,6 +84,7 @@ for step in "$@"; do
         run "abl_trip_${g//,/+}" "$R/data_trip" --seed 0 --groups "$g" --no-markov \
             --decoders greedy --epochs 2
       done ;;
-    *) echo "unknown step $step" >&2; exit 2 ;;
+    *) echo "unknown step $1" >&2; exit 2 ;;
   esac
-done
+}
+for st in "$@"; do step "$st"; done
