@@ -7,7 +7,7 @@
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 #        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
 #        | screen3 | third_new     (the third session: lookahead, ensemble heads; screen = 120k windows, 1 epoch)
-#        | fourth                (the fourth session, after the turn-cost re-match: third + seeds)
+#        | fourth                (the fourth session, after the turn-cost re-match: third, seeds 1-2 on every split)
 #        | screen4 | speed4      (the fourth session: the leak-free speed group, dataset format 4)
 set -u
 cd "$(dirname "$0")/.."
@@ -57,7 +57,12 @@ step() {
       run combo_trip_s0 "$R/data_trip" --seed 0 --groups +ahead --heads 4 --folds 10 --no-markov \
           --decoders greedy,mbr ;;
     fourth)  # the reference on the turn-cost data (matcher defaults of issue 14), three seeds
-      step third; step seeds ;;
+      step third; step seeds
+      for s in vehicle random; do
+        for seed in 1 2; do
+          run "succ_${s}_s$seed" "$R/data_$s" --seed $seed --no-markov --decoders greedy,mbr
+        done
+      done ;;
     screen4)  # the speed group (the windows' real fixes) against the default, seeds 0-2
       for seed in 0 1 2; do
         for g in counts,geom,road,fourier,context +speed; do
@@ -65,8 +70,10 @@ step() {
               --max-train 120000 --epochs 1 --no-markov --decoders greedy
         done
       done ;;
-    speed4) run speed_trip_s0 "$R/data_trip" --seed 0 --groups +speed --no-markov \
-              --decoders greedy,mbr ;;
+    speed4) for seed in 0 1 2; do  # full runs; the reference is step fourth (succ_trip_s*)
+              run "speed_trip_s$seed" "$R/data_trip" --seed $seed --groups +speed --no-markov \
+                  --decoders greedy,mbr
+            done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
