@@ -3,7 +3,8 @@
 Decodes the test split of a format-4 dataset greedily with saved successor models
 (``tdrive_successor.py`` writes ``OUT/model.pt``) and the order-2 chain (counted here, with the
 Filter), and breaks each one's AMR down by the speed between the window's last two fixes
-(``fix_dist / fix_dt``, :data:`roadpred.dataset.FIX_FIELDS`)::
+(``fix_dist / fix_dt``, :data:`roadpred.dataset.FIX_FIELDS`); first it prints the quantiles of
+the fix columns over all windows::
 
     R=runs/tdrive
     nice -n 10 .venv/bin/python benchmarks/tdrive_speed_breakdown.py $R/data_trip \\
@@ -35,6 +36,21 @@ def main() -> None:
     from roadpred.models.markov import MarkovChain
 
     d = dataset_load(args.data)
+    dt_all, dist_all, ahead_all = d.fix[:, 1], d.fix[:, 2], d.fix[:, 3]
+    ok = np.isfinite(dist_all) & (np.nan_to_num(dt_all) > 0)
+    v_all = dist_all[ok] / dt_all[ok]
+    q = (5, 25, 50, 75, 95)
+    quant: dict[str, object] = {"windows": len(d), "speed_known_pct": 100.0 * float(ok.mean())}
+    for name, x in (
+        ("fix_dt_s", dt_all[ok]),
+        ("fix_dist_m", dist_all[ok]),
+        ("speed_m_s", v_all),
+        ("fix_ahead_m", ahead_all[np.isfinite(ahead_all)]),
+    ):
+        quant[name] = dict(zip(q, np.round(np.percentile(x, q), 1).tolist(), strict=True))
+    quant["speed_above_40_pct"] = 100.0 * float((v_all > 40).mean())
+    quant["speed_below_0_pct"] = 100.0 * float((v_all < 0).mean())
+    print(json.dumps({"fix_quantiles": quant}, indent=1), flush=True)
     src, tgt = d.part("train")
     te = d.split == 2
     ts, tt = d.part("test")
