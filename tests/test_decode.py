@@ -220,3 +220,90 @@ def test_one_search_gives_what_the_two_searches_gave(
     rows, cols = np.nonzero(ok)
     own = path_logp(model, src[rows], got.paths[rows, cols], filt=filt)
     np.testing.assert_allclose(own, got.logp[rows, cols], rtol=1e-5, atol=1e-5)
+
+
+def _same_search(got: Any, want: Any) -> None:
+    """Two `CandidateSearch`es agree: the same paths (the finite beams; the others -inf in
+    both), top-k of step 1, and scores to 1e-9."""
+    assert np.array_equal(got.pred, want.pred)
+    assert np.array_equal(got.topk_first, want.topk_first)
+    np.testing.assert_allclose(got.score, want.score, rtol=0, atol=1e-9)
+    fin = np.isfinite(want.beam_score)
+    assert np.array_equal(np.isfinite(got.beam_score), fin)
+    assert np.array_equal(got.beams[fin], want.beams[fin])
+    np.testing.assert_allclose(got.beam_score[fin], want.beam_score[fin], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("use_filter", [True, False])
+@pytest.mark.parametrize("beam", [1, 3])
+def test_markov_small_requests_search_as_the_batch(order: int, use_filter: bool, beam: int) -> None:
+    """A request of at most `SMALL_MAX_WINDOWS` windows is searched per hypothesis over the
+    chain's per-context cache; it gives the vectorised search's paths, top-k and scores, with
+    the cache cold and warm, one window at a time and a few at once (random graphs with dead
+    ends, windows from walks and random ones)."""
+    from roadpred.candidates import SMALL_MAX_WINDOWS
+
+    for seed in (3, 7):
+        g = _graph(60, seed=seed)
+        mc = ModelConfig(
+            kind="markov", n_segments=g.n_segments, l_in=5, l_out=4, markov_order=order
+        )
+        model: Any = build_model(mc, g)
+        train = _walks(g, 400, 9, seed=seed + 1)
+        model.fit(train[:, :5], train[:, 5:])
+        src = np.concatenate([_walks(g, 60, 5, seed=seed + 2), _src(g, 40).numpy()])
+        kw = {"l_out": 4, "beam": beam, "top_k": 3, "beams": 3, "filtered": use_filter}
+        assert len(src) > SMALL_MAX_WINDOWS
+        want = model.predict_fast_search(src, **kw)  # vectorised
+        (cache,) = model._steps.values()
+        assert len(cache) == 0  # the batch search does not fill the cache
+        for n in (1, SMALL_MAX_WINDOWS, 1):  # cold, then warm
+            parts = [
+                vars(model.predict_fast_search(src[i : i + n], **kw)).values()
+                for i in range(0, len(src), n)
+            ]
+            got = type(want)(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+            _same_search(got, want)
+        assert cache.hits > 0 and cache.misses == len(cache)
+
+
+def test_context_cache_scores_each_new_context_once_and_is_bounded() -> None:
+    from roadpred.candidates import ContextCache
+
+    calls: list[int] = []
+
+    def step(seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(len(seq))
+        cand = np.stack([seq[:, -1] + 1, np.full(len(seq), -1)], axis=1)
+        return cand, np.where(cand >= 0, -1.0 * seq[:, -1:], -np.inf)
+
+    c = ContextCache(step, 2, limit=3)
+    assert c.rows([(1, 2), (5, 2)]) == [([3], [-2.0])] * 2
+    assert calls == [2] and len(c) == 2 and (c.hits, c.misses) == (0, 2)
+    assert c.rows([(9, 1, 2)]) == [([3], [-2.0])]  # context (1, 2): known
+    assert calls == [2] and (c.hits, c.misses) == (1, 2)
+    c.rows([(7, 8), (9, 8)])
+    assert len(c) == 4  # the bound is checked before a call: full now
+    c.rows([(1, 2)])
+    assert len(c) == 1 and calls == [2, 2, 1]  # started again empty
+    with pytest.raises(ValueError, match="context = 0"):
+        ContextCache(step, 0)
+
+
+def test_markov_keeps_a_bounded_number_of_context_caches() -> None:
+    """Every `top_k` a request asks for makes its own candidate count (`n_top`): only the
+    `MAX_CACHED_STEPS` most recently used steps and their caches are kept."""
+    from roadpred.models.markov import MAX_CACHED_STEPS
+
+    g = _graph(60, seed=3)
+    mc = ModelConfig(kind="markov", n_segments=g.n_segments, l_in=5, l_out=4, markov_order=2)
+    model: Any = build_model(mc, g)
+    train = _walks(g, 400, 9, seed=4)
+    model.fit(train[:, :5], train[:, 5:])
+    src = _walks(g, 1, 5, seed=5)
+    for k in (1, 2, 3, 4, 1, 5):
+        model.predict_fast_search(src, l_out=4, top_k=1, beams=k)
+    assert MAX_CACHED_STEPS == 4
+    f = int(model._fast_tables()[1].max())  # n_top = followers + max(beam, top_k, beams)
+    assert [n - f for _, n in model._steps] == [3, 4, 1, 5]  # 1 used again: 2 went first

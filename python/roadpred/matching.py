@@ -158,6 +158,16 @@ class MatchConfig:
         "Newson & Krumm beta scaled with the gap: beta = max(transition_beta_m, this x the "
         "straight line between the fixes), so one setting suits every sampling rate; 0 = off.",
     )
+    transition_beta_min_gap_m: float = option(
+        0.0,
+        "Newson & Krumm's transition (transition_beta_m, transition_beta_gap) only between fixes "
+        "at least this far apart (m); closer fixes keep FMM's ratio. 0 = every gap.",
+    )
+    transition_beta_max_gap_m: float = option(
+        0.0,
+        "... and only between fixes less than this far apart (m); farther ones keep FMM's "
+        "ratio. 0 = no limit.",
+    )
     heading_max_gap_m: float = option(
         0.0,
         "The heading term acts only between fixes at most this far apart (m); 0 = every gap.",
@@ -189,6 +199,14 @@ class MatchConfig:
         "route_time_min_gap_m apart, routes come from an edge-based search adding this many "
         "metres per radian of heading change at each junction, so the straighter of two "
         "similar routes is taken; 0 = off.",
+    )
+    posterior_temperature: float = option(
+        0.0,
+        "Posterior decoding: after the Viterbi pass a forward-backward pass gives each pair of "
+        "consecutive candidates its posterior from the fixes on both sides, and the matched "
+        "path is the one of the highest summed log pairwise posterior (Viterbi's score plus "
+        "each inner fix's log posterior), log probabilities divided by this temperature "
+        "(1 = the model's posterior); batch matching only. 0 = Viterbi.",
     )
     ubodt_mode: str = option(
         "auto",
@@ -255,6 +273,10 @@ class MatchConfig:
         for name in _SCORING[5:]:
             v = getattr(self, name)
             check(v >= 0 and np.isfinite(v), name, v, ">= 0 (0 = off)")
+        b = self.transition_beta_min_gap_m
+        check(b >= 0 and np.isfinite(b), "transition_beta_min_gap_m", b, ">= 0 (0 = every gap)")
+        b = self.transition_beta_max_gap_m
+        check(b >= 0 and np.isfinite(b), "transition_beta_max_gap_m", b, ">= 0 (0 = no limit)")
         h = self.heading_max_gap_m
         check(h >= 0 and np.isfinite(h), "heading_max_gap_m", h, ">= 0 (0 = every gap)")
         check(0 <= self.sparse_k <= 1024, "sparse_k", self.sparse_k, "between 0 (off) and 1024")
@@ -326,6 +348,7 @@ _SCORING = (
     "class_prior_weight",
     "sparse_radius_m",
     "turn_cost_m",
+    "posterior_temperature",
 )
 
 
@@ -347,6 +370,8 @@ def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
         **scoring,
         "route_time_min_gap_m": cfg.route_time_min_gap_m,
         "heading_max_gap_m": cfg.heading_max_gap_m,
+        "transition_beta_min_gap_m": cfg.transition_beta_min_gap_m,
+        "transition_beta_max_gap_m": cfg.transition_beta_max_gap_m,
         "sparse_gap_m": cfg.sparse_gap_m,
         "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
     }

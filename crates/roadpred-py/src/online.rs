@@ -54,8 +54,10 @@ impl OnlineMatcher {
     #[pyo3(signature = (
         network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
         fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty, speed_weight,
-        route_time_weight, route_time_min_gap_m, transition_beta_gap, heading_max_gap_m,
-        class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m, road_speed_mps,
+        route_time_weight, route_time_min_gap_m, transition_beta_gap,
+        transition_beta_min_gap_m, transition_beta_max_gap_m, heading_max_gap_m,
+        class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
+        posterior_temperature, road_speed_mps,
         lag, keep_segments
     ))]
     #[allow(clippy::too_many_arguments)]
@@ -75,16 +77,26 @@ impl OnlineMatcher {
         route_time_weight: f64,
         route_time_min_gap_m: f64,
         transition_beta_gap: f64,
+        transition_beta_min_gap_m: f64,
+        transition_beta_max_gap_m: f64,
         heading_max_gap_m: f64,
         class_prior_weight: f64,
         sparse_k: usize,
         sparse_radius_m: f64,
         sparse_gap_m: f64,
         turn_cost_m: f64,
+        posterior_temperature: f64,
         road_speed_mps: Option<PyReadonlyArray1<'_, f64>>,
         lag: usize,
         keep_segments: usize,
     ) -> PyResult<Self> {
+        if posterior_temperature != 0.0 {
+            return Err(PyValueError::new_err(format!(
+                "posterior_temperature = {posterior_temperature} is invalid here: posterior \
+                 decoding needs the whole trip (batch matching only); an online session decodes \
+                 with Viterbi, so set it to 0"
+            )));
+        }
         let mut inner = Inner {
             graph: network.graph().clone(),
             index: network.index().clone(),
@@ -105,12 +117,15 @@ impl OnlineMatcher {
                     route_time_weight,
                     route_time_min_gap_m,
                     transition_beta_gap,
+                    transition_beta_min_gap_m,
+                    transition_beta_max_gap_m,
                     heading_max_gap_m,
                     class_prior_weight,
                     sparse_k,
                     sparse_radius_m,
                     sparse_gap_m,
                     turn_cost_m,
+                    posterior_temperature: 0.0,
                 },
             },
             online: OnlineConfig { lag, keep_segments },
