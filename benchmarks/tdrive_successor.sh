@@ -34,7 +34,7 @@ step() {
           -o "$R/matched.parquet" --delta-m 5000 --threads 2
       for s in trip vehicle random; do
         nice -n 10 .venv/bin/roadpred dataset build "$R/matched.parquet" --network "$R/beijing" \
-            -o "$R/data_$s" --split $s
+            -o "$R/data_$s" --split $s --fixes
       done ;;
     new)  # the reference is step main (same data); greedy and MBR decoding
       run succ_trip_s0 "$R/data_trip" --seed 0 --decoders greedy,mbr

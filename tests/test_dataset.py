@@ -343,8 +343,13 @@ def test_window_fix_ignores_later_fixes(tmp_path: Path, grid: FakeNetwork) -> No
     moved["t"] = [[t + (77.0 if p >= cut else 0.0) for t, p in zip(ts, ps, strict=True)]
                   for ts, ps in zip(df["t"], df["cpath_index"], strict=True)]  # fmt: skip
     moved["offsets"] = [[90.0 if p >= cut else 40.0 for p in ps] for ps in df["cpath_index"]]
-    a = dataset_build(write_matched(df, tmp_path / "a.parquet"), net, out_dir=tmp_path / "a")
-    b = dataset_build(write_matched(moved, tmp_path / "b.parquet"), net, out_dir=tmp_path / "b")
+    cfg = DatasetConfig(fixes=True)
+    a = dataset_build(
+        write_matched(df, tmp_path / "a.parquet"), net, out_dir=tmp_path / "a", config=cfg
+    )
+    b = dataset_build(
+        write_matched(moved, tmp_path / "b.parquet"), net, out_dir=tmp_path / "b", config=cfg
+    )
     assert np.array_equal(a.windows, b.windows) and np.array_equal(a.piece, b.piece)
     # walks never repeat a segment: window w of a piece ends on position w + l_in - 1
     first = np.r_[0, np.flatnonzero(np.diff(a.piece)) + 1]
@@ -364,8 +369,13 @@ def test_window_fix_ignores_later_fixes(tmp_path: Path, grid: FakeNetwork) -> No
     np.testing.assert_array_equal(back.fix, a.fix)
     assert back.manifest["windows_with_fix_speed"] == len(a)
     # over a bare segment graph (no lengths) the distances are unknown, the times are not
-    g = dataset_build(tmp_path / "a.parquet", grid, out_dir=tmp_path / "g")
+    g = dataset_build(tmp_path / "a.parquet", grid, out_dir=tmp_path / "g", config=cfg)
     assert np.isnan(g.fix[:, 2:]).all() and np.array_equal(g.fix[:, :2], a.fix[:, :2])
+    # by default the fixes are not carried (their build costs memory per cpath position): the
+    # same windows, every fix column unknown
+    off = dataset_build(tmp_path / "a.parquet", net, out_dir=tmp_path / "off")
+    assert np.array_equal(off.windows, a.windows) and np.isnan(off.fix).all()
+    assert off.manifest["windows_with_fix_speed"] == 0
 
 
 def test_older_dataset_format_is_refused(tmp_path: Path, grid: FakeNetwork) -> None:

@@ -92,7 +92,7 @@ def test_match_and_dataset_match_single_process(client, data) -> None:  # type: 
     assert match_dask(client, data["net"], trips, od, cfg_od)["ubodt"]["mode"] == "on_demand"
     assert same(pq.read_table(od), pq.read_table(single))
 
-    dcfg = DatasetConfig(l_in=4, l_out=2, split="trip")
+    dcfg = DatasetConfig(l_in=4, l_out=2, split="trip", fixes=True)
     # over the network (its segment lengths give the windows' fix distances)
     a = dataset_build(single, net, out_dir=data["dir"] / "ds1", config=dcfg)
     b = dataset_build(single, net, out_dir=data["dir"] / "ds2", config=dcfg, client=client)

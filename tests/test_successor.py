@@ -306,7 +306,7 @@ def test_speed_group_uses_the_windows_fixes(tmp_path: Path) -> None:
     df["t"] = [[1.2e9 + 10.0 * j for j in range(len(p))] for p in df["cpath_index"]]
     df["offsets"] = [[25.0] * len(p) for p in df["cpath_index"]]
     m = write_matched(df, tmp_path / "m.parquet")
-    dcfg = DatasetConfig(l_in=5, l_out=3, split="trip")
+    dcfg = DatasetConfig(l_in=5, l_out=3, split="trip", fixes=True)
     d = dataset_build(m, net, out_dir=tmp_path / "data", config=dcfg)
     np.testing.assert_allclose(d.fix[:, 1:3], [[10.0, 200.0]] * len(d))
     mcfg = ModelConfig(

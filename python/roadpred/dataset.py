@@ -100,6 +100,11 @@ class DatasetConfig:
     train_frac: float = option(0.8, "share of windows for training")
     val_frac: float = option(0.1, "share of windows for validation")
     test_frac: float = option(0.1, "share of windows for testing")
+    fixes: bool = option(
+        False,
+        "carry each window's real fixes (fix columns: recent speed, time since the last fix) "
+        "for the successor model's speed group (more memory and a bigger windows.npz)",
+    )
 
     def validate(self) -> None:
         check(self.l_in >= 1, "l_in", self.l_in, "must be >= 1")
@@ -821,7 +826,11 @@ def _windows_of(
         len(pieces.trip_ids),
         pieces.times,
     )
-    fix = None if pieces.fixes is None else fix_track(offsets, pieces.fixes, dense, seg_len)
+    fix = (
+        fix_track(offsets, pieces.fixes, dense, seg_len)
+        if config.fixes and pieces.fixes is not None
+        else None
+    )
     del pieces  # the int64 ids: only the dense int32 copy is needed from here
     runs = cut_runs(
         dense,

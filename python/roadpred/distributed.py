@@ -601,9 +601,9 @@ def _cut_part(
         l_out=config.l_out,
         stride=config.stride,
         times=pieces.times,
-        fix=None
-        if pieces.fixes is None
-        else fix_track(pieces.offsets, pieces.fixes, dense, seg_len),
+        fix=fix_track(pieces.offsets, pieces.fixes, dense, seg_len)
+        if config.fixes and pieces.fixes is not None
+        else None,
     )
     piece = runs.piece
     out.update(runs=runs, trip=pieces.trip[piece])

@@ -605,6 +605,12 @@ class SuccessorModel(PredictionModel):
             self.attrs = segment_attributes(net, self.graph)
         t0 = _time.perf_counter()
         side = Side.of(len(src), vehicle, time, fix)
+        if "speed" in self.groups and len(src) and not np.isfinite(side.fix[:, 1]).any():
+            raise ConfigError(
+                "succ_groups has 'speed', but no training window knows its fixes: build the "
+                "dataset with `roadpred dataset build --fixes` (from a matched file with the "
+                "t, cpath_index and offsets columns that `roadpred match` writes)"
+            )
         if groups is None:
             groups = chain_groups(src, tgt)
         k = max(cfg.succ_folds, 2)
