@@ -5,8 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
+from roadpred._errors import ConfigError
 from roadpred.candidates import candidate_decode, candidate_table
 from roadpred.dataset import DatasetConfig, dataset_build
 from roadpred.decode import decode, predict
@@ -341,3 +343,11 @@ def test_speed_group_uses_the_windows_fixes(tmp_path: Path) -> None:
     assert (bare.feats[:, -N_SPEED:] == 0).all()
     with_fix, _ = model.predict_fast(src, l_out=3, fix=fix)  # type: ignore[operator]
     assert with_fix.shape == tgt.shape
+    # a dataset built without --fixes cannot train the group: the error names the flag
+    plain = dataset_build(
+        m, net, out_dir=tmp_path / "plain", config=DatasetConfig(l_in=5, l_out=3, split="trip")
+    )
+    assert np.isnan(plain.fix).all()
+    with pytest.raises(ConfigError, match="--fixes"):
+        train(tmp_path / "plain", out_dir=tmp_path / "run2", model_config=mcfg,
+              config=TrainConfig(progress=False))  # fmt: skip
