@@ -457,6 +457,13 @@ pub(crate) struct StepScratch {
     cost_rows: RowMap<CostRows>,
     /// Turn-priced rows of this trajectory by source segment ([`Scoring::turn_cost_m`]).
     turn_rows: HashMap<u32, TurnRows>,
+    /// Rows dropped from `turn_rows`, whose buffers the next searches reuse.
+    turn_spare: Vec<TurnRows>,
+    /// The targets of one source's turn-priced search (those it could still win).
+    turn_live: Vec<u32>,
+    /// Tests: search every source toward all targets of the layer (as before `turn_live`).
+    #[cfg(test)]
+    turn_all_targets: bool,
     /// When set, a step scores every candidate pair (no pruning) and leaves the log transition
     /// of pair `(a, b)` in `pairs[a * n_b + b]` (`-inf` where there is none), for posterior
     /// decoding ([`Scoring::posterior_temperature`]).
@@ -481,10 +488,22 @@ impl StepScratch {
             self.cost_rows.clear();
         }
         if self.turn_rows.len() > max {
-            self.turn_rows.clear();
+            self.clear_turn_rows();
         }
     }
+
+    /// Forget the turn-priced rows, keeping (some of) their buffers for the next searches.
+    pub(crate) fn clear_turn_rows(&mut self) {
+        let keep = TURN_SPARE_MAX.saturating_sub(self.turn_spare.len());
+        self.turn_spare
+            .extend(self.turn_rows.drain().map(|(_, r)| r).take(keep));
+        self.turn_rows.clear();
+    }
 }
+
+/// At most this many spare turn-priced rows per workspace ([`StepScratch::clear_turn_rows`]):
+/// enough for the searches of a long trajectory, a few MB.
+const TURN_SPARE_MAX: usize = 1024;
 
 /// The matcher: a graph, its spatial index, a UBODT and a validated config.
 pub struct Matcher<'a> {
@@ -873,6 +892,7 @@ impl<'a> Matcher<'a> {
         bound: f64,
         targets: &[u32],
         rows: &'w mut HashMap<u32, TurnRows>,
+        spare: &mut Vec<TurnRows>,
     ) -> &'w TurnRows {
         let st = &self.cost_stats;
         st.turn_lookups.fetch_add(1, Relaxed);
@@ -883,8 +903,12 @@ impl<'a> Matcher<'a> {
                 .least_cost_per_m
                 .get_or_init(|| turn_route::least_cost_per_m(c));
             let g = self.g;
-            let r = turn_route::with_search(g.n_segments(), |s| {
-                s.run(g, g.turn_tables(), c, w, tc, source, bound, targets)
+            let mut r = rows
+                .remove(&source)
+                .or_else(|| spare.pop())
+                .unwrap_or_default();
+            turn_route::with_search(g.n_segments(), |s| {
+                s.run_into(g, g.turn_tables(), c, w, tc, source, bound, targets, &mut r)
             });
             st.turn_searches.fetch_add(1, Relaxed);
             st.turn_settled.fetch_add(r.rows.len() as u64, Relaxed);
@@ -905,28 +929,30 @@ impl<'a> Matcher<'a> {
     ) -> (bool, bool) {
         let bound = self.cost_bound(gap.eu);
         let w = |e: u32| self.cost_per_m.as_deref().map_or(1.0, |c| c[e as usize]);
+        #[cfg(test)]
+        let all_targets = sc.turn_all_targets;
+        #[cfg(not(test))]
+        let all_targets = false;
         let StepScratch {
             best,
             turn_rows,
-            lane_t: targets,
+            turn_spare,
+            turn_live: live,
             lane_q: order,
             record,
             pairs,
             ..
         } = sc;
         let nb = b_states.len();
-        targets.clear();
-        targets.extend(b_states.iter().map(|s| s.c.edge));
-        targets.sort_unstable();
-        targets.dedup();
         best.clear();
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
-        // Best-scored sources first: a source that cannot win any target against the moves
+        // Best-scored sources first: a target that a source cannot win against the moves
         // already scored (a transition's log-probability is at most 0, the test of
-        // `relax_from`) needs no search. `relax_from` breaks ties by state index, so the order
-        // does not change the result; and a source is skipped only when every target already
-        // has a move, i.e. when the layer is connected and `reachable` is not used. Not when
-        // recording every pair (`record`).
+        // `relax_from`) is not searched for, and a source that can win none needs no search.
+        // `relax_from` breaks ties by state index, so the order does not change the result;
+        // and a source is skipped only when every target already has a move, i.e. when the
+        // layer is connected and `reachable` is not used. When recording every pair
+        // (`record`), every target is searched for.
         order.clear();
         order.extend(
             (0..a_states.len() as u32).filter(|&a| a_states[a as usize].score != f64::NEG_INFINITY),
@@ -938,15 +964,30 @@ impl<'a> Matcher<'a> {
         let mut reachable = false;
         for &a in order.iter() {
             let sa = &a_states[a as usize];
-            let cannot_win = b_states
-                .iter()
-                .zip(best.iter())
-                .all(|(sb, bb)| sa.score + sb.log_ep + sb.prior < bb.0);
-            if cannot_win && !*record {
+            // The targets `relax_from` will ask a route for: those `sa` may still win (all when
+            // recording), less those it reaches along its own segment (`stays`: no route).
+            live.clear();
+            let mut can_win = false;
+            for (sb, bb) in b_states.iter().zip(best.iter()) {
+                // The negation of `relax_from`'s test, NaN included.
+                let beaten = sa.score + sb.log_ep + sb.prior < bb.0;
+                if *record || !beaten {
+                    can_win = true;
+                    if !self.stays(&sa.c, &sb.c) {
+                        live.push(sb.c.edge);
+                    }
+                }
+            }
+            if all_targets {
+                live.clear();
+                live.extend(b_states.iter().map(|s| s.c.edge));
+            }
+            if !can_win {
                 continue;
             }
-            let row = self.turn_row(sa.c.edge, bound, targets, turn_rows);
-            let route = |_: usize, sb: &State| match row.get(sb.c.edge) {
+            let row = (!live.is_empty())
+                .then(|| self.turn_row(sa.c.edge, bound, live, turn_rows, turn_spare));
+            let route = |_: usize, sb: &State| match row.and_then(|r| r.get(sb.c.edge)) {
                 Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
                 _ => None,
             };
@@ -968,7 +1009,7 @@ impl<'a> Matcher<'a> {
     ) -> bool {
         let cap = self.cost_cap();
         let (ea, eb) = (a.edge, b.edge);
-        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows);
+        let row = self.turn_row(ea, cap, &[eb], &mut ws.turn_rows, &mut ws.turn_spare);
         if row.path(ea, eb, out) {
             out.push(eb);
             return true;
@@ -1349,7 +1390,7 @@ impl<'a> Matcher<'a> {
         ws.kept.clear();
         ws.step.fallback.clear();
         ws.step.cost_rows.clear();
-        ws.step.turn_rows.clear();
+        ws.step.clear_turn_rows();
         ws.layer_off.push(0);
         let mut last_t = f64::NEG_INFINITY;
         for i in 0..n {
@@ -2723,6 +2764,82 @@ mod tests {
         assert!(
             fallback_shared > 0,
             "no fallback row came from the shared cache"
+        );
+    }
+
+    #[test]
+    fn turn_searches_toward_the_winnable_targets_give_the_same_result() {
+        use crate::testutil::{random_network, Rng};
+        let mut rng = Rng(0x7a3c_11d5_e0b2_4f99);
+        let mut settled = [0u64; 2];
+        for round in 0..6 {
+            let g = random_network(14, 12, 100.0, &mut rng);
+            let idx = SegmentIndex::new(&g);
+            let ub = Ubodt::build(&g, 400.0, "r").unwrap();
+            let speeds: Vec<f64> = (0..g.n_segments()).map(|_| 3.0 + 27.0 * rng.f()).collect();
+            // Sparse fixes (steps of 150-800 m, most beyond the 300 m minimum gap) on
+            // networks with long and short segments: targets on the source's own segment
+            // (`stays`) and targets out of reach both occur.
+            let (mut x, mut y, mut t, mut off) = (vec![], vec![], vec![], vec![0usize]);
+            for _ in 0..30 {
+                let (mut px, mut py, mut pt) = (rng.f() * 1300.0, rng.f() * 1100.0, 0.0);
+                for _ in 0..(2.0 + rng.f() * 12.0) as usize {
+                    let (step, angle) = (150.0 + 650.0 * rng.f(), rng.f() * std::f64::consts::TAU);
+                    px = (px + step * angle.cos()).clamp(0.0, 1300.0);
+                    py = (py + step * angle.sin()).clamp(0.0, 1100.0);
+                    pt += 20.0 + 60.0 * rng.f();
+                    x.push(px);
+                    y.push(py);
+                    t.push(pt);
+                }
+                off.push(x.len());
+            }
+            let c = MatchConfig {
+                k: 2 + (rng.f() * 7.0) as usize,
+                radius_m: 150.0,
+                gps_error_m: 20.0 + rng.f() * 30.0,
+                reverse_tolerance_m: if round % 2 == 0 { 0.0 } else { 30.0 },
+                max_speed_mps: 0.0,
+                fallback_delta_m: 1500.0,
+                scoring: Scoring {
+                    uturn_penalty: 3.0,
+                    route_time_weight: [0.0, 0.5][round % 2],
+                    route_time_min_gap_m: 300.0,
+                    turn_cost_m: [30.0, 100.0, 100.0][round % 3],
+                    posterior_temperature: if round == 5 { 1.0 } else { 0.0 },
+                    ..Scoring::default()
+                },
+            };
+            let mut got = Vec::new();
+            for (i, all) in [true, false].into_iter().enumerate() {
+                let m = Matcher::new(&g, &idx, &ub, c.clone())
+                    .unwrap()
+                    .with_road_speeds(&speeds)
+                    .unwrap();
+                let mut ws = Workspace::default();
+                ws.step.turn_all_targets = all;
+                let out: Vec<MatchResult> = (0..off.len() - 1)
+                    .map(|j| {
+                        let (a, b) = (off[j], off[j + 1]);
+                        let traj = Trajectory {
+                            x: &x[a..b],
+                            y: &y[a..b],
+                            t: Some(&t[a..b]),
+                        };
+                        m.match_one(traj, &mut ws)
+                    })
+                    .collect();
+                // Debug text, not `==`: `tp` starts every piece with NaN.
+                got.push(format!("{out:?}"));
+                let [.., searches, n_settled] = m.route_stats();
+                assert!(searches > 0, "round {round}: no turn-priced search ran");
+                settled[i] += n_settled;
+            }
+            assert_eq!(got[0], got[1], "round {round}");
+        }
+        assert!(
+            settled[1] < settled[0],
+            "fewer targets settle fewer segments: {settled:?}"
         );
     }
 

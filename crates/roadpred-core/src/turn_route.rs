@@ -17,8 +17,11 @@ use std::collections::BinaryHeap;
 use crate::graph::Graph;
 
 /// One settled segment: `(segment, cost to its start (turn into it included), distance in
-/// metres to its start, the segment before it)`, sorted by segment.
+/// metres to its start, the segment before it)`.
 pub type TurnRow = (u32, f64, f64, u32);
+
+/// No row (a target not settled; the row before the first segment of a route).
+const NO_ROW: u32 = u32::MAX;
 
 /// The settled segments of one search ([`TurnSearch::run`]). Every settled segment has its
 /// least cost and the route of the plain Dijkstra (the same tie-breaks); which segments are
@@ -33,7 +36,14 @@ pub struct TurnRows {
     /// True when the search ran out of segments within its bound (it did not stop at its
     /// targets): a target not settled costs more than `bound`.
     pub complete: bool,
+    /// The settled segments in the order they were settled (not sorted: a search reads only
+    /// its targets' rows and the routes back from them, so sorting every row would be wasted).
     pub rows: Vec<TurnRow>,
+    /// For each row, the index of the row of the segment before it (`NO_ROW` when that is the
+    /// source): the routes are walked back without looking segments up.
+    prev_at: Vec<u32>,
+    /// For each of `targets`, the index of its row (`NO_ROW`: not settled).
+    target_at: Vec<u32>,
 }
 
 impl TurnRows {
@@ -48,29 +58,40 @@ impl TurnRows {
             || targets.iter().all(|&t| self.get(t).is_some())
     }
 
+    /// The index in `rows` of segment `e`, if settled: found among the targets by a binary
+    /// search, any other segment by a scan.
+    fn find(&self, e: u32) -> Option<usize> {
+        match self.targets.binary_search(&e) {
+            Ok(i) => Some(self.target_at[i])
+                .filter(|&r| r != NO_ROW)
+                .map(|r| r as usize),
+            Err(_) => self.rows.iter().position(|r| r.0 == e),
+        }
+    }
+
     /// The entry of segment `e`, if settled.
     pub fn get(&self, e: u32) -> Option<&TurnRow> {
-        self.rows
-            .binary_search_by_key(&e, |r| r.0)
-            .ok()
-            .map(|i| &self.rows[i])
+        self.find(e).map(|i| &self.rows[i])
     }
 
     /// Append the segments strictly between `source` and `target` (in driving order);
     /// `false`, appending nothing, when `target` is not settled.
     pub fn path(&self, source: u32, target: u32, out: &mut Vec<u32>) -> bool {
         let start = out.len();
-        let mut cur = target;
+        let mut at = self.find(target);
         for _ in 0..=self.rows.len() {
-            let Some(&(_, _, _, prev)) = self.get(cur) else {
+            let Some(i) = at else {
                 break;
             };
+            let prev = self.rows[i].3;
             if prev == source {
                 out[start..].reverse();
                 return true;
             }
             out.push(prev);
-            cur = prev;
+            at = Some(self.prev_at[i])
+                .filter(|&r| r != NO_ROW)
+                .map(|r| r as usize);
         }
         out.truncate(start);
         false
@@ -161,12 +182,13 @@ pub fn least_cost_per_m(cost_per_m: Option<&[f64]>) -> f64 {
 struct Label {
     cost: f64,
     dist: f64,
-    prev: u32,
     /// The cost of `prev` when it was settled (`-inf`: the source, before any settling);
     /// among equal costs the label from the earliest settled segment wins, as in the plain
     /// Dijkstra that settles in `(cost, segment)` order.
     prev_cost: f64,
-    done: bool,
+    prev: u32,
+    /// The index of this segment's row once settled; `NO_ROW` while it is not.
+    row: u32,
 }
 
 /// Reusable state of the turn-priced search (one per thread, [`with_search`]): labels by
@@ -184,9 +206,9 @@ impl TurnSearch {
         let blank = Label {
             cost: 0.0,
             dist: 0.0,
-            prev: u32::MAX,
             prev_cost: 0.0,
-            done: false,
+            prev: u32::MAX,
+            row: NO_ROW,
         };
         Self {
             stamp: vec![0; n_segments],
@@ -196,17 +218,7 @@ impl TurnSearch {
         }
     }
 
-    /// The least-cost turn-priced routes from the end of `source` (`cost_per_m[e]` per metre of
-    /// segment `e`, 1 when `None`; `turn_cost_m` per radian) to `targets`, up to `bound`: an
-    /// A* search toward the targets (a lower bound of the cost left: the straight-line distance
-    /// to the circle around their starts, times `least_cost_per_m` (of `cost_per_m`) and
-    /// [`TurnTables::metres_per_unit`]) that stops once every target is settled. With no
-    /// targets, every segment whose route costs at most `bound` is settled (a plain Dijkstra).
-    /// The source itself is settled only when a loop leads back to it.
-    ///
-    /// Whatever the direction and the stop, each settled segment gets what the plain bounded
-    /// Dijkstra settling in `(cost, segment)` order gives it: its least cost, and among routes
-    /// of that cost the one whose segment before it was settled first.
+    /// [`Self::run_into`] into a new [`TurnRows`].
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
@@ -219,9 +231,61 @@ impl TurnSearch {
         bound: f64,
         targets: &[u32],
     ) -> TurnRows {
-        let mut left: Vec<u32> = targets.to_vec();
+        let mut out = TurnRows::default();
+        self.run_into(
+            g,
+            tables,
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+            source,
+            bound,
+            targets,
+            &mut out,
+        );
+        out
+    }
+
+    /// The least-cost turn-priced routes from the end of `source` (`cost_per_m[e]` per metre of
+    /// segment `e`, 1 when `None`; `turn_cost_m` per radian) to `targets`, up to `bound`: an
+    /// A* search toward the targets (a lower bound of the cost left: the straight-line distance
+    /// to the circle around their starts, times `least_cost_per_m` (of `cost_per_m`) and
+    /// [`TurnTables::metres_per_unit`]) that stops once every target is settled. With no
+    /// targets, every segment whose route costs at most `bound` is settled (a plain Dijkstra).
+    /// The source itself is settled only when a loop leads back to it. The rows go to `out`
+    /// (its buffers are reused).
+    ///
+    /// Whatever the direction and the stop, each settled segment gets what the plain bounded
+    /// Dijkstra settling in `(cost, segment)` order gives it: its least cost, and among routes
+    /// of that cost the one whose segment before it was settled first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_into(
+        &mut self,
+        g: &Graph,
+        tables: &TurnTables,
+        cost_per_m: Option<&[f64]>,
+        least_cost_per_m: f64,
+        turn_cost_m: f64,
+        source: u32,
+        bound: f64,
+        targets: &[u32],
+        out: &mut TurnRows,
+    ) {
+        let TurnRows {
+            targets: left,
+            rows: settled,
+            prev_at,
+            target_at,
+            ..
+        } = out;
+        left.clear();
+        left.extend_from_slice(targets);
         left.sort_unstable();
         left.dedup();
+        settled.clear();
+        prev_at.clear();
+        target_at.clear();
+        target_at.resize(left.len(), NO_ROW);
         let mut n_left = left.len();
         // The lower bound: `scale` times the distance from a segment's start to the circle
         // (`centre`, `radius`) through the farthest target start.
@@ -232,14 +296,14 @@ impl TurnSearch {
         };
         let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
         if scale > 0.0 {
-            for &t in &left {
+            for &t in left.iter() {
                 let p = tables.start[t as usize];
                 centre[0] += p[0];
                 centre[1] += p[1];
             }
             centre[0] /= left.len() as f64;
             centre[1] /= left.len() as f64;
-            for &t in &left {
+            for &t in left.iter() {
                 radius = radius.max(distance(tables.start[t as usize], centre));
             }
         }
@@ -259,7 +323,6 @@ impl TurnSearch {
         self.heap.clear();
         let lengths = g.length_m();
         let (offsets, succ) = g.succ_csr();
-        let mut settled: Vec<TurnRow> = Vec::new();
         let (mut from, mut from_cost, mut base, mut dist) = (source, f64::NEG_INFINITY, 0.0, 0.0);
         let complete = loop {
             let (lo, hi) = (
@@ -283,21 +346,21 @@ impl TurnSearch {
                     *l = Label {
                         cost: c,
                         dist,
-                        prev: from,
                         prev_cost: from_cost,
-                        done: false,
+                        prev: from,
+                        row: NO_ROW,
                     };
                     self.heap.push(Reverse((key.to_bits(), c.to_bits(), f)));
-                } else if !l.done
+                } else if l.row == NO_ROW
                     && (c < l.cost || (c == l.cost && (from_cost, from) < (l.prev_cost, l.prev)))
                 {
                     let pushed = c < l.cost;
                     *l = Label {
                         cost: c,
                         dist,
-                        prev: from,
                         prev_cost: from_cost,
-                        done: false,
+                        prev: from,
+                        row: NO_ROW,
                     };
                     if pushed {
                         let key = c + h(f);
@@ -310,33 +373,38 @@ impl TurnSearch {
                     break None;
                 };
                 let l = &mut self.label[seg as usize];
-                if l.done || f64::from_bits(cost) > l.cost {
+                if l.row != NO_ROW || f64::from_bits(cost) > l.cost {
                     continue; // stale
                 }
-                l.done = true;
+                l.row = settled.len() as u32;
                 break Some((seg, *l));
             };
             let Some((seg, l)) = next else {
                 break true;
             };
             settled.push((seg, l.cost, l.dist, l.prev));
-            if n_left > 0 && left.binary_search(&seg).is_ok() {
-                n_left -= 1;
-                if n_left == 0 {
-                    break false;
+            // The segment before was settled earlier in this search, unless it is the source
+            // (`prev_cost` -inf: the first moves).
+            prev_at.push(if l.prev_cost == f64::NEG_INFINITY {
+                NO_ROW
+            } else {
+                self.label[l.prev as usize].row
+            });
+            if n_left > 0 {
+                if let Ok(i) = left.binary_search(&seg) {
+                    target_at[i] = l.row;
+                    n_left -= 1;
+                    if n_left == 0 {
+                        break false;
+                    }
                 }
             }
             let len = lengths[seg as usize];
             let w = cost_per_m.map_or(1.0, |cw| cw[seg as usize]);
             (from, from_cost, base, dist) = (seg, l.cost, l.cost + len * w, l.dist + len);
         };
-        settled.sort_unstable_by_key(|r| r.0);
-        TurnRows {
-            bound,
-            targets: left,
-            complete,
-            rows: settled,
-        }
+        out.bound = bound;
+        out.complete = complete;
     }
 }
 
