@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from roadpred._errors import ConfigError, DatasetError
 from roadpred.dataset import (
+    FIX_FIELDS,
     DatasetConfig,
     Fixes,
     cut_runs,
@@ -376,6 +377,13 @@ def test_window_fix_ignores_later_fixes(tmp_path: Path, grid: FakeNetwork) -> No
     off = dataset_build(tmp_path / "a.parquet", net, out_dir=tmp_path / "off")
     assert np.array_equal(off.windows, a.windows) and np.isnan(off.fix).all()
     assert off.manifest["windows_with_fix_speed"] == 0
+    # ... and cost no memory per window: stored empty, loaded as a read-only NaN view of the
+    # same shape, whose rows index like any array
+    with np.load(tmp_path / "off" / "windows.npz") as w:
+        assert w["fix"].shape == (0, len(FIX_FIELDS))
+    for d in (off, dataset_load(tmp_path / "off")):
+        assert d.fix.shape == (len(a), len(FIX_FIELDS)) and d.fix.strides[0] == 0
+        assert not d.fix.flags.writeable and np.isnan(d.fix[[0, len(a) - 1]]).all()
 
 
 def test_older_dataset_format_is_refused(tmp_path: Path, grid: FakeNetwork) -> None:

@@ -82,6 +82,14 @@ FORMAT_VERSION = 4
 #: NaN where unknown: no timed fix (or no earlier one) in the piece, or, for the distances, no
 #: segment lengths at build (a network without ``length_m``).
 FIX_FIELDS = ("fix_time", "fix_dt", "fix_dist", "fix_ahead")
+
+
+def unknown_fix(n: int) -> npt.NDArray[np.float64]:
+    """``fix [n, 4]`` of windows built without ``--fixes``: all NaN, as a read-only broadcast view
+    (no memory per window: 32 bytes a window would be 2.2 GB at T-Drive's full size)."""
+    return np.broadcast_to(np.full((1, len(FIX_FIELDS)), np.nan, np.float64), (n, len(FIX_FIELDS)))
+
+
 SPLITS = ("train", "val", "test")
 SPLIT_KINDS = ("random", "trip", "vehicle")
 
@@ -168,7 +176,7 @@ class WindowDataset:
         if n and not len(self.time):
             self.time = np.full(n, np.nan, np.float64)
         if n and not len(self.fix):
-            self.fix = np.full((n, len(FIX_FIELDS)), np.nan, np.float64)
+            self.fix = unknown_fix(n)
 
     @property
     def l_in(self) -> int:
@@ -457,8 +465,8 @@ class Runs:
     stats: dict[str, int]
     #: per window: the time at its last input segment (NaN: unknown)
     time: npt.NDArray[np.float64]
-    #: per window: :data:`FIX_FIELDS` (``[N, 4]``, NaN: unknown)
-    fix: npt.NDArray[np.float64]
+    #: per window: :data:`FIX_FIELDS` (``[N, 4]``, NaN: unknown); None: built without the fixes
+    fix: npt.NDArray[np.float64] | None
 
     @staticmethod
     def concat(parts: list[Runs], piece_offsets: list[int]) -> Runs:
@@ -481,9 +489,9 @@ class Runs:
             else np.zeros(0, np.int64),
             stats,
             np.concatenate([p.time for p in parts]) if parts else np.zeros(0, np.float64),
-            np.concatenate([p.fix for p in parts])
-            if parts
-            else np.zeros((0, len(FIX_FIELDS)), np.float64),
+            None
+            if not parts or any(p.fix is None for p in parts)
+            else np.concatenate([p.fix for p in parts if p.fix is not None]),
         )
 
 
@@ -581,9 +589,8 @@ def _cut_chunk(
     else:
         # the first of a run of duplicates is kept: its time is when the path entered the segment
         time = np.asarray(times, np.float64)[keep][win_start + l_in - 1]
-    if fix is None:
-        wfix = np.full((total, len(FIX_FIELDS)), np.nan, np.float64)
-    else:
+    wfix = None
+    if fix is not None:
         # the fixes on the last input segment's collapsed duplicates lie on that segment too:
         # each kept value looks from the last position of its run of duplicates
         kept = np.flatnonzero(keep)
@@ -954,7 +961,7 @@ def dataset_build(
             piece=_compact(runs.piece),
             vehicle=_compact(vehicle_col),
             time=runs.time,
-            fix=runs.fix,
+            fix=np.zeros((0, len(FIX_FIELDS))) if runs.fix is None else runs.fix,
         )
     with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
@@ -976,9 +983,9 @@ def dataset_build(
         "windows_with_vehicle": int((vehicle_col >= 0).sum()),
         "windows_with_time": int(np.isfinite(runs.time).sum()),
         # a recent speed from real fixes (fix_dt > 0 and fix_dist known)
-        "windows_with_fix_speed": int(
-            (np.isfinite(runs.fix[:, 2]) & (np.nan_to_num(runs.fix[:, 1]) > 0)).sum()
-        ),
+        "windows_with_fix_speed": 0
+        if runs.fix is None
+        else int((np.isfinite(runs.fix[:, 2]) & (np.nan_to_num(runs.fix[:, 1]) > 0)).sum()),
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
     write_json(manifest_path, manifest)
@@ -993,7 +1000,7 @@ def dataset_build(
         manifest,
         vehicle_col,
         runs.time,
-        runs.fix,
+        unknown_fix(n) if runs.fix is None else runs.fix,
     )
 
 
@@ -1034,6 +1041,8 @@ def dataset_load(path: str | Path) -> WindowDataset:
             wtime = w["time"].astype(np.float64, copy=False)
             wfix = w["fix"].astype(np.float64, copy=False)
         n, length = len(start), config.l_in + config.l_out
+        if wfix.shape == (0, len(FIX_FIELDS)):  # built without --fixes (stored empty)
+            wfix = unknown_fix(n)
         if not (
             len(split) == len(trip) == len(piece) == len(vehicle) == len(wtime) == len(wfix) == n
         ):
