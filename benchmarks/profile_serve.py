@@ -15,9 +15,13 @@ process, ``time.process_time``, so other processes on the machine do not count):
   the endpoint, the middleware, the response), without HTTP parsing or sockets.
 
 The rest of what ``bench_serve.py`` measures per request (its ``server_cpu_ms``) is uvicorn's
-HTTP and socket work. ``--cprofile N`` prints the top functions of N ASGI calls.
+HTTP and socket work. ``--cprofile N`` prints the top functions of N ASGI calls (``--cprofile-of
+forecast``: of N ``Predictor.forecast`` calls). ``--run RUN --network NET --trips TRIPS`` profiles
+a run of yours (the first 20 points of the first trip of >= 20 points, as ``bench_serve.py``'s
+first trace) instead of the sample deployment.
 
     .venv/bin/python benchmarks/profile_serve.py [--helsinki] [--repeat 300] [--cprofile 300]
+    .venv/bin/python benchmarks/profile_serve.py --run RUN --network NET --trips TRIPS
 """
 
 from __future__ import annotations
@@ -99,6 +103,15 @@ def main() -> None:
     ap.add_argument("--helsinki", action="store_true", help="sample on the built-in network")
     ap.add_argument("--repeat", type=int, default=300)
     ap.add_argument("--cprofile", type=int, default=0, help="profile N ASGI calls")
+    ap.add_argument(
+        "--cprofile-of",
+        choices=("asgi", "forecast"),
+        default="asgi",
+        help="what --cprofile profiles: the ASGI request (default) or Predictor.forecast",
+    )
+    ap.add_argument("--run", type=Path, default=None, help="a run directory (roadpred train)")
+    ap.add_argument("--network", type=Path, default=None, help="the run's network directory")
+    ap.add_argument("--trips", type=Path, default=None, help="GPS trips (with --run)")
     ap.add_argument("--sample", type=Path, default=None, help="where the sample is (built)")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
@@ -117,20 +130,26 @@ def main() -> None:
         from roadpred.network import default_network
 
         net = default_network()
-    root = args.sample
-    if root is None:  # keyed by the formats, as bench_serve.py's
-        from roadpred.serve.sample import sample_format
+    if args.run is not None:
+        if args.network is None or args.trips is None:
+            raise SystemExit("--run needs --network and --trips")
+        run_dir, network_dir, trips_path = args.run, args.network, args.trips
+    else:
+        root = args.sample
+        if root is None:  # keyed by the formats, as bench_serve.py's
+            from roadpred.serve.sample import sample_format
 
-        name = "roadpred-bench-serve" + ("-helsinki" if args.helsinki else "") + "-"
-        root = Path(tempfile.gettempdir()) / (name + sample_format())
-    s = build_sample_run(root, network=net, vehicles=20 if args.helsinki else 8)
-    trips = pd.read_parquet(s.trips)
+            name = "roadpred-bench-serve" + ("-helsinki" if args.helsinki else "") + "-"
+            root = Path(tempfile.gettempdir()) / (name + sample_format())
+        s = build_sample_run(root, network=net, vehicles=20 if args.helsinki else 8)
+        run_dir, network_dir, trips_path = s.run_dir, s.network_dir, s.trips
+    trips = pd.read_parquet(trips_path)
     sizes = trips.groupby("trip_id").size()
     trip = trips[trips["trip_id"] == sizes[sizes >= 20].index[0]].iloc[:20]
     pts = [{"lon": a, "lat": b} for a, b in zip(trip["lon"], trip["lat"], strict=True)]
     body = json.dumps({"points": pts}).encode()
 
-    p = Predictor(s.run_dir, network=s.network_dir)
+    p = Predictor(run_dir, network=network_dir)
     app = create_app(p, ServeConfig())
     req = PredictRequest.model_validate_json(body)
     trace = ([f.lon for f in req.points], [f.lat for f in req.points], None)
@@ -191,9 +210,9 @@ def main() -> None:
         prof = cProfile.Profile()
         prof.enable()
         for _ in range(args.cprofile):
-            parts["asgi"]()
+            parts[args.cprofile_of]()
         prof.disable()
-        pstats.Stats(prof).sort_stats("cumulative").print_stats(45)
+        pstats.Stats(prof).sort_stats(os.environ.get("PROFILE_SORT", "cumulative")).print_stats(45)
 
 
 if __name__ == "__main__":
