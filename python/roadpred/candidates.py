@@ -33,6 +33,7 @@ __all__ = [
     "CandidateSearch",
     "ContextCache",
     "LiveStepFn",
+    "SmallRows",
     "StepFn",
     "candidate_decode",
     "candidate_search",
@@ -96,7 +97,28 @@ class CandidateSearch:
     beam_score: npt.NDArray[np.float64]
 
 
-class ContextCache:
+class SmallRows:
+    """A step that answers per path, for :func:`_small_search` (a search of at most
+    :data:`SMALL_MAX_WINDOWS` windows run hypothesis by hypothesis in plain Python).
+
+    :meth:`rows` gives, per path (all of one length) and the window it continues, the
+    candidates with a finite log-probability, in the step's column order, and those
+    log-probabilities: what ``batch`` (the vectorised :data:`StepFn`, or :data:`LiveStepFn`
+    when ``live``) gives for that row. ``batch`` searches the windows :func:`_small_search`
+    cannot (none left with a finite hypothesis)."""
+
+    live = False
+
+    def batch(self, *args: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        raise NotImplementedError
+
+    def rows(
+        self, paths: list[tuple[int, ...]], windows: list[int] | None = None
+    ) -> list[tuple[list[int], list[float]]]:
+        raise NotImplementedError
+
+
+class ContextCache(SmallRows):
     """A :data:`StepFn` whose rows depend only on the last ``context`` segments of each path
     (the Markov chain of order ``context``), with its answers kept per context: a context once
     scored is a dict lookup afterwards. Called as a :data:`StepFn` it is ``step`` itself (big
@@ -120,16 +142,21 @@ class ContextCache:
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         return self.step(seq)
 
+    def batch(self, *args: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        return self.step(*args)
+
     def __len__(self) -> int:
         return len(self._rows)
 
     def clear(self) -> None:
         self._rows.clear()
 
-    def rows(self, paths: list[tuple[int, ...]]) -> list[tuple[list[int], list[float]]]:
+    def rows(
+        self, paths: list[tuple[int, ...]], windows: list[int] | None = None
+    ) -> list[tuple[list[int], list[float]]]:
         """Per path (all of one length): its candidates with a finite log-probability, in the
         step's column order, and those log-probabilities; the paths whose context is new are
-        scored in one call of the step."""
+        scored in one call of the step (the rows do not depend on ``windows``)."""
         if len(self._rows) >= self.limit:
             self._rows.clear()
         known, c = self._rows, self.context
@@ -149,7 +176,7 @@ class ContextCache:
 
 
 def candidate_search(
-    step: StepFn | LiveStepFn | ContextCache,
+    step: StepFn | LiveStepFn | SmallRows,
     src: npt.NDArray[np.int64],
     *,
     l_out: int,
@@ -165,12 +192,16 @@ def candidate_search(
     (each search keeps its own hypotheses and selects as it would alone, so each gives what it
     gives alone; ``step`` scores every row independently of the others).
 
-    ``step`` a :class:`ContextCache` and at most :data:`SMALL_MAX_WINDOWS` windows (no MBR):
-    the search runs per hypothesis over the cached rows (:func:`_small_search`), the same
-    selections as the vectorised one."""
+    ``step`` a :class:`SmallRows` (the Markov chain's :class:`ContextCache`, the successor
+    model's small-request step) and at most :data:`SMALL_MAX_WINDOWS` windows: the search runs
+    per hypothesis over its rows (:func:`_small_search`), the same selections as the vectorised
+    one; more windows run vectorised over its ``batch`` step."""
     src = np.asarray(src, np.int64)
-    if isinstance(step, ContextCache) and not mbr and not live and len(src) <= SMALL_MAX_WINDOWS:
-        return CandidateSearch(*_small_search(step, src, l_out, width, top_k, beams))
+    if isinstance(step, SmallRows):
+        if len(src) <= SMALL_MAX_WINDOWS:
+            return CandidateSearch(*_small_search(step, src, l_out, width, mbr, top_k, beams))
+        live = step.live
+        step = step.batch
     parts = [
         _decode_batch(step, src[i : i + batch_size], l_out, width, mbr, top_k, beams, live, i)
         for i in range(0, len(src), batch_size)
@@ -223,17 +254,19 @@ def _extend(hyps: _Hyps, rows: list[tuple[list[int], list[float]]], width: int) 
 
 
 def _small_search(
-    cache: ContextCache,
+    cache: SmallRows,
     src: npt.NDArray[np.int64],
     l_out: int,
     width: int,
+    mbr: bool,
     top_k: int,
     beams: int,
 ) -> _Results:
-    """:func:`_decode_batch` (no MBR) hypothesis by hypothesis over ``cache``'s rows: one
-    vectorised step call per position for the contexts not seen before, the rest plain Python.
-    Only finite hypotheses are kept (a ``-inf`` one of the vectorised search never outranks a
-    finite one); a window left without any is searched by :func:`_decode_batch`."""
+    """:func:`_decode_batch` hypothesis by hypothesis over ``cache``'s rows (one call of
+    :meth:`SmallRows.rows` per position), the rest plain Python, MBR's pick over the final
+    hypotheses by :func:`_mbr_pick` as the vectorised search. Only finite hypotheses are kept
+    (a ``-inf`` one of the vectorised search never outranks a finite one, nor counts in MBR's
+    gains); a window left without any is searched by :func:`_decode_batch`."""
     n = len(src)
     pred, score, top, b_hyps, b_score = _results(n, l_out, top_k, beams)
     start = [(0.0, tuple(row)) for row in src.tolist()]
@@ -241,7 +274,8 @@ def _small_search(
     hyp_b: list[_Hyps] = [[h] for h in start] if beams else [[] for _ in start]
     for t in range(l_out):
         paths = [p for hs in (*hyp, *hyp_b) for _, p in hs]
-        got = cache.rows(paths)
+        windows = [i for hs in (hyp, hyp_b) for i, h in enumerate(hs) for _ in h]
+        got = cache.rows(paths, windows)
         at = 0
         for i in range(n):
             rows = got[at : at + len(hyp[i])]
@@ -259,16 +293,34 @@ def _small_search(
     for i in range(n):
         if i in lost:
             continue
-        pred[i] = hyp[i][0][1][-l_out:]
-        score[i] = hyp[i][0][0]
+        pick = 0
+        if mbr and len(hyp[i]) > 1:
+            fin = np.array([[p[-l_out:] for _, p in hyp[i]]], np.int64)
+            pick = int(_mbr_pick(fin, np.array([[s for s, _ in hyp[i]]]))[0])
+        pred[i] = hyp[i][pick][1][-l_out:]
+        score[i] = hyp[i][pick][0]
         for j, (s, p) in enumerate(hyp_b[i]):
             b_hyps[i, j] = p[-l_out:]
             b_score[i, j] = s
-    if lost:
-        again = _decode_batch(cache, src[lost], l_out, width, False, top_k, beams)
+    for i in lost:  # each alone: a LiveStepFn is told the window of each row
+        again = _decode_batch(
+            cache.batch, src[i : i + 1], l_out, width, mbr, top_k, beams, cache.live, i
+        )
         for arr, part in zip((pred, score, top, b_hyps, b_score), again, strict=True):
-            arr[lost] = part
+            arr[i] = part[0]
     return pred, score, top, b_hyps, b_score
+
+
+def _mbr_pick(hyps: npt.NDArray[np.int64], sc: npt.NDArray[np.float64]) -> npt.NDArray[np.intp]:
+    """MBR's choice among the final beams ``hyps [N, W, L]`` with scores ``sc [N, W]``
+    (module docstring): per window the beam of the highest expected number of right positions,
+    the first of equal ones; never a ``-inf`` one while a finite one is there."""
+    fin = np.isfinite(sc)
+    post = np.exp(np.where(fin, sc, -np.inf) - sc.max(axis=1, keepdims=True))
+    post = post / post.sum(axis=1, keepdims=True)
+    agree = hyps[:, :, None, :] == hyps[:, None, :, :]  # [N, W, W, L]
+    gain = (agree * post[:, None, :, None]).sum(axis=(2, 3))
+    return np.asarray(np.where(fin, gain, -1.0).argmax(axis=1))
 
 
 def _select(
@@ -346,15 +398,8 @@ def _decode_batch(
         score, seq, w_cur = _select(score, seq, cand, logp, w_cur, width)
     hyps = seq[:, -l_out:].reshape(n, w_cur, l_out)
     sc = score.reshape(n, w_cur)
-    if mbr and w_cur > 1:
-        fin = np.isfinite(sc)
-        post = np.exp(np.where(fin, sc, -np.inf) - sc.max(axis=1, keepdims=True))
-        post = post / post.sum(axis=1, keepdims=True)
-        agree = hyps[:, :, None, :] == hyps[:, None, :, :]  # [N, W, W, L]
-        gain = (agree * post[:, None, :, None]).sum(axis=(2, 3))
-        pick = np.where(fin, gain, -1.0).argmax(axis=1)
-    else:
-        pick = np.zeros(n, np.int64)  # beams are sorted best first
+    # beams are sorted best first: without MBR the first
+    pick = _mbr_pick(hyps, sc) if mbr and w_cur > 1 else np.zeros(n, np.int64)
     ar = np.arange(n)
     if beams:
         b_hyps[:, :w_b] = seq_b[:, -l_out:].reshape(n, w_b, l_out)

@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from roadpred.models.base import Seq2SeqModel, SequenceModel
+from roadpred.models.base import Seq2SeqModel, SequenceModel, eval_mode
 from roadpred.nn.filter import SuccessorFilter
 
 #: rows per ``[rows, V]`` logits block when a step scores every segment
@@ -359,7 +359,7 @@ def predict_with_topk(
     two logits that round to one log-probability.)
     """
     if isinstance(model, torch.nn.Module):
-        model.eval()
+        eval_mode(model)
     src = np.asarray(src, np.int64)
     filtered = filt is not None or getattr(model, "structural_filter", False)
     search = getattr(model, "predict_fast_search", None)

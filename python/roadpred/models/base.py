@@ -148,6 +148,32 @@ def build_model(config: ModelConfig, graph: SegmentGraph) -> PredictionModel:
 # --------------------------------------------------------------------------- the neural base class
 
 
+def eval_mode(module: nn.Module) -> None:
+    """``module.eval()`` unless it and every submodule already are: ``eval()`` sets the flag on
+    every submodule anew (~0.1 ms for the successor model), a cost on every served request."""
+    if any(m.training for m in module.modules()):
+        module.eval()
+
+
+def sequential_forward(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``module(x)``, for an :class:`torch.nn.Sequential` in eval mode of ``Linear`` / ``ReLU`` /
+    ``Dropout`` layers without the module calls (the same functions, so the same values; a
+    request's few rows pay the calls' overhead, not the arithmetic); any other module, or one in
+    training mode, is called as usual."""
+    if module.training or not isinstance(module, nn.Sequential):
+        return module(x)
+    for layer in module:
+        if type(layer) is nn.Linear:
+            x = F.linear(x, layer.weight, layer.bias)
+        elif type(layer) is nn.ReLU and not layer.inplace:
+            x = F.relu(x)
+        elif type(layer) is nn.Dropout and not layer.training:
+            continue
+        else:
+            x = layer(x)
+    return x
+
+
 def select_batch(memory: Any, index: torch.Tensor) -> Any:
     """``index_select`` along dim 0 of every tensor in a (nested) tuple / list / dict (a plain
     number or string in it has no batch dimension and is kept)."""

@@ -90,7 +90,14 @@ from roadpred.features import (
     graph_attributes,
     segment_attributes,
 )
-from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, register_model
+from roadpred.models.base import (
+    ModelConfig,
+    PredictionModel,
+    SegmentGraph,
+    eval_mode,
+    register_model,
+    sequential_forward,
+)
 
 GROUPS = (
     "counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
@@ -272,11 +279,17 @@ class SuccessorModel(PredictionModel):
         counts: NgramCounts,
         side: Side | None = None,
         vcounts: NgramCounts | None = None,
+        count_cache: Any = None,
+        segment_cache: Any = None,
     ) -> Features:
         """Candidates and their features after the paths ``seq [M, T]`` (``T >= l_in``).
 
         ``side``: vehicle and time of each path (unknown if None); ``vcounts``: the keyed
-        vehicle counts to use (default: the model's, of all training windows).
+        vehicle counts to use (default: the model's, of all training windows);
+        ``count_cache(seq, row, cf) -> [P, W]``: the ``counts`` group's columns from
+        elsewhere (the small-request path's cache, :mod:`roadpred.models.successor_small`;
+        not with ``smooth``, which shares their lookups); ``segment_cache(prev) -> [P, W]``:
+        the ``road`` and ``fourier`` columns from elsewhere (the same path's per-segment cache).
 
         Features are computed for the valid candidates only, flat (``P`` = number of
         (row, candidate) pairs; a padded ``[M, C]`` layout would cost ``C_max / mean degree``,
@@ -303,36 +316,17 @@ class SuccessorModel(PredictionModel):
         onehot[:, step] = 1.0
         parts.append(onehot)
 
-        if "counts" in self.groups or "smooth" in self.groups:
+        if count_cache is not None and "smooth" not in self.groups:
+            if "counts" in self.groups:  # the small-request path's per-context cache
+                parts.append(count_cache(seq, row, cf))
+        elif "counts" in self.groups or "smooth" in self.groups:
             if "smooth" in self.groups:
                 gram, ctxr, typr = counts.lookup_flat(seq, row, cf, types=True)
             else:
                 gram, ctxr = counts.lookup_flat(seq, row, cf)
             ctxc = ctxr[:, row]  # [K, P]
-        if "counts" in self.groups:
-            hit_level = np.zeros(p, np.int64)
-            for k in range(1, counts.n_tables + 1):
-                g, cx = gram[k - 1], ctxc[k - 1]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
-                col(lp / 5.0)
-                col(g > 0)
-                col(np.log1p(g) / 5.0)
-                col(np.log1p(cx) / 5.0)
-                col(cx > 0)
-                if k <= self.n_orders:
-                    hit_level = np.where(g > 0, k, hit_level)
-            alpha = self.config.markov_backoff
-            s2 = counts.backoff_scores(gram, ctxc, cf, order=2, alpha=alpha)
-            s3 = counts.backoff_scores(gram, ctxc, cf, order=3, alpha=alpha)
-            col(np.maximum(s2, -25.0) / 5.0)
-            col(np.maximum(s3, -25.0) / 5.0)
-            lvl = np.zeros((p, self.n_orders + 1), np.float32)
-            lvl[np.arange(p), hit_level] = 1.0
-            parts.append(lvl)
-            full = np.full((m, c), -np.inf)
-            full[row, colix] = s2
-            col(np.exp(log_softmax_rows(full))[row, colix])
+            if "counts" in self.groups:
+                parts += self.count_columns(counts, gram, ctxc, row, colix, cf, m, c)
 
         origin = a.start[seq[:, 0]]
         pe = a.end[prev]
@@ -357,24 +351,11 @@ class SuccessorModel(PredictionModel):
             col(np.clip(cross / 200.0, -5, 5))
             col(self._is_succ(cf, pv))
             col((seq[row] == cf[:, None]).any(axis=1))
-        if "road" in self.groups:
-            oh = np.zeros((p, N_CLASSES), np.float32)
-            oh[np.arange(p), a.klass[cf]] = 1.0
-            parts.append(oh)
-            col(a.link[cf])
-            col((a.klass[cf] - a.klass[pv]) / 4.0)
-            col(a.klass[cf] == a.klass[pv])
-            col(np.log1p(a.length[cf]) / 5.0)
-            col(a.maxspeed[cf] / 100.0)
-            col(a.maxspeed[cf] <= 0)
-            col(a.out_deg[cf] / 4.0)
-            col(a.in_deg[cf] / 4.0)
-            col(self._deg[pv] / 4.0)
-        if "fourier" in self.groups:
-            freqs = (2.0 ** np.arange(N_FREQ, dtype=np.float32)) * np.float32(math.pi)
-            ang = a.loc[cf][:, :, None] * freqs  # [P, 2, N]
-            parts.append(np.sin(ang).reshape(p, -1))
-            parts.append(np.cos(ang).reshape(p, -1))
+        if segment_cache is not None:  # the small-request path's per-segment cache
+            if "road" in self.groups or "fourier" in self.groups:
+                parts.append(segment_cache(prev))
+        else:
+            parts += self.segment_columns(cf, pv)
         if "vehicle" in self.groups:
             vg, vc = vcounts.lookup_flat(seq, row, cf, key=side.vehicle)
             for k in range(vcounts.n_tables):
@@ -446,6 +427,85 @@ class SuccessorModel(PredictionModel):
         else:
             path = np.zeros((m, 0, GRU_IN), np.float32)
         return Features(cand, row, colix, feats, ctx, path)
+
+    def segment_columns(
+        self, cf: npt.NDArray[np.int64], pv: npt.NDArray[np.int64]
+    ) -> list[npt.NDArray[Any]]:
+        """The ``road`` and ``fourier`` groups' columns (module docstring) of the candidates
+        ``cf [P]`` after the previous segments ``pv [P]``: they depend on those two only, so the
+        small-request path keeps them per previous segment (its candidates in column order)."""
+        a = self.attrs
+        p = len(cf)
+        parts: list[npt.NDArray[Any]] = []
+
+        def col(x: npt.ArrayLike) -> None:
+            parts.append(np.asarray(x, np.float32).reshape(p, 1))
+
+        if "road" in self.groups:
+            oh = np.zeros((p, N_CLASSES), np.float32)
+            oh[np.arange(p), a.klass[cf]] = 1.0
+            parts.append(oh)
+            col(a.link[cf])
+            col((a.klass[cf] - a.klass[pv]) / 4.0)
+            col(a.klass[cf] == a.klass[pv])
+            col(np.log1p(a.length[cf]) / 5.0)
+            col(a.maxspeed[cf] / 100.0)
+            col(a.maxspeed[cf] <= 0)
+            col(a.out_deg[cf] / 4.0)
+            col(a.in_deg[cf] / 4.0)
+            col(self._deg[pv] / 4.0)
+        if "fourier" in self.groups:
+            freqs = (2.0 ** np.arange(N_FREQ, dtype=np.float32)) * np.float32(math.pi)
+            ang = a.loc[cf][:, :, None] * freqs  # [P, 2, N]
+            parts.append(np.sin(ang).reshape(p, -1))
+            parts.append(np.cos(ang).reshape(p, -1))
+        return parts
+
+    def count_columns(
+        self,
+        counts: NgramCounts,
+        gram: npt.NDArray[np.float64],
+        ctxc: npt.NDArray[np.float64],
+        row: npt.NDArray[np.int64],
+        colix: npt.NDArray[np.int64],
+        cf: npt.NDArray[np.int64],
+        m: int,
+        c: int,
+    ) -> list[npt.NDArray[Any]]:
+        """The ``counts`` group's columns (module docstring) of the candidates ``cf [P]`` (in
+        column ``colix`` of path ``row``, ``m`` paths of ``c`` columns) from their lookups
+        ``gram [K, P]`` and ``ctxc [K, P]``: they depend on the last segments of each path only
+        (the longest pattern), so the small-request path keeps them per context."""
+        p = len(cf)
+        parts: list[npt.NDArray[Any]] = []
+
+        def col(x: npt.ArrayLike) -> None:
+            parts.append(np.asarray(x, np.float32).reshape(p, 1))
+
+        hit_level = np.zeros(p, np.int64)
+        for k in range(1, counts.n_tables + 1):
+            g, cx = gram[k - 1], ctxc[k - 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
+            col(lp / 5.0)
+            col(g > 0)
+            col(np.log1p(g) / 5.0)
+            col(np.log1p(cx) / 5.0)
+            col(cx > 0)
+            if k <= self.n_orders:
+                hit_level = np.where(g > 0, k, hit_level)
+        alpha = self.config.markov_backoff
+        s2 = counts.backoff_scores(gram, ctxc, cf, order=2, alpha=alpha)
+        s3 = counts.backoff_scores(gram, ctxc, cf, order=3, alpha=alpha)
+        col(np.maximum(s2, -25.0) / 5.0)
+        col(np.maximum(s3, -25.0) / 5.0)
+        lvl = np.zeros((p, self.n_orders + 1), np.float32)
+        lvl[np.arange(p), hit_level] = 1.0
+        parts.append(lvl)
+        full = np.full((m, c), -np.inf)
+        full[row, colix] = s2
+        col(np.exp(log_softmax_rows(full))[row, colix])
+        return parts
 
     def _ahead(
         self,
@@ -550,7 +610,7 @@ class SuccessorModel(PredictionModel):
         row = torch.from_numpy(f.row).to(dev)
         pieces = [x]
         if self.ctx_mlp is not None:
-            pieces.append(self.ctx_mlp(torch.from_numpy(f.ctx).to(dev))[row])
+            pieces.append(sequential_forward(self.ctx_mlp, torch.from_numpy(f.ctx).to(dev))[row])
         if self.emb is not None:
             pieces.append(self.emb(torch.from_numpy(f.cand[f.row, f.col]).to(dev)))
         if self.gru is not None:
@@ -560,7 +620,7 @@ class SuccessorModel(PredictionModel):
         col = torch.from_numpy(f.col).to(dev)
         heads = []
         for scorer in [self.scorer, *self.more_scorers]:
-            z = scorer(xin).squeeze(1)
+            z = sequential_forward(scorer, xin).squeeze(1)
             full = torch.full(f.cand.shape, float("-inf"), device=dev, dtype=z.dtype)
             heads.append(F.log_softmax(full.index_put((row, col), z), dim=1))
         if per_head:
@@ -804,10 +864,13 @@ class SuccessorModel(PredictionModel):
     ) -> Any:
         """:meth:`predict_fast` as a :class:`roadpred.candidates.CandidateSearch`: its search,
         its scores and, with ``beams > 0``, the final beams of a width-``beams`` beam search run
-        in the same step calls (``roadpred.decode.predict_with_topk``)."""
-        from roadpred.candidates import candidate_search
+        in the same step calls (``roadpred.decode.predict_with_topk``). At most
+        :data:`roadpred.candidates.SMALL_MAX_WINDOWS` windows (a served request) are searched
+        per path with cached columns (:mod:`roadpred.models.successor_small`), the same
+        answers."""
+        from roadpred.candidates import SMALL_MAX_WINDOWS, candidate_search
 
-        self.eval()
+        eval_mode(self)
         dec = decoder or self.config.succ_decoder
         if dec == "greedy" and beam > 1:
             dec = "beam"
@@ -829,10 +892,21 @@ class SuccessorModel(PredictionModel):
             logp[rows, : f.cand.shape[1]] = self.score(f).cpu().numpy()
             return cand, logp
 
+        if len(src) <= SMALL_MAX_WINDOWS:  # a served request: per path, counts cached
+            from roadpred.models.successor_small import SmallStep
+
+            return candidate_search(
+                SmallStep(self, side, step), src, l_out=l_out, width=width, mbr=dec == "mbr",
+                top_k=top_k, beams=beams,
+            )  # fmt: skip
         return candidate_search(
             step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k, beams=beams,
             batch_size=batch_size, live=True,
         )  # fmt: skip
+
+    def clear_context_cache(self) -> None:
+        """Empty the small-request path's caches (:mod:`roadpred.models.successor_small`)."""
+        self._small_caches = None
 
     def extra_repr(self) -> str:
         return (

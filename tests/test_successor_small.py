@@ -1,0 +1,200 @@
+"""The successor model's small-request path (issue 12, `roadpred.models.successor_small`): a
+search of at most `SMALL_MAX_WINDOWS` windows, per path in plain Python with the counts and the
+road / Fourier columns cached, answers what the batch search answers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from roadpred.candidates import SMALL_MAX_WINDOWS
+from roadpred.models.base import ModelConfig, SegmentGraph, build_model
+from roadpred.models.successor import Side
+from roadpred.models.successor_small import CountColumns, SegmentColumns, caches
+from synth import random_walks
+from test_decode import _graph, _src, _walks
+from test_successor import _planar_grid
+
+#: the groups of the served Beijing run (docs/benchmarks.md), and every group the features of a
+#: model without fixes can have (``smooth`` shares the counts' lookups: not cached)
+RUN_GROUPS = "counts,geom,road,fourier,context"
+ALL_GROUPS = "counts,geom,road,fourier,context,id,vehicle,time,smooth,gru,ahead"
+
+
+def _fit_on_grid(tmp: Path, groups: str, decoder: str = "mbr") -> tuple[Any, np.ndarray, Side]:
+    """A successor model fitted briefly on walks over a planar grid, its held-out windows and
+    their vehicles / times (a third without a vehicle)."""
+    net = _planar_grid(5)
+    net.save(tmp / "net")
+    g = SegmentGraph.from_network(net)
+    walks = random_walks(net, n_trips=80, length=14, seed=3, n_vehicles=6)
+    seqs, trip, veh = [], [], []
+    for t, p in enumerate(walks["cpath"]):
+        p = g.index_of(p)
+        for s in range(0, len(p) - 11, 2):
+            seqs.append(p[s : s + 12])
+            trip.append(t)
+            veh.append(int(walks["vehicle_id"][t]))
+    seqs_a, trip_a, veh_a = np.array(seqs), np.array(trip), np.array(veh)
+    tim = 1.2e9 + 600.0 * trip_a
+    cfg = ModelConfig(
+        kind="successor", succ_network=str(tmp / "net"), succ_groups=groups, succ_id_dim=4,
+        succ_epochs=1, succ_batch=64, succ_beam=8, succ_decoder=decoder,
+    ).resolved(n_segments=g.n_segments, l_in=8, l_out=4)  # fmt: skip
+    model: Any = build_model(cfg, g)
+    train = trip_a < 60
+    model.fit(
+        seqs_a[train, :8], seqs_a[train, 8:], trip_a[train], vehicle=veh_a[train], time=tim[train]
+    )
+    veh_t = veh_a[~train].copy()
+    veh_t[::3] = -1
+    return model, seqs_a[~train, :8], Side.of(int((~train).sum()), veh_t, tim[~train])
+
+
+def _fit_on_random_graph(seed: int) -> tuple[Any, np.ndarray, Side]:
+    """The same on a random graph with dead ends and no geometry (the run's groups), windows
+    from walks and random ones (some ending at a dead end)."""
+    g = _graph(60, seed=seed)
+    cfg = ModelConfig(
+        kind="successor", succ_groups=RUN_GROUPS, succ_epochs=1, succ_batch=64, succ_beam=8,
+    ).resolved(n_segments=g.n_segments, l_in=5, l_out=4)  # fmt: skip
+    model: Any = build_model(cfg, g)
+    train = _walks(g, 400, 9, seed=seed + 1)
+    model.fit(train[:, :5], train[:, 5:])
+    src = np.concatenate([_walks(g, 25, 5, seed=seed + 2), _src(g, 15).numpy()])
+    return model, src, Side.unknown(len(src))
+
+
+def _same(got: Any, want: Any) -> None:
+    """Two searches agree: the same paths and top-k of step 1, the same finite beams, and the
+    log-probabilities to 1e-6 (the batch's MLP runs over other rows: float32 rounding)."""
+    np.testing.assert_array_equal(got.pred, want.pred)
+    np.testing.assert_array_equal(got.topk_first, want.topk_first)
+    np.testing.assert_allclose(got.score, want.score, rtol=0, atol=1e-6)
+    fin = np.isfinite(want.beam_score)
+    np.testing.assert_array_equal(np.isfinite(got.beam_score), fin)
+    np.testing.assert_array_equal(got.beams[fin], want.beams[fin])
+    np.testing.assert_allclose(got.beam_score[fin], want.beam_score[fin], rtol=0, atol=1e-6)
+
+
+def _searched_in_pieces(model: Any, src: np.ndarray, side: Side, n: int, **kw: Any) -> Any:
+    parts = []
+    for i in range(0, len(src), n):
+        w = np.arange(i, min(i + n, len(src)))
+        s = side.take(w)
+        out = model.predict_fast_search(src[w], vehicle=s.vehicle, time=s.time, **kw)
+        parts.append(vars(out).values())
+    return type(out)(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+
+
+@pytest.fixture(scope="module", params=[RUN_GROUPS, ALL_GROUPS])
+def grid_model(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    return _fit_on_grid(tmp_path_factory.mktemp("small"), request.param)
+
+
+@pytest.mark.parametrize("decoder", ["greedy", "beam", "mbr"])
+def test_small_requests_search_as_the_batch(grid_model: Any, decoder: str) -> None:
+    """Every held-out window, one request at a time and `SMALL_MAX_WINDOWS` at a time, caches
+    cold then warm, gets the batch search's top-1, top-k of step 1 and width-3 beams carried
+    along (the service's one search), with the run's groups and with every group."""
+    model, src, side = grid_model
+    model.clear_context_cache()  # cold
+    kw = {"l_out": 4, "decoder": decoder, "top_k": 3, "beams": 3}
+    assert len(src) > SMALL_MAX_WINDOWS
+    want = model.predict_fast_search(src, vehicle=side.vehicle, time=side.time, **kw)
+    assert model._small_caches is None  # the batch search does not touch the caches
+    for n in (1, SMALL_MAX_WINDOWS):  # cold, then warm
+        _same(_searched_in_pieces(model, src, side, n, **kw), want)
+    counts, segments = caches(model)
+    assert segments.hits > 0 and segments.misses == len(segments)
+    if "smooth" in model.groups:  # its lookups are shared with counts: never cached
+        assert len(counts) == 0 and counts.hits == 0
+    else:
+        assert counts.hits > 0 and counts.misses == len(counts)
+
+
+@pytest.mark.parametrize("seed", [3, 7])
+@pytest.mark.parametrize("decoder", ["greedy", "mbr"])
+def test_small_requests_on_random_graphs_with_dead_ends(seed: int, decoder: str) -> None:
+    model, src, side = _fit_on_random_graph(seed)
+    kw = {"l_out": 4, "decoder": decoder, "top_k": 3, "beams": 3}
+    want = model.predict_fast_search(src, **kw)
+    for n in (1, SMALL_MAX_WINDOWS):  # cold, then warm
+        _same(_searched_in_pieces(model, src, side, n, **kw), want)
+
+
+def test_cached_columns_are_the_features_columns(grid_model: Any) -> None:
+    """`features` with the caches gives bit-identical features to `features` without, after
+    the input and after one to four predicted segments, for the paths of a search."""
+    model, src, side = grid_model
+    model.clear_context_cache()
+    counts, segments = caches(model)
+    rng = np.random.default_rng(0)
+    for t in range(5):
+        seq = np.concatenate([src, src[rng.permutation(len(src)), :t]], axis=1)
+        for rows in (np.arange(len(seq)), np.arange(3), np.array([0, 0, 5])):
+            s = side.take(rows % len(src))
+            want = model.features(seq[rows], model.counts, s)
+            got = model.features(
+                seq[rows], model.counts, s, count_cache=counts, segment_cache=segments
+            )
+            for name in ("cand", "row", "col", "feats", "ctx", "path"):
+                np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
+
+
+def test_caches_are_bounded_and_follow_the_model(grid_model: Any) -> None:
+    model, src, _ = grid_model
+    c = CountColumns(model, limit=3)
+    seq = src[:5]
+    prev = seq[:, -1]
+    cf = model._cand[prev, 0]
+    c(seq[:2], np.arange(2), cf[:2])
+    assert len(c) == 2 and (c.hits, c.misses) == (0, 2)
+    c(seq[:2], np.arange(2), cf[:2])
+    assert (c.hits, c.misses) == (2, 2)
+    c(seq[2:4], np.arange(2), cf[2:4])
+    assert len(c) == 4  # the bound is checked before a call: full now
+    c(seq[4:5], np.arange(1), cf[4:5])
+    assert len(c) == 1  # started again empty
+    with pytest.raises(ValueError, match="limit = 0"):
+        SegmentColumns(model, limit=0)
+    with pytest.raises(ValueError, match="at least one path"):
+        c(seq[:0], np.arange(0), cf[:0])
+    first = caches(model)
+    assert caches(model) is first
+    model.counts = type(model.counts).from_state(model.counts.state())  # e.g. a reload
+    assert caches(model)[0] is not first[0] and caches(model)[0].counts is model.counts
+
+
+def test_served_successor_top1_is_what_evaluate_predicts(tmp_path: Path) -> None:
+    """A successor run (MBR, width 8) served one window per request (the small path) gets on
+    every test window the prediction `roadpred evaluate --predictions` writes (the batch)."""
+    from roadpred.dataset import DatasetConfig, dataset_build
+    from roadpred.evaluate import EvalConfig, evaluate_run
+    from roadpred.serve.predictor import Predictor
+    from roadpred.train import TrainConfig, train
+    from synth import write_matched
+
+    net = _planar_grid(5)
+    net.save(tmp_path / "net")
+    m = write_matched(random_walks(net, n_trips=60, length=16, seed=4), tmp_path / "m.parquet")
+    dataset_build(m, net, out_dir=tmp_path / "data", config=DatasetConfig(l_in=6, l_out=4))
+    mcfg = ModelConfig(
+        kind="successor", succ_network=str(tmp_path / "net"), succ_epochs=1, succ_batch=64,
+        succ_groups=RUN_GROUPS, succ_decoder="mbr", succ_beam=8,
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train(tmp_path / "data", out_dir=run, model_config=mcfg, config=TrainConfig(progress=False))
+    out = tmp_path / "eval.parquet"
+    evaluate_run(run, config=EvalConfig(split="test", filter="on", predictions=str(out)))
+    ev = pd.read_parquet(out)
+    assert len(ev) > SMALL_MAX_WINDOWS
+    p = Predictor(run, network=tmp_path / "net")
+    src = p.to_dense(np.stack(ev["input"].to_numpy()).ravel()).reshape(len(ev), -1)
+    top1 = [p.edge_ids(p.forecast(w[None], top_k=3)[0][0].segments) for w in src]
+    assert top1 == [list(x) for x in ev["prediction"]]
+    assert len(caches(p.model)[0]) > 0  # the small path served them
