@@ -12,9 +12,10 @@ import pandas as pd
 import pytest
 
 from roadpred.candidates import SMALL_MAX_WINDOWS
+from roadpred.features import NgramCounts
 from roadpred.models.base import ModelConfig, SegmentGraph, build_model
 from roadpred.models.successor import Side
-from roadpred.models.successor_small import CountColumns, SegmentColumns, caches
+from roadpred.models.successor_small import CountColumns, MergedCounts, SegmentColumns, caches
 from synth import random_walks
 from test_decode import _graph, _src, _walks
 from test_successor import _planar_grid
@@ -109,8 +110,7 @@ def test_small_requests_search_as_the_batch(grid_model: Any, decoder: str) -> No
     assert model._small_caches is None  # the batch search does not touch the caches
     for n in (1, SMALL_MAX_WINDOWS):  # cold, then warm
         _same(_searched_in_pieces(model, src, side, n, **kw), want)
-    counts, segments = caches(model)
-    assert segments.hits > 0 and segments.misses == len(segments)
+    counts, _ = caches(model)
     if "smooth" in model.groups:  # its lookups are shared with counts: never cached
         assert len(counts) == 0 and counts.hits == 0
     else:
@@ -146,6 +146,44 @@ def test_cached_columns_are_the_features_columns(grid_model: Any) -> None:
                 np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
 
 
+def test_merged_counts_look_up_what_lookup_flat_does(grid_model: Any) -> None:
+    """`MergedCounts` (all tables in one sorted array, all patterns hashed at once) gives the
+    values of `NgramCounts.lookup_flat`, also for paths shorter than the longest pattern, and
+    when a key of one table equals a key of another (the query's table answers)."""
+    model, src, _ = grid_model
+    merged = MergedCounts(model.counts)
+    rng = np.random.default_rng(1)
+    for t in range(5):
+        seq = np.concatenate([src, src[rng.permutation(len(src)), :t]], axis=1)
+        for s in (seq, seq[:3], seq[:, -5:], seq[:, -1:]):
+            prev = s[:, -1]
+            cand = model._cand[prev, : max(int(model._deg[prev].max()), 1)]
+            row, col = np.nonzero(cand >= 0)
+            want = model.counts.lookup_flat(s, row, cand[row, col])
+            got = merged.lookup(s, row, cand[row, col])
+            for a, b in zip(got, want, strict=True):
+                np.testing.assert_array_equal(a, b)
+            assert s.shape[1] < 8 or (want[0] > 0).any()
+    # table 1 given a key of table 2 (with another count), before it in the merged array
+    c = NgramCounts.from_windows(np.array([[1, 2, 3, 4], [2, 3, 4, 5]]), 10, 2)
+    path = np.array([[1, 2, 3]])
+    h2 = c.ctx_hash(2, path[:, -2:])[0]
+    assert h2 in set(c.ctx_keys[2].tolist())
+    keys = np.concatenate([c.ctx_keys[1], [h2]])
+    order = np.argsort(keys)
+    c.ctx_keys[1] = keys[order]
+    c.ctx_counts[1] = np.concatenate([c.ctx_counts[1], [99.0]])[order]
+    c.ctx_types[1] = np.concatenate([c.ctx_types[1], [1.0]])[order]
+    row, cand = np.zeros(1, np.int64), np.array([4])
+    want = c.lookup_flat(path, row, cand)
+    got = MergedCounts(c).lookup(path, row, cand)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert want[1][1, 0] == 2.0  # table 2's count of (2, 3), not table 1's 99
+    with pytest.raises(ValueError, match="keyed"):
+        MergedCounts(model.vcounts)
+
+
 def test_caches_are_bounded_and_follow_the_model(grid_model: Any) -> None:
     model, src, _ = grid_model
     c = CountColumns(model, limit=3)
@@ -161,7 +199,9 @@ def test_caches_are_bounded_and_follow_the_model(grid_model: Any) -> None:
     c(seq[4:5], np.arange(1), cf[4:5])
     assert len(c) == 1  # started again empty
     with pytest.raises(ValueError, match="limit = 0"):
-        SegmentColumns(model, limit=0)
+        CountColumns(model, limit=0)
+    seg = SegmentColumns(model)
+    assert len(seg.table) == int((model._cand >= 0).sum())  # every (segment, candidate) pair
     with pytest.raises(ValueError, match="at least one path"):
         c(seq[:0], np.arange(0), cf[:0])
     first = caches(model)

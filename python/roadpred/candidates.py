@@ -11,6 +11,8 @@ depend only on the last ``context`` segments of the path, the Markov chain) at m
 :data:`SMALL_MAX_WINDOWS` windows are searched hypothesis by hypothesis in plain Python over the
 cached candidate lists (:func:`_small_search`), the vectorised step called only for contexts not
 seen before: the same selections, so the same paths and scores as the batch search (tested).
+Any :class:`SmallRows` step is searched so (the successor model's,
+:mod:`roadpred.models.successor_small`, with MBR's pick as the batch's).
 
 MBR: AMR counts matches position by position, so instead of the most probable sequence the MBR
 decoder picks, among the final beam, the hypothesis ``h`` that maximises

@@ -11,12 +11,19 @@ position over the distinct paths of both searches, MBR's pick as the batch's):
   along share most paths), so a group added there is served alike;
 * except the ``counts`` group's columns, which depend only on the last segments of a path (the
   longest count pattern) and the candidate: :class:`CountColumns` keeps them per context
-  (bounded), so a context once looked up costs a dict lookup afterwards. With ``smooth``
-  (which shares their lookups) ``features`` looks the counts up itself, uncached.
+  (bounded), so a context once looked up costs a dict lookup afterwards, and looks a new one up
+  in :class:`MergedCounts` (every count table in one sorted array, every pattern hashed at
+  once: the values of :meth:`NgramCounts.lookup_flat` in ~30 numpy calls instead of ~250).
+  With ``smooth`` (which shares their lookups) ``features`` looks the counts up itself,
+  uncached;
+* and the ``road`` / ``fourier`` columns, which depend only on the previous segment and the
+  candidate: :class:`SegmentColumns` computes them once for every (segment, successor) pair of
+  the network (Beijing: 125,041 pairs x 45 columns, 22 MB of float32) when the first small
+  request comes.
 
 The rows are those of the batch step (tested: every window of a dataset one request at a time
 against the batch search); bigger searches (``roadpred evaluate``, ``/v1/predict/batch``) stay
-vectorised and never touch the cache.
+vectorised and never touch the caches.
 """
 
 from __future__ import annotations
@@ -28,119 +35,162 @@ import numpy as np
 import numpy.typing as npt
 
 from roadpred.candidates import SmallRows
+from roadpred.features import NgramCounts, _mix
 
 if TYPE_CHECKING:
     from roadpred.models.successor import Side, SuccessorModel
 
-#: entries kept per cache and model (then it starts again empty); a context of the Beijing run
-#: (8 count patterns, ~3 candidates) takes ~1 KiB, so ~30 MB at most
+#: contexts kept by :class:`CountColumns` (then it starts again empty); a context of the
+#: Beijing run (8 count patterns, ~2.5 candidates) takes ~1 KiB, so ~30 MB at most
 CACHE_LIMIT = 30_000
 
 
-class _Blocks:
-    """Feature columns per key, one row per candidate of the key's last segment in the step's
-    column order; at most ``limit`` keys (then it starts again empty). ``hits`` / ``misses``
-    count the keys looked up."""
+class MergedCounts:
+    """:meth:`NgramCounts.lookup_flat` (unkeyed, without ``types``) for a few paths: the
+    context of every pattern hashed in one pass over the pattern positions, the contexts and
+    the grams of all tables each looked up in one sorted array of all tables' keys (with the
+    table of each key, so a key of another table never answers). The same values."""
 
-    def __init__(self, model: SuccessorModel, limit: int) -> None:
+    def __init__(self, counts: NgramCounts) -> None:
+        if counts.keyed:
+            raise ValueError("MergedCounts: keyed counts are not supported")
+        self.counts = counts
+        pats = counts.patterns
+        width = max(len(p) for p in pats)
+        self.dist = np.zeros((width, len(pats)), np.int64)  # right-aligned, 0 = none
+        for j, p in enumerate(pats):
+            self.dist[width - len(p) :, j] = p
+        self.span = np.array([max(p) for p in pats], np.int64)
+        self.have = np.array([j + 1 in counts.gram_keys for j in range(len(pats))])
+        self.ctx = self._merge(counts.ctx_keys, counts.ctx_counts)
+        self.gram = self._merge(counts.gram_keys, counts.gram_counts)
+
+    def _merge(
+        self, keys: dict[int, npt.NDArray[np.uint64]], values: dict[int, npt.NDArray[np.float64]]
+    ) -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        js = sorted(keys)
+        k = np.concatenate([np.zeros(0, np.uint64), *(keys[j] for j in js)])
+        v = np.concatenate([np.zeros(0), *(values[j] for j in js)])
+        t = np.repeat(np.array(js, np.int64), [len(keys[j]) for j in js])
+        order = np.argsort(k, kind="stable")
+        return k[order], v[order], t[order]
+
+    @staticmethod
+    def _find(
+        table: tuple[npt.NDArray[np.uint64], npt.NDArray[np.float64], npt.NDArray[np.int64]],
+        q: npt.NDArray[np.uint64],
+        tab: npt.NDArray[np.int64],
+    ) -> npt.NDArray[np.float64]:
+        keys, vals, tabs = table
+        if not len(keys):
+            return np.zeros(q.shape)
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        # a run of equal keys (of several tables): the query's table is among them
+        hit = keys[pos] == q
+        out = np.where(hit & (tabs[pos] == tab), vals[pos], 0.0)
+        more = hit & (tabs[pos] != tab)
+        if more.any():  # equal hashes in two tables: look along the run
+            for i in zip(*np.nonzero(more), strict=True):
+                p = int(pos[i])
+                while p < len(keys) and keys[p] == q[i]:
+                    if tabs[p] == tab[i]:
+                        out[i] = vals[p]
+                        break
+                    p += 1
+        return out
+
+    def lookup(
+        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cand: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """``(gram [J, P], ctx [J, M])`` as ``counts.lookup_flat(seq, row, cand)``."""
+        m, t_len = seq.shape
+        j_n = len(self.span)
+        valid = self.have & (self.span <= t_len)
+        h = np.broadcast_to(np.arange(1, j_n + 1, dtype=np.uint64), (m, j_n)).copy()
+        for d in self.dist:  # one position of every pattern, oldest first
+            on = d > 0
+            x = seq[:, np.clip(t_len - d, 0, t_len - 1)]
+            h = np.where(on, _mix(h, x), h)
+        ck = h.T  # [J, M]
+        tab = np.broadcast_to(np.arange(1, j_n + 1)[:, None], ck.shape)
+        ctxc = np.where(valid[:, None], self._find(self.ctx, ck, tab), 0.0)
+        gq = NgramCounts.gram_hash(ck[:, row], cand[None, :])
+        tab_g = np.broadcast_to(np.arange(1, j_n + 1)[:, None], gq.shape)
+        gram = np.where(valid[:, None], self._find(self.gram, gq, tab_g), 0.0)
+        return gram, ctxc
+
+
+class CountColumns:
+    """The columns of :meth:`SuccessorModel.count_columns` per context (the last ``span``
+    segments of a path, ``span`` the longest count pattern; a shorter path is its own context),
+    for ``features(..., count_cache=...)``. At most ``limit`` contexts are kept (then it starts
+    again empty); ``hits`` / ``misses`` count the contexts looked up."""
+
+    def __init__(self, model: SuccessorModel, *, limit: int = CACHE_LIMIT) -> None:
         if limit < 1:
             raise ValueError(f"limit = {limit} is invalid: must be >= 1")
-        self.model, self.limit = model, limit
-        self._blocks: dict[Any, npt.NDArray[np.float32]] = {}
+        self.model, self.limit, self.counts = model, limit, model.counts
+        self.merged = MergedCounts(model.counts)
+        self.span = max(max(p) for p in model.counts.patterns)
+        self._blocks: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
         self.hits = self.misses = 0
 
     def __len__(self) -> int:
         return len(self._blocks)
-
-    def _get(self, keys: list[Any], paths: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
-        """The blocks of ``keys`` (one per path of ``paths [M, T]``) stacked; the new ones
-        computed by :meth:`_fill` in one call."""
-        if not keys:
-            raise ValueError("a feature cache needs at least one path")
-        if len(self._blocks) >= self.limit:
-            self._blocks.clear()
-        known = self._blocks
-        new = {k: i for i, k in enumerate(keys) if k not in known}
-        self.misses += len(new)
-        self.hits += len(keys) - len(new)
-        if new:
-            sub = paths[list(new.values())]
-            m = self.model
-            prev = sub[:, -1]
-            c = max(int(m._deg[prev].max()), 1)
-            cand = m._cand[prev, :c]
-            row, colix = np.nonzero(cand >= 0)
-            parts = self._fill(sub, row, colix, cand[row, colix], c)
-            block = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
-            ends = np.cumsum(np.bincount(row, minlength=len(sub)))
-            for k, b in zip(new, np.split(block, ends[:-1]), strict=True):
-                known[k] = b
-        return np.concatenate([known[k] for k in keys])
-
-    def _fill(
-        self,
-        paths: npt.NDArray[np.int64],
-        row: npt.NDArray[np.int64],
-        colix: npt.NDArray[np.int64],
-        cf: npt.NDArray[np.int64],
-        c: int,
-    ) -> list[npt.NDArray[Any]]:
-        raise NotImplementedError
-
-
-class CountColumns(_Blocks):
-    """The columns of :meth:`SuccessorModel.count_columns` per context (the last ``span``
-    segments of a path, ``span`` the longest count pattern; a shorter path is its own context),
-    for ``features(..., count_cache=...)``."""
-
-    def __init__(self, model: SuccessorModel, *, limit: int = CACHE_LIMIT) -> None:
-        super().__init__(model, limit)
-        self.counts = model.counts
-        self.span = max(max(p) for p in model.counts.patterns)
 
     def __call__(
         self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cf: npt.NDArray[np.int64]
     ) -> npt.NDArray[np.float32]:
         """The columns ``[P, W]`` of the candidates ``cf`` after the paths ``seq [M, T]``
         (``row``: each candidate's path, as ``features`` lays them out)."""
+        if not len(seq):
+            raise ValueError("CountColumns needs at least one path")
+        if len(self._blocks) >= self.limit:
+            self._blocks.clear()
         tails = seq[:, -self.span :] if seq.shape[1] >= self.span else seq
-        return self._get([tuple(t) for t in tails.tolist()], tails)
+        keys = [tuple(t) for t in tails.tolist()]
+        known = self._blocks
+        new = {k: i for i, k in enumerate(keys) if k not in known}
+        self.misses += len(new)
+        self.hits += len(keys) - len(new)
+        if new:
+            m = self.model
+            sub = tails[list(new.values())]
+            prev = sub[:, -1]
+            c = max(int(m._deg[prev].max()), 1)
+            cand = m._cand[prev, :c]
+            r, colix = np.nonzero(cand >= 0)
+            cn = cand[r, colix]
+            gram, ctxr = self.merged.lookup(sub, r, cn)
+            parts = m.count_columns(self.counts, gram, ctxr[:, r], r, colix, cn, len(sub), c)
+            block = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
+            ends = np.cumsum(np.bincount(r, minlength=len(sub)))
+            for k, b in zip(new, np.split(block, ends[:-1]), strict=True):
+                known[k] = b
+        return np.concatenate([known[k] for k in keys])
 
-    def _fill(
-        self,
-        paths: npt.NDArray[np.int64],
-        row: npt.NDArray[np.int64],
-        colix: npt.NDArray[np.int64],
-        cf: npt.NDArray[np.int64],
-        c: int,
-    ) -> list[npt.NDArray[Any]]:
-        gram, ctxr = self.counts.lookup_flat(paths, row, cf)
-        return self.model.count_columns(
-            self.counts, gram, ctxr[:, row], row, colix, cf, len(paths), c
-        )
 
+class SegmentColumns:
+    """The columns of :meth:`SuccessorModel.segment_columns` (``road``, ``fourier``) of every
+    (segment, candidate) pair of the network, computed once, for
+    ``features(..., segment_cache=...)``."""
 
-class SegmentColumns(_Blocks):
-    """The columns of :meth:`SuccessorModel.segment_columns` (``road``, ``fourier``) per
-    previous segment, for ``features(..., segment_cache=...)``."""
-
-    def __init__(self, model: SuccessorModel, *, limit: int = CACHE_LIMIT) -> None:
-        super().__init__(model, limit)
+    def __init__(self, model: SuccessorModel) -> None:
         self.attrs = model.attrs
+        row, colix = np.nonzero(model._cand >= 0)  # every segment's candidates, column order
+        parts = model.segment_columns(model._cand[row, colix], row)
+        self.table = (
+            np.concatenate(parts, axis=1).astype(np.float32, copy=False)
+            if parts
+            else np.zeros((len(row), 0), np.float32)
+        )
+        n = np.bincount(row, minlength=len(model._cand))
+        self.offsets = np.concatenate([[0], np.cumsum(n)]).tolist()
 
     def __call__(self, prev: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
         """The columns ``[P, W]`` of the candidates after each previous segment ``prev [M]``."""
-        return self._get(prev.tolist(), prev[:, None])
-
-    def _fill(
-        self,
-        paths: npt.NDArray[np.int64],
-        row: npt.NDArray[np.int64],
-        colix: npt.NDArray[np.int64],
-        cf: npt.NDArray[np.int64],
-        c: int,
-    ) -> list[npt.NDArray[Any]]:
-        return self.model.segment_columns(cf, paths[row, -1])
+        o, t = self.offsets, self.table
+        return np.concatenate([t[o[p] : o[p + 1]] for p in prev.tolist()])
 
 
 def caches(model: SuccessorModel) -> tuple[CountColumns, SegmentColumns]:
@@ -190,4 +240,11 @@ class SmallStep(SmallRows):
         return [out[uniq[key]] for key in zip(paths, wins, strict=True)]
 
 
-__all__ = ["CACHE_LIMIT", "CountColumns", "SegmentColumns", "SmallStep", "caches"]
+__all__ = [
+    "CACHE_LIMIT",
+    "CountColumns",
+    "MergedCounts",
+    "SegmentColumns",
+    "SmallStep",
+    "caches",
+]
