@@ -103,18 +103,22 @@ def test_small_requests_search_as_the_batch(grid_model: Any, decoder: str) -> No
     cold then warm, gets the batch search's top-1, top-k of step 1 and width-3 beams carried
     along (the service's one search), with the run's groups and with every group."""
     model, src, side = grid_model
+    counts, _ = caches(model)
     model.clear_context_cache()  # cold
+    assert len(counts) == 0
+    seen = counts.hits + counts.misses
     kw = {"l_out": 4, "decoder": decoder, "top_k": 3, "beams": 3}
     assert len(src) > SMALL_MAX_WINDOWS
     want = model.predict_fast_search(src, vehicle=side.vehicle, time=side.time, **kw)
-    assert model._small_caches is None  # the batch search does not touch the caches
+    assert counts.hits + counts.misses == seen  # the batch search does not touch the cache
+    misses = counts.misses
     for n in (1, SMALL_MAX_WINDOWS):  # cold, then warm
         _same(_searched_in_pieces(model, src, side, n, **kw), want)
-    counts, _ = caches(model)
+    assert caches(model)[0] is counts
     if "smooth" in model.groups:  # its lookups are shared with counts: never cached
-        assert len(counts) == 0 and counts.hits == 0
+        assert len(counts) == 0 and counts.hits + counts.misses == seen
     else:
-        assert counts.hits > 0 and counts.misses == len(counts)
+        assert counts.hits > seen and counts.misses - misses == len(counts) > 0
 
 
 @pytest.mark.parametrize("seed", [3, 7])

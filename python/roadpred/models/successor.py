@@ -905,8 +905,11 @@ class SuccessorModel(PredictionModel):
         )  # fmt: skip
 
     def clear_context_cache(self) -> None:
-        """Empty the small-request path's caches (:mod:`roadpred.models.successor_small`)."""
-        self._small_caches = None
+        """Forget the small-request path's cached contexts (the ``counts`` columns per context,
+        :mod:`roadpred.models.successor_small`; its tables of the network stay)."""
+        got = getattr(self, "_small_caches", None)
+        if got is not None:
+            got[0].clear()
 
     def extra_repr(self) -> str:
         return (

@@ -138,6 +138,9 @@ class CountColumns:
     def __len__(self) -> int:
         return len(self._blocks)
 
+    def clear(self) -> None:
+        self._blocks.clear()
+
     def __call__(
         self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cf: npt.NDArray[np.int64]
     ) -> npt.NDArray[np.float32]:
