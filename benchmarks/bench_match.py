@@ -188,6 +188,7 @@ def run_roadpred(
             heading_max_gap_m=cfg.heading_max_gap_m,
             transition_beta_min_gap_m=cfg.transition_beta_min_gap_m,
             transition_beta_max_gap_m=cfg.transition_beta_max_gap_m,
+            transition_beta_min_dt_s=cfg.transition_beta_min_dt_s,
             sparse_gap_m=cfg.sparse_gap_m,
             road_speed_mps=speeds,
             route_cache_bytes=int(cfg.route_cache_mb * 2**20),

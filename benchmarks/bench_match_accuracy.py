@@ -25,6 +25,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gzip
 import json
 import shutil
@@ -388,11 +389,13 @@ SCORING = (
     "heading_max_gap_m",
     "transition_beta_min_gap_m",
     "transition_beta_max_gap_m",
+    "transition_beta_min_dt_s",
     "class_prior_weight",
     "sparse_radius_m",
     "sparse_gap_m",
     "turn_cost_m",
     "posterior_temperature",
+    "emission_huber_m",
 )
 
 
@@ -629,6 +632,7 @@ def run_beijing(args: argparse.Namespace) -> None:
         f"| points/s ({args.threads or 'all'} threads) |"
     )
     print("|---|---|---|---|---|---|---|")
+    causes: list[dict[str, Any]] = []
     for name, kv in _variants(args):
         cfg = MatchConfig(**{**base, **kv})
         res = match_trips(net, trips, cfg, ubodt=ub)
@@ -649,6 +653,40 @@ def run_beijing(args: argparse.Namespace) -> None:
             cells += [f"{p.mean():.4f} / {tp / mm:.4f}", f"{r.mean():.4f} / {tp / tt:.4f}"]
         cells.append(f"{len(ids) / res.seconds:,.0f}")
         print(f"| {name} | {res.summary()['splits']} | " + " | ".join(cells) + " |", flush=True)
+        if args.diagnose:
+            causes += _beijing_causes(net, cases, res, truths, cfg, name)
+    if args.diagnose:
+        _print_causes(causes, list(dict.fromkeys((x["variant"], 0) for x in causes)))
+
+
+def _beijing_causes(
+    net: Any,
+    cases: list[dict[str, Any]],
+    res: Any,
+    truths: list[set[int]],
+    cfg: MatchConfig,
+    variant: str,
+) -> list[dict[str, Any]]:
+    """``--diagnose`` on Beijing: the causes of ``_diagnose`` per case (its arcs are the
+    network's segments, each its own chain, so a matched segment counts whole, as the
+    scores here count it)."""
+    index = {int(e): i for i, e in enumerate(net.edge_id.tolist())}
+    chains = [[i] for i in range(net.n_segments)]
+    arc_len = np.asarray(net.length_m, np.float64)
+    ends = (np.asarray(net.u), np.asarray(net.v))
+    pieces: dict[int, list[Any]] = {i: [] for i in range(len(cases))}
+    for p in res:
+        to_index = np.vectorize(index.__getitem__, otypes=[np.int64])
+        pieces[int(p.trip_id)].append(
+            dataclasses.replace(p, cpath=to_index(p.cpath), opath=to_index(p.opath))
+        )
+    out = []
+    for i, c in enumerate(cases):
+        truth = {index[e] for e in truths[i]}
+        pts = np.array(c["sparse_points_lonlat"], np.float64)
+        row = _diagnose(net, pts, pieces[i], chains, arc_len, truth, ends, cfg)
+        out.append({**row, "variant": variant, "rate_s": 0, "track": f"{i:02d}"})
+    return out
 
 
 def run_sim(args: argparse.Namespace) -> None:
@@ -711,7 +749,8 @@ def main() -> None:
     ap.add_argument(
         "--diagnose",
         action="store_true",
-        help="Kubicka: wrongly matched length by cause (reverse, off radius, k, choice, route)",
+        help="Kubicka and Beijing: wrongly matched length by cause (reverse, off radius, k, "
+        "choice, route)",
     )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(

@@ -320,6 +320,8 @@ def test_speed_bound_splits() -> None:
         ("posterior_temperature", -1.0),
         ("transition_beta_min_gap_m", -1.0),
         ("transition_beta_max_gap_m", float("nan")),
+        ("transition_beta_min_dt_s", -1.0),
+        ("emission_huber_m", float("inf")),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
@@ -353,6 +355,45 @@ def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> N
     again = next(iter(res))
     assert again.cpath.tolist() == plain.cpath.tolist()
     assert res.routes is None or res.routes["turn_lookups"] == 0
+
+
+def test_huber_emission_lets_the_routes_decide_and_fmm_exact_turns_it_off() -> None:
+    # Driving east along y = 0, the middle fix 30 m north of it and 25 m east of the street
+    # x = 100 (the Rust test's case): the Gaussian takes that street, Huber's tail from 10 m
+    # the straight drive.
+    net = grid()
+    trips = {"trip_id": [1] * 3, "x": [10.0, 125.0, 290.0], "y": [0.0, 30.0, 0.0]}
+    base = {"k": 4, "radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    base |= {"uturn_penalty": 0.0, "fallback_delta_m": 0.0}
+
+    def middle_heading(cfg: MatchConfig) -> tuple[float, float]:
+        e = net.index_of(next(iter(match_trips(net, trips, cfg))).opath)[1]
+        a, b = net.xy[net.geom_offsets[e]], net.xy[net.geom_offsets[e + 1] - 1]
+        return tuple(np.round(b - a).tolist())
+
+    assert middle_heading(MatchConfig(**base)) in {(0.0, 100.0), (0.0, -100.0)}
+    assert middle_heading(MatchConfig(emission_huber_m=10.0, **base)) == (100.0, 0.0)
+    exact = MatchConfig(fmm_exact=True, emission_huber_m=10.0, **base)
+    assert middle_heading(exact) in {(0.0, 100.0), (0.0, -100.0)}
+
+
+def test_newson_krumm_time_gate_needs_timestamps_that_far_apart() -> None:
+    # A route of 400 m between fixes 341 m apart (the Rust test's case): Newson & Krumm's
+    # transition differs from FMM's ratio; gated at 10 s it applies to fixes 30 s apart only.
+    net = grid()
+    xy = {"trip_id": [1, 1], "x": [50.0, 102.0], "y": [1.0, 340.0]}
+    base = {"k": 4, "radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+
+    def tp(cfg: MatchConfig, dt: float | None) -> float:
+        trips = xy | ({"t": [0.0, dt]} if dt is not None else {})
+        return float(next(iter(match_trips(net, trips, cfg))).tp[1])
+
+    ratio, nk = MatchConfig(**base), MatchConfig(transition_beta_m=100.0, **base)
+    gated = dataclasses.replace(nk, transition_beta_min_dt_s=10.0)
+    assert tp(nk, 30.0) != tp(ratio, 30.0)
+    assert tp(gated, 30.0) == tp(nk, 30.0)
+    assert tp(gated, 5.0) == tp(ratio, 5.0)
+    assert tp(gated, None) == tp(ratio, None)
 
 
 def test_posterior_decoding_keeps_the_pieces_and_fmm_exact_turns_it_off() -> None:

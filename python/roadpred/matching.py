@@ -168,6 +168,12 @@ class MatchConfig:
         "... and only between fixes less than this far apart (m); farther ones keep FMM's "
         "ratio. 0 = no limit.",
     )
+    transition_beta_min_dt_s: float = option(
+        0.0,
+        "... and only between fixes at least this many seconds apart (needs timestamps: untimed "
+        "fixes keep FMM's ratio), so that a slow car between sparse fixes gets it and a dense "
+        "trace does not. 0 = no time gate.",
+    )
     heading_max_gap_m: float = option(
         0.0,
         "The heading term acts only between fixes at most this far apart (m); 0 = every gap.",
@@ -207,6 +213,12 @@ class MatchConfig:
         "path is the one of the highest summed log pairwise posterior (Viterbi's score plus "
         "each inner fix's log posterior), log probabilities divided by this temperature "
         "(1 = the model's posterior); batch matching only. 0 = Viterbi.",
+    )
+    emission_huber_m: float = option(
+        0.0,
+        "Robust emission (Huber 1964): beyond this distance (m) from its fix a candidate's "
+        "Gaussian emission continues along its tangent (linear), so a fix far from every road "
+        "does not decide alone between far candidates; 0 = the Gaussian everywhere (FMM's).",
     )
     ubodt_mode: str = option(
         "auto",
@@ -277,6 +289,8 @@ class MatchConfig:
         check(b >= 0 and np.isfinite(b), "transition_beta_min_gap_m", b, ">= 0 (0 = every gap)")
         b = self.transition_beta_max_gap_m
         check(b >= 0 and np.isfinite(b), "transition_beta_max_gap_m", b, ">= 0 (0 = no limit)")
+        b = self.transition_beta_min_dt_s
+        check(b >= 0 and np.isfinite(b), "transition_beta_min_dt_s", b, ">= 0 (0 = no time gate)")
         h = self.heading_max_gap_m
         check(h >= 0 and np.isfinite(h), "heading_max_gap_m", h, ">= 0 (0 = every gap)")
         check(0 <= self.sparse_k <= 1024, "sparse_k", self.sparse_k, "between 0 (off) and 1024")
@@ -349,6 +363,7 @@ _SCORING = (
     "sparse_radius_m",
     "turn_cost_m",
     "posterior_temperature",
+    "emission_huber_m",
 )
 
 
@@ -372,6 +387,7 @@ def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
         "heading_max_gap_m": cfg.heading_max_gap_m,
         "transition_beta_min_gap_m": cfg.transition_beta_min_gap_m,
         "transition_beta_max_gap_m": cfg.transition_beta_max_gap_m,
+        "transition_beta_min_dt_s": cfg.transition_beta_min_dt_s,
         "sparse_gap_m": cfg.sparse_gap_m,
         "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
     }

@@ -92,6 +92,12 @@ pub struct Scoring {
     /// ... and only between fixes less than this far apart (m; 0 = no limit): between far
     /// fixes the turn-priced routes and their scores may do better without it.
     pub transition_beta_max_gap_m: f64,
+    /// ... and only between fixes at least this many seconds apart (timestamps needed: untimed
+    /// fixes keep FMM's ratio; 0 = no time gate). A sparse beta suits sparse sampling, and
+    /// only the timestamps tell a slow car between sparse fixes (a short gap, a long time:
+    /// where Newson & Krumm's transition pays) from a dense trace (a short gap, a short
+    /// time: where it overrules the emission).
+    pub transition_beta_min_dt_s: f64,
     /// The heading term acts only between fixes at most this far apart (straight line, m);
     /// beyond it the direction of the displacement says little about the road at either
     /// fix. 0 = every gap.
@@ -125,6 +131,12 @@ pub struct Scoring {
     /// are divided by this temperature first (1 = the model's posterior; towards 0 the path
     /// tends to Viterbi's). Batch matching only: it needs the whole trajectory. 0 = Viterbi.
     pub posterior_temperature: f64,
+    /// Robust emission (Huber 1964): a candidate `d` metres from its fix scores the Gaussian
+    /// `-0.5 (d / gps_error_m)^2` up to `d = emission_huber_m`, and beyond it the Gaussian's
+    /// tangent there (linear in `d`), so that a fix far from every road (multipath, a road
+    /// missing from the map) does not decide on its own between candidates 100 and 150 m from
+    /// it, and the routes through them do. 0 = the Gaussian everywhere (FMM's).
+    pub emission_huber_m: f64,
 }
 
 impl Scoring {
@@ -137,15 +149,20 @@ impl Scoring {
             sparse_gap_m: 0.0,
             transition_beta_min_gap_m: 0.0,
             transition_beta_max_gap_m: 0.0,
+            transition_beta_min_dt_s: 0.0,
             posterior_temperature: 0.0,
             ..*self
         } == Self::default()
     }
 
-    /// Newson & Krumm's beta for fixes `eu` apart (0 = FMM's ratio).
-    fn beta(&self, eu: f64) -> f64 {
+    /// Newson & Krumm's beta for fixes `eu` apart and `dt` seconds apart (0 = unknown); 0 =
+    /// FMM's ratio.
+    fn beta(&self, eu: f64, dt: f64) -> f64 {
         let max = self.transition_beta_max_gap_m;
-        if eu < self.transition_beta_min_gap_m || (max > 0.0 && eu >= max) {
+        if eu < self.transition_beta_min_gap_m
+            || (max > 0.0 && eu >= max)
+            || (self.transition_beta_min_dt_s > 0.0 && dt < self.transition_beta_min_dt_s)
+        {
             return 0.0;
         }
         self.transition_beta_m.max(self.transition_beta_gap * eu)
@@ -282,10 +299,22 @@ impl MatchConfig {
                 "must be >= 0 (0 = no limit)",
             ),
             (
+                "transition_beta_min_dt_s",
+                self.scoring.transition_beta_min_dt_s,
+                true,
+                "must be >= 0 (0 = no time gate)",
+            ),
+            (
                 "posterior_temperature",
                 self.scoring.posterior_temperature,
                 true,
                 "must be >= 0 (0 = Viterbi)",
+            ),
+            (
+                "emission_huber_m",
+                self.scoring.emission_huber_m,
+                true,
+                "must be >= 0 (0 = Gaussian)",
             ),
         ];
         let w = self.scoring.route_time_weight;
@@ -1081,15 +1110,26 @@ impl<'a> Matcher<'a> {
     /// The lattice state of candidate `c` before any transition: its emission and road-class
     /// prior (the heading term, which needs the neighbouring fix, is added to `prior` later).
     pub(crate) fn state(&self, c: Candidate) -> State {
-        let ln_norm = -0.5 / (self.cfg.gps_error_m * self.cfg.gps_error_m);
         State {
             c,
-            log_ep: ln_norm * c.dist * c.dist,
+            log_ep: self.log_emission(c.dist),
             prior: self.class_prior(&c),
             via_cost: false,
             score: f64::NEG_INFINITY,
             prev: NO_PREV,
             tp: f64::NAN,
+        }
+    }
+
+    /// Log emission of a candidate `d` metres from its fix: the Gaussian of `gps_error_m`, or
+    /// beyond [`Scoring::emission_huber_m`] its tangent there (Huber's loss).
+    pub(crate) fn log_emission(&self, d: f64) -> f64 {
+        let s2 = self.cfg.gps_error_m * self.cfg.gps_error_m;
+        let h = self.cfg.scoring.emission_huber_m;
+        if h > 0.0 && d > h {
+            -(h * (d - h) + 0.5 * h * h) / s2
+        } else {
+            -0.5 * d * d / s2
         }
     }
 
@@ -1125,7 +1165,7 @@ impl<'a> Matcher<'a> {
         last_edge: u32,
     ) -> f64 {
         let sc = &self.cfg.scoring;
-        let beta = sc.beta(eu);
+        let beta = sc.beta(eu, dt);
         let mut l = if beta > 0.0 {
             -(sp - eu).abs() / beta
         } else if eu >= sp {
@@ -2441,7 +2481,7 @@ mod tests {
             transition_beta_gap: 0.2,
             ..Scoring::default()
         };
-        assert_eq!((s.beta(1000.0), s.beta(100.0)), (200.0, 50.0));
+        assert_eq!((s.beta(1000.0, 0.0), s.beta(100.0, 0.0)), (200.0, 50.0));
     }
 
     #[test]
@@ -2478,12 +2518,96 @@ mod tests {
             transition_beta_min_gap_m: 500.0,
             ..Scoring::default()
         };
-        assert_eq!((s.beta(1000.0), s.beta(499.0)), (200.0, 0.0));
+        assert_eq!((s.beta(1000.0, 0.0), s.beta(499.0, 0.0)), (200.0, 0.0));
         let band = Scoring {
             transition_beta_max_gap_m: 1000.0,
             ..s
         };
-        assert_eq!((band.beta(999.0), band.beta(1000.0)), (199.8, 0.0));
+        assert_eq!(
+            (band.beta(999.0, 0.0), band.beta(1000.0, 0.0)),
+            (199.8, 0.0)
+        );
+    }
+
+    #[test]
+    fn huber_emission_lets_the_routes_decide_for_a_far_fix() {
+        let f = fix(1000.0);
+        // Driving east along y = 0; the middle fix is 30 m north of it and 25 m east of the
+        // street x = 100. The Gaussian (sigma 10 m) prefers that street by 1.4 nats, more
+        // than the detour through it costs (0.8); with Huber's tail from 10 m the two
+        // candidates differ by 0.5 nats and the straight drive wins.
+        let (x, y) = ([10.0, 125.0, 290.0], [0.0, 30.0, 0.0]);
+        let run = |h: f64| {
+            let c = MatchConfig {
+                scoring: Scoring {
+                    emission_huber_m: h,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+            m.match_one(xy(&x, &y), &mut Workspace::default())
+        };
+        let (g, huber) = (&f.g, run(10.0));
+        let vertical = [edge(g, 1, 9), edge(g, 9, 1)];
+        assert!(vertical.contains(&run(0.0).pieces[0].opath[1]));
+        assert_eq!(huber.pieces[0].opath[1], edge(g, 1, 2));
+        assert_eq!(
+            huber.pieces[0].cpath,
+            vec![edge(g, 0, 1), edge(g, 1, 2), edge(g, 2, 3)]
+        );
+        // Beyond every candidate's distance (the radius) it is the Gaussian.
+        assert_eq!(format!("{:?}", run(40.0)), format!("{:?}", run(0.0)));
+        // The tail is the Gaussian's tangent at the threshold: continuous, same slope.
+        let m = Matcher::new(
+            &f.g,
+            &f.idx,
+            &f.ub,
+            MatchConfig {
+                scoring: Scoring {
+                    emission_huber_m: 10.0,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            },
+        )
+        .unwrap();
+        let e = |d: f64| m.log_emission(d);
+        assert_eq!((e(0.0), e(5.0), e(10.0)), (0.0, -0.125, -0.5));
+        assert!((e(20.0) - -1.5).abs() < 1e-12 && (e(30.0) - -2.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn newson_krumm_only_from_its_minimum_time_gap() {
+        let f = fix(1000.0);
+        // The fixes and route of `newson_krumm_only_from_its_minimum_gap`, 30 s apart.
+        let (x, y, t) = ([50.0, 102.0], [1.0, 340.0], [0.0, 30.0]);
+        let with = |s: Scoring, t: Option<&[f64]>| {
+            let c = MatchConfig {
+                scoring: s,
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c).unwrap();
+            let traj = Trajectory { x: &x, y: &y, t };
+            format!("{:?}", m.match_one(traj, &mut Workspace::default()))
+        };
+        let nk = Scoring {
+            transition_beta_m: 100.0,
+            ..Scoring::default()
+        };
+        let gated = |dt: f64| Scoring {
+            transition_beta_min_dt_s: dt,
+            ..nk
+        };
+        let ratio = with(Scoring::default(), Some(&t));
+        let all = with(nk, Some(&t));
+        assert_ne!(ratio, all);
+        // 30 s apart: at a 30 s gate NK applies; at 31 s, and without timestamps, FMM's ratio.
+        assert_eq!(with(gated(30.0), Some(&t)), all);
+        assert_eq!(with(gated(31.0), Some(&t)), ratio);
+        assert_eq!(with(gated(30.0), None), with(Scoring::default(), None));
+        assert_eq!(gated(10.0).beta(1000.0, 0.0), 0.0);
+        assert_eq!(gated(10.0).beta(1000.0, 10.0), 100.0);
     }
 
     #[test]

@@ -331,9 +331,9 @@ const ROUTE_SEARCH_SLACK: f64 = 1.25;
     network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
     max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
     speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, transition_beta_min_gap_m,
-    transition_beta_max_gap_m,    heading_max_gap_m,
+    transition_beta_max_gap_m, transition_beta_min_dt_s, heading_max_gap_m,
     class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
-    posterior_temperature, road_speed_mps,
+    posterior_temperature, emission_huber_m, road_speed_mps,
     route_cache_bytes, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
@@ -360,6 +360,7 @@ fn match_batch<'py>(
     transition_beta_gap: f64,
     transition_beta_min_gap_m: f64,
     transition_beta_max_gap_m: f64,
+    transition_beta_min_dt_s: f64,
     heading_max_gap_m: f64,
     class_prior_weight: f64,
     sparse_k: usize,
@@ -367,6 +368,7 @@ fn match_batch<'py>(
     sparse_gap_m: f64,
     turn_cost_m: f64,
     posterior_temperature: f64,
+    emission_huber_m: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
     route_cache_bytes: usize,
     threads: usize,
@@ -390,6 +392,7 @@ fn match_batch<'py>(
             transition_beta_gap,
             transition_beta_min_gap_m,
             transition_beta_max_gap_m,
+            transition_beta_min_dt_s,
             heading_max_gap_m,
             class_prior_weight,
             sparse_k,
@@ -397,6 +400,7 @@ fn match_batch<'py>(
             sparse_gap_m,
             turn_cost_m,
             posterior_temperature,
+            emission_huber_m,
         },
     };
     let (g, idx) = (network.graph().clone(), network.index().clone());
