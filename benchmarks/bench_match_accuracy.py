@@ -396,6 +396,7 @@ SCORING = (
     "turn_cost_m",
     "posterior_temperature",
     "emission_huber_m",
+    "transition_beta_per_s",
 )
 
 

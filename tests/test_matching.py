@@ -322,6 +322,7 @@ def test_speed_bound_splits() -> None:
         ("transition_beta_max_gap_m", float("nan")),
         ("transition_beta_min_dt_s", -1.0),
         ("emission_huber_m", float("inf")),
+        ("transition_beta_per_s", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

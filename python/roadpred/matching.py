@@ -174,6 +174,12 @@ class MatchConfig:
         "fixes keep FMM's ratio), so that a slow car between sparse fixes gets it and a dense "
         "trace does not. 0 = no time gate.",
     )
+    transition_beta_per_s: float = option(
+        0.0,
+        "Newson & Krumm's beta grown with the time between the fixes: beta = max("
+        "transition_beta_m, transition_beta_gap x straight line, this x seconds) (m/s); "
+        "untimed fixes keep the other two. 0 = off.",
+    )
     heading_max_gap_m: float = option(
         0.0,
         "The heading term acts only between fixes at most this far apart (m); 0 = every gap.",
@@ -364,6 +370,7 @@ _SCORING = (
     "turn_cost_m",
     "posterior_temperature",
     "emission_huber_m",
+    "transition_beta_per_s",
 )
 
 

@@ -98,6 +98,11 @@ pub struct Scoring {
     /// where Newson & Krumm's transition pays) from a dense trace (a short gap, a short
     /// time: where it overrules the emission).
     pub transition_beta_min_dt_s: f64,
+    /// Newson & Krumm's beta grown with the time between the fixes: `beta = max(
+    /// transition_beta_m, transition_beta_gap * straight, transition_beta_per_s * dt)` (m per
+    /// second; their fitted beta grows with the sampling interval). Untimed fixes keep the
+    /// other two; 0 = off.
+    pub transition_beta_per_s: f64,
     /// The heading term acts only between fixes at most this far apart (straight line, m);
     /// beyond it the direction of the displacement says little about the road at either
     /// fix. 0 = every gap.
@@ -165,7 +170,9 @@ impl Scoring {
         {
             return 0.0;
         }
-        self.transition_beta_m.max(self.transition_beta_gap * eu)
+        self.transition_beta_m
+            .max(self.transition_beta_gap * eu)
+            .max(self.transition_beta_per_s * dt)
     }
 }
 
@@ -309,6 +316,12 @@ impl MatchConfig {
                 self.scoring.posterior_temperature,
                 true,
                 "must be >= 0 (0 = Viterbi)",
+            ),
+            (
+                "transition_beta_per_s",
+                self.scoring.transition_beta_per_s,
+                true,
+                "must be >= 0 (0 = off)",
             ),
             (
                 "emission_huber_m",
@@ -2605,9 +2618,27 @@ mod tests {
         // 30 s apart: at a 30 s gate NK applies; at 31 s, and without timestamps, FMM's ratio.
         assert_eq!(with(gated(30.0), Some(&t)), all);
         assert_eq!(with(gated(31.0), Some(&t)), ratio);
-        assert_eq!(with(gated(30.0), None), with(Scoring::default(), None));
+        let ratio_untimed = with(Scoring::default(), None);
+        assert_eq!(with(gated(30.0), None), ratio_untimed);
         assert_eq!(gated(10.0).beta(1000.0, 0.0), 0.0);
         assert_eq!(gated(10.0).beta(1000.0, 10.0), 100.0);
+        // beta per second: 10 m/s x 30 s = 300 m over the fixed 100 m; untimed, the fixed one.
+        let per_s = Scoring {
+            transition_beta_per_s: 10.0,
+            ..nk
+        };
+        assert_eq!(
+            (per_s.beta(1000.0, 30.0), per_s.beta(1000.0, 0.0)),
+            (300.0, 100.0)
+        );
+        let only = Scoring {
+            transition_beta_per_s: 10.0 / 3.0,
+            ..Scoring::default()
+        };
+        assert!((only.beta(1000.0, 30.0) - 100.0).abs() < 1e-9);
+        assert_eq!(only.beta(1000.0, 0.0), 0.0);
+        assert_eq!(with(only, None), ratio_untimed);
+        assert_ne!(with(only, Some(&t)), ratio);
     }
 
     #[test]

@@ -710,6 +710,7 @@ mod tests {
                 transition_beta_min_gap_m: 0.0,
                 transition_beta_max_gap_m: 0.0,
                 transition_beta_min_dt_s: 0.0,
+                transition_beta_per_s: 0.0,
                 emission_huber_m: 0.0,
                 // A decoder of the whole trip, not a term: online sessions decode with Viterbi.
                 posterior_temperature: 0.0,
