@@ -111,14 +111,14 @@ def test_small_requests_search_as_the_batch(grid_model: Any, decoder: str) -> No
     assert len(src) > SMALL_MAX_WINDOWS
     want = model.predict_fast_search(src, vehicle=side.vehicle, time=side.time, **kw)
     assert counts.hits + counts.misses == seen  # the batch search does not touch the cache
-    misses = counts.misses
+    hits, misses = counts.hits, counts.misses
     for n in (1, SMALL_MAX_WINDOWS):  # cold, then warm
         _same(_searched_in_pieces(model, src, side, n, **kw), want)
     assert caches(model)[0] is counts
     if "smooth" in model.groups:  # its lookups are shared with counts: never cached
         assert len(counts) == 0 and counts.hits + counts.misses == seen
     else:
-        assert counts.hits > seen and counts.misses - misses == len(counts) > 0
+        assert counts.hits > hits and counts.misses - misses == len(counts) > 0
 
 
 @pytest.mark.parametrize("seed", [3, 7])
