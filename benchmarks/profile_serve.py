@@ -16,9 +16,10 @@ process, ``time.process_time``, so other processes on the machine do not count):
 
 The rest of what ``bench_serve.py`` measures per request (its ``server_cpu_ms``) is uvicorn's
 HTTP and socket work. ``--cprofile N`` prints the top functions of N ASGI calls (``--cprofile-of
-forecast``: of N ``Predictor.forecast`` calls). ``--run RUN --network NET --trips TRIPS`` profiles
-a run of yours (the first 20 points of the first trip of >= 20 points, as ``bench_serve.py``'s
-first trace) instead of the sample deployment.
+forecast``: of N ``Predictor.forecast`` calls; ``--cprofile-sort tottime``: by own time).
+``--run RUN --network NET --trips TRIPS`` profiles a run of yours (the first 20 points of the
+first trip of >= 20 points, as ``bench_serve.py``'s first trace) instead of the sample
+deployment.
 
     .venv/bin/python benchmarks/profile_serve.py [--helsinki] [--repeat 300] [--cprofile 300]
     .venv/bin/python benchmarks/profile_serve.py --run RUN --network NET --trips TRIPS
@@ -108,6 +109,12 @@ def main() -> None:
         choices=("asgi", "forecast"),
         default="asgi",
         help="what --cprofile profiles: the ASGI request (default) or Predictor.forecast",
+    )
+    ap.add_argument(
+        "--cprofile-sort",
+        choices=("cumulative", "tottime"),
+        default="cumulative",
+        help="the order of --cprofile's table (default cumulative)",
     )
     ap.add_argument("--run", type=Path, default=None, help="a run directory (roadpred train)")
     ap.add_argument("--network", type=Path, default=None, help="the run's network directory")
@@ -212,7 +219,7 @@ def main() -> None:
         for _ in range(args.cprofile):
             parts[args.cprofile_of]()
         prof.disable()
-        pstats.Stats(prof).sort_stats(os.environ.get("PROFILE_SORT", "cumulative")).print_stats(45)
+        pstats.Stats(prof).sort_stats(args.cprofile_sort).print_stats(45)
 
 
 if __name__ == "__main__":
