@@ -131,6 +131,31 @@ def test_small_requests_on_random_graphs_with_dead_ends(seed: int, decoder: str)
         _same(_searched_in_pieces(model, src, side, n, **kw), want)
 
 
+def test_a_group_the_small_path_was_not_tested_with_takes_the_batch_path(
+    grid_model: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`speed`, or a group added later: one window is searched by the batch path (its caches
+    untouched), with the batch's answer."""
+    from roadpred.models import successor_small
+
+    model, src, side = grid_model
+    kw = {"l_out": 4, "top_k": 3, "beams": 3}
+    counts, _ = caches(model)
+    seen = counts.hits + counts.misses
+    monkeypatch.setattr(model, "groups", (*model.groups, "a-new-group"))
+    assert not successor_small.serves(model)
+    batch: list[Any] = []
+    monkeypatch.setattr(
+        successor_small, "SmallStep", lambda *a: batch.append(a) or pytest.fail("small path")
+    )
+    got = model.predict_fast_search(src[:1], vehicle=side.vehicle[:1], time=side.time[:1], **kw)
+    assert counts.hits + counts.misses == seen and not batch
+    monkeypatch.undo()
+    assert successor_small.serves(model)
+    want = model.predict_fast_search(src[:1], vehicle=side.vehicle[:1], time=side.time[:1], **kw)
+    _same(got, want)
+
+
 def test_cached_columns_are_the_features_columns(grid_model: Any) -> None:
     """`features` with the caches gives bit-identical features to `features` without, after
     the input and after one to four predicted segments, for the paths of a search."""

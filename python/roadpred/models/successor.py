@@ -892,12 +892,12 @@ class SuccessorModel(PredictionModel):
             logp[rows, : f.cand.shape[1]] = self.score(f).cpu().numpy()
             return cand, logp
 
-        if len(src) <= SMALL_MAX_WINDOWS:  # a served request: per path, counts cached
-            from roadpred.models.successor_small import SmallStep
+        from roadpred.models import successor_small as small
 
+        if len(src) <= SMALL_MAX_WINDOWS and small.serves(self):  # a served request
             return candidate_search(
-                SmallStep(self, side, step), src, l_out=l_out, width=width, mbr=dec == "mbr",
-                top_k=top_k, beams=beams,
+                small.SmallStep(self, side, step), src, l_out=l_out, width=width,
+                mbr=dec == "mbr", top_k=top_k, beams=beams,
             )  # fmt: skip
         return candidate_search(
             step, src, l_out=l_out, width=width, mbr=dec == "mbr", top_k=top_k, beams=beams,

@@ -22,7 +22,8 @@ position over the distinct paths of both searches, MBR's pick as the batch's):
   request comes.
 
 The rows are those of the batch step (tested: every window of a dataset one request at a time
-against the batch search); bigger searches (``roadpred evaluate``, ``/v1/predict/batch``) stay
+against the batch search, for the groups of :data:`SMALL_GROUPS`; a model with another group is
+searched by the batch path); bigger searches (``roadpred evaluate``, ``/v1/predict/batch``) stay
 vectorised and never touch the caches.
 """
 
@@ -39,6 +40,19 @@ from roadpred.features import NgramCounts, _mix
 
 if TYPE_CHECKING:
     from roadpred.models.successor import Side, SuccessorModel
+
+#: the feature groups the small path is tested with (tests/test_successor_small.py): a model
+#: with any other group (``speed``, or one added later) is searched by the batch path
+SMALL_GROUPS = frozenset(
+    ("counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
+     "ahead"),
+)  # fmt: skip
+
+
+def serves(model: SuccessorModel) -> bool:
+    """Whether the small path may search for ``model`` (all its groups in :data:`SMALL_GROUPS`)."""
+    return set(model.groups) <= SMALL_GROUPS
+
 
 #: contexts kept by :class:`CountColumns` (then it starts again empty); a context of the
 #: Beijing run (8 count patterns, ~2.5 candidates) takes ~1 KiB, so ~30 MB at most
@@ -245,9 +259,11 @@ class SmallStep(SmallRows):
 
 __all__ = [
     "CACHE_LIMIT",
+    "SMALL_GROUPS",
     "CountColumns",
     "MergedCounts",
     "SegmentColumns",
     "SmallStep",
     "caches",
+    "serves",
 ]
