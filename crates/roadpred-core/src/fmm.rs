@@ -1183,7 +1183,9 @@ impl<'a> Matcher<'a> {
         if h > 0.0 && d > h {
             -(h * (d - h) + 0.5 * h * h) / s2
         } else {
-            -0.5 * d * d / s2
+            // in this order, so that the default scores are the bits they were before the option
+            let ln_norm = -0.5 / s2;
+            ln_norm * d * d
         }
     }
 
