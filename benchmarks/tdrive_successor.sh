@@ -9,6 +9,8 @@
 #        | screen3 | third_new     (the third session: lookahead, ensemble heads; screen = 120k windows, 1 epoch)
 #        | fourth                (the fourth session, after the turn-cost re-match: third, seeds 1-2 on every split)
 #        | screen4 | speed4      (the fourth session: the leak-free speed group, dataset format 4)
+#        | screen5 | route5      (the fifth session: the route-optimality group; then
+#                                 benchmarks/tdrive_route_breakdown.py, before / after the next fix)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -72,6 +74,17 @@ step() {
       done ;;
     speed4) for seed in 0 1 2; do  # full runs; the reference is step fourth (succ_trip_s*)
               run "speed_trip_s$seed" "$R/data_trip" --seed $seed --groups +speed --no-markov \
+                  --decoders greedy,mbr
+            done ;;
+    screen5)  # the route group against the default, same budget, same run (seed 0 first)
+      for seed in 0 1 2; do
+        for g in +route counts,geom,road,fourier,context; do
+          run "screen5_${g//,/+}_s$seed" "$R/data4_trip" --seed $seed --groups "$g" \
+              --max-train 120000 --epochs 1 --no-markov --decoders greedy
+        done
+      done ;;
+    route5) for seed in 0 1 2; do  # full runs; the reference is step fourth (succ_trip_s*)
+              run "route_trip_s$seed" "$R/data4_trip" --seed $seed --groups +route --no-markov \
                   --decoders greedy,mbr
             done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;

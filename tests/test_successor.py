@@ -351,3 +351,64 @@ def test_speed_group_uses_the_windows_fixes(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="--fixes"):
         train(tmp_path / "plain", out_dir=tmp_path / "run2", model_config=mcfg,
               config=TrainConfig(progress=False))  # fmt: skip
+
+
+def test_route_group_finds_the_detour_of_a_hand_made_path(tmp_path: Path) -> None:
+    """The ``route`` group on the grid (100 m segments, right angles): the path
+    0->1->2->6->5->9 (east, east, north, west, north), then each successor of its end (node 9).
+    From the end of the anchor 4 back (1->2, node 2) the path via 9->13 or 9->8 is as short as
+    any route there (400 m), via 9->10 or 9->5 it is a 200 m detour (both nodes are 200 m from
+    node 2); turn-priced (100 m a radian) via 9->13 it is 3 pi / 2 of turns against the pi of the
+    best route (two lefts). Nothing but the path and the network is used; the checkpoint keeps
+    the graph."""
+    from roadpred.models.successor import N_ROUTE, ROUTE_BACK
+
+    net = _planar_grid()
+    net.save(tmp_path / "net")
+    m = write_matched(random_walks(net, n_trips=30, length=14, seed=2), tmp_path / "m.parquet")
+    d = dataset_build(m, net, out_dir=tmp_path / "data",
+                      config=DatasetConfig(l_in=5, l_out=3, split="trip"))  # fmt: skip
+    mcfg = ModelConfig(
+        kind="successor", succ_network=str(tmp_path / "net"), succ_epochs=1, succ_batch=64,
+        succ_groups="counts,route",
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train(tmp_path / "data", out_dir=run, model_config=mcfg, config=TrainConfig(progress=False))
+    assert evaluate_run(run, config=EvalConfig(split="test"))["connected_pct"] == 100.0
+    from roadpred.train import load_run
+
+    model = load_run(run).model  # the route graph from the checkpoint, not the network
+    uv = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(net.u, net.v, strict=True))}
+    path = [uv[p] for p in ((0, 1), (1, 2), (2, 6), (6, 5), (5, 9))]
+    f = model.features(np.array([path]), model.counts)  # type: ignore[operator]
+    r = f.feats[:, -N_ROUTE:]
+    end = {int(net.v[c]): i for i, c in enumerate(f.cand[0, f.col])}
+    assert sorted(end) == [5, 8, 10, 13]
+    a4 = 3 * 2 * ROUTE_BACK.index(4)  # the anchor 4 back, plain length: detour, ratio, flag
+    detour = np.expm1(r[:, a4] * 7.0)
+    for node, want in ((13, 0.0), (8, 0.0), (10, 200.0), (5, 200.0)):
+        np.testing.assert_allclose(detour[end[node]], want, atol=1e-3)
+        np.testing.assert_allclose(r[end[node], a4 + 1], (400.0 - want) / 400.0, rtol=1e-6)
+        assert r[end[node], a4 + 2] == (want == 0.0)
+    # turn-priced: 400 m + 3 pi/2 * 100 along, 400 m + pi * 100 at least
+    turned = np.expm1(r[end[13], a4 + 3] * 7.0)
+    np.testing.assert_allclose(turned, 50.0 * np.pi, rtol=1e-4)
+    assert r[end[13], a4 + 5] == 0.0
+    # the anchor 2 back (6->5, node 5): 9->5 returns there, a 200 m detour over no route at all
+    a2 = 3 * 2 * ROUTE_BACK.index(2)
+    np.testing.assert_allclose(np.expm1(r[end[5], a2] * 7.0), 200.0, atol=1e-3)
+    np.testing.assert_allclose(r[end[5], a2 + 1], 0.0, atol=1e-6)
+    # a row's features do not depend on the other rows of the batch, and at the next step the
+    # predicted segment is part of the path (9->10 then from node 10: back toward node 9 is a
+    # detour from every anchor)
+    both = model.features(np.array([path, path[::-1]]), model.counts)  # type: ignore[operator]
+    np.testing.assert_array_equal(both.feats[both.row == 0], f.feats)
+    step2 = model.features(np.array([[*path, uv[(9, 10)]]]), model.counts)  # type: ignore[operator]
+    ends2 = {int(net.v[c]): i for i, c in enumerate(step2.cand[0, step2.col])}
+    assert step2.feats[ends2[9], -N_ROUTE + a4 + 2] == 0.0
+    # without a network the group cannot be fitted: the error names succ_network
+    bare = build_model(ModelConfig(kind="successor", succ_groups="counts,route").resolved(
+        n_segments=d.n_segments, l_in=5, l_out=3), d.graph)  # fmt: skip
+    src, tgt = d.part("train")
+    with pytest.raises(ConfigError, match="succ_network"):
+        bare.fit(src, tgt)  # type: ignore[operator]

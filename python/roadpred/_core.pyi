@@ -47,6 +47,18 @@ class Network:
         npt.NDArray[np.float64],
         npt.NDArray[np.float64],
     ]: ...
+    def route_costs(
+        self,
+        sources: npt.NDArray[np.uint32],
+        target_offsets: npt.NDArray[np.uint64],
+        targets: npt.NDArray[np.uint32],
+        bounds: npt.NDArray[np.float64],
+        *,
+        turn_cost_m: float,
+    ) -> npt.NDArray[np.float64]: ...
+    def turn_angles(
+        self, a: npt.NDArray[np.uint32], b: npt.NDArray[np.uint32]
+    ) -> npt.NDArray[np.float64]: ...
 
 @final
 class Ubodt:

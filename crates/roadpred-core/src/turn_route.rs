@@ -219,6 +219,35 @@ impl TurnSearch {
         bound: f64,
         targets: &[u32],
     ) -> TurnRows {
+        self.run_until(
+            g,
+            tables,
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+            source,
+            bound,
+            targets,
+            |_, _, _| false,
+        )
+    }
+
+    /// [`TurnSearch::run`] that also stops when `stop(segment, cost, key)` says so, called on
+    /// every settled segment with its cost and its search key (the cost plus the lower bound
+    /// left; the keys of settled segments never fall, and a target's lower bound is 0).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_until(
+        &mut self,
+        g: &Graph,
+        tables: &TurnTables,
+        cost_per_m: Option<&[f64]>,
+        least_cost_per_m: f64,
+        turn_cost_m: f64,
+        source: u32,
+        bound: f64,
+        targets: &[u32],
+        mut stop: impl FnMut(u32, f64, f64) -> bool,
+    ) -> TurnRows {
         let mut left: Vec<u32> = targets.to_vec();
         left.sort_unstable();
         left.dedup();
@@ -306,7 +335,7 @@ impl TurnSearch {
                 }
             }
             let next = loop {
-                let Some(Reverse((_, cost, seg))) = self.heap.pop() else {
+                let Some(Reverse((key, cost, seg))) = self.heap.pop() else {
                     break None;
                 };
                 let l = &mut self.label[seg as usize];
@@ -314,12 +343,15 @@ impl TurnSearch {
                     continue; // stale
                 }
                 l.done = true;
-                break Some((seg, *l));
+                break Some((seg, *l, f64::from_bits(key)));
             };
-            let Some((seg, l)) = next else {
+            let Some((seg, l, key)) = next else {
                 break true;
             };
             settled.push((seg, l.cost, l.dist, l.prev));
+            if stop(seg, l.cost, key) {
+                break false;
+            }
             if n_left > 0 && left.binary_search(&seg).is_ok() {
                 n_left -= 1;
                 if n_left == 0 {
@@ -378,6 +410,127 @@ pub fn search(
         bound,
         targets,
     )
+}
+
+/// Least turn-priced route costs for a batch of queries (the successor model's `route` group):
+/// query `q` asks, from the end of `sources[q]`, for the least cost to the *end node* of each of
+/// `targets[target_offsets[q]..target_offsets[q + 1]]`, by whatever segment a route enters that
+/// node: 0 when it is the source's own end node, else the minimum over the segments `e` into
+/// it of the cost to the start of `e` plus its length (length per metre 1, `turn_cost_m` per radian of every turn from the source's exit
+/// into `e`; [`TurnSearch::run`] directed at those segments and bounded by `bounds[q]`). A
+/// target whose end costs more than the bound gets `f64::INFINITY`. Out-of-range
+/// segments, unsorted offsets and negative or NaN bounds are an [`crate::Error`].
+pub fn route_costs(
+    g: &Graph,
+    turn_cost_m: f64,
+    sources: &[u32],
+    target_offsets: &[u64],
+    targets: &[u32],
+    bounds: &[f64],
+) -> crate::Result<Vec<f64>> {
+    let n = g.n_segments() as u32;
+    let bad = |m: String| crate::Error::new(crate::ErrorKind::InvalidInput, m);
+    if !(turn_cost_m.is_finite() && turn_cost_m >= 0.0) {
+        return Err(bad(format!(
+            "turn_cost_m must be finite and >= 0, got {turn_cost_m}"
+        )));
+    }
+    if target_offsets.len() != sources.len() + 1 || bounds.len() != sources.len() {
+        return Err(bad(format!(
+            "{} sources need {} target offsets and {} bounds, got {} and {}",
+            sources.len(),
+            sources.len() + 1,
+            sources.len(),
+            target_offsets.len(),
+            bounds.len()
+        )));
+    }
+    if target_offsets[0] != 0
+        || target_offsets.windows(2).any(|w| w[0] > w[1])
+        || target_offsets[sources.len()] != targets.len() as u64
+    {
+        return Err(bad(format!(
+            "target offsets must rise from 0 to the number of targets ({})",
+            targets.len()
+        )));
+    }
+    if let Some(&e) = sources.iter().chain(targets).find(|&&e| e >= n) {
+        return Err(bad(format!("segment {e} out of range 0..{n}")));
+    }
+    if let Some(b) = bounds.iter().find(|b| b.is_nan() || **b < 0.0) {
+        return Err(bad(format!("bounds must be >= 0, got {b}")));
+    }
+    let tables = g.turn_tables();
+    let lengths = g.length_m();
+    let mut out = vec![f64::INFINITY; targets.len()];
+    let mut into: Vec<u32> = Vec::new();
+    with_search(g.n_segments(), |s| {
+        for (q, &src) in sources.iter().enumerate() {
+            let (lo, hi) = (target_offsets[q] as usize, target_offsets[q + 1] as usize);
+            if lo == hi {
+                continue;
+            }
+            // the segments into the targets' end nodes that can end within the bound: a route
+            // to the start of `e` is at least `metres_per_unit` times the straight line there
+            // (the search's own lower bound); the others would only make it run to its bound
+            let home_xy = *g.geometry(src).last().expect("2 vertices");
+            let cut = bounds[q] * (1.0 + 1e-9) + 1e-6;
+            into.clear();
+            for &t in &targets[lo..hi] {
+                into.extend(g.in_segments(g.v()[t as usize]).iter().filter(|&&e| {
+                    let e0 = g.geometry(e)[0];
+                    tables.metres_per_unit * distance(home_xy, e0) + lengths[e as usize] <= cut
+                }));
+            }
+            // each target's best end cost so far; the search stops once no segment left can
+            // improve any: an unsettled target `e` will cost at least the current key (its
+            // lower bound is 0, keys never fall), so at least `key + length(e)` at its end
+            let home = g.v()[src as usize];
+            let tg = &targets[lo..hi];
+            let best = &mut out[lo..hi];
+            for (o, &t) in best.iter_mut().zip(tg) {
+                if g.v()[t as usize] == home {
+                    *o = 0.0; // the route back to where the source ends: none needed
+                }
+            }
+            into.sort_unstable();
+            into.dedup();
+            let mut done_e = vec![false; into.len()];
+            s.run_until(
+                g,
+                tables,
+                None,
+                1.0,
+                turn_cost_m,
+                src,
+                bounds[q],
+                &into,
+                |seg, cost, key| {
+                    if let Ok(i) = into.binary_search(&seg) {
+                        done_e[i] = true;
+                        let end = g.v()[seg as usize];
+                        for (o, &t) in best.iter_mut().zip(tg) {
+                            if g.v()[t as usize] == end {
+                                *o = o.min(cost + lengths[seg as usize]);
+                            }
+                        }
+                    }
+                    best.iter().zip(tg).all(|(&b, &t)| {
+                        g.in_segments(g.v()[t as usize]).iter().all(|&e| {
+                            into.binary_search(&e).map_or(true, |i| done_e[i])
+                                || key + lengths[e as usize] >= b
+                        })
+                    })
+                },
+            );
+            for o in best.iter_mut() {
+                if *o > bounds[q] {
+                    *o = f64::INFINITY;
+                }
+            }
+        }
+    });
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -579,5 +732,107 @@ mod tests {
         for r in &early.rows {
             assert_eq!(Some(r), turned.get(r.0));
         }
+    }
+
+    #[test]
+    fn route_costs_reach_the_targets_end_node_by_its_cheapest_segment() {
+        let g = lattice(6, 6, 100.0);
+        let a = g.out_segments(0)[0];
+        let full = search(&g, None, 100.0, a, 5000.0, &[]);
+        let end_cost = |t: u32| {
+            if g.v()[t as usize] == g.v()[a as usize] {
+                return 0.0;
+            }
+            g.in_segments(g.v()[t as usize])
+                .iter()
+                .filter_map(|&e| full.get(e).map(|r| r.1 + g.length_m()[e as usize]))
+                .fold(f64::INFINITY, f64::min)
+        };
+        let mut far: Vec<u32> = full.rows.iter().map(|r| r.0).take(11).collect();
+        // and a segment into the node where `a` ends: reached at no cost
+        far.push(
+            *g.in_segments(g.v()[a as usize])
+                .iter()
+                .find(|&&e| e != a)
+                .unwrap(),
+        );
+        let near = &far[..3];
+        let targets: Vec<u32> = near.iter().chain(&far).copied().collect();
+        let offsets = [0u64, 3, targets.len() as u64];
+        let bound = near.iter().map(|&t| end_cost(t)).fold(0.0, f64::max);
+        let got = route_costs(&g, 100.0, &[a, a], &offsets, &targets, &[bound, 5000.0]).unwrap();
+        for (i, &t) in targets.iter().enumerate() {
+            assert_eq!(got[i], end_cost(t), "target {t}");
+            // the end node by its cheapest segment: never dearer than through the target itself
+            assert!(got[i] <= full.get(t).unwrap().1 + g.length_m()[t as usize]);
+        }
+        assert!(targets
+            .iter()
+            .any(|&t| g.v()[t as usize] == g.v()[a as usize]));
+        for (i, &t) in targets.iter().enumerate() {
+            if g.v()[t as usize] != g.v()[a as usize] {
+                assert!(got[i] > 0.0);
+            }
+        }
+        // a bound below a target's cost: infinite
+        let b1 = end_cost(near[0]);
+        let tight = route_costs(&g, 100.0, &[a], &[0, 3], near, &[b1]).unwrap();
+        for (c, &t) in tight.iter().zip(near) {
+            assert!(if end_cost(t) <= b1 {
+                *c == end_cost(t)
+            } else {
+                c.is_infinite()
+            });
+        }
+        assert!(tight.iter().any(|c| c.is_infinite()), "{tight:?}");
+        assert!(route_costs(&g, 100.0, &[a], &[0, 1], &[u32::MAX], &[1.0]).is_err());
+        assert!(route_costs(&g, 100.0, &[a], &[0, 2], &[a], &[1.0]).is_err());
+        assert!(route_costs(&g, f64::NAN, &[a], &[0, 0], &[], &[1.0]).is_err());
+        assert!(route_costs(&g, 1.0, &[a], &[0, 0], &[], &[-1.0]).is_err());
+    }
+
+    #[test]
+    fn route_costs_with_the_early_stop_equal_a_full_search_on_random_networks() {
+        let mut checked = 0;
+        for seed in 1..4u64 {
+            let mut rng = Rng(0x51ed_c0de * seed);
+            let g = random_network(12, 12, 120.0, &mut rng);
+            let n = g.n_segments() as u32;
+            for tc in [0.0, 100.0] {
+                for _ in 0..20 {
+                    let a = (rng.f() * n as f64) as u32 % n;
+                    let full = search(&g, None, tc, a, 1e9, &[]);
+                    let end_cost = |t: u32| {
+                        if g.v()[t as usize] == g.v()[a as usize] {
+                            return 0.0;
+                        }
+                        g.in_segments(g.v()[t as usize])
+                            .iter()
+                            .filter_map(|&e| full.get(e).map(|r| r.1 + g.length_m()[e as usize]))
+                            .fold(f64::INFINITY, f64::min)
+                    };
+                    let t: Vec<u32> = (0..4).map(|_| (rng.f() * n as f64) as u32 % n).collect();
+                    let bound = 300.0 + 1500.0 * rng.f();
+                    let got = route_costs(&g, tc, &[a], &[0, 4], &t, &[bound]).unwrap();
+                    for (c, &e) in got.iter().zip(&t) {
+                        let want = end_cost(e);
+                        if want <= bound {
+                            assert!(
+                                (c - want).abs() < 1e-9,
+                                "{c} against {want}: tc {tc} a {a} e {e} bound {bound} home {}",
+                                g.v()[a as usize] == g.v()[e as usize]
+                            );
+                            checked += 1;
+                        } else {
+                            assert!(c.is_infinite());
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            checked > 40,
+            "a weak test: {checked} targets within their bound"
+        );
     }
 }

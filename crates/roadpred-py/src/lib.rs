@@ -23,6 +23,7 @@ use pyo3::prelude::*;
 
 use roadpred_core::graph::{Graph, GraphInput};
 use roadpred_core::spatial::SegmentIndex;
+use roadpred_core::turn_route;
 use roadpred_core::{Error, ErrorKind};
 
 mod matching;
@@ -198,6 +199,63 @@ impl Network {
             cols.4.into_pyarray(py),
             cols.5.into_pyarray(py),
         ))
+    }
+
+    /// Least turn-priced route costs (`roadpred_core::turn_route::route_costs`): from the end of
+    /// `sources[q]` to the start of each of `targets[target_offsets[q]:target_offsets[q + 1]]`,
+    /// bounded by `bounds[q]` (`inf` above it); `turn_cost_m` per radian of heading change.
+    #[pyo3(signature = (sources, target_offsets, targets, bounds, *, turn_cost_m))]
+    fn route_costs<'py>(
+        &self,
+        py: Python<'py>,
+        sources: PyReadonlyArray1<'py, u32>,
+        target_offsets: PyReadonlyArray1<'py, u64>,
+        targets: PyReadonlyArray1<'py, u32>,
+        bounds: PyReadonlyArray1<'py, f64>,
+        turn_cost_m: f64,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let (s, o, t, b) = (
+            sources.as_slice()?,
+            target_offsets.as_slice()?,
+            targets.as_slice()?,
+            bounds.as_slice()?,
+        );
+        let g = &self.graph;
+        let out = py
+            .allow_threads(|| turn_route::route_costs(g, turn_cost_m, s, o, t, b))
+            .map_err(CoreError)?;
+        Ok(out.into_pyarray(py))
+    }
+
+    /// Heading change (radians, 0 to pi) from the end of `a[i]` into the start of `b[i]`, as
+    /// the turn-priced searches price it.
+    fn turn_angles<'py>(
+        &self,
+        py: Python<'py>,
+        a: PyReadonlyArray1<'py, u32>,
+        b: PyReadonlyArray1<'py, u32>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let (a, b) = (a.as_slice()?, b.as_slice()?);
+        let n = self.graph.n_segments() as u32;
+        if a.len() != b.len() {
+            return Err(PyValueError::new_err(format!(
+                "a and b must have the same length (got {} and {})",
+                a.len(),
+                b.len()
+            )));
+        }
+        if let Some(e) = a.iter().chain(b).find(|&&e| e >= n) {
+            return Err(PyValueError::new_err(format!(
+                "segment {e} out of range 0..{n}"
+            )));
+        }
+        let g = &self.graph;
+        let out: Vec<f64> = a
+            .iter()
+            .zip(b)
+            .map(|(&e, &f)| turn_route::turn_angle(g, e, f))
+            .collect();
+        Ok(out.into_pyarray(py))
     }
 
     fn __repr__(&self) -> String {

@@ -50,6 +50,20 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
   the straightest turn from ``c`` to a successor, the best progress along the overall bearing
   after it, ``c``'s dead end / U-turn-only flags. The counts are the same tables as ``counts``
   (out of fold for training windows).
+* ``route`` — route optimality: drivers take near-least-cost routes (and the matched paths of
+  sparse fixes are least-cost routes between fixes by construction), so a candidate that makes
+  the path a detour is unlikely. For the anchors :data:`ROUTE_BACK` (the input segments 2, 4
+  and 8 back from the last input one), the least network cost from the end of the anchor to the
+  end of the candidate against the cost along the path so far (the predicted steps included)
+  and the candidate (any route to the candidate's end node counts, whichever segment enters it,
+  so a U-turn or a loop back shows as a detour): the detour (log metres), the ratio least /
+  along, and whether the path via the candidate is a least-cost route to there; each with the
+  cost as plain length and as length + the matcher's turn cost (``MatchConfig.turn_cost_m`` per
+  radian, the network's own heading tables). One bounded search per (path, anchor, cost),
+  directed at the candidates and bounded by the cost along the path
+  (``roadpred._core.Network.route_costs``). Needs ``succ_network``;
+  the graph (nodes, lengths, the first and last two vertices of each segment) travels in the
+  checkpoint.
 
 Scoring: an MLP per candidate (``succ_heads`` of them: an ensemble over the same features,
 each trained on its own loss, their probabilities averaged); decoding: greedy, beam search over
@@ -94,8 +108,12 @@ from roadpred.models.base import ModelConfig, PredictionModel, SegmentGraph, reg
 
 GROUPS = (
     "counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
-    "ahead", "speed",
+    "ahead", "speed", "route",
 )  # fmt: skip
+#: the ``route`` group's anchors: the input segments this many back from the last input one
+ROUTE_BACK = (2, 4, 8)
+#: its columns: per anchor and cost (plain, turn-priced) the detour, the ratio, the flag
+N_ROUTE = 3 * 2 * len(ROUTE_BACK)
 #: the ``speed`` group's columns; speeds are clipped to 0..SPEED_MAX m/s (a matcher's detour
 #: between two fixes can give any figure)
 N_SPEED = 8
@@ -151,6 +169,13 @@ class Side:
         return Side(self.vehicle[rows], self.time[rows], self.fix[rows])
 
 
+def _matcher_turn_cost() -> float:
+    """The matcher's turn cost (metres per radian), the one default of ``MatchConfig``."""
+    from roadpred.matching import MatchConfig
+
+    return float(MatchConfig().turn_cost_m)
+
+
 def parse_groups(spec: str) -> tuple[str, ...]:
     groups = tuple(g.strip() for g in spec.split(",") if g.strip())
     bad = [g for g in groups if g not in GROUPS]
@@ -204,6 +229,8 @@ class SuccessorModel(PredictionModel):
         self.v_orders = config.succ_vehicle_orders
         self.vcounts = NgramCounts(v, self.v_orders, keyed=True)
         self.ahead_orders = min(config.succ_ahead_orders, self.n_orders)
+        self._route_graph: dict[str, Any] = {}
+        self._route_net: Any = None
 
         self.n_feat = self._n_features()
         h = config.succ_hidden
@@ -256,6 +283,8 @@ class SuccessorModel(PredictionModel):
             n += 4 * self.ahead_orders + 5
         if "speed" in self.groups:
             n += N_SPEED
+        if "route" in self.groups:
+            n += N_ROUTE
         return n
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -407,6 +436,8 @@ class SuccessorModel(PredictionModel):
             parts.append(self._ahead(seq, row, cf, counts, pe, dvec, dist))
         if "speed" in self.groups:
             parts.append(self._speed(seq, row, cf, pv, side))
+        if "route" in self.groups:
+            parts.append(self._route(seq, row, cf))
         feats = _hstack(parts, p)
 
         if "context" in self.groups or "gru" in self.groups:
@@ -541,6 +572,95 @@ class SuccessorModel(PredictionModel):
         out[:, 7] = vr / 15.0 * np.abs(np.sin(turn))
         return out
 
+    def _route(
+        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cf: npt.NDArray[np.int64]
+    ) -> npt.NDArray[np.float32]:
+        """The ``route`` group ``[P, N_ROUTE]`` (module docstring): only the path ``seq`` (the
+        input and the steps predicted so far) and the network, nothing of the targets."""
+        net = self._route_core()
+        m, t_len = seq.shape
+        p = len(cf)
+        out = np.zeros((p, N_ROUTE), np.float32)
+        if not p:
+            return out
+        length = self._route_graph["length"]
+        u32 = np.uint32
+        ang = net.turn_angles(seq[:, :-1].ravel().astype(u32), seq[:, 1:].ravel().astype(u32))
+        ang = ang.reshape(m, t_len - 1)
+        cang = net.turn_angles(seq[row, -1].astype(u32), cf.astype(u32))
+        # metres and radians from the end of position j to the start of the candidate: the
+        # segments after j, the turns from j on
+        seg_len = length[seq]
+        len_after = np.cumsum(seg_len[:, ::-1], axis=1)[:, ::-1] - seg_len  # [M, T]
+        turn_from = np.concatenate([np.cumsum(ang[:, ::-1], axis=1)[:, ::-1],
+                                    np.zeros((m, 1))], axis=1)  # fmt: skip
+        n_per_row = np.bincount(row, minlength=m)
+        offsets = np.concatenate([[0], np.cumsum(n_per_row)]).astype(np.uint64)
+        targets = cf.astype(u32)
+        lc = length[cf]
+        col = 0  # the metres below are from the end of the anchor (its own length is in neither)
+        for back in ROUTE_BACK:
+            j = max(self.config.l_in - back, 0)
+            for tc in (0.0, self._route_turn_cost):
+                along = len_after[row, j] + lc + tc * (turn_from[row, j] + cang)  # to c's end
+                bound = np.zeros(m)
+                np.maximum.at(bound, row, along * (1.0 + 1e-9) + 1e-6)
+                # the least cost to c's end node, by whichever segment enters it
+                least = net.route_costs(
+                    seq[:, j].astype(u32), offsets, targets, bound, turn_cost_m=tc
+                )
+                least = np.minimum(least, along)  # the path itself is a route (float rounding)
+                detour = along - least
+                out[:, col] = np.log1p(detour) / 7.0
+                out[:, col + 1] = least / np.maximum(along, 1e-6)
+                out[:, col + 2] = detour <= 1e-3 * along + 0.5
+                col += 3
+        return out
+
+    def _route_core(self) -> Any:
+        """The ``_core.Network`` of the ``route`` group, from the graph kept in the model."""
+        if self._route_net is None:
+            g = self._route_graph
+            if not g:
+                raise ConfigError(
+                    "succ_groups has 'route', which needs the network: set succ_network "
+                    "(`roadpred train --succ-network NET`) before fitting"
+                )
+            from roadpred import _core
+
+            self._route_net = _core.Network(
+                int(g["n_nodes"][0]), g["u"], g["v"], g["length"], g["geom_offsets"], g["xy"],
+                drop_uturns=bool(g["drop_uturns"][0]),
+            )  # fmt: skip
+        return self._route_net
+
+    def _set_route_graph(self, net: Any) -> None:
+        """Keep what the ``route`` searches need of ``net`` (a RoadNetwork): nodes, lengths and
+        each segment's first two and last two vertices (all its turn angles and straight-line
+        bounds need), so that the checkpoint holds the graph."""
+        off = np.asarray(net.geom_offsets, np.int64)
+        n_v = np.diff(off)
+        keep = np.zeros(int(off[-1]), bool)
+        for k in (0, 1):
+            keep[off[:-1] + k] = True
+            keep[off[1:] - 1 - k] = True
+        new_off = np.concatenate([[0], np.cumsum(np.minimum(n_v, 4))]).astype(np.uint32)
+        self._route_graph = {
+            "n_nodes": np.array([len(net.node_id)], np.int64),
+            "u": np.array(net.u_idx, np.uint32),
+            "v": np.array(net.v_idx, np.uint32),
+            "length": np.array(net.length_m, np.float64),
+            "geom_offsets": new_off,
+            "xy": np.array(np.asarray(net.xy, np.float64)[keep]),
+            "drop_uturns": np.array([bool(net.drop_uturns)], np.int64),
+            "turn_cost_m": np.array([_matcher_turn_cost()], np.float64),
+        }
+        self._route_net = None
+
+    @property
+    def _route_turn_cost(self) -> float:
+        return float(self._route_graph["turn_cost_m"][0])
+
     def score(self, f: Features, *, per_head: bool = False) -> torch.Tensor:
         """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding): with
         ``succ_heads > 1`` the log of the heads' mean probability, or with ``per_head`` each
@@ -603,6 +723,8 @@ class SuccessorModel(PredictionModel):
                     f"the dataset {v}"
                 )
             self.attrs = segment_attributes(net, self.graph)
+            if "route" in self.groups:
+                self._set_route_graph(net)
         t0 = _time.perf_counter()
         side = Side.of(len(src), vehicle, time, fix)
         if "speed" in self.groups and len(src) and not np.isfinite(side.fix[:, 1]).any():
@@ -721,6 +843,9 @@ class SuccessorModel(PredictionModel):
         if "vehicle" in self.groups:
             for name, val in self.vcounts.state().items():
                 st[f"vcount_{name}"] = torch.from_numpy(np.ascontiguousarray(val))
+        for name, val in self._route_graph.items():
+            kind = np.int64 if val.dtype == np.uint32 else val.dtype  # torch has no uint32 math
+            st[f"route_{name}"] = torch.from_numpy(np.ascontiguousarray(val, dtype=kind))
         return st
 
     def set_extra_state(self, state: Any) -> None:
@@ -731,6 +856,11 @@ class SuccessorModel(PredictionModel):
         cnt = {k[6:]: v.numpy() for k, v in state.items() if k.startswith("count_")}
         if cnt:
             self.counts = NgramCounts.from_state(cnt)
+        route = {k[6:]: v.numpy() for k, v in state.items() if k.startswith("route_")}
+        if route:
+            for name in ("u", "v", "geom_offsets"):
+                route[name] = route[name].astype(np.uint32)
+            self._route_graph, self._route_net = route, None
         vcnt = {k[7:]: v.numpy() for k, v in state.items() if k.startswith("vcount_")}
         if vcnt:
             self.vcounts = NgramCounts.from_state(vcnt)
