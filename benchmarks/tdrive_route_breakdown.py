@@ -53,6 +53,7 @@ def target_before_next_fix(data: Any, matched: Path) -> Any:
         and np.array_equal(runs.piece, data.piece)
     ):
         raise SystemExit("the windows cut again differ from the dataset's: another matched file?")
+    assert runs.fix is not None  # cut with fix=track
     q_last = runs.fix[:, 0].astype(np.int64)
     # the last position of each run of consecutive duplicates (the cutter collapses them)
     piece_of = np.repeat(np.arange(len(pieces.offsets) - 1), np.diff(pieces.offsets))
@@ -149,9 +150,9 @@ def main() -> None:
         out["rows"][name] = row
         print(f"{name:32s} {json.dumps(row)}", flush=True)
     text = json.dumps(out, indent=1)
-    print(text)
     if args.out:
         args.out.write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":
