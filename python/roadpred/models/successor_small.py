@@ -1,0 +1,269 @@
+"""The successor model's small-request path (issue 12): a served request's search.
+
+A request of at most :data:`roadpred.candidates.SMALL_MAX_WINDOWS` windows (one served trace)
+spends its time in the per-call overhead of the batch step's small numpy calls, not in its
+rows. :class:`SmallStep` answers the same rows per path for
+:func:`roadpred.candidates._small_search` (the hypotheses in plain Python, one step call per
+position over the distinct paths of both searches, MBR's pick as the batch's):
+
+* every feature group is computed by :meth:`SuccessorModel.features`, the batch code, over the
+  distinct ``(path, window)`` pairs of the position (the top-1 search and the beams carried
+  along share most paths), so a group added there is served alike;
+* except the ``counts`` group's columns, which depend only on the last segments of a path (the
+  longest count pattern) and the candidate: :class:`CountColumns` keeps them per context
+  (bounded), so a context once looked up costs a dict lookup afterwards, and looks a new one up
+  in :class:`MergedCounts` (every count table in one sorted array, every pattern hashed at
+  once: the values of :meth:`NgramCounts.lookup_flat` in ~30 numpy calls instead of ~250).
+  With ``smooth`` (which shares their lookups) ``features`` looks the counts up itself,
+  uncached;
+* and the ``road`` / ``fourier`` columns, which depend only on the previous segment and the
+  candidate: :class:`SegmentColumns` computes them once for every (segment, successor) pair of
+  the network (Beijing: 125,041 pairs x 45 columns, 22 MB of float32) when the first small
+  request comes.
+
+The rows are those of the batch step (tested: every window of a dataset one request at a time
+against the batch search, for the groups of :data:`SMALL_GROUPS`; a model with another group is
+searched by the batch path); bigger searches (``roadpred evaluate``, ``/v1/predict/batch``) stay
+vectorised and never touch the caches.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from roadpred.candidates import SmallRows
+from roadpred.features import NgramCounts, _mix
+
+if TYPE_CHECKING:
+    from roadpred.models.successor import Side, SuccessorModel
+
+#: the feature groups the small path is tested with (tests/test_successor_small.py): a model
+#: with any other group (``speed``, or one added later) is searched by the batch path
+SMALL_GROUPS = frozenset(
+    ("counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
+     "ahead"),
+)  # fmt: skip
+
+
+def serves(model: SuccessorModel) -> bool:
+    """Whether the small path may search for ``model`` (all its groups in :data:`SMALL_GROUPS`)."""
+    return set(model.groups) <= SMALL_GROUPS
+
+
+#: contexts kept by :class:`CountColumns` (then it starts again empty); a context of the
+#: Beijing run (8 count patterns, ~2.5 candidates) takes ~1 KiB, so ~30 MB at most
+CACHE_LIMIT = 30_000
+
+
+class MergedCounts:
+    """:meth:`NgramCounts.lookup_flat` (unkeyed, without ``types``) for a few paths: the
+    context of every pattern hashed in one pass over the pattern positions, the contexts and
+    the grams of all tables each looked up in one sorted array of all tables' keys (with the
+    table of each key, so a key of another table never answers). The same values."""
+
+    def __init__(self, counts: NgramCounts) -> None:
+        if counts.keyed:
+            raise ValueError("MergedCounts: keyed counts are not supported")
+        self.counts = counts
+        pats = counts.patterns
+        width = max(len(p) for p in pats)
+        self.dist = np.zeros((width, len(pats)), np.int64)  # right-aligned, 0 = none
+        for j, p in enumerate(pats):
+            self.dist[width - len(p) :, j] = p
+        self.span = np.array([max(p) for p in pats], np.int64)
+        self.have = np.array([j + 1 in counts.gram_keys for j in range(len(pats))])
+        self.ctx = self._merge(counts.ctx_keys, counts.ctx_counts)
+        self.gram = self._merge(counts.gram_keys, counts.gram_counts)
+
+    def _merge(
+        self, keys: dict[int, npt.NDArray[np.uint64]], values: dict[int, npt.NDArray[np.float64]]
+    ) -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        js = sorted(keys)
+        k = np.concatenate([np.zeros(0, np.uint64), *(keys[j] for j in js)])
+        v = np.concatenate([np.zeros(0), *(values[j] for j in js)])
+        t = np.repeat(np.array(js, np.int64), [len(keys[j]) for j in js])
+        order = np.argsort(k, kind="stable")
+        return k[order], v[order], t[order]
+
+    @staticmethod
+    def _find(
+        table: tuple[npt.NDArray[np.uint64], npt.NDArray[np.float64], npt.NDArray[np.int64]],
+        q: npt.NDArray[np.uint64],
+        tab: npt.NDArray[np.int64],
+    ) -> npt.NDArray[np.float64]:
+        keys, vals, tabs = table
+        if not len(keys):
+            return np.zeros(q.shape)
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        # a run of equal keys (of several tables): the query's table is among them
+        hit = keys[pos] == q
+        out = np.where(hit & (tabs[pos] == tab), vals[pos], 0.0)
+        more = hit & (tabs[pos] != tab)
+        if more.any():  # equal hashes in two tables: look along the run
+            for i in zip(*np.nonzero(more), strict=True):
+                p = int(pos[i])
+                while p < len(keys) and keys[p] == q[i]:
+                    if tabs[p] == tab[i]:
+                        out[i] = vals[p]
+                        break
+                    p += 1
+        return out
+
+    def lookup(
+        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cand: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """``(gram [J, P], ctx [J, M])`` as ``counts.lookup_flat(seq, row, cand)``."""
+        m, t_len = seq.shape
+        j_n = len(self.span)
+        valid = self.have & (self.span <= t_len)
+        h = np.broadcast_to(np.arange(1, j_n + 1, dtype=np.uint64), (m, j_n)).copy()
+        for d in self.dist:  # one position of every pattern, oldest first
+            on = d > 0
+            x = seq[:, np.clip(t_len - d, 0, t_len - 1)]
+            h = np.where(on, _mix(h, x), h)
+        ck = h.T  # [J, M]
+        tab = np.broadcast_to(np.arange(1, j_n + 1)[:, None], ck.shape)
+        ctxc = np.where(valid[:, None], self._find(self.ctx, ck, tab), 0.0)
+        gq = NgramCounts.gram_hash(ck[:, row], cand[None, :])
+        tab_g = np.broadcast_to(np.arange(1, j_n + 1)[:, None], gq.shape)
+        gram = np.where(valid[:, None], self._find(self.gram, gq, tab_g), 0.0)
+        return gram, ctxc
+
+
+class CountColumns:
+    """The columns of :meth:`SuccessorModel.count_columns` per context (the last ``span``
+    segments of a path, ``span`` the longest count pattern; a shorter path is its own context),
+    for ``features(..., count_cache=...)``. At most ``limit`` contexts are kept (then it starts
+    again empty); ``hits`` / ``misses`` count the contexts looked up."""
+
+    def __init__(self, model: SuccessorModel, *, limit: int = CACHE_LIMIT) -> None:
+        if limit < 1:
+            raise ValueError(f"limit = {limit} is invalid: must be >= 1")
+        self.model, self.limit, self.counts = model, limit, model.counts
+        self.merged = MergedCounts(model.counts)
+        self.span = max(max(p) for p in model.counts.patterns)
+        self._blocks: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._blocks)
+
+    def clear(self) -> None:
+        self._blocks.clear()
+
+    def __call__(
+        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cf: npt.NDArray[np.int64]
+    ) -> npt.NDArray[np.float32]:
+        """The columns ``[P, W]`` of the candidates ``cf`` after the paths ``seq [M, T]``
+        (``row``: each candidate's path, as ``features`` lays them out)."""
+        if not len(seq):
+            raise ValueError("CountColumns needs at least one path")
+        if len(self._blocks) >= self.limit:
+            self._blocks.clear()
+        tails = seq[:, -self.span :] if seq.shape[1] >= self.span else seq
+        keys = [tuple(t) for t in tails.tolist()]
+        known = self._blocks
+        new = {k: i for i, k in enumerate(keys) if k not in known}
+        self.misses += len(new)
+        self.hits += len(keys) - len(new)
+        if new:
+            m = self.model
+            sub = tails[list(new.values())]
+            prev = sub[:, -1]
+            c = max(int(m._deg[prev].max()), 1)
+            cand = m._cand[prev, :c]
+            r, colix = np.nonzero(cand >= 0)
+            cn = cand[r, colix]
+            gram, ctxr = self.merged.lookup(sub, r, cn)
+            parts = m.count_columns(self.counts, gram, ctxr[:, r], r, colix, cn, len(sub), c)
+            block = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
+            ends = np.cumsum(np.bincount(r, minlength=len(sub)))
+            for k, b in zip(new, np.split(block, ends[:-1]), strict=True):
+                known[k] = b
+        return np.concatenate([known[k] for k in keys])
+
+
+class SegmentColumns:
+    """The columns of :meth:`SuccessorModel.segment_columns` (``road``, ``fourier``) of every
+    (segment, candidate) pair of the network, computed once, for
+    ``features(..., segment_cache=...)``."""
+
+    def __init__(self, model: SuccessorModel) -> None:
+        self.attrs = model.attrs
+        row, colix = np.nonzero(model._cand >= 0)  # every segment's candidates, column order
+        parts = model.segment_columns(model._cand[row, colix], row)
+        self.table = (
+            np.concatenate(parts, axis=1).astype(np.float32, copy=False)
+            if parts
+            else np.zeros((len(row), 0), np.float32)
+        )
+        n = np.bincount(row, minlength=len(model._cand))
+        self.offsets = np.concatenate([[0], np.cumsum(n)]).tolist()
+
+    def __call__(self, prev: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+        """The columns ``[P, W]`` of the candidates after each previous segment ``prev [M]``."""
+        o, t = self.offsets, self.table
+        return np.concatenate([t[o[p] : o[p + 1]] for p in prev.tolist()])
+
+
+def caches(model: SuccessorModel) -> tuple[CountColumns, SegmentColumns]:
+    """The model's caches, made again when its counts or segment attributes were replaced
+    (``fit``, a loaded checkpoint)."""
+    got: tuple[CountColumns, SegmentColumns] | None = getattr(model, "_small_caches", None)
+    if got is None or got[0].counts is not model.counts or got[1].attrs is not model.attrs:
+        got = (CountColumns(model), SegmentColumns(model))
+        model._small_caches = got  # type: ignore[assignment]
+    return got
+
+
+class SmallStep(SmallRows):
+    """The successor model's step per path (:class:`roadpred.candidates.SmallRows`) for the
+    windows of one search, ``side`` their vehicles / times / fixes; ``batch`` the model's
+    vectorised :data:`roadpred.candidates.LiveStepFn` over the same windows."""
+
+    live = True
+
+    def __init__(self, model: SuccessorModel, side: Side, batch: Any) -> None:
+        self.model, self.side, self._batch = model, side, batch
+
+    def batch(self, *args: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        return self._batch(*args)
+
+    def rows(
+        self, paths: list[tuple[int, ...]], windows: list[int] | None = None
+    ) -> list[tuple[list[int], list[float]]]:
+        m = self.model
+        wins = windows if windows is not None else [0] * len(paths)
+        uniq: dict[tuple[tuple[int, ...], int], int] = {}
+        for key in zip(paths, wins, strict=True):
+            uniq.setdefault(key, len(uniq))
+        if not uniq:
+            return []
+        seq = np.array([p for p, _ in uniq], np.int64)
+        win = np.array([w for _, w in uniq], np.int64)
+        counts, segments = caches(m)
+        f = m.features(
+            seq, m.counts, self.side.take(win), count_cache=counts, segment_cache=segments
+        )
+        logp = m.score(f).cpu().numpy().astype(np.float64).tolist()
+        out = []
+        for cr, lr in zip(f.cand.tolist(), logp, strict=True):
+            ok = [j for j, v in enumerate(lr) if v > -math.inf]
+            out.append(([cr[j] for j in ok], [lr[j] for j in ok]))
+        return [out[uniq[key]] for key in zip(paths, wins, strict=True)]
+
+
+__all__ = [
+    "CACHE_LIMIT",
+    "SMALL_GROUPS",
+    "CountColumns",
+    "MergedCounts",
+    "SegmentColumns",
+    "SmallStep",
+    "caches",
+    "serves",
+]
