@@ -950,7 +950,18 @@ impl<'a> Matcher<'a> {
                 .or_else(|| spare.pop())
                 .unwrap_or_default();
             turn_route::with_search(g.n_segments(), |s| {
-                s.run_into(g, g.turn_tables(), c, w, tc, source, bound, targets, &mut r)
+                s.run_into(
+                    g,
+                    g.turn_tables(),
+                    c,
+                    w,
+                    tc,
+                    source,
+                    bound,
+                    targets,
+                    &mut r,
+                    |_, _, _| false,
+                )
             });
             st.turn_searches.fetch_add(1, Relaxed);
             st.turn_settled.fetch_add(r.rows.len() as u64, Relaxed);

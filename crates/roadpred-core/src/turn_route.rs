@@ -218,66 +218,9 @@ impl TurnSearch {
         }
     }
 
-    /// [`Self::run_into_until`] into a new [`TurnRows`], with no stop of the caller's.
+    /// [`Self::run_into`] into a new [`TurnRows`].
     #[allow(clippy::too_many_arguments)]
     pub fn run(
-        &mut self,
-        g: &Graph,
-        tables: &TurnTables,
-        cost_per_m: Option<&[f64]>,
-        least_cost_per_m: f64,
-        turn_cost_m: f64,
-        source: u32,
-        bound: f64,
-        targets: &[u32],
-    ) -> TurnRows {
-        let mut out = TurnRows::default();
-        self.run_into_until(
-            g,
-            tables,
-            cost_per_m,
-            least_cost_per_m,
-            turn_cost_m,
-            source,
-            bound,
-            targets,
-            &mut out,
-            |_, _, _| false,
-        );
-        out
-    }
-
-    /// [`Self::run_into_until`] with no stop of the caller's.
-    #[allow(clippy::too_many_arguments)]
-    pub fn run_into(
-        &mut self,
-        g: &Graph,
-        tables: &TurnTables,
-        cost_per_m: Option<&[f64]>,
-        least_cost_per_m: f64,
-        turn_cost_m: f64,
-        source: u32,
-        bound: f64,
-        targets: &[u32],
-        out: &mut TurnRows,
-    ) {
-        self.run_into_until(
-            g,
-            tables,
-            cost_per_m,
-            least_cost_per_m,
-            turn_cost_m,
-            source,
-            bound,
-            targets,
-            out,
-            |_, _, _| false,
-        );
-    }
-
-    /// [`Self::run_into_until`] into a new [`TurnRows`].
-    #[allow(clippy::too_many_arguments)]
-    pub fn run_until(
         &mut self,
         g: &Graph,
         tables: &TurnTables,
@@ -290,7 +233,7 @@ impl TurnSearch {
         stop: impl FnMut(u32, f64, f64) -> bool,
     ) -> TurnRows {
         let mut out = TurnRows::default();
-        self.run_into_until(
+        self.run_into(
             g,
             tables,
             cost_per_m,
@@ -322,7 +265,7 @@ impl TurnSearch {
     /// (the last target too) with its cost and its search key (the cost plus the lower bound
     /// left; the keys of settled segments never fall, and a target's lower bound is 0).
     #[allow(clippy::too_many_arguments)]
-    pub fn run_into_until(
+    pub fn run_into(
         &mut self,
         g: &Graph,
         tables: &TurnTables,
@@ -512,6 +455,7 @@ pub fn search(
         source,
         bound,
         targets,
+        |_, _, _| false,
     )
 }
 
@@ -599,7 +543,7 @@ pub fn route_costs(
             into.sort_unstable();
             into.dedup();
             let mut done_e = vec![false; into.len()];
-            s.run_until(
+            s.run(
                 g,
                 tables,
                 None,
@@ -725,6 +669,7 @@ mod tests {
                 source,
                 bound,
                 &targets,
+                |_, _, _| false,
             );
             for r in &got.rows {
                 let &(c, d, prev) = want.get(&r.0).expect("settled by the oracle too");
