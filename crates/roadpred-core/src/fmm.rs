@@ -2842,6 +2842,29 @@ mod tests {
         }
     }
 
+    /// 30 random walks of 2-13 timed fixes in a 1300 x 1100 m box, steps of 150 to
+    /// `150 + span` m, 20-80 s apart: `(x, y, t, offsets)` as `match_batch` takes them.
+    fn sparse_timed_fixes(
+        rng: &mut crate::testutil::Rng,
+        span: f64,
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<usize>) {
+        let (mut x, mut y, mut t, mut off) = (vec![], vec![], vec![], vec![0usize]);
+        for _ in 0..30 {
+            let (mut px, mut py, mut pt) = (rng.f() * 1300.0, rng.f() * 1100.0, 0.0);
+            for _ in 0..(2.0 + rng.f() * 12.0) as usize {
+                let (step, angle) = (150.0 + span * rng.f(), rng.f() * std::f64::consts::TAU);
+                px = (px + step * angle.cos()).clamp(0.0, 1300.0);
+                py = (py + step * angle.sin()).clamp(0.0, 1100.0);
+                pt += 20.0 + 60.0 * rng.f();
+                x.push(px);
+                y.push(py);
+                t.push(pt);
+            }
+            off.push(x.len());
+        }
+        (x, y, t, off)
+    }
+
     #[test]
     fn shared_rows_and_early_stops_give_the_same_result_on_sparse_fixes() {
         use crate::testutil::{random_network, Rng};
@@ -2855,20 +2878,7 @@ mod tests {
             let speeds: Vec<f64> = (0..g.n_segments()).map(|_| 3.0 + 27.0 * rng.f()).collect();
             // Sparse fixes with timestamps: steps of 150-650 m, so that both the time-weighted
             // routes (>= min gap) and the distance table run, and bounds vary step to step.
-            let (mut x, mut y, mut t, mut off) = (vec![], vec![], vec![], vec![0usize]);
-            for _ in 0..30 {
-                let (mut px, mut py, mut pt) = (rng.f() * 1300.0, rng.f() * 1100.0, 0.0);
-                for _ in 0..(2.0 + rng.f() * 12.0) as usize {
-                    let (step, angle) = (150.0 + 500.0 * rng.f(), rng.f() * std::f64::consts::TAU);
-                    px = (px + step * angle.cos()).clamp(0.0, 1300.0);
-                    py = (py + step * angle.sin()).clamp(0.0, 1100.0);
-                    pt += 20.0 + 60.0 * rng.f();
-                    x.push(px);
-                    y.push(py);
-                    t.push(pt);
-                }
-                off.push(x.len());
-            }
+            let (x, y, t, off) = sparse_timed_fixes(&mut rng, 500.0);
             let c = MatchConfig {
                 k: 2 + (rng.f() * 6.0) as usize,
                 radius_m: 150.0,
@@ -2948,20 +2958,7 @@ mod tests {
             // Sparse fixes (steps of 150-800 m, most beyond the 300 m minimum gap) on
             // networks with long and short segments: targets on the source's own segment
             // (`stays`) and targets out of reach both occur.
-            let (mut x, mut y, mut t, mut off) = (vec![], vec![], vec![], vec![0usize]);
-            for _ in 0..30 {
-                let (mut px, mut py, mut pt) = (rng.f() * 1300.0, rng.f() * 1100.0, 0.0);
-                for _ in 0..(2.0 + rng.f() * 12.0) as usize {
-                    let (step, angle) = (150.0 + 650.0 * rng.f(), rng.f() * std::f64::consts::TAU);
-                    px = (px + step * angle.cos()).clamp(0.0, 1300.0);
-                    py = (py + step * angle.sin()).clamp(0.0, 1100.0);
-                    pt += 20.0 + 60.0 * rng.f();
-                    x.push(px);
-                    y.push(py);
-                    t.push(pt);
-                }
-                off.push(x.len());
-            }
+            let (x, y, t, off) = sparse_timed_fixes(&mut rng, 650.0);
             let c = MatchConfig {
                 k: 2 + (rng.f() * 7.0) as usize,
                 radius_m: 150.0,
