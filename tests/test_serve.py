@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import httpx
@@ -370,6 +371,45 @@ def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.Data
         proc.terminate()
         proc.wait(30)
     assert proc.returncode == 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_REUSEPORT spreading: Linux")
+def test_worker_sockets_share_the_port_spread_connections_and_refuse_a_taken_one() -> None:
+    """`serve --workers N` gives each worker its own SO_REUSEPORT socket of the port: new
+    connections spread over them (not all to one, as 8 keep-alive clients did on one shared
+    socket), and a port another server holds is refused, never silently shared."""
+    import select
+    import socket
+
+    from roadpred.serve.workers import listen_sockets
+
+    socks = listen_sockets("127.0.0.1", 0, 2)
+    try:
+        port = socks[0].getsockname()[1]
+        assert len(socks) == 2 and socks[1].getsockname()[1] == port
+        clients = [socket.create_connection(("127.0.0.1", port)) for _ in range(64)]
+        got = [0, 0]
+        for _ in range(200):
+            ready, _, _ = select.select(socks, [], [], 0.05)
+            for s in ready:
+                conn, _ = s.accept()
+                conn.close()
+                got[socks.index(s)] += 1
+            if sum(got) == 64:
+                break
+        for c in clients:
+            c.close()
+        assert sum(got) == 64 and min(got) > 0, got
+        with pytest.raises(OSError):  # the group's port, taken
+            listen_sockets("127.0.0.1", port, 2)
+        with pytest.raises(OSError):
+            listen_sockets("127.0.0.1", port, 1)
+    finally:
+        for s in socks:
+            s.close()
+    one = listen_sockets("127.0.0.1", 0, 1)  # one worker: one plain socket
+    assert len(one) == 1
+    one[0].close()
 
 
 def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:

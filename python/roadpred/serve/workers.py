@@ -1,8 +1,10 @@
 """Several server processes behind one port (``roadpred serve --workers N``).
 
-The parent binds the TCP socket once and starts ``N`` worker processes (``spawn``), each a
-uvicorn server on that shared socket (the kernel hands each new connection to one of them, as
-uvicorn's and gunicorn's own workers do) and on a private Unix socket. Each worker loads the
+The parent binds the TCP port and starts ``N`` worker processes (``spawn``), each a uvicorn
+server on its own ``SO_REUSEPORT`` socket of that port on Linux (the kernel spreads the
+connections over them; :func:`listen_sockets`), or on one shared socket elsewhere (the kernel
+hands each new connection to one of them, as uvicorn's and gunicorn's own workers do), and on a
+private Unix socket. Each worker loads the
 run itself. The stateless endpoints (``/v1/predict``, ``/v1/predict/batch``, the map page)
 are answered by whichever worker accepted the connection.
 
@@ -28,6 +30,7 @@ import os
 import secrets
 import signal
 import socket
+import sys
 import tempfile
 import zlib
 from dataclasses import dataclass, field
@@ -39,7 +42,7 @@ if TYPE_CHECKING:
     from roadpred.online import OnlineConfig
     from roadpred.serve.app import ServeConfig
 
-__all__ = ["Router", "owner_of", "serve_workers"]
+__all__ = ["Router", "listen_sockets", "owner_of", "serve_workers"]
 
 #: The header that marks a request forwarded by another worker (its value: the deployment's
 #: random secret, so that a client cannot make a worker take a vehicle that is not its own).
@@ -177,6 +180,39 @@ def _worker(
     server.run(sockets=[sock, uds])
 
 
+def listen_sockets(host: str, port: int, n: int) -> list[socket.socket]:
+    """Listening TCP sockets on ``host:port`` for ``n`` workers: on Linux one per worker, bound
+    with ``SO_REUSEPORT`` (the kernel spreads new connections over them by their addresses'
+    hash, so a handful of keep-alive clients does not all land on the worker that happened to
+    be awake, as with one shared socket); elsewhere, or for one worker, one socket they share.
+    ``port`` 0 takes a free port. A port that another server holds is refused (``OSError``)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    per_worker = n > 1 and sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT")
+    if per_worker:
+        # A plain bind first: it fails ("address in use") where another server holds the port,
+        # also one whose sockets are SO_REUSEPORT, which the group's binds would silently join.
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind((host, port))
+            port = probe.getsockname()[1]
+    socks: list[socket.socket] = []
+    try:
+        for _ in range(n if per_worker else 1):
+            sock = socket.socket(family, socket.SOCK_STREAM)
+            socks.append(sock)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if per_worker:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind((host, port))
+            sock.listen(2048)
+            sock.set_inheritable(True)
+    except OSError:
+        for sock in socks:
+            sock.close()
+        raise
+    return socks
+
+
 def serve_workers(
     run: Path,
     network: Path | None,
@@ -187,13 +223,8 @@ def serve_workers(
 ) -> None:
     """Run ``config.workers`` server processes on ``config.host:config.port`` until
     interrupted (SIGINT/SIGTERM) or until a worker dies (then raise ``SystemExit(1)``)."""
-    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((config.host, config.port))
-    sock.listen(2048)
-    sock.set_inheritable(True)
     n = config.workers
+    socks = listen_sockets(config.host, config.port, n)
     secret = secrets.token_hex(16)
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="roadpred-serve-") as tmp:
@@ -212,7 +243,7 @@ def serve_workers(
         procs = [
             ctx.Process(
                 target=_worker,
-                args=(i, n, sock, uds_socks[i], *shared),
+                args=(i, n, socks[i % len(socks)], uds_socks[i], *shared),
                 name=f"roadpred-serve-{i}",
             )
             for i in range(n)
@@ -242,7 +273,8 @@ def serve_workers(
                     p.join()
             for s, h in old.items():
                 signal.signal(s, h)
-            sock.close()
+            for sock in socks:
+                sock.close()
             for uds in uds_socks:
                 uds.close()
     if not stop["signal"]:
