@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from roadpred.features import NgramCounts, fold_of_rows, segment_attributes
 from roadpred.metrics import connected_share
 from roadpred.models.base import ModelConfig, SegmentGraph, build_model
 from roadpred.models.markov import MarkovChain
+from roadpred.models.successor import Side
 from roadpred.network import network_from_arrays
 from roadpred.nn.filter import SuccessorFilter
 from roadpred.train import TrainConfig, train
@@ -43,6 +45,37 @@ def _planar_grid(n: int = 4, spacing: float = 100.0):  # type: ignore[no-untyped
         geom_offsets=np.arange(0, 2 * len(u) + 1, 2), coords=coords, planar=True,
         highway=hw, maxspeed_kmh=np.full(len(u), 50.0),
     )  # fmt: skip
+
+
+def fit_on_grid(tmp: Path, groups: str, decoder: str = "mbr") -> tuple[Any, np.ndarray, Side]:
+    """A successor model fitted briefly on walks over a planar grid (network saved in
+    ``tmp / "net"``), its held-out windows and their vehicles / times (a third without a
+    vehicle)."""
+    net = _planar_grid(5)
+    net.save(tmp / "net")
+    g = SegmentGraph.from_network(net)
+    walks = random_walks(net, n_trips=80, length=14, seed=3, n_vehicles=6)
+    seqs, trip, veh = [], [], []
+    for t, p in enumerate(walks["cpath"]):
+        p = g.index_of(p)
+        for s in range(0, len(p) - 11, 2):
+            seqs.append(p[s : s + 12])
+            trip.append(t)
+            veh.append(int(walks["vehicle_id"][t]))
+    seqs_a, trip_a, veh_a = np.array(seqs), np.array(trip), np.array(veh)
+    tim = 1.2e9 + 600.0 * trip_a
+    cfg = ModelConfig(
+        kind="successor", succ_network=str(tmp / "net"), succ_groups=groups, succ_id_dim=4,
+        succ_epochs=1, succ_batch=64, succ_beam=8, succ_decoder=decoder,
+    ).resolved(n_segments=g.n_segments, l_in=8, l_out=4)  # fmt: skip
+    model: Any = build_model(cfg, g)
+    train = trip_a < 60
+    model.fit(
+        seqs_a[train, :8], seqs_a[train, 8:], trip_a[train], vehicle=veh_a[train], time=tim[train]
+    )
+    veh_t = veh_a[~train].copy()
+    veh_t[::3] = -1
+    return model, seqs_a[~train, :8], Side.of(int((~train).sum()), veh_t, tim[~train])
 
 
 def test_backoff_scores_equal_the_markov_chain(grid: FakeNetwork) -> None:

@@ -16,9 +16,8 @@ import pytest
 
 import successor_reference as ref
 from roadpred.features import NgramCounts
-from roadpred.models.base import ModelConfig, SegmentGraph, build_model
-from synth import random_walks
-from test_successor import _planar_grid
+from roadpred.models.base import build_model
+from test_successor import fit_on_grid
 
 GROUPS = "counts,geom,road,fourier,context,id,vehicle,time,smooth,gru"
 
@@ -27,33 +26,8 @@ GROUPS = "counts,geom,road,fourier,context,id,vehicle,time,smooth,gru"
 def fitted(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
     """A successor model with every feature group, fitted briefly on walks over a grid, and
     held-out windows with their vehicles and times."""
-    net = _planar_grid(5)
-    d = tmp_path_factory.mktemp("succ") / "net"
-    net.save(d)
-    g = SegmentGraph.from_network(net)
-    walks = random_walks(net, n_trips=80, length=14, seed=3, n_vehicles=6)
-    seqs, trip, veh = [], [], []
-    for t, p in enumerate(walks["cpath"]):
-        p = g.index_of(p)
-        for s in range(0, len(p) - 11, 2):
-            seqs.append(p[s : s + 12])
-            trip.append(t)
-            veh.append(int(walks["vehicle_id"][t]))
-    seqs_a, trip_a, veh_a = np.array(seqs), np.array(trip), np.array(veh)
-    tim = 1.2e9 + 600.0 * trip_a
-    cfg = ModelConfig(
-        kind="successor", succ_network=str(d), succ_groups=GROUPS, succ_id_dim=4,
-        succ_epochs=1, succ_batch=64, succ_beam=8,
-    ).resolved(n_segments=g.n_segments, l_in=8, l_out=4)  # fmt: skip
-    model = build_model(cfg, g)
-    train = trip_a < 60
-    model.fit(  # type: ignore[operator]
-        seqs_a[train, :8], seqs_a[train, 8:], trip_a[train], vehicle=veh_a[train], time=tim[train]
-    )
-    test = ~train
-    veh_t = veh_a[test].copy()
-    veh_t[::3] = -1  # some windows without a vehicle
-    return model, seqs_a[test, :8], veh_t, tim[test]
+    model, src, side = fit_on_grid(tmp_path_factory.mktemp("succ"), GROUPS)
+    return model, src, side.vehicle, side.time
 
 
 def test_hash_lookups_equal_the_binary_search() -> None:

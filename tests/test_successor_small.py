@@ -13,47 +13,17 @@ import pytest
 
 from roadpred.candidates import SMALL_MAX_WINDOWS
 from roadpred.features import NgramCounts
-from roadpred.models.base import ModelConfig, SegmentGraph, build_model
+from roadpred.models.base import ModelConfig, build_model
 from roadpred.models.successor import Side
 from roadpred.models.successor_small import CountColumns, MergedCounts, SegmentColumns, caches
 from synth import random_walks
 from test_decode import _graph, _src, _walks
-from test_successor import _planar_grid
+from test_successor import _planar_grid, fit_on_grid
 
 #: the groups of the served Beijing run (docs/benchmarks.md), and every group the features of a
 #: model without fixes can have (``smooth`` shares the counts' lookups: not cached)
 RUN_GROUPS = "counts,geom,road,fourier,context"
 ALL_GROUPS = "counts,geom,road,fourier,context,id,vehicle,time,smooth,gru,ahead"
-
-
-def _fit_on_grid(tmp: Path, groups: str, decoder: str = "mbr") -> tuple[Any, np.ndarray, Side]:
-    """A successor model fitted briefly on walks over a planar grid, its held-out windows and
-    their vehicles / times (a third without a vehicle)."""
-    net = _planar_grid(5)
-    net.save(tmp / "net")
-    g = SegmentGraph.from_network(net)
-    walks = random_walks(net, n_trips=80, length=14, seed=3, n_vehicles=6)
-    seqs, trip, veh = [], [], []
-    for t, p in enumerate(walks["cpath"]):
-        p = g.index_of(p)
-        for s in range(0, len(p) - 11, 2):
-            seqs.append(p[s : s + 12])
-            trip.append(t)
-            veh.append(int(walks["vehicle_id"][t]))
-    seqs_a, trip_a, veh_a = np.array(seqs), np.array(trip), np.array(veh)
-    tim = 1.2e9 + 600.0 * trip_a
-    cfg = ModelConfig(
-        kind="successor", succ_network=str(tmp / "net"), succ_groups=groups, succ_id_dim=4,
-        succ_epochs=1, succ_batch=64, succ_beam=8, succ_decoder=decoder,
-    ).resolved(n_segments=g.n_segments, l_in=8, l_out=4)  # fmt: skip
-    model: Any = build_model(cfg, g)
-    train = trip_a < 60
-    model.fit(
-        seqs_a[train, :8], seqs_a[train, 8:], trip_a[train], vehicle=veh_a[train], time=tim[train]
-    )
-    veh_t = veh_a[~train].copy()
-    veh_t[::3] = -1
-    return model, seqs_a[~train, :8], Side.of(int((~train).sum()), veh_t, tim[~train])
 
 
 def _fit_on_random_graph(seed: int) -> tuple[Any, np.ndarray, Side]:
@@ -94,7 +64,7 @@ def _searched_in_pieces(model: Any, src: np.ndarray, side: Side, n: int, **kw: A
 
 @pytest.fixture(scope="module", params=[RUN_GROUPS, ALL_GROUPS])
 def grid_model(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Any:
-    return _fit_on_grid(tmp_path_factory.mktemp("small"), request.param)
+    return fit_on_grid(tmp_path_factory.mktemp("small"), request.param)
 
 
 @pytest.mark.parametrize("decoder", ["greedy", "beam", "mbr"])
