@@ -133,6 +133,15 @@ CTX_LAST = 8
 SKIP_PATTERNS = ((8, 1), (5, 1))
 
 
+def _gram_columns(g: npt.NDArray[Any], cx: npt.NDArray[Any]) -> list[npt.NDArray[Any]]:
+    """The five feature columns of one count table, from each candidate's gram count ``g`` and
+    its context's count ``cx``: ``log P`` (0 where unseen) / 5, seen, ``log1p`` of both / 5,
+    context seen."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
+    return [lp / 5.0, g > 0, np.log1p(g) / 5.0, np.log1p(cx) / 5.0, cx > 0]
+
+
 @dataclass
 class Features:
     """Candidates after each path and their features (flat over the valid candidates)."""
@@ -388,14 +397,8 @@ class SuccessorModel(PredictionModel):
         if "vehicle" in self.groups:
             vg, vc = vcounts.lookup_flat(seq, row, cf, key=side.vehicle)
             for k in range(vcounts.n_tables):
-                g, cx = vg[k], vc[k][row]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
-                col(lp / 5.0)
-                col(g > 0)
-                col(np.log1p(g) / 5.0)
-                col(np.log1p(cx) / 5.0)
-                col(cx > 0)
+                for column in _gram_columns(vg[k], vc[k][row]):
+                    col(column)
             col((side.vehicle >= 0)[row])
         if "time" in self.groups:
             t = side.time[row]
@@ -515,14 +518,9 @@ class SuccessorModel(PredictionModel):
 
         hit_level = np.zeros(p, np.int64)
         for k in range(1, counts.n_tables + 1):
-            g, cx = gram[k - 1], ctxc[k - 1]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                lp = np.where(g > 0, np.log(g / np.maximum(cx, 1.0)), 0.0)
-            col(lp / 5.0)
-            col(g > 0)
-            col(np.log1p(g) / 5.0)
-            col(np.log1p(cx) / 5.0)
-            col(cx > 0)
+            g = gram[k - 1]
+            for column in _gram_columns(g, ctxc[k - 1]):
+                col(column)
             if k <= self.n_orders:
                 hit_level = np.where(g > 0, k, hit_level)
         alpha = self.config.markov_backoff
