@@ -338,6 +338,12 @@ def _match(
         print(
             f"turn-priced routes: {n:,} searches ({r['turn_settled'] / max(n, 1):,.0f} segments "
             f"settled each) for {r['turn_lookups']:,} rows"
+            + (
+                f"; {r['turn_bounds']:,} network bounds ({r['turn_bound_settled'] / nb:,.0f} "
+                "segments settled each)"
+                if (nb := r.get("turn_bounds", 0))
+                else ""
+            )
         )
 
 

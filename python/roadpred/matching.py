@@ -959,8 +959,10 @@ class MatchResult:
     #: for the fallback search beyond ``delta_m``: ``fallback_lookups`` (rows a trip needed
     #: beyond its own) and ``fallback_hits`` (answered by the shared rows; the rest searched);
     #: for the turn-priced routes of ``turn_cost_m``: ``turn_lookups`` (rows asked for),
-    #: ``turn_searches`` (searches run, the rest answered by the trip's own rows) and
-    #: ``turn_settled`` (segments settled by them).
+    #: ``turn_searches`` (searches run, the rest answered by the trip's own rows),
+    #: ``turn_settled`` (segments settled by them), ``turn_bounds`` (network lower bounds made
+    #: for them, one per step that searched) and ``turn_bound_settled`` (segments settled by
+    #: those bounds' backward searches).
     routes: dict[str, int] | None = None
 
     @property

@@ -244,12 +244,16 @@ pub struct CostStats {
     pub turn_searches: AtomicU64,
     /// Segments settled by those searches.
     pub turn_settled: AtomicU64,
+    /// Network lower bounds made for the turn-priced searches (one per step that searched).
+    pub turn_bounds: AtomicU64,
+    /// Segments settled by their backward searches.
+    pub turn_bound_settled: AtomicU64,
 }
 
 impl CostStats {
     /// `(lookups, hits, searches, settled, evictions, fallback lookups, fallback hits, turn
-    /// lookups, turn searches, turn settled)`.
-    pub fn snapshot(&self) -> [u64; 10] {
+    /// lookups, turn searches, turn settled, turn bounds, turn bound settled)`.
+    pub fn snapshot(&self) -> [u64; 12] {
         [
             self.lookups.load(Relaxed),
             self.hits.load(Relaxed),
@@ -261,6 +265,8 @@ impl CostStats {
             self.turn_lookups.load(Relaxed),
             self.turn_searches.load(Relaxed),
             self.turn_settled.load(Relaxed),
+            self.turn_bounds.load(Relaxed),
+            self.turn_bound_settled.load(Relaxed),
         ]
     }
 }

@@ -123,6 +123,9 @@ const HEURISTIC_MARGIN: f64 = 1.0 - 1e-3;
 pub struct TurnTables {
     /// Heading change (radians) of each successor pair, in the order of [`Graph::succ_csr`].
     angle: Vec<f64>,
+    /// The same for each predecessor pair `(e, f)` (`e` before `f`), in the order of
+    /// [`Graph::pred_csr`] (the backward search of [`TurnSearch::prepare_bound`]).
+    pred_angle: Vec<f64>,
     /// The first vertex of every segment.
     start: Vec<[f64; 2]>,
     /// A lower bound, over every successor pair `(e, f)`, of the length of `e` per unit of
@@ -155,8 +158,20 @@ impl TurnTables {
         } else {
             0.0
         };
+        let (p_offsets, pred) = g.pred_csr();
+        let mut pred_angle = Vec::with_capacity(pred.len());
+        for f in 0..g.n_segments() {
+            for &e in &pred[p_offsets[f] as usize..p_offsets[f + 1] as usize] {
+                let i = offsets[e as usize] as usize
+                    + g.successors(e)
+                        .binary_search(&(f as u32))
+                        .expect("a predecessor's successor");
+                pred_angle.push(angle[i]);
+            }
+        }
         Self {
             angle,
+            pred_angle,
             start,
             metres_per_unit,
         }
@@ -191,14 +206,33 @@ struct Label {
     row: u32,
 }
 
+/// Kept of the network lower bound ([`TurnSearch::prepare_bound`]) in the search's keys: as
+/// [`HEURISTIC_MARGIN`], so that the float sums of the forward and the backward search, which
+/// add the same costs in other orders, cannot make the bound inconsistent (a key then grows by
+/// at least 1e-4 of every move's cost).
+const NET_MARGIN: f64 = 1.0 - 1e-4;
+
 /// Reusable state of the turn-priced search (one per thread, [`with_search`]): labels by
-/// segment, valid for the current search only (`stamp`), and the heap.
+/// segment, valid for the current search only (`stamp`), and the heap; and the network lower
+/// bound of [`Self::prepare_bound`].
 pub struct TurnSearch {
     stamp: Vec<u32>,
     label: Vec<Label>,
     epoch: u32,
     /// `(key, cost, segment)` as bits (non-negative `f64`s sort as their bits do).
     heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
+    /// The bound's cost from the start of each segment to the start of the nearest target
+    /// (turn into it included): labelled where `to_stamp` is `to_epoch`, final where
+    /// `to_done` is.
+    to_cost: Vec<f64>,
+    to_stamp: Vec<u32>,
+    to_done: Vec<u32>,
+    to_epoch: u32,
+    /// `(key, cost, segment)` as bits.
+    to_heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
+    /// The sources' exits (the starts of their successors), for the backward search's own
+    /// lower bound.
+    to_from: Vec<[f64; 2]>,
 }
 
 impl TurnSearch {
@@ -215,7 +249,111 @@ impl TurnSearch {
             label: vec![blank; n_segments],
             epoch: 0,
             heap: BinaryHeap::new(),
+            to_cost: vec![0.0; n_segments],
+            to_stamp: vec![0; n_segments],
+            to_done: vec![0; n_segments],
+            to_epoch: 0,
+            to_heap: BinaryHeap::new(),
+            to_from: Vec::new(),
         }
+    }
+
+    /// A lower bound, for the searches of one matching step, that sees the network: a
+    /// backward turn-priced Dijkstra from `targets` (every target of the step) gives each
+    /// segment's least cost from its start to the start of the nearest target, the turns
+    /// included. It is directed at the exits of `sources` by their straight-line bound (as
+    /// the forward search's) and leaves out every segment whose cost to a target plus that
+    /// bound from the nearest source exceeds `bound`: no route from a source to a target
+    /// within `bound` passes there. [`Self::run_into`] with `net` then uses these costs as its
+    /// lower bound and skips the segments left out, for any source among `sources`, any
+    /// targets among `targets` and any bound up to `bound`; until the next call. Returns the
+    /// number of segments it settled.
+    #[allow(clippy::too_many_arguments)]
+    pub fn prepare_bound(
+        &mut self,
+        g: &Graph,
+        tables: &TurnTables,
+        cost_per_m: Option<&[f64]>,
+        least_cost_per_m: f64,
+        turn_cost_m: f64,
+        sources: &[u32],
+        targets: &[u32],
+        bound: f64,
+    ) -> usize {
+        self.to_epoch = self.to_epoch.wrapping_add(1);
+        if self.to_epoch == 0 {
+            self.to_stamp.fill(0);
+            self.to_done.fill(0);
+            self.to_epoch = 1;
+        }
+        let epoch = self.to_epoch;
+        let (offsets, succ) = g.succ_csr();
+        self.to_from.clear();
+        for &s in sources {
+            if let Some(&f) = succ
+                .get(offsets[s as usize] as usize..offsets[s as usize + 1] as usize)
+                .and_then(|x| x.first())
+            {
+                self.to_from.push(tables.start[f as usize]);
+            }
+        }
+        // From the exit of a source to the start of `e` a route costs at least `scale` times
+        // their straight-line distance (see `TurnTables::metres_per_unit`); along a backward
+        // move from `f` to its predecessor `e` this bound falls by at most the move's cost, so
+        // the keys below never fall and every segment whose key is within the bound is
+        // settled with its least cost.
+        let scale = tables.metres_per_unit * least_cost_per_m;
+        let from = &self.to_from;
+        let lb = |e: u32| {
+            let p = tables.start[e as usize];
+            scale
+                * from
+                    .iter()
+                    .fold(f64::INFINITY, |m, &q| m.min(distance(p, q)))
+        };
+        // a little wider than the forward search's bound: float sums in another order
+        let cut = bound * (1.0 + 1e-9) + 1e-9;
+        self.to_heap.clear();
+        for &t in targets {
+            let key = lb(t);
+            if key <= cut && self.to_stamp[t as usize] != epoch {
+                self.to_stamp[t as usize] = epoch;
+                self.to_cost[t as usize] = 0.0;
+                self.to_heap.push(Reverse((key.to_bits(), 0, t)));
+            }
+        }
+        let lengths = g.length_m();
+        let (p_offsets, pred) = g.pred_csr();
+        let mut settled = 0;
+        while let Some(Reverse((_, h, f))) = self.to_heap.pop() {
+            let fi = f as usize;
+            let hf = self.to_cost[fi];
+            if self.to_done[fi] == epoch || f64::from_bits(h) > hf {
+                continue; // settled, or stale
+            }
+            self.to_done[fi] = epoch;
+            settled += 1;
+            let (lo, hi) = (p_offsets[fi] as usize, p_offsets[fi + 1] as usize);
+            for (&e, &a) in pred[lo..hi].iter().zip(&tables.pred_angle[lo..hi]) {
+                let ei = e as usize;
+                if self.to_done[ei] == epoch {
+                    continue;
+                }
+                let w = cost_per_m.map_or(1.0, |c| c[ei]);
+                let h = hf + turn_cost_m * a + lengths[ei] * w;
+                if self.to_stamp[ei] == epoch && self.to_cost[ei] <= h {
+                    continue;
+                }
+                let key = h + lb(e);
+                if key > cut {
+                    continue;
+                }
+                self.to_stamp[ei] = epoch;
+                self.to_cost[ei] = h;
+                self.to_heap.push(Reverse((key.to_bits(), h.to_bits(), e)));
+            }
+        }
+        settled
     }
 
     /// [`Self::run_into`] into a new [`TurnRows`].
@@ -230,6 +368,7 @@ impl TurnSearch {
         source: u32,
         bound: f64,
         targets: &[u32],
+        net: bool,
         stop: impl FnMut(u32, f64, f64) -> bool,
     ) -> TurnRows {
         let mut out = TurnRows::default();
@@ -242,6 +381,7 @@ impl TurnSearch {
             source,
             bound,
             targets,
+            net,
             &mut out,
             stop,
         );
@@ -255,7 +395,9 @@ impl TurnSearch {
     /// [`TurnTables::metres_per_unit`]) that stops once every target is settled. With no
     /// targets, every segment whose route costs at most `bound` is settled (a plain Dijkstra).
     /// The source itself is settled only when a loop leads back to it. The rows go to `out`
-    /// (its buffers are reused).
+    /// (its buffers are reused). With `net`, the lower bound is instead that of the last
+    /// [`Self::prepare_bound`] (whose sources, targets and bound must include these), which
+    /// sees the network and its turns.
     ///
     /// Whatever the direction and the stop, each settled segment gets what the plain bounded
     /// Dijkstra settling in `(cost, segment)` order gives it: its least cost, and among routes
@@ -275,6 +417,7 @@ impl TurnSearch {
         source: u32,
         bound: f64,
         targets: &[u32],
+        net: bool,
         out: &mut TurnRows,
         mut stop: impl FnMut(u32, f64, f64) -> bool,
     ) {
@@ -296,7 +439,7 @@ impl TurnSearch {
         let mut n_left = left.len();
         // The lower bound: `scale` times the distance from a segment's start to the circle
         // (`centre`, `radius`) through the farthest target start.
-        let scale = if left.is_empty() {
+        let scale = if left.is_empty() || net {
             0.0
         } else {
             tables.metres_per_unit * least_cost_per_m
@@ -314,8 +457,16 @@ impl TurnSearch {
                 radius = radius.max(distance(tables.start[t as usize], centre));
             }
         }
+        let (to_cost, to_done, to_epoch) = (&self.to_cost, &self.to_done, self.to_epoch);
         let h = |e: u32| {
-            if scale > 0.0 {
+            if net {
+                // +inf: no route to a target within the bound passes `e`
+                if to_done[e as usize] == to_epoch {
+                    to_cost[e as usize] * NET_MARGIN
+                } else {
+                    f64::INFINITY
+                }
+            } else if scale > 0.0 {
                 scale * (distance(tables.start[e as usize], centre) - radius).max(0.0)
             } else {
                 0.0
@@ -455,6 +606,7 @@ pub fn search(
         source,
         bound,
         targets,
+        false,
         |_, _, _| false,
     )
 }
@@ -552,6 +704,7 @@ pub fn route_costs(
                 src,
                 bounds[q],
                 &into,
+                false,
                 |seg, cost, key| {
                     if let Ok(i) = into.binary_search(&seg) {
                         done_e[i] = true;
@@ -641,7 +794,7 @@ mod tests {
         let n = g.n_segments() as u32;
         let w = least_cost_per_m(cost_per_m);
         let mut s = TurnSearch::new(g.n_segments());
-        let (mut targets_seen, mut settled_fast, mut settled_plain) = (0, 0, 0);
+        let (mut targets_seen, mut settled_fast, mut settled_net, mut settled_plain) = (0, 0, 0, 0);
         for _ in 0..60 {
             let source = (rng.f() * n as f64) as u32;
             let bound = 200.0 + 1500.0 * rng.f();
@@ -660,48 +813,72 @@ mod tests {
             if rng.f() < 0.3 {
                 targets.push((rng.f() * n as f64) as u32);
             }
-            let got = s.run(
-                g,
-                g.turn_tables(),
-                cost_per_m,
-                w,
-                tc,
-                source,
-                bound,
-                &targets,
-                |_, _, _| false,
-            );
-            for r in &got.rows {
-                let &(c, d, prev) = want.get(&r.0).expect("settled by the oracle too");
-                assert_eq!(
-                    (r.1.to_bits(), r.2.to_bits(), r.3),
-                    (c.to_bits(), d.to_bits(), prev),
-                    "segment {} from {source}",
-                    r.0
-                );
-            }
-            for &t in &targets {
-                if let Some(&(c, ..)) = want.get(&t) {
-                    targets_seen += 1;
-                    assert!(
-                        got.get(t).is_some_and(|r| r.1 == c),
-                        "target {t} from {source}"
+            // The step's bound (`net`) from this source and another, toward these targets
+            // and a few more, to a larger bound: a search may use any subset of them.
+            let mut all_t = targets.clone();
+            all_t.push((rng.f() * n as f64) as u32);
+            let other = (rng.f() * n as f64) as u32;
+            let step_bound = bound * (1.0 + rng.f());
+            let mut n_settled = [0; 2];
+            for net in [false, true] {
+                if net {
+                    s.prepare_bound(
+                        g,
+                        g.turn_tables(),
+                        cost_per_m,
+                        w,
+                        tc,
+                        &[other, source],
+                        &all_t,
+                        step_bound,
                     );
-                    let (mut a, mut b) = (Vec::new(), Vec::new());
-                    assert!(got.path(source, t, &mut a));
-                    let mut cur = t;
-                    while want[&cur].2 != source {
-                        cur = want[&cur].2;
-                        b.push(cur);
-                    }
-                    b.reverse();
-                    assert_eq!(a, b);
-                } else {
-                    assert!(got.get(t).is_none_or(|r| r.1 > bound));
                 }
+                let got = s.run(
+                    g,
+                    g.turn_tables(),
+                    cost_per_m,
+                    w,
+                    tc,
+                    source,
+                    bound,
+                    &targets,
+                    net,
+                    |_, _, _| false,
+                );
+                for r in &got.rows {
+                    let &(c, d, prev) = want.get(&r.0).expect("settled by the oracle too");
+                    assert_eq!(
+                        (r.1.to_bits(), r.2.to_bits(), r.3),
+                        (c.to_bits(), d.to_bits(), prev),
+                        "segment {} from {source}",
+                        r.0
+                    );
+                }
+                for &t in &targets {
+                    if let Some(&(c, ..)) = want.get(&t) {
+                        targets_seen += 1;
+                        assert!(
+                            got.get(t).is_some_and(|r| r.1 == c),
+                            "target {t} from {source}"
+                        );
+                        let (mut a, mut b) = (Vec::new(), Vec::new());
+                        assert!(got.path(source, t, &mut a));
+                        let mut cur = t;
+                        while want[&cur].2 != source {
+                            cur = want[&cur].2;
+                            b.push(cur);
+                        }
+                        b.reverse();
+                        assert_eq!(a, b);
+                    } else {
+                        assert!(got.get(t).is_none_or(|r| r.1 > bound));
+                    }
+                }
+                assert!(got.answers(bound, &targets));
+                n_settled[net as usize] = got.rows.len();
             }
-            assert!(got.answers(bound, &targets));
-            settled_fast += got.rows.len();
+            settled_fast += n_settled[0];
+            settled_net += n_settled[1];
             settled_plain += want.len();
         }
         assert!(
@@ -711,6 +888,10 @@ mod tests {
         assert!(
             settled_fast < settled_plain,
             "directed: {settled_fast} settled against {settled_plain}"
+        );
+        assert!(
+            settled_net < settled_fast,
+            "network bound: {settled_net} settled against {settled_fast}"
         );
     }
 

@@ -479,7 +479,7 @@ fn match_batch<'py>(
     d.set_item("cpath_index", cols.cpath_index.into_pyarray(py))?;
     d.set_item("cpath", cols.cpath.into_pyarray(py))?;
     d.set_item("status", cols.status.into_pyarray(py))?;
-    let [lookups, hits, searches, settled, evictions, fallback_lookups, fallback_hits, turn_lookups, turn_searches, turn_settled] =
+    let [lookups, hits, searches, settled, evictions, fallback_lookups, fallback_hits, turn_lookups, turn_searches, turn_settled, turn_bounds, turn_bound_settled] =
         matcher.route_stats();
     let stats = PyDict::new(py);
     stats.set_item("lookups", lookups)?;
@@ -492,6 +492,8 @@ fn match_batch<'py>(
     stats.set_item("turn_lookups", turn_lookups)?;
     stats.set_item("turn_searches", turn_searches)?;
     stats.set_item("turn_settled", turn_settled)?;
+    stats.set_item("turn_bounds", turn_bounds)?;
+    stats.set_item("turn_bound_settled", turn_bound_settled)?;
     d.set_item("route_stats", stats)?;
     Ok(d)
 }
