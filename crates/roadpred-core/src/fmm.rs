@@ -557,12 +557,6 @@ pub(crate) struct NetBound {
     ready: bool,
 }
 
-/// Temporary switch for measuring (scale6): ROADPRED_NO_NETBOUND=1 turns the bound off.
-fn net_bound_on() -> bool {
-    static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| std::env::var_os("ROADPRED_NO_NETBOUND").is_none())
-}
-
 /// At most this many spare turn-priced rows per workspace ([`StepScratch::clear_turn_rows`]):
 /// enough for the searches of a long trajectory, a few MB.
 const TURN_SPARE_MAX: usize = 1024;
@@ -1100,7 +1094,7 @@ impl<'a> Matcher<'a> {
         net.targets.extend(b_states.iter().map(|s| s.c.edge));
         net.targets.sort_unstable();
         net.targets.dedup();
-        let use_net = !all_targets && net_bound_on();
+        let use_net = !all_targets;
         let beta = self.cfg.scoring.beta(gap.eu, gap.dt);
         let mut reachable = false;
         for &a in order.iter() {

@@ -302,14 +302,24 @@ impl TurnSearch {
         // move from `f` to its predecessor `e` this bound falls by at most the move's cost, so
         // the keys below never fall and every segment whose key is within the bound is
         // settled with its least cost.
+        // The bound is taken to the circle (`centre`, `radius`) around the exits, as the forward
+        // search takes it to the circle around its targets: one square root a move.
         let scale = tables.metres_per_unit * least_cost_per_m;
         let from = &self.to_from;
+        let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
+        for q in from {
+            centre[0] += q[0] / from.len() as f64;
+            centre[1] += q[1] / from.len() as f64;
+        }
+        for &q in from {
+            radius = radius.max(distance(q, centre));
+        }
         let lb = |e: u32| {
-            let p = tables.start[e as usize];
-            scale
-                * from
-                    .iter()
-                    .fold(f64::INFINITY, |m, &q| m.min(distance(p, q)))
+            if from.is_empty() {
+                f64::INFINITY // no source leaves its segment
+            } else {
+                scale * (distance(tables.start[e as usize], centre) - radius).max(0.0)
+            }
         };
         // a little wider than the forward search's bound: float sums in another order
         let cut = bound * (1.0 + 1e-9) + 1e-9;
