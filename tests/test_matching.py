@@ -344,6 +344,9 @@ def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> N
     assert res.routes is not None and res.routes["turn_searches"] >= 1
     assert res.routes["turn_lookups"] >= res.routes["turn_searches"]
     assert res.routes["turn_settled"] >= 7
+    # each step that searched first made its network lower bound (a backward search)
+    assert 1 <= res.routes["turn_bounds"] <= res.routes["turn_searches"]
+    assert res.routes["turn_bound_settled"] >= res.routes["turn_bounds"]
     assert len(turned.cpath) == len(plain.cpath) == 7
     idx = net.index_of(turned.cpath)
     heads = [

@@ -507,7 +507,8 @@ pub(crate) struct StepScratch {
     turn_limit: Vec<f64>,
     /// The step's network lower bound for the turn-priced searches.
     turn_net: NetBound,
-    /// Tests: search every source toward all targets of the layer (as before `turn_live`).
+    /// Tests: search every source toward all targets of the layer to the step's bound, by the
+    /// straight-line lower bound (as before `turn_live`, `turn_limit` and `turn_net`).
     #[cfg(test)]
     turn_all_targets: bool,
     /// When set, a step scores every candidate pair (no pruning) and leaves the log transition
@@ -548,13 +549,13 @@ impl StepScratch {
 }
 
 /// What [`turn_route::TurnSearch::prepare_bound`] is asked for one step: made before the
-/// step's first turn-priced search, if it needs one (`ready`).
+/// step's first turn-priced search, if it needs one, and named by `id` (0: not made yet).
 #[derive(Default)]
 pub(crate) struct NetBound {
     sources: Vec<u32>,
     targets: Vec<u32>,
     bound: f64,
-    ready: bool,
+    id: u64,
 }
 
 /// At most this many spare turn-priced rows per workspace ([`StepScratch::clear_turn_rows`]):
@@ -945,7 +946,9 @@ impl<'a> Matcher<'a> {
     /// the trajectory's own, else a search stopping at them ([`crate::turn_route::search`]).
     /// `limits` (empty, or one per target) are the costs beyond which a target is not wanted:
     /// the search then runs to the largest of them at most, and stops once every target it
-    /// has not settled is beyond its own.
+    /// has not settled is beyond its own. `net`: the step's network lower bound, made here
+    /// before the step's first search ([`turn_route::TurnSearch::prepare_bound`]).
+    #[allow(clippy::too_many_arguments)]
     fn turn_row<'w>(
         &self,
         source: u32,
@@ -987,7 +990,11 @@ impl<'a> Matcher<'a> {
                 .or_else(|| spare.pop())
                 .unwrap_or_default();
             turn_route::with_search(g.n_segments(), |s| {
-                if let Some(nb) = net.as_deref_mut().filter(|nb| !nb.ready) {
+                // made for this step, unless already (by this thread's state: `id`)
+                if let Some(nb) = net
+                    .as_deref_mut()
+                    .filter(|nb| nb.id == 0 || nb.id != s.bound_id())
+                {
                     let n = s.prepare_bound(
                         g,
                         g.turn_tables(),
@@ -998,7 +1005,7 @@ impl<'a> Matcher<'a> {
                         &nb.targets,
                         nb.bound,
                     );
-                    nb.ready = true;
+                    nb.id = s.bound_id();
                     st.turn_bounds.fetch_add(1, Relaxed);
                     st.turn_bound_settled.fetch_add(n as u64, Relaxed);
                 }
@@ -1011,7 +1018,7 @@ impl<'a> Matcher<'a> {
                     source,
                     bound,
                     targets,
-                    net.is_some(),
+                    net.map(|nb| nb.id),
                     &mut r,
                     |seg, _, key| {
                         let mut hit = false;
@@ -1085,7 +1092,7 @@ impl<'a> Matcher<'a> {
         });
         // The network lower bound of this step's searches (made before the first search, if
         // any): from every source searched to every target.
-        net.ready = false;
+        net.id = 0;
         net.bound = bound;
         net.sources.clear();
         net.sources
@@ -3176,8 +3183,10 @@ mod tests {
                     .collect();
                 // Debug text, not `==`: `tp` starts every piece with NaN.
                 got.push(format!("{out:?}"));
-                let [.., searches, n_settled, _, _] = m.route_stats();
+                let [.., searches, n_settled, bounds, _] = m.route_stats();
                 assert!(searches > 0, "round {round}: no turn-priced search ran");
+                // the network lower bound is made in the new mode only
+                assert_eq!(bounds > 0, !all, "round {round}");
                 settled[i] += n_settled;
             }
             assert_eq!(got[0], got[1], "round {round}");

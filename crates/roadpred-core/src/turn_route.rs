@@ -13,6 +13,7 @@
 use std::cell::RefCell;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 
 use crate::graph::Graph;
 
@@ -233,7 +234,12 @@ pub struct TurnSearch {
     /// The sources' exits (the starts of their successors), for the backward search's own
     /// lower bound.
     to_from: Vec<[f64; 2]>,
+    /// The id of the bound held ([`Self::bound_id`]; 0: none).
+    to_id: u64,
 }
+
+/// The ids of the network bounds made ([`TurnSearch::prepare_bound`]), unique over threads.
+static BOUND_IDS: AtomicU64 = AtomicU64::new(1);
 
 impl TurnSearch {
     pub fn new(n_segments: usize) -> Self {
@@ -255,7 +261,14 @@ impl TurnSearch {
             to_epoch: 0,
             to_heap: BinaryHeap::new(),
             to_from: Vec::new(),
+            to_id: 0,
         }
+    }
+
+    /// The id of the network bound this state holds (a new one at every
+    /// [`Self::prepare_bound`], unique over every thread's state; 0 before the first).
+    pub fn bound_id(&self) -> u64 {
+        self.to_id
     }
 
     /// A lower bound, for the searches of one matching step, that sees the network: a
@@ -267,7 +280,7 @@ impl TurnSearch {
     /// within `bound` passes there. [`Self::run_into`] with `net` then uses these costs as its
     /// lower bound and skips the segments left out, for any source among `sources`, any
     /// targets among `targets` and any bound up to `bound`; until the next call. Returns the
-    /// number of segments it settled.
+    /// number of segments it settled; [`Self::bound_id`] names the bound.
     #[allow(clippy::too_many_arguments)]
     pub fn prepare_bound(
         &mut self,
@@ -287,6 +300,7 @@ impl TurnSearch {
             self.to_epoch = 1;
         }
         let epoch = self.to_epoch;
+        self.to_id = BOUND_IDS.fetch_add(1, Relaxed);
         let (offsets, succ) = g.succ_csr();
         self.to_from.clear();
         for &s in sources {
@@ -378,7 +392,7 @@ impl TurnSearch {
         source: u32,
         bound: f64,
         targets: &[u32],
-        net: bool,
+        net: Option<u64>,
         stop: impl FnMut(u32, f64, f64) -> bool,
     ) -> TurnRows {
         let mut out = TurnRows::default();
@@ -406,8 +420,8 @@ impl TurnSearch {
     /// targets, every segment whose route costs at most `bound` is settled (a plain Dijkstra).
     /// The source itself is settled only when a loop leads back to it. The rows go to `out`
     /// (its buffers are reused). With `net`, the lower bound is instead that of the last
-    /// [`Self::prepare_bound`] (whose sources, targets and bound must include these), which
-    /// sees the network and its turns.
+    /// [`Self::prepare_bound`], which sees the network and its turns: its [`Self::bound_id`]
+    /// (checked), and its sources, targets and bound must include these.
     ///
     /// Whatever the direction and the stop, each settled segment gets what the plain bounded
     /// Dijkstra settling in `(cost, segment)` order gives it: its least cost, and among routes
@@ -427,7 +441,7 @@ impl TurnSearch {
         source: u32,
         bound: f64,
         targets: &[u32],
-        net: bool,
+        net: Option<u64>,
         out: &mut TurnRows,
         mut stop: impl FnMut(u32, f64, f64) -> bool,
     ) {
@@ -449,6 +463,10 @@ impl TurnSearch {
         let mut n_left = left.len();
         // The lower bound: `scale` times the distance from a segment's start to the circle
         // (`centre`, `radius`) through the farthest target start.
+        if let Some(id) = net {
+            assert!(id != 0 && id == self.to_id, "not the network bound held");
+        }
+        let net = net.is_some();
         let scale = if left.is_empty() || net {
             0.0
         } else {
@@ -616,7 +634,7 @@ pub fn search(
         source,
         bound,
         targets,
-        false,
+        None,
         |_, _, _| false,
     )
 }
@@ -714,7 +732,7 @@ pub fn route_costs(
                 src,
                 bounds[q],
                 &into,
-                false,
+                None,
                 |seg, cost, key| {
                     if let Ok(i) = into.binary_search(&seg) {
                         done_e[i] = true;
@@ -852,7 +870,7 @@ mod tests {
                     source,
                     bound,
                     &targets,
-                    net,
+                    net.then(|| s.bound_id()),
                     |_, _, _| false,
                 );
                 for r in &got.rows {
