@@ -18,7 +18,7 @@ import pytest
 
 from roadpred._errors import ConfigError, GPSError
 from roadpred.cleaning import gps_clean
-from roadpred.dataset import DatasetConfig, dataset_build
+from roadpred.dataset import DatasetConfig, dataset_build, dataset_load
 from roadpred.distributed import (
     clean_dask,
     dask_client,
@@ -142,3 +142,45 @@ def test_bad_address_and_archive_are_errors(client, data) -> None:  # type: igno
         pass
     with pytest.raises(GPSError, match="folder"):
         import_dask(client, data["raw"], data["dir"] / "x.parquet")
+
+
+def test_cli_dask_option_runs_each_stage_on_the_cluster(client, data, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """``--dask ADDRESS`` of `gps clean`, `match` and `dataset build` (the running cluster's
+    scheduler address): each output equals the one-process library call's."""
+    from roadpred import cli
+
+    addr = client.scheduler.address  # type: ignore[attr-defined]
+    d = data["dir"] / "cli"
+    d.mkdir()
+
+    def roadpred(*args: str) -> None:
+        from distributed import get_task_stream
+
+        monkeypatch.setattr("sys.argv", ["roadpred", *args, "--dask", addr])
+        with get_task_stream(client) as stream:
+            try:
+                cli.main()
+            except SystemExit as e:
+                assert e.code in (0, None), args
+        assert len(stream.data) > 0, f"{args}: no task ran on the cluster"
+
+    roadpred("gps", "clean", str(data["raw"]), "-o", str(d / "clean.parquet"))
+    assert same(pq.read_table(d / "clean.parquet"), pq.read_table(data["dir"] / "clean.parquet"))
+    opts = ["--k", "4", "--radius-m", "100", "--gps-error-m", "20", "--delta-m", "1000"]
+    roadpred("match", str(data["net"]), str(d / "clean.parquet"), "-o", str(d / "m.parquet"), *opts)
+    from roadpred.network import network_load
+
+    net = network_load(data["net"])
+    cfg = MatchConfig(k=4, radius_m=100, gps_error_m=20, delta_m=1000)
+    single = match_trips(net, read_trips(d / "clean.parquet"), cfg)
+    single.to_parquet(d / "m1.parquet")
+    assert same(pq.read_table(d / "m.parquet"), pq.read_table(d / "m1.parquet"))
+    roadpred("dataset", "build", str(d / "m.parquet"), "--network", str(data["net"]), "-o",
+             str(d / "ds"), "--l-in", "4", "--l-out", "2")  # fmt: skip
+    built = dataset_load(d / "ds")
+    ref = dataset_build(
+        d / "m1.parquet", net, out_dir=d / "ds1", config=DatasetConfig(l_in=4, l_out=2)
+    )
+    for name in ("windows", "split", "trip", "piece"):
+        assert np.array_equal(getattr(built, name), getattr(ref, name)), name
+    assert len(ref.windows) > 100

@@ -8,8 +8,9 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -29,6 +30,14 @@ from roadpred.readers import ImportConfig
 from roadpred.serve.cli import register as register_serve_commands
 from roadpred.simulate import SimConfig
 from roadpred.train import TrainConfig
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+    from roadpred.cleaning import CleanReport
+    from roadpred.readers import ImportReport
+
+_T = TypeVar("_T")
 
 console = Console(stderr=True)
 app = typer.Typer(
@@ -97,6 +106,17 @@ DaskOption = Annotated[
         "(paths must be readable by the workers)",
     ),
 ]
+
+
+def _here_or_dask(dask: str, here: Callable[[], _T], on: Callable[[Client], _T]) -> _T:
+    """``here()`` in this process, or ``on(client)`` on the cluster ``--dask`` names (a local
+    cluster closed again on return)."""
+    if not dask:
+        return here()
+    from roadpred.distributed import dask_client
+
+    with dask_client(dask) as client:
+        return on(client)
 
 
 # --------------------------------------------------------------------------- network
@@ -288,16 +308,19 @@ def _match(
 
     assert config is not None  # filled in by cli_options
     with _output(output, network_dir, trips, kind="file", force=force):
-        if dask:
-            from roadpred.distributed import dask_client, match_dask
 
-            with dask_client(dask) as client:
-                s = match_dask(client, network_dir, trips, output, config)
-        else:
+        def here() -> dict[str, Any]:
             net = network_load(network_dir)
             res = match_trips(net, read_trips(trips), config, cache_dir=network_dir, progress=True)
             res.to_parquet(output)
-            s = res.summary()
+            return res.summary()
+
+        def on(client: Client) -> dict[str, Any]:
+            from roadpred.distributed import match_dask
+
+            return match_dask(client, network_dir, trips, output, config)
+
+        s = _here_or_dask(dask, here, on)
     reasons = ", ".join(f"{k} {v}" for k, v in s["skipped_by_reason"].items())
     print(
         f"points {s['points']}, matched {s['matched']}, skipped {s['skipped']}"
@@ -373,13 +396,13 @@ def gps_import_cmd(
     from roadpred.readers import gps_import
 
     with _output(output, input, kind="file", force=force):
-        if dask:
-            from roadpred.distributed import dask_client, import_dask
 
-            with dask_client(dask) as client:
-                r = import_dask(client, input, output, config=config)
-        else:
-            r = gps_import(input, output, config=config)
+        def on(client: Client) -> ImportReport:
+            from roadpred.distributed import import_dask
+
+            return import_dask(client, input, output, config=config)
+
+        r = _here_or_dask(dask, lambda: gps_import(input, output, config=config), on)
     rows: list[tuple[str, object, str]] = [
         ("files", r.files, "input files read"),
         ("points", r.points, "fixes written"),
@@ -406,13 +429,13 @@ def gps_clean_cmd(
     from roadpred.cleaning import gps_clean
 
     with _output(output, input, kind="file", force=force):
-        if dask:
-            from roadpred.distributed import clean_dask, dask_client
 
-            with dask_client(dask) as client:
-                report = clean_dask(client, input, output, config=config)
-        else:
-            report = gps_clean(input, output, config=config)
+        def on(client: Client) -> CleanReport:
+            from roadpred.distributed import clean_dask
+
+            return clean_dask(client, input, output, config=config)
+
+        report = _here_or_dask(dask, lambda: gps_clean(input, output, config=config), on)
     _gps_table(f"gps clean -> {output}", report.rows())  # type: ignore[arg-type]
 
 
@@ -497,15 +520,13 @@ def _dataset_build(
 
     check_output(out, inputs=[matched, network], kind="own", force=force)
     graph = _load_network(network)
-    if dask:
-        from roadpred.distributed import dask_client
-
-        with dask_client(dask) as client:
-            ds = dataset_build(
-                matched, graph, out_dir=out, config=config, force=force, client=client
-            )
-    else:
-        ds = dataset_build(matched, graph, out_dir=out, config=config, force=force)
+    ds = _here_or_dask(
+        dask,
+        lambda: dataset_build(matched, graph, out_dir=out, config=config, force=force),
+        lambda client: dataset_build(
+            matched, graph, out_dir=out, config=config, force=force, client=client
+        ),
+    )
     m = ds.manifest
     if as_json:
         _print_json(m)
