@@ -503,12 +503,10 @@ pub(crate) struct StepScratch {
     turn_spare: Vec<TurnRows>,
     /// The targets of one source's turn-priced search (those it could still win).
     turn_live: Vec<u32>,
-    /// For each of `turn_live`, the search cost beyond which the source cannot win it.
-    turn_limit: Vec<f64>,
     /// The step's network lower bound for the turn-priced searches.
     turn_net: NetBound,
     /// Tests: search every source toward all targets of the layer to the step's bound, by the
-    /// straight-line lower bound (as before `turn_live`, `turn_limit` and `turn_net`).
+    /// straight-line lower bound (as before `turn_live` and `turn_net`).
     #[cfg(test)]
     turn_all_targets: bool,
     /// When set, a step scores every candidate pair (no pruning) and leaves the log transition
@@ -944,40 +942,19 @@ impl<'a> Matcher<'a> {
 
     /// The turn-priced row of segment `source` answering costs up to `bound` for `targets`:
     /// the trajectory's own, else a search stopping at them ([`crate::turn_route::search`]).
-    /// `limits` (empty, or one per target) are the costs beyond which a target is not wanted:
-    /// the search then runs to the largest of them at most, and stops once every target it
-    /// has not settled is beyond its own. `net`: the step's network lower bound, made here
-    /// before the step's first search ([`turn_route::TurnSearch::prepare_bound`]).
-    #[allow(clippy::too_many_arguments)]
+    /// `net`: the step's network lower bound, made here before the step's first search
+    /// ([`turn_route::TurnSearch::prepare_bound`]).
     fn turn_row<'w>(
         &self,
         source: u32,
         bound: f64,
         targets: &[u32],
-        limits: &[f64],
         mut net: Option<&mut NetBound>,
         rows: &'w mut HashMap<u32, TurnRows>,
         spare: &mut Vec<TurnRows>,
     ) -> &'w TurnRows {
         let st = &self.cost_stats;
         st.turn_lookups.fetch_add(1, Relaxed);
-        debug_assert!(limits.is_empty() || limits.len() == targets.len());
-        // the largest limit of the targets not settled yet (`f64::max` skips no NaN here: a
-        // limit is a number or +inf)
-        let cut = |done: &[bool]| {
-            limits
-                .iter()
-                .zip(done)
-                .filter(|p| !*p.1)
-                .fold(f64::NEG_INFINITY, |m, p| m.max(*p.0))
-        };
-        let mut done = vec![false; limits.len()];
-        let mut left_cut = if limits.is_empty() {
-            f64::INFINITY
-        } else {
-            cut(&done)
-        };
-        let bound = bound.min(left_cut);
         if !rows.get(&source).is_some_and(|r| r.answers(bound, targets)) {
             let c = self.cost_per_m.as_deref();
             let tc = self.cfg.scoring.turn_cost_m;
@@ -1020,21 +997,7 @@ impl<'a> Matcher<'a> {
                     targets,
                     net.map(|nb| nb.id),
                     &mut r,
-                    |seg, _, key| {
-                        let mut hit = false;
-                        for (d, &t) in done.iter_mut().zip(targets) {
-                            if t == seg {
-                                *d = true;
-                                hit = true;
-                            }
-                        }
-                        if hit {
-                            left_cut = cut(&done);
-                        }
-                        // keys never fall and a target's key is its cost: every target left
-                        // would cost more than its limit
-                        key > left_cut
-                    },
+                    |_, _, _| false,
                 )
             });
             st.turn_searches.fetch_add(1, Relaxed);
@@ -1065,7 +1028,6 @@ impl<'a> Matcher<'a> {
             turn_rows,
             turn_spare,
             turn_live: live,
-            turn_limit: limit,
             turn_net: net,
             lane_q: order,
             record,
@@ -1102,18 +1064,12 @@ impl<'a> Matcher<'a> {
         net.targets.sort_unstable();
         net.targets.dedup();
         let use_net = !all_targets;
-        let beta = self.cfg.scoring.beta(gap.eu, gap.dt);
         let mut reachable = false;
         for &a in order.iter() {
             let sa = &a_states[a as usize];
-            let ea = sa.c.edge;
-            let rest = self.g.length_m()[ea as usize] - sa.c.offset;
             // The targets `relax_from` will ask a route for: those `sa` may still win (all when
-            // recording), less those it reaches along its own segment (`stays`: no route);
-            // and for each the search cost beyond which its move cannot win
-            // (`win_cost_max`; none while it has no move yet, or when recording).
+            // recording), less those it reaches along its own segment (`stays`: no route).
             live.clear();
-            limit.clear();
             let mut can_win = false;
             for (sb, bb) in b_states.iter().zip(best.iter()) {
                 // The negation of `relax_from`'s test, NaN included.
@@ -1122,29 +1078,19 @@ impl<'a> Matcher<'a> {
                     can_win = true;
                     if !self.stays(&sa.c, &sb.c) {
                         live.push(sb.c.edge);
-                        let need = bb.0 - sa.score - sb.log_ep - sb.prior;
-                        limit.push(if *record {
-                            f64::INFINITY
-                        } else {
-                            // `relax_from` prices the move `c + rest w(a) + offset w(b)`
-                            Self::win_cost_max(need, gap.eu, beta)
-                                - rest * w(ea)
-                                - sb.c.offset * w(sb.c.edge)
-                        });
                     }
                 }
             }
             if all_targets {
                 live.clear();
                 live.extend(b_states.iter().map(|s| s.c.edge));
-                limit.clear();
             }
             if !can_win {
                 continue;
             }
             let row = (!live.is_empty()).then(|| {
                 let nb = use_net.then_some(&mut *net);
-                self.turn_row(ea, bound, live, limit, nb, turn_rows, turn_spare)
+                self.turn_row(sa.c.edge, bound, live, nb, turn_rows, turn_spare)
             });
             let route = |_: usize, sb: &State| match row.and_then(|r| r.get(sb.c.edge)) {
                 Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
@@ -1168,15 +1114,7 @@ impl<'a> Matcher<'a> {
     ) -> bool {
         let cap = self.cost_cap();
         let (ea, eb) = (a.edge, b.edge);
-        let row = self.turn_row(
-            ea,
-            cap,
-            &[eb],
-            &[],
-            None,
-            &mut ws.turn_rows,
-            &mut ws.turn_spare,
-        );
+        let row = self.turn_row(ea, cap, &[eb], None, &mut ws.turn_rows, &mut ws.turn_spare);
         if row.path(ea, eb, out) {
             out.push(eb);
             return true;
@@ -1378,25 +1316,6 @@ impl<'a> Matcher<'a> {
             }
         }
         l
-    }
-
-    /// An upper bound of the route cost `sp` for which [`Self::transition_log`] can be at least
-    /// `need` (`beta` of [`Scoring::beta`] for the gap): every term after its first only lowers
-    /// it, and the first is `-(sp - eu) / beta` (`ln(eu / sp)` when `beta` is 0) for `sp >= eu`
-    /// and at most 0. So a move whose route costs more cannot reach the score `need` stands
-    /// for; the margin covers float rounding. `+inf` when `need` is `-inf` or NaN (no move
-    /// to beat yet). A new term of `transition_log` that can raise it must be added here too
-    /// (`the_win_cost_bounds_the_transition`).
-    fn win_cost_max(need: f64, eu: f64, beta: f64) -> f64 {
-        if need.is_nan() || need == f64::NEG_INFINITY {
-            return f64::INFINITY;
-        }
-        let sp = if beta > 0.0 {
-            eu - need * beta
-        } else {
-            eu * (-need).exp()
-        };
-        sp * (1.0 + 1e-6) + 1e-3
     }
 
     pub fn config(&self) -> &MatchConfig {
@@ -3076,60 +2995,6 @@ mod tests {
             fallback_shared > 0,
             "no fallback row came from the shared cache"
         );
-    }
-
-    #[test]
-    fn the_win_cost_bounds_the_transition() {
-        let f = fix(100.0);
-        let speeds = vec![10.0; f.g.n_segments()];
-        let mut rng = crate::testutil::Rng(0x3c0f_fee5);
-        let cand = |e: u32, offset: f64| Candidate {
-            edge: e,
-            dist: 0.0,
-            offset,
-            point: [0.0, 0.0],
-        };
-        let mut checked = 0;
-        for beta in [0.0, 50.0, 200.0] {
-            let c = MatchConfig {
-                scoring: Scoring {
-                    transition_beta_m: beta,
-                    transition_beta_min_gap_m: 0.0,
-                    uturn_penalty: 3.0,
-                    speed_weight: 1.0,
-                    ..Scoring::default()
-                },
-                ..cfg()
-            };
-            let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
-                .unwrap()
-                .with_road_speeds(&speeds)
-                .unwrap();
-            let n = f.g.n_segments() as f64;
-            for _ in 0..2000 {
-                let (ea, eb) = ((rng.f() * n) as u32, (rng.f() * n) as u32);
-                let (a, b) = (cand(ea, 100.0 * rng.f()), cand(eb, 100.0 * rng.f()));
-                let eu = 1.0 + 1000.0 * rng.f();
-                let sp = eu * (0.5 + 3.0 * rng.f());
-                let dt = [0.0, 10.0 + 100.0 * rng.f()][checked % 2];
-                let b_eu = m.cfg.scoring.beta(eu, dt);
-                let l = m.transition_log(&a, &b, sp, sp, eu, dt, false, NO_EDGE);
-                // the tightest `need` a move of this cost meets: its own transition
-                assert!(
-                    sp <= Matcher::win_cost_max(l, eu, b_eu),
-                    "sp {sp} eu {eu} beta {b_eu} l {l}"
-                );
-                // and a route dearer than the bound never meets it
-                let over = Matcher::win_cost_max(l, eu, b_eu) * 1.01 + 1.0;
-                assert!(m.transition_log(&a, &b, over, over, eu, dt, false, NO_EDGE) < l);
-                checked += 1;
-            }
-        }
-        assert_eq!(
-            Matcher::win_cost_max(f64::NEG_INFINITY, 10.0, 5.0),
-            f64::INFINITY
-        );
-        assert_eq!(Matcher::win_cost_max(f64::NAN, 10.0, 0.0), f64::INFINITY);
     }
 
     #[test]
