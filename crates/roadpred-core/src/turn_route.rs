@@ -9,6 +9,12 @@
 //! heading change (radians) at every junction, the turns out of `a` and into `b` included.
 //! Written by hand: no graph crate in use here does bounded, edge-based searches with a cost
 //! on segment pairs.
+//!
+//! The search is an A* toward its targets. Its lower bound of the cost left is either the
+//! straight line to the targets, or, for the searches of one matching step, the exact
+//! turn-priced cost to the nearest of the step's targets, from one backward search shared by
+//! the step's sources ([`TurnSearch::prepare_bound`]): the turns that the straight line
+//! ignores are what makes most of a search's work (proving a target out of reach).
 
 use std::cell::RefCell;
 use std::cmp::Reverse;
