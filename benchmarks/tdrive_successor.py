@@ -54,6 +54,11 @@ def main() -> None:
     ap.add_argument("--beam", type=int, default=8)
     ap.add_argument("--no-markov", action="store_true")
     ap.add_argument("--load", type=Path, help="decode a saved OUT/model.pt instead of fitting")
+    ap.add_argument(
+        "--split-like", type=Path,
+        help="another build of the same trips: use its trip split "
+        "(tdrive_rematch_compare.split_like)",
+    )  # fmt: skip
     args = ap.parse_args()
     if args.groups.startswith("+"):
         args.groups = DEFAULT_GROUPS + "," + args.groups[1:]
@@ -69,6 +74,12 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     d = dataset_load(args.data)
+    moved = None
+    if args.split_like:
+        from tdrive_rematch_compare import split_like
+
+        moved = split_like(d, args.split_like)
+        print(f"split of {args.split_like}: {moved} trips moved", flush=True)
     src, tgt = d.part("train")
     tr, te = d.split == 0, d.split == 2
     trips, veh, tim, fix = d.trip[tr], d.vehicle[tr], d.time[tr], d.fix[tr]
@@ -120,6 +131,7 @@ def main() -> None:
         "split_kind": d.config.split,
         "n_train": len(src),
         "n_test": len(ts),
+        "trips_moved_by_split_like": moved,
         "test_vehicle_in_train_pct": round(
             100.0 * float(np.isin(tveh[tveh >= 0], veh).sum()) / max(len(tveh), 1), 2
         ),

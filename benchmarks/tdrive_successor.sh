@@ -11,6 +11,10 @@
 #        | screen4 | speed4      (the fourth session: the leak-free speed group, dataset format 4)
 #        | screen5 | route5      (the fifth session: the route-optimality group; then
 #                                 benchmarks/tdrive_route_breakdown.py, before / after the next fix)
+#        | data6 | sixth | sixth_same  (the sixth session: issue 14's proposed matcher, not the
+#                                 default: $R/matched_p.parquet, $R/data4p_trip, the reference
+#                                 runs on it, and on it with data4_trip's trip split; then
+#                                 benchmarks/tdrive_rematch_compare.py)
 set -u
 cd "$(dirname "$0")/.."
 R=${R:-runs/tdrive}
@@ -87,6 +91,25 @@ step() {
               run "route_trip_s$seed" "$R/data4_trip" --seed $seed --groups +route --no-markov \
                   --decoders greedy,mbr
             done ;;
+    data6)  # issue 14's proposal (docs/benchmarks.md, fifth round): the trips of step data, the
+            # same match and dataset-build flags as data / data4_trip, plus the three flags
+      P="--transition-beta-per-s 15 --transition-beta-min-dt-s 10 --emission-huber-m 50"
+      # shellcheck disable=SC2086
+      [ -f "$R/matched_p.parquet" ] || nice -n 10 .venv/bin/roadpred match "$R/beijing" \
+          "$R/trips.parquet" -o "$R/matched_p.parquet" --delta-m 5000 --threads 1 $P
+      nice -n 10 .venv/bin/roadpred dataset build "$R/matched_p.parquet" --network "$R/beijing" \
+          -o "$R/data4p_trip" --split trip --fixes ;;
+    sixth) for seed in 0 1 2; do  # the reference on data6 (the chain with seed 0 only)
+             m=--no-markov; [ $seed = 0 ] && m=
+             # shellcheck disable=SC2086
+             run "succp_trip_s$seed" "$R/data4p_trip" --seed $seed $m --decoders greedy,mbr
+           done ;;
+    sixth_same) for seed in 0 1 2; do  # the same on data4_trip's trip split (a re-match
+                  m=--no-markov; [ $seed = 0 ] && m=  # reshuffles the trip split)
+                  # shellcheck disable=SC2086
+                  run "succq_trip_s$seed" "$R/data4p_trip" --seed $seed $m \
+                      --split-like "$R/data4_trip" --decoders greedy,mbr
+                done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
