@@ -156,8 +156,10 @@ def table(rows: list[dict[str, Any]], threads: list[int]) -> str:
                 f"{r[f'fast_{threads[0]}t'] / r['base_1t']:.1f}x" if threads[0] == 1 else "",
                 f"{r['same_pct']:.2f}",
             ]
-        else:
+        elif r["model"] == "markov" and r["filter"]:
             cells += ["(already the candidate path)", "", ""]
+        else:
+            cells += ["(not measured)", "", ""]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

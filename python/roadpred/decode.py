@@ -165,6 +165,10 @@ def beam_search(
     others' scores are ``-inf`` after every step, so they never win and example ``i`` gets
     the beams of a search of width ``width[i]`` (searches of several widths in one batch,
     :func:`predict_with_topk`).
+
+    A beam at score ``-inf`` (beyond ``width``, or one of the ``beam`` when fewer connected
+    paths exist, e.g. after the first step at a junction with two successors) takes no model
+    step: only the live beams' rows are decoded. Its sequence in ``beams`` is then arbitrary.
     """
     if beam < 1:
         raise ValueError(f"beam = {beam} is invalid: must be >= 1")
@@ -177,18 +181,27 @@ def beam_search(
     prev = src[:, -1]
     score = torch.zeros(b, 1, device=dev)
     w_cur = 1  # live beams per example: only one before the first step
+    # the flat beams [B * w_cur] that the model state holds, in order (None: all of them); a
+    # beam at score -inf (fewer paths than beams, or beyond `width`) can never win, so it is
+    # not scored: its row would only cost a model step
+    live: torch.Tensor | None = None
     seqs = src[:, :0]
     topk_first = src.new_full((b, top_k), -1)
     for t in range(l_out):
         k = max(beam, top_k) if t == 0 else beam
+        p = prev if live is None else prev.index_select(0, live)
         if seq2seq is not None:
-            hidden, state = seq2seq.decoder_step(state, prev)
-            tok, lp = _hidden_step(seq2seq, hidden, prev, filt, k, normalise=scores or beam > 1)
+            hidden, state = seq2seq.decoder_step(state, p)
+            tok, lp = _hidden_step(seq2seq, hidden, p, filt, k, normalise=scores or beam > 1)
         else:
-            logits = model.decode_step(memory, src_w, prefix)
+            pre = prefix if live is None else prefix.index_select(0, live)
+            logits = model.decode_step(memory, src_w, pre)
             if filt is not None:
-                logits = filt(logits, prev)
+                logits = filt(logits, p)
             tok, lp = _best_of(torch.log_softmax(logits.float(), dim=-1), None, k)
+        if live is not None:  # the other beams: no segment, -inf
+            tok = tok.new_full((b * w_cur, tok.shape[1]), -1).index_copy_(0, live, tok)
+            lp = lp.new_full((b * w_cur, lp.shape[1]), float("-inf")).index_copy_(0, live, lp)
         if t == 0:
             first = tok[:, :top_k].masked_fill(lp[:, :top_k] == float("-inf"), -1)
             topk_first[:, : first.shape[1]] = first
@@ -204,14 +217,22 @@ def beam_search(
         prev = tok.view(b, w_cur * c).gather(1, top_idx).reshape(-1).clamp(min=0)
         seqs = torch.cat([seqs.index_select(0, rows), prev.unsqueeze(1)], dim=1)
         score = top_score
-        w_cur = w_new
         prefix = seqs
         if t + 1 < l_out and beam > 1:  # greedy: rows == arange(B), nothing to reorder
+            alive = score.reshape(-1) > float("-inf")
+            new_live = None if bool(alive.all()) else alive.nonzero().squeeze(1)
+            keep = rows if new_live is None else rows.index_select(0, new_live)
+            if live is not None:  # parents of live beams are live: their row in the state
+                at = torch.full((b * w_cur,), -1, dtype=torch.int64, device=dev)
+                at[live] = torch.arange(len(live), device=dev)
+                keep = at.index_select(0, keep)
             if seq2seq is not None:
-                state = seq2seq.select(state, rows)
+                state = seq2seq.select(state, keep)
             else:
-                memory = model.select(memory, rows)
-                src_w = src_w.index_select(0, rows)
+                memory = model.select(memory, keep)
+                src_w = src_w.index_select(0, keep)
+            live = new_live
+        w_cur = w_new
     # beams are sorted best-first
     best = score[:, 0] if scores or beam > 1 else torch.full_like(score[:, 0], float("nan"))
     beams = seqs.view(b, w_cur, l_out)
@@ -261,6 +282,9 @@ def predict(
 
     ``side``: per-window arrays beside the path (``vehicle``, ``time``, ``fix``), passed to a
     model's ``predict_fast`` that takes them (the successor model); other models ignore them.
+    Without a fast path each distinct row of ``src`` is decoded once (``batch_size`` distinct
+    rows per batch) and its result copied to its repeats (a third of the T-Drive test windows
+    repeat another one's input).
     """
     if isinstance(model, torch.nn.Module):
         model.eval()
@@ -279,15 +303,19 @@ def predict(
             pass
     if len(src) == 0:
         return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
+    # a window's prediction depends on its input only: each distinct input is decoded once
+    uniq, inverse = np.unique(np.asarray(src, np.int64), axis=0, return_inverse=True)
     preds, tops = [], []
-    every = torch.as_tensor(np.asarray(src), dtype=torch.int64, device=device)
+    every = torch.as_tensor(uniq, dtype=torch.int64, device=device)
     decoding = getattr(model, "decoding", None)
     with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
         for s in every.split(batch_size):
             out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=False)
             preds.append(out.pred.cpu().numpy())
             tops.append(out.topk_first.cpu().numpy())
-    return np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
+    inverse = inverse.reshape(-1)
+    pred, top = np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
+    return pred[inverse], top[inverse]
 
 
 def predict_topk(
