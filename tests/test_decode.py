@@ -143,6 +143,51 @@ def test_predict_batches_give_the_reference(kind: str, use_filter: bool) -> None
     assert top.shape == (src.shape[0], 5)
 
 
+@pytest.mark.parametrize("kind", NEURAL)
+def test_beam_search_steps_only_the_live_beams(kind: str) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    filt = SuccessorFilter(g)
+    rows: list[int] = []
+    step = model.decoder_step
+
+    def counted(state: Any, token: torch.Tensor) -> Any:
+        rows.append(len(token))
+        return step(state, token)
+
+    model.decoder_step = counted  # type: ignore[method-assign]
+    with torch.no_grad():
+        out = beam_search(model, src, l_out=4, beam=3, filt=filt)
+    want = ref.beam_search(model, src, l_out=4, beam=3, filt=filt)
+    torch.testing.assert_close(out.score, want.score, atol=1e-4, rtol=1e-4)
+    # after step 1 an example has as many live beams as connected choices (a dead end: all)
+    deg = g.out_degree()[src[:, -1].numpy()]
+    live = np.minimum(np.where(deg == 0, g.n_segments, deg), 3)
+    assert rows[0] == len(src) and rows[1] == int(live.sum()) < 3 * len(src)
+    assert all(r <= 3 * len(src) for r in rows[2:])
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+def test_predict_decodes_each_distinct_input_once(kind: str) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g).numpy()
+    filt = SuccessorFilter(g)
+    twice = np.concatenate([src, src[::-1][:40], src[:5]])
+    rows: list[int] = []
+    encode = model.encode
+
+    def counted(s: torch.Tensor) -> Any:
+        rows.append(len(s))
+        return encode(s)
+
+    model.encode = counted  # type: ignore[method-assign]
+    pred, top = predict(model, twice, l_out=4, filt=filt, batch_size=7)
+    assert sum(rows) == len(np.unique(src, axis=0)) < len(twice)
+    want, want_top = ref.reference_predict(model, twice, l_out=4, filt=filt)
+    assert np.array_equal(pred, want)
+    assert np.array_equal(top[:, 0], want_top[:, 0])
+
+
 def _walks(g: SegmentGraph, n: int, length: int, seed: int) -> np.ndarray:
     """Random walks over ``g`` (a dead end repeats itself)."""
     rng = np.random.default_rng(seed)
