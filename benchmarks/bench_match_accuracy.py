@@ -397,6 +397,8 @@ SCORING = (
     "posterior_temperature",
     "emission_huber_m",
     "transition_beta_per_s",
+    "junction_penalty",
+    "route_shape_weight",
 )
 
 

@@ -323,6 +323,8 @@ def test_speed_bound_splits() -> None:
         ("transition_beta_min_dt_s", -1.0),
         ("emission_huber_m", float("inf")),
         ("transition_beta_per_s", -1.0),
+        ("junction_penalty", -0.5),
+        ("route_shape_weight", float("nan")),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
@@ -376,6 +378,41 @@ def test_huber_emission_lets_the_routes_decide_and_fmm_exact_turns_it_off() -> N
     assert middle_heading(MatchConfig(emission_huber_m=10.0, **base)) == (100.0, 0.0)
     exact = MatchConfig(fmm_exact=True, emission_huber_m=10.0, **base)
     assert middle_heading(exact) in {(0.0, 100.0), (0.0, -100.0)}
+
+
+def test_route_terms_price_the_junctions_and_the_shape_and_fmm_exact_turns_them_off() -> None:
+    # The turn test's two fixes: one 7-segment route through 6 nodes of the 7 x 7 grid, none a
+    # corner, so every one is a junction (2 or 3 ways on besides the U-turn): the transition
+    # falls by exp(-penalty) per junction, on the same route.
+    net = grid()
+    trips = {"trip_id": [1, 1], "x": [1.0, 350.0], "y": [50.0, 301.0]}
+    base = {"radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    base |= {"turn_cost_m": 50.0, "route_time_min_gap_m": 0.0}
+
+    def matched(cfg: MatchConfig) -> tuple[list[int], float]:
+        p = next(iter(match_trips(net, trips, cfg)))
+        return p.cpath.tolist(), float(p.tp[1])
+
+    path, tp = matched(MatchConfig(**base))
+    priced, tp_priced = matched(MatchConfig(junction_penalty=0.25, **base))
+    assert priced == path and len(path) == 7
+    assert tp_priced == pytest.approx(tp * np.exp(-0.25 * 6), rel=1e-12)
+    # Below route_time_min_gap_m the table's routes are scored, without the penalty.
+    far = base | {"route_time_min_gap_m": 1000.0}
+    assert matched(MatchConfig(junction_penalty=0.25, **far)) == matched(MatchConfig(**far))
+    exact = MatchConfig(fmm_exact=True, junction_penalty=0.25, **base)
+    assert matched(exact) == matched(MatchConfig(fmm_exact=True, **base))
+    # The route shape: the one candidate per fix (k 1) keeps the route, whose corner (0, 300)
+    # is 203 m off the line between the candidates (0, 50) and (350, 300) (the Rust test
+    # checks the value).
+    one = base | {"k": 1}
+    path, tp = matched(MatchConfig(**one))
+    shaped, tp_shaped = matched(MatchConfig(route_shape_weight=1.0, **one))
+    assert shaped == path
+    lateral = 250.0 * 350.0 / np.hypot(350.0, 250.0)
+    assert tp_shaped == pytest.approx(tp * np.exp(-lateral / np.hypot(349.0, 251.0)), rel=1e-9)
+    exact = MatchConfig(fmm_exact=True, route_shape_weight=1.0, **one)
+    assert matched(exact) == matched(MatchConfig(fmm_exact=True, **one))
 
 
 def test_newson_krumm_time_gate_needs_timestamps_that_far_apart() -> None:

@@ -226,6 +226,21 @@ class MatchConfig:
         "Gaussian emission continues along its tangent (linear), so a fix far from every road "
         "does not decide alone between far candidates; 0 = the Gaussian everywhere (FMM's).",
     )
+    junction_penalty: float = option(
+        0.0,
+        "Fewer, longer links: a log penalty per junction a route passes (the end of a segment "
+        "with two or more ways on besides its U-turn), so that of two routes of equal length "
+        "along parallel roads the through road beats its service road; only on the routes "
+        "between fixes at least route_time_min_gap_m apart (the turn-priced and min-cost "
+        "ones). 0 = off.",
+    )
+    route_shape_weight: float = option(
+        0.0,
+        "Route shape (IVMM / ST-Matching's spatial analysis, soft): a log penalty of this x "
+        "the farthest a route strays from the straight line between its two candidates, per "
+        "metre between the fixes, so the route that keeps to the line between far fixes scores "
+        "higher; only between fixes at least route_time_min_gap_m apart. 0 = off.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -371,6 +386,8 @@ _SCORING = (
     "posterior_temperature",
     "emission_huber_m",
     "transition_beta_per_s",
+    "junction_penalty",
+    "route_shape_weight",
 )
 
 

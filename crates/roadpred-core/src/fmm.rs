@@ -142,6 +142,21 @@ pub struct Scoring {
     /// missing from the map) does not decide on its own between candidates 100 and 150 m from
     /// it, and the routes through them do. 0 = the Gaussian everywhere (FMM's).
     pub emission_huber_m: f64,
+    /// Fewer, longer links (the "fewer, longer links when the fixes are far apart"):
+    /// a log penalty per junction a route passes, a junction being the end of a segment with at
+    /// least two successors other than its U-turn (a node where the route could have gone
+    /// another way; merges and pass-through splits do not count). Of two routes of equal length
+    /// between parallel roads, the one along fewer junctions (the through road, not its service
+    /// road) then scores higher. Only on the turn-priced and min-cost routes (fixes at least
+    /// `route_time_min_gap_m` apart), whose route is known when the pair is scored; 0 = off.
+    pub junction_penalty: f64,
+    /// Route shape (IVMM's and ST-Matching's spatial analysis, made a soft term): a log penalty
+    /// of `route_shape_weight * lateral / straight`, `lateral` the farthest a route's vertices
+    /// stray from the straight line between its two candidates and `straight` the distance
+    /// between the fixes, so that of two routes between far fixes the one that keeps to the
+    /// line between them scores higher, whatever their lengths. Only on the turn-priced and
+    /// min-cost routes (fixes at least `route_time_min_gap_m` apart); 0 = off.
+    pub route_shape_weight: f64,
 }
 
 impl Scoring {
@@ -328,6 +343,18 @@ impl MatchConfig {
                 self.scoring.emission_huber_m,
                 true,
                 "must be >= 0 (0 = Gaussian)",
+            ),
+            (
+                "junction_penalty",
+                self.scoring.junction_penalty,
+                true,
+                "must be >= 0 (0 = off)",
+            ),
+            (
+                "route_shape_weight",
+                self.scoring.route_shape_weight,
+                true,
+                "must be >= 0 (0 = off)",
             ),
         ];
         let w = self.scoring.route_time_weight;
@@ -818,6 +845,8 @@ impl<'a> Matcher<'a> {
         best.resize(b_states.len(), (f64::NEG_INFINITY, NO_PREV, f64::NAN));
         let w = |e: u32| cost_per_m[e as usize];
         let mut reachable = false;
+        // The segments of a route between two candidates ([`Self::route_penalty`]).
+        let path_buf = std::cell::RefCell::new(Vec::new());
         for (a, sa) in a_states.iter().enumerate() {
             if sa.score == f64::NEG_INFINITY {
                 continue;
@@ -834,13 +863,21 @@ impl<'a> Matcher<'a> {
             );
             let route = |b: usize, sb: &State| {
                 if us[sb.c.edge as usize] == src {
-                    return Some((0.0, 0.0, NO_EDGE));
+                    let pen = self.route_penalty(&sa.c, &sb.c, &[], gap.eu);
+                    return Some((0.0, 0.0, NO_EDGE, pen));
                 }
                 match found[target_of[b] as usize] {
                     NO_ROW => None,
                     i if row.cost[i as usize] <= bound => {
                         let i = i as usize;
-                        Some((row.cost[i], row.dist[i], row.last[i]))
+                        let pen = if self.route_terms() {
+                            let mut via = path_buf.borrow_mut();
+                            self.cost_row_path(row, src, i, &mut via);
+                            self.route_penalty(&sa.c, &sb.c, &via, gap.eu)
+                        } else {
+                            0.0
+                        };
+                        Some((row.cost[i], row.dist[i], row.last[i], pen))
                     }
                     _ => None,
                 }
@@ -855,7 +892,8 @@ impl<'a> Matcher<'a> {
     /// `a_at`) into the candidates `b_states`, keeping the best per target in `best`. `w` is the
     /// cost per metre of a segment; `route(b, sb)` gives the network part of a move that leaves
     /// `sa`'s segment, `(cost, metres, last segment before b's)` from the end of `sa`'s segment to
-    /// the start of `sb`'s, or `None` when out of reach. With `rec` (posterior decoding) every
+    /// the start of `sb`'s, and the route's own log penalty ([`Self::route_penalty`]; 0 when
+    /// off), or `None` when out of reach. With `rec` (posterior decoding) every
     /// move is scored and its log transition written to `rec[b]`. Returns whether any move was
     /// in reach.
     #[allow(clippy::too_many_arguments)]
@@ -868,7 +906,7 @@ impl<'a> Matcher<'a> {
         best: &mut [(f64, u32, f64)],
         mut rec: Option<&mut [f64]>,
         w: impl Fn(u32) -> f64,
-        route: impl Fn(usize, &State) -> Option<(f64, f64, u32)>,
+        route: impl Fn(usize, &State) -> Option<(f64, f64, u32, f64)>,
     ) -> bool {
         let Gap { eu, dt, max_sp } = gap;
         let ea = sa.c.edge;
@@ -880,24 +918,25 @@ impl<'a> Matcher<'a> {
             }
             let cb = sb.c;
             let stays = self.stays(&sa.c, &cb);
-            let (cost, dist, last) = if stays {
+            let (cost, dist, last, pen) = if stays {
                 let d = (cb.offset - sa.c.offset).max(0.0);
-                (d * w(ea), d, NO_EDGE)
+                (d * w(ea), d, NO_EDGE, 0.0)
             } else {
-                let Some((c, d, last)) = route(b, sb) else {
+                let Some((c, d, last, n)) = route(b, sb) else {
                     continue;
                 };
                 (
                     c + rest * w(ea) + cb.offset * w(cb.edge),
                     d + rest + cb.offset,
                     last,
+                    n,
                 )
             };
             reachable = true;
             if dist > max_sp {
                 continue;
             }
-            let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last);
+            let l = self.transition_log(&sa.c, &cb, cost, dist, eu, dt, stays, last) - pen;
             if let Some(r) = rec.as_deref_mut() {
                 r[b] = l;
             }
@@ -1015,6 +1054,8 @@ impl<'a> Matcher<'a> {
             sy.total_cmp(&sx).then(x.cmp(&y))
         });
         let mut reachable = false;
+        // The segments of a route between two candidates ([`Self::route_penalty`]).
+        let path_buf = std::cell::RefCell::new(Vec::new());
         for &a in order.iter() {
             let sa = &a_states[a as usize];
             // The targets `relax_from` will ask a route for: those `sa` may still win (all when
@@ -1041,7 +1082,18 @@ impl<'a> Matcher<'a> {
             let row = (!live.is_empty())
                 .then(|| self.turn_row(sa.c.edge, bound, live, turn_rows, turn_spare));
             let route = |_: usize, sb: &State| match row.and_then(|r| r.get(sb.c.edge)) {
-                Some(&(_, c, d, prev)) if c <= bound => Some((c, d, prev)),
+                Some(&(_, c, d, prev)) if c <= bound => {
+                    let pen = match row {
+                        Some(r) if self.route_terms() => {
+                            let mut via = path_buf.borrow_mut();
+                            via.clear();
+                            r.path(sa.c.edge, sb.c.edge, &mut via);
+                            self.route_penalty(&sa.c, &sb.c, &via, gap.eu)
+                        }
+                        _ => 0.0,
+                    };
+                    Some((c, d, prev, pen))
+                }
                 _ => None,
             };
             let a_i = a as usize;
@@ -1085,6 +1137,73 @@ impl<'a> Matcher<'a> {
     fn is_reverse(&self, a: u32, b: u32) -> bool {
         let (u, v) = (self.g.u(), self.g.v());
         u[a as usize] == v[b as usize] && v[a as usize] == u[b as usize]
+    }
+
+    /// 1 when the end of segment `e` is a junction of [`Scoring::junction_penalty`] (at least
+    /// two successors other than its U-turn), else 0; always 0 when the term is off.
+    fn junctions(&self, e: u32) -> u32 {
+        if self.cfg.scoring.junction_penalty <= 0.0 {
+            return 0;
+        }
+        let ways = self.g.successors(e).iter();
+        u32::from(ways.filter(|&&f| !self.is_reverse(e, f)).nth(1).is_some())
+    }
+
+    /// Whether a route's own terms are on ([`Self::route_penalty`]).
+    fn route_terms(&self) -> bool {
+        let sc = &self.cfg.scoring;
+        sc.junction_penalty > 0.0 || sc.route_shape_weight > 0.0
+    }
+
+    /// The segments of the min-cost route of `row` (searched from node `src`) into its `i`-th
+    /// node, last first, into `out` (cleared first).
+    fn cost_row_path(&self, row: &CostRows, src: u32, i: usize, out: &mut Vec<u32>) {
+        let us = self.g.u();
+        out.clear();
+        let mut at = Some(i);
+        for _ in 0..=row.node.len() {
+            let Some(i) = at else { break };
+            if row.node[i] == src {
+                break;
+            }
+            let e = row.last[i];
+            out.push(e);
+            at = row.find(us[e as usize]);
+        }
+    }
+
+    /// The log penalty of a route's own terms, from candidate `a` through the segments `via`
+    /// (in any order) to candidate `b`, between fixes `eu` apart: [`Scoring::junction_penalty`]
+    /// per junction passed and [`Scoring::route_shape_weight`] x the farthest the route strays
+    /// from the straight line between the candidates, per metre between the fixes.
+    fn route_penalty(&self, a: &Candidate, b: &Candidate, via: &[u32], eu: f64) -> f64 {
+        let sc = &self.cfg.scoring;
+        let mut pen = 0.0;
+        if sc.junction_penalty > 0.0 {
+            let n = self.junctions(a.edge) + via.iter().map(|&e| self.junctions(e)).sum::<u32>();
+            pen += sc.junction_penalty * f64::from(n);
+        }
+        if sc.route_shape_weight > 0.0 && eu > 0.0 {
+            let (p, q) = (a.point, b.point);
+            let d = [q[0] - p[0], q[1] - p[1]];
+            let l2 = d[0] * d[0] + d[1] * d[1];
+            let off_line = |z: &[f64; 2]| {
+                let t = if l2 > 0.0 {
+                    (((z[0] - p[0]) * d[0] + (z[1] - p[1]) * d[1]) / l2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                (z[0] - p[0] - t * d[0]).hypot(z[1] - p[1] - t * d[1])
+            };
+            let end_of_a = self.g.geometry(a.edge).last().map_or(0.0, off_line);
+            let lateral = via
+                .iter()
+                .flat_map(|&e| self.g.geometry(e))
+                .map(off_line)
+                .fold(end_of_a, f64::max);
+            pen += sc.route_shape_weight * lateral / eu;
+        }
+        pen
     }
 
     /// Unit direction of segment `e` at `offset` (along its polyline).
@@ -1955,6 +2074,7 @@ impl<'a> Matcher<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::graph::GraphInput;
     use crate::testutil::lattice;
     use crate::ubodt::{OnDemand, Ubodt};
 
@@ -2594,6 +2714,140 @@ mod tests {
             (band.beta(999.0, 0.0), band.beta(1000.0, 0.0)),
             (199.8, 0.0)
         );
+    }
+
+    /// Two parallel one-way roads of the same length from node 1 to node 2, 20 m apart: a
+    /// through road (one segment) and a service road of four segments, with a one-way side
+    /// street leaving at each of its three inner nodes (three junctions); an entry segment
+    /// into node 1 and an exit out of node 2. Returns the graph, the through segment and the
+    /// service road's second segment.
+    fn parallel_roads() -> (Graph, u32, u32) {
+        let (mut u, mut v, mut xy, mut off) = (vec![], vec![], vec![], vec![0u32]);
+        let mut add = |a: u32, b: u32, pts: &[[f64; 2]]| {
+            u.push(a);
+            v.push(b);
+            xy.extend_from_slice(pts);
+            off.push(xy.len() as u32);
+        };
+        add(0, 1, &[[-400.0, 0.0], [0.0, 0.0]]);
+        add(
+            1,
+            2,
+            &[[0.0, 0.0], [50.0, 10.0], [1150.0, 10.0], [1200.0, 0.0]],
+        );
+        add(1, 3, &[[0.0, 0.0], [50.0, -10.0], [300.0, -10.0]]);
+        add(3, 4, &[[300.0, -10.0], [600.0, -10.0]]);
+        add(4, 5, &[[600.0, -10.0], [900.0, -10.0]]);
+        add(5, 2, &[[900.0, -10.0], [1150.0, -10.0], [1200.0, 0.0]]);
+        add(2, 6, &[[1200.0, 0.0], [1600.0, 0.0]]);
+        for (n, x) in [(3u32, 300.0), (4, 600.0), (5, 900.0)] {
+            add(n, n + 4, &[[x, -10.0], [x, -300.0]]);
+        }
+        let len = off
+            .windows(2)
+            .map(|w| {
+                let p = &xy[w[0] as usize..w[1] as usize];
+                p.windows(2)
+                    .map(|q| (q[1][0] - q[0][0]).hypot(q[1][1] - q[0][1]))
+                    .sum()
+            })
+            .collect();
+        let input = GraphInput {
+            n_nodes: 10,
+            u,
+            v,
+            length_m: len,
+            geom_offsets: off,
+            xy,
+            drop_uturns: false,
+        };
+        (Graph::new(input).unwrap(), 1, 3)
+    }
+
+    #[test]
+    fn junction_penalty_takes_the_through_road_of_two_parallel_ones() {
+        let (g, through, service) = parallel_roads();
+        let idx = SegmentIndex::new(&g);
+        let ub = Ubodt::build(&g, 3000.0, "parallel").unwrap();
+        // The middle fix is 2 m nearer the service road: without the penalty it wins there.
+        let (x, y) = ([-200.0, 450.0, 1400.0], [0.0, -2.0, 0.0]);
+        let speeds = vec![10.0; g.n_segments()];
+        let mut ws = Workspace::default();
+        let middle = |scoring: Scoring, ws: &mut Workspace| {
+            let c = MatchConfig { scoring, ..cfg() };
+            let m = Matcher::new(&g, &idx, &ub, c)
+                .unwrap()
+                .with_road_speeds(&speeds)
+                .unwrap();
+            let r = m.match_one(xy(&x, &y), ws);
+            assert_eq!(r.pieces.len(), 1);
+            assert_connected(&g, &r);
+            r.pieces[0].opath[1]
+        };
+        for (turn_cost_m, route_time_weight) in [(50.0, 0.0), (0.0, 0.5)] {
+            let base = Scoring {
+                turn_cost_m,
+                route_time_weight,
+                route_time_min_gap_m: 500.0,
+                ..Scoring::default()
+            };
+            let with = |junction_penalty, route_time_min_gap_m| Scoring {
+                junction_penalty,
+                route_time_min_gap_m,
+                ..base
+            };
+            let case = format!("turn cost {turn_cost_m}, time weight {route_time_weight}");
+            assert_eq!(middle(base, &mut ws), service, "{case}: a weak test");
+            assert_eq!(middle(with(0.5, 500.0), &mut ws), through, "{case}");
+            // Fixes 650-950 m apart: below a 1 km gap the routes are the table's, no penalty.
+            assert_eq!(middle(with(0.5, 1000.0), &mut ws), service, "{case}");
+        }
+    }
+
+    #[test]
+    fn route_shape_prices_how_far_the_route_strays_from_the_line_between_its_candidates() {
+        // The turn test's two fixes on the lattice: the one route with a single turn (north,
+        // then east) strays furthest at its corner (0, 300) from the line between the
+        // candidates (0, 50) and (350, 300); the transition falls by exp(-w x that / the gap).
+        let f = fix(1000.0);
+        let (x, y) = ([1.0, 350.0], [50.0, 301.0]);
+        let speeds = vec![10.0; f.g.n_segments()];
+        let mut ws = Workspace::default();
+        let run = |route_shape_weight, route_time_min_gap_m, ws: &mut Workspace| {
+            let c = MatchConfig {
+                scoring: Scoring {
+                    turn_cost_m: 50.0,
+                    route_time_min_gap_m,
+                    route_shape_weight,
+                    ..Scoring::default()
+                },
+                // One candidate per fix: the term re-ranks candidate pairs, and here the value
+                // on one route is checked.
+                k: 1,
+                ..cfg()
+            };
+            let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
+                .unwrap()
+                .with_road_speeds(&speeds)
+                .unwrap();
+            let r = m.match_one(xy(&x, &y), ws);
+            (r.pieces[0].cpath.clone(), r.pieces[0].tp[1])
+        };
+        let (path, tp) = run(0.0, 0.0, &mut ws);
+        let (shaped, tp_shaped) = run(2.0, 0.0, &mut ws);
+        assert_eq!(shaped, path);
+        assert_eq!(path.len(), 7);
+        let (p, q) = ([0.0f64, 50.0f64], [350.0f64, 300.0f64]);
+        let d = [q[0] - p[0], q[1] - p[1]];
+        let corner = [0.0 - p[0], 300.0 - p[1]];
+        let t = (corner[0] * d[0] + corner[1] * d[1]) / (d[0] * d[0] + d[1] * d[1]);
+        let lateral = (corner[0] - t * d[0]).hypot(corner[1] - t * d[1]);
+        let eu = (350.0f64 - 1.0).hypot(301.0 - 50.0);
+        let want = tp * (-2.0 * lateral / eu).exp();
+        assert!((tp_shaped - want).abs() < 1e-12, "{tp_shaped} vs {want}");
+        assert!(tp_shaped < tp);
+        // Below route_time_min_gap_m the table's routes are scored, without the term.
+        assert_eq!(run(2.0, 1000.0, &mut ws), run(0.0, 1000.0, &mut ws));
     }
 
     #[test]

@@ -694,6 +694,24 @@ mod tests {
                 ..Default::default()
             },
             Scoring {
+                turn_cost_m: 40.0,
+                junction_penalty: 0.5,
+                route_time_min_gap_m: 30.0,
+                ..Default::default()
+            },
+            Scoring {
+                route_time_weight: 0.5,
+                junction_penalty: 0.5,
+                route_time_min_gap_m: 30.0,
+                ..Default::default()
+            },
+            Scoring {
+                turn_cost_m: 40.0,
+                route_shape_weight: 3.0,
+                route_time_min_gap_m: 30.0,
+                ..Default::default()
+            },
+            Scoring {
                 transition_beta_m: 0.0,
                 heading_weight: 1.0,
                 uturn_penalty: 3.0,
@@ -712,6 +730,8 @@ mod tests {
                 transition_beta_min_dt_s: 0.0,
                 transition_beta_per_s: 0.0,
                 emission_huber_m: 0.0,
+                junction_penalty: 0.3,
+                route_shape_weight: 2.0,
                 // A decoder of the whole trip, not a term: online sessions decode with Viterbi.
                 posterior_temperature: 0.0,
             },

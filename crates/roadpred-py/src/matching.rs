@@ -333,7 +333,7 @@ const ROUTE_SEARCH_SLACK: f64 = 1.25;
     speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, transition_beta_min_gap_m,
     transition_beta_max_gap_m, transition_beta_min_dt_s, transition_beta_per_s, heading_max_gap_m,
     class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
-    posterior_temperature, emission_huber_m, road_speed_mps,
+    posterior_temperature, emission_huber_m, junction_penalty, route_shape_weight, road_speed_mps,
     route_cache_bytes, threads, progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
@@ -370,6 +370,8 @@ fn match_batch<'py>(
     turn_cost_m: f64,
     posterior_temperature: f64,
     emission_huber_m: f64,
+    junction_penalty: f64,
+    route_shape_weight: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
     route_cache_bytes: usize,
     threads: usize,
@@ -403,6 +405,8 @@ fn match_batch<'py>(
             turn_cost_m,
             posterior_temperature,
             emission_huber_m,
+            junction_penalty,
+            route_shape_weight,
         },
     };
     let (g, idx) = (network.graph().clone(), network.index().clone());

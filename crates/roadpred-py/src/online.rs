@@ -58,7 +58,7 @@ impl OnlineMatcher {
         transition_beta_min_gap_m, transition_beta_max_gap_m, transition_beta_min_dt_s, transition_beta_per_s,
         heading_max_gap_m,
         class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
-        posterior_temperature, emission_huber_m, road_speed_mps,
+        posterior_temperature, emission_huber_m, junction_penalty, route_shape_weight, road_speed_mps,
         lag, keep_segments
     ))]
     #[allow(clippy::too_many_arguments)]
@@ -90,6 +90,8 @@ impl OnlineMatcher {
         turn_cost_m: f64,
         posterior_temperature: f64,
         emission_huber_m: f64,
+        junction_penalty: f64,
+        route_shape_weight: f64,
         road_speed_mps: Option<PyReadonlyArray1<'_, f64>>,
         lag: usize,
         keep_segments: usize,
@@ -133,6 +135,8 @@ impl OnlineMatcher {
                     turn_cost_m,
                     posterior_temperature: 0.0,
                     emission_huber_m,
+                    junction_penalty,
+                    route_shape_weight,
                 },
             },
             online: OnlineConfig { lag, keep_segments },
