@@ -19,6 +19,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -151,7 +152,7 @@ def run_roadpred(
     ``roadpred-defaults``; the traces carry no road classes, so every segment gets the same
     speed, and no timestamps); otherwise FMM-exact (engine ``roadpred``)."""
     from roadpred import _core
-    from roadpred.matching import MatchConfig
+    from roadpred.matching import MatchConfig, core_match_options
 
     pairs = (kv.split("=") for kv in filter(None, options.split(",")))
     over = {k: int(v) if k == "sparse_k" else float(v) for k, v in pairs}
@@ -168,6 +169,9 @@ def run_roadpred(
     t0 = time.perf_counter()
     ub = _core.Ubodt.build(net, delta_m=PARAMS["delta_m"], fingerprint="bench", threads=threads)
     t_ubodt = time.perf_counter() - t0
+    fixed = {n: PARAMS[n] for n in ("k", "radius_m", "gps_error_m")}
+    options = core_match_options(dataclasses.replace(cfg, **fixed, max_speed_kmh=0.0), None)
+    options["road_speed_mps"] = speeds
     t_match = cpu_match = float("inf")
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -177,20 +181,7 @@ def run_roadpred(
             d["x"],
             d["y"],
             d["offsets"],
-            k=PARAMS["k"],
-            radius_m=PARAMS["radius_m"],
-            gps_error_m=PARAMS["gps_error_m"],
-            reverse_tolerance_m=cfg.reverse_tolerance_m,
-            max_speed_mps=0.0,
-            fallback_delta_m=cfg.fallback_delta_m,
-            **cfg.scoring(),
-            route_time_min_gap_m=cfg.route_time_min_gap_m,
-            heading_max_gap_m=cfg.heading_max_gap_m,
-            transition_beta_min_gap_m=cfg.transition_beta_min_gap_m,
-            transition_beta_max_gap_m=cfg.transition_beta_max_gap_m,
-            transition_beta_min_dt_s=cfg.transition_beta_min_dt_s,
-            sparse_gap_m=cfg.sparse_gap_m,
-            road_speed_mps=speeds,
+            options=options,
             route_cache_bytes=int(cfg.route_cache_mb * 2**20),
             threads=threads,
             chunk=4096,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import itertools
@@ -17,12 +18,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from roadpred import _core
 from roadpred._errors import ConfigError, MatchError
 from roadpred.matching import (
     POINT_STATUS,
     MatchConfig,
     MatchResult,
     build_ubodt,
+    core_match_options,
     estimate_ubodt,
     load_ubodt,
     match_trips,
@@ -331,6 +334,51 @@ def test_config_validation(field: str, value: Any) -> None:
     cfg = MatchConfig(**{field: value})
     with pytest.raises(ConfigError, match=field):
         cfg.validate()
+
+
+def _stub_match_options() -> list[str]:
+    """The keys of the ``MatchOptions`` TypedDict in ``_core.pyi``."""
+    tree = ast.parse((Path(_core.__file__).parent / "_core.pyi").read_text())
+    (cls,) = (n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "MatchOptions")
+    return [ast.unparse(n.target) for n in cls.body if isinstance(n, ast.AnnAssign)]
+
+
+@pytest.mark.parametrize("cfg", [MatchConfig(), MatchConfig(fmm_exact=True)])
+def test_core_match_options_are_the_bindings(cfg: MatchConfig) -> None:
+    # The options dict, the binding's struct and the stub name the same keys (no drift).
+    opts = core_match_options(cfg, grid())
+    assert len(set(_core.MATCH_OPTIONS)) == len(_core.MATCH_OPTIONS)
+    assert sorted(opts) == sorted(_core.MATCH_OPTIONS)
+    assert _stub_match_options() == list(_core.MATCH_OPTIONS)
+
+
+def test_core_rejects_unknown_missing_and_mistyped_options() -> None:
+    net, ub = grid(), grid_ubodt()
+    opts = dict(core_match_options(MatchConfig(), net))
+    x, y = np.array([1.0, 2.0]), np.array([50.0, 150.0])
+    off = np.array([0, 2], dtype=np.uint64)
+
+    def batch(options: dict[str, Any]) -> Any:
+        return _core.match_batch(
+            net.core, ub, x, y, off, options=options, route_cache_bytes=0, threads=1, chunk=8
+        )
+
+    def online(options: dict[str, Any]) -> Any:
+        return _core.OnlineMatcher(net.core, ub, options=options, lag=4, keep_segments=0)
+
+    assert len(batch(opts)["status"]) == 2
+    online(opts)
+    missing = {k: v for k, v in opts.items() if k != "junction_penalty"}
+    for call in (batch, online):
+        with pytest.raises(ValueError, match="unknown matcher option 'junction_penalti'"):
+            call({**missing, "junction_penalti": 0.0})
+        with pytest.raises(ValueError, match="'junction_penalty' is missing"):
+            call(missing)
+        with pytest.raises(TypeError, match=r"MatchOptions\.k"):
+            call({**opts, "k": "eight"})
+        # A bad value is the core's to reject, and its message names the option.
+        with pytest.raises(ValueError, match="radius_m"):
+            call({**opts, "radius_m": -1.0})
 
 
 def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> None:

@@ -2,12 +2,20 @@
 
 import os
 from collections.abc import Callable
-from typing import Any, final
+from typing import Any, TypedDict, final, type_check_only
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Network", "OnlineMatcher", "OnlineSession", "Ubodt", "__version__", "match_batch"]
+__all__ = [
+    "MATCH_OPTIONS",
+    "Network",
+    "OnlineMatcher",
+    "OnlineSession",
+    "Ubodt",
+    "__version__",
+    "match_batch",
+]
 
 __version__: str
 
@@ -110,6 +118,43 @@ class Ubodt:
     def get(self, source: int, target: int) -> tuple[float, int] | None: ...
     def path(self, network: Network, source: int, target: int) -> list[int] | None: ...
 
+@type_check_only
+class MatchOptions(TypedDict):
+    """The matcher's options (``options=`` of :func:`match_batch` and :class:`OnlineMatcher`):
+    exactly the keys of :data:`MATCH_OPTIONS`; built by ``roadpred.matching.core_match_options``."""
+
+    k: int
+    radius_m: float
+    gps_error_m: float
+    reverse_tolerance_m: float
+    max_speed_mps: float
+    fallback_delta_m: float
+    transition_beta_m: float
+    heading_weight: float
+    uturn_penalty: float
+    speed_weight: float
+    route_time_weight: float
+    route_time_min_gap_m: float
+    transition_beta_gap: float
+    transition_beta_min_gap_m: float
+    transition_beta_max_gap_m: float
+    transition_beta_min_dt_s: float
+    transition_beta_per_s: float
+    heading_max_gap_m: float
+    class_prior_weight: float
+    sparse_k: int
+    sparse_radius_m: float
+    sparse_gap_m: float
+    turn_cost_m: float
+    posterior_temperature: float
+    emission_huber_m: float
+    junction_penalty: float
+    route_shape_weight: float
+    road_speed_mps: npt.NDArray[np.float64] | None
+
+#: The keys of :class:`MatchOptions`, as the binding reads them.
+MATCH_OPTIONS: tuple[str, ...]
+
 def match_batch(
     network: Network,
     ubodt: Ubodt,
@@ -118,34 +163,7 @@ def match_batch(
     offsets: npt.NDArray[np.uint64],
     t: npt.NDArray[np.float64] | None = None,
     *,
-    k: int,
-    radius_m: float,
-    gps_error_m: float,
-    reverse_tolerance_m: float,
-    max_speed_mps: float,
-    fallback_delta_m: float,
-    transition_beta_m: float,
-    heading_weight: float,
-    uturn_penalty: float,
-    speed_weight: float,
-    route_time_weight: float,
-    route_time_min_gap_m: float,
-    transition_beta_gap: float,
-    transition_beta_min_gap_m: float,
-    transition_beta_max_gap_m: float,
-    transition_beta_min_dt_s: float,
-    transition_beta_per_s: float,
-    heading_max_gap_m: float,
-    class_prior_weight: float,
-    sparse_k: int,
-    sparse_radius_m: float,
-    sparse_gap_m: float,
-    turn_cost_m: float,
-    posterior_temperature: float,
-    emission_huber_m: float,
-    junction_penalty: float,
-    route_shape_weight: float,
-    road_speed_mps: npt.NDArray[np.float64] | None,
+    options: MatchOptions,
     route_cache_bytes: int,
     threads: int,
     progress: Callable[[int], object] | None = None,
@@ -161,34 +179,7 @@ class OnlineMatcher:
         network: Network,
         ubodt: Ubodt,
         *,
-        k: int,
-        radius_m: float,
-        gps_error_m: float,
-        reverse_tolerance_m: float,
-        max_speed_mps: float,
-        fallback_delta_m: float,
-        transition_beta_m: float,
-        heading_weight: float,
-        uturn_penalty: float,
-        speed_weight: float,
-        route_time_weight: float,
-        route_time_min_gap_m: float,
-        transition_beta_gap: float,
-        transition_beta_min_gap_m: float,
-        transition_beta_max_gap_m: float,
-        transition_beta_min_dt_s: float,
-        transition_beta_per_s: float,
-        heading_max_gap_m: float,
-        class_prior_weight: float,
-        sparse_k: int,
-        sparse_radius_m: float,
-        sparse_gap_m: float,
-        turn_cost_m: float,
-        posterior_temperature: float,
-        emission_huber_m: float,
-        junction_penalty: float,
-        route_shape_weight: float,
-        road_speed_mps: npt.NDArray[np.float64] | None,
+        options: MatchOptions,
         lag: int,
         keep_segments: int,
     ) -> OnlineMatcher: ...

@@ -19,7 +19,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -391,15 +391,17 @@ _SCORING = (
 )
 
 
-def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
-    """The Rust core's keyword arguments of a :class:`MatchConfig` (metres, m/s): the emission,
-    the transition terms and the road speeds they need. The batch matcher, the online matcher
-    and the service all pass these, so they score alike."""
+def core_match_options(cfg: MatchConfig, net: NetworkLike | None) -> _core.MatchOptions:
+    """The Rust core's ``options`` of a :class:`MatchConfig` (metres, m/s): the emission, the
+    transition terms and the road speeds they need (from ``net``; ``None``: the caller sets
+    ``road_speed_mps``). The batch matcher, the online matcher and the service all pass these,
+    so they score alike. Its keys are exactly ``_core.MATCH_OPTIONS``: the core rejects a
+    missing or unknown one."""
     scoring = cfg.scoring()
     needs_speeds = any(
         scoring[n] > 0 for n in ("speed_weight", "route_time_weight", "class_prior_weight")
     )
-    return {
+    options = {
         "k": cfg.k,
         "radius_m": cfg.radius_m,
         "gps_error_m": cfg.gps_error_m,
@@ -413,8 +415,9 @@ def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
         "transition_beta_max_gap_m": cfg.transition_beta_max_gap_m,
         "transition_beta_min_dt_s": cfg.transition_beta_min_dt_s,
         "sparse_gap_m": cfg.sparse_gap_m,
-        "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
+        "road_speed_mps": road_speeds_mps(net) if needs_speeds and net is not None else None,
     }
+    return cast("_core.MatchOptions", options)
 
 
 #: Road speed (km/h) of a segment without ``maxspeed``, by OSM ``highway`` class (urban
@@ -1177,7 +1180,7 @@ def match_trips(
             batch.y,
             batch.offsets,
             batch.t,
-            **core_match_kwargs(cfg, net),
+            options=core_match_options(cfg, net),
             route_cache_bytes=int(cfg.route_cache_mb * 2**20),
             threads=cfg.threads,
             progress=cb,

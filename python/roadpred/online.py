@@ -19,7 +19,7 @@ import numpy.typing as npt
 from roadpred import _core
 from roadpred._errors import MatchError
 from roadpred.config import check, option
-from roadpred.matching import MatchConfig, NetworkLike, core_match_kwargs
+from roadpred.matching import MatchConfig, NetworkLike, core_match_options
 
 __all__ = ["OnlineConfig", "OnlineMatcher", "OnlineTrace"]
 
@@ -118,7 +118,7 @@ class OnlineMatcher:
                 ubodt,
                 lag=self.online.lag,
                 keep_segments=self.online.keep_segments,
-                **core_match_kwargs(self.config, net),
+                options=core_match_options(self.config, net),
             )
         except ValueError as e:
             raise MatchError(str(e)) from e

@@ -4,13 +4,16 @@
 //! handles cross the boundary, `Network` (graph + R-tree) and `Ubodt`; bulk data crosses as
 //! numpy arrays, one `match_batch` call serves a whole batch of trajectories, and the GIL is
 //! released while Rust works. Options are required keyword arguments: their defaults live
-//! once, in `roadpred.matching.MatchConfig`, and the checks in the core.
+//! once, in `roadpred.matching.MatchConfig`, and the checks in the core. The matcher's options
+//! cross as one dict, `options=` (`options::MatchOptions`, keys `_core.MATCH_OPTIONS`), built
+//! by `roadpred.matching.core_match_options` and read by `match_batch` and `OnlineMatcher`.
 //!
 //! ```python
 //! from roadpred import _core
+//! from roadpred.matching import MatchConfig, core_match_options
 //! ub = _core.Ubodt.build(net.core, delta_m=3000.0, fingerprint=net.fingerprint, threads=0)
-//! raw = _core.match_batch(net.core, ub, x, y, offsets, k=8, radius_m=300.0, gps_error_m=50.0,
-//!                         reverse_tolerance_m=0.0, max_speed_mps=0.0, fallback_delta_m=0.0,
+//! opts = core_match_options(MatchConfig(), net)
+//! raw = _core.match_batch(net.core, ub, x, y, offsets, options=opts, route_cache_bytes=0,
 //!                         threads=0, chunk=4096)
 //! ```
 
@@ -28,6 +31,7 @@ use roadpred_core::{Error, ErrorKind};
 
 mod matching;
 mod online;
+mod options;
 
 /// The one conversion of core errors into Python exceptions.
 struct CoreError(Error);
@@ -273,5 +277,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Network>()?;
     matching::register(m)?;
     online::register(m)?;
+    options::register(m)?;
     Ok(())
 }

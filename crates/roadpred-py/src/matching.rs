@@ -9,12 +9,13 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use roadpred_core::fmm::{check_batch, MatchConfig, MatchResult, Matcher, Scoring};
+use roadpred_core::fmm::{check_batch, MatchResult, Matcher};
 use roadpred_core::graph::Graph;
 use roadpred_core::route_cost::Stop;
 use roadpred_core::ubodt::{OnDemand, Routes, Ubodt as CoreUbodt};
 use roadpred_core::{Error, ErrorKind};
 
+use crate::options::MatchOptions;
 use crate::{CoreError, Network};
 
 fn pool(threads: usize) -> PyResult<rayon::ThreadPool> {
@@ -328,13 +329,8 @@ const ROUTE_SEARCH_SLACK: f64 = 1.25;
 /// columns). Returns a dict of flat numpy arrays; see `roadpred.matching` for their meaning.
 #[pyfunction]
 #[pyo3(signature = (
-    network, ubodt, x, y, offsets, t = None, *, k, radius_m, gps_error_m, reverse_tolerance_m,
-    max_speed_mps, fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty,
-    speed_weight, route_time_weight, route_time_min_gap_m, transition_beta_gap, transition_beta_min_gap_m,
-    transition_beta_max_gap_m, transition_beta_min_dt_s, transition_beta_per_s, heading_max_gap_m,
-    class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
-    posterior_temperature, emission_huber_m, junction_penalty, route_shape_weight, road_speed_mps,
-    route_cache_bytes, threads, progress = None, chunk
+    network, ubodt, x, y, offsets, t = None, *, options, route_cache_bytes, threads,
+    progress = None, chunk
 ))]
 #[allow(clippy::too_many_arguments)]
 fn match_batch<'py>(
@@ -345,75 +341,16 @@ fn match_batch<'py>(
     y: PyReadonlyArray1<'py, f64>,
     offsets: PyReadonlyArray1<'py, u64>,
     t: Option<PyReadonlyArray1<'py, f64>>,
-    k: usize,
-    radius_m: f64,
-    gps_error_m: f64,
-    reverse_tolerance_m: f64,
-    max_speed_mps: f64,
-    fallback_delta_m: f64,
-    transition_beta_m: f64,
-    heading_weight: f64,
-    uturn_penalty: f64,
-    speed_weight: f64,
-    route_time_weight: f64,
-    route_time_min_gap_m: f64,
-    transition_beta_gap: f64,
-    transition_beta_min_gap_m: f64,
-    transition_beta_max_gap_m: f64,
-    transition_beta_min_dt_s: f64,
-    transition_beta_per_s: f64,
-    heading_max_gap_m: f64,
-    class_prior_weight: f64,
-    sparse_k: usize,
-    sparse_radius_m: f64,
-    sparse_gap_m: f64,
-    turn_cost_m: f64,
-    posterior_temperature: f64,
-    emission_huber_m: f64,
-    junction_penalty: f64,
-    route_shape_weight: f64,
-    road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
+    options: &Bound<'py, PyDict>,
     route_cache_bytes: usize,
     threads: usize,
     progress: Option<Bound<'py, PyAny>>,
     chunk: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let cfg = MatchConfig {
-        k,
-        radius_m,
-        gps_error_m,
-        reverse_tolerance_m,
-        max_speed_mps,
-        fallback_delta_m,
-        scoring: Scoring {
-            transition_beta_m,
-            heading_weight,
-            uturn_penalty,
-            speed_weight,
-            route_time_weight,
-            route_time_min_gap_m,
-            transition_beta_gap,
-            transition_beta_min_gap_m,
-            transition_beta_max_gap_m,
-            transition_beta_min_dt_s,
-            transition_beta_per_s,
-            heading_max_gap_m,
-            class_prior_weight,
-            sparse_k,
-            sparse_radius_m,
-            sparse_gap_m,
-            turn_cost_m,
-            posterior_temperature,
-            emission_huber_m,
-            junction_penalty,
-            route_shape_weight,
-        },
-    };
+    let options = MatchOptions::from_dict(options)?;
+    let cfg = options.config();
     let (g, idx) = (network.graph().clone(), network.index().clone());
-    let speeds = match &road_speed_mps {
-        Some(v) => Some(v.as_slice()?),
-        None => None,
-    };
+    let speeds = options.road_speeds()?;
     let mut matcher = Matcher::new(&g, &idx, ubodt.routes(), cfg).map_err(CoreError)?;
     if let Some(v) = speeds {
         matcher = matcher.with_road_speeds(v).map_err(CoreError)?;

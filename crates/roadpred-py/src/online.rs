@@ -9,8 +9,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::matching::{Inner as Rows, Ubodt};
+use crate::options::MatchOptions;
 use crate::{CoreError, Network};
-use roadpred_core::fmm::{MatchConfig, Matcher, Piece, Scoring};
+use roadpred_core::fmm::{MatchConfig, Matcher, Piece};
 use roadpred_core::graph::Graph;
 use roadpred_core::online::{OnlineConfig, OnlineMatch};
 use roadpred_core::spatial::SegmentIndex;
@@ -51,51 +52,16 @@ pub struct OnlineMatcher {
 #[pymethods]
 impl OnlineMatcher {
     #[new]
-    #[pyo3(signature = (
-        network, ubodt, *, k, radius_m, gps_error_m, reverse_tolerance_m, max_speed_mps,
-        fallback_delta_m, transition_beta_m, heading_weight, uturn_penalty, speed_weight,
-        route_time_weight, route_time_min_gap_m, transition_beta_gap,
-        transition_beta_min_gap_m, transition_beta_max_gap_m, transition_beta_min_dt_s, transition_beta_per_s,
-        heading_max_gap_m,
-        class_prior_weight, sparse_k, sparse_radius_m, sparse_gap_m, turn_cost_m,
-        posterior_temperature, emission_huber_m, junction_penalty, route_shape_weight, road_speed_mps,
-        lag, keep_segments
-    ))]
-    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (network, ubodt, *, options, lag, keep_segments))]
     fn new(
         network: &Network,
         ubodt: &Ubodt,
-        k: usize,
-        radius_m: f64,
-        gps_error_m: f64,
-        reverse_tolerance_m: f64,
-        max_speed_mps: f64,
-        fallback_delta_m: f64,
-        transition_beta_m: f64,
-        heading_weight: f64,
-        uturn_penalty: f64,
-        speed_weight: f64,
-        route_time_weight: f64,
-        route_time_min_gap_m: f64,
-        transition_beta_gap: f64,
-        transition_beta_min_gap_m: f64,
-        transition_beta_max_gap_m: f64,
-        transition_beta_min_dt_s: f64,
-        transition_beta_per_s: f64,
-        heading_max_gap_m: f64,
-        class_prior_weight: f64,
-        sparse_k: usize,
-        sparse_radius_m: f64,
-        sparse_gap_m: f64,
-        turn_cost_m: f64,
-        posterior_temperature: f64,
-        emission_huber_m: f64,
-        junction_penalty: f64,
-        route_shape_weight: f64,
-        road_speed_mps: Option<PyReadonlyArray1<'_, f64>>,
+        options: &Bound<'_, PyDict>,
         lag: usize,
         keep_segments: usize,
     ) -> PyResult<Self> {
+        let options = MatchOptions::from_dict(options)?;
+        let posterior_temperature = options.posterior_temperature;
         if posterior_temperature != 0.0 {
             return Err(PyValueError::new_err(format!(
                 "posterior_temperature = {posterior_temperature} is invalid here: posterior \
@@ -107,38 +73,8 @@ impl OnlineMatcher {
             graph: network.graph().clone(),
             index: network.index().clone(),
             ubodt: ubodt.inner().clone(),
-            cfg: MatchConfig {
-                k,
-                radius_m,
-                gps_error_m,
-                reverse_tolerance_m,
-                max_speed_mps,
-                fallback_delta_m,
-                // The batch matcher's transition model (the same Viterbi step).
-                scoring: Scoring {
-                    transition_beta_m,
-                    heading_weight,
-                    uturn_penalty,
-                    speed_weight,
-                    route_time_weight,
-                    route_time_min_gap_m,
-                    transition_beta_gap,
-                    transition_beta_min_gap_m,
-                    transition_beta_max_gap_m,
-                    transition_beta_min_dt_s,
-                    transition_beta_per_s,
-                    heading_max_gap_m,
-                    class_prior_weight,
-                    sparse_k,
-                    sparse_radius_m,
-                    sparse_gap_m,
-                    turn_cost_m,
-                    posterior_temperature: 0.0,
-                    emission_huber_m,
-                    junction_penalty,
-                    route_shape_weight,
-                },
-            },
+            // The batch matcher's configuration (the same Viterbi step).
+            cfg: options.config(),
             online: OnlineConfig { lag, keep_segments },
             speeds: None,
         };
@@ -149,8 +85,7 @@ impl OnlineMatcher {
             inner.cfg.clone(),
         )
         .map_err(CoreError)?;
-        if let Some(v) = &road_speed_mps {
-            let v = v.as_slice()?;
+        if let Some(v) = options.road_speeds()? {
             let m = m.with_road_speeds(v).map_err(CoreError)?;
             let costs = m.route_costs().map(<[f64]>::to_vec);
             inner.speeds = Some((v.to_vec(), costs));

@@ -24,7 +24,7 @@ import numpy.typing as npt
 
 from roadpred import _core
 from roadpred._errors import ConfigError, MatchError
-from roadpred.matching import POINT_STATUS, MatchConfig, core_match_kwargs, ubodt_cached
+from roadpred.matching import POINT_STATUS, MatchConfig, core_match_options, ubodt_cached
 from roadpred.online import OnlineConfig, OnlineMatcher
 
 if TYPE_CHECKING:
@@ -166,7 +166,6 @@ class Predictor:
         counts = [len(np.asarray(a)) for a, _, _ in traces]
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint64)
         t = np.concatenate([np.asarray(c, np.float64) for _, _, c in traces]) if timed[0] else None
-        kw = core_match_kwargs(self.match_config, self.net)
         raw = _core.match_batch(
             self.net.core,
             self.ubodt,
@@ -177,7 +176,7 @@ class Predictor:
             route_cache_bytes=0,  # one request: its own rows only
             threads=1,
             chunk=4096,
-            **kw,
+            options=core_match_options(self.match_config, self.net),
         )
         last_piece: dict[int, int] = {}
         for i, trip in enumerate(raw["piece_trip"].tolist()):
