@@ -99,6 +99,10 @@ def _asgi_call(app: Any, body: bytes) -> Callable[[], object]:
     return lambda: loop.run_until_complete(call())
 
 
+#: the part that ``--cprofile-of`` names, where its name is not the part's
+_PROFILED = {"cold": "forecast, context cache emptied first"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--helsinki", action="store_true", help="sample on the built-in network")
@@ -106,9 +110,10 @@ def main() -> None:
     ap.add_argument("--cprofile", type=int, default=0, help="profile N ASGI calls")
     ap.add_argument(
         "--cprofile-of",
-        choices=("asgi", "forecast"),
+        choices=("asgi", "forecast", "cold"),
         default="asgi",
-        help="what --cprofile profiles: the ASGI request (default) or Predictor.forecast",
+        help="what --cprofile profiles: the ASGI request (default), Predictor.forecast, or the"
+        " forecast with the context cache emptied first (cold)",
     )
     ap.add_argument(
         "--cprofile-sort",
@@ -217,7 +222,7 @@ def main() -> None:
         prof = cProfile.Profile()
         prof.enable()
         for _ in range(args.cprofile):
-            parts[args.cprofile_of]()
+            parts[_PROFILED.get(args.cprofile_of, args.cprofile_of)]()
         prof.disable()
         pstats.Stats(prof).sort_stats(args.cprofile_sort).print_stats(45)
 
