@@ -111,6 +111,28 @@ def test_bad_input_is_422_naming_the_field(url: str, path: str, body: object, fi
     assert field in r.text
 
 
+def test_predict_body_is_documented_and_errors_name_the_body(url: str) -> None:
+    """/v1/predict parses its body itself (one pydantic pass): the OpenAPI document still gives
+    its model (the fuzzer generates from it), and undecodable JSON is a 422 at ``body``."""
+    doc = httpx.get(f"{url}/openapi.json").json()
+    body = doc["paths"]["/v1/predict"]["post"]["requestBody"]
+    assert body["required"] is True
+    assert body["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/PredictRequest"
+    }
+    schemas = doc["components"]["schemas"]
+    assert set(schemas["PredictRequest"]["properties"]) == {"points", "top_k"}
+    assert schemas["PredictRequest"]["properties"]["points"]["items"] == {
+        "$ref": "#/components/schemas/Fix"
+    }
+    assert "Fix" in schemas
+    r = httpx.post(
+        f"{url}/v1/predict", content=b'{"points": [', headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body"]
+    assert "input" not in r.json()["detail"][0]  # the raw body is not echoed
+
+
 def test_limits_nan_and_unknown_routes(url: str) -> None:
     big = b'{"points": [' + b'{"lon": 1.0, "lat": 1.0},' * 20_000 + b"]}"
     r = httpx.post(f"{url}/v1/predict", content=big, headers={"content-type": "application/json"})

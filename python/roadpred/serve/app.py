@@ -27,14 +27,14 @@ import secrets
 import time
 from dataclasses import dataclass
 from importlib.resources import files
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
 from fastapi import FastAPI, HTTPException, Path, Query, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from roadpred import __version__
 from roadpred._errors import RoadpredError
@@ -184,6 +184,37 @@ class Health(BaseModel):
 
 def _validation_error(loc: tuple[str | int, ...], msg: str) -> RequestValidationError:
     return RequestValidationError([{"type": "value_error", "loc": loc, "msg": msg, "input": None}])
+
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _parse_body(model: type[_M], raw: bytes) -> _M:
+    """The JSON body ``raw`` as ``model``, decoded and validated in one pass by pydantic
+    (``model_validate_json``: no intermediate Python objects, unlike FastAPI's ``json.loads``
+    then validation); errors are FastAPI's 422 with ``loc`` starting at ``body``. (The raw
+    JSON of an undecodable body is not echoed.)"""
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as e:
+        errors: list[dict[str, Any]] = []
+        for err in e.errors(include_url=False):
+            out: dict[str, Any] = {**err, "loc": ("body", *err["loc"])}
+            if out["type"] == "json_invalid":
+                out.pop("input", None)
+            errors.append(out)
+        raise RequestValidationError(errors) from None
+
+
+def _body_openapi(model: type[BaseModel]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``openapi_extra`` of a route that parses its body with :func:`_parse_body` (the body's
+    schema, as FastAPI documents a model parameter), and the schemas it refers to, for the
+    document's components."""
+    ref = "#/components/schemas/{model}"
+    schema = model.model_json_schema(ref_template=ref)
+    defs = {**schema.pop("$defs", {}), model.__name__: schema}
+    content = {"application/json": {"schema": {"$ref": ref.format(model=model.__name__)}}}
+    return {"requestBody": {"content": content, "required": True}}, defs
 
 
 # --------------------------------------------------------------------------- middleware
@@ -426,11 +457,16 @@ def create_app(
         lat = [f.lat for f in fixes]
         return lon, lat, ([f.t for f in fixes] if timed[0] else None)
 
-    @app.post("/v1/predict", response_model=PredictResponse)
+    # The hot endpoint reads its body itself (_parse_body); its schema is documented as
+    # FastAPI documents a model parameter (the fuzzer and /docs use it).
+    predict_body, predict_defs = _body_openapi(PredictRequest)
+
+    @app.post("/v1/predict", response_model=PredictResponse, openapi_extra=predict_body)
     async def predict(
-        body: PredictRequest, format: Literal["json", "geojson"] = "json"
+        request: Request, format: Literal["json", "geojson"] = "json"
     ) -> JSONResponse:
         """Match a GPS trace and predict the next ``L_out`` segments (top-k, with probabilities)."""
+        body = _parse_body(PredictRequest, await request.body())
         k = k_of(body.top_k, ("body", "top_k"))
         (res,) = p.predict_traces([trace_of(body.points, ("body", "points"))], top_k=k)
         cps = res.cpath.tolist()
@@ -579,6 +615,15 @@ def create_app(
         return HTMLResponse(static.joinpath("index.html").read_text(encoding="utf-8"))
 
     app.mount("/static", StaticFiles(directory=str(static)), name="static")
+
+    def openapi() -> dict[str, Any]:  # FastAPI's (cached), with the schemas predict_body names
+        schema = FastAPI.openapi(app)
+        schemas = schema.setdefault("components", {}).setdefault("schemas", {})
+        for name, sub in predict_defs.items():
+            schemas.setdefault(name, sub)
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     # Starlette applies the last added outermost: the body limit first, then the guard.
     app.add_middleware(_Guard, token=cfg.token, requests=requests, latency=latency, router=router)
     app.add_middleware(_BodyLimit, limit=cfg.max_body_bytes)

@@ -227,7 +227,7 @@ class Predictor:
         out: list[list[Continuation]] = []
         for i in range(0, len(src), batch_size):
             s = np.asarray(src[i : i + batch_size], np.int64)
-            with self._lock, self._torch.no_grad():
+            with self._lock, self._torch.inference_mode():
                 r = predict_with_topk(
                     self.model, s, l_out=self.l_out, k=top_k, beam=self.beam, filt=self.filt
                 )
