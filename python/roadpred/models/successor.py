@@ -510,19 +510,21 @@ class SuccessorModel(PredictionModel):
         column ``colix`` of path ``row``, ``m`` paths of ``c`` columns) from their lookups
         ``gram [K, P]`` and ``ctxc [K, P]``: they depend on the last segments of each path only
         (the longest pattern), so the small-request path keeps them per context."""
-        p = len(cf)
-        parts: list[npt.NDArray[Any]] = []
+        p, n_tab = len(cf), counts.n_tables
+        # every table's five columns at once ([K, P] each), laid out table by table
+        five = np.stack(_gram_columns(gram[:n_tab], ctxc[:n_tab]), axis=2)  # [K, P, 5]
+        parts: list[npt.NDArray[Any]] = [
+            five.astype(np.float32).transpose(1, 0, 2).reshape(p, 5 * n_tab)
+        ]
 
         def col(x: npt.ArrayLike) -> None:
             parts.append(np.asarray(x, np.float32).reshape(p, 1))
 
+        # the highest order whose gram was seen (0: none)
+        seen = gram[: self.n_orders] > 0
         hit_level = np.zeros(p, np.int64)
-        for k in range(1, counts.n_tables + 1):
-            g = gram[k - 1]
-            for column in _gram_columns(g, ctxc[k - 1]):
-                col(column)
-            if k <= self.n_orders:
-                hit_level = np.where(g > 0, k, hit_level)
+        if len(seen):
+            hit_level = np.where(seen.any(axis=0), len(seen) - seen[::-1].argmax(axis=0), 0)
         alpha = self.config.markov_backoff
         s2 = counts.backoff_scores(gram, ctxc, cf, order=2, alpha=alpha)
         s3 = counts.backoff_scores(gram, ctxc, cf, order=3, alpha=alpha)
