@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import httpx
@@ -370,6 +369,16 @@ def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.Data
                 pass
             assert time.monotonic() < deadline and proc.poll() is None, "server did not start"
             time.sleep(0.3)
+        # 8 keep-alive clients: 4 on each worker (the parent deals the connections in turn)
+        clients = [httpx.Client(base_url=url) for _ in range(8)]
+        try:
+            by = [c.get("/healthz").headers["x-roadpred-worker"] for c in clients]
+            assert sorted(by) == ["0"] * 4 + ["1"] * 4, by
+            again = [c.get("/healthz").headers["x-roadpred-worker"] for c in clients]
+            assert again == by  # each connection stays with its worker
+        finally:
+            for c in clients:
+                c.close()
         pts = _points(trip, timed=True)
         vids = ["car-0", "car-1", "car-4", "car-5"]
         assert {owner_of(v, 2) for v in vids} == {0, 1}
@@ -395,43 +404,44 @@ def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.Data
     assert proc.returncode == 0
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_REUSEPORT spreading: Linux")
-def test_worker_sockets_share_the_port_spread_connections_and_refuse_a_taken_one() -> None:
-    """`serve --workers N` gives each worker its own SO_REUSEPORT socket of the port: new
-    connections spread over them (not all to one, as 8 keep-alive clients did on one shared
-    socket), and a port another server holds is refused, never silently shared."""
-    import select
+def test_the_dealer_hands_connections_round_robin_and_a_taken_port_is_refused() -> None:
+    """`serve --workers N`: the parent accepts and hands each connection to the next worker in
+    turn, so 8 clients are 4 / 4 on two workers whatever their ports (the kernel's hash over
+    SO_REUSEPORT sockets gave 2 / 6 or 4 / 4 from run to run); the handed socket is the client's
+    connection; a port another server holds is refused."""
     import socket
 
-    from roadpred.serve.workers import listen_sockets
+    from roadpred.serve.workers import Dealer, listen_socket
 
-    socks = listen_sockets("127.0.0.1", 0, 2)
+    listener = listen_socket("127.0.0.1", 0)
+    port = listener.getsockname()[1]
+    pairs = [socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET) for _ in range(2)]
+    dealer = Dealer(listener, [a for a, _ in pairs])
+    dealer.start()
+    clients = []
     try:
-        port = socks[0].getsockname()[1]
-        assert len(socks) == 2 and socks[1].getsockname()[1] == port
-        clients = [socket.create_connection(("127.0.0.1", port)) for _ in range(64)]
-        got = [0, 0]
-        for _ in range(200):
-            ready, _, _ = select.select(socks, [], [], 0.05)
-            for s in ready:
-                conn, _ = s.accept()
+        got: list[list[socket.socket]] = [[], []]
+        for i in range(8):
+            clients.append(socket.create_connection(("127.0.0.1", port)))
+            clients[-1].sendall(b"client %d" % i)
+            _, fds, _, _ = socket.recv_fds(pairs[i % 2][1], 16, 4)  # worker i % 2 gets it
+            assert len(fds) == 1
+            got[i % 2].append(socket.socket(fileno=fds[0]))
+        assert dealer.dealt == [4, 4]
+        for w in (0, 1):  # each handed socket is that client's connection
+            for j, conn in enumerate(got[w]):
+                assert conn.recv(64) == b"client %d" % (2 * j + w)
                 conn.close()
-                got[socks.index(s)] += 1
-            if sum(got) == 64:
-                break
+        with pytest.raises(OSError):
+            listen_socket("127.0.0.1", port)
+    finally:
+        dealer.stop()
         for c in clients:
             c.close()
-        assert sum(got) == 64 and min(got) > 0, got
-        with pytest.raises(OSError):  # the group's port, taken
-            listen_sockets("127.0.0.1", port, 2)
-        with pytest.raises(OSError):
-            listen_sockets("127.0.0.1", port, 1)
-    finally:
-        for s in socks:
-            s.close()
-    one = listen_sockets("127.0.0.1", 0, 1)  # one worker: one plain socket
-    assert len(one) == 1
-    one[0].close()
+        listener.close()
+        for pair in pairs:
+            for sock in pair:
+                sock.close()
 
 
 def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:

@@ -1,12 +1,15 @@
 """Several server processes behind one port (``roadpred serve --workers N``).
 
-The parent binds the TCP port and starts ``N`` worker processes (``spawn``), each a uvicorn
-server on its own ``SO_REUSEPORT`` socket of that port on Linux (the kernel spreads the
-connections over them; :func:`listen_sockets`), or on one shared socket elsewhere (the kernel
-hands each new connection to one of them, as uvicorn's and gunicorn's own workers do), and on a
-private Unix socket. Each worker loads the
-run itself. The stateless endpoints (``/v1/predict``, ``/v1/predict/batch``, the map page)
-are answered by whichever worker accepted the connection.
+The parent binds the TCP port, starts ``N`` worker processes (``spawn``; each loads the run
+itself and runs a uvicorn server on a private Unix socket) and accepts the TCP connections
+itself: each new connection is handed to the next worker in turn (round robin, the socket sent
+over a Unix socket pair, :class:`Dealer`), so ``k`` clients get ``k / N`` connections per
+worker, whatever their addresses (the kernel's spread over one shared socket, or over one
+``SO_REUSEPORT`` socket per worker, put 8 keep-alive clients 8 / 0, 7 / 1 or 2 / 6 on two
+workers: docs/benchmarks.md). After the hand-off the worker owns the connection; the parent's
+cost is one ``accept`` and one ``sendmsg`` per connection, none per request. The stateless
+endpoints (``/v1/predict``, ``/v1/predict/batch``, the map page) are answered by the worker
+that holds the connection.
 
 Live vehicles keep their online matching state in one process: vehicle ``id`` belongs to
 worker ``crc32(id) % N``, and a worker that receives a ``/v1/vehicles/{id}/...`` request of
@@ -18,7 +21,8 @@ Limits: each worker holds ``ceil(max_vehicles / N)`` vehicles (its share of the 
 ``/healthz`` and ``/metrics`` describe the worker that answered (its index is in the
 ``x-roadpred-worker`` header and the model info); with ``--state sqlite:PATH`` the workers
 share one database file (SQLite's own locking), each writing its own vehicles. A worker that
-dies stops the whole service (the parent then stops the others and exits with an error).
+dies stops the whole service (the parent then stops the others and exits with an error); a
+worker whose parent is gone stops too (its end of the hand-off socket closes).
 """
 
 from __future__ import annotations
@@ -30,8 +34,8 @@ import os
 import secrets
 import signal
 import socket
-import sys
 import tempfile
+import threading
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,7 +46,7 @@ if TYPE_CHECKING:
     from roadpred.online import OnlineConfig
     from roadpred.serve.app import ServeConfig
 
-__all__ = ["Router", "listen_sockets", "owner_of", "serve_workers"]
+__all__ = ["Dealer", "Router", "listen_socket", "owner_of", "serve_workers"]
 
 #: The header that marks a request forwarded by another worker (its value: the deployment's
 #: random secret, so that a client cannot make a worker take a vehicle that is not its own).
@@ -148,11 +152,95 @@ async def _read_response(
     return status, headers, payload, keep
 
 
+# --------------------------------------------------------------------------- the hand-off
+class Dealer:
+    """The parent's acceptor: every connection accepted on ``listener`` is sent to the next of
+    ``outs`` in turn (round robin; one ``SOCK_SEQPACKET`` message per connection, its socket as
+    ``SCM_RIGHTS``), then closed here. Runs in a thread (:meth:`start`) until :meth:`stop`.
+    ``dealt[i]``: connections handed to worker ``i``."""
+
+    def __init__(self, listener: socket.socket, outs: list[socket.socket]) -> None:
+        self.listener, self.outs = listener, outs
+        self.dealt = [0] * len(outs)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="roadpred-dealer", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _run(self) -> None:
+        import select
+
+        turn = 0
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.listener], [], [], 0.2)
+            if not ready:
+                continue
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:  # the client gave up before the accept, or the socket closed
+                continue
+            with conn:
+                try:
+                    socket.send_fds(self.outs[turn], [b"c"], [conn.fileno()])
+                except OSError:  # that worker is gone: the parent stops the service
+                    continue
+            self.dealt[turn] += 1
+            turn = (turn + 1) % len(self.outs)
+
+
+def _serve_handed(server: Any, handed: socket.socket, uds: socket.socket) -> None:
+    """Run uvicorn ``server`` on the Unix socket ``uds`` and on every TCP connection the parent
+    sends over ``handed`` (:class:`Dealer`): each is served by the protocol uvicorn gives the
+    connections it accepts (its HTTP protocol, server state and app state), so it counts in
+    uvicorn's connections and shutdown alike. ``handed`` closing (the parent is gone) stops the
+    server."""
+    import uvicorn
+
+    class _Handed(uvicorn.Server):
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets=sockets)
+            loop = asyncio.get_running_loop()
+            cfg = self.config
+
+            def protocol() -> asyncio.Protocol:
+                return cfg.http_protocol_class(  # type: ignore[call-arg]
+                    config=cfg, server_state=self.server_state, app_state=self.lifespan.state
+                )
+
+            def take() -> None:
+                try:
+                    msg, fds, _, _ = socket.recv_fds(handed, 16, 16)
+                except BlockingIOError:
+                    return
+                except OSError:
+                    msg, fds = b"", []
+                if not msg and not fds:  # the parent closed its end
+                    loop.remove_reader(handed.fileno())
+                    self.should_exit = True
+                    return
+                for fd in fds:
+                    conn = socket.socket(fileno=fd)
+                    task = loop.create_task(loop.connect_accepted_socket(protocol, conn))
+                    pending.add(task)  # (a task without a reference may be collected)
+                    task.add_done_callback(pending.discard)
+
+            pending: set[asyncio.Task[Any]] = set()
+            handed.setblocking(False)
+            loop.add_reader(handed.fileno(), take)
+
+    _Handed(server).run(sockets=[uds])
+
+
 # --------------------------------------------------------------------------- the processes
 def _worker(
     index: int,
     n_workers: int,
-    sock: socket.socket,
+    handed: socket.socket,
     uds: socket.socket,
     uds_paths: list[str],
     secret: str,
@@ -176,41 +264,22 @@ def _worker(
     pred = Predictor(run, network=network, match=match, online=online, beam=config.beam)
     router = Router(index, n_workers, uds_paths, secret)
     app = create_app(pred, cfg, router=router)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
-    server.run(sockets=[sock, uds])
+    _serve_handed(uvicorn.Config(app, log_level="warning", access_log=False), handed, uds)
 
 
-def listen_sockets(host: str, port: int, n: int) -> list[socket.socket]:
-    """Listening TCP sockets on ``host:port`` for ``n`` workers: on Linux one per worker, bound
-    with ``SO_REUSEPORT`` (the kernel spreads new connections over them by their addresses'
-    hash, so a handful of keep-alive clients does not all land on the worker that happened to
-    be awake, as with one shared socket); elsewhere, or for one worker, one socket they share.
-    ``port`` 0 takes a free port. A port that another server holds is refused (``OSError``)."""
+def listen_socket(host: str, port: int) -> socket.socket:
+    """The listening TCP socket of ``host:port`` (``port`` 0: a free one); a port that another
+    server holds is refused (``OSError``)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    per_worker = n > 1 and sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT")
-    if per_worker:
-        # A plain bind first: it fails ("address in use") where another server holds the port,
-        # also one whose sockets are SO_REUSEPORT, which the group's binds would silently join.
-        with socket.socket(family, socket.SOCK_STREAM) as probe:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            probe.bind((host, port))
-            port = probe.getsockname()[1]
-    socks: list[socket.socket] = []
+    sock = socket.socket(family, socket.SOCK_STREAM)
     try:
-        for _ in range(n if per_worker else 1):
-            sock = socket.socket(family, socket.SOCK_STREAM)
-            socks.append(sock)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if per_worker:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-            sock.bind((host, port))
-            sock.listen(2048)
-            sock.set_inheritable(True)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+        sock.listen(2048)
     except OSError:
-        for sock in socks:
-            sock.close()
+        sock.close()
         raise
-    return socks
+    return sock
 
 
 def serve_workers(
@@ -224,7 +293,9 @@ def serve_workers(
     """Run ``config.workers`` server processes on ``config.host:config.port`` until
     interrupted (SIGINT/SIGTERM) or until a worker dies (then raise ``SystemExit(1)``)."""
     n = config.workers
-    socks = listen_sockets(config.host, config.port, n)
+    listener = listen_socket(config.host, config.port)
+    pairs = [socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET) for _ in range(n)]
+    dealer = Dealer(listener, [ours for ours, _ in pairs])
     secret = secrets.token_hex(16)
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="roadpred-serve-") as tmp:
@@ -243,7 +314,7 @@ def serve_workers(
         procs = [
             ctx.Process(
                 target=_worker,
-                args=(i, n, socks[i % len(socks)], uds_socks[i], *shared),
+                args=(i, n, pairs[i][1], uds_socks[i], *shared),
                 name=f"roadpred-serve-{i}",
             )
             for i in range(n)
@@ -257,11 +328,15 @@ def serve_workers(
         try:
             for p in procs:
                 p.start()
+            for _, theirs in pairs:  # the workers have their ends
+                theirs.close()
+            dealer.start()  # connections before a worker is up wait in its hand-off socket
             from multiprocessing.connection import wait
 
             while not stop["signal"] and all(p.is_alive() for p in procs):
                 wait([p.sentinel for p in procs], timeout=0.5)
         finally:
+            dealer.stop()
             for p in procs:
                 if p.is_alive() and p.pid is not None:
                     with contextlib.suppress(ProcessLookupError):
@@ -273,8 +348,10 @@ def serve_workers(
                     p.join()
             for s, h in old.items():
                 signal.signal(s, h)
-            for sock in socks:
-                sock.close()
+            listener.close()
+            for pair in pairs:
+                for sock in pair:
+                    sock.close()
             for uds in uds_socks:
                 uds.close()
     if not stop["signal"]:
