@@ -99,6 +99,45 @@ def _asgi_call(app: Any, body: bytes) -> Callable[[], object]:
     return lambda: loop.run_until_complete(call())
 
 
+def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
+    """CPU ms of :meth:`Predictor.match` and :meth:`Predictor.forecast` for each of
+    ``bench_serve.py --traces n``'s traces, third pass (the first two warm the caches): the
+    means, and the traces of the costliest forecasts with their matched length."""
+    try:
+        from benchmarks.bench_serve import _traces
+    except ImportError:  # run as a script: its folder is on the path
+        from bench_serve import _traces  # type: ignore[import-not-found,no-redef]
+
+    traces = [
+        ([q["lon"] for q in b["points"]], [q["lat"] for q in b["points"]], None)
+        for b in _traces(trips, n)
+    ]
+    rows = []
+    for rnd in range(3):
+        for i, tr in enumerate(traces):
+            c0 = time.process_time()
+            ((cp, _),) = p.match([tr])
+            c1 = time.process_time()
+            if len(cp):
+                p.forecast(p.windows([cp]), top_k=3)
+            c2 = time.process_time()
+            if rnd == 2:
+                rows.append((i, len(cp), (c1 - c0) * 1e3, (c2 - c1) * 1e3))
+    worst = sorted(rows, key=lambda r: -r[3])[:5]
+    return {
+        "traces": len(rows),
+        "match_ms_mean": round(sum(r[2] for r in rows) / len(rows), 3),
+        "forecast_ms_mean": round(sum(r[3] for r in rows) / len(rows), 3),
+        "cpath_len_mean": round(sum(r[1] for r in rows) / len(rows), 1),
+        "first_trace": {"cpath_len": rows[0][1], "match_ms": round(rows[0][2], 3),
+                        "forecast_ms": round(rows[0][3], 3)},
+        "costliest_forecasts": [
+            {"trace": i, "cpath_len": n_cp, "match_ms": round(a, 3), "forecast_ms": round(b, 3)}
+            for i, n_cp, a, b in worst
+        ],
+    }  # fmt: skip
+
+
 #: the part that ``--cprofile-of`` names, where its name is not the part's
 _PROFILED = {"cold": "forecast, context cache emptied first"}
 
@@ -125,6 +164,13 @@ def main() -> None:
     ap.add_argument("--network", type=Path, default=None, help="the run's network directory")
     ap.add_argument("--trips", type=Path, default=None, help="GPS trips (with --run)")
     ap.add_argument("--sample", type=Path, default=None, help="where the sample is (built)")
+    ap.add_argument(
+        "--per-trace",
+        type=int,
+        default=0,
+        help="also the CPU of match and forecast per trace over bench_serve.py's first N traces"
+        " (--traces N there; the third pass, so every context was seen before)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
 
@@ -214,6 +260,8 @@ def main() -> None:
         )
     out: dict[str, Any] = {"loadavg_1m": os.getloadavg()[0], "repeat": r}
     out["cpu_ms"] = _cpu_ms(parts, r)
+    if args.per_trace:
+        out["per_trace"] = _per_trace(p, trips, args.per_trace)
     out["loadavg_1m_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))
     if args.out:
