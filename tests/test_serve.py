@@ -434,6 +434,7 @@ def test_the_dealer_hands_connections_round_robin_and_a_taken_port_is_refused() 
                 conn.close()
         with pytest.raises(OSError):
             listen_socket("127.0.0.1", port)
+        assert dealer.alive
     finally:
         dealer.stop()
         for c in clients:
@@ -442,6 +443,7 @@ def test_the_dealer_hands_connections_round_robin_and_a_taken_port_is_refused() 
         for pair in pairs:
             for sock in pair:
                 sock.close()
+    assert not dealer.alive
 
 
 def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:

@@ -172,6 +172,11 @@ class Dealer:
         self._stop.set()
         self._thread.join(5)
 
+    @property
+    def alive(self) -> bool:
+        """Whether the thread still accepts (it ends only by :meth:`stop` or an error)."""
+        return self._thread.is_alive()
+
     def _run(self) -> None:
         import select
 
@@ -333,7 +338,7 @@ def serve_workers(
             dealer.start()  # connections before a worker is up wait in its hand-off socket
             from multiprocessing.connection import wait
 
-            while not stop["signal"] and all(p.is_alive() for p in procs):
+            while not stop["signal"] and dealer.alive and all(p.is_alive() for p in procs):
                 wait([p.sentinel for p in procs], timeout=0.5)
         finally:
             dealer.stop()
@@ -356,4 +361,5 @@ def serve_workers(
                 uds.close()
     if not stop["signal"]:
         dead = [p.name for p in procs if p.exitcode not in (0, None)]
-        raise SystemExit(f"roadpred serve: worker {', '.join(dead) or '?'} stopped; shut down")
+        what = f"worker {', '.join(dead)}" if dead else "the connection dealer (or a worker)"
+        raise SystemExit(f"roadpred serve: {what} stopped; shut down")
