@@ -130,6 +130,16 @@ def test_predict_body_is_documented_and_errors_name_the_body(url: str) -> None:
     )
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body"]
     assert "input" not in r.json()["detail"][0]  # the raw body is not echoed
+    ok = b'{"points": [{"lon": 1.0, "lat": 1.0}]}'
+    for ctype in ("text/plain", None):  # as FastAPI's body parameters: JSON only
+        r = httpx.post(
+            f"{url}/v1/predict", content=ok, headers={"content-type": ctype} if ctype else {}
+        )
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body"], r.text
+    r = httpx.post(
+        f"{url}/v1/predict", content=ok, headers={"content-type": "application/json; charset=utf-8"}
+    )
+    assert r.status_code == 200, r.text
 
 
 def test_limits_nan_and_unknown_routes(url: str) -> None:

@@ -189,11 +189,18 @@ def _validation_error(loc: tuple[str | int, ...], msg: str) -> RequestValidation
 _M = TypeVar("_M", bound=BaseModel)
 
 
-def _parse_body(model: type[_M], raw: bytes) -> _M:
+def _parse_body(model: type[_M], raw: bytes, content_type: str | None) -> _M:
     """The JSON body ``raw`` as ``model``, decoded and validated in one pass by pydantic
     (``model_validate_json``: no intermediate Python objects, unlike FastAPI's ``json.loads``
     then validation); errors are FastAPI's 422 with ``loc`` starting at ``body``. (The raw
-    JSON of an undecodable body is not echoed.)"""
+    JSON of an undecodable body is not echoed.) As FastAPI's body parameters, a body whose
+    ``content-type`` is not JSON (``application/json`` or ``application/*+json``) is refused."""
+    media = (content_type or "").split(";", 1)[0].strip().lower()
+    if not (
+        media == "application/json"
+        or (media.startswith("application/") and media.endswith("+json"))
+    ):
+        raise _validation_error(("body",), "the body must be JSON (content-type: application/json)")
     try:
         return model.model_validate_json(raw)
     except ValidationError as e:
@@ -466,7 +473,9 @@ def create_app(
         request: Request, format: Literal["json", "geojson"] = "json"
     ) -> JSONResponse:
         """Match a GPS trace and predict the next ``L_out`` segments (top-k, with probabilities)."""
-        body = _parse_body(PredictRequest, await request.body())
+        body = _parse_body(
+            PredictRequest, await request.body(), request.headers.get("content-type")
+        )
         k = k_of(body.top_k, ("body", "top_k"))
         (res,) = p.predict_traces([trace_of(body.points, ("body", "points"))], top_k=k)
         cps = res.cpath.tolist()
