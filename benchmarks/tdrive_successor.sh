@@ -104,12 +104,15 @@ step() {
              # shellcheck disable=SC2086
              run "succp_trip_s$seed" "$R/data4p_trip" --seed $seed $m --decoders greedy,mbr
            done ;;
-    sixth_same) for seed in 0 1 2; do  # the same on data4_trip's trip split (a re-match
-                  m=--no-markov; [ $seed = 0 ] && m=  # reshuffles the trip split)
-                  # shellcheck disable=SC2086
-                  run "succq_trip_s$seed" "$R/data4p_trip" --seed $seed $m \
-                      --split-like "$R/data4_trip" --decoders greedy,mbr
-                done ;;
+    sixth_same)  # the same on the reference's trip split (a re-match reshuffles the trip
+                 # split); the reference: data4_trip (pred4's) or step data's data_trip
+      ref=$R/data4_trip; [ -d "$ref" ] || ref=$R/data_trip
+      for seed in 0 1 2; do
+        m=--no-markov; [ $seed = 0 ] && m=
+        # shellcheck disable=SC2086
+        run "succq_trip_s$seed" "$R/data4p_trip" --seed $seed $m --split-like "$ref" \
+            --decoders greedy,mbr
+      done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
