@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import itertools
@@ -17,12 +18,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from roadpred import _core
 from roadpred._errors import ConfigError, MatchError
 from roadpred.matching import (
     POINT_STATUS,
     MatchConfig,
     MatchResult,
     build_ubodt,
+    core_match_options,
     estimate_ubodt,
     load_ubodt,
     match_trips,
@@ -323,12 +326,59 @@ def test_speed_bound_splits() -> None:
         ("transition_beta_min_dt_s", -1.0),
         ("emission_huber_m", float("inf")),
         ("transition_beta_per_s", -1.0),
+        ("junction_penalty", -0.5),
+        ("route_shape_weight", float("nan")),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
     cfg = MatchConfig(**{field: value})
     with pytest.raises(ConfigError, match=field):
         cfg.validate()
+
+
+def _stub_match_options() -> list[str]:
+    """The keys of the ``MatchOptions`` TypedDict in ``_core.pyi``."""
+    tree = ast.parse((Path(_core.__file__).parent / "_core.pyi").read_text())
+    (cls,) = (n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "MatchOptions")
+    return [ast.unparse(n.target) for n in cls.body if isinstance(n, ast.AnnAssign)]
+
+
+@pytest.mark.parametrize("cfg", [MatchConfig(), MatchConfig(fmm_exact=True)])
+def test_core_match_options_are_the_bindings(cfg: MatchConfig) -> None:
+    # The options dict, the binding's struct and the stub name the same keys (no drift).
+    opts = core_match_options(cfg, grid())
+    assert len(set(_core.MATCH_OPTIONS)) == len(_core.MATCH_OPTIONS)
+    assert sorted(opts) == sorted(_core.MATCH_OPTIONS)
+    assert _stub_match_options() == list(_core.MATCH_OPTIONS)
+
+
+def test_core_rejects_unknown_missing_and_mistyped_options() -> None:
+    net, ub = grid(), grid_ubodt()
+    opts = dict(core_match_options(MatchConfig(), net))
+    x, y = np.array([1.0, 2.0]), np.array([50.0, 150.0])
+    off = np.array([0, 2], dtype=np.uint64)
+
+    def batch(options: dict[str, Any]) -> Any:
+        return _core.match_batch(
+            net.core, ub, x, y, off, options=options, route_cache_bytes=0, threads=1, chunk=8
+        )
+
+    def online(options: dict[str, Any]) -> Any:
+        return _core.OnlineMatcher(net.core, ub, options=options, lag=4, keep_segments=0)
+
+    assert len(batch(opts)["status"]) == 2
+    online(opts)
+    missing = {k: v for k, v in opts.items() if k != "junction_penalty"}
+    for call in (batch, online):
+        with pytest.raises(ValueError, match="unknown matcher option 'junction_penalti'"):
+            call({**missing, "junction_penalti": 0.0})
+        with pytest.raises(ValueError, match="'junction_penalty' is missing"):
+            call(missing)
+        with pytest.raises(TypeError, match=r"MatchOptions\.k"):
+            call({**opts, "k": "eight"})
+        # A bad value is the core's to reject, and its message names the option.
+        with pytest.raises(ValueError, match="radius_m"):
+            call({**opts, "radius_m": -1.0})
 
 
 def test_turn_cost_and_sparse_candidates_act_and_fmm_exact_turns_them_off() -> None:
@@ -379,6 +429,41 @@ def test_huber_emission_lets_the_routes_decide_and_fmm_exact_turns_it_off() -> N
     assert middle_heading(MatchConfig(emission_huber_m=10.0, **base)) == (100.0, 0.0)
     exact = MatchConfig(fmm_exact=True, emission_huber_m=10.0, **base)
     assert middle_heading(exact) in {(0.0, 100.0), (0.0, -100.0)}
+
+
+def test_route_terms_price_the_junctions_and_the_shape_and_fmm_exact_turns_them_off() -> None:
+    # The turn test's two fixes: one 7-segment route through 6 nodes of the 7 x 7 grid, none a
+    # corner, so every one is a junction (2 or 3 ways on besides the U-turn): the transition
+    # falls by exp(-penalty) per junction, on the same route.
+    net = grid()
+    trips = {"trip_id": [1, 1], "x": [1.0, 350.0], "y": [50.0, 301.0]}
+    base = {"radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    base |= {"turn_cost_m": 50.0, "route_time_min_gap_m": 0.0}
+
+    def matched(cfg: MatchConfig) -> tuple[list[int], float]:
+        p = next(iter(match_trips(net, trips, cfg)))
+        return p.cpath.tolist(), float(p.tp[1])
+
+    path, tp = matched(MatchConfig(**base))
+    priced, tp_priced = matched(MatchConfig(junction_penalty=0.25, **base))
+    assert priced == path and len(path) == 7
+    assert tp_priced == pytest.approx(tp * np.exp(-0.25 * 6), rel=1e-12)
+    # Below route_time_min_gap_m the table's routes are scored, without the penalty.
+    far = base | {"route_time_min_gap_m": 1000.0}
+    assert matched(MatchConfig(junction_penalty=0.25, **far)) == matched(MatchConfig(**far))
+    exact = MatchConfig(fmm_exact=True, junction_penalty=0.25, **base)
+    assert matched(exact) == matched(MatchConfig(fmm_exact=True, **base))
+    # The route shape: the one candidate per fix (k 1) keeps the route, whose corner (0, 300)
+    # is 203 m off the line between the candidates (0, 50) and (350, 300) (the Rust test
+    # checks the value).
+    one = base | {"k": 1}
+    path, tp = matched(MatchConfig(**one))
+    shaped, tp_shaped = matched(MatchConfig(route_shape_weight=1.0, **one))
+    assert shaped == path
+    lateral = 250.0 * 350.0 / np.hypot(350.0, 250.0)
+    assert tp_shaped == pytest.approx(tp * np.exp(-lateral / np.hypot(349.0, 251.0)), rel=1e-9)
+    exact = MatchConfig(fmm_exact=True, route_shape_weight=1.0, **one)
+    assert matched(exact) == matched(MatchConfig(fmm_exact=True, **one))
 
 
 def test_newson_krumm_time_gate_needs_timestamps_that_far_apart() -> None:

@@ -19,7 +19,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -226,6 +226,21 @@ class MatchConfig:
         "Gaussian emission continues along its tangent (linear), so a fix far from every road "
         "does not decide alone between far candidates; 0 = the Gaussian everywhere (FMM's).",
     )
+    junction_penalty: float = option(
+        0.0,
+        "Fewer, longer links: a log penalty per junction a route passes (the end of a segment "
+        "with two or more ways on besides its U-turn), so that of two routes of equal length "
+        "along parallel roads the through road beats its service road; only on the routes "
+        "between fixes at least route_time_min_gap_m apart (the turn-priced and min-cost "
+        "ones). 0 = off.",
+    )
+    route_shape_weight: float = option(
+        0.0,
+        "Route shape (IVMM / ST-Matching's spatial analysis, soft): a log penalty of this x "
+        "the farthest a route strays from the straight line between its two candidates, per "
+        "metre between the fixes, so the route that keeps to the line between far fixes scores "
+        "higher; only between fixes at least route_time_min_gap_m apart. 0 = off.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -371,18 +386,22 @@ _SCORING = (
     "posterior_temperature",
     "emission_huber_m",
     "transition_beta_per_s",
+    "junction_penalty",
+    "route_shape_weight",
 )
 
 
-def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
-    """The Rust core's keyword arguments of a :class:`MatchConfig` (metres, m/s): the emission,
-    the transition terms and the road speeds they need. The batch matcher, the online matcher
-    and the service all pass these, so they score alike."""
+def core_match_options(cfg: MatchConfig, net: NetworkLike | None) -> _core.MatchOptions:
+    """The Rust core's ``options`` of a :class:`MatchConfig` (metres, m/s): the emission, the
+    transition terms and the road speeds they need (from ``net``; ``None``: the caller sets
+    ``road_speed_mps``). The batch matcher, the online matcher and the service all pass these,
+    so they score alike. Its keys are exactly ``_core.MATCH_OPTIONS``: the core rejects a
+    missing or unknown one."""
     scoring = cfg.scoring()
     needs_speeds = any(
         scoring[n] > 0 for n in ("speed_weight", "route_time_weight", "class_prior_weight")
     )
-    return {
+    options = {
         "k": cfg.k,
         "radius_m": cfg.radius_m,
         "gps_error_m": cfg.gps_error_m,
@@ -396,8 +415,9 @@ def core_match_kwargs(cfg: MatchConfig, net: NetworkLike) -> dict[str, Any]:
         "transition_beta_max_gap_m": cfg.transition_beta_max_gap_m,
         "transition_beta_min_dt_s": cfg.transition_beta_min_dt_s,
         "sparse_gap_m": cfg.sparse_gap_m,
-        "road_speed_mps": road_speeds_mps(net) if needs_speeds else None,
+        "road_speed_mps": road_speeds_mps(net) if needs_speeds and net is not None else None,
     }
+    return cast("_core.MatchOptions", options)
 
 
 #: Road speed (km/h) of a segment without ``maxspeed``, by OSM ``highway`` class (urban
@@ -1162,7 +1182,7 @@ def match_trips(
             batch.y,
             batch.offsets,
             batch.t,
-            **core_match_kwargs(cfg, net),
+            options=core_match_options(cfg, net),
             route_cache_bytes=int(cfg.route_cache_mb * 2**20),
             threads=cfg.threads,
             progress=cb,
