@@ -456,6 +456,48 @@ def test_the_dealer_hands_connections_round_robin_and_a_taken_port_is_refused() 
     assert not dealer.alive
 
 
+def test_the_dealer_waits_when_out_of_descriptors() -> None:
+    """An ``accept`` that fails with EMFILE (no descriptor left) leaves the listener readable:
+    the dealer waits for connections to close instead of spinning on it, and goes on
+    dealing afterwards."""
+    import errno
+    import socket
+    import time
+
+    from roadpred.serve.workers import Dealer, listen_socket
+
+    class Starved(socket.socket):
+        fail = True
+        calls = 0
+
+        def accept(self):  # type: ignore[no-untyped-def]
+            Starved.calls += 1
+            if Starved.fail:
+                raise OSError(errno.EMFILE, "Too many open files")
+            return super().accept()
+
+    real = listen_socket("127.0.0.1", 0)
+    listener = Starved(fileno=real.detach())
+    port = listener.getsockname()[1]
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    dealer = Dealer(listener, [a])
+    dealer.start()
+    client = socket.create_connection(("127.0.0.1", port))
+    try:
+        time.sleep(0.5)
+        assert 1 <= Starved.calls <= 10  # ~0.1 s apart, not a busy loop
+        Starved.fail = False
+        _, fds, _, _ = socket.recv_fds(b, 16, 4)
+        assert len(fds) == 1 and dealer.dealt == [1]
+        socket.socket(fileno=fds[0]).close()
+    finally:
+        dealer.stop()
+        client.close()
+        listener.close()
+        a.close()
+        b.close()
+
+
 def test_forward_waits_for_a_peer_still_starting(tmp_path: Path) -> None:
     """`serve --workers N` binds every worker's Unix socket before any worker starts, so a
     request forwarded to a peer still loading its run waits in the socket's backlog and is

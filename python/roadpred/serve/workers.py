@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import multiprocessing
 import os
 import secrets
@@ -187,7 +188,11 @@ class Dealer:
                 continue
             try:
                 conn, _ = self.listener.accept()
-            except OSError:  # the client gave up before the accept, or the socket closed
+            except OSError as e:  # the client gave up before the accept, or the socket closed
+                if e.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
+                    # out of descriptors or memory: wait for connections to close instead of
+                    # spinning on a listener that stays readable (as asyncio's servers do)
+                    self._stop.wait(0.1)
                 continue
             with conn:
                 try:
