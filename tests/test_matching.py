@@ -472,6 +472,9 @@ def test_newson_krumm_time_gate_needs_timestamps_that_far_apart() -> None:
     net = grid()
     xy = {"trip_id": [1, 1], "x": [50.0, 102.0], "y": [1.0, 340.0]}
     base = {"k": 4, "radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    # FMM's ratio, the default Newson & Krumm by time (and its gates) off
+    base |= {"transition_beta_per_s": 0.0, "transition_beta_min_dt_s": 0.0}
+    base |= {"transition_beta_min_gap_m": 0.0}
 
     def tp(cfg: MatchConfig, dt: float | None) -> float:
         trips = xy | ({"t": [0.0, dt]} if dt is not None else {})
@@ -483,6 +486,28 @@ def test_newson_krumm_time_gate_needs_timestamps_that_far_apart() -> None:
     assert tp(gated, 30.0) == tp(nk, 30.0)
     assert tp(gated, 5.0) == tp(ratio, 5.0)
     assert tp(gated, None) == tp(ratio, None)
+
+
+def test_default_newson_krumm_needs_timed_fixes_10_s_and_150_m_apart() -> None:
+    # The default transition (docs/benchmarks.md, seventh round): Newson & Krumm with a beta
+    # of 15 m/s x the seconds between two timed fixes at least 10 s and 150 m apart, FMM's
+    # ratio between the others. Fixes 341 m and 130 m apart, routes longer than the line.
+    net = grid()
+    base = {"k": 4, "radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    default, ratio = MatchConfig(**base), MatchConfig(transition_beta_per_s=0.0, **base)
+    assert (default.transition_beta_per_s, default.transition_beta_min_dt_s) == (15.0, 10.0)
+
+    def tp(cfg: MatchConfig, y: float, dt: float | None) -> float:
+        trips = {"trip_id": [1, 1], "x": [50.0, 102.0], "y": [1.0, y]}
+        trips |= {"t": [0.0, dt]} if dt is not None else {}
+        return float(next(iter(match_trips(net, trips, cfg))).tp[1])
+
+    assert tp(default, 340.0, 30.0) != tp(ratio, 340.0, 30.0)
+    assert tp(default, 340.0, 5.0) == tp(ratio, 340.0, 5.0)
+    assert tp(default, 340.0, None) == tp(ratio, 340.0, None)
+    assert tp(default, 120.0, 30.0) == tp(ratio, 120.0, 30.0)
+    ungated = dataclasses.replace(default, transition_beta_min_gap_m=0.0)
+    assert tp(ungated, 120.0, 30.0) != tp(ratio, 120.0, 30.0)
 
 
 def test_posterior_decoding_keeps_the_pieces_and_fmm_exact_turns_it_off() -> None:

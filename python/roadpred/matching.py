@@ -159,9 +159,11 @@ class MatchConfig:
         "straight line between the fixes), so one setting suits every sampling rate; 0 = off.",
     )
     transition_beta_min_gap_m: float = option(
-        0.0,
-        "Newson & Krumm's transition (transition_beta_m, transition_beta_gap) only between fixes "
-        "at least this far apart (m); closer fixes keep FMM's ratio. 0 = every gap.",
+        150.0,
+        "Newson & Krumm's transition (transition_beta_m, transition_beta_gap, "
+        "transition_beta_per_s) only between fixes at least this far apart (m); closer fixes keep "
+        "FMM's ratio (150 m: the simulator's 10 s fixes keep it, docs/benchmarks.md, seventh "
+        "round). 0 = every gap.",
     )
     transition_beta_max_gap_m: float = option(
         0.0,
@@ -169,16 +171,16 @@ class MatchConfig:
         "ratio. 0 = no limit.",
     )
     transition_beta_min_dt_s: float = option(
-        0.0,
+        10.0,
         "... and only between fixes at least this many seconds apart (needs timestamps: untimed "
         "fixes keep FMM's ratio), so that a slow car between sparse fixes gets it and a dense "
         "trace does not. 0 = no time gate.",
     )
     transition_beta_per_s: float = option(
-        0.0,
+        15.0,
         "Newson & Krumm's beta grown with the time between the fixes: beta = max("
         "transition_beta_m, transition_beta_gap x straight line, this x seconds) (m/s); "
-        "untimed fixes keep the other two. 0 = off.",
+        "untimed fixes keep the other two (and FMM's ratio when those are 0). 0 = off.",
     )
     heading_max_gap_m: float = option(
         0.0,
@@ -221,7 +223,7 @@ class MatchConfig:
         "(1 = the model's posterior); batch matching only. 0 = Viterbi.",
     )
     emission_huber_m: float = option(
-        0.0,
+        50.0,
         "Robust emission (Huber 1964): beyond this distance (m) from its fix a candidate's "
         "Gaussian emission continues along its tangent (linear), so a fix far from every road "
         "does not decide alone between far candidates; 0 = the Gaussian everywhere (FMM's).",
