@@ -11,11 +11,12 @@ AMR / DE with the seen / adjacent / novel breakdown of ``roadpred evaluate`` to 
         -o $R/succ_trip_s0 --seed 0 --threads 1
 
 ``--groups counts,geom`` etc. gives the ablation rows; ``--groups +vehicle,smooth`` adds groups
-to the default. The windows' vehicle and time (dataset format 2) and their real fixes (format
-4) are passed to the model (the ``vehicle`` / ``time`` / ``speed`` groups); ``result.json`` also
-records how many test windows have a vehicle with training windows
-(``test_vehicle_in_train_pct``) and how many training windows have a speed from their fixes
-(``train_fix_speed_known_pct``).
+to the default. The windows' vehicle and time (dataset format 2), their real fixes (format 4)
+and their piece so far (format 5, ``dataset build --prefix``) are passed to the model (the
+``vehicle`` / ``time`` / ``speed`` / ``prefix`` groups); ``result.json`` also records how many
+test windows have a vehicle with training windows (``test_vehicle_in_train_pct``), how many
+training windows have a speed from their fixes (``train_fix_speed_known_pct``) and how many
+know the segment 32 back in their piece (``train_prefix_back32_known_pct``).
 """
 
 from __future__ import annotations
@@ -82,15 +83,17 @@ def main() -> None:
         print(f"split of {args.split_like}: {moved} trips moved", flush=True)
     src, tgt = d.part("train")
     tr, te = d.split == 0, d.split == 2
-    trips, veh, tim, fix = d.trip[tr], d.vehicle[tr], d.time[tr], d.fix[tr]
+    trips, veh, tim, fix, pre = d.trip[tr], d.vehicle[tr], d.time[tr], d.fix[tr], d.prefix[tr]
     if args.max_train:
         src, tgt, trips = src[: args.max_train], tgt[: args.max_train], trips[: args.max_train]
         veh, tim, fix = veh[: args.max_train], tim[: args.max_train], fix[: args.max_train]
+        pre = pre[: args.max_train]
     ts, tt = d.part("test")
-    tveh, ttim, tfix = d.vehicle[te], d.time[te], d.fix[te]
+    tveh, ttim, tfix, tpre = d.vehicle[te], d.time[te], d.fix[te], d.prefix[te]
     if args.max_test:
         ts, tt = ts[: args.max_test], tt[: args.max_test]
         tveh, ttim, tfix = tveh[: args.max_test], ttim[: args.max_test], tfix[: args.max_test]
+        tpre = tpre[: args.max_test]
     seen = rows_in(ts, src)
     adjacent = adjacent_in(ts, tt, src, tgt)
     # where the errors are (step 1, whose previous segment is the last input one for every
@@ -140,6 +143,8 @@ def main() -> None:
         "train_fix_speed_known_pct": round(
             100.0 * float((np.isfinite(fix[:, 2]) & (np.nan_to_num(fix[:, 1]) > 0)).mean()), 2
         ),
+        # the piece so far (dataset format 5 with --prefix; the `prefix` group)
+        "train_prefix_back32_known_pct": round(100.0 * float(np.isfinite(pre[:, 2]).mean()), 2),
         "args": {k: str(v) for k, v in vars(args).items()},
         "load_before": os.getloadavg(),
         "rows": [],
@@ -201,8 +206,9 @@ def main() -> None:
         fit_s = float(saved.get("fit_seconds", float("nan")))
     else:
         model.fit(  # type: ignore[operator]
-            src, tgt, trips, vehicle=veh, time=tim, fix=fix, log=lambda s: print(s, flush=True)
-        )
+            src, tgt, trips, vehicle=veh, time=tim, fix=fix, prefix=pre,
+            log=lambda s: print(s, flush=True),
+        )  # fmt: skip
         fit_s = time.perf_counter() - t0
         torch.save(
             {"model_config": cfg.__dict__, "state": model.state_dict(), "fit_seconds": fit_s},
@@ -213,7 +219,7 @@ def main() -> None:
     for dec in args.decoders.split(","):
         t0 = time.perf_counter()
         pred, top = model.predict_fast(  # type: ignore[operator]
-            ts, l_out=d.l_out, decoder=dec, vehicle=tveh, time=ttim, fix=tfix
+            ts, l_out=d.l_out, decoder=dec, vehicle=tveh, time=ttim, fix=tfix, prefix=tpre
         )
         report(f"successor {dec}", pred, top, time.perf_counter() - t0, {"fit_s": fit_s})
 

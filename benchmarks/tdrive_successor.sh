@@ -3,6 +3,9 @@
 # T-Drive + Beijing (every training window, the whole test split), one run per line.
 # usage: R=runs/tdrive benchmarks/tdrive_successor.sh STEP...
 #   STEP = data                                       (builds $R/beijing, $R/matched.parquet, $R/data_*)
+#        | data7 | screen7 | prefix7 | random7   (the seventh session: dataset format 5 with
+#                                 --prefix, the prefix group's screens and full runs; the
+#                                 random split with higher count orders)
 #        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 #        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
@@ -111,6 +114,31 @@ step() {
         m=--no-markov; [ $seed = 0 ] && m=
         # shellcheck disable=SC2086
         run "succq_trip_s$seed" "$R/data4p_trip" --seed $seed $m --split-like "$ref" \
+            --decoders greedy,mbr
+      done ;;
+    data7)  # dataset format 5: data4_trip's flags plus --prefix (the same windows and split);
+            # the random split for random7 (without the per-window columns: not used there)
+      for s in trip random; do
+        f="--fixes --prefix"; [ $s = random ] && f=
+        # shellcheck disable=SC2086
+        nice -n 10 .venv/bin/roadpred dataset build "$R/matched.parquet" --network "$R/beijing" \
+            -o "$R/data5_$s" --split $s $f
+      done ;;
+    screen7)  # the prefix group against the default, same budget, same run (seed 0 first)
+      for seed in 0 1 2; do
+        for g in +prefix counts,geom,road,fourier,context; do
+          run "screen7_${g//,/+}_s$seed" "$R/data5_trip" --seed $seed --groups "$g" \
+              --max-train 120000 --epochs 1 --no-markov --decoders greedy
+        done
+      done ;;
+    prefix7) for seed in 0 1 2; do  # full runs; the reference is step fourth (succ_trip_s*)
+               run "prefix_trip_s$seed" "$R/data5_trip" --seed $seed --groups +prefix \
+                   --no-markov --decoders greedy,mbr
+             done ;;
+    random7)  # recall on the random split: higher count orders (the contexts include the
+              # predicted steps, so orders up to 11 can match a training window exactly)
+      for o in 8 10 12; do
+        run "succ_random_o${o}_s0" "$R/data5_random" --seed 0 --orders $o --no-markov \
             --decoders greedy,mbr
       done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;

@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 from roadpred._errors import ConfigError, DatasetError
 from roadpred.dataset import (
     FIX_FIELDS,
+    PREFIX_BACK,
+    PREFIX_FIELDS,
     DatasetConfig,
     Fixes,
     cut_runs,
@@ -394,11 +396,11 @@ def test_older_dataset_format_is_refused(tmp_path: Path, grid: FakeNetwork) -> N
     man = json.loads((tmp_path / "d" / "manifest.json").read_text())
     man["format"] = 1
     (tmp_path / "d" / "manifest.json").write_text(json.dumps(man))
-    with pytest.raises(DatasetError, match=r"format 1 is not format 4; rebuild it"):
+    with pytest.raises(DatasetError, match=r"format 1 is not format 5; rebuild it"):
         dataset_load(tmp_path / "d")
     # building again over it replaces the old directory (the cache key changed with the format)
     again = dataset_build(m, grid, out_dir=tmp_path / "d")
-    assert again.manifest["format"] == 4
+    assert again.manifest["format"] == 5
     assert len(dataset_load(tmp_path / "d").vehicle) == len(again.windows)
 
 
@@ -466,6 +468,7 @@ def test_compact_storage_and_old_format_refused(tmp_path: Path, grid: FakeNetwor
         assert sorted(z.files) == [
             "fix",
             "piece",
+            "prefix",
             "segments",
             "split",
             "start",
@@ -480,5 +483,120 @@ def test_compact_storage_and_old_format_refused(tmp_path: Path, grid: FakeNetwor
     with pytest.raises(DatasetError, match="rebuild"):
         dataset_load(out)
     again = dataset_build(m, grid, out_dir=out, config=DatasetConfig(split="trip"))  # rebuilt
-    assert again.manifest["format"] == 4 and np.array_equal(again.windows, ds.windows)
+    assert again.manifest["format"] == 5 and np.array_equal(again.windows, ds.windows)
     assert np.array_equal(again.split, ds.split)
+
+
+# --------------------------------------------------------------------------- format 5 (prefix)
+
+
+def test_prefix_track_hand_case() -> None:
+    """``prefix`` on a ring walked twice round and more: the piece's first segment, the segments
+    16 / 32 back (unknown nearer the start), the segments and metres so far, the age."""
+    g = _ring()  # 0 -> 1 -> ... -> 5 -> 0
+    values = np.array([0, 0] + [i % 6 for i in range(1, 40)])  # a duplicate first segment
+    seg_len = 10.0 * (np.arange(6) + 1)
+    age = np.arange(len(values), dtype=np.float64)  # age q at raw position q
+    r = cut_runs(values, np.array([0, len(values)]), g, l_in=1, l_out=1, prefix=True,
+                 seg_len=seg_len, age=age)  # fmt: skip
+    assert r.prefix is not None
+    vals = np.array([i % 6 for i in range(40)])  # after the duplicate is collapsed
+    pos = np.arange(39)  # window w ends on (collapsed) position w
+    assert r.prefix.shape == (39, len(PREFIX_FIELDS))
+    np.testing.assert_array_equal(r.prefix[:, 0], 0.0)
+    for i, k in enumerate(PREFIX_BACK):
+        want = np.where(pos >= k, vals[np.maximum(pos - k, 0)], np.nan)
+        np.testing.assert_array_equal(r.prefix[:, 1 + i], want)
+    np.testing.assert_array_equal(r.prefix[:, 3], pos + 1)
+    np.testing.assert_allclose(r.prefix[:, 4], np.cumsum(seg_len[vals])[pos])
+    # the first segment's fixes lie on its duplicate too: its age is read from raw position 1
+    np.testing.assert_array_equal(r.prefix[:, 5], pos + 1)
+    # two pieces: the second starts again (nothing read across a piece)
+    two = cut_runs(np.r_[vals, vals[3:]], np.array([0, 40, 77]), g, l_in=1, l_out=1,
+                   prefix=True)  # fmt: skip
+    assert two.prefix is not None
+    second = two.prefix[two.piece == 1]
+    np.testing.assert_array_equal(second[:, 0], vals[3])
+    np.testing.assert_array_equal(second[:, 3], np.arange(36) + 1)
+    assert np.isnan(second[:16, 1]).all() and np.isnan(two.prefix[:, 4:]).all()
+
+
+def _walk_on(net: FakeNetwork, start: list[int], length: int, rng: np.random.Generator) -> list:
+    """``start`` (dense segments) walked on at random to ``length`` segments, no U-turns."""
+    off, succ = net.succ_offsets.astype(np.int64), net.succ.astype(np.int64)
+    path = list(start)
+    while len(path) < length:
+        s = path[-1]
+        nxt = succ[off[s] : off[s + 1]]
+        fwd = nxt[net.v[nxt] != net.u[s]]
+        path.append(int(rng.choice(fwd if len(fwd) else nxt)))
+    return path
+
+
+def test_window_prefix_ignores_everything_after_the_last_input(
+    tmp_path: Path, grid: FakeNetwork
+) -> None:
+    """A window's ``prefix`` comes from its piece at or before its last input segment only:
+    replacing every segment after a position (the targets included) and moving every fix after
+    it leaves the prefix of the windows ending there unchanged; windows ending later see the
+    change. The values are those of the hand count; off by default, stored empty."""
+    import copy
+
+    net = copy.copy(grid)
+    net.length_m = np.full(grid.n_segments, 100.0)  # type: ignore[attr-defined]
+    rng = np.random.default_rng(7)
+    n_trips, length, cut = 5, 60, 41
+    walks = [
+        _walk_on(grid, [int(rng.integers(grid.n_segments))], length, rng) for _ in range(n_trips)
+    ]
+    other = [_walk_on(grid, w[: cut + 1], length, np.random.default_rng(99 + i))
+             for i, w in enumerate(walks)]  # fmt: skip
+    assert all(o[cut + 1 :] != w[cut + 1 :] for o, w in zip(other, walks, strict=True))
+
+    def table(paths: list, shift: float) -> pd.DataFrame:
+        pos = list(range(0, length, 3))  # a fix every third segment, 12 s apart, 40 m in
+        return pd.DataFrame({
+            "trip_id": [f"t{i}" for i in range(n_trips)],
+            "vehicle_id": list(range(n_trips)),
+            "cpath": [grid.edge_id[p].tolist() for p in paths],
+            "cpath_index": [pos] * n_trips,
+            "t": [[1000.0 + 12.0 * j + (shift if p > cut else 0.0) for j, p in enumerate(pos)]]
+            * n_trips,
+            "offsets": [[40.0 if p <= cut else 90.0 for p in pos]] * n_trips,
+        })  # fmt: skip
+
+    cfg = DatasetConfig(prefix=True, fixes=True)
+    a = dataset_build(write_matched(table(walks, 0.0), tmp_path / "a.parquet"), net,
+                      out_dir=tmp_path / "a", config=cfg)  # fmt: skip
+    b = dataset_build(write_matched(table(other, 77.0), tmp_path / "b.parquet"), net,
+                      out_dir=tmp_path / "b", config=cfg)  # fmt: skip
+    assert np.array_equal(a.piece, b.piece) and len(a) == n_trips * (length - 11)
+    first = np.r_[0, np.flatnonzero(np.diff(a.piece)) + 1]
+    last_pos = np.arange(len(a)) - np.repeat(first, np.diff(np.r_[first, len(a)])) + a.l_in - 1
+    before = last_pos <= cut
+    assert before.any() and (~before).any()
+    rows_a, rows_b = a.windows, b.windows
+    np.testing.assert_array_equal(rows_a[before, : a.l_in], rows_b[before, : a.l_in])
+    assert not np.array_equal(rows_a[before], rows_b[before])  # targets past the cut differ
+    np.testing.assert_array_equal(a.prefix[before], b.prefix[before])
+    assert not np.array_equal(a.prefix[~before][:, [1, 2, 5]], b.prefix[~before][:, [1, 2, 5]])
+    # the values: the walk's first segment, 16 / 32 back, segments and metres so far, the age
+    path = np.array(walks)[a.piece]
+    np.testing.assert_array_equal(a.prefix[:, 0], path[:, 0])
+    for i, k in enumerate(PREFIX_BACK):
+        want = np.where(last_pos >= k, path[np.arange(len(a)), np.maximum(last_pos - k, 0)], np.nan)
+        np.testing.assert_array_equal(a.prefix[:, 1 + i], want)
+    np.testing.assert_array_equal(a.prefix[:, 3], last_pos + 1)
+    np.testing.assert_allclose(a.prefix[:, 4], (last_pos + 1) * 100.0)
+    np.testing.assert_allclose(a.prefix[:, 5], 12.0 * (last_pos // 3))
+    back = dataset_load(tmp_path / "a")
+    np.testing.assert_array_equal(back.prefix, a.prefix)
+    assert back.manifest["windows_with_prefix"] == len(a)
+    assert back.manifest["windows_with_prefix_back32"] == int((last_pos >= 32).sum())
+    # by default not carried: stored empty, loaded as a read-only NaN view; the cache key knows
+    off = dataset_build(tmp_path / "a.parquet", net, out_dir=tmp_path / "a")
+    assert np.array_equal(off.windows, a.windows) and np.isnan(off.prefix).all()
+    assert off.manifest["key"] != a.manifest["key"] and off.manifest["windows_with_prefix"] == 0
+    with np.load(tmp_path / "a" / "windows.npz") as w:
+        assert w["prefix"].shape == (0, len(PREFIX_FIELDS))
+    assert dataset_load(tmp_path / "a").prefix.strides[0] == 0

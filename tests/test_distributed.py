@@ -92,15 +92,15 @@ def test_match_and_dataset_match_single_process(client, data) -> None:  # type: 
     assert match_dask(client, data["net"], trips, od, cfg_od)["ubodt"]["mode"] == "on_demand"
     assert same(pq.read_table(od), pq.read_table(single))
 
-    dcfg = DatasetConfig(l_in=4, l_out=2, split="trip", fixes=True)
+    dcfg = DatasetConfig(l_in=4, l_out=2, split="trip", fixes=True, prefix=True)
     # over the network (its segment lengths give the windows' fix distances)
     a = dataset_build(single, net, out_dir=data["dir"] / "ds1", config=dcfg)
     b = dataset_build(single, net, out_dir=data["dir"] / "ds2", config=dcfg, client=client)
     for name in ("windows", "split", "trip", "piece"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    for name in ("time", "fix"):
+    for name in ("time", "fix", "prefix"):
         assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
-    assert np.isfinite(a.fix[:, 2]).any()
+    assert np.isfinite(a.fix[:, 2]).any() and np.isfinite(a.prefix[:, [1, 4, 5]]).any()
     assert len(a.windows) > 100
     drop = ("build_seconds",)
     assert {k: v for k, v in a.manifest.items() if k not in drop} == {

@@ -445,3 +445,73 @@ def test_route_group_finds_the_detour_of_a_hand_made_path(tmp_path: Path) -> Non
     src, tgt = d.part("train")
     with pytest.raises(ConfigError, match="succ_network"):
         bare.fit(src, tgt)  # type: ignore[operator]
+
+
+def test_prefix_group_uses_the_piece_so_far(tmp_path: Path) -> None:
+    """The ``prefix`` group (dataset ``prefix``, ``dataset build --prefix``): the anchors known
+    as far as the piece goes back, the straightness and metres of the path so far growing with
+    the predicted steps, the age; zero ("unknown") without the columns; a dataset built without
+    ``--prefix`` cannot train it."""
+    from roadpred.models.successor import N_PREFIX, Side
+
+    net = _planar_grid(6)  # 100 m segments
+    net.save(tmp_path / "net")
+    df = random_walks(net, n_trips=30, length=40, seed=4, n_vehicles=3)
+    df["cpath_index"] = [list(range(0, len(c), 2)) for c in df["cpath"]]
+    df["t"] = [[1.2e9 + 10.0 * j for j in range(len(p))] for p in df["cpath_index"]]
+    df["offsets"] = [[25.0] * len(p) for p in df["cpath_index"]]
+    m = write_matched(df, tmp_path / "m.parquet")
+    dcfg = DatasetConfig(l_in=5, l_out=3, split="trip", prefix=True)
+    d = dataset_build(m, net, out_dir=tmp_path / "data", config=dcfg)
+    assert np.isfinite(d.prefix[:, 2]).any() and np.isnan(d.prefix[:, 2]).any()
+    mcfg = ModelConfig(
+        kind="successor", succ_network=str(tmp_path / "net"), succ_epochs=1, succ_batch=64,
+        succ_groups="counts,geom,prefix",
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train(tmp_path / "data", out_dir=run, model_config=mcfg, config=TrainConfig(progress=False))
+    assert evaluate_run(run, config=EvalConfig(split="test"))["connected_pct"] == 100.0
+    from roadpred.train import load_run
+
+    model = load_run(run).model
+    src, tgt = d.part("test")
+    pre = d.prefix[d.split == 2]
+    side = Side.of(len(src), prefix=pre)
+    f = model.features(src, model.counts, side)  # type: ignore[operator]
+    x = f.feats[:, -N_PREFIX:].astype(np.float64)
+    a = model.attrs  # type: ignore[attr-defined]
+    r = f.row
+    np.testing.assert_array_equal(x[:, 0], 1.0)  # the piece's first segment: always known
+    np.testing.assert_array_equal(x[:, 10], np.isfinite(pre[r, 1]))  # 16 back
+    np.testing.assert_array_equal(x[:, 13], np.isfinite(pre[r, 2]))  # 32 back
+    assert (x[~np.isfinite(pre[r, 2]), 14:16] == 0).all()
+    dist = np.hypot(*(a.end[src[:, -1]] - a.start[pre[:, 0].astype(np.int64)]).T)
+    np.testing.assert_allclose(x[:, 6], np.minimum(dist / pre[:, 4], 1.5)[r], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(x[:, 7], np.log1p(pre[r, 4]) / 10.0, rtol=1e-5)
+    np.testing.assert_allclose(x[:, 9], np.log1p(pre[r, 3]) / 5.0, rtol=1e-5)
+    np.testing.assert_array_equal(x[:, 16], 1.0)  # a fix on the piece's first segment
+    np.testing.assert_allclose(x[:, 17], np.log1p(pre[r, 5]) / 8.0, rtol=1e-5)
+    # the heading against the long bearing: the candidate's heading minus the bearing
+    ang = (
+        a.head[f.cand[r, f.col]]
+        - np.arctan2(*(a.end[src[:, -1]] - a.start[pre[:, 0].astype(np.int64)]).T[::-1])[r]
+    )
+    far = dist[r] >= 1.0
+    np.testing.assert_allclose(x[far, 1], np.cos(ang[far]), atol=1e-5)
+    # one step further: its 100 m segment and one segment more on the path so far
+    f2 = model.features(np.concatenate([src, tgt[:, :1]], axis=1), model.counts, side)  # type: ignore[operator]
+    x2 = f2.feats[:, -N_PREFIX:].astype(np.float64)
+    np.testing.assert_allclose(x2[:, 7], np.log1p(pre[f2.row, 4] + 100.0) / 10.0, rtol=1e-5)
+    np.testing.assert_allclose(x2[:, 9], np.log1p(pre[f2.row, 3] + 1.0) / 5.0, rtol=1e-5)
+    # without the columns: the whole group is zero ("unknown")
+    bare = model.features(src, model.counts)  # type: ignore[operator]
+    assert (bare.feats[:, -N_PREFIX:] == 0).all()
+    got, _ = model.predict_fast(src, l_out=3, prefix=pre)  # type: ignore[operator]
+    assert got.shape == tgt.shape
+    plain = dataset_build(
+        m, net, out_dir=tmp_path / "plain", config=DatasetConfig(l_in=5, l_out=3, split="trip")
+    )
+    assert np.isnan(plain.prefix).all()
+    with pytest.raises(ConfigError, match="--prefix"):
+        train(tmp_path / "plain", out_dir=tmp_path / "run2", model_config=mcfg,
+              config=TrainConfig(progress=False))  # fmt: skip

@@ -26,10 +26,11 @@ pieces' connected runs laid end to end, dense segment indices) and one array per
 with 0/1/2 = train/val/test, ``trip [N]``, ``piece [N]``, ``vehicle [N]`` (-1 without a
 ``vehicle_id`` column), ``time [N]`` (seconds since 1970-01-01 UTC at the window's last input
 segment, interpolated between the matched fixes' times, the matcher's ``t`` column; NaN without
-one) and ``fix [N, 4]`` (:data:`FIX_FIELDS`: what the real fixes at or before the window's last
-input segment say, with nothing from a later fix; NaN where unknown); another per-window column
-is one more array of length ``N``. Windows overlap by
-``L - stride`` segments, so this is about ``L`` times smaller than the ``[N, L]`` matrix
+one), ``fix [N, 4]`` (:data:`FIX_FIELDS`: what the real fixes at or before the window's last
+input segment say, with nothing from a later fix; NaN where unknown) and ``prefix [N, 6]``
+(:data:`PREFIX_FIELDS`: the piece so far, up to the window's last input segment; stored empty
+without ``--prefix``); another per-window column is one more array of length ``N``. Windows
+overlap by ``L - stride`` segments, so this is about ``L`` times smaller than the ``[N, L]`` matrix
 (formats 1-2), which :attr:`WindowDataset.windows` materialises on demand. ``graph.npz`` (the
 segment graph: successor CSR + external ids; dense index = network index = model vocabulary)
 and ``manifest.json`` (config, network fingerprint, input hash, cache key, sizes, overlap
@@ -66,8 +67,9 @@ from roadpred.segment_graph import SegmentGraph
 
 #: 2: windows.npz carries ``vehicle`` and ``time`` per window (1 had neither); 3: windows as
 #: ``segments`` + ``start`` instead of the ``[N, L]`` matrix; 4: ``fix`` per window
-#: (:data:`FIX_FIELDS`). Older: refused (load), rebuilt.
-FORMAT_VERSION = 4
+#: (:data:`FIX_FIELDS`); 5: ``prefix`` per window (:data:`PREFIX_FIELDS`). Older: refused
+#: (load), rebuilt.
+FORMAT_VERSION = 5
 #: The columns of ``fix [N, 4]``: of the last timed fix at or before the window's last input
 #: segment (``j``) and the timed fix before it in the same piece (``j - 1``), never a later one
 #: (so a feature of them is known when the vehicle is on that segment; ``time`` is not: it is
@@ -84,10 +86,41 @@ FORMAT_VERSION = 4
 FIX_FIELDS = ("fix_time", "fix_dt", "fix_dist", "fix_ahead")
 
 
+#: The segments back from the last input segment that ``prefix`` names (``pre_back16``, ...).
+PREFIX_BACK = (16, 32)
+#: The columns of ``prefix [N, 6]``: the window's matched piece (one trip, or the part of it
+#: that the matcher matched in one go) *up to and including the window's last input segment*,
+#: nothing after it (no target, no later segment, no later fix), so a live vehicle knows it:
+#:
+#: ``pre_first``     dense index of the piece's first segment (after duplicates are collapsed);
+#: ``pre_back16``    dense index of the segment 16 before the last input one in the piece (NaN:
+#:                   the piece is shorter there); ``pre_back32`` the same 32 back;
+#: ``pre_segments``  segments from the piece's first to the last input one, both counted;
+#: ``pre_metres``    metres along the path from the start of the piece's first segment to the
+#:                   end of the last input segment (NaN: no segment lengths at build);
+#: ``pre_age``       seconds from the piece's first timed fix to its last timed fix at or before
+#:                   the last input segment (NaN: no timed fix there yet).
+#:
+#: The indices are stored as float64 (exact below 2**53) so the six share one array.
+PREFIX_FIELDS = (
+    "pre_first", "pre_back16", "pre_back32", "pre_segments", "pre_metres", "pre_age",
+)  # fmt: skip
+
+
 def unknown_fix(n: int) -> npt.NDArray[np.float64]:
     """``fix [n, 4]`` of windows built without ``--fixes``: all NaN, as a read-only broadcast view
     (no memory per window: 32 bytes a window would be 2.2 GB at T-Drive's full size)."""
-    return np.broadcast_to(np.full((1, len(FIX_FIELDS)), np.nan, np.float64), (n, len(FIX_FIELDS)))
+    return _unknown(n, len(FIX_FIELDS))
+
+
+def unknown_prefix(n: int) -> npt.NDArray[np.float64]:
+    """``prefix [n, 6]`` of windows built without ``--prefix``: all NaN, a read-only view like
+    :func:`unknown_fix`."""
+    return _unknown(n, len(PREFIX_FIELDS))
+
+
+def _unknown(n: int, width: int) -> npt.NDArray[np.float64]:
+    return np.broadcast_to(np.full((1, width), np.nan, np.float64), (n, width))
 
 
 SPLITS = ("train", "val", "test")
@@ -112,6 +145,11 @@ class DatasetConfig:
         False,
         "carry each window's real fixes (fix columns: recent speed, time since the last fix) "
         "for the successor model's speed group (more memory and a bigger windows.npz)",
+    )
+    prefix: bool = option(
+        False,
+        "carry each window's piece so far (prefix columns: its first segment, the segments 16 "
+        "and 32 back, metres and seconds since its start) for the successor model's prefix group",
     )
 
     def validate(self) -> None:
@@ -149,6 +187,9 @@ class WindowDataset:
     fix
         ``float64 [N, 4]``: the real fixes at or before the last input segment
         (:data:`FIX_FIELDS`; NaN: unknown).
+    prefix
+        ``float64 [N, 6]``: the piece up to the last input segment (:data:`PREFIX_FIELDS`; NaN:
+        unknown).
     graph
         The network's segment graph (successors, external ids, fingerprint).
     manifest
@@ -168,8 +209,11 @@ class WindowDataset:
     fix: npt.NDArray[np.float64] = field(
         default_factory=lambda: np.zeros((0, len(FIX_FIELDS)), np.float64)
     )
+    prefix: npt.NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros((0, len(PREFIX_FIELDS)), np.float64)
+    )
 
-    def __post_init__(self) -> None:  # not given: unknown vehicles (-1), times and fixes (NaN)
+    def __post_init__(self) -> None:  # not given: unknown vehicles (-1), times, fixes, prefixes
         n = len(self.start)
         if n and not len(self.vehicle):
             self.vehicle = np.full(n, -1, np.int64)
@@ -177,6 +221,8 @@ class WindowDataset:
             self.time = np.full(n, np.nan, np.float64)
         if n and not len(self.fix):
             self.fix = unknown_fix(n)
+        if n and not len(self.prefix):
+            self.prefix = unknown_prefix(n)
 
     @property
     def l_in(self) -> int:
@@ -351,6 +397,60 @@ def fix_track(
     return out
 
 
+def piece_age(
+    offsets: npt.NDArray[np.int64], fixes: Fixes, values: npt.NDArray[np.integer]
+) -> npt.NDArray[np.float64]:
+    """``float64 [S]``: ``pre_age`` (:data:`PREFIX_FIELDS`) as a window ending at each cpath
+    position sees it: the time of the last timed fix at or before the position (``fix_time`` of
+    :func:`fix_track`) minus the time of the piece's first timed fix; NaN before the first."""
+    n_pieces = len(offsets) - 1
+    last_t = fix_track(offsets, fixes, values, None)[:, 0]
+    piece_of_fix = np.repeat(np.arange(n_pieces), np.diff(fixes.offsets))
+    ok = np.isfinite(fixes.t)
+    pf, pos, ft = piece_of_fix[ok], fixes.pos[ok], fixes.t[ok]
+    order = np.lexsort((pos, pf))  # by piece, then position: each piece's first timed fix first
+    pf, ft = pf[order], ft[order]
+    first = np.ones(len(pf), bool)
+    first[1:] = pf[1:] != pf[:-1]
+    t0 = np.full(n_pieces, np.nan, np.float64)
+    t0[pf[first]] = ft[first]
+    return last_t - t0[np.repeat(np.arange(n_pieces), np.diff(offsets))]
+
+
+def prefix_track(
+    vals: npt.NDArray[np.integer],
+    piece_of: npt.NDArray[np.integer],
+    pos: npt.NDArray[np.int64],
+    seg_len: npt.NDArray[np.float64] | None,
+    age: npt.NDArray[np.float64] | None,
+) -> npt.NDArray[np.float64]:
+    """``float64 [len(pos), 6]``: :data:`PREFIX_FIELDS` of windows whose last input segment is
+    ``vals[pos]``, from ``vals [S]`` (dense segments, duplicates collapsed, pieces laid end to
+    end), ``piece_of [S]`` (non-decreasing piece numbers), the lengths by dense index (None:
+    ``pre_metres`` NaN) and ``age [S]`` (:func:`piece_age` per value; None: NaN). Only
+    positions ``<= pos`` of the same piece are read."""
+    import pandas as pd
+
+    out = np.full((len(pos), len(PREFIX_FIELDS)), np.nan, np.float64)
+    if not len(pos):
+        return out
+    vals = np.asarray(vals)
+    first = np.searchsorted(piece_of, piece_of[pos], side="left")
+    out[:, 0] = vals[first]
+    for i, k in enumerate(PREFIX_BACK):
+        back = pos - k
+        ok = back >= first
+        out[ok, 1 + i] = vals[back[ok]]
+    out[:, 3] = pos - first + 1
+    if seg_len is not None:
+        lens = np.asarray(seg_len, np.float64)[vals.astype(np.int64)]
+        # summed piece by piece (the same bits whichever pieces are cut together)
+        out[:, 4] = pd.Series(lens).groupby(np.asarray(piece_of)).cumsum().to_numpy()[pos]
+    if age is not None:
+        out[:, 5] = np.asarray(age, np.float64)[pos]
+    return out
+
+
 def _pieces_of_table(table: Any, *, where: str = "matched") -> _Pieces:
     """The pieces of an Arrow table with ``trip_id``, ``cpath`` [, ``vehicle_id``]."""
     import pandas as pd
@@ -467,6 +567,8 @@ class Runs:
     time: npt.NDArray[np.float64]
     #: per window: :data:`FIX_FIELDS` (``[N, 4]``, NaN: unknown); None: built without the fixes
     fix: npt.NDArray[np.float64] | None
+    #: per window: :data:`PREFIX_FIELDS` (``[N, 6]``); None: built without the prefix
+    prefix: npt.NDArray[np.float64] | None = None
 
     @staticmethod
     def concat(parts: list[Runs], piece_offsets: list[int]) -> Runs:
@@ -492,6 +594,9 @@ class Runs:
             None
             if not parts or any(p.fix is None for p in parts)
             else np.concatenate([p.fix for p in parts if p.fix is not None]),
+            None
+            if not parts or any(p.prefix is None for p in parts)
+            else np.concatenate([p.prefix for p in parts if p.prefix is not None]),
         )
 
 
@@ -505,9 +610,15 @@ def cut_runs(
     stride: int = 1,
     times: npt.NDArray[np.float64] | None = None,
     fix: npt.NDArray[np.float64] | None = None,
+    prefix: bool = False,
+    seg_len: npt.NDArray[np.float64] | None = None,
+    age: npt.NDArray[np.float64] | None = None,
 ) -> Runs:
     """The windows of :func:`cut_windows`, as connected runs plus window starts (not copied).
 
+    ``times`` / ``fix`` / ``age``: per value (:func:`segment_times`, :func:`fix_track`,
+    :func:`piece_age`); with ``prefix`` the windows get :data:`PREFIX_FIELDS`
+    (:func:`prefix_track`; ``seg_len`` by dense index for ``pre_metres``).
     Cut in chunks of whole pieces (:data:`CHUNK_SEGMENTS`), so the temporary arrays stay small.
     """
     offsets = np.asarray(offsets).astype(np.int64, copy=False)
@@ -527,6 +638,9 @@ def cut_runs(
             stride=stride,
             times=None if times is None else times[offsets[a] : offsets[b]],
             fix=None if fix is None else fix[offsets[a] : offsets[b]],
+            prefix=prefix,
+            seg_len=seg_len,
+            age=None if age is None else age[offsets[a] : offsets[b]],
         )
         for a, b in itertools.pairwise(bounds)
     ]
@@ -549,6 +663,9 @@ def _cut_chunk(
     stride: int,
     times: npt.NDArray[np.float64] | None = None,
     fix: npt.NDArray[np.float64] | None = None,
+    prefix: bool = False,
+    seg_len: npt.NDArray[np.float64] | None = None,
+    age: npt.NDArray[np.float64] | None = None,
 ) -> Runs:
     values32: npt.NDArray[np.int32] = np.asarray(values).astype(np.int32, copy=False)
     values = values32
@@ -589,14 +706,18 @@ def _cut_chunk(
     else:
         # the first of a run of duplicates is kept: its time is when the path entered the segment
         time = np.asarray(times, np.float64)[keep][win_start + l_in - 1]
+    # the fixes on the last input segment's collapsed duplicates lie on that segment too:
+    # each kept value looks from the last position of its run of duplicates
+    kept = np.flatnonzero(keep)
+    last_pos = np.append(kept[1:] - 1, len(keep) - 1)
     wfix = None
     if fix is not None:
-        # the fixes on the last input segment's collapsed duplicates lie on that segment too:
-        # each kept value looks from the last position of its run of duplicates
-        kept = np.flatnonzero(keep)
-        last_pos = np.append(kept[1:] - 1, len(keep) - 1)
         wfix = np.asarray(fix, np.float64)[last_pos[win_start + l_in - 1]]
-    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats, time, wfix)
+    wpre = None
+    if prefix:
+        age_kept = None if age is None or not len(vals) else np.asarray(age, np.float64)[last_pos]
+        wpre = prefix_track(vals, piece_of, win_start + l_in - 1, seg_len, age_kept)
+    return Runs(vals, win_start, piece_of[win_start].astype(np.int64), stats, time, wfix, wpre)
 
 
 def cut_windows(
@@ -826,31 +947,40 @@ def _windows_of(
             f"{int(pieces.values[bad])} is not in the network ({n_bad} unknown ids in all); "
             "build the dataset with the network the paths were matched on"
         )
-    offsets, trip_of, vehicle_of, n_trips, times = (
-        pieces.offsets,
-        pieces.trip,
-        pieces.vehicle,
-        len(pieces.trip_ids),
-        pieces.times,
-    )
-    fix = (
-        fix_track(offsets, pieces.fixes, dense, seg_len)
-        if config.fixes and pieces.fixes is not None
-        else None
-    )
-    del pieces  # the int64 ids: only the dense int32 copy is needed from here
-    runs = cut_runs(
+    trip_of, vehicle_of, n_trips = pieces.trip, pieces.vehicle, len(pieces.trip_ids)
+    pieces.values = np.zeros(0, np.int64)  # the int64 ids: only the dense int32 copy is needed
+    runs = runs_of_pieces(pieces, dense, graph, config, seg_len)
+    vehicle = None if vehicle_of is None else vehicle_of[runs.piece]
+    return runs, trip_of[runs.piece], vehicle, n_trips
+
+
+def runs_of_pieces(
+    pieces: _Pieces,
+    dense: npt.NDArray[np.int32],
+    graph: SegmentGraph,
+    config: DatasetConfig,
+    seg_len: npt.NDArray[np.float64] | None,
+) -> Runs:
+    """:func:`cut_runs` of the read pieces (``dense``: their segments' dense indices) with the
+    per-window columns that ``config`` asks for (times; ``fixes``, ``prefix``)."""
+    fixes = pieces.fixes
+    return cut_runs(
         dense,
-        offsets,
+        pieces.offsets,
         graph,
         l_in=config.l_in,
         l_out=config.l_out,
         stride=config.stride,
-        times=times,
-        fix=fix,
+        times=pieces.times,
+        fix=fix_track(pieces.offsets, fixes, dense, seg_len)
+        if config.fixes and fixes is not None
+        else None,
+        prefix=config.prefix,
+        seg_len=seg_len,
+        age=piece_age(pieces.offsets, fixes, dense)
+        if config.prefix and fixes is not None
+        else None,
     )
-    vehicle = None if vehicle_of is None else vehicle_of[runs.piece]
-    return runs, trip_of[runs.piece], vehicle, n_trips
 
 
 def dataset_build(
@@ -962,6 +1092,7 @@ def dataset_build(
             vehicle=_compact(vehicle_col),
             time=runs.time,
             fix=np.zeros((0, len(FIX_FIELDS))) if runs.fix is None else runs.fix,
+            prefix=np.zeros((0, len(PREFIX_FIELDS))) if runs.prefix is None else runs.prefix,
         )
     with atomic_path(out_dir / "graph.npz") as tmp, tmp.open("wb") as f:
         np.savez_compressed(
@@ -986,6 +1117,14 @@ def dataset_build(
         "windows_with_fix_speed": 0
         if runs.fix is None
         else int((np.isfinite(runs.fix[:, 2]) & (np.nan_to_num(runs.fix[:, 1]) > 0)).sum()),
+        # the piece so far (the prefix group): known at all / 32 segments back / its age
+        "windows_with_prefix": 0 if runs.prefix is None else n,
+        "windows_with_prefix_back32": 0
+        if runs.prefix is None
+        else int(np.isfinite(runs.prefix[:, 2]).sum()),
+        "windows_with_prefix_age": 0
+        if runs.prefix is None
+        else int(np.isfinite(runs.prefix[:, 5]).sum()),
         "build_seconds": round(time.perf_counter() - t0, 3),
     }
     write_json(manifest_path, manifest)
@@ -1001,6 +1140,7 @@ def dataset_build(
         vehicle_col,
         runs.time,
         unknown_fix(n) if runs.fix is None else runs.fix,
+        unknown_prefix(n) if runs.prefix is None else runs.prefix,
     )
 
 
@@ -1040,15 +1180,20 @@ def dataset_load(path: str | Path) -> WindowDataset:
             vehicle = w["vehicle"].astype(np.int64)
             wtime = w["time"].astype(np.float64, copy=False)
             wfix = w["fix"].astype(np.float64, copy=False)
+            wpre = w["prefix"].astype(np.float64, copy=False)
         n, length = len(start), config.l_in + config.l_out
         if wfix.shape == (0, len(FIX_FIELDS)):  # built without --fixes (stored empty)
             wfix = unknown_fix(n)
+        if wpre.shape == (0, len(PREFIX_FIELDS)):  # built without --prefix (stored empty)
+            wpre = unknown_prefix(n)
         if not (
             len(split) == len(trip) == len(piece) == len(vehicle) == len(wtime) == len(wfix) == n
         ):
             raise ValueError(f"per-window arrays of different lengths (start has {n})")
         if wfix.shape != (n, len(FIX_FIELDS)):
             raise ValueError(f"fix has shape {wfix.shape}, expected ({n}, {len(FIX_FIELDS)})")
+        if wpre.shape != (n, len(PREFIX_FIELDS)):
+            raise ValueError(f"prefix has shape {wpre.shape}, expected ({n}, {len(PREFIX_FIELDS)})")
         if n and (start.min() < 0 or start.max() + length > len(segments)):
             raise ValueError(f"window starts outside the {len(segments)} segments")
     except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
@@ -1057,5 +1202,5 @@ def dataset_load(path: str | Path) -> WindowDataset:
             "`roadpred dataset build ... --force`"
         ) from None
     return WindowDataset(
-        segments, start, split, trip, piece, graph, config, manifest, vehicle, wtime, wfix
+        segments, start, split, trip, piece, graph, config, manifest, vehicle, wtime, wfix, wpre
     )

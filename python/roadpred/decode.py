@@ -280,8 +280,9 @@ def predict(
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``.
 
-    ``side``: per-window arrays beside the path (``vehicle``, ``time``, ``fix``), passed to a
-    model's ``predict_fast`` that takes them (the successor model); other models ignore them.
+    ``side``: per-window arrays beside the path (``vehicle``, ``time``, ``fix``, ``prefix``),
+    passed to a model's ``predict_fast`` that takes them (the successor model); other models
+    ignore them.
     Without a fast path each distinct row of ``src`` is decoded once (``batch_size`` distinct
     rows per batch) and its result copied to its repeats (a third of the T-Drive test windows
     repeat another one's input).

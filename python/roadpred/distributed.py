@@ -582,7 +582,7 @@ def _cut_part(
     import pandas as pd
     import pyarrow as pa
 
-    from roadpred.dataset import _dense_ids, _pieces_of_table, cut_runs, fix_track
+    from roadpred.dataset import _dense_ids, _pieces_of_table, runs_of_pieces
 
     pieces = _pieces_of_table(pa.Table.from_pandas(df, preserve_index=False))
     dense = _dense_ids(graph, pieces.values)
@@ -593,18 +593,7 @@ def _cut_part(
         out["bad"] = (row, pieces.trip_ids[pieces.trip[row]], int(pieces.values[bad]))
         out["n_bad"] = int((dense < 0).sum())
         return out
-    runs = cut_runs(
-        dense,
-        pieces.offsets,
-        graph,
-        l_in=config.l_in,
-        l_out=config.l_out,
-        stride=config.stride,
-        times=pieces.times,
-        fix=fix_track(pieces.offsets, pieces.fixes, dense, seg_len)
-        if config.fixes and pieces.fixes is not None
-        else None,
-    )
+    runs = runs_of_pieces(pieces, dense, graph, config, seg_len)
     piece = runs.piece
     out.update(runs=runs, trip=pieces.trip[piece])
     if pieces.vehicle is not None:

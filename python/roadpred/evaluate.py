@@ -150,6 +150,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         "vehicle": run.dataset.vehicle[rows],
         "time": run.dataset.time[rows],
         "fix": run.dataset.fix[rows],
+        "prefix": run.dataset.prefix[rows],
     }
     if config.max_windows:
         src, tgt = src[: config.max_windows], tgt[: config.max_windows]

@@ -511,7 +511,7 @@ def _epoch(
         if "groups" in params:
             # out-of-fold statistics by trip (the successor model's count features)
             fit_kw["groups"] = run.data.trip[train_rows][: len(src_all)]
-        for name in ("vehicle", "time", "fix"):  # known beside the path (successor model)
+        for name in ("vehicle", "time", "fix", "prefix"):  # beside the path (successor model)
             if name in params:
                 fit_kw[name] = getattr(run.data, name)[train_rows][: len(src_all)]
         run.model.fit(src_all, tgt_all, **fit_kw)

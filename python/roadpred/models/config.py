@@ -49,7 +49,8 @@ class ModelConfig:
     succ_network: str = option("", "successor: network directory for segment attributes")
     succ_groups: str = option(
         "counts,geom,road,fourier,context",
-        "successor: feature groups (optional: id, vehicle, time, smooth, gru, ahead, speed, route)",
+        "successor: feature groups (optional: id, vehicle, time, smooth, gru, ahead, speed, route, "
+        "prefix)",
     )
     succ_orders: int = option(6, "successor: count features of the orders 1..k")
     succ_skipgrams: bool = option(True, "successor: also skip-gram counts (8,1) and (5,1)")

@@ -43,6 +43,13 @@ feature vector, in groups that can be switched off one by one (``succ_groups``, 
   interpolated ``time`` would): whether it is known, the speed, the fix interval, the metres
   the path has gone past the last fix (the predicted steps included), the speed against the
   candidate's speed limit, and the speed times the turn onto the candidate.
+* ``prefix`` — the trip so far beyond the window (the dataset's ``prefix`` columns,
+  :data:`roadpred.dataset.PREFIX_FIELDS`: the matched piece up to the last input segment,
+  nothing later): the candidate's heading against the bearing from the piece's first segment
+  to the previous segment's end and from the segments 16 and 32 back from the last input one,
+  the candidate's progress along / across the long bearing, how straight the path has been
+  (straight-line metres / path metres, the predicted steps included), the path's length in
+  metres and segments, and its age in seconds; each anchor with a flag "known".
 * ``ahead`` — lookahead: what can follow the candidate ``c``. For the contexts "the last
   ``k - 1`` segments + ``c``", ``k = 1..succ_ahead_orders``, the best ``log P(n | context)`` over
   ``c``'s successors ``n`` (how surely the path goes on from ``c``), the context's count, whether
@@ -93,7 +100,7 @@ from torch import nn
 
 from roadpred._errors import ConfigError
 from roadpred.candidates import candidate_table, log_softmax_rows
-from roadpred.dataset import FIX_FIELDS
+from roadpred.dataset import FIX_FIELDS, PREFIX_FIELDS
 from roadpred.features import (
     N_CLASSES,
     NgramCounts,
@@ -115,7 +122,7 @@ from roadpred.models.base import (
 
 GROUPS = (
     "counts", "geom", "road", "fourier", "context", "id", "vehicle", "time", "smooth", "gru",
-    "ahead", "speed", "route",
+    "ahead", "speed", "route", "prefix",
 )  # fmt: skip
 #: the ``route`` group's anchors: the input segments this many back from the last input one
 ROUTE_BACK = (2, 4, 8)
@@ -125,6 +132,8 @@ N_ROUTE = 3 * 2 * len(ROUTE_BACK)
 #: between two fixes can give any figure)
 N_SPEED = 8
 SPEED_MAX = 40.0
+#: the ``prefix`` group's columns (:meth:`SuccessorModel._prefix`)
+N_PREFIX = 18
 GRU_IN = 6
 GRU_DIM = 32
 N_FREQ = 6
@@ -161,6 +170,8 @@ class Side:
     vehicle: npt.NDArray[np.int64]  # [M] vehicle number of the dataset, -1 = unknown
     time: npt.NDArray[np.float64]  # [M] seconds since 1970-01-01 UTC, NaN = unknown
     fix: npt.NDArray[np.float64]  # [M, 4] the dataset's FIX_FIELDS, NaN = unknown
+    #: [M, 6] the dataset's PREFIX_FIELDS, NaN = unknown
+    prefix: npt.NDArray[np.float64]
 
     @classmethod
     def unknown(cls, m: int) -> Side:
@@ -168,10 +179,13 @@ class Side:
             np.full(m, -1, np.int64),
             np.full(m, np.nan, np.float64),
             np.full((m, len(FIX_FIELDS)), np.nan, np.float64),
+            np.full((m, len(PREFIX_FIELDS)), np.nan, np.float64),
         )
 
     @classmethod
-    def of(cls, m: int, vehicle: Any = None, time: Any = None, fix: Any = None) -> Side:
+    def of(
+        cls, m: int, vehicle: Any = None, time: Any = None, fix: Any = None, prefix: Any = None
+    ) -> Side:
         s = cls.unknown(m)
         if vehicle is not None:
             s.vehicle = np.asarray(vehicle, np.int64).reshape(m)
@@ -179,10 +193,12 @@ class Side:
             s.time = np.asarray(time, np.float64).reshape(m)
         if fix is not None:
             s.fix = np.asarray(fix, np.float64).reshape(m, len(FIX_FIELDS))
+        if prefix is not None:
+            s.prefix = np.asarray(prefix, np.float64).reshape(m, len(PREFIX_FIELDS))
         return s
 
     def take(self, rows: npt.NDArray[np.int64]) -> Side:
-        return Side(self.vehicle[rows], self.time[rows], self.fix[rows])
+        return Side(self.vehicle[rows], self.time[rows], self.fix[rows], self.prefix[rows])
 
 
 def _matcher_turn_cost() -> float:
@@ -301,6 +317,8 @@ class SuccessorModel(PredictionModel):
             n += N_SPEED
         if "route" in self.groups:
             n += N_ROUTE
+        if "prefix" in self.groups:
+            n += N_PREFIX
         return n
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -422,6 +440,8 @@ class SuccessorModel(PredictionModel):
             parts.append(self._speed(seq, row, cf, pv, side))
         if "route" in self.groups:
             parts.append(self._route(seq, row, cf))
+        if "prefix" in self.groups:
+            parts.append(self._prefix(seq, row, cf, side))
         feats = _hstack(parts, p)
 
         if "context" in self.groups or "gru" in self.groups:
@@ -632,6 +652,62 @@ class SuccessorModel(PredictionModel):
         out[:, 7] = vr / 15.0 * np.abs(np.sin(turn))
         return out
 
+    def _prefix(
+        self,
+        seq: npt.NDArray[np.int64],
+        row: npt.NDArray[np.int64],
+        cf: npt.NDArray[np.int64],
+        side: Side,
+    ) -> npt.NDArray[np.float32]:
+        """The ``prefix`` group ``[P, N_PREFIX]`` (module docstring) from ``side.prefix``: the
+        piece up to the last *input* segment; the output steps so far move the current position
+        (the end of ``seq``'s last segment) and add their lengths and segments."""
+        a = self.attrs
+        pre = side.prefix
+        out = np.zeros((len(cf), N_PREFIX), np.float32)
+        if not len(cf):
+            return out
+        pe = a.end[seq[:, -1]].astype(np.float64)  # [M, 2] where the path is now
+        past = seq[:, self.config.l_in :]  # the steps predicted so far
+        j = 0
+        for i in range(3):  # the anchors: the piece's first segment, 16 and 32 back
+            known = np.isfinite(pre[:, i])
+            seg = np.where(known, pre[:, i], 0).astype(np.int64)
+            d = pe - a.start[seg]
+            far = known & (np.hypot(d[:, 0], d[:, 1]) >= 1.0)
+            ang = a.head[cf] - np.arctan2(d[:, 1], d[:, 0])[row]
+            out[:, j] = known[row]
+            out[:, j + 1] = np.where(far[row], np.cos(ang), 0.0)
+            out[:, j + 2] = np.where(far[row], np.sin(ang), 0.0)
+            j += 3
+            if i == 0:  # the long bearing: progress along / across it, straightness
+                dist = np.hypot(d[:, 0], d[:, 1])
+                unit = (d / np.maximum(dist, 1.0)[:, None])[row]
+                step_vec = a.end[cf] - pe[row]
+                along = (step_vec * unit).sum(-1)
+                across = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
+                out[:, j] = np.where(far[row], np.clip(along / 200.0, -5, 5), 0.0)
+                out[:, j + 1] = np.where(far[row], np.clip(across / 200.0, -5, 5), 0.0)
+                metres = pre[:, 4] + a.length[past].astype(np.float64).sum(axis=1)
+                has_m = known & np.isfinite(metres)
+                path_m = np.where(has_m, metres, 0.0)
+                out[:, j + 2] = has_m[row]
+                out[:, j + 3] = np.where(
+                    has_m, np.clip(dist / np.maximum(path_m, 1.0), 0.0, 1.5), 0.0
+                )[row]
+                out[:, j + 4] = (np.log1p(path_m) / 10.0)[row]
+                out[:, j + 5] = np.where(known, np.log1p(dist) / 10.0, 0.0)[row]
+                n_seg = np.where(known, np.nan_to_num(pre[:, 3]) + past.shape[1], 0.0)
+                out[:, j + 6] = (np.log1p(n_seg) / 5.0)[row]
+                j += 7
+        age = pre[:, 5]
+        has_age = np.isfinite(age)
+        out[:, j] = has_age[row]
+        out[:, j + 1] = np.where(has_age, np.log1p(np.maximum(np.nan_to_num(age), 0.0)) / 8.0, 0.0)[
+            row
+        ]
+        return out
+
     def _route(
         self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cf: npt.NDArray[np.int64]
     ) -> npt.NDArray[np.float32]:
@@ -759,14 +835,15 @@ class SuccessorModel(PredictionModel):
         vehicle: npt.NDArray[np.int64] | None = None,
         time: npt.NDArray[np.float64] | None = None,
         fix: npt.NDArray[np.float64] | None = None,
+        prefix: npt.NDArray[np.float64] | None = None,
         log: Any = None,
     ) -> None:
         """Count, then train the scorer on out-of-fold counts (see the module docstring).
 
         ``groups`` (e.g. trip ids per window) define the folds; without them the windows are
         grouped by matched piece (:func:`roadpred.features.chain_groups`). ``vehicle`` /
-        ``time`` / ``fix``: per training window (the ``vehicle``, ``time`` and ``speed``
-        groups; unknown if None).
+        ``time`` / ``fix`` / ``prefix``: per training window (the ``vehicle``, ``time``,
+        ``speed`` and ``prefix`` groups; unknown if None).
         """
         cfg = self.config
         src = np.asarray(src, np.int64)
@@ -786,7 +863,12 @@ class SuccessorModel(PredictionModel):
             if "route" in self.groups:
                 self._set_route_graph(net)
         t0 = _time.perf_counter()
-        side = Side.of(len(src), vehicle, time, fix)
+        side = Side.of(len(src), vehicle, time, fix, prefix)
+        if "prefix" in self.groups and len(src) and not np.isfinite(side.prefix[:, 0]).any():
+            raise ConfigError(
+                "succ_groups has 'prefix', but no training window knows its piece so far: build "
+                "the dataset with `roadpred dataset build --prefix`"
+            )
         if "speed" in self.groups and len(src) and not np.isfinite(side.fix[:, 1]).any():
             raise ConfigError(
                 "succ_groups has 'speed', but no training window knows its fixes: build the "
@@ -963,17 +1045,18 @@ class SuccessorModel(PredictionModel):
         vehicle: npt.NDArray[np.int64] | None = None,
         time: npt.NDArray[np.float64] | None = None,
         fix: npt.NDArray[np.float64] | None = None,
+        prefix: npt.NDArray[np.float64] | None = None,
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
         """Decode ``src [N, L_in]`` over candidates: ``(pred [N, L_out], topk_first [N, top_k])``.
 
         ``decoder``: ``greedy`` | ``beam`` | ``mbr`` (default: ``succ_decoder``; ``beam > 1``
         with the default greedy means beam search). Beam width: ``beam`` if > 1 else
-        ``succ_beam``. ``vehicle`` / ``time`` / ``fix``: per window (the ``vehicle`` / ``time``
-        / ``speed`` groups; unknown if None).
+        ``succ_beam``. ``vehicle`` / ``time`` / ``fix`` / ``prefix``: per window (the
+        ``vehicle`` / ``time`` / ``speed`` / ``prefix`` groups; unknown if None).
         """
         out = self.predict_fast_search(
             src, l_out=l_out, beam=beam, top_k=top_k, decoder=decoder, batch_size=batch_size,
-            vehicle=vehicle, time=time, fix=fix,
+            vehicle=vehicle, time=time, fix=fix, prefix=prefix,
         )  # fmt: skip
         return out.pred, out.topk_first
 
@@ -991,6 +1074,7 @@ class SuccessorModel(PredictionModel):
         vehicle: npt.NDArray[np.int64] | None = None,
         time: npt.NDArray[np.float64] | None = None,
         fix: npt.NDArray[np.float64] | None = None,
+        prefix: npt.NDArray[np.float64] | None = None,
     ) -> Any:
         """:meth:`predict_fast` as a :class:`roadpred.candidates.CandidateSearch`: its search,
         its scores and, with ``beams > 0``, the final beams of a width-``beams`` beam search run
@@ -1006,7 +1090,7 @@ class SuccessorModel(PredictionModel):
             dec = "beam"
         width = 1 if dec == "greedy" else (beam if beam > 1 else self.config.succ_beam)
         src = np.asarray(src, np.int64)
-        side = Side.of(len(src), vehicle, time, fix)
+        side = Side.of(len(src), vehicle, time, fix, prefix)
 
         def step(seq: Any, alive: Any, window: Any) -> tuple[Any, Any]:
             if alive is None:  # greedy, and beams once every window fills its beam
