@@ -47,6 +47,12 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument(
+        "--fold-by", choices=("trip", "window"), default="trip",
+        help="the out-of-fold counts' folds: over trips (a training window never sees its own "
+        "trip's counts: held-out trips) or over windows (it sees its trip's other windows, as a "
+        "random split's test windows do: recall)",
+    )  # fmt: skip
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-train", type=int, default=0)
@@ -205,8 +211,9 @@ def main() -> None:
         model.load_state_dict(saved["state"])
         fit_s = float(saved.get("fit_seconds", float("nan")))
     else:
+        groups = trips if args.fold_by == "trip" else np.arange(len(src))
         model.fit(  # type: ignore[operator]
-            src, tgt, trips, vehicle=veh, time=tim, fix=fix, prefix=pre,
+            src, tgt, groups, vehicle=veh, time=tim, fix=fix, prefix=pre,
             log=lambda s: print(s, flush=True),
         )  # fmt: skip
         fit_s = time.perf_counter() - t0

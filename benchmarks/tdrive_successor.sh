@@ -140,6 +140,12 @@ step() {
       for o in 8 10 12; do
         run "succ_random_o${o}_s0" "$R/data5_random" --seed 0 --orders $o --no-markov \
             --decoders greedy,mbr
+      done
+      # the out-of-fold counts over windows instead of trips: a training window then sees its
+      # own trip's other windows in the counts, as a random split's test windows do
+      for o in 6 12; do
+        run "succ_random_o${o}_win_s0" "$R/data5_random" --seed 0 --orders $o --fold-by window \
+            --no-markov --decoders greedy,mbr
       done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
