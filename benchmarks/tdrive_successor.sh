@@ -146,7 +146,14 @@ step() {
       for o in 6 12; do
         run "succ_random_o${o}_win_s0" "$R/data5_random" --seed 0 --orders $o --fold-by window \
             --no-markov --decoders greedy,mbr
-      done ;;
+      done
+      for seed in 1 2; do
+        run "succ_random_o6_win_s$seed" "$R/data5_random" --seed $seed --orders 6 \
+            --fold-by window --no-markov --decoders greedy,mbr
+      done
+      # the same folds on the trip split (held-out trips): what recall costs there
+      run succ_trip_win_s0 "$R/data5_trip" --seed 0 --fold-by window --no-markov \
+          --decoders greedy,mbr ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;

@@ -703,9 +703,8 @@ class SuccessorModel(PredictionModel):
         age = pre[:, 5]
         has_age = np.isfinite(age)
         out[:, j] = has_age[row]
-        out[:, j + 1] = np.where(has_age, np.log1p(np.maximum(np.nan_to_num(age), 0.0)) / 8.0, 0.0)[
-            row
-        ]
+        age_s = np.maximum(np.nan_to_num(age), 0.0)
+        out[:, j + 1] = np.where(has_age, np.log1p(age_s) / 8.0, 0.0)[row]
         return out
 
     def _route(
