@@ -102,7 +102,10 @@ def _asgi_call(app: Any, body: bytes) -> Callable[[], object]:
 def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
     """CPU ms of :meth:`Predictor.match` and :meth:`Predictor.forecast` for each of
     ``bench_serve.py --traces n``'s traces, third pass (the first two warm the caches): the
-    means, and the traces of the costliest forecasts with their matched length."""
+    means, and the traces of the costliest forecasts with their matched length; for a model
+    with ``features`` and ``score`` (the successor model) also ``forecast_steps``: those
+    calls' CPU per forecast (inside ``forecast_ms_mean``, the rest is the search's own
+    Python), how many calls per forecast and the paths and candidates per call."""
     try:
         from benchmarks.bench_serve import _traces
     except ImportError:  # run as a script: its folder is on the path
@@ -113,21 +116,59 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
         for b in _traces(trips, n)
     ]
     rows = []
-    for rnd in range(3):
-        for i, tr in enumerate(traces):
-            c0 = time.process_time()
-            ((cp, _),) = p.match([tr])
-            c1 = time.process_time()
-            if len(cp):
-                p.forecast(p.windows([cp]), top_k=3)
-            c2 = time.process_time()
+    # the model's feature and scoring calls within the forecasts of the third pass (a model
+    # with both, the successor model): their CPU, how many per forecast and how many paths
+    # and candidates each scores
+    inner: dict[str, list[float]] = {"features": [], "score": []}
+    sizes: list[tuple[int, int]] = []
+    model = p.model
+    timed = list(inner) if all(callable(getattr(model, n, None)) for n in inner) else []
+
+    def _wrap(name: str) -> Callable[..., Any]:
+        fn = getattr(model, name)
+
+        def call(*a: Any, **k: Any) -> Any:
+            c = time.process_time()
+            r = fn(*a, **k)
+            inner[name].append(time.process_time() - c)
+            if name == "features":
+                sizes.append((len(r.cand), len(r.row)))
+            return r
+
+        return call
+
+    try:
+        for rnd in range(3):
             if rnd == 2:
-                rows.append((i, len(cp), (c1 - c0) * 1e3, (c2 - c1) * 1e3))
+                for name in timed:
+                    setattr(model, name, _wrap(name))
+            for i, tr in enumerate(traces):
+                c0 = time.process_time()
+                ((cp, _),) = p.match([tr])
+                c1 = time.process_time()
+                if len(cp):
+                    p.forecast(p.windows([cp]), top_k=3)
+                c2 = time.process_time()
+                if rnd == 2:
+                    rows.append((i, len(cp), (c1 - c0) * 1e3, (c2 - c1) * 1e3))
+    finally:
+        for name in timed:
+            model.__dict__.pop(name, None)  # the instance's wrapper: the class's method again
     worst = sorted(rows, key=lambda r: -r[3])[:5]
+    n_fc = max(sum(1 for r in rows if r[1]), 1)
+    steps: dict[str, Any] = {}
+    if timed and sizes:
+        steps = {
+            "calls_per_forecast": round(len(sizes) / n_fc, 2),
+            "paths_per_call_mean": round(sum(s[0] for s in sizes) / len(sizes), 2),
+            "candidates_per_call_mean": round(sum(s[1] for s in sizes) / len(sizes), 2),
+            **{f"{k}_ms_per_forecast": round(sum(v) / n_fc * 1e3, 3) for k, v in inner.items()},
+        }
     return {
         "traces": len(rows),
         "match_ms_mean": round(sum(r[2] for r in rows) / len(rows), 3),
         "forecast_ms_mean": round(sum(r[3] for r in rows) / len(rows), 3),
+        **({"forecast_steps": steps} if steps else {}),
         "cpath_len_mean": round(sum(r[1] for r in rows) / len(rows), 1),
         "first_trace": {"cpath_len": rows[0][1], "match_ms": round(rows[0][2], 3),
                         "forecast_ms": round(rows[0][3], 3)},
