@@ -148,10 +148,18 @@ def build_model(config: ModelConfig, graph: SegmentGraph) -> PredictionModel:
 # --------------------------------------------------------------------------- the neural base class
 
 
+def _any_training(module: nn.Module) -> bool:
+    """Whether ``module`` or a submodule is in training mode (a walk of the submodules' dict:
+    5x cheaper than ``modules()``, whose generator builds every submodule's name)."""
+    if module.training:
+        return True
+    return any(m is not None and _any_training(m) for m in module._modules.values())
+
+
 def eval_mode(module: nn.Module) -> None:
     """``module.eval()`` unless it and every submodule already are: ``eval()`` sets the flag on
     every submodule anew (~0.1 ms for the successor model), a cost on every served request."""
-    if any(m.training for m in module.modules()):
+    if _any_training(module):
         module.eval()
 
 

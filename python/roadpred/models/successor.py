@@ -129,6 +129,9 @@ GRU_IN = 6
 GRU_DIM = 32
 N_FREQ = 6
 CTX_LAST = 8
+#: the ``geom`` columns of :meth:`SuccessorModel.segment_columns` (the turn onto the candidate
+#: as cosine and sine, the U-turn flag): they depend on the previous segment and the candidate
+PAIR_GEOM = 3
 #: skip-gram contexts (distances back, oldest first) counted beside the contiguous orders
 SKIP_PATTERNS = ((8, 1), (5, 1))
 
@@ -208,6 +211,8 @@ def _hstack(parts: list[npt.NDArray[Any]], p: int, block: int = 2048) -> npt.NDA
     whole ``[P, F]`` array (one cache line per value), where a block of rows stays in cache.
     """
     out = np.empty((p, sum(x.shape[1] for x in parts)), np.float32)
+    if not parts:
+        return out
     for i in range(0, p, block):
         out[i : i + block] = np.concatenate([x[i : i + block] for x in parts], axis=1)
     return out
@@ -327,7 +332,8 @@ class SuccessorModel(PredictionModel):
         ``count_cache(seq, row, cf) -> [P, W]``: the ``counts`` group's columns from
         elsewhere (the small-request path's cache, :mod:`roadpred.models.successor_small`;
         not with ``smooth``, which shares their lookups); ``segment_cache(prev) -> [P, W]``:
-        the ``road`` and ``fourier`` columns from elsewhere (the same path's per-segment cache).
+        the columns of :meth:`segment_columns` from elsewhere (the same path's per-segment
+        cache).
 
         Features are computed for the valid candidates only, flat (``P`` = number of
         (row, candidate) pairs; a padded ``[M, C]`` layout would cost ``C_max / mean degree``,
@@ -370,30 +376,32 @@ class SuccessorModel(PredictionModel):
         pe = a.end[prev]
         dvec = pe - origin
         dist = np.sqrt((dvec**2).sum(axis=1))
+        # the columns of (previous segment, candidate) pairs: geom's first three, road, fourier
+        if segment_cache is not None:  # the small-request path's table of every pair
+            pair = segment_cache(prev)
+        else:
+            pair = _hstack(self.segment_columns(cf, pv), p)
+        n_pair_geom = PAIR_GEOM if "geom" in self.groups else 0
         if "geom" in self.groups:
             theta = np.arctan2(dvec[:, 1], dvec[:, 0])
             o3 = a.start[seq[:, -min(4, t_len)]]
             d3 = pe - o3
             th3 = np.arctan2(d3[:, 1], d3[:, 0])
-            for ang in (
-                a.head_in[cf] - a.head_out[pv],
-                a.head[cf] - theta[row],
-                a.head[cf] - th3[row],
-            ):
-                col(np.cos(ang))
-                col(np.sin(ang))
+            # the candidate's heading against the overall bearing and the last four segments'
+            ang = a.head[cf][:, None] - np.stack([theta, th3], axis=1)[row]  # [P, 2]
             unit = (dvec / np.maximum(dist, 1.0)[:, None])[row]
             step_vec = a.end[cf] - pe[row]
-            col(np.clip((step_vec * unit).sum(-1) / 200.0, -5, 5))
+            along = (step_vec * unit).sum(-1)
             cross = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
-            col(np.clip(cross / 200.0, -5, 5))
-            col(self._is_succ(cf, pv))
-            col((seq[row] == cf[:, None]).any(axis=1))
-        if segment_cache is not None:  # the small-request path's per-segment cache
-            if "road" in self.groups or "fourier" in self.groups:
-                parts.append(segment_cache(prev))
-        else:
-            parts += self.segment_columns(cf, pv)
+            parts += [
+                pair[:, :2],  # the turn onto the candidate: cos, sin
+                np.stack([np.cos(ang), np.sin(ang)], axis=2).reshape(p, 4),
+                np.minimum(np.maximum(np.stack([along, cross], axis=1) / 200.0, -5), 5),
+                pair[:, 2:PAIR_GEOM],  # U-turn: the candidate leads back into the previous
+                (seq[row] == cf[:, None]).any(axis=1).astype(np.float32).reshape(p, 1),
+            ]
+        if pair.shape[1] > n_pair_geom:
+            parts.append(pair[:, n_pair_geom:])
         if "vehicle" in self.groups:
             vg, vc = vcounts.lookup_flat(seq, row, cf, key=side.vehicle)
             for k in range(vcounts.n_tables):
@@ -465,9 +473,11 @@ class SuccessorModel(PredictionModel):
     def segment_columns(
         self, cf: npt.NDArray[np.int64], pv: npt.NDArray[np.int64]
     ) -> list[npt.NDArray[Any]]:
-        """The ``road`` and ``fourier`` groups' columns (module docstring) of the candidates
-        ``cf [P]`` after the previous segments ``pv [P]``: they depend on those two only, so the
-        small-request path keeps them per previous segment (its candidates in column order)."""
+        """The columns (module docstring) of the candidates ``cf [P]`` after the previous
+        segments ``pv [P]`` that depend on those two only: the ``geom`` group's first
+        :data:`PAIR_GEOM` (the turn's cosine and sine, the U-turn flag), then the ``road`` and
+        ``fourier`` groups' columns; the small-request path keeps them per previous segment (its
+        candidates in column order)."""
         a = self.attrs
         p = len(cf)
         parts: list[npt.NDArray[Any]] = []
@@ -475,6 +485,11 @@ class SuccessorModel(PredictionModel):
         def col(x: npt.ArrayLike) -> None:
             parts.append(np.asarray(x, np.float32).reshape(p, 1))
 
+        if "geom" in self.groups:
+            turn = a.head_in[cf] - a.head_out[pv]
+            col(np.cos(turn))
+            col(np.sin(turn))
+            col(self._is_succ(cf, pv))
         if "road" in self.groups:
             oh = np.zeros((p, N_CLASSES), np.float32)
             oh[np.arange(p), a.klass[cf]] = 1.0
@@ -725,7 +740,10 @@ class SuccessorModel(PredictionModel):
         """Log-probabilities over the candidates ``[M, C]`` (``-inf`` on padding): with
         ``succ_heads > 1`` the log of the heads' mean probability, or with ``per_head`` each
         head's ``[H, M, C]``."""
-        dev = next(self.parameters()).device
+        # the scorer's first weight: next(self.parameters()) costs twice as much, per call
+        w = self.scorer[0].weight
+        assert isinstance(w, torch.Tensor)
+        dev = w.device
         x = torch.from_numpy(f.feats).to(dev)
         row = torch.from_numpy(f.row).to(dev)
         pieces = [x]

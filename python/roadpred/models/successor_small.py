@@ -16,10 +16,10 @@ position over the distinct paths of both searches, MBR's pick as the batch's):
   once: the values of :meth:`NgramCounts.lookup_flat` in ~30 numpy calls instead of ~250).
   With ``smooth`` (which shares their lookups) ``features`` looks the counts up itself,
   uncached;
-* and the ``road`` / ``fourier`` columns, which depend only on the previous segment and the
-  candidate: :class:`SegmentColumns` computes them once for every (segment, successor) pair of
-  the network (Beijing: 125,041 pairs x 45 columns, 22 MB of float32) when the first small
-  request comes.
+* and the columns that depend only on the previous segment and the candidate (``geom``'s turn
+  and U-turn flag, ``road``, ``fourier``: :meth:`SuccessorModel.segment_columns`):
+  :class:`SegmentColumns` computes them once for every (segment, successor) pair of the network
+  (Beijing: 125,041 pairs x 48 columns, 24 MB of float32) when the first small request comes.
 
 The rows are those of the batch step (tested: every window of a dataset one request at a time
 against the batch search, for the groups of :data:`SMALL_GROUPS`; a model with another group is
@@ -188,8 +188,8 @@ class CountColumns:
 
 
 class SegmentColumns:
-    """The columns of :meth:`SuccessorModel.segment_columns` (``road``, ``fourier``) of every
-    (segment, candidate) pair of the network, computed once, for
+    """The columns of :meth:`SuccessorModel.segment_columns` (``geom``'s turn and U-turn flag,
+    ``road``, ``fourier``) of every (segment, candidate) pair of the network, computed once, for
     ``features(..., segment_cache=...)``."""
 
     def __init__(self, model: SuccessorModel) -> None:
@@ -249,7 +249,7 @@ class SmallStep(SmallRows):
         f = m.features(
             seq, m.counts, self.side.take(win), count_cache=counts, segment_cache=segments
         )
-        logp = m.score(f).cpu().numpy().astype(np.float64).tolist()
+        logp = m.score(f).cpu().tolist()  # float32 -> Python floats, as through float64
         out = []
         for cr, lr in zip(f.cand.tolist(), logp, strict=True):
             ok = [j for j, v in enumerate(lr) if v > -math.inf]
