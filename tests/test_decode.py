@@ -352,3 +352,28 @@ def test_markov_keeps_a_bounded_number_of_context_caches() -> None:
     assert MAX_CACHED_STEPS == 4
     f = int(model._fast_tables()[1].max())  # n_top = followers + max(beam, top_k, beams)
     assert [n - f for _, n in model._steps] == [3, 4, 1, 5]  # 1 used again: 2 went first
+
+
+def test_eval_mode_finds_a_submodule_in_training_mode_at_any_depth(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`eval_mode` (every served request) calls `eval()` only when the module or one of its
+    submodules, however deep, is in training mode, and then leaves every one in eval mode."""
+    from roadpred.models.base import eval_mode
+
+    net = torch.nn.Sequential(
+        torch.nn.Linear(2, 2),
+        torch.nn.Sequential(torch.nn.ReLU(), torch.nn.Sequential(torch.nn.Dropout())),
+    )
+    calls = []
+    real_eval = torch.nn.Module.eval
+    monkeypatch.setattr(torch.nn.Module, "eval", lambda self: calls.append(self) or real_eval(self))
+    net.eval()
+    calls.clear()
+    eval_mode(net)
+    assert calls == []  # all in eval mode already: nothing to do
+    deep = net[1][1][0]
+    deep.train()
+    assert not net.training and deep.training
+    eval_mode(net)
+    assert calls == [net] and not any(m.training for m in net.modules())
