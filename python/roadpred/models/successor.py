@@ -376,12 +376,15 @@ class SuccessorModel(PredictionModel):
         pe = a.end[prev]
         dvec = pe - origin
         dist = np.sqrt((dvec**2).sum(axis=1))
-        # the columns of (previous segment, candidate) pairs: geom's first three, road, fourier
+        # the columns of (previous segment, candidate) pairs (segment_columns): geom's turn and
+        # U-turn flag, then road and fourier
+        n_pg = PAIR_GEOM if "geom" in self.groups else 0
         if segment_cache is not None:  # the small-request path's table of every pair
-            pair = segment_cache(prev)
+            block = segment_cache(prev)
+            turn, uturn, static = [block[:, :2]], [block[:, 2:n_pg]], [block[:, n_pg:]]
         else:
-            pair = _hstack(self.segment_columns(cf, pv), p)
-        n_pair_geom = PAIR_GEOM if "geom" in self.groups else 0
+            pair = self.segment_columns(cf, pv)
+            turn, uturn, static = pair[:2], pair[2:n_pg], pair[n_pg:]
         if "geom" in self.groups:
             theta = np.arctan2(dvec[:, 1], dvec[:, 0])
             o3 = a.start[seq[:, -min(4, t_len)]]
@@ -394,14 +397,13 @@ class SuccessorModel(PredictionModel):
             along = (step_vec * unit).sum(-1)
             cross = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
             parts += [
-                pair[:, :2],  # the turn onto the candidate: cos, sin
+                *turn,  # the turn onto the candidate: cos, sin
                 np.stack([np.cos(ang), np.sin(ang)], axis=2).reshape(p, 4),
                 np.minimum(np.maximum(np.stack([along, cross], axis=1) / 200.0, -5), 5),
-                pair[:, 2:PAIR_GEOM],  # U-turn: the candidate leads back into the previous
+                *uturn,  # the candidate leads straight back into the previous segment
                 (seq[row] == cf[:, None]).any(axis=1).astype(np.float32).reshape(p, 1),
             ]
-        if pair.shape[1] > n_pair_geom:
-            parts.append(pair[:, n_pair_geom:])
+        parts += static
         if "vehicle" in self.groups:
             vg, vc = vcounts.lookup_flat(seq, row, cf, key=side.vehicle)
             for k in range(vcounts.n_tables):
