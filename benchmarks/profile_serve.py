@@ -210,7 +210,8 @@ def main() -> None:
         type=int,
         default=0,
         help="also the CPU of match and forecast per trace over bench_serve.py's first N traces"
-        " (--traces N there; the third pass, so every context was seen before)",
+        " (--traces N there; the third pass, so every context was seen before), and the"
+        " successor model's features / score calls within those forecasts",
     )
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     args = ap.parse_args()
