@@ -438,6 +438,25 @@ def test_match_sorts_shuffled_rows_by_time(roadpred, tmp_path: Path, net_dir: Pa
     assert a.out.split("->")[0].split(";")[0] == b.out.split("->")[0].split(";")[0]
 
 
+def test_ctrl_c_in_match_exits_130_and_writes_nothing(
+    roadpred, tmp_path: Path, net_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C in the middle of a command is exit status 130 and no output (typer >= 0.29 turns
+    KeyboardInterrupt into a *returned* 130, which was exit status 0: audit7)."""
+    from roadpred import matching
+
+    def interrupted(*_a: object, **_k: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(matching, "match_trips", interrupted)
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    out = tmp_path / "m.parquet"
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", out)
+    assert r.exc is None and r.code == 130, (r.code, r.err)
+    assert r.lines == ["interrupted"] and not out.exists()
+    assert roadpred("--version").code == 0  # a plain Exit() is still status 0
+
+
 # ------------------------------------------------------------- 5. one line, not a traceback
 
 

@@ -637,7 +637,7 @@ register_serve_commands(app)
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)
     except (
         RoadpredError,
         FileNotFoundError,
@@ -678,3 +678,9 @@ def main() -> None:
             e.show()
             sys.exit(int(getattr(e, "exit_code", 2)))
         raise
+    # Without standalone mode, typer (>= 0.29) returns the code of an Exit instead of raising
+    # it, and turns Ctrl-C into Exit(130): a returned code must become the exit status.
+    if isinstance(code, int) and code:
+        if code == 130:
+            console.print("interrupted")
+        sys.exit(code)
