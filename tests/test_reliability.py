@@ -139,6 +139,26 @@ def test_output_onto_an_input_is_refused(roadpred, tmp_path: Path, net_dir: Path
     assert tree(net_dir) == before
 
 
+def test_predict_output_onto_its_inputs_is_refused(
+    pipeline: Path, roadpred, tmp_path: Path
+) -> None:
+    """``roadpred predict -o`` replaced its own trips file, or a network file (audit7)."""
+    trips = tmp_path / "trips.csv"
+    trips.write_text(TRIPS)
+    before = tree(pipeline / "net"), tree(pipeline / "run")
+    run, net = pipeline / "run", pipeline / "net"
+    r = roadpred("predict", run, trips, "--network", net, "-o", trips)
+    r.one_line_error("is the input")
+    assert trips.read_text() == TRIPS
+    r = roadpred("predict", run, trips, "--network", net, "-o", net / "network.json")
+    r.one_line_error("input", "--force")
+    r = roadpred("predict", run, trips, "--network", net, "-o", run / "config.json")
+    r.one_line_error("input", "--force")
+    r = roadpred("predict", run, trips, "--network", net, "-o", _foreign_dir(tmp_path))
+    r.one_line_error("is a directory", "--force")
+    assert (tree(net), tree(run)) == before
+
+
 def test_output_replaces_only_what_the_tool_wrote(roadpred, tmp_path: Path, net_dir: Path) -> None:
     src = net_dir.parent / "edges.csv"
     out = tmp_path / "net"

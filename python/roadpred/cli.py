@@ -5,7 +5,6 @@ Every command prints a clear one-line error and exits non-zero on bad input.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
 from collections.abc import Callable
@@ -16,8 +15,10 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
+from roadpred._cli_output import Force
+from roadpred._cli_output import output as _output
 from roadpred._errors import MatchError, RoadpredError
-from roadpred._io import allow_replace, check_output, dumps
+from roadpred._io import check_output, dumps
 from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
 from roadpred.dataset import DatasetConfig
@@ -68,14 +69,6 @@ def _print_json(obj: object) -> None:
     print(dumps(obj))
 
 
-Force = Annotated[
-    bool,
-    typer.Option(
-        "--force", help="replace the output even if it is a directory roadpred did not write"
-    ),
-]
-
-
 #: ``--force`` of the commands that write into a directory of their own (train, demo,
 #: experiments): they add files to it and delete none of the user's
 AddForce = Annotated[
@@ -84,17 +77,6 @@ AddForce = Annotated[
         "--force", help="write into the output directory even if roadpred did not create it"
     ),
 ]
-
-
-def _output(
-    out: Path | None, *inputs: Path | None, kind: str, force: bool = False
-) -> contextlib.AbstractContextManager[None]:
-    """Check ``out`` before any work (never an input, never a foreign directory or special
-    file); the returned context lets ``--force`` replace a foreign directory."""
-    if out is None:
-        return contextlib.nullcontext()
-    check_output(out, inputs=inputs, force=force, kind=kind)
-    return allow_replace(out) if force else contextlib.nullcontext()
 
 
 #: ``--dask ADDRESS`` of the data stages (roadpred.distributed): where to run, not what to do.

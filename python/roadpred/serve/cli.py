@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from roadpred._cli_output import Force, output
 from roadpred.config import cli_options
 from roadpred.matching import MatchConfig
 from roadpred.online import OnlineConfig
@@ -77,6 +78,7 @@ def register(app: typer.Typer) -> None:
         beam: Annotated[
             int, typer.Option("--beam", help="beam width of the top-1 (as evaluate --beam)")
         ] = 1,
+        force: Force = False,
         *,
         match: MatchConfig,
     ) -> None:
@@ -85,6 +87,7 @@ def register(app: typer.Typer) -> None:
 
         from roadpred.serve.predictor import Predictor, predict_file
 
-        pred = Predictor(run, network=network, match=match, beam=beam)
-        n = predict_file(pred, trips, out, top_k=top_k)
+        with output(out, run, trips, network, kind="file", force=force):
+            pred = Predictor(run, network=network, match=match, beam=beam)
+            n = predict_file(pred, trips, out, top_k=top_k)
         Console(stderr=True).print(f"{n} trips -> {out}")
