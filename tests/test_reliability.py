@@ -446,6 +446,26 @@ def test_match_bad_time_and_crs_are_one_line(roadpred, tmp_path: Path, net_dir: 
     assert not out.exists()
 
 
+def test_match_says_where_the_fixes_are_when_none_matches(
+    roadpred, tmp_path: Path, net_dir: Path
+) -> None:
+    """lon/lat swapped (or x/y in another CRS): not one fix matches; the run names both spans
+    and the likely causes instead of a silent empty output (audit7)."""
+    lines = TRIPS.strip().split("\n")
+    swapped = [lines[0]] + [",".join(r.split(",")[:2] + r.split(",")[2:4][::-1] + r.split(",")[4:])
+                            for r in lines[1:]]  # fmt: skip
+    (tmp_path / "sw.csv").write_text("\n".join(swapped) + "\n")
+    r = roadpred("match", net_dir, tmp_path / "sw.csv", "-o", tmp_path / "sw.parquet")
+    assert r.code == 0 and "matched 0" in r.out, (r.code, r.err)
+    (warn,) = [ln for ln in r.lines if ln.startswith("warning:")]
+    assert "lon/lat 24.94..24.945, 60.17..60.173" in warn  # the network
+    assert "the fixes span lon/lat 60.1701..60.1725, 24.9405..24.9449" in warn
+    assert "swapped" in warn and "--crs" in warn
+    (tmp_path / "ok.csv").write_text(TRIPS)
+    r = roadpred("match", net_dir, tmp_path / "ok.csv", "-o", tmp_path / "ok.parquet")
+    assert r.code == 0 and "warning" not in r.err
+
+
 def test_match_sorts_shuffled_rows_by_time(roadpred, tmp_path: Path, net_dir: Path) -> None:
     lines = TRIPS.strip().split("\n")
     (tmp_path / "a.csv").write_text(TRIPS)

@@ -310,6 +310,8 @@ def _match(
         + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
         f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
     )
+    if s["points"] and not s["matched"] and s["skipped_by_reason"].get("no_candidate"):
+        _warn_nothing_matched(network_dir, trips, config.radius_m)
     if s["time_sorted_trips"]:
         console.print(
             f"[yellow]note:[/] {s['time_sorted_trips']} trip(s) had rows out of time order; "
@@ -350,6 +352,33 @@ def _match(
                 else ""
             )
         )
+
+
+def _warn_nothing_matched(network_dir: Path, trips: Path, radius_m: float) -> None:
+    """Say where the fixes and the network lie when no fix had a road within ``radius_m``: the
+    usual causes are lon/lat swapped, x/y in another CRS and trips of another area."""
+    from roadpred.network import network_load
+    from roadpred.trips import read_trips
+
+    def span(a: Any, b: Any) -> str:
+        return f"{a.min():.6g}..{a.max():.6g}, {b.min():.6g}..{b.max():.6g}"
+
+    net = network_load(network_dir)
+    df = read_trips(trips)
+    cols = next(((a, b) for a, b in (("lon", "lat"), ("x", "y")) if {a, b} <= set(df)), None)
+    where = f"; the fixes span {cols[0]}/{cols[1]} {span(df[cols[0]], df[cols[1]])}" if cols else ""
+    if cols == ("x", "y") and not net.planar:
+        where += f" (in {net.crs_metric} unless --crs names their CRS)"
+    b = net.info()["bbox"]
+    axes = "x/y" if net.planar else "lon/lat"
+    console.print(
+        f"[yellow]warning:[/] no fix of {trips} lies within {radius_m:g} m (--radius-m) of a "
+        f"road of {network_dir}, which spans {axes} {b[0]:.6g}..{b[2]:.6g}, "
+        f"{b[1]:.6g}..{b[3]:.6g}{where}: are lon and lat swapped, are x/y in another CRS "
+        "(--crs), or are the trips from another area?",
+        highlight=False,
+        soft_wrap=True,
+    )
 
 
 # --------------------------------------------------------------------------- gps
