@@ -461,6 +461,9 @@ def test_match_says_where_the_fixes_are_when_none_matches(
     assert "lon/lat 24.94..24.945, 60.17..60.173" in warn  # the network
     assert "the fixes span lon/lat 60.1701..60.1725, 24.9405..24.9449" in warn
     assert "swapped" in warn and "--crs" in warn
+    r = roadpred("dataset", "build", tmp_path / "sw.parquet", "--network", net_dir,
+                 "-o", tmp_path / "data", "--l-in", "2", "--l-out", "1")  # fmt: skip
+    r.one_line_error("no matched path in it", "skipped counts")  # not "lower --l-in / --l-out"
     (tmp_path / "ok.csv").write_text(TRIPS)
     r = roadpred("match", net_dir, tmp_path / "ok.csv", "-o", tmp_path / "ok.parquet")
     assert r.code == 0 and "warning" not in r.err

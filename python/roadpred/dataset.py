@@ -914,6 +914,11 @@ def dataset_build(
 
         runs, trip, vehicle, n_trips = windows_dask(client, matched, graph, config, seg_len)
     stats, n = runs.stats, len(runs.start)
+    if n == 0 and stats["n_runs"] == 0:
+        raise DatasetError(
+            f"{matched}: no matched path in it (no segment in {n_trips} trip(s)): the matcher "
+            "matched no fix; see the skipped counts `roadpred match` printed"
+        )
     if n == 0:
         raise DatasetError(
             f"{matched}: no window of {config.l_in}+{config.l_out} connected segments "
