@@ -403,6 +403,30 @@ def test_index_of_and_projection(helsinki: RoadNetwork) -> None:
     np.testing.assert_allclose(lon2, lon, atol=1e-9)
 
 
+def test_exported_geojson_builds_back(tmp_path: Path) -> None:
+    """``network export --geojson`` names its columns edge_id / u / v: building from it names
+    the options that map them, and its list column reads without a warning (audit7)."""
+    import warnings
+
+    t = tmp_path / "edges.csv"
+    t.write_text(
+        "id,source,target,wkt\n"
+        '1,1,2,"LINESTRING(24.940 60.170, 24.945 60.170)"\n'
+        '2,2,1,"LINESTRING(24.945 60.170, 24.940 60.170)"\n'
+    )
+    net = network_from_table(t)
+    export_geojson(net, tmp_path / "net.geojson")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(NetworkError, match="name the segment id column with --id"):
+            network_from_table(tmp_path / "net.geojson")
+        back = network_from_table(
+            tmp_path / "net.geojson", table=TableConfig(id="edge_id", source="u", target="v")
+        )
+    assert back.n_segments == net.n_segments
+    assert sorted(back.edge_id.tolist()) == sorted(net.edge_id.tolist())
+
+
 # --------------------------------------------------------------------------- bad input
 def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
     empty = tmp_path / "empty.osm.pbf"

@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import re
+import warnings
 import zipfile
 from collections import Counter
 from collections.abc import Sequence
@@ -950,18 +951,23 @@ def _read_table(path: Path, cfg: TableConfig) -> tuple[Any, str | None]:
         import pyogrio
 
         try:
-            gdf = pyogrio.read_dataframe(path)
+            with warnings.catch_warnings():  # a list column (network export's successors)
+                warnings.filterwarnings("ignore", "Could not parse column", UserWarning)
+                gdf = pyogrio.read_dataframe(path)
         except Exception as e:  # pyogrio raises its own DataSourceError family
             raise NetworkError(f"{path}: cannot read {fmt} ({e})") from e
         return gdf, gdf.crs.to_string() if gdf.crs is not None else None
     raise NetworkError(f"{path}: unsupported table format {fmt!r}")
 
 
-def _column(df: Any, name: str | None, auto: Sequence[str], path: Path, what: str) -> str | None:
+def _column(
+    df: Any, name: str | None, auto: Sequence[str], path: Path, what: str, flag: str = ""
+) -> str | None:
     if name is not None:
         if name not in df.columns:
             raise NetworkError(
                 f"{path}: no column {name!r} for the {what}; columns are {list(df.columns)}"
+                + (f"; name the {what} column with {flag}" if flag else "")
             )
         return name
     return find_column(df.columns, auto)
@@ -1002,9 +1008,9 @@ def network_from_table(
     df, file_crs = _read_table(path, cfg)
     if len(df) == 0:
         raise NetworkError(f"{path}: the table has no rows")
-    id_col = _column(df, cfg.id, (), path, "segment id")
-    src_col = _column(df, cfg.source, (), path, "start node")
-    dst_col = _column(df, cfg.target, (), path, "end node")
+    id_col = _column(df, cfg.id, (), path, "segment id", "--id")
+    src_col = _column(df, cfg.source, (), path, "start node", "--source")
+    dst_col = _column(df, cfg.target, (), path, "end node", "--target")
     assert id_col and src_col and dst_col  # _column with a name never returns None
     ids = _int_column(df, id_col, path, "segment id")
     us = _int_column(df, src_col, path, "start node")
