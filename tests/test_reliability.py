@@ -432,7 +432,8 @@ def test_match_lattice_beyond_the_limit_is_refused(roadpred, tmp_path: Path, net
 def test_match_bad_time_and_crs_are_one_line(roadpred, tmp_path: Path, net_dir: Path) -> None:
     out = tmp_path / "m.parquet"
     bad_t = tmp_path / "bad_t.csv"
-    bad_t.write_text(TRIPS.replace("\n7,1,24.9420,60.1701,10\n", "\n7,1,24.9420,60.1701,noon\n"))
+    words = "\n".join(ln.rsplit(",", 1)[0] + ",noon" for ln in TRIPS.strip().split("\n")[1:])
+    bad_t.write_text(TRIPS.split("\n")[0] + "\n" + words + "\n")  # no time at all: an error
     roadpred("match", net_dir, bad_t, "-o", out).one_line_error("time column 't'", "'noon'")
     (tmp_path / "trips.csv").write_text(TRIPS)
     r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", out, "--crs", "nonsense")
@@ -444,6 +445,24 @@ def test_match_bad_time_and_crs_are_one_line(roadpred, tmp_path: Path, net_dir: 
     r = roadpred("match", net_dir, xy, "-o", out, "--crs", "nonsense")
     r.one_line_error("unknown CRS 'nonsense'")
     assert not out.exists()
+
+
+def test_match_skips_and_counts_one_malformed_cell(
+    roadpred, tmp_path: Path, net_dir: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """One cell that is not a number or a time among good ones skips that fix, counted and
+    named; it stopped the whole run (audit7)."""
+    rows = TRIPS.strip().split("\n")
+    rows[2] = rows[2].replace("24.9420", "abc")
+    rows[4] = rows[4].replace(",30", ",noon")
+    (tmp_path / "bad.csv").write_text("\n".join(rows) + "\n")
+    r = roadpred("match", net_dir, tmp_path / "bad.csv", "-o", tmp_path / "m.parquet")
+    assert r.exc is None and r.code == 0, (r.code, r.err)
+    assert "points 5, matched 3, skipped 2 (bad_coordinate 1, bad_time 1)" in r.out
+    # a logged warning (stderr in the CLI: the first bad cell of each column)
+    assert "column 'lon': 1 value(s) are not a number (first: 'abc', row 2)" in caplog.text
+    assert "column 't': 1 value(s) are not a time (first: 'noon', row 4)" in caplog.text
+    assert (tmp_path / "m.parquet").is_file()
 
 
 def test_match_says_where_the_fixes_are_when_none_matches(

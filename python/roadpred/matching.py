@@ -773,15 +773,9 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
     num = pd.to_numeric(col, errors="coerce")
-    if num.notna().any():  # numbers written as text: every value must be one
-        bad = num.isna() & col.notna()
-        if not bad.any():
-            return num.to_numpy(dtype=np.float64, na_value=np.nan)
-        raise MatchError(
-            f"time column {col.name!r}: {int(bad.sum())} value(s) are not numbers (first: "
-            f"{col[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); fix the "
-            "column or drop it"
-        )
+    if num.notna().any():  # numbers written as text: one that is not is a bad time
+        _skip_bad_cells(col, num.isna() & col.notna(), "time", "bad_time")
+        return num.to_numpy(dtype=np.float64, na_value=np.nan)
     try:
         with warnings.catch_warnings():  # "could not infer format": the check below says more
             warnings.simplefilter("ignore", UserWarning)
@@ -792,13 +786,14 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
             f"({e}); fix the column or drop it"
         ) from None
     bad = ts.isna() & col.notna()
-    if bad.any():
+    if bad.any() and ts.isna().all():
         first = col[bad].iloc[0]
         raise MatchError(
             f"time column {col.name!r}: {int(bad.sum())} value(s) are neither numbers nor "
             f"timestamps (first: {first!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); "
             "fix the column or drop it"
         )
+    _skip_bad_cells(col, bad, "date/time", "bad_time")
     secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
     return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
 
@@ -824,12 +819,30 @@ def _numeric(df: pd.DataFrame, col: str) -> npt.NDArray[np.float64]:
         return c.to_numpy(np.float64, na_value=np.nan)
     num = pd.to_numeric(c, errors="coerce")
     bad = num.isna() & c.notna()
-    if bad.any():
+    if bad.any() and num.isna().all():
         raise MatchError(
             f"column {col!r}: {int(bad.sum())} value(s) are not numbers (first: "
-            f"{c[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1})"
+            f"{c[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); check "
+            "the column names"
         )
+    _skip_bad_cells(c, bad, "number", "bad_coordinate")
     return num.to_numpy(np.float64, na_value=np.nan)
+
+
+def _skip_bad_cells(col: pd.Series, bad: pd.Series, what: str, status: str) -> None:
+    """One malformed cell among good ones never stops a run: its fix is skipped (as ``status``,
+    counted in the summary) and the first one is named."""
+    if bad.any():
+        log.warning(
+            "column %r: %d value(s) are not a %s (first: %r, row %d); their fixes are skipped "
+            "as %s",
+            col.name,
+            int(bad.sum()),
+            what,
+            col[bad].iloc[0],
+            int(np.flatnonzero(bad.to_numpy())[0]) + 1,
+            status,
+        )
 
 
 def _to_batch(
