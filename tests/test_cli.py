@@ -54,3 +54,31 @@ def test_errors_are_one_line_and_nonzero(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
     r = run("network", "info", str(tmp_path))
     assert r.returncode == 1 and "not a saved roadpred network" in r.stderr
+
+
+def test_ctrl_c_while_the_cli_loads_is_one_line(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """Ctrl-C in the first seconds, while ``roadpred.cli`` imports torch & co, printed a
+    traceback through the imports (audit7); it is exit status 130 and one line."""
+    import importlib.abc
+
+    import pytest
+
+    from roadpred.__main__ import run as entry
+
+    class Interrupted(importlib.abc.MetaPathFinder):
+        def find_spec(self, name: str, *_a: object) -> None:
+            if name == "roadpred.cli":
+                raise KeyboardInterrupt
+
+    monkeypatch.delitem(sys.modules, "roadpred.cli", raising=False)
+    monkeypatch.setattr(sys, "meta_path", [Interrupted(), *sys.meta_path])
+    with pytest.raises(SystemExit) as e:
+        entry()
+    assert e.value.code == 130 and capsys.readouterr().err == "interrupted\n"
+
+
+def test_the_script_runs_the_guarded_entry() -> None:
+    import tomllib
+
+    meta = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert meta["project"]["scripts"]["roadpred"] == "roadpred.__main__:run"
