@@ -159,6 +159,21 @@ def test_predict_output_onto_its_inputs_is_refused(
     assert (tree(net), tree(run)) == before
 
 
+def test_predict_with_another_network_names_it(
+    pipeline: Path, roadpred, tmp_path: Path, net_dir: Path
+) -> None:
+    """The refusal said ``network = None`` / ``network = PosixPath(...)`` (audit7)."""
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    out = tmp_path / "p.parquet"
+    r = roadpred("predict", pipeline / "run", tmp_path / "trips.csv", "-o", out)
+    r.one_line_error("the built-in Helsinki network (no --network) is not the network the run")
+    r = roadpred(
+        "predict", pipeline / "run", tmp_path / "trips.csv", "--network", net_dir, "-o", out
+    )
+    r.one_line_error(f"network {net_dir} is not the network the run", "pass --network")
+    assert "PosixPath" not in r.err and not out.exists()
+
+
 def test_output_replaces_only_what_the_tool_wrote(roadpred, tmp_path: Path, net_dir: Path) -> None:
     src = net_dir.parent / "edges.csv"
     out = tmp_path / "net"

@@ -107,8 +107,15 @@ class Predictor:
             net, cache = default_network(), None
         graph = self.run.dataset.graph
         if net.fingerprint != graph.fingerprint:
+            given = (
+                "the built-in Helsinki network (no --network)"
+                if network is None
+                else f"network {network}"
+                if not isinstance(network, RoadNetwork)
+                else "the given network"
+            )
             raise ConfigError(
-                f"network = {network!r} is not the network the run was trained on "
+                f"{given} is not the network the run {self.run_dir} was trained on "
                 f"(fingerprint {net.fingerprint[:12]} vs {graph.fingerprint[:12]}); "
                 "pass --network with the run's network directory"
             )
