@@ -67,8 +67,8 @@ def test_gps_import_errors_are_one_line(
     assert code == 0 and "1.txt:2: time is not a date/time" in err
     code, err = main(capsys, monkeypatch, "gps", "import", str(d), "-o", out, "--strict")
     assert code == 1 and err.count("\n") == 1 and "1.txt:2" in err
-    code, err = main(capsys, monkeypatch, "gps", "import", str(d), "-o", out, "--format", "gpx")
-    assert code == 1 and "format = 'gpx' is invalid" in err
+    code, err = main(capsys, monkeypatch, "gps", "import", str(d), "-o", out, "--format", "kml")
+    assert code == 1 and "format = 'kml' is invalid" in err
     code, err = main(
         capsys, monkeypatch, "simulate", "-o", str(tmp_path / "s"), "--interval-s", "500"
     )

@@ -438,7 +438,7 @@ def test_generic_parquet(tmp_path: Path) -> None:
 
 def test_import_config_validation() -> None:
     with pytest.raises(ConfigError, match="format"):
-        ImportConfig(format="gpx").validate()
+        ImportConfig(format="kml").validate()
     with pytest.raises(ConfigError, match="tz"):
         ImportConfig(tz="Mars/Olympus").validate()
 
@@ -480,3 +480,49 @@ def test_tdrive_subset_merged_csv_equals_the_per_taxi_files() -> None:
     pd.testing.assert_frame_equal(
         a[k].sort_values(k).reset_index(drop=True), b[k].sort_values(k).reset_index(drop=True)
     )
+
+
+GPX = """<?xml version="1.0" encoding="UTF-8"?>
+<gpx version="1.1" creator="hand" xmlns="http://www.topografix.com/GPX/1/1">
+ <trk><name>a</name>
+  <trkseg>
+   <trkpt lat="60.1700" lon="24.9400"><time>2024-05-06T07:00:00Z</time></trkpt>
+   <trkpt lat="60.1701" lon="24.9410"><time>2024-05-06T07:00:10Z</time></trkpt>
+   <trkpt lat="60.1702" lon="24.9420"></trkpt>
+  </trkseg>
+  <trkseg>
+   <trkpt lat="60.1710" lon="24.9430"><time>2024-05-06T09:00:00+02:00</time></trkpt>
+  </trkseg>
+ </trk>
+ <trk><name>b</name><trkseg>
+   <trkpt lat="60.1720" lon="24.9440"><time>2024-05-06T07:05:00Z</time></trkpt>
+ </trkseg></trk>
+</gpx>
+"""
+
+
+def test_gpx_track_points(tmp_path: Path) -> None:
+    """GPX (audit7: a new user's traces are GPX): one vehicle per file, a trip per track
+    segment, times in UTC, a point without a time counted as malformed with its number."""
+    d = tmp_path / "gpx"
+    d.mkdir()
+    (d / "car-1.gpx").write_text(GPX)
+    (d / "notes.txt").write_text("not a track")
+    df, rep = read_gps(d, config=ImportConfig(format="gpx"))
+    assert rep.files == 1 and rep.malformed == 1 and len(df) == 4
+    assert rep.malformed_examples[0].endswith(
+        "car-1.gpx:point 3: time is not a date/time or epoch number"
+    )
+    assert set(df["vehicle_id"]) == {"car-1"}
+    assert df.groupby("trip_id").size().tolist() == [2, 1, 1]  # 3 track segments
+    assert df["t"].dt.strftime("%H:%M:%S").tolist() == [
+        "07:00:00",
+        "07:00:10",
+        "07:00:00",
+        "07:05:00",
+    ]
+    assert np.allclose(df["lon"], [24.94, 24.941, 24.943, 24.944])
+    assert np.allclose(df["lat"], [60.17, 60.1701, 60.171, 60.172])
+    (tmp_path / "bad.gpx").write_text("<gpx><trk><trkseg><trkpt lat=")
+    with pytest.raises(GPSError, match=r"bad\.gpx: not a readable GPX file"):
+        read_gps(tmp_path / "bad.gpx", config=ImportConfig(format="gpx"))

@@ -409,7 +409,7 @@ def gps_import_cmd(
     dask: DaskOption = "",
     force: Force = False,
 ) -> None:
-    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
+    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet, GPX) into trips."""
     from roadpred.readers import gps_import
 
     with _output(output, input, kind="file", force=force):

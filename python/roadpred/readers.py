@@ -6,7 +6,8 @@ table of fixes in the trips schema of :mod:`roadpred.trips`.
 Formats: ``tdrive`` (folder / .tar.gz / .zip of per-taxi text files, header optional),
 ``chengdu`` (2014 competition CSV ``id, latitude, longitude, occupied, time``, header optional),
 ``deeptte`` (DeepTTE JSON lines of Chengdu trips), ``porto`` (ECML/PKDD 2015 CSV with POLYLINE at
-15 s), ``csv`` and ``parquet`` (generic, with a column mapping).
+15 s), ``csv`` and ``parquet`` (generic, with a column mapping), ``gpx`` (the track points of
+GPX files, read by GDAL through pyogrio: one vehicle per file, one trip per track segment).
 
 Reading streams: inputs are cut into blocks of whole lines, each block is parsed with pyarrow's
 CSV reader (fast path); a block that has any bad line is parsed again line by line (exact path),
@@ -55,7 +56,7 @@ else:
 
 __all__ = ["FORMATS", "ImportConfig", "ImportReport", "gps_import", "read_gps"]
 
-FORMATS = ("tdrive", "chengdu", "deeptte", "porto", "csv", "parquet")
+FORMATS = ("tdrive", "chengdu", "deeptte", "porto", "csv", "parquet", "gpx")
 
 # Default time zone of naive timestamps per format (T-Drive and Chengdu log Beijing time).
 _DEFAULT_TZ = {"tdrive": "Asia/Shanghai", "chengdu": "Asia/Shanghai", "deeptte": "Asia/Shanghai"}
@@ -342,6 +343,7 @@ _SUFFIXES: dict[str, tuple[str, ...]] = {
     "porto": (".csv",),
     "csv": (".csv", ".txt", ".tsv"),
     "parquet": (".parquet", ".pq"),
+    "gpx": (".gpx",),
 }
 
 
@@ -964,6 +966,48 @@ def _deeptte_tables(
         yield flush()
 
 
+def _gpx_tables(source: str, stream: IO[bytes], conv: _Converter) -> Iterator[pa.Table]:
+    """The track points of one GPX file: the vehicle is the file's name, a trip each track
+    segment; times with their offset (GPX's are UTC; a time without one is local to --tz), a
+    point without a time is a malformed point."""
+    import pyogrio
+    import shapely
+
+    try:
+        _, tab = pyogrio.read_arrow(  # times as text: GDAL's timestamps drop the offset
+            stream.read(),
+            layer="track_points",
+            columns=["track_fid", "track_seg_id", "time"],
+            datetime_as_string=True,
+        )
+    except Exception as e:  # pyogrio's DataSourceError family: not GPX, or truncated
+        raise GPSError(
+            f"{source}: not a readable GPX file ({' '.join(str(e).split())}); check --format"
+        ) from None
+    if tab.num_rows == 0:
+        return
+    xy = shapely.get_coordinates(shapely.from_wkb(tab.column(tab.num_columns - 1).to_numpy(False)))
+    n = tab.num_rows
+    name = Path(source.rpartition("!")[2]).name
+    vehicle = name[: -len(".gpx")] if name.lower().endswith(".gpx") else name
+    trip = pc.binary_join_element_wise(
+        pc.cast(tab.column("track_fid"), pa.string()),
+        pc.cast(tab.column("track_seg_id"), pa.string()),
+        "/",
+    )
+    cols = {
+        "id": pa.array([vehicle] * n, pa.string()),
+        "lon": pa.array(xy[:, 0]),
+        "lat": pa.array(xy[:, 1]),
+        "time": tab.column("time").combine_chunks(),
+        "trip": trip.combine_chunks() if isinstance(trip, pa.ChunkedArray) else trip,
+    }
+    layout = _Layout(len(cols), {r: i for i, r in enumerate(cols)}, list(cols))
+    out = conv.convert(cols, layout, lambda i: f"{source}:point {i + 1}")
+    if out is not None and out.num_rows:
+        yield out
+
+
 def _parquet_tables(
     path: Path, cfg: ImportConfig, conv: _Converter, problems: _Problems
 ) -> Iterator[pa.Table]:
@@ -1014,6 +1058,12 @@ def _iter_tables(
                 report.files += 1
                 bar.update(1)
                 yield from _deeptte_tables(source, stream, cfg, conv, problems)
+            return
+        if cfg.format == "gpx":
+            for source, stream in members:
+                report.files += 1
+                bar.update(1)
+                yield from _gpx_tables(source, stream, conv)
             return
         reader = _DelimitedReader(cfg, conv, problems)
         # ~40 bytes per text line: gather about chunk_rows lines before parsing
