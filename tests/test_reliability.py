@@ -503,6 +503,17 @@ def test_match_says_where_the_fixes_are_when_none_matches(
     assert r.code == 0 and "warning" not in r.err
 
 
+def test_match_names_the_column_mapping_fix(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    """Other column names: the error named the accepted ones but not how to map them (audit7)."""
+    (tmp_path / "car.csv").write_text(TRIPS.replace("id,trip_id,", "car,trip,"))
+    r = roadpred("match", net_dir, tmp_path / "car.csv", "-o", tmp_path / "m.parquet")
+    r.one_line_error("trips need a trip id column", "roadpred gps import", "--id-col")
+    (tmp_path / "ll.csv").write_text(TRIPS.replace("lon,lat", "lng_deg,lat_deg"))
+    r = roadpred("match", net_dir, tmp_path / "ll.csv", "-o", tmp_path / "m.parquet")
+    r.one_line_error("trips need lon/lat or x/y columns", "--lon-col")
+    assert not (tmp_path / "m.parquet").exists()
+
+
 def test_match_sorts_shuffled_rows_by_time(roadpred, tmp_path: Path, net_dir: Path) -> None:
     lines = TRIPS.strip().split("\n")
     (tmp_path / "a.csv").write_text(TRIPS)

@@ -316,7 +316,11 @@ def match_dask(
     names = pq.read_schema(_parquet_files(trips)[0]).names
     key = find_column(names, TRIP_ID_NAMES)
     if key is None:
-        raise MatchError(f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {names}")
+        from roadpred.matching import MAP_COLUMNS
+
+        raise MatchError(
+            f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {names}" + MAP_COLUMNS
+        )
     net = network_load(network_dir)
     # a job worth a cluster is one for the table (ubodt_mode auto), unless on_demand is asked for
     mode = "on_demand" if cfg.ubodt_mode == "on_demand" else "table"

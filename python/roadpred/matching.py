@@ -61,6 +61,13 @@ PIECE_END = ("end", "unreachable", "too_fast")
 #: Values of :attr:`MatchConfig.ubodt_mode`.
 UBODT_MODES = ("auto", "table", "on_demand")
 
+#: The fix named by every "trips need a column" error: the matcher takes fixed names, the
+#: generic reader maps any.
+MAP_COLUMNS = (
+    "; map other names with `roadpred gps import FILE --format csv|parquet --id-col ... "
+    "--lon-col ... --lat-col ... --time-col ... [--trip-col ...]`"
+)
+
 # Trajectories per GIL-released call of the core: progress updates and Ctrl-C come between calls.
 _CHUNK = 4096
 
@@ -859,6 +866,7 @@ def _to_batch(
     if idc is None:
         raise MatchError(
             f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {list(df.columns)}"
+            + MAP_COLUMNS
         )
     lon, lat = (
         find_column(df.columns, ("lon", "longitude", "lng")),
@@ -899,7 +907,7 @@ def _to_batch(
                     f"(--crs) or name the columns lon, lat (network CRS: {net.crs_metric})"
                 )
     else:
-        raise MatchError(f"trips need lon/lat or x/y columns; got {list(df.columns)}")
+        raise MatchError(f"trips need lon/lat or x/y columns; got {list(df.columns)}" + MAP_COLUMNS)
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
     tc = find_column(df.columns, _T_COLS)
