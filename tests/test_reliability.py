@@ -809,6 +809,17 @@ def test_gps_import_counts_non_finite_and_out_of_range_fixes(roadpred, tmp_path:
     assert pq.read_table(out).num_rows == 2
 
 
+def test_gps_import_of_projected_xy_names_match_crs(roadpred, tmp_path: Path) -> None:
+    """x/y in metres mapped as lon/lat: every fix is out of range; the error says where such
+    files go (``gps import`` has no --crs; ``match`` has): audit7."""
+    f = tmp_path / "merc.csv"
+    f.write_text("id,x,y,t\n7,2776000.5,8437000.25,0\n7,2776100.5,8437000.25,10\n")
+    r = roadpred("gps", "import", f, "--format", "csv", "--lon-col", "x", "--lat-col", "y",
+                 "--time-col", "t", "-o", tmp_path / "o.parquet")  # fmt: skip
+    r.one_line_error("out of range", "`roadpred match` with --crs")
+    assert not (tmp_path / "o.parquet").exists()
+
+
 def test_porto_keeps_the_source_trip_id(roadpred, tmp_path: Path) -> None:
     from tests.test_readers import PORTO
 

@@ -1132,10 +1132,20 @@ def gps_import(
             writer.close()
         if report.points == 0:
             first = f"; first: {problems.examples[0]}" if problems.examples else ""
+            projected = (
+                cfg.format in ("csv", "parquet")
+                and bool(problems.examples)
+                and problems.examples[0].endswith("out of range")
+            )
             raise GPSError(
                 f"no GPS points could be read from {path} as {cfg.format} "
                 f"({report.files} file(s), {problems.count} malformed line(s){first}); "
                 "check --format and the column mapping"
+                + (
+                    "; projected x/y (metres) are read by `roadpred match` with --crs EPSG:XXXX"
+                    if projected
+                    else ""
+                )
             )
     report.vehicles = len(conv.vehicles)
     report.trips = conv.n_trips
