@@ -478,6 +478,11 @@ def test_match_skips_and_counts_one_malformed_cell(
     assert "column 'lon': 1 value(s) are not a number (first: 'abc', row 2)" in caplog.text
     assert "column 't': 1 value(s) are not a time (first: 'noon', row 4)" in caplog.text
     assert (tmp_path / "m.parquet").is_file()
+    rows = TRIPS.strip().split("\n")  # 3 of 5 unreadable: a wrong column, not a bad row
+    rows[1:4] = [r.replace(",60.17", ",north60.17") for r in rows[1:4]]
+    (tmp_path / "worse.csv").write_text("\n".join(rows) + "\n")
+    r = roadpred("match", net_dir, tmp_path / "worse.csv", "-o", tmp_path / "w.parquet")
+    r.one_line_error("column 'lat': 3 value(s) are not numbers", "check the column names")
 
 
 def test_match_says_where_the_fixes_are_when_none_matches(

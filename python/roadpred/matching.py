@@ -780,8 +780,9 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
     num = pd.to_numeric(col, errors="coerce")
-    if num.notna().any():  # numbers written as text: one that is not is a bad time
-        _skip_bad_cells(col, num.isna() & col.notna(), "time", "bad_time")
+    bad_num = num.isna() & col.notna()
+    if num.notna().sum() > bad_num.sum():  # numbers written as text: one that is not is bad
+        _skip_bad_cells(col, bad_num, "time", "bad_time")
         return num.to_numpy(dtype=np.float64, na_value=np.nan)
     try:
         with warnings.catch_warnings():  # "could not infer format": the check below says more
@@ -793,7 +794,7 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
             f"({e}); fix the column or drop it"
         ) from None
     bad = ts.isna() & col.notna()
-    if bad.any() and ts.isna().all():
+    if bad.sum() >= ts.notna().sum() and bad.any():  # mostly unreadable: a wrong column
         first = col[bad].iloc[0]
         raise MatchError(
             f"time column {col.name!r}: {int(bad.sum())} value(s) are neither numbers nor "
@@ -826,7 +827,7 @@ def _numeric(df: pd.DataFrame, col: str) -> npt.NDArray[np.float64]:
         return c.to_numpy(np.float64, na_value=np.nan)
     num = pd.to_numeric(c, errors="coerce")
     bad = num.isna() & c.notna()
-    if bad.any() and num.isna().all():
+    if bad.sum() >= num.notna().sum() and bad.any():  # mostly unreadable: a wrong column
         raise MatchError(
             f"column {col!r}: {int(bad.sum())} value(s) are not numbers (first: "
             f"{c[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); check "
@@ -837,8 +838,9 @@ def _numeric(df: pd.DataFrame, col: str) -> npt.NDArray[np.float64]:
 
 
 def _skip_bad_cells(col: pd.Series, bad: pd.Series, what: str, status: str) -> None:
-    """One malformed cell among good ones never stops a run: its fix is skipped (as ``status``,
-    counted in the summary) and the first one is named."""
+    """A few malformed cells among good ones never stop a run: their fixes are skipped (as
+    ``status``, counted in the summary) and the first one is named. (A column with at least as
+    many unreadable cells as readable ones is an error: a wrong column, not a bad row.)"""
     if bad.any():
         log.warning(
             "column %r: %d value(s) are not a %s (first: %r, row %d); their fixes are skipped "
