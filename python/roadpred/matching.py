@@ -61,6 +61,13 @@ PIECE_END = ("end", "unreachable", "too_fast")
 #: Values of :attr:`MatchConfig.ubodt_mode`.
 UBODT_MODES = ("auto", "table", "on_demand")
 
+#: The fix named by every "trips need a column" error: the matcher takes fixed names, the
+#: generic reader maps any.
+MAP_COLUMNS = (
+    "; map other names with `roadpred gps import FILE --format csv|parquet --id-col ... "
+    "--lon-col ... --lat-col ... --time-col ... [--trip-col ...]`"
+)
+
 # Trajectories per GIL-released call of the core: progress updates and Ctrl-C come between calls.
 _CHUNK = 4096
 
@@ -773,15 +780,10 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
         return col.to_numpy(dtype=np.float64, na_value=np.nan)
     num = pd.to_numeric(col, errors="coerce")
-    if num.notna().any():  # numbers written as text: every value must be one
-        bad = num.isna() & col.notna()
-        if not bad.any():
-            return num.to_numpy(dtype=np.float64, na_value=np.nan)
-        raise MatchError(
-            f"time column {col.name!r}: {int(bad.sum())} value(s) are not numbers (first: "
-            f"{col[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); fix the "
-            "column or drop it"
-        )
+    bad_num = num.isna() & col.notna()
+    if num.notna().sum() > bad_num.sum():  # numbers written as text: one that is not is bad
+        _skip_bad_cells(col, bad_num, "time", "bad_time")
+        return num.to_numpy(dtype=np.float64, na_value=np.nan)
     try:
         with warnings.catch_warnings():  # "could not infer format": the check below says more
             warnings.simplefilter("ignore", UserWarning)
@@ -792,13 +794,14 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
             f"({e}); fix the column or drop it"
         ) from None
     bad = ts.isna() & col.notna()
-    if bad.any():
+    if bad.sum() >= ts.notna().sum() and bad.any():  # mostly unreadable: a wrong column
         first = col[bad].iloc[0]
         raise MatchError(
             f"time column {col.name!r}: {int(bad.sum())} value(s) are neither numbers nor "
             f"timestamps (first: {first!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); "
             "fix the column or drop it"
         )
+    _skip_bad_cells(col, bad, "date/time", "bad_time")
     secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
     return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
 
@@ -824,12 +827,31 @@ def _numeric(df: pd.DataFrame, col: str) -> npt.NDArray[np.float64]:
         return c.to_numpy(np.float64, na_value=np.nan)
     num = pd.to_numeric(c, errors="coerce")
     bad = num.isna() & c.notna()
-    if bad.any():
+    if bad.sum() >= num.notna().sum() and bad.any():  # mostly unreadable: a wrong column
         raise MatchError(
             f"column {col!r}: {int(bad.sum())} value(s) are not numbers (first: "
-            f"{c[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1})"
+            f"{c[bad].iloc[0]!r}, row {int(np.flatnonzero(bad.to_numpy())[0]) + 1}); check "
+            "the column names"
         )
+    _skip_bad_cells(c, bad, "number", "bad_coordinate")
     return num.to_numpy(np.float64, na_value=np.nan)
+
+
+def _skip_bad_cells(col: pd.Series, bad: pd.Series, what: str, status: str) -> None:
+    """A few malformed cells among good ones never stop a run: their fixes are skipped (as
+    ``status``, counted in the summary) and the first one is named. (A column with at least as
+    many unreadable cells as readable ones is an error: a wrong column, not a bad row.)"""
+    if bad.any():
+        log.warning(
+            "column %r: %d value(s) are not a %s (first: %r, row %d); their fixes are skipped "
+            "as %s",
+            col.name,
+            int(bad.sum()),
+            what,
+            col[bad].iloc[0],
+            int(np.flatnonzero(bad.to_numpy())[0]) + 1,
+            status,
+        )
 
 
 def _to_batch(
@@ -846,6 +868,7 @@ def _to_batch(
     if idc is None:
         raise MatchError(
             f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {list(df.columns)}"
+            + MAP_COLUMNS
         )
     lon, lat = (
         find_column(df.columns, ("lon", "longitude", "lng")),
@@ -886,7 +909,7 @@ def _to_batch(
                     f"(--crs) or name the columns lon, lat (network CRS: {net.crs_metric})"
                 )
     else:
-        raise MatchError(f"trips need lon/lat or x/y columns; got {list(df.columns)}")
+        raise MatchError(f"trips need lon/lat or x/y columns; got {list(df.columns)}" + MAP_COLUMNS)
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
     tc = find_column(df.columns, _T_COLS)
