@@ -185,6 +185,21 @@ impl TurnTables {
     }
 }
 
+/// Ask the CPU to bring `x`'s cache line in ahead of its use (a hint only; nothing off
+/// x86-64): a search prefetches the moves of a segment when it queues it, so that they are
+/// at hand when it is settled.
+#[inline(always)]
+fn prefetch<T>(x: &T) {
+    // SAFETY: a prefetch is a hint: it reads nothing into the program and cannot fault, and
+    // SSE, which it needs, is part of every x86-64 CPU.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            (x as *const T).cast::<i8>(),
+        );
+    }
+}
+
 /// Straight-line distance (not `hypot`: libm's is several times slower, and the bound's
 /// margin covers the rounding).
 fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -229,11 +244,10 @@ pub struct TurnSearch {
     /// `(key, cost, segment)` as bits (non-negative `f64`s sort as their bits do).
     heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
     /// The bound's cost from the start of each segment to the start of the nearest target
-    /// (turn into it included): labelled where `to_stamp` is `to_epoch`, final where
-    /// `to_done` is.
+    /// (turn into it included): labelled where `to_mark` is `2 * to_epoch`, final where it is
+    /// `2 * to_epoch + 1` (one small array for both tests: dense in the cache).
     to_cost: Vec<f64>,
-    to_stamp: Vec<u32>,
-    to_done: Vec<u32>,
+    to_mark: Vec<u32>,
     to_epoch: u32,
     /// `(key, cost, segment)` as bits.
     to_heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
@@ -262,8 +276,7 @@ impl TurnSearch {
             epoch: 0,
             heap: BinaryHeap::new(),
             to_cost: vec![0.0; n_segments],
-            to_stamp: vec![0; n_segments],
-            to_done: vec![0; n_segments],
+            to_mark: vec![0; n_segments],
             to_epoch: 0,
             to_heap: BinaryHeap::new(),
             to_from: Vec::new(),
@@ -299,13 +312,12 @@ impl TurnSearch {
         targets: &[u32],
         bound: f64,
     ) -> usize {
-        self.to_epoch = self.to_epoch.wrapping_add(1);
-        if self.to_epoch == 0 {
-            self.to_stamp.fill(0);
-            self.to_done.fill(0);
+        self.to_epoch += 1;
+        if self.to_epoch > u32::MAX / 2 - 1 {
+            self.to_mark.fill(0);
             self.to_epoch = 1;
         }
-        let epoch = self.to_epoch;
+        let (labelled, done) = (2 * self.to_epoch, 2 * self.to_epoch + 1);
         self.to_id = BOUND_IDS.fetch_add(1, Relaxed);
         let (offsets, succ) = g.succ_csr();
         self.to_from.clear();
@@ -346,8 +358,8 @@ impl TurnSearch {
         self.to_heap.clear();
         for &t in targets {
             let key = lb(t);
-            if key <= cut && self.to_stamp[t as usize] != epoch {
-                self.to_stamp[t as usize] = epoch;
+            if key <= cut && self.to_mark[t as usize] != labelled {
+                self.to_mark[t as usize] = labelled;
                 self.to_cost[t as usize] = 0.0;
                 self.to_heap.push(Reverse((key.to_bits(), 0, t)));
             }
@@ -358,28 +370,34 @@ impl TurnSearch {
         while let Some(Reverse((_, h, f))) = self.to_heap.pop() {
             let fi = f as usize;
             let hf = self.to_cost[fi];
-            if self.to_done[fi] == epoch || f64::from_bits(h) > hf {
+            if self.to_mark[fi] == done || f64::from_bits(h) > hf {
                 continue; // settled, or stale
             }
-            self.to_done[fi] = epoch;
+            self.to_mark[fi] = done;
             settled += 1;
             let (lo, hi) = (p_offsets[fi] as usize, p_offsets[fi + 1] as usize);
             for (&e, &a) in pred[lo..hi].iter().zip(&tables.pred_angle[lo..hi]) {
                 let ei = e as usize;
-                if self.to_done[ei] == epoch {
+                let mark = self.to_mark[ei];
+                if mark == done {
                     continue;
                 }
                 let w = cost_per_m.map_or(1.0, |c| c[ei]);
                 let h = hf + turn_cost_m * a + lengths[ei] * w;
-                if self.to_stamp[ei] == epoch && self.to_cost[ei] <= h {
+                if mark == labelled && self.to_cost[ei] <= h {
                     continue;
                 }
                 let key = h + lb(e);
                 if key > cut {
                     continue;
                 }
-                self.to_stamp[ei] = epoch;
+                self.to_mark[ei] = labelled;
                 self.to_cost[ei] = h;
+                let k = p_offsets[ei] as usize;
+                if let (Some(x), Some(y)) = (pred.get(k), tables.pred_angle.get(k)) {
+                    prefetch(x);
+                    prefetch(y);
+                }
                 self.to_heap.push(Reverse((key.to_bits(), h.to_bits(), e)));
             }
         }
@@ -491,11 +509,11 @@ impl TurnSearch {
                 radius = radius.max(distance(tables.start[t as usize], centre));
             }
         }
-        let (to_cost, to_done, to_epoch) = (&self.to_cost, &self.to_done, self.to_epoch);
+        let (to_cost, to_mark, to_done) = (&self.to_cost, &self.to_mark, 2 * self.to_epoch + 1);
         let h = |e: u32| {
             if net {
                 // +inf: no route to a target within the bound passes `e`
-                if to_done[e as usize] == to_epoch {
+                if to_mark[e as usize] == to_done {
                     to_cost[e as usize] * NET_MARGIN
                 } else {
                     f64::INFINITY
@@ -535,6 +553,11 @@ impl TurnSearch {
                         continue; // no target within the bound through `f`
                     }
                     self.stamp[fi] = epoch;
+                    let k = offsets[fi] as usize;
+                    if let (Some(x), Some(y)) = (succ.get(k), tables.angle.get(k)) {
+                        prefetch(x);
+                        prefetch(y);
+                    }
                     *l = Label {
                         cost: c,
                         dist,
@@ -605,7 +628,7 @@ impl TurnSearch {
 
 thread_local! {
     /// The search state of this thread: labels for every segment of the largest graph searched
-    /// here (36 bytes a segment), shared by the trajectories and online sessions the thread
+    /// here (48 bytes a segment), shared by the trajectories and online sessions the thread
     /// runs rather than kept per session.
     static SEARCH: RefCell<TurnSearch> = RefCell::new(TurnSearch::new(0));
 }
@@ -947,6 +970,55 @@ mod tests {
                 check_against_the_oracle(&g, Some(&costs), tc, &mut rng);
             }
         }
+    }
+
+    #[test]
+    fn the_network_bound_is_the_same_across_the_wrap_of_its_marks() {
+        // The backward search's marks (labelled `2 * epoch`, final `2 * epoch + 1`) are cleared
+        // when the epoch would overflow them: a state that wraps, with marks left from its
+        // first epoch, gives the rows of one that never does.
+        let mut rng = Rng(0x3a7c_0002);
+        let g = random_network(12, 12, 120.0, &mut rng);
+        let n = g.n_segments() as u32;
+        let (tables, tc, bound) = (g.turn_tables(), 100.0, 2000.0);
+        let mut pick =
+            |k: usize| -> Vec<u32> { (0..k).map(|_| (rng.f() * n as f64) as u32 % n).collect() };
+        let mut wraps = TurnSearch::new(g.n_segments());
+        let mut fresh = TurnSearch::new(g.n_segments());
+        let (s0, t0) = (pick(1), pick(4));
+        wraps.prepare_bound(&g, tables, None, 1.0, tc, &s0, &t0, bound);
+        wraps.to_epoch = u32::MAX / 2 - 4;
+        let mut rows_seen = 0;
+        for i in 0..10 {
+            let (source, targets) = (pick(1)[0], pick(4));
+            let mut got = Vec::new();
+            for s in [&mut wraps, &mut fresh] {
+                s.prepare_bound(&g, tables, None, 1.0, tc, &[source], &targets, bound);
+                let id = Some(s.bound_id());
+                let r = s.run(
+                    &g,
+                    tables,
+                    None,
+                    1.0,
+                    tc,
+                    source,
+                    bound,
+                    &targets,
+                    id,
+                    |_, _, _| false,
+                );
+                got.push(r.rows);
+            }
+            let bits = |r: &TurnRow| (r.0, r.1.to_bits(), r.2.to_bits(), r.3);
+            let (a, b): (Vec<_>, Vec<_>) = (
+                got[0].iter().map(bits).collect(),
+                got[1].iter().map(bits).collect(),
+            );
+            assert_eq!(a, b, "search {i}");
+            rows_seen += a.len();
+        }
+        assert!(wraps.to_epoch < 10, "not wrapped: epoch {}", wraps.to_epoch);
+        assert!(rows_seen > 50, "a weak test: {rows_seen} rows");
     }
 
     #[test]
