@@ -139,6 +139,41 @@ def test_output_onto_an_input_is_refused(roadpred, tmp_path: Path, net_dir: Path
     assert tree(net_dir) == before
 
 
+def test_predict_output_onto_its_inputs_is_refused(
+    pipeline: Path, roadpred, tmp_path: Path
+) -> None:
+    """``roadpred predict -o`` replaced its own trips file, or a network file (audit7)."""
+    trips = tmp_path / "trips.csv"
+    trips.write_text(TRIPS)
+    before = tree(pipeline / "net"), tree(pipeline / "run")
+    run, net = pipeline / "run", pipeline / "net"
+    r = roadpred("predict", run, trips, "--network", net, "-o", trips)
+    r.one_line_error("is the input")
+    assert trips.read_text() == TRIPS
+    r = roadpred("predict", run, trips, "--network", net, "-o", net / "network.json")
+    r.one_line_error("input", "--force")
+    r = roadpred("predict", run, trips, "--network", net, "-o", run / "config.json")
+    r.one_line_error("input", "--force")
+    r = roadpred("predict", run, trips, "--network", net, "-o", _foreign_dir(tmp_path))
+    r.one_line_error("is a directory", "--force")
+    assert (tree(net), tree(run)) == before
+
+
+def test_predict_with_another_network_names_it(
+    pipeline: Path, roadpred, tmp_path: Path, net_dir: Path
+) -> None:
+    """The refusal said ``network = None`` / ``network = PosixPath(...)`` (audit7)."""
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    out = tmp_path / "p.parquet"
+    r = roadpred("predict", pipeline / "run", tmp_path / "trips.csv", "-o", out)
+    r.one_line_error("the built-in Helsinki network (no --network) is not the network the run")
+    r = roadpred(
+        "predict", pipeline / "run", tmp_path / "trips.csv", "--network", net_dir, "-o", out
+    )
+    r.one_line_error(f"network {net_dir} is not the network the run", "pass --network")
+    assert "PosixPath" not in r.err and not out.exists()
+
+
 def test_output_replaces_only_what_the_tool_wrote(roadpred, tmp_path: Path, net_dir: Path) -> None:
     src = net_dir.parent / "edges.csv"
     out = tmp_path / "net"
@@ -412,7 +447,8 @@ def test_match_lattice_beyond_the_limit_is_refused(roadpred, tmp_path: Path, net
 def test_match_bad_time_and_crs_are_one_line(roadpred, tmp_path: Path, net_dir: Path) -> None:
     out = tmp_path / "m.parquet"
     bad_t = tmp_path / "bad_t.csv"
-    bad_t.write_text(TRIPS.replace("\n7,1,24.9420,60.1701,10\n", "\n7,1,24.9420,60.1701,noon\n"))
+    words = "\n".join(ln.rsplit(",", 1)[0] + ",noon" for ln in TRIPS.strip().split("\n")[1:])
+    bad_t.write_text(TRIPS.split("\n")[0] + "\n" + words + "\n")  # no time at all: an error
     roadpred("match", net_dir, bad_t, "-o", out).one_line_error("time column 't'", "'noon'")
     (tmp_path / "trips.csv").write_text(TRIPS)
     r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", out, "--crs", "nonsense")
@@ -426,6 +462,63 @@ def test_match_bad_time_and_crs_are_one_line(roadpred, tmp_path: Path, net_dir: 
     assert not out.exists()
 
 
+def test_match_skips_and_counts_one_malformed_cell(
+    roadpred, tmp_path: Path, net_dir: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """One cell that is not a number or a time among good ones skips that fix, counted and
+    named; it stopped the whole run (audit7)."""
+    rows = TRIPS.strip().split("\n")
+    rows[2] = rows[2].replace("24.9420", "abc")
+    rows[4] = rows[4].replace(",30", ",noon")
+    (tmp_path / "bad.csv").write_text("\n".join(rows) + "\n")
+    r = roadpred("match", net_dir, tmp_path / "bad.csv", "-o", tmp_path / "m.parquet")
+    assert r.exc is None and r.code == 0, (r.code, r.err)
+    assert "points 5, matched 3, skipped 2 (bad_coordinate 1, bad_time 1)" in r.out
+    # a logged warning (stderr in the CLI: the first bad cell of each column)
+    assert "column 'lon': 1 value(s) are not a number (first: 'abc', row 2)" in caplog.text
+    assert "column 't': 1 value(s) are not a time (first: 'noon', row 4)" in caplog.text
+    assert (tmp_path / "m.parquet").is_file()
+    rows = TRIPS.strip().split("\n")  # 3 of 5 unreadable: a wrong column, not a bad row
+    rows[1:4] = [r.replace(",60.17", ",north60.17") for r in rows[1:4]]
+    (tmp_path / "worse.csv").write_text("\n".join(rows) + "\n")
+    r = roadpred("match", net_dir, tmp_path / "worse.csv", "-o", tmp_path / "w.parquet")
+    r.one_line_error("column 'lat': 3 value(s) are not numbers", "check the column names")
+
+
+def test_match_says_where_the_fixes_are_when_none_matches(
+    roadpred, tmp_path: Path, net_dir: Path
+) -> None:
+    """lon/lat swapped (or x/y in another CRS): not one fix matches; the run names both spans
+    and the likely causes instead of a silent empty output (audit7)."""
+    lines = TRIPS.strip().split("\n")
+    swapped = [lines[0]] + [",".join(r.split(",")[:2] + r.split(",")[2:4][::-1] + r.split(",")[4:])
+                            for r in lines[1:]]  # fmt: skip
+    (tmp_path / "sw.csv").write_text("\n".join(swapped) + "\n")
+    r = roadpred("match", net_dir, tmp_path / "sw.csv", "-o", tmp_path / "sw.parquet")
+    assert r.code == 0 and "matched 0" in r.out, (r.code, r.err)
+    (warn,) = [ln for ln in r.lines if ln.startswith("warning:")]
+    assert "lon/lat 24.94..24.945, 60.17..60.173" in warn  # the network
+    assert "the fixes span lon/lat 60.1701..60.1725, 24.9405..24.9449" in warn
+    assert "swapped" in warn and "--crs" in warn
+    r = roadpred("dataset", "build", tmp_path / "sw.parquet", "--network", net_dir,
+                 "-o", tmp_path / "data", "--l-in", "2", "--l-out", "1")  # fmt: skip
+    r.one_line_error("no matched path in it", "skipped counts")  # not "lower --l-in / --l-out"
+    (tmp_path / "ok.csv").write_text(TRIPS)
+    r = roadpred("match", net_dir, tmp_path / "ok.csv", "-o", tmp_path / "ok.parquet")
+    assert r.code == 0 and "warning" not in r.err
+
+
+def test_match_names_the_column_mapping_fix(roadpred, tmp_path: Path, net_dir: Path) -> None:
+    """Other column names: the error named the accepted ones but not how to map them (audit7)."""
+    (tmp_path / "car.csv").write_text(TRIPS.replace("id,trip_id,", "car,trip,"))
+    r = roadpred("match", net_dir, tmp_path / "car.csv", "-o", tmp_path / "m.parquet")
+    r.one_line_error("trips need a trip id column", "roadpred gps import", "--id-col")
+    (tmp_path / "ll.csv").write_text(TRIPS.replace("lon,lat", "lng_deg,lat_deg"))
+    r = roadpred("match", net_dir, tmp_path / "ll.csv", "-o", tmp_path / "m.parquet")
+    r.one_line_error("trips need lon/lat or x/y columns", "--lon-col")
+    assert not (tmp_path / "m.parquet").exists()
+
+
 def test_match_sorts_shuffled_rows_by_time(roadpred, tmp_path: Path, net_dir: Path) -> None:
     lines = TRIPS.strip().split("\n")
     (tmp_path / "a.csv").write_text(TRIPS)
@@ -436,6 +529,25 @@ def test_match_sorts_shuffled_rows_by_time(roadpred, tmp_path: Path, net_dir: Pa
     assert "bad_time" not in b.out and "1 trip(s) had rows out of time order" in b.err
     assert "out of time order" not in a.err
     assert a.out.split("->")[0].split(";")[0] == b.out.split("->")[0].split(";")[0]
+
+
+def test_ctrl_c_in_match_exits_130_and_writes_nothing(
+    roadpred, tmp_path: Path, net_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C in the middle of a command is exit status 130 and no output (typer >= 0.29 turns
+    KeyboardInterrupt into a *returned* 130, which was exit status 0: audit7)."""
+    from roadpred import matching
+
+    def interrupted(*_a: object, **_k: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(matching, "match_trips", interrupted)
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    out = tmp_path / "m.parquet"
+    r = roadpred("match", net_dir, tmp_path / "trips.csv", "-o", out)
+    assert r.exc is None and r.code == 130, (r.code, r.err)
+    assert r.lines == ["interrupted"] and not out.exists()
+    assert roadpred("--version").code == 0  # a plain Exit() is still status 0
 
 
 # ------------------------------------------------------------- 5. one line, not a traceback
@@ -700,6 +812,17 @@ def test_gps_import_counts_non_finite_and_out_of_range_fixes(roadpred, tmp_path:
     import pyarrow.parquet as pq
 
     assert pq.read_table(out).num_rows == 2
+
+
+def test_gps_import_of_projected_xy_names_match_crs(roadpred, tmp_path: Path) -> None:
+    """x/y in metres mapped as lon/lat: every fix is out of range; the error says where such
+    files go (``gps import`` has no --crs; ``match`` has): audit7."""
+    f = tmp_path / "merc.csv"
+    f.write_text("id,x,y,t\n7,2776000.5,8437000.25,0\n7,2776100.5,8437000.25,10\n")
+    r = roadpred("gps", "import", f, "--format", "csv", "--lon-col", "x", "--lat-col", "y",
+                 "--time-col", "t", "-o", tmp_path / "o.parquet")  # fmt: skip
+    r.one_line_error("out of range", "`roadpred match` with --crs")
+    assert not (tmp_path / "o.parquet").exists()
 
 
 def test_porto_keeps_the_source_trip_id(roadpred, tmp_path: Path) -> None:

@@ -5,7 +5,6 @@ Every command prints a clear one-line error and exits non-zero on bad input.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
 from collections.abc import Callable
@@ -16,8 +15,10 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
+from roadpred._cli_output import Force
+from roadpred._cli_output import output as _output
 from roadpred._errors import MatchError, RoadpredError
-from roadpred._io import allow_replace, check_output, dumps
+from roadpred._io import check_output, dumps
 from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
 from roadpred.dataset import DatasetConfig
@@ -68,14 +69,6 @@ def _print_json(obj: object) -> None:
     print(dumps(obj))
 
 
-Force = Annotated[
-    bool,
-    typer.Option(
-        "--force", help="replace the output even if it is a directory roadpred did not write"
-    ),
-]
-
-
 #: ``--force`` of the commands that write into a directory of their own (train, demo,
 #: experiments): they add files to it and delete none of the user's
 AddForce = Annotated[
@@ -84,17 +77,6 @@ AddForce = Annotated[
         "--force", help="write into the output directory even if roadpred did not create it"
     ),
 ]
-
-
-def _output(
-    out: Path | None, *inputs: Path | None, kind: str, force: bool = False
-) -> contextlib.AbstractContextManager[None]:
-    """Check ``out`` before any work (never an input, never a foreign directory or special
-    file); the returned context lets ``--force`` replace a foreign directory."""
-    if out is None:
-        return contextlib.nullcontext()
-    check_output(out, inputs=inputs, force=force, kind=kind)
-    return allow_replace(out) if force else contextlib.nullcontext()
 
 
 #: ``--dask ADDRESS`` of the data stages (roadpred.distributed): where to run, not what to do.
@@ -328,6 +310,8 @@ def _match(
         + f"; trips {s['trips']} ({s['trips_matched']} matched), pieces {s['pieces']}, "
         f"splits {s['splits']}; {s['points_per_s'] or 0:,.0f} points/s -> {output}"
     )
+    if s["points"] and not s["matched"] and s["skipped_by_reason"].get("no_candidate"):
+        _warn_nothing_matched(network_dir, trips, config.radius_m)
     if s["time_sorted_trips"]:
         console.print(
             f"[yellow]note:[/] {s['time_sorted_trips']} trip(s) had rows out of time order; "
@@ -370,6 +354,33 @@ def _match(
         )
 
 
+def _warn_nothing_matched(network_dir: Path, trips: Path, radius_m: float) -> None:
+    """Say where the fixes and the network lie when no fix had a road within ``radius_m``: the
+    usual causes are lon/lat swapped, x/y in another CRS and trips of another area."""
+    from roadpred.network import network_load
+    from roadpred.trips import read_trips
+
+    def span(a: Any, b: Any) -> str:
+        return f"{a.min():.6g}..{a.max():.6g}, {b.min():.6g}..{b.max():.6g}"
+
+    net = network_load(network_dir)
+    df = read_trips(trips)
+    cols = next(((a, b) for a, b in (("lon", "lat"), ("x", "y")) if {a, b} <= set(df)), None)
+    where = f"; the fixes span {cols[0]}/{cols[1]} {span(df[cols[0]], df[cols[1]])}" if cols else ""
+    if cols == ("x", "y") and not net.planar:
+        where += f" (in {net.crs_metric} unless --crs names their CRS)"
+    b = net.info()["bbox"]
+    axes = "x/y" if net.planar else "lon/lat"
+    console.print(
+        f"[yellow]warning:[/] no fix of {trips} lies within {radius_m:g} m (--radius-m) of a "
+        f"road of {network_dir}, which spans {axes} {b[0]:.6g}..{b[2]:.6g}, "
+        f"{b[1]:.6g}..{b[3]:.6g}{where}: are lon and lat swapped, are x/y in another CRS "
+        "(--crs), or are the trips from another area?",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
 # --------------------------------------------------------------------------- gps
 gps_app = typer.Typer(
     help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
@@ -398,7 +409,7 @@ def gps_import_cmd(
     dask: DaskOption = "",
     force: Force = False,
 ) -> None:
-    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet) into a trips Parquet."""
+    """Read a GPS dataset (T-Drive, Chengdu, DeepTTE, Porto, CSV, Parquet, GPX) into trips."""
     from roadpred.readers import gps_import
 
     with _output(output, input, kind="file", force=force):
@@ -637,7 +648,7 @@ register_serve_commands(app)
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)
     except (
         RoadpredError,
         FileNotFoundError,
@@ -678,3 +689,9 @@ def main() -> None:
             e.show()
             sys.exit(int(getattr(e, "exit_code", 2)))
         raise
+    # Without standalone mode, typer (>= 0.29) returns the code of an Exit instead of raising
+    # it, and turns Ctrl-C into Exit(130): a returned code must become the exit status.
+    if isinstance(code, int) and code:
+        if code == 130:
+            console.print("interrupted")
+        sys.exit(code)

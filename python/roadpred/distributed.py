@@ -316,7 +316,11 @@ def match_dask(
     names = pq.read_schema(_parquet_files(trips)[0]).names
     key = find_column(names, TRIP_ID_NAMES)
     if key is None:
-        raise MatchError(f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {names}")
+        from roadpred.matching import MAP_COLUMNS
+
+        raise MatchError(
+            f"trips need a trip id column ({'/'.join(TRIP_ID_NAMES)}); got {names}" + MAP_COLUMNS
+        )
     net = network_load(network_dir)
     # a job worth a cluster is one for the table (ubodt_mode auto), unless on_demand is asked for
     mode = "on_demand" if cfg.ubodt_mode == "on_demand" else "table"
@@ -582,7 +586,7 @@ def _cut_part(
     import pandas as pd
     import pyarrow as pa
 
-    from roadpred.dataset import _dense_ids, _pieces_of_table, cut_runs, fix_track
+    from roadpred.dataset import _dense_ids, _pieces_of_table, runs_of_pieces
 
     pieces = _pieces_of_table(pa.Table.from_pandas(df, preserve_index=False))
     dense = _dense_ids(graph, pieces.values)
@@ -593,18 +597,7 @@ def _cut_part(
         out["bad"] = (row, pieces.trip_ids[pieces.trip[row]], int(pieces.values[bad]))
         out["n_bad"] = int((dense < 0).sum())
         return out
-    runs = cut_runs(
-        dense,
-        pieces.offsets,
-        graph,
-        l_in=config.l_in,
-        l_out=config.l_out,
-        stride=config.stride,
-        times=pieces.times,
-        fix=fix_track(pieces.offsets, pieces.fixes, dense, seg_len)
-        if config.fixes and pieces.fixes is not None
-        else None,
-    )
+    runs = runs_of_pieces(pieces, dense, graph, config, seg_len)
     piece = runs.piece
     out.update(runs=runs, trip=pieces.trip[piece])
     if pieces.vehicle is not None:
