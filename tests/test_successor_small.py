@@ -237,3 +237,67 @@ def test_served_successor_top1_is_what_evaluate_predicts(tmp_path: Path) -> None
     top1 = [p.edge_ids(p.forecast(w[None], top_k=3)[0][0].segments) for w in src]
     assert top1 == [list(x) for x in ev["prediction"]]
     assert len(caches(p.model)[0]) > 0  # the small path served them
+
+
+def _torch_rows(model: Any, f: Any) -> list[tuple[list[int], list[float]]]:
+    import torch
+
+    with torch.no_grad():
+        lp = model.score(f).tolist()
+    return [
+        ([c for c, v in zip(cr, lr, strict=True) if v > -np.inf], [v for v in lr if v > -np.inf])
+        for cr, lr in zip(f.cand.tolist(), lp, strict=True)
+    ]
+
+
+@pytest.mark.parametrize("heads", [1, 2])
+def test_the_numpy_scorer_gives_the_models_log_probabilities(heads: int) -> None:
+    """`NumpyScorer.rows` (the small path's scoring) gives `score`'s candidates and their
+    log-probabilities to 1e-6 (float32 rounding: not bit for bit), windows at dead ends among
+    them, with one head and with two; the search with it answers as the batch's; it
+    follows weights changed in place, is made again for a replaced parameter, and declines a
+    model in training mode or with a group it does not cover."""
+    import torch
+
+    from roadpred.models.successor_small import NumpyScorer
+
+    g = _graph(60, seed=5)
+    cfg = ModelConfig(
+        kind="successor", succ_groups=RUN_GROUPS, succ_epochs=1, succ_batch=64, succ_beam=8,
+        succ_heads=heads,
+    ).resolved(n_segments=g.n_segments, l_in=5, l_out=4)  # fmt: skip
+    model: Any = build_model(cfg, g)
+    train = _walks(g, 400, 9, seed=6)
+    model.fit(train[:, :5], train[:, 5:])
+    model.eval()
+    dead = np.flatnonzero(np.diff(g.succ_offsets) == 0)[:3]  # windows ending at a dead end
+    ends = np.repeat(dead[:, None], 5, axis=1)
+    src = np.concatenate([_walks(g, 25, 5, seed=7), _src(g, 15).numpy(), ends])
+    side = Side.unknown(len(src))
+    f = model.features(src, model.counts, side)
+    assert len(dead) and (f.cand[-len(dead) :, 1:] < 0).all()  # one candidate each
+    sc = NumpyScorer.of(model)
+    assert sc is not None and NumpyScorer.of(model) is sc
+
+    def same_rows() -> None:
+        got, want = sc.rows(f), _torch_rows(model, f)
+        assert [c for c, _ in got] == [c for c, _ in want]
+        for (_, a), (_, b) in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+
+    same_rows()
+    kw = {"l_out": 4, "decoder": "mbr", "top_k": 3, "beams": 3}
+    _same(_searched_in_pieces(model, src, side, 1, **kw), model.predict_fast_search(src, **kw))
+    with torch.no_grad():  # in place (a training step, load_state_dict): seen as it is
+        model.scorer[0].weight.mul_(1.5)
+    assert NumpyScorer.of(model) is sc
+    same_rows()
+    lin = model.scorer[0]
+    lin.weight = torch.nn.Parameter(lin.weight.detach().clone())
+    assert NumpyScorer.of(model) is not sc
+    model.train()
+    assert NumpyScorer.of(model) is None
+    model.eval()
+    assert NumpyScorer.of(model) is not None
+    model.emb = torch.nn.Embedding(g.n_segments, 4)  # as the `id` group's
+    assert NumpyScorer.of(model) is None

@@ -39,7 +39,7 @@ from roadpred.candidates import SmallRows
 from roadpred.features import NgramCounts, _mix
 
 if TYPE_CHECKING:
-    from roadpred.models.successor import Side, SuccessorModel
+    from roadpred.models.successor import Features, Side, SuccessorModel
 
 #: the feature groups the small path is tested with (tests/test_successor_small.py): a model
 #: with any other group (``speed``, or one added later) is searched by the batch path
@@ -220,6 +220,143 @@ def caches(model: SuccessorModel) -> tuple[CountColumns, SegmentColumns]:
     return got
 
 
+def _linears(module: Any) -> list[Any] | None:
+    """The ``Linear`` layers of an ``nn.Sequential`` of ``Linear`` / ``ReLU`` / ``Dropout``
+    layers, a ReLU after every Linear but the last (the successor model's MLPs); None for any
+    other module."""
+    from torch import nn
+
+    if not isinstance(module, nn.Sequential):
+        return None
+    kinds, out = [], []
+    for layer in module:
+        if type(layer) is nn.Linear and layer.bias is not None:
+            kinds.append("linear")
+            out.append(layer)
+        elif type(layer) is nn.ReLU:
+            kinds.append("relu")
+        elif type(layer) is not nn.Dropout:
+            return None
+    return out if out and kinds == ["linear", "relu"] * (len(out) - 1) + ["linear"] else None
+
+
+_Layer = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]
+
+
+class NumpyScorer:
+    """:meth:`SuccessorModel.score` of a few rows in numpy: a served request's step scores ~8
+    rows, where torch's ~20 calls of 5-15 us each are the cost, not the arithmetic. The MLPs
+    are the same float32 operations in numpy, the log-softmax over a path's few candidates
+    (and the heads' mean probability) is computed in Python floats: the values are torch's up
+    to float32 rounding (a matrix product may sum in another order; tested to 1e-6), not bit
+    for bit.
+
+    The arrays are views of the parameters' own memory (``Tensor.numpy()``, no copy), so
+    weights changed in place (a step of training, ``load_state_dict``) are seen as they are;
+    :meth:`of` makes the scorer again when a parameter was replaced or moved, and gives None
+    for a model this class does not cover (an ``id`` embedding or ``gru`` group, parameters
+    not float32 on the CPU, a module in training mode), which ``score`` then serves."""
+
+    def __init__(self, model: SuccessorModel, seqs: list[Any], linears: list[list[Any]]) -> None:
+        self.model, self.seqs = model, seqs
+        self.tensors = [(lin, lin.weight, lin.bias) for ls in linears for lin in ls]
+        self.ptrs = [(w.data_ptr(), b.data_ptr()) for _, w, b in self.tensors]
+        mlps: list[list[_Layer]] = [
+            [(lin.weight.detach().numpy().T, lin.bias.detach().numpy()) for lin in ls]
+            for ls in linears
+        ]  # W.T as a view of the weight: BLAS reads it transposed
+        self.ctx = mlps[0] if model.ctx_mlp is not None else None
+        self.heads = mlps[1:] if model.ctx_mlp is not None else mlps
+
+    @classmethod
+    def of(cls, model: SuccessorModel) -> NumpyScorer | None:
+        """The model's scorer (kept on the model while :meth:`valid`), or None."""
+        got: NumpyScorer | None = getattr(model, "_numpy_scorer", None)
+        if got is not None and got.valid():
+            return got
+        import torch
+
+        if model.training or model.emb is not None or model.gru is not None:
+            return None
+        seqs = [model.ctx_mlp] if model.ctx_mlp is not None else []
+        seqs += [model.scorer, *model.more_scorers]
+        linears = [_linears(s) for s in seqs]
+        if any(ls is None for ls in linears) or any(s.training for s in seqs):
+            return None
+        lins = [lin for ls in linears for lin in ls or []]
+        params = [t for lin in lins for t in (lin.weight, lin.bias)]
+        if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in params):
+            return None
+        got = cls(model, seqs, [ls for ls in linears if ls is not None])
+        model._numpy_scorer = got  # type: ignore[assignment]
+        return got
+
+    def valid(self) -> bool:
+        """Whether the model still is in eval mode with the parameters this scorer views (and
+        without an embedding or a GRU)."""
+        m = self.model
+        if m.training or m.emb is not None or m.gru is not None:
+            return False
+        if any(s.training for s in self.seqs):
+            return False
+        for (lin, w, b), (pw, pb) in zip(self.tensors, self.ptrs, strict=True):
+            ps = lin._parameters
+            if ps["weight"] is not w or ps["bias"] is not b:
+                return False
+            if w.data_ptr() != pw or b.data_ptr() != pb:
+                return False
+        return True
+
+    @staticmethod
+    def _mlp(layers: list[_Layer], x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        last = len(layers) - 1
+        for i, (wt, b) in enumerate(layers):
+            x = x @ wt
+            x += b
+            if i < last:
+                np.maximum(x, 0, out=x)
+        return x
+
+    def rows(self, f: Features) -> list[tuple[list[int], list[float]]]:
+        """Per path of ``f``, its candidates and their log-probabilities under ``score(f)``
+        (the valid entries of its rows, in column order; a path without candidates: two empty
+        lists, where ``score`` gives ``nan``). The MLPs run in numpy float32; the log-softmax
+        over each path's few candidates (and the heads' mean) in Python floats."""
+        x = f.feats
+        if self.ctx is not None:
+            x = np.concatenate([x, self._mlp(self.ctx, f.ctx)[f.row]], axis=1)
+        zs = [self._mlp(head, x)[:, 0].tolist() for head in self.heads]
+        rows = f.row.tolist()
+        cands = f.cand[f.row, f.col].tolist()
+        out: list[tuple[list[int], list[float]]] = [([], []) for _ in range(len(f.cand))]
+        ix: list[list[int]] = [[] for _ in out]
+        for i, (r, c) in enumerate(zip(rows, cands, strict=True)):
+            out[r][0].append(c)
+            ix[r].append(i)
+        for (_, vs), js in zip(out, ix, strict=True):
+            if not js:
+                continue
+            per_head = [_log_softmax([z[j] for j in js]) for z in zs]
+            if len(per_head) == 1:
+                vs.extend(per_head[0])
+            else:
+                vs.extend(_log_mean_exp(col) for col in zip(*per_head, strict=True))
+        return out
+
+
+def _log_softmax(z: list[float]) -> list[float]:
+    m = max(z)
+    lse = m + math.log(sum(math.exp(v - m) for v in z))
+    return [v - lse for v in z]
+
+
+def _log_mean_exp(v: tuple[float, ...]) -> float:
+    m = max(v)
+    if m == -math.inf:
+        return m
+    return m + math.log(sum(math.exp(x - m) for x in v) / len(v))
+
+
 class SmallStep(SmallRows):
     """The successor model's step per path (:class:`roadpred.candidates.SmallRows`) for the
     windows of one search, ``side`` their vehicles / times / fixes; ``batch`` the model's
@@ -249,11 +386,15 @@ class SmallStep(SmallRows):
         f = m.features(
             seq, m.counts, self.side.take(win), count_cache=counts, segment_cache=segments
         )
-        logp = m.score(f).cpu().tolist()  # float32 -> Python floats, as through float64
-        out = []
-        for cr, lr in zip(f.cand.tolist(), logp, strict=True):
-            ok = [j for j, v in enumerate(lr) if v > -math.inf]
-            out.append(([cr[j] for j in ok], [lr[j] for j in ok]))
+        scorer = NumpyScorer.of(m)
+        if scorer is not None:
+            out = scorer.rows(f)
+        else:
+            logp = m.score(f).cpu().tolist()  # float32 -> Python floats, as through float64
+            out = []
+            for cr, lr in zip(f.cand.tolist(), logp, strict=True):
+                ok = [j for j, v in enumerate(lr) if v > -math.inf]
+                out.append(([cr[j] for j in ok], [lr[j] for j in ok]))
         return [out[uniq[key]] for key in zip(paths, wins, strict=True)]
 
 
@@ -262,6 +403,7 @@ __all__ = [
     "SMALL_GROUPS",
     "CountColumns",
     "MergedCounts",
+    "NumpyScorer",
     "SegmentColumns",
     "SmallStep",
     "caches",
