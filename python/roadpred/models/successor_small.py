@@ -19,12 +19,17 @@ position over the distinct paths of both searches, MBR's pick as the batch's):
 * and the columns that depend only on the previous segment and the candidate (``geom``'s turn
   and U-turn flag, ``road``, ``fourier``: :meth:`SuccessorModel.segment_columns`):
   :class:`SegmentColumns` computes them once for every (segment, successor) pair of the network
-  (Beijing: 125,041 pairs x 48 columns, 24 MB of float32) when the first small request comes.
+  (Beijing: 125,041 pairs x 48 columns, 24 MB of float32) when the first small request comes;
+* and the scores are :meth:`SuccessorModel.score`'s, computed by :class:`NumpyScorer` (the MLPs
+  in numpy on the weights' own memory, the log-softmax of each path's few candidates in Python:
+  torch's values to float32 rounding, not bit for bit; a model with an ``id`` embedding or a
+  ``gru`` is scored by ``score``).
 
 The rows are those of the batch step (tested: every window of a dataset one request at a time
-against the batch search, for the groups of :data:`SMALL_GROUPS`; a model with another group is
-searched by the batch path); bigger searches (``roadpred evaluate``, ``/v1/predict/batch``) stay
-vectorised and never touch the caches.
+against the batch search, the same paths and the scores to 1e-6, for the groups of
+:data:`SMALL_GROUPS`; a model with another group is searched by the batch path); bigger
+searches (``roadpred evaluate``, ``/v1/predict/batch``) stay vectorised and never touch the
+caches.
 """
 
 from __future__ import annotations
