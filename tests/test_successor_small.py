@@ -4,6 +4,7 @@ road / Fourier columns cached, answers what the batch search answers."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -279,22 +280,31 @@ def test_the_numpy_scorer_gives_the_models_log_probabilities(heads: int) -> None
     sc = NumpyScorer.of(model)
     assert sc is not None and NumpyScorer.of(model) is sc
 
-    def same_rows() -> None:
+    def same_rows(sc: NumpyScorer) -> None:
         got, want = sc.rows(f), _torch_rows(model, f)
         assert [c for c, _ in got] == [c for c, _ in want]
         for (_, a), (_, b) in zip(got, want, strict=True):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
 
-    same_rows()
+    same_rows(sc)
     kw = {"l_out": 4, "decoder": "mbr", "top_k": 3, "beams": 3}
     _same(_searched_in_pieces(model, src, side, 1, **kw), model.predict_fast_search(src, **kw))
     with torch.no_grad():  # in place (a training step, load_state_dict): seen as it is
         model.scorer[0].weight.mul_(1.5)
     assert NumpyScorer.of(model) is sc
-    same_rows()
+    same_rows(sc)
     lin = model.scorer[0]
     lin.weight = torch.nn.Parameter(lin.weight.detach().clone())
     assert NumpyScorer.of(model) is not sc
+    for replace in (  # a layer, a whole MLP
+        lambda: model.scorer.__setitem__(3, torch.nn.Linear(*model.scorer[3].weight.T.shape)),
+        lambda: setattr(model, "ctx_mlp", copy.deepcopy(model.ctx_mlp)),
+    ):
+        before = NumpyScorer.of(model)
+        replace()
+        now = NumpyScorer.of(model)
+        assert now is not None and now is not before
+        same_rows(now)
     model.train()
     assert NumpyScorer.of(model) is None
     model.eval()

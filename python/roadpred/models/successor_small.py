@@ -264,6 +264,7 @@ class NumpyScorer:
 
     def __init__(self, model: SuccessorModel, seqs: list[Any], linears: list[list[Any]]) -> None:
         self.model, self.seqs = model, seqs
+        self.layers = [tuple(s._modules.values()) for s in seqs]
         self.tensors = [(lin, lin.weight, lin.bias) for ls in linears for lin in ls]
         self.ptrs = [(w.data_ptr(), b.data_ptr()) for _, w, b in self.tensors]
         mlps: list[list[_Layer]] = [
@@ -272,6 +273,14 @@ class NumpyScorer:
         ]  # W.T as a view of the weight: BLAS reads it transposed
         self.ctx = mlps[0] if model.ctx_mlp is not None else None
         self.heads = mlps[1:] if model.ctx_mlp is not None else mlps
+
+    @staticmethod
+    def _seqs(model: SuccessorModel) -> list[Any]:
+        ms = model._modules  # direct lookups: this runs on every step
+        more = ms["more_scorers"]
+        assert more is not None
+        ctx = [ms["ctx_mlp"]] if ms.get("ctx_mlp") is not None else []
+        return [*ctx, ms["scorer"], *more._modules.values()]
 
     @classmethod
     def of(cls, model: SuccessorModel) -> NumpyScorer | None:
@@ -283,8 +292,7 @@ class NumpyScorer:
 
         if model.training or model.emb is not None or model.gru is not None:
             return None
-        seqs = [model.ctx_mlp] if model.ctx_mlp is not None else []
-        seqs += [model.scorer, *model.more_scorers]
+        seqs = cls._seqs(model)
         linears = [_linears(s) for s in seqs]
         if any(ls is None for ls in linears) or any(s.training for s in seqs):
             return None
@@ -302,8 +310,14 @@ class NumpyScorer:
         m = self.model
         if m.training or m.emb is not None or m.gru is not None:
             return False
-        if any(s.training for s in self.seqs):
-            return False
+        seqs = self._seqs(m)
+        if len(seqs) != len(self.seqs) or any(
+            a is not b for a, b in zip(seqs, self.seqs, strict=True)
+        ):
+            return False  # an MLP replaced
+        for seq, layers in zip(seqs, self.layers, strict=True):
+            if seq.training or tuple(seq._modules.values()) != layers:
+                return False  # in training mode, or a layer replaced
         for (lin, w, b), (pw, pb) in zip(self.tensors, self.ptrs, strict=True):
             ps = lin._parameters
             if ps["weight"] is not w or ps["bias"] is not b:
