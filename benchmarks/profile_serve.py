@@ -105,7 +105,8 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
     means, and the traces of the costliest forecasts with their matched length; for a model
     with ``features`` and ``score`` (the successor model) also ``forecast_steps``: those
     calls' CPU per forecast (inside ``forecast_ms_mean``, the rest is the search's own
-    Python), how many calls per forecast and the paths and candidates per call."""
+    Python; ``score`` counts the small path's ``NumpyScorer.rows`` too, which scores its steps
+    in its place), how many calls per forecast and the paths and candidates per call."""
     try:
         from benchmarks.bench_serve import _traces
     except ImportError:  # run as a script: its folder is on the path
@@ -137,11 +138,25 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
 
         return call
 
+    try:  # the small path's scorer, where the checkout has it
+        from roadpred.models.successor_small import NumpyScorer
+    except ImportError:
+        NumpyScorer = None  # type: ignore[assignment,misc]
+    np_rows = getattr(NumpyScorer, "rows", None)
+
+    def _np_rows(self: Any, f: Any) -> Any:
+        c = time.process_time()
+        r = np_rows(self, f)  # type: ignore[misc]
+        inner["score"].append(time.process_time() - c)
+        return r
+
     try:
         for rnd in range(3):
             if rnd == 2:
                 for name in timed:
                     setattr(model, name, _wrap(name))
+                if timed and np_rows is not None:
+                    NumpyScorer.rows = _np_rows  # type: ignore[method-assign]
             for i, tr in enumerate(traces):
                 c0 = time.process_time()
                 ((cp, _),) = p.match([tr])
@@ -154,6 +169,8 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
     finally:
         for name in timed:
             model.__dict__.pop(name, None)  # the instance's wrapper: the class's method again
+        if np_rows is not None:
+            NumpyScorer.rows = np_rows  # type: ignore[method-assign]
     worst = sorted(rows, key=lambda r: -r[3])[:5]
     n_fc = max(sum(1 for r in rows if r[1]), 1)
     steps: dict[str, Any] = {}
