@@ -68,8 +68,8 @@ def test_gps_import_errors_are_one_line(
     code, err = main(capsys, monkeypatch, "gps", "import", str(d), "-o", out, "--strict")
     assert code == 1 and err.count("\n") == 1 and "1.txt:2" in err
     code, err = main(capsys, monkeypatch, "gps", "import", str(d), "-o", out, "--format", "kml")
-    assert code == 1 and "format = 'kml' is invalid" in err
+    assert code == 1 and "--format 'kml' is invalid" in err
     code, err = main(
         capsys, monkeypatch, "simulate", "-o", str(tmp_path / "s"), "--interval-s", "500"
     )
-    assert code == 1 and "interval_s" in err
+    assert code == 1 and "--interval-s 500.0 is invalid" in err

@@ -814,6 +814,33 @@ def test_gps_import_counts_non_finite_and_out_of_range_fixes(roadpred, tmp_path:
     assert pq.read_table(out).num_rows == 2
 
 
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("dataset", "build", "m.parquet", "--network", "n", "-o", "d", "--l-in", "0"),
+         "--l-in 0 is invalid"),
+        (("gps", "clean", "t.parquet", "-o", "c.parquet", "--bbox", "10,10,0,0"),
+         "--bbox '10,10,0,0' is invalid"),
+        (("gps", "import", "t.csv", "-o", "i.parquet", "--tz", "Mars/Phobos"),
+         "--tz 'Mars/Phobos' is invalid"),
+        (("match", "net", "t.parquet", "-o", "m.parquet", "--k", "0"), "--k 0 is invalid"),
+        (("train", "data", "-o", "run", "--model", "nope"), "--model 'nope' is invalid"),
+        (("train", "data", "-o", "run", "--kind", "nope"), "--kind 'nope' is invalid"),
+        (("demo", "--out", "d", "--train-epochs", "0"), "--train-epochs 0 is invalid"),
+        (("match", "net", "t.parquet", "-o", "m.parquet", "--dask", "local:0"),
+         "--dask 'local:0' is invalid"),
+    ],
+)  # fmt: skip
+def test_bad_option_values_name_the_flag(
+    roadpred, args: tuple[str, ...], needle: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A bad option value is named by the flag the user typed, not the config field (audit7's
+    left-over, fixed by audit8): ``--l-in 0 is invalid``, not ``l_in = 0 is invalid``."""
+    monkeypatch.chdir(tmp_path)  # the paths are never reached, but stay out of the checkout
+    roadpred(*args).one_line_error(needle)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_gps_import_of_projected_xy_names_match_crs(roadpred, tmp_path: Path) -> None:
     """x/y in metres mapped as lon/lat: every fix is out of range; the error says where such
     files go (``gps import`` has no --crs; ``match`` has): audit7."""

@@ -17,7 +17,7 @@ from rich.console import Console
 from roadpred import __version__
 from roadpred._cli_output import Force
 from roadpred._cli_output import output as _output
-from roadpred._errors import MatchError, RoadpredError
+from roadpred._errors import ConfigError, MatchError, RoadpredError
 from roadpred._io import check_output, dumps
 from roadpred.cleaning import CleanConfig
 from roadpred.config import cli_options
@@ -645,6 +645,37 @@ def _input_damaged(e: BaseException) -> None:
 register_serve_commands(app)
 
 
+def _flag_message(e: BaseException, argv: list[str]) -> str:
+    """The error's text, with the option's flag in place of its config field.
+
+    ``l_in = 0 is invalid: ...`` (a :class:`ConfigError` made by ``ConfigError.invalid``, as
+    every config's ``validate`` does) reads ``--l-in 0 is invalid: ...`` when the command that
+    ``argv`` runs has an option for that field: of its flags, the one the user typed
+    (``--model`` or ``--kind``, ``--epochs`` or ``--train-epochs``), else the first. Errors of
+    values that came from elsewhere (a config file) keep the field's name.
+    """
+    if not isinstance(e, ConfigError) or not e.field:
+        return str(e)
+    cmd: Any = typer.main.get_command(app)
+    for arg in argv:  # the (sub)command path: the first words that name a subcommand
+        sub = getattr(cmd, "commands", {}).get(arg)
+        if sub is None:
+            if arg.startswith("-"):
+                continue
+            break
+        cmd = sub
+    typed = {a.split("=", 1)[0] for a in argv if a.startswith("--")}
+    options = [  # the flags of each option for that field (a preset's stages may share one)
+        [o for o in getattr(p, "opts", []) if o.startswith("--")]
+        for p in getattr(cmd, "params", [])
+        if (n := getattr(p, "name", None) or "") == e.field or n.endswith("__" + e.field)
+    ]
+    flags = [f for fs in options for f in fs if f in typed] or [fs[0] for fs in options if fs]
+    if not flags:
+        return str(e)
+    return f"{flags[0]} {e.value!r} is invalid: {e.rule}"
+
+
 def main() -> None:
     """Entry point of the ``roadpred`` script."""
     try:
@@ -659,7 +690,7 @@ def main() -> None:
         # one line, even when the message quotes a multi-line library error
         from rich.markup import escape
 
-        msg = escape(" ".join(str(e).split()))
+        msg = escape(" ".join(_flag_message(e, sys.argv[1:]).split()))
         console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
         sys.exit(1)
     except typer.Exit as e:

@@ -53,7 +53,7 @@ def stage(factory: Callable[[], Any], help: str) -> Any:
 def check(cond: bool, field: str, value: Any, rule: str) -> None:
     """Raise :class:`ConfigError` naming the field and the bad value unless ``cond`` holds."""
     if not cond:
-        raise ConfigError(f"{field} = {value!r} is invalid: {rule}")
+        raise ConfigError.invalid(field, value, rule)
 
 
 def _cli_type(tp: Any) -> Any:

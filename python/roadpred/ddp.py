@@ -56,9 +56,10 @@ class DistContext:
     def local_batch(self, batch_size: int) -> int:
         """Windows per rank and step, so that one step still sees ``batch_size`` windows."""
         if batch_size % self.world_size:
-            raise ConfigError(
-                f"batch_size = {batch_size} is invalid: must divide by the {self.world_size} "
-                "processes of this torchrun job"
+            raise ConfigError.invalid(
+                "batch_size",
+                batch_size,
+                f"must divide by the {self.world_size} processes of this torchrun job",
             )
         return batch_size // self.world_size
 

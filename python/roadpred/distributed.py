@@ -90,7 +90,7 @@ def dask_client(address: str) -> Iterator[Client]:
     if m:
         n = int(m.group(1))
         if n < 1:
-            raise ConfigError(f"dask = {address!r} is invalid: local:N needs N >= 1")
+            raise ConfigError.invalid("dask", address, "local:N needs N >= 1")
         threads = max(1, (os.cpu_count() or 1) // n)
         with (
             LocalCluster(
@@ -106,7 +106,7 @@ def dask_client(address: str) -> Iterator[Client]:
             yield client
         return
     if not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+", address.strip()):
-        raise ConfigError(f"dask = {address!r} is invalid: {_ADDRESS_HELP}")
+        raise ConfigError.invalid("dask", address, _ADDRESS_HELP)
     with Client(address.strip()) as client:
         yield client
 

@@ -147,9 +147,9 @@ def resolve_device(name: str) -> torch.device:
     try:
         dev = torch.device(name)
     except RuntimeError as e:
-        raise ConfigError(f"device = {name!r} is invalid: {e}") from e
+        raise ConfigError.invalid("device", name, str(e)) from e
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device = {name!r} is invalid: CUDA is not available here")
+        raise ConfigError.invalid("device", name, "CUDA is not available here")
     return dev
 
 
