@@ -841,15 +841,34 @@ def test_bad_option_values_name_the_flag(
     assert list(tmp_path.iterdir()) == []
 
 
-def test_gps_import_of_projected_xy_names_match_crs(roadpred, tmp_path: Path) -> None:
-    """x/y in metres mapped as lon/lat: every fix is out of range; the error says where such
-    files go (``gps import`` has no --crs; ``match`` has): audit7."""
+def test_gps_import_of_projected_xy_names_crs(roadpred, tmp_path: Path) -> None:
+    """x/y in metres mapped as lon/lat: every fix is out of range; the error names --crs
+    (audit7), and ``--crs EPSG:3857`` reads them as lon/lat where they are (audit8)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+    import pyproj
+
+    lon, lat = [24.9384, 24.9401, 24.9420], [60.1699, 60.1702, 60.1710]
+    x, y = pyproj.Transformer.from_crs("EPSG:4326", "EPSG:3857", always_xy=True).transform(lon, lat)
     f = tmp_path / "merc.csv"
-    f.write_text("id,x,y,t\n7,2776000.5,8437000.25,0\n7,2776100.5,8437000.25,10\n")
-    r = roadpred("gps", "import", f, "--format", "csv", "--lon-col", "x", "--lat-col", "y",
-                 "--time-col", "t", "-o", tmp_path / "o.parquet")  # fmt: skip
-    r.one_line_error("out of range", "`roadpred match` with --crs")
-    assert not (tmp_path / "o.parquet").exists()
+    f.write_text(
+        "id,x,y,t\n"
+        + "".join(f"7,{a!r},{b!r},{10 * i}\n" for i, (a, b) in enumerate(zip(x, y, strict=True)))
+    )
+    args = ("--format", "csv", "--lon-col", "x", "--lat-col", "y", "--time-col", "t")
+    out = tmp_path / "o.parquet"
+    r = roadpred("gps", "import", f, *args, "-o", out)
+    r.one_line_error("out of range", "need --crs EPSG:XXXX")
+    assert not out.exists()
+    r = roadpred("gps", "import", f, *args, "--crs", "EPSG:3857", "-o", out)
+    assert r.code == 0, r.err
+    got = pq.read_table(out).to_pandas()
+    assert np.allclose(got.lon, lon, atol=1e-9) and np.allclose(got.lat, lat, atol=1e-9)
+    r = roadpred("gps", "import", f, *args, "--crs", "nonsense", "-o", tmp_path / "n.parquet")
+    r.one_line_error("unknown CRS 'nonsense'")
+    r = roadpred("gps", "import", f, "--crs", "EPSG:3857", "-o", tmp_path / "n.parquet")
+    r.one_line_error("--crs 'EPSG:3857' is invalid: only for --format csv or parquet")
+    assert not (tmp_path / "n.parquet").exists()
 
 
 def test_porto_keeps_the_source_trip_id(roadpred, tmp_path: Path) -> None:

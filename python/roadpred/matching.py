@@ -29,7 +29,7 @@ from roadpred._errors import MatchError
 from roadpred._io import atomic_path
 from roadpred._tables import find_column
 from roadpred.config import check, option
-from roadpred.trips import TRIP_ID_NAMES
+from roadpred.trips import TRIP_ID_NAMES, crs_option, user_crs
 
 if TYPE_CHECKING:  # pandas and pyarrow are imported where used: the CLI starts faster
     import pandas as pd
@@ -266,10 +266,7 @@ class MatchConfig:
         2, "UBODT tables kept per network directory (most recently used); older are deleted."
     )
     threads: int = option(0, "Worker threads (0 = all cores).")
-    crs: str | None = option(
-        None,
-        "CRS of x/y trip columns (e.g. EPSG:3006 or EPSG:4326); default: the network's metric CRS.",
-    )
+    crs: str | None = crs_option("the network's metric CRS")
     sort_by_time: bool = option(
         True,
         "Match each trip's points in time order, sorting rows that are out of order (counted); "
@@ -877,20 +874,11 @@ def _to_batch(
         find_column(df.columns, ("lat", "latitude")),
     )
     xc, yc = find_column(df.columns, ("x",)), find_column(df.columns, ("y",))
-    if crs is not None:
-        import pyproj
-
-        try:
-            user_crs = pyproj.CRS.from_user_input(crs)
-        except pyproj.exceptions.CRSError:
-            raise MatchError(
-                f"unknown CRS {crs!r} (--crs); give an EPSG code such as EPSG:3006 or EPSG:4326"
-            ) from None
-        if lon and lat and not user_crs.is_geographic:
-            raise MatchError(
-                f"--crs {crs} applies to x/y columns, but the trips have lon/lat columns (WGS84 "
-                "degrees); drop --crs, or name the columns x, y"
-            )
+    if crs is not None and not user_crs(crs).is_geographic and lon and lat:
+        raise MatchError(
+            f"--crs {crs} applies to x/y columns, but the trips have lon/lat columns (WGS84 "
+            "degrees); drop --crs, or name the columns x, y"
+        )
     if lon and lat:
         if net.planar:
             raise MatchError("trips have lon/lat columns but the network is planar; name them x, y")

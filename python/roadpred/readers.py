@@ -47,7 +47,7 @@ from roadpred._io import atomic_path, write_json
 from roadpred._lazy import LazyModule
 from roadpred._tables import find_column
 from roadpred.config import check, option
-from roadpred.trips import NAT_MS, report_path, trips_schema
+from roadpred.trips import NAT_MS, crs_option, report_path, trips_schema, user_crs
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -88,6 +88,9 @@ class ImportConfig:
     )
     deeptte_month: str = option("2014-08", "deeptte: year-month that dateID (day) refers to")
     gcj02: bool = option(False, "convert coordinates from GCJ-02 to WGS-84")
+    crs: str | None = crs_option(
+        "lon/lat (WGS-84); csv/parquet: --lon-col / --lat-col name the x / y columns"
+    )
     strict: bool = option(False, "stop at the first malformed line instead of skipping it")
     chunk_rows: int = option(
         250_000, "approximate rows per chunk held in memory and written (peak ~300 B per row)"
@@ -113,6 +116,14 @@ class ImportConfig:
                 check(False, "tz", self.tz, "an IANA time zone such as UTC or Asia/Shanghai")
         for name in ("id_col", "lon_col", "lat_col", "time_col"):
             check(bool(getattr(self, name)), name, getattr(self, name), "a column name")
+        if self.crs is not None:
+            check(
+                self.format in ("csv", "parquet"),
+                "crs",
+                self.crs,
+                f"only for --format csv or parquet (x/y columns), not {self.format}",
+            )
+            user_crs(self.crs)
 
     def column_roles(self) -> dict[str, str]:
         """csv/parquet: the column of each role (id, lon, lat, time; trip, occupied if set)."""
@@ -557,6 +568,13 @@ class _Converter:
         self.problems = problems
         self.tz = cfg.time_zone
         self.trip_ids: dict[str, int] = {}  # trip key -> id, for formats whose trips have keys
+        self.to_lonlat = None  # x/y in cfg.crs -> WGS-84 lon/lat
+        if cfg.crs is not None:
+            import pyproj
+
+            self.to_lonlat = pyproj.Transformer.from_crs(
+                user_crs(cfg.crs), "EPSG:4326", always_xy=True
+            ).transform
         self.n_trips = 0
         self.vehicles: set[str] = set()
         self.occupied = cfg.format in ("chengdu", "deeptte") or bool(cfg.occupied_col)
@@ -643,7 +661,11 @@ class _Converter:
         lat, bad_lat = _parse_numbers(cols["lat"])
         if not flag(bad_lat, "latitude is not a number"):
             return None
-        if not flag(_bad_lonlat(lon, lat), "lon/lat is empty, not finite or out of range"):
+        what = "lon/lat"
+        if self.to_lonlat is not None:
+            lon, lat = (np.asarray(v, dtype=np.float64) for v in self.to_lonlat(lon, lat))
+            what = f"x/y in {self.cfg.crs}"
+        if not flag(_bad_lonlat(lon, lat), f"{what} is empty, not finite or out of range"):
             return None
         occ: npt.NDArray[np.int8] | None = None
         if "occupied" in cols:
@@ -1133,7 +1155,8 @@ def gps_import(
         if report.points == 0:
             first = f"; first: {problems.examples[0]}" if problems.examples else ""
             projected = (
-                cfg.format in ("csv", "parquet")
+                cfg.crs is None
+                and cfg.format in ("csv", "parquet")
                 and bool(problems.examples)
                 and problems.examples[0].endswith("out of range")
             )
@@ -1141,11 +1164,7 @@ def gps_import(
                 f"no GPS points could be read from {path} as {cfg.format} "
                 f"({report.files} file(s), {problems.count} malformed line(s){first}); "
                 "check --format and the column mapping"
-                + (
-                    "; projected x/y (metres) are read by `roadpred match` with --crs EPSG:XXXX"
-                    if projected
-                    else ""
-                )
+                + ("; projected x/y (metres) need --crs EPSG:XXXX" if projected else "")
             )
     report.vehicles = len(conv.vehicles)
     report.trips = conv.n_trips

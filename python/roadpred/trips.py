@@ -22,18 +22,28 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 
-from roadpred._errors import GPSError
+from roadpred._errors import ConfigError, GPSError
 from roadpred._tables import find_column, sniff_separator
+from roadpred.config import option
 
 if TYPE_CHECKING:
     import pandas as pd
+    import pyproj
 
-__all__ = ["TRIPS_COLUMNS", "TRIP_ID_NAMES", "read_trips", "report_path", "trips_schema"]
+__all__ = [
+    "TRIPS_COLUMNS",
+    "TRIP_ID_NAMES",
+    "crs_option",
+    "read_trips",
+    "report_path",
+    "trips_schema",
+    "user_crs",
+]
 
 #: The columns every trips table has (``occupied`` is optional).
 TRIPS_COLUMNS = ("trip_id", "vehicle_id", "t", "lon", "lat")
@@ -120,3 +130,23 @@ def report_path(out: str | Path) -> Path:
     ``trips.parquet`` -> ``trips.report.json``."""
     out = Path(out)
     return out.with_name(out.name.removesuffix(".parquet") + ".report.json")
+
+
+def crs_option(default: str) -> Any:
+    """The ``crs`` field (``--crs``) of the configs that read projected x/y fixes
+    (``MatchConfig``, ``ImportConfig``): one definition; ``default`` says what no CRS means."""
+    return option(
+        None, f"CRS of x/y trip columns (e.g. EPSG:3006 or EPSG:3857); default: {default}."
+    )
+
+
+def user_crs(crs: str) -> pyproj.CRS:
+    """The CRS ``--crs`` names, or a one-line error naming it."""
+    import pyproj
+
+    try:
+        return pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError:
+        raise ConfigError(
+            f"unknown CRS {crs!r} (--crs); give an EPSG code such as EPSG:3006 or EPSG:4326"
+        ) from None
