@@ -16,10 +16,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from roadpred._errors import ConfigError, GPSError
+from roadpred._errors import ConfigError, GPSError, NetworkError, RoadpredError
 from roadpred.cleaning import gps_clean
 from roadpred.dataset import DatasetConfig, dataset_build, dataset_load
 from roadpred.distributed import (
+    MatcherPlugin,
+    _in_order,
+    _on_workers,
     clean_dask,
     dask_client,
     import_dask,
@@ -135,6 +138,52 @@ def test_import_folder_matches_single_process(client, data) -> None:  # type: ig
         b.malformed,
     )
     assert a.malformed == 1 and a.malformed_examples == b.malformed_examples
+
+
+def test_clean_prints_no_shuffle_warnings(client, data) -> None:  # type: ignore[no-untyped-def]
+    """The local scheduler's P2P shuffle logged two WARNING lines per run (audit8)."""
+    import logging
+
+    seen: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = seen.append  # type: ignore[method-assign]
+    log = logging.getLogger("distributed.shuffle._scheduler_plugin")
+    log.addHandler(handler)
+    try:
+        clean_dask(client, data["raw"], data["dir"] / "quiet.parquet", partition_rows=300)
+    finally:
+        log.removeHandler(handler)
+    assert not seen, [r.getMessage() for r in seen]
+
+
+def test_worker_errors_say_they_happened_on_a_worker(client, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A path the client reads but a worker does not (no shared file system) failed with the
+    worker's bare `not a saved roadpred network`, true only on the worker (audit8)."""
+    import dask
+
+    from roadpred.network import network_load
+
+    gone = tmp_path / "only_on_the_client"
+    with pytest.raises(NetworkError, match=r"^on a Dask worker: .*only_on_the_client.*shared"):
+        list(_in_order(client, [dask.delayed(network_load)(str(gone))]))
+    plugin = MatcherPlugin(str(gone), "0" * 64, 3000.0)
+    with (
+        pytest.raises(NetworkError, match=r"^on a Dask worker: .*readable at the same path"),
+        _on_workers(),
+    ):
+        client.register_plugin(plugin, name=plugin.name)  # type: ignore[attr-defined]
+
+
+def test_no_scheduler_is_one_clear_error() -> None:
+    """`--dask tcp://HOST:PORT` with nothing listening was a traceback after 30 s (audit8)."""
+    import dask
+
+    with (
+        dask.config.set({"distributed.comm.timeouts.connect": "2s"}),
+        pytest.raises(RoadpredError, match=r"no Dask scheduler answered .*dask scheduler --port 9"),
+        dask_client("tcp://127.0.0.1:9"),
+    ):
+        pass
 
 
 def test_bad_address_and_archive_are_errors(client, data) -> None:  # type: ignore[no-untyped-def]

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import math
 import os
 import re
@@ -39,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 from distributed import WorkerPlugin
 
-from roadpred._errors import ConfigError, DatasetError, GPSError, MatchError
+from roadpred._errors import ConfigError, DatasetError, GPSError, MatchError, RoadpredError
 from roadpred._io import atomic_path, write_json
 from roadpred.trips import report_path
 
@@ -92,6 +93,9 @@ def dask_client(address: str) -> Iterator[Client]:
         if n < 1:
             raise ConfigError.invalid("dask", address, "local:N needs N >= 1")
         threads = max(1, (os.cpu_count() or 1) // n)
+        # the local scheduler runs in this process: its P2P shuffle logs every shuffle's start
+        # and end at WARNING, two lines of noise per `gps clean` / `match` (audit8)
+        logging.getLogger("distributed.shuffle._scheduler_plugin").setLevel(logging.ERROR)
         with (
             LocalCluster(
                 n_workers=n,
@@ -107,8 +111,32 @@ def dask_client(address: str) -> Iterator[Client]:
         return
     if not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d+", address.strip()):
         raise ConfigError.invalid("dask", address, _ADDRESS_HELP)
-    with Client(address.strip()) as client:
+    try:
+        client = Client(address.strip())
+    except OSError as e:  # refused or timed out: distributed retries until its connect timeout
+        port = address.strip().rsplit(":", 1)[1]
+        raise RoadpredError(
+            f"--dask {address.strip()}: no Dask scheduler answered ({e}); start one there "
+            f"(`dask scheduler --port {port}`) and its workers, or check the address"
+        ) from None
+    with client:
         yield client
+
+
+@contextlib.contextmanager
+def _on_workers() -> Iterator[None]:
+    """Errors a worker raised (a task, a plugin's setup) say so, and what ``--dask`` needs."""
+    try:
+        yield
+    except (RoadpredError, OSError) as e:
+        try:
+            again = type(e)(
+                f"on a Dask worker: {' '.join(str(e).split())} (with --dask, every input path "
+                "must be readable at the same path on every worker, e.g. a shared file system)"
+            )
+        except Exception:  # an exception type that is not made from one message
+            raise e from None
+        raise again from None
 
 
 def _total_threads(client: Client) -> int:
@@ -120,7 +148,9 @@ def _in_order(client: Client, tasks: Sequence[Any]) -> Iterator[Any]:
     futures = client.compute(list(tasks))
     try:
         for i, fut in enumerate(futures):
-            yield fut.result()
+            with _on_workers():
+                result = fut.result()
+            yield result
             futures[i] = None  # release the worker's copy
     finally:
         client.cancel([f for f in futures if f is not None])
@@ -334,7 +364,8 @@ def match_dask(
             max_gb=cfg.ubodt_max_gb,
         )
     plugin = MatcherPlugin(str(network_dir), net.fingerprint, cfg.delta_m, mode=mode)
-    client.register_plugin(plugin, name=plugin.name)
+    with _on_workers():
+        client.register_plugin(plugin, name=plugin.name)
     start = time.perf_counter()
     n = _npartitions(client, _n_rows(trips), partition_rows)
     parts = trip_partitions(trips, key=key, npartitions=n).to_delayed()
