@@ -102,8 +102,11 @@ def test_resume_equals_uninterrupted(data: Path, tmp_path: Path) -> None:
     b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["model"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     other = ModelConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32, dropout=0.2)
-    with pytest.raises(ConfigError, match="cannot resume"):
+    with pytest.raises(ConfigError, match=r"cannot resume .*--dropout 0\.2 \(the run's: 0\.1\)"):
         train(data, out_dir=tmp_path / "b", config=cfg, model_config=other, resume=True)
+    more = dataclasses.replace(cfg, epochs=6)  # audit8: the whole dicts, no option named
+    with pytest.raises(ConfigError, match=r"cannot resume .*: --epochs 6 \(the run's: 4\); "):
+        train(data, out_dir=tmp_path / "b", config=more, model_config=mcfg, resume=True)
 
 
 def test_markov_counts_and_backoff() -> None:

@@ -257,9 +257,16 @@ def _check_resumable(path: Path, old: dict[str, Any], new: dict[str, Any]) -> No
         "train_config": (strip(old["train_config"]), strip(new["train_config"])),
         "model_config": (old["model_config"], new["model_config"]),
     }
-    for key, (a, b) in pairs.items():
-        if a != b:
-            raise ConfigError(f"{path}: cannot resume, {key} differs from the run's ({a} != {b})")
+    for a, b in pairs.values():
+        diff = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+        if diff:
+            what = ", ".join(
+                f"--{k.replace('_', '-')} {b.get(k)!r} (the run's: {a.get(k)!r})" for k in diff
+            )
+            raise ConfigError(
+                f"{path}: cannot resume with other options: {what}; resume with the run's "
+                "values, or train a new run into another directory"
+            )
 
 
 def _validate_split(
