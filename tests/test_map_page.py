@@ -51,6 +51,8 @@ def test_map_page_replays_a_trip_and_draws_the_prediction(predictor: Predictor) 
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
+            # a failed request (the browser's own /favicon.ico was a 404: audit8) is an error too
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.goto(url + "/")
             assert page.title().startswith("roadpred")
             assert page.locator("#map").get_attribute("data-state") == "idle"
