@@ -782,7 +782,7 @@ def test_cli_match_toy(tmp_path: Path) -> None:
         "match", str(tmp_path / "toy"), str(TOY / "gps.csv"), "-o", str(out), "--k", "0"
     )
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
-    assert r.returncode == 1 and len(lines) == 1 and "k = 0" in lines[0]
+    assert r.returncode == 1 and len(lines) == 1 and "--k 0 is invalid" in lines[0]
     r = roadpred_cli("match", str(tmp_path / "toy"), str(tmp_path / "nope.csv"), "-o", str(out))
     assert r.returncode == 1 and "nope.csv" in r.stderr and "Traceback" not in r.stderr
 
