@@ -18,7 +18,7 @@ and recall (matched length of the true arcs / true length), per track and overal
 Usage::
 
     python benchmarks/bench_match_accuracy.py kubicka [--tracks 0-49] [--rates 1,30,60]
-    python benchmarks/bench_match_accuracy.py beijing [--times]
+    python benchmarks/bench_match_accuracy.py beijing [--times] [--driven-ends]
     python benchmarks/bench_match_accuracy.py sim
 """
 
@@ -195,6 +195,11 @@ def _planar(net: Any, e: int) -> float:
 
 #: The causes of a wrongly matched arc (``_diagnose``), worst first.
 CAUSES = ("reverse", "off_radius", "k", "choice", "route")
+#: Wrong length on a piece's first / last ``cpath`` segment (a subset of the causes' total),
+#: and of it the part the matched path drives (from the first fix's offset to the segment's
+#: end; on the last segment from its start to the last fix's offset). Where the scores count
+#: whole segments (Beijing), ``*_m`` minus ``*_driven_m`` is the scoring's share.
+ENDS = ("start_m", "start_driven_m", "end_m", "end_driven_m")
 
 
 def _diagnose(
@@ -237,19 +242,29 @@ def _diagnose(
             return "off_radius"
         return "choice" if rank[i] < cfg.k else "k"
 
-    out = dict.fromkeys(CAUSES, 0.0)
+    out = dict.fromkeys(CAUSES, 0.0) | dict.fromkeys(ENDS, 0.0)
     ranks: list[int] = []
     for p in res:
         cp, ci, op, pts_i = p.cpath.tolist(), p.cpath_index.tolist(), p.opath.tolist(), p.points
         ranks += [int(rank[j]) for j in pts_i]
         lo, hi = p.offset[0], p.offset[-1]
         for j, s in enumerate(cp):
-            arcs = _arcs_of(
-                [s], lo if j == 0 else -np.inf, hi if j == len(cp) - 1 else np.inf, chains, arc_len
-            )
+            a_lo, a_hi = lo if j == 0 else -np.inf, hi if j == len(cp) - 1 else np.inf
+            arcs = _arcs_of([s], a_lo, a_hi, chains, arc_len)
             wrong = [a for a in arcs if a not in truth]
             if not wrong:
                 continue
+            if j in (0, len(cp) - 1):
+                # the piece's first / last segment: how much of its wrong length the matched
+                # path drives (between the fix's offset and the segment's end)
+                cum = np.concatenate([[0], np.cumsum(arc_len[chains[s]])])
+                for a, arc in enumerate(chains[s]):
+                    if arc in wrong:
+                        w = float(arc_len[arc])
+                        cov = max(0.0, min(cum[a + 1], a_hi) - max(cum[a], a_lo))
+                        side = "start" if j == 0 else "end"
+                        out[f"{side}_m"] += w
+                        out[f"{side}_driven_m"] += float(min(cov, w))
             # the transition (i, i + 1) whose route holds position j
             i = max(0, min(int(np.searchsorted(ci, j, side="right")) - 1, len(ci) - 2))
             ends = [i] if len(ci) == 1 else [i, i + 1]
@@ -268,6 +283,29 @@ def _diagnose(
     out["true_beyond_k"] = int(np.sum(r >= cfg.k))
     out["true_off_radius"] = int(np.sum(r < 0))
     return out
+
+
+def _unobserved(
+    route: list[int], nodes: np.ndarray, arcs: np.ndarray, arc_len: np.ndarray, pts: np.ndarray
+) -> tuple[float, float]:
+    """Length of the true arcs only before the first or only after the last fix of ``pts``
+    (metres): the route is cut at the arc nearest each of the two fixes (the first such arc for
+    the first fix, the last for the last), so a matcher that stops at its fixes cannot recall
+    these; ``1 - (before + after) / true length`` is the recall such a matcher can reach."""
+    a, b = nodes[arcs[route, 0]], nodes[arcs[route, 1]]
+    lat0 = np.radians(float(np.mean(nodes[:, 1])))
+    scale = np.array([np.cos(lat0), 1.0]) * 6371008.8 * np.pi / 180
+
+    def nearest(p: np.ndarray) -> np.ndarray:
+        pa, ab = (p - a) * scale, (b - a) * scale
+        t = np.clip((pa * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+        d = np.hypot(*(pa - t[:, None] * ab).T)
+        return np.flatnonzero(d <= d.min() + 1e-6)
+
+    first, last = nearest(pts[0, :2])[0], nearest(pts[-1, :2])[-1]
+    before = set(route[:first]) - set(route[first:])
+    after = set(route[last + 1 :]) - set(route[: last + 1])
+    return float(sum(arc_len[e] for e in before)), float(sum(arc_len[e] for e in after))
 
 
 def kubicka_track(
@@ -345,6 +383,8 @@ def kubicka_track(
         extra: dict[str, Any] = {}
         if diagnose:
             extra = _diagnose(net, pts, res, chains, arc_len, truth, (src, dst), cfg)
+            before, after = _unobserved(route, nodes, arcs, arc_len, pts)
+            extra |= {"before_first_m": before, "after_last_m": after}
         if with_fastmm:
             import fastmm
 
@@ -520,6 +560,24 @@ def _print_causes(rows: list[dict[str, Any]], keys: list[tuple[str, int]]) -> No
             f"{sum(x['true_beyond_k'] for x in sel)} | {sum(x['true_off_radius'] for x in sel)} "
             f"| {worst} |"
         )
+    print(
+        "\n| variant | rate | wrong km on a first segment (driven) | on a last segment (driven) "
+        "| true km before the first fix | after the last fix | recall reachable (mean) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for name, r in keys:
+        sel = [x for x in rows if x["rate_s"] == r and x["variant"] == name]
+        km = {c: sum(x[c] for x in sel) / 1000 for c in ENDS}
+        cells = f"{km['start_m']:.1f} ({km['start_driven_m']:.1f}) | {km['end_m']:.1f} "
+        cells += f"({km['end_driven_m']:.1f})"
+        if sel and "after_last_m" in sel[0]:
+            b, a = (sum(x[c] for x in sel) / 1000 for c in ("before_first_m", "after_last_m"))
+            unseen = [(x["before_first_m"] + x["after_last_m"]) / x["true_m"] for x in sel]
+            reach = 1 - float(np.mean(unseen))
+            cells += f" | {b:.1f} | {a:.1f} | {reach:.4f}"
+        else:
+            cells += " | | |"
+        print(f"| {name} | {r} s | {cells} |")
 
 
 def beijing_truth(cases: list[dict[str, Any]], net: Any) -> tuple[list[set[int]], dict[str, Any]]:
@@ -639,14 +697,21 @@ def run_beijing(args: argparse.Namespace) -> None:
     for name, kv in _variants(args):
         cfg = MatchConfig(**{**base, **kv})
         res = match_trips(net, trips, cfg, ubodt=ub)
-        matched: dict[int, set[int]] = {i: set() for i in range(len(cases))}
+        # matched metres per segment: whole segments, or with --driven-ends a piece's first
+        # and last segment only from / to its fix's offset
+        matched: dict[int, dict[int, float]] = {i: {} for i in range(len(cases))}
         for p in res:
-            matched[int(p.trip_id)].update(p.cpath.tolist())
+            got = matched[int(p.trip_id)]
+            cp = p.cpath.tolist()
+            for j, e in enumerate(cp):
+                a = p.offset[0] if args.driven_ends and j == 0 else 0.0
+                b = p.offset[-1] if args.driven_ends and j == len(cp) - 1 else length[e]
+                got[e] = max(got.get(e, 0.0), min(max(b - a, 0.0), length[e]))
         per = []
         for i, truth in enumerate(truths):
             got = matched[i]
-            inter = sum(length[e] for e in got & truth)
-            per.append((inter, sum(length[e] for e in got), sum(length[e] for e in truth)))
+            inter = sum(m for e, m in got.items() if e in truth)
+            per.append((inter, sum(got.values()), sum(length[e] for e in truth)))
         cells = []
         for sel in (range(len(cases)), [i for i in range(len(cases)) if i not in against]):
             a = np.array([per[i] for i in sel])
@@ -750,10 +815,17 @@ def main() -> None:
         "--times", action="store_true", help="Beijing: give the fixes' timestamps to the matcher"
     )
     ap.add_argument(
+        "--driven-ends",
+        action="store_true",
+        help="Beijing: count a matched piece's first and last segment only from / to its fix's "
+        "offset (the driven part), not whole (an extra view; the true edges stay whole)",
+    )
+    ap.add_argument(
         "--diagnose",
         action="store_true",
         help="Kubicka and Beijing: wrongly matched length by cause (reverse, off radius, k, "
-        "choice, route)",
+        "choice, route), the wrong length on the pieces' first / last segments, and (Kubicka) "
+        "the true length before the first / after the last kept fix (the recall reachable)",
     )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(

@@ -818,6 +818,25 @@ def test_kubicka_tracks_match_their_true_routes(track: str) -> None:
         assert row["precision"] >= min_p and row["recall"] >= min_r, (mode, row)
 
 
+def test_kubicka_unobserved_route_is_cut_at_the_first_and_last_fix() -> None:
+    from benchmarks.bench_match_accuracy import _unobserved
+
+    # a route east along the equator over nodes 0..5 (1 km apart), then back over arc 0's
+    # twin: arcs 0..4 are 0->1 .. 4->5, arc 5 is 1->0
+    nodes = np.array([[0.009 * i, 0.0] for i in range(6)])
+    arcs = np.array([[i, i + 1] for i in range(5)] + [[1, 0]])
+    arc_len = np.full(6, 1000.0)
+    # the first fix on arc 1, the last on arc 3: arc 0 is before, arc 4 (and 5) after; an
+    # arc driven on both sides of the fixes is unobserved on neither
+    pts = np.array([[0.0135, 0.0001], [0.0315, -0.0001]])
+    assert _unobserved([0, 1, 2, 3, 4], nodes, arcs, arc_len, pts) == (1000.0, 1000.0)
+    assert _unobserved([0, 1, 2, 3, 4, 5], nodes, arcs, arc_len, pts) == (1000.0, 2000.0)
+    assert _unobserved([0, 1, 2, 3, 4, 0], nodes, arcs, arc_len, pts) == (0.0, 1000.0)
+    # fixes at both ends of the route: nothing unobserved
+    ends = np.array([[0.0, 0.0], [0.045, 0.0]])
+    assert _unobserved([0, 1, 2, 3, 4], nodes, arcs, arc_len, ends) == (0.0, 0.0)
+
+
 def test_output_carries_each_matched_fix_time() -> None:
     net = grid()
     trips = pd.DataFrame(
