@@ -254,11 +254,10 @@ class MatchConfig:
     )
     road_change_penalty: float = option(
         0.0,
-        "Road continuity (staying on the same road is cheaper): a log penalty on a transition "
-        "between candidates on two differently named roads (the network's name column; "
-        "unnamed segments cost nothing), so that of two parallel roads the one of the "
-        "neighbouring fixes is kept. Measured to lose on Beijing and the simulator at every "
-        "value tried (docs/benchmarks.md); 0 = off.",
+        "Road continuity (staying on the same road is cheaper, as in Valhalla's and OSRM's "
+        "costings): a log penalty on a transition between candidates on two differently named "
+        "roads (the network's name column; unnamed segments cost nothing), so that of two "
+        "parallel roads the one of the neighbouring fixes is kept. 0 = off.",
     )
     ubodt_mode: str = option(
         "auto",

@@ -157,9 +157,9 @@ pub struct Scoring {
     /// line between them scores higher, whatever their lengths. Only on the turn-priced and
     /// min-cost routes (fixes at least `route_time_min_gap_m` apart); 0 = off.
     pub route_shape_weight: f64,
-    /// Road continuity (staying on the same road is cheaper: issue 14's parallel roads, where
-    /// the emission cannot tell a road from the one beside it): a log penalty on a transition
-    /// whose two candidates lie on segments of two different named roads, both named
+    /// Road continuity (staying on the same road is cheaper; Valhalla's and OSRM's costings
+    /// price a change of road name the same way): a log penalty on a transition whose two
+    /// candidates lie on segments of two different named roads, both named
     /// ([`Matcher::with_road_names`]; a segment without a name, or no names, costs nothing), so
     /// that of two parallel roads the one the trace was on at its neighbouring fixes is
     /// preferred. 0 = off.
