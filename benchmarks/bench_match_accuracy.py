@@ -439,7 +439,6 @@ SCORING = (
     "transition_beta_per_s",
     "junction_penalty",
     "route_shape_weight",
-    "road_change_penalty",
 )
 
 

@@ -328,7 +328,6 @@ def test_speed_bound_splits() -> None:
         ("transition_beta_per_s", -1.0),
         ("junction_penalty", -0.5),
         ("route_shape_weight", float("nan")),
-        ("road_change_penalty", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:
@@ -430,46 +429,6 @@ def test_huber_emission_lets_the_routes_decide_and_fmm_exact_turns_it_off() -> N
     assert middle_heading(MatchConfig(emission_huber_m=10.0, **base)) == (100.0, 0.0)
     exact = MatchConfig(fmm_exact=True, emission_huber_m=10.0, **base)
     assert middle_heading(exact) in {(0.0, 100.0), (0.0, -100.0)}
-
-
-def test_road_name_ids() -> None:
-    from types import SimpleNamespace
-
-    from roadpred.matching import NO_NAME, road_name_ids
-
-    net = SimpleNamespace(name=np.array(["A", None, "", " ", "B", " A", float("nan")], object))
-    got = road_name_ids(net)  # type: ignore[arg-type]
-    assert got.dtype == np.uint32
-    assert got.tolist() == [0, NO_NAME, NO_NAME, NO_NAME, 1, 0, NO_NAME]
-
-
-def test_road_change_penalty_prices_a_change_of_named_road_and_fmm_exact_turns_it_off() -> None:
-    # Two fixes on the street y = 0, one candidate each (k 1): the transition between them
-    # falls by exp(-penalty) when their segments are on two named roads, not otherwise.
-    net = grid()
-    trips = {"trip_id": [1, 1], "x": [10.0, 290.0], "y": [1.0, 1.0]}
-    base = {"k": 1, "radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
-    xy = np.asarray(net.xy)
-    a, b = xy[np.asarray(net.geom_offsets[:-1])], xy[np.asarray(net.geom_offsets[1:]) - 1]
-    on_street = (a[:, 1] == 0) & (b[:, 1] == 0)
-    far_end = on_street & (np.minimum(a[:, 0], b[:, 0]) == 200)
-
-    def tp(cfg: MatchConfig, names: np.ndarray) -> float:
-        net.name = names
-        (p,) = list(match_trips(net, trips, cfg))
-        return float(p.tp[1])
-
-    one = np.where(on_street, "A", "").astype(object)
-    two = np.where(far_end, "B", one).astype(object)
-    plain = tp(MatchConfig(**base), two)
-    assert tp(MatchConfig(road_change_penalty=0.5, **base), two) == pytest.approx(
-        plain * np.exp(-0.5), rel=1e-12
-    )
-    assert tp(MatchConfig(road_change_penalty=0.5, **base), one) == plain
-    # an unnamed segment costs nothing
-    assert tp(MatchConfig(road_change_penalty=0.5, **base), np.where(far_end, "", one)) == plain
-    exact = MatchConfig(fmm_exact=True, road_change_penalty=0.5, **base)
-    assert tp(exact, two) == tp(MatchConfig(fmm_exact=True, **base), two)
 
 
 def test_route_terms_price_the_junctions_and_the_shape_and_fmm_exact_turns_them_off() -> None:

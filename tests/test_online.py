@@ -3,7 +3,6 @@ lattice; this checks the Python front and the binding on a real lon/lat network)
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from pathlib import Path
 
@@ -12,7 +11,7 @@ import pandas as pd
 import pytest
 
 from roadpred._errors import ConfigError
-from roadpred.matching import NO_NAME, MatchConfig, match_trips, road_name_ids, ubodt_cached
+from roadpred.matching import MatchConfig, match_trips, ubodt_cached
 from roadpred.online import OnlineConfig, OnlineMatcher
 from roadpred.serve.sample import sample_network
 from roadpred.simulate import SimConfig, simulate_fleet
@@ -33,26 +32,13 @@ def _batch_pieces(net, trips: pd.DataFrame, cfg: MatchConfig) -> dict[object, li
     return out
 
 
-@pytest.mark.parametrize("mode", ["defaults", "fmm_exact", "road_change"])
+@pytest.mark.parametrize("fmm_exact", [False, True], ids=["defaults", "fmm_exact"])
 @pytest.mark.parametrize("lag", [4096, 4])
-def test_online_path_equals_batch_path(fleet, lag: int, mode: str) -> None:  # type: ignore[no-untyped-def]
+def test_online_path_equals_batch_path(fleet, lag: int, fmm_exact: bool) -> None:  # type: ignore[no-untyped-def]
     net, trips = fleet
     # The same MatchConfig for both: its default transition terms (U-turn penalty, route time,
-    # fallback search), or FMM exactly, or the defaults with the road names' term (the names
-    # cross the binding as an array of their own).
-    cfg = MatchConfig(radius_m=100.0, gps_error_m=15.0, max_speed_kmh=150.0)
-    if mode == "fmm_exact":
-        cfg = dataclasses.replace(cfg, fmm_exact=True)
-    elif mode == "road_change":
-        # the sample network has no names: a copy of it with one per row of 8 nodes, every
-        # fifth segment unnamed
-        net = sample_network()
-        ends = zip(net.u.tolist(), net.v.tolist(), strict=True)
-        net.name = np.array(
-            [f"r{min(a, b) // 8}" if i % 5 else "" for i, (a, b) in enumerate(ends)], object
-        )
-        assert (road_name_ids(net) != NO_NAME).sum() > net.n_segments // 2
-        cfg = dataclasses.replace(cfg, road_change_penalty=0.5)
+    # fallback search), or FMM exactly.
+    cfg = MatchConfig(radius_m=100.0, gps_error_m=15.0, max_speed_kmh=150.0, fmm_exact=fmm_exact)
     batch = _batch_pieces(net, trips, cfg)
     om = OnlineMatcher(
         net,

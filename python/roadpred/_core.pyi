@@ -150,9 +150,7 @@ class MatchOptions(TypedDict):
     emission_huber_m: float
     junction_penalty: float
     route_shape_weight: float
-    road_change_penalty: float
     road_speed_mps: npt.NDArray[np.float64] | None
-    road_name_id: npt.NDArray[np.uint32] | None
 
 #: The keys of :class:`MatchOptions`, as the binding reads them.
 MATCH_OPTIONS: tuple[str, ...]

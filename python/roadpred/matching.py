@@ -48,7 +48,6 @@ __all__ = [
     "estimate_ubodt",
     "load_ubodt",
     "match_trips",
-    "road_name_ids",
     "road_speeds_mps",
     "save_ubodt",
     "ubodt_cache_info",
@@ -83,7 +82,6 @@ class NetworkLike(Protocol):
     crs_metric: str
     highway: npt.NDArray[np.object_]
     maxspeed_kmh: npt.NDArray[np.float64]
-    name: npt.NDArray[np.object_]
 
     @property
     def planar(self) -> bool: ...
@@ -252,13 +250,6 @@ class MatchConfig:
         "metre between the fixes, so the route that keeps to the line between far fixes scores "
         "higher; only between fixes at least route_time_min_gap_m apart. 0 = off.",
     )
-    road_change_penalty: float = option(
-        0.0,
-        "Road continuity (staying on the same road is cheaper, as in Valhalla's and OSRM's "
-        "costings): a log penalty on a transition between candidates on two differently named "
-        "roads (the network's name column; unnamed segments cost nothing), so that of two "
-        "parallel roads the one of the neighbouring fixes is kept. 0 = off.",
-    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -403,7 +394,6 @@ _SCORING = (
     "transition_beta_per_s",
     "junction_penalty",
     "route_shape_weight",
-    "road_change_penalty",
 )
 
 
@@ -432,9 +422,6 @@ def core_match_options(cfg: MatchConfig, net: NetworkLike | None) -> _core.Match
         "transition_beta_min_dt_s": cfg.transition_beta_min_dt_s,
         "sparse_gap_m": cfg.sparse_gap_m,
         "road_speed_mps": road_speeds_mps(net) if needs_speeds and net is not None else None,
-        "road_name_id": (
-            road_name_ids(net) if scoring["road_change_penalty"] > 0 and net is not None else None
-        ),
     }
     return cast("_core.MatchOptions", options)
 
@@ -462,22 +449,6 @@ def road_speeds_mps(net: NetworkLike) -> npt.NDArray[np.float64]:
     default = np.array([_SPEED_BY_CLASS.get(c, _SPEED_OTHER) for c in cls], dtype=np.float64)
     kmh = np.where(np.isfinite(ms) & (ms > 0), ms, default)
     return np.ascontiguousarray(kmh / 3.6)
-
-
-#: The road id of a segment without a name (:func:`road_name_ids`).
-NO_NAME = 2**32 - 1
-
-
-def road_name_ids(net: NetworkLike) -> npt.NDArray[np.uint32]:
-    """The road of every segment for ``road_change_penalty``: one id per distinct ``name``,
-    ``NO_NAME`` (2**32 - 1) for a segment without one (missing or empty)."""
-    names = ["" if n is None or n != n else str(n).strip() for n in net.name]
-    ids: dict[str, int] = {}
-    out = np.full(len(names), NO_NAME, dtype=np.uint32)
-    for i, n in enumerate(names):
-        if n:
-            out[i] = ids.setdefault(n, len(ids))
-    return out
 
 
 # ---------------------------------------------------------------------------------------- UBODT

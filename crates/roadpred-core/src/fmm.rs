@@ -157,13 +157,6 @@ pub struct Scoring {
     /// line between them scores higher, whatever their lengths. Only on the turn-priced and
     /// min-cost routes (fixes at least `route_time_min_gap_m` apart); 0 = off.
     pub route_shape_weight: f64,
-    /// Road continuity (staying on the same road is cheaper; Valhalla's and OSRM's costings
-    /// price a change of road name the same way): a log penalty on a transition whose two
-    /// candidates lie on segments of two different named roads, both named
-    /// ([`Matcher::with_road_names`]; a segment without a name, or no names, costs nothing), so
-    /// that of two parallel roads the one the trace was on at its neighbouring fixes is
-    /// preferred. 0 = off.
-    pub road_change_penalty: f64,
 }
 
 impl Scoring {
@@ -360,12 +353,6 @@ impl MatchConfig {
             (
                 "route_shape_weight",
                 self.scoring.route_shape_weight,
-                true,
-                "must be >= 0 (0 = off)",
-            ),
-            (
-                "road_change_penalty",
-                self.scoring.road_change_penalty,
                 true,
                 "must be >= 0 (0 = off)",
             ),
@@ -607,8 +594,6 @@ pub struct Matcher<'a> {
     routes: Routes<'a>,
     cfg: MatchConfig,
     road_speed_mps: Option<&'a [f64]>,
-    /// The road (name) of every segment, [`NO_NAME`] for none ([`Self::with_road_names`]).
-    road_name: Option<&'a [u32]>,
     /// Cost per metre of each segment when `route_time_weight > 0` and speeds are known.
     cost_per_m: Option<Cow<'a, [f64]>>,
     /// The least of `cost_per_m` (1 without), for the turn-priced search's lower bound.
@@ -625,8 +610,6 @@ pub struct Matcher<'a> {
 pub(crate) const NO_PREV: u32 = u32::MAX;
 pub(crate) const NO_ROW: u32 = u32::MAX;
 const NO_EDGE: u32 = u32::MAX;
-/// A segment without a road name ([`Matcher::with_road_names`]).
-pub const NO_NAME: u32 = u32::MAX;
 /// Beyond FMM, a route between two fixes may cost at most this many times the straight line
 /// between them plus twice the GPS error (metres, or cost units of the min-cost search:
 /// metres at the fastest road speed); it bounds the min-cost search and the fallback.
@@ -692,7 +675,6 @@ impl<'a> Matcher<'a> {
             routes,
             cfg,
             road_speed_mps: None,
-            road_name: None,
             cost_per_m: None,
             least_cost_per_m: OnceLock::new(),
             cost_cache: None,
@@ -740,23 +722,6 @@ impl<'a> Matcher<'a> {
             ));
             self.least_cost_per_m = OnceLock::new();
         }
-        Ok(self)
-    }
-
-    /// Give the road of every segment (any id per distinct road name, [`NO_NAME`] for a segment
-    /// without one), used by [`Scoring::road_change_penalty`]; without it that term is off.
-    pub fn with_road_names(mut self, road_name: &'a [u32]) -> Result<Self> {
-        if road_name.len() != self.g.n_segments() {
-            return Err(Error::new(
-                ErrorKind::InvalidInput,
-                format!(
-                    "road_name_id has {} entries, the network {} segments",
-                    road_name.len(),
-                    self.g.n_segments()
-                ),
-            ));
-        }
-        self.road_name = Some(road_name);
         Ok(self)
     }
 
@@ -1461,12 +1426,6 @@ impl<'a> Matcher<'a> {
                 || (last_edge != NO_EDGE && self.is_reverse(last_edge, b.edge)))
         {
             l -= sc.uturn_penalty;
-        }
-        if let (true, Some(n)) = (sc.road_change_penalty > 0.0, self.road_name) {
-            let (na, nb) = (n[a.edge as usize], n[b.edge as usize]);
-            if na != nb && na != NO_NAME && nb != NO_NAME {
-                l -= sc.road_change_penalty;
-            }
         }
         if let (true, true, Some(v)) = (sc.speed_weight > 0.0, dt > 0.0, self.road_speed_mps) {
             let v_road = v[a.edge as usize].max(v[b.edge as usize]);
@@ -2895,49 +2854,6 @@ mod tests {
             // Fixes 650-950 m apart: below a 1 km gap the routes are the table's, no penalty.
             assert_eq!(middle(with(0.5, 1000.0), &mut ws), service, "{case}");
         }
-    }
-
-    #[test]
-    fn road_change_penalty_keeps_the_named_road_of_the_neighbouring_fixes() {
-        let (g, through, service) = parallel_roads();
-        let idx = SegmentIndex::new(&g);
-        let ub = Ubodt::build(&g, 3000.0, "parallel").unwrap();
-        // The middle fix is 2 m nearer the service road (segments 2-5); the fixes before and
-        // after it are on the through road's segments 0 and 6 (road 7), beside it road 8.
-        let (x, y) = ([-200.0, 450.0, 1400.0], [0.0, -2.0, 0.0]);
-        let named: Vec<u32> = (0..g.n_segments() as u32)
-            .map(|e| match e {
-                0 | 1 | 6 => 7,
-                2..=5 => 8,
-                _ => NO_NAME,
-            })
-            .collect();
-        let middle = |pen: f64, names: Option<&[u32]>| {
-            let scoring = Scoring {
-                road_change_penalty: pen,
-                ..Scoring::default()
-            };
-            let mut m = Matcher::new(&g, &idx, &ub, MatchConfig { scoring, ..cfg() }).unwrap();
-            if let Some(n) = names {
-                m = m.with_road_names(n).unwrap();
-            }
-            let r = m.match_one(xy(&x, &y), &mut Workspace::default());
-            assert_eq!(r.pieces.len(), 1);
-            assert_connected(&g, &r);
-            r.pieces[0].opath[1]
-        };
-        assert_eq!(middle(0.0, Some(&named)), service, "a weak test");
-        assert_eq!(middle(1.0, Some(&named)), through);
-        // Without names, or with the service road unnamed, the term is off.
-        assert_eq!(middle(1.0, None), service);
-        let unnamed: Vec<u32> = named
-            .iter()
-            .map(|&n| if n == 8 { NO_NAME } else { n })
-            .collect();
-        assert_eq!(middle(1.0, Some(&unnamed)), service);
-        let short = vec![7u32; g.n_segments() - 1];
-        let m = Matcher::new(&g, &idx, &ub, cfg()).unwrap();
-        assert!(m.with_road_names(&short).is_err());
     }
 
     #[test]

@@ -492,7 +492,7 @@ impl OnlineMatch {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fmm::{MatchConfig, Scoring, Trajectory, Workspace, NO_NAME};
+    use crate::fmm::{MatchConfig, Scoring, Trajectory, Workspace};
     use crate::graph::Graph;
     use crate::spatial::SegmentIndex;
     use crate::testutil::lattice;
@@ -712,10 +712,6 @@ mod tests {
                 ..Default::default()
             },
             Scoring {
-                road_change_penalty: 1.0,
-                ..Default::default()
-            },
-            Scoring {
                 transition_beta_m: 0.0,
                 heading_weight: 1.0,
                 uturn_penalty: 3.0,
@@ -736,7 +732,6 @@ mod tests {
                 emission_huber_m: 0.0,
                 junction_penalty: 0.3,
                 route_shape_weight: 2.0,
-                road_change_penalty: 0.5,
                 // A decoder of the whole trip, not a term: online sessions decode with Viterbi.
                 posterior_temperature: 0.0,
             },
@@ -745,14 +740,6 @@ mod tests {
         for (n_case, scoring) in terms.into_iter().enumerate() {
             let f = fix(250.0);
             let v = speeds(&f.g);
-            // the roads of road_change_penalty: an id by the lower node's row of 8, every
-            // fifth segment unnamed
-            let names: Vec<u32> = (0..f.g.n_segments())
-                .map(|e| match e % 5 {
-                    0 => NO_NAME,
-                    _ => f.g.u()[e].min(f.g.v()[e]) / 8,
-                })
-                .collect();
             let c = MatchConfig {
                 scoring,
                 ..base.clone()
@@ -761,8 +748,6 @@ mod tests {
             let m = Matcher::new(&f.g, &f.idx, &f.ub, c)
                 .unwrap()
                 .with_road_speeds(&v)
-                .unwrap()
-                .with_road_names(&names)
                 .unwrap();
             let mut rng = Rng(100 + n_case as u64);
             let mut ws = Workspace::default();

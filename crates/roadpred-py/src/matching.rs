@@ -355,9 +355,6 @@ fn match_batch<'py>(
     if let Some(v) = speeds {
         matcher = matcher.with_road_speeds(v).map_err(CoreError)?;
     }
-    if let Some(n) = options.road_names()? {
-        matcher = matcher.with_road_names(n).map_err(CoreError)?;
-    }
     // Without the shared rows, each search runs to its bound: the matcher before issue 13.
     let stop = if route_cache_bytes > 0 {
         Stop::Targets {

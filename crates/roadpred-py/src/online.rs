@@ -24,8 +24,6 @@ struct Inner {
     online: OnlineConfig,
     /// Road speeds (checked) and the route costs derived from them, when given.
     speeds: Option<(Vec<f64>, Option<Vec<f64>>)>,
-    /// Road name ids (checked), when given.
-    names: Option<Vec<u32>>,
 }
 
 impl Inner {
@@ -38,14 +36,8 @@ impl Inner {
             self.cfg.clone(),
         )
         .expect("validated when the OnlineMatcher was made");
-        let m = match &self.speeds {
+        match &self.speeds {
             Some((v, costs)) => m.with_checked_speeds(v, costs.as_deref()),
-            None => m,
-        };
-        match &self.names {
-            Some(n) => m
-                .with_road_names(n)
-                .expect("checked when the OnlineMatcher was made"),
             None => m,
         }
     }
@@ -85,7 +77,6 @@ impl OnlineMatcher {
             cfg: options.config(),
             online: OnlineConfig { lag, keep_segments },
             speeds: None,
-            names: None,
         };
         let m = Matcher::new(
             &inner.graph,
@@ -94,15 +85,6 @@ impl OnlineMatcher {
             inner.cfg.clone(),
         )
         .map_err(CoreError)?;
-        // The names are checked here, once (as the batch matcher checks them).
-        let m = match options.road_names()? {
-            Some(n) => {
-                let m = m.with_road_names(n).map_err(CoreError)?;
-                inner.names = Some(n.to_vec());
-                m
-            }
-            None => m,
-        };
         if let Some(v) = options.road_speeds()? {
             let m = m.with_road_speeds(v).map_err(CoreError)?;
             let costs = m.route_costs().map(<[f64]>::to_vec);

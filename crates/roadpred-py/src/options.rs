@@ -18,7 +18,7 @@ macro_rules! match_options {
     ($($name:ident: $ty:ty),* $(,)?) => {
         /// Every option of the matcher (metres, m/s, seconds; see
         /// `roadpred_core::fmm::MatchConfig` and `Scoring` for their meaning) and the road
-        /// speeds (m/s per segment) and road name ids that some of the transition terms need.
+        /// speeds (m/s per segment) that some of the transition terms need.
         #[derive(FromPyObject)]
         #[pyo3(from_item_all)]
         pub(crate) struct MatchOptions<'py> {
@@ -58,9 +58,7 @@ match_options! {
     emission_huber_m: f64,
     junction_penalty: f64,
     route_shape_weight: f64,
-    road_change_penalty: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
-    road_name_id: Option<PyReadonlyArray1<'py, u32>>,
 }
 
 impl<'py> MatchOptions<'py> {
@@ -117,16 +115,7 @@ impl<'py> MatchOptions<'py> {
                 emission_huber_m: self.emission_huber_m,
                 junction_penalty: self.junction_penalty,
                 route_shape_weight: self.route_shape_weight,
-                road_change_penalty: self.road_change_penalty,
             },
-        }
-    }
-
-    /// The road (name) id of every segment, when given.
-    pub(crate) fn road_names(&self) -> PyResult<Option<&[u32]>> {
-        match &self.road_name_id {
-            Some(v) => Ok(Some(v.as_slice()?)),
-            None => Ok(None),
         }
     }
 
