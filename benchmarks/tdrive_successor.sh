@@ -6,6 +6,9 @@
 #        | data7 | screen7 | prefix7 | random7   (the seventh session: dataset format 5 with
 #                                 --prefix, the prefix group's screens and full runs; the
 #                                 random split with higher count orders)
+#        | data8 | vehicle8      (the eighth session: the vehicle-disjoint split as dataset format 5
+#                                 with data5_trip's flags, and the default model on it, seeds 0-2,
+#                                 the order-2 chain in seed 0's run)
 #        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 #        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
@@ -154,6 +157,14 @@ step() {
       # the same folds on the trip split (held-out trips): what recall costs there
       run succ_trip_win_s0 "$R/data5_trip" --seed 0 --fold-by window --no-markov \
           --decoders greedy,mbr ;;
+    data8)  # the vehicle-disjoint split, dataset format 5, the same flags as data7's data5_trip
+      nice -n 10 .venv/bin/roadpred dataset build "$R/matched.parquet" --network "$R/beijing" \
+          -o "$R/data5_vehicle" --split vehicle --fixes --prefix ;;
+    vehicle8) for seed in 0 1 2; do  # the default model against the order-2 chain (seed 0's run)
+                m=--no-markov; [ $seed = 0 ] && m=
+                # shellcheck disable=SC2086
+                run "succ5_vehicle_s$seed" "$R/data5_vehicle" --seed $seed $m --decoders greedy,mbr
+              done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;

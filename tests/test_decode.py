@@ -168,6 +168,45 @@ def test_beam_search_steps_only_the_live_beams(kind: str) -> None:
 
 
 @pytest.mark.parametrize("kind", NEURAL)
+@pytest.mark.parametrize("use_filter", [True, False])
+def test_best_only_beam_search_gives_the_best_of_the_full_search(
+    kind: str, use_filter: bool
+) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    filt = SuccessorFilter(g) if use_filter else None
+    rows: list[int] = []
+    step = model.decoder_step
+
+    def counted(state: Any, token: torch.Tensor) -> Any:
+        rows.append(len(token))
+        return step(state, token)
+
+    model.decoder_step = counted  # type: ignore[method-assign]
+    with torch.no_grad():
+        full = beam_search(model, src, l_out=4, beam=3, filt=filt)
+        n_full = list(rows)
+        rows.clear()
+        best = beam_search(model, src, l_out=4, beam=3, filt=filt, best_only=True)
+    assert torch.equal(best.pred, full.pred)
+    assert torch.equal(best.topk_first, full.topk_first)
+    torch.testing.assert_close(best.score, full.score, atol=1e-5, rtol=1e-5)
+    assert best.beams is None and best.beam_score is None
+    # the steps before the last are the same; the last decodes the best beams, then fewer
+    # of the others than the full search (the first call: one row per example)
+    assert rows[:3] == n_full[:3] and rows[3] == len(src)
+    others = sum(rows[4:])
+    assert others <= n_full[3] - len(src)
+    if use_filter:  # few successors: the best beam's best continuation often beats the rest
+        assert others < n_full[3] - len(src)
+    want = ref.beam_search(model, src, l_out=4, beam=3, filt=filt)
+    torch.testing.assert_close(best.score, want.score, atol=1e-4, rtol=1e-4)
+    # predict decodes so: the full search's predictions
+    pred, _ = predict(model, src.numpy(), l_out=4, filt=filt, beam=3, batch_size=7)
+    assert np.array_equal(pred, full.pred.numpy())
+
+
+@pytest.mark.parametrize("kind", NEURAL)
 def test_predict_decodes_each_distinct_input_once(kind: str) -> None:
     g = _graph()
     model, src = _model(kind, g), _src(g).numpy()

@@ -11,8 +11,9 @@ How a step is scored (the same predictions as masking the full ``[B, V]`` log-so
 * A :class:`~roadpred.models.base.Seq2SeqModel` decodes incrementally
   (``decoder_start`` / ``decoder_step``: the LSTM carries its state, the Transformers a key /
   value cache) and keeps the hidden state apart from its output layer. With the Filter only the
-  successors' rows of the output layer are used (``[B, D, d] x [B, d]``, ``D`` = max
-  out-degree), and the log-softmax is over those successors, as the masked full row gives.
+  successors' rows of the output layer are used (one dot product per (row, successor) pair,
+  laid out ``[B, D]``, ``D`` the widest out-degree among the rows), and the log-softmax is over
+  those successors, as the masked full row gives.
   Without the Filter (and for a dead end, whose row the Filter leaves unmasked) the logits are
   one ``[rows, V]`` matmul in chunks of :data:`FULL_CHUNK` rows; each row keeps only its ``k``
   best entries and its log-normaliser.
@@ -116,14 +117,19 @@ def _hidden_step(
     if filt is None:
         return _full_rows(model, hidden, k, normalise)
     v = filt.n_segments
-    cand = filt.succ_table[prev]  # [R, D], padding == V
+    cand = filt.succ_table[prev]  # [R, D], padding == V (after the successors)
     valid = cand < v
-    safe = cand.clamp(max=v - 1)
-    w = model.head.weight[safe]  # [R, D, d]
-    logits = torch.bmm(w, hidden.unsqueeze(2)).squeeze(2)
+    if cand.shape[0]:  # the widest row of these (D is the network's widest: 13 on Beijing)
+        width = max(int(valid.sum(1).max()), 1)
+        cand, valid = cand[:, :width], valid[:, :width]
+    # only the (row, successor) pairs: a gather of [R, D, d] output rows was mostly padding
+    rows, cols = valid.nonzero(as_tuple=True)
+    seg = cand[rows, cols]
+    val = (model.head.weight.index_select(0, seg) * hidden.index_select(0, rows)).sum(1)
     if model.head.bias is not None:
-        logits = logits + model.head.bias[safe]
-    logits = logits.float().masked_fill(~valid, float("-inf"))
+        val = val + model.head.bias.index_select(0, seg)
+    logits = hidden.new_full(cand.shape, float("-inf"), dtype=torch.float32)
+    logits[rows, cols] = val.float()
     tok, val = _best_of(torch.log_softmax(logits, dim=1), cand, k)
     tok = tok.masked_fill(val == float("-inf"), -1)
     dead = filt.dead_end[prev]
@@ -154,6 +160,7 @@ def beam_search(
     top_k: int = 5,
     scores: bool = True,
     width: torch.Tensor | None = None,
+    best_only: bool = False,
 ) -> Decoded:
     """Keep the ``beam`` best partial sequences per example (sum of log-probabilities).
 
@@ -169,6 +176,12 @@ def beam_search(
     A beam at score ``-inf`` (beyond ``width``, or one of the ``beam`` when fewer connected
     paths exist, e.g. after the first step at a junction with two successors) takes no model
     step: only the live beams' rows are decoded. Its sequence in ``beams`` is then arbitrary.
+
+    ``best_only=True`` (``beam > 1``, a :class:`~roadpred.models.base.Seq2SeqModel`): only
+    ``pred`` and ``score`` are wanted (``beams`` / ``beam_score`` are ``None``), so the last
+    step decodes first the best beam of each example, and then only the beams whose score is
+    above the best continuation found so far (:func:`_last_step_best_only`): the same best
+    sequence and score as the full last step.
     """
     if beam < 1:
         raise ValueError(f"beam = {beam} is invalid: must be >= 1")
@@ -190,7 +203,10 @@ def beam_search(
     for t in range(l_out):
         k = max(beam, top_k) if t == 0 else beam
         p = prev if live is None else prev.index_select(0, live)
-        if seq2seq is not None:
+        if seq2seq is not None and best_only and beam > 1 and t == l_out - 1 and t > 0:
+            tok, lp = _last_step_best_only(seq2seq, state, prev, live, score, filt, k)
+            live = None  # every flat beam has its row now
+        elif seq2seq is not None:
             hidden, state = seq2seq.decoder_step(state, p)
             tok, lp = _hidden_step(seq2seq, hidden, p, filt, k, normalise=scores or beam > 1)
         else:
@@ -236,7 +252,55 @@ def beam_search(
     # beams are sorted best-first
     best = score[:, 0] if scores or beam > 1 else torch.full_like(score[:, 0], float("nan"))
     beams = seqs.view(b, w_cur, l_out)
+    if best_only and beam > 1:  # the other final beams may lack continuations never scored
+        return Decoded(beams[:, 0], topk_first, best)
     return Decoded(beams[:, 0], topk_first, best, beams, score)
+
+
+def _last_step_best_only(
+    model: Seq2SeqModel,
+    state: Any,
+    prev: torch.Tensor,
+    live: torch.Tensor | None,
+    score: torch.Tensor,
+    filt: SuccessorFilter | None,
+    k: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The last step of a beam search that wants only the best sequence: ``(token, logp)``
+    ``[B * W, k']`` of every flat beam (``prev [B * W]``, scores ``score [B, W]`` best first,
+    the model state holding the rows ``live``, all when ``None``), where a beam that cannot
+    give the best sequence has ``-1`` / ``-inf`` and takes no model step.
+
+    Exact: a log-probability is ``<= 0`` (also in float: ``x - logsumexp(x)`` with
+    ``logsumexp(x) >= max(x)``), so every continuation of beam ``j`` scores ``<= score[j]``;
+    once the best beam's best continuation scores ``s``, a beam with ``score[j] <= s`` cannot
+    beat it (at ``=`` the tie goes to the lower column, the best beam's), and only the beams
+    above ``s`` are decoded (few: ``s`` is near the best beam's score when the model is sure).
+    """
+    b, w = score.shape
+    dev = prev.device
+    ids = torch.arange(b * w, device=dev) if live is None else live  # flat beam of each row
+    flat = score.reshape(-1)
+    first = (ids % w == 0).nonzero().squeeze(1)  # rows (of the state) of the best beams
+    parts: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    for rows in (first, None):
+        if rows is None:  # the beams that can still beat the best continuation so far
+            bound = torch.full((b,), float("-inf"), device=dev)
+            bound[ids[first] // w] = flat[ids[first]] + parts[0][2][:, 0]
+            rows = ((ids % w != 0) & (flat[ids] > bound[ids // w])).nonzero().squeeze(1)
+            if len(rows) == 0:
+                break
+        p = prev.index_select(0, ids.index_select(0, rows))
+        hidden, _ = model.decoder_step(model.select(state, rows), p)
+        tok, lp = _hidden_step(model, hidden, p, filt, k, normalise=True)
+        parts.append((ids.index_select(0, rows), tok, lp))
+    width = max(tok.shape[1] for _, tok, _ in parts)
+    tok = prev.new_full((b * w, width), -1)
+    lp = score.new_full((b * w, width), float("-inf"))
+    for at, t_part, l_part in parts:
+        tok.index_copy_(0, at, _pad(t_part, width, -1))
+        lp.index_copy_(0, at, _pad(l_part, width, float("-inf")))
+    return tok, lp
 
 
 def greedy_decode(
@@ -261,9 +325,14 @@ def decode(
     filt: SuccessorFilter | None = None,
     top_k: int = 5,
     scores: bool = True,
+    best_only: bool = False,
 ) -> Decoded:
-    """Greedy decoding for ``beam == 1``, beam search otherwise."""
-    return beam_search(model, src, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=scores)
+    """Greedy decoding for ``beam == 1``, beam search otherwise (``best_only``: see
+    :func:`beam_search`)."""
+    return beam_search(
+        model, src, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=scores,
+        best_only=best_only,
+    )  # fmt: skip
 
 
 def predict(
@@ -311,7 +380,10 @@ def predict(
     decoding = getattr(model, "decoding", None)
     with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
         for s in every.split(batch_size):
-            out = decode(model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=False)
+            out = decode(
+                model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=False,
+                best_only=True,
+            )  # fmt: skip
             preds.append(out.pred.cpu().numpy())
             tops.append(out.topk_first.cpu().numpy())
     inverse = inverse.reshape(-1)

@@ -101,10 +101,11 @@ def decoder_cache(decoder: nn.TransformerDecoder, memory: torch.Tensor) -> list[
         if attn.in_proj_bias is not None:
             _, b_k, b_v = attn.in_proj_bias.chunk(3)
         empty = memory.new_zeros((b, h, 0, d // h))
+        # contiguous: beam search reorders them at every step, ~2x slower from the transposed view
         out.append(
             {
-                "cross_k": _heads(torch.nn.functional.linear(memory, w_k, b_k), h),
-                "cross_v": _heads(torch.nn.functional.linear(memory, w_v, b_v), h),
+                "cross_k": _heads(torch.nn.functional.linear(memory, w_k, b_k), h).contiguous(),
+                "cross_v": _heads(torch.nn.functional.linear(memory, w_v, b_v), h).contiguous(),
                 "self_k": empty,
                 "self_v": empty,
             }
@@ -128,7 +129,10 @@ def _attend(
     q = _heads(torch.nn.functional.linear(q_in, w_q, b_q), h)  # [B, H, 1, d / H]
     # one query: broadcast products, not a batched matmul of B x H tiny matrices (which
     # scaled_dot_product_attention runs ~20x slower on CPU at B = 2000)
-    w = torch.softmax((q * k).sum(-1) * (d // h) ** -0.5, dim=-1)  # [B, H, T]
+    score = (q * k).sum(-1) * (d // h) ** -0.5  # [B, H, T]
+    # the softmax written out: torch.softmax over a last dimension of T <= ~12 is ~4x slower
+    w = (score - score.amax(-1, keepdim=True)).exp_()
+    w = w / w.sum(-1, keepdim=True)
     o = (w.unsqueeze(-1) * v).sum(2)  # [B, H, d / H]
     out: torch.Tensor = attn.out_proj(o.reshape(q_in.shape[0], 1, d))
     return out
