@@ -826,6 +826,8 @@ def test_gps_import_counts_non_finite_and_out_of_range_fixes(roadpred, tmp_path:
         (("match", "net", "t.parquet", "-o", "m.parquet", "--k", "0"), "--k 0 is invalid"),
         (("train", "data", "-o", "run", "--model", "nope"), "--model 'nope' is invalid"),
         (("train", "data", "-o", "run", "--kind", "nope"), "--kind 'nope' is invalid"),
+        (("train", "data", "-o", "run", "--kind", "successor", "--succ-decoder", "nope"),
+         "--succ-decoder 'nope' is invalid"),
         (("demo", "--out", "d", "--train-epochs", "0"), "--train-epochs 0 is invalid"),
         (("match", "net", "t.parquet", "-o", "m.parquet", "--dask", "local:0"),
          "--dask 'local:0' is invalid"),

@@ -109,6 +109,10 @@ class ModelConfig:
             self.succ_ahead_orders,
             "must be >= 1",
         )
+        decoders = ("greedy", "beam", "mbr")
+        check(
+            self.succ_decoder in decoders, "succ_decoder", self.succ_decoder, " | ".join(decoders)
+        )
 
     def resolved(self, *, n_segments: int, l_in: int, l_out: int) -> ModelConfig:
         """A copy with the dataset's sizes filled in (a non-zero value that disagrees: error)."""

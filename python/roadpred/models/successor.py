@@ -215,7 +215,7 @@ def parse_groups(spec: str) -> tuple[str, ...]:
     groups = tuple(g.strip() for g in spec.split(",") if g.strip())
     bad = [g for g in groups if g not in GROUPS]
     if bad:
-        raise ConfigError(f"succ_groups = {spec!r} is invalid: unknown {bad}, known {GROUPS}")
+        raise ConfigError.invalid("succ_groups", spec, f"unknown {bad}, known {GROUPS}")
     return groups
 
 
@@ -250,9 +250,7 @@ class SuccessorModel(PredictionModel):
         self.graph = graph
         self.groups = parse_groups(config.succ_groups)
         if config.succ_decoder not in ("greedy", "beam", "mbr"):
-            raise ConfigError(
-                f"succ_decoder = {config.succ_decoder!r} is invalid: greedy | beam | mbr"
-            )
+            raise ConfigError.invalid("succ_decoder", config.succ_decoder, "greedy | beam | mbr")
         v = graph.n_segments
         deg = graph.out_degree()
         self._cand, self._deg = candidate_table(graph)
