@@ -1005,32 +1005,20 @@ impl<'a> Matcher<'a> {
                 .remove(&source)
                 .or_else(|| spare.pop())
                 .unwrap_or_default();
+            let cx = turn_route::SearchCtx::new(g, c, w, tc);
             turn_route::with_search(g.n_segments(), |s| {
                 // made for this step, unless already (by this thread's state: `id`)
                 if let Some(nb) = net
                     .as_deref_mut()
                     .filter(|nb| nb.id == 0 || nb.id != s.bound_id())
                 {
-                    let n = s.prepare_bound(
-                        g,
-                        g.turn_tables(),
-                        c,
-                        w,
-                        tc,
-                        &nb.sources,
-                        &nb.targets,
-                        nb.bound,
-                    );
+                    let n = s.prepare_bound(&cx, &nb.sources, &nb.targets, nb.bound);
                     nb.id = s.bound_id();
                     st.turn_bounds.fetch_add(1, Relaxed);
                     st.turn_bound_settled.fetch_add(n as u64, Relaxed);
                 }
                 s.run_into(
-                    g,
-                    g.turn_tables(),
-                    c,
-                    w,
-                    tc,
+                    &cx,
                     source,
                     bound,
                     targets,

@@ -215,6 +215,41 @@ pub fn least_cost_per_m(cost_per_m: Option<&[f64]>) -> f64 {
     })
 }
 
+/// What every turn-priced search of one job reads, passed as one: the graph and its
+/// [`TurnTables`], the cost per metre of each segment (`None`: 1), its least
+/// ([`least_cost_per_m`], the scale of the lower bound) and the cost per radian of turn.
+#[derive(Clone, Copy)]
+pub struct SearchCtx<'a> {
+    pub g: &'a Graph,
+    pub tables: &'a TurnTables,
+    pub cost_per_m: Option<&'a [f64]>,
+    pub least_cost_per_m: f64,
+    pub turn_cost_m: f64,
+}
+
+impl<'a> SearchCtx<'a> {
+    /// The context of `g` with its tables, `least_cost_per_m` given (the caller keeps it).
+    pub fn new(
+        g: &'a Graph,
+        cost_per_m: Option<&'a [f64]>,
+        least_cost_per_m: f64,
+        turn_cost_m: f64,
+    ) -> Self {
+        Self {
+            g,
+            tables: g.turn_tables(),
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+        }
+    }
+
+    /// The context of `g`, its `least_cost_per_m` computed here.
+    pub fn of(g: &'a Graph, cost_per_m: Option<&'a [f64]>, turn_cost_m: f64) -> Self {
+        Self::new(g, cost_per_m, least_cost_per_m(cost_per_m), turn_cost_m)
+    }
+}
+
 #[derive(Clone, Copy)]
 struct Label {
     cost: f64,
@@ -300,18 +335,20 @@ impl TurnSearch {
     /// lower bound and skips the segments left out, for any source among `sources`, any
     /// targets among `targets` and any bound up to `bound`; until the next call. Returns the
     /// number of segments it settled; [`Self::bound_id`] names the bound.
-    #[allow(clippy::too_many_arguments)]
     pub fn prepare_bound(
         &mut self,
-        g: &Graph,
-        tables: &TurnTables,
-        cost_per_m: Option<&[f64]>,
-        least_cost_per_m: f64,
-        turn_cost_m: f64,
+        cx: &SearchCtx,
         sources: &[u32],
         targets: &[u32],
         bound: f64,
     ) -> usize {
+        let &SearchCtx {
+            g,
+            tables,
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+        } = cx;
         self.to_epoch += 1;
         if self.to_epoch > u32::MAX / 2 - 1 {
             self.to_mark.fill(0);
@@ -405,14 +442,9 @@ impl TurnSearch {
     }
 
     /// [`Self::run_into`] into a new [`TurnRows`].
-    #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
-        g: &Graph,
-        tables: &TurnTables,
-        cost_per_m: Option<&[f64]>,
-        least_cost_per_m: f64,
-        turn_cost_m: f64,
+        cx: &SearchCtx,
         source: u32,
         bound: f64,
         targets: &[u32],
@@ -420,19 +452,7 @@ impl TurnSearch {
         stop: impl FnMut(u32, f64, f64) -> bool,
     ) -> TurnRows {
         let mut out = TurnRows::default();
-        self.run_into(
-            g,
-            tables,
-            cost_per_m,
-            least_cost_per_m,
-            turn_cost_m,
-            source,
-            bound,
-            targets,
-            net,
-            &mut out,
-            stop,
-        );
+        self.run_into(cx, source, bound, targets, net, &mut out, stop);
         out
     }
 
@@ -457,11 +477,7 @@ impl TurnSearch {
     #[allow(clippy::too_many_arguments)]
     pub fn run_into(
         &mut self,
-        g: &Graph,
-        tables: &TurnTables,
-        cost_per_m: Option<&[f64]>,
-        least_cost_per_m: f64,
-        turn_cost_m: f64,
+        cx: &SearchCtx,
         source: u32,
         bound: f64,
         targets: &[u32],
@@ -469,6 +485,13 @@ impl TurnSearch {
         out: &mut TurnRows,
         mut stop: impl FnMut(u32, f64, f64) -> bool,
     ) {
+        let &SearchCtx {
+            g,
+            tables,
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+        } = cx;
         let TurnRows {
             targets: left,
             rows: settled,
@@ -653,19 +676,8 @@ pub fn search(
     bound: f64,
     targets: &[u32],
 ) -> TurnRows {
-    let w = least_cost_per_m(cost_per_m);
-    TurnSearch::new(g.n_segments()).run(
-        g,
-        g.turn_tables(),
-        cost_per_m,
-        w,
-        turn_cost_m,
-        source,
-        bound,
-        targets,
-        None,
-        |_, _, _| false,
-    )
+    let cx = SearchCtx::of(g, cost_per_m, turn_cost_m);
+    TurnSearch::new(g.n_segments()).run(&cx, source, bound, targets, None, |_, _, _| false)
 }
 
 /// Least turn-priced route costs for a batch of queries (the successor model's `route` group):
@@ -720,6 +732,7 @@ pub fn route_costs(
     let lengths = g.length_m();
     let mut out = vec![f64::INFINITY; targets.len()];
     let mut into: Vec<u32> = Vec::new();
+    let cx = SearchCtx::new(g, None, 1.0, turn_cost_m);
     with_search(g.n_segments(), |s| {
         for (q, &src) in sources.iter().enumerate() {
             let (lo, hi) = (target_offsets[q] as usize, target_offsets[q + 1] as usize);
@@ -752,34 +765,23 @@ pub fn route_costs(
             into.sort_unstable();
             into.dedup();
             let mut done_e = vec![false; into.len()];
-            s.run(
-                g,
-                tables,
-                None,
-                1.0,
-                turn_cost_m,
-                src,
-                bounds[q],
-                &into,
-                None,
-                |seg, cost, key| {
-                    if let Ok(i) = into.binary_search(&seg) {
-                        done_e[i] = true;
-                        let end = g.v()[seg as usize];
-                        for (o, &t) in best.iter_mut().zip(tg) {
-                            if g.v()[t as usize] == end {
-                                *o = o.min(cost + lengths[seg as usize]);
-                            }
+            s.run(&cx, src, bounds[q], &into, None, |seg, cost, key| {
+                if let Ok(i) = into.binary_search(&seg) {
+                    done_e[i] = true;
+                    let end = g.v()[seg as usize];
+                    for (o, &t) in best.iter_mut().zip(tg) {
+                        if g.v()[t as usize] == end {
+                            *o = o.min(cost + lengths[seg as usize]);
                         }
                     }
-                    best.iter().zip(tg).all(|(&b, &t)| {
-                        g.in_segments(g.v()[t as usize]).iter().all(|&e| {
-                            into.binary_search(&e).map_or(true, |i| done_e[i])
-                                || key + lengths[e as usize] >= b
-                        })
+                }
+                best.iter().zip(tg).all(|(&b, &t)| {
+                    g.in_segments(g.v()[t as usize]).iter().all(|&e| {
+                        into.binary_search(&e).map_or(true, |i| done_e[i])
+                            || key + lengths[e as usize] >= b
                     })
-                },
-            );
+                })
+            });
             for o in best.iter_mut() {
                 if *o > bounds[q] {
                     *o = f64::INFINITY;
@@ -849,7 +851,7 @@ mod tests {
     /// every target within the bound is settled, with the oracle's route.
     fn check_against_the_oracle(g: &Graph, cost_per_m: Option<&[f64]>, tc: f64, rng: &mut Rng) {
         let n = g.n_segments() as u32;
-        let w = least_cost_per_m(cost_per_m);
+        let cx = SearchCtx::of(g, cost_per_m, tc);
         let mut s = TurnSearch::new(g.n_segments());
         let (mut targets_seen, mut settled_fast, mut settled_net, mut settled_plain) = (0, 0, 0, 0);
         for _ in 0..60 {
@@ -879,23 +881,10 @@ mod tests {
             let mut n_settled = [0; 2];
             for net in [false, true] {
                 if net {
-                    s.prepare_bound(
-                        g,
-                        g.turn_tables(),
-                        cost_per_m,
-                        w,
-                        tc,
-                        &[other, source],
-                        &all_t,
-                        step_bound,
-                    );
+                    s.prepare_bound(&cx, &[other, source], &all_t, step_bound);
                 }
                 let got = s.run(
-                    g,
-                    g.turn_tables(),
-                    cost_per_m,
-                    w,
-                    tc,
+                    &cx,
                     source,
                     bound,
                     &targets,
@@ -980,33 +969,22 @@ mod tests {
         let mut rng = Rng(0x3a7c_0002);
         let g = random_network(12, 12, 120.0, &mut rng);
         let n = g.n_segments() as u32;
-        let (tables, tc, bound) = (g.turn_tables(), 100.0, 2000.0);
+        let (cx, bound) = (SearchCtx::new(&g, None, 1.0, 100.0), 2000.0);
         let mut pick =
             |k: usize| -> Vec<u32> { (0..k).map(|_| (rng.f() * n as f64) as u32 % n).collect() };
         let mut wraps = TurnSearch::new(g.n_segments());
         let mut fresh = TurnSearch::new(g.n_segments());
         let (s0, t0) = (pick(1), pick(4));
-        wraps.prepare_bound(&g, tables, None, 1.0, tc, &s0, &t0, bound);
+        wraps.prepare_bound(&cx, &s0, &t0, bound);
         wraps.to_epoch = u32::MAX / 2 - 4;
         let mut rows_seen = 0;
         for i in 0..10 {
             let (source, targets) = (pick(1)[0], pick(4));
             let mut got = Vec::new();
             for s in [&mut wraps, &mut fresh] {
-                s.prepare_bound(&g, tables, None, 1.0, tc, &[source], &targets, bound);
+                s.prepare_bound(&cx, &[source], &targets, bound);
                 let id = Some(s.bound_id());
-                let r = s.run(
-                    &g,
-                    tables,
-                    None,
-                    1.0,
-                    tc,
-                    source,
-                    bound,
-                    &targets,
-                    id,
-                    |_, _, _| false,
-                );
+                let r = s.run(&cx, source, bound, &targets, id, |_, _, _| false);
                 got.push(r.rows);
             }
             let bits = |r: &TurnRow| (r.0, r.1.to_bits(), r.2.to_bits(), r.3);
