@@ -446,24 +446,12 @@ impl TurnSearch {
         targets: &[u32],
         bound: f64,
     ) -> usize {
-        let &SearchCtx {
-            tables,
-            cost_per_m,
-            least_cost_per_m,
-            turn_cost_m,
-        } = cx;
-        let TurnTables {
-            inner,
-            outer,
-            offsets,
-            succ,
-            p_offsets,
-            pred,
-            pred_angle,
-            length: lengths,
-            start,
-            ..
-        } = tables;
+        let (cost_per_m, turn_cost_m) = (cx.cost_per_m, cx.turn_cost_m);
+        let tables = cx.tables;
+        let (inner, outer, lengths, start) =
+            (&tables.inner, &tables.outer, &tables.length, &tables.start);
+        let (offsets, succ) = (&tables.offsets, &tables.succ);
+        let (p_offsets, pred, pred_angle) = (&tables.p_offsets, &tables.pred, &tables.pred_angle);
         self.to_epoch += 1;
         if self.to_epoch > u32::MAX / 2 - 1 {
             self.to_mark.fill(0);
@@ -488,7 +476,7 @@ impl TurnSearch {
         // settled with its least cost.
         // The bound is taken to the circle (`centre`, `radius`) around the exits, as the forward
         // search takes it to the circle around its targets: one square root a move.
-        let scale = tables.metres_per_unit * least_cost_per_m;
+        let scale = tables.metres_per_unit * cx.least_cost_per_m;
         let from = &self.to_from;
         let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
         for q in from {
@@ -602,22 +590,11 @@ impl TurnSearch {
         out: &mut TurnRows,
         mut stop: impl FnMut(u32, f64, f64) -> bool,
     ) {
-        let &SearchCtx {
-            tables,
-            cost_per_m,
-            least_cost_per_m,
-            turn_cost_m,
-        } = cx;
-        let TurnTables {
-            inner,
-            outer,
-            offsets,
-            succ,
-            angle,
-            length: lengths,
-            start,
-            ..
-        } = tables;
+        let (cost_per_m, turn_cost_m) = (cx.cost_per_m, cx.turn_cost_m);
+        let tables = cx.tables;
+        let (inner, outer, lengths, start) =
+            (&tables.inner, &tables.outer, &tables.length, &tables.start);
+        let (offsets, succ, angle) = (&tables.offsets, &tables.succ, &tables.angle);
         let TurnRows {
             targets: left,
             rows: settled,
@@ -643,7 +620,7 @@ impl TurnSearch {
         let scale = if left.is_empty() || net {
             0.0
         } else {
-            tables.metres_per_unit * least_cost_per_m
+            tables.metres_per_unit * cx.least_cost_per_m
         };
         let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
         if scale > 0.0 {
