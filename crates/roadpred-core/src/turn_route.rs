@@ -125,35 +125,15 @@ pub fn turn_angle(g: &Graph, e: u32, f: u32) -> f64 {
 const HEURISTIC_MARGIN: f64 = 1.0 - 1e-3;
 
 /// What the turn-priced search needs of a graph, computed once per graph
-/// ([`Graph::turn_tables`]), in the search's own numbering of the segments: the *inner*
-/// index of a segment is its rank along a Hilbert curve through the segments' midpoints
-/// ([`locality_order`]), so that segments near each other on the map, which one search
-/// visits together, sit near each other in every array the search reads (these tables and
-/// the labels of [`TurnSearch`]). Only the search sees inner indices: it takes and gives the
-/// graph's segment ids, and breaks its ties by them, so its results do not depend on the
-/// order (tests: `a_permuted_network_gives_the_same_rows_as_the_unpermuted_one`).
+/// ([`Graph::turn_tables`]).
 #[derive(Debug, Clone)]
 pub struct TurnTables {
-    /// The inner index of each segment.
-    inner: Vec<u32>,
-    /// The segment of each inner index.
-    outer: Vec<u32>,
-    /// Successors by inner index (CSR, inner indices; each list in the order of
-    /// [`Graph::successors`]).
-    offsets: Vec<u32>,
-    succ: Vec<u32>,
-    /// Heading change (radians) of each successor pair, in the order of `succ`.
+    /// Heading change (radians) of each successor pair, in the order of [`Graph::succ_csr`].
     angle: Vec<f64>,
-    /// Predecessors by inner index, as `offsets` / `succ` (the backward search of
-    /// [`TurnSearch::prepare_bound`]).
-    p_offsets: Vec<u32>,
-    pred: Vec<u32>,
-    /// The heading change of each predecessor pair `(e, f)` (`e` before `f`), in the order of
-    /// `pred`.
+    /// The same for each predecessor pair `(e, f)` (`e` before `f`), in the order of
+    /// [`Graph::pred_csr`] (the backward search of [`TurnSearch::prepare_bound`]).
     pred_angle: Vec<f64>,
-    /// The length of every segment, by inner index.
-    length: Vec<f64>,
-    /// The first vertex of every segment, by inner index.
+    /// The first vertex of every segment.
     start: Vec<[f64; 2]>,
     /// A lower bound, over every successor pair `(e, f)`, of the length of `e` per unit of
     /// straight-line distance from the start of `e` to the start of `f` (less the margin), so
@@ -162,90 +142,21 @@ pub struct TurnTables {
     pub metres_per_unit: f64,
 }
 
-/// The index of `(x, y)` (each below `2^16`) along a Hilbert curve over the `2^16` square.
-fn hilbert_index(mut x: u32, mut y: u32) -> u64 {
-    const N: u32 = 1 << 16;
-    let mut d = 0u64;
-    let mut s = N / 2;
-    while s > 0 {
-        let rx = u32::from(x & s > 0);
-        let ry = u32::from(y & s > 0);
-        d += u64::from(s) * u64::from(s) * u64::from((3 * rx) ^ ry);
-        if ry == 0 {
-            if rx == 1 {
-                (x, y) = (N - 1 - x, N - 1 - y);
-            }
-            (x, y) = (y, x);
-        }
-        s /= 2;
-    }
-    d
-}
-
-/// The segments of `g` in the order of a Hilbert curve through their midpoints (the middle
-/// of the first and last vertex: both directions of a road are neighbours), ties by id:
-/// neighbours on the map are mostly neighbours in this order.
-pub fn locality_order(g: &Graph) -> Vec<u32> {
-    let n = g.n_segments() as u32;
-    let mid = |e: u32| {
-        let p = g.geometry(e);
-        let (a, b) = (p[0], p[p.len() - 1]);
-        [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0]
-    };
-    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-    for e in 0..n {
-        let m = mid(e);
-        for k in 0..2 {
-            lo[k] = lo[k].min(m[k]);
-            hi[k] = hi[k].max(m[k]);
-        }
-    }
-    let span = (hi[0] - lo[0]).max(hi[1] - lo[1]);
-    let cell = |v: f64, k: usize| {
-        if span > 0.0 && span.is_finite() {
-            (((v - lo[k]) / span * 65535.0) as u32).min(65535)
-        } else {
-            0
-        }
-    };
-    let mut keyed: Vec<(u64, u32)> = (0..n)
-        .map(|e| {
-            let m = mid(e);
-            (hilbert_index(cell(m[0], 0), cell(m[1], 1)), e)
-        })
-        .collect();
-    keyed.sort_unstable();
-    keyed.into_iter().map(|(_, e)| e).collect()
-}
-
 impl TurnTables {
-    /// The tables of `g` in the order of [`locality_order`].
     pub fn new(g: &Graph) -> Self {
-        Self::with_order(g, locality_order(g))
-    }
-
-    /// The tables of `g` with `outer[i]` the segment of inner index `i` (a permutation of the
-    /// segments; panics otherwise).
-    pub fn with_order(g: &Graph, outer: Vec<u32>) -> Self {
-        let n = g.n_segments();
-        assert_eq!(outer.len(), n, "an order of every segment");
-        let mut inner = vec![u32::MAX; n];
-        for (i, &e) in outer.iter().enumerate() {
-            assert!(
-                inner[e as usize] == u32::MAX,
-                "segment {e} twice in the order"
-            );
-            inner[e as usize] = i as u32;
-        }
+        let (offsets, succ) = g.succ_csr();
+        let start: Vec<[f64; 2]> = (0..g.n_segments() as u32)
+            .map(|e| g.geometry(e)[0])
+            .collect();
         let lengths = g.length_m();
-        let first = |e: u32| g.geometry(e)[0];
-        // the least over the pairs: the same in any order
+        let mut angle = Vec::with_capacity(succ.len());
         let mut k = f64::INFINITY;
-        for e in 0..n as u32 {
-            for &f in g.successors(e) {
-                let d = distance(first(e), first(f));
+        for e in 0..g.n_segments() {
+            for &f in &succ[offsets[e] as usize..offsets[e + 1] as usize] {
+                angle.push(turn_angle(g, e as u32, f));
+                let d = distance(start[e], start[f as usize]);
                 if d > 0.0 {
-                    k = k.min(lengths[e as usize] / d);
+                    k = k.min(lengths[e] / d);
                 }
             }
         }
@@ -254,38 +165,23 @@ impl TurnTables {
         } else {
             0.0
         };
-        let (mut offsets, mut succ, mut angle) = (vec![0u32], Vec::new(), Vec::new());
-        let (mut p_offsets, mut pred, mut pred_angle) = (vec![0u32], Vec::new(), Vec::new());
-        for &e in &outer {
-            for &f in g.successors(e) {
-                succ.push(inner[f as usize]);
-                angle.push(turn_angle(g, e, f));
+        let (p_offsets, pred) = g.pred_csr();
+        let mut pred_angle = Vec::with_capacity(pred.len());
+        for f in 0..g.n_segments() {
+            for &e in &pred[p_offsets[f] as usize..p_offsets[f + 1] as usize] {
+                let i = offsets[e as usize] as usize
+                    + g.successors(e)
+                        .binary_search(&(f as u32))
+                        .expect("a predecessor's successor");
+                pred_angle.push(angle[i]);
             }
-            offsets.push(succ.len() as u32);
-            for &d in g.predecessors(e) {
-                pred.push(inner[d as usize]);
-                pred_angle.push(turn_angle(g, d, e));
-            }
-            p_offsets.push(pred.len() as u32);
         }
         Self {
-            length: outer.iter().map(|&e| lengths[e as usize]).collect(),
-            start: outer.iter().map(|&e| first(e)).collect(),
-            inner,
-            outer,
-            offsets,
-            succ,
             angle,
-            p_offsets,
-            pred,
             pred_angle,
+            start,
             metres_per_unit,
         }
-    }
-
-    /// The tables of `g` in its own order (inner index = segment id).
-    pub fn unpermuted(g: &Graph) -> Self {
-        Self::with_order(g, (0..g.n_segments() as u32).collect())
     }
 }
 
@@ -319,11 +215,12 @@ pub fn least_cost_per_m(cost_per_m: Option<&[f64]>) -> f64 {
     })
 }
 
-/// What every turn-priced search of one job reads, passed as one: the [`TurnTables`] of the
-/// graph, the cost per metre of each segment (`None`: 1), its least
+/// What every turn-priced search of one job reads, passed as one: the graph and its
+/// [`TurnTables`], the cost per metre of each segment (`None`: 1), its least
 /// ([`least_cost_per_m`], the scale of the lower bound) and the cost per radian of turn.
 #[derive(Clone, Copy)]
 pub struct SearchCtx<'a> {
+    pub g: &'a Graph,
     pub tables: &'a TurnTables,
     pub cost_per_m: Option<&'a [f64]>,
     pub least_cost_per_m: f64,
@@ -339,6 +236,7 @@ impl<'a> SearchCtx<'a> {
         turn_cost_m: f64,
     ) -> Self {
         Self {
+            g,
             tables: g.turn_tables(),
             cost_per_m,
             least_cost_per_m,
@@ -360,7 +258,6 @@ struct Label {
     /// among equal costs the label from the earliest settled segment wins, as in the plain
     /// Dijkstra that settles in `(cost, segment)` order.
     prev_cost: f64,
-    /// The inner index ([`TurnTables`]) of the segment before.
     prev: u32,
     /// The index of this segment's row once settled; `NO_ROW` while it is not.
     row: u32,
@@ -373,23 +270,22 @@ struct Label {
 const NET_MARGIN: f64 = 1.0 - 1e-4;
 
 /// Reusable state of the turn-priced search (one per thread, [`with_search`]): labels by
-/// inner index of a segment ([`TurnTables`]), valid for the current search only (`stamp`), and the heap; and the network lower
+/// segment, valid for the current search only (`stamp`), and the heap; and the network lower
 /// bound of [`Self::prepare_bound`].
 pub struct TurnSearch {
     stamp: Vec<u32>,
     label: Vec<Label>,
     epoch: u32,
-    /// `(key, cost, segment, its inner index)`, the costs as bits (non-negative `f64`s sort
-    /// as their bits do); 24 bytes as `(key, cost, segment)` would take.
-    heap: BinaryHeap<Reverse<(u64, u64, u32, u32)>>,
+    /// `(key, cost, segment)` as bits (non-negative `f64`s sort as their bits do).
+    heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
     /// The bound's cost from the start of each segment to the start of the nearest target
     /// (turn into it included): labelled where `to_mark` is `2 * to_epoch`, final where it is
     /// `2 * to_epoch + 1` (one small array for both tests: dense in the cache).
     to_cost: Vec<f64>,
     to_mark: Vec<u32>,
     to_epoch: u32,
-    /// `(key, cost, segment, its inner index)` as `heap`.
-    to_heap: BinaryHeap<Reverse<(u64, u64, u32, u32)>>,
+    /// `(key, cost, segment)` as bits.
+    to_heap: BinaryHeap<Reverse<(u64, u64, u32)>>,
     /// The sources' exits (the starts of their successors), for the backward search's own
     /// lower bound.
     to_from: Vec<[f64; 2]>,
@@ -446,12 +342,13 @@ impl TurnSearch {
         targets: &[u32],
         bound: f64,
     ) -> usize {
-        let (cost_per_m, turn_cost_m) = (cx.cost_per_m, cx.turn_cost_m);
-        let tables = cx.tables;
-        let (inner, outer, lengths, start) =
-            (&tables.inner, &tables.outer, &tables.length, &tables.start);
-        let (offsets, succ) = (&tables.offsets, &tables.succ);
-        let (p_offsets, pred, pred_angle) = (&tables.p_offsets, &tables.pred, &tables.pred_angle);
+        let &SearchCtx {
+            g,
+            tables,
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+        } = cx;
         self.to_epoch += 1;
         if self.to_epoch > u32::MAX / 2 - 1 {
             self.to_mark.fill(0);
@@ -459,14 +356,14 @@ impl TurnSearch {
         }
         let (labelled, done) = (2 * self.to_epoch, 2 * self.to_epoch + 1);
         self.to_id = BOUND_IDS.fetch_add(1, Relaxed);
+        let (offsets, succ) = g.succ_csr();
         self.to_from.clear();
         for &s in sources {
-            let si = inner[s as usize] as usize;
             if let Some(&f) = succ
-                .get(offsets[si] as usize..offsets[si + 1] as usize)
+                .get(offsets[s as usize] as usize..offsets[s as usize + 1] as usize)
                 .and_then(|x| x.first())
             {
-                self.to_from.push(start[f as usize]);
+                self.to_from.push(tables.start[f as usize]);
             }
         }
         // From the exit of a source to the start of `e` a route costs at least `scale` times
@@ -476,7 +373,7 @@ impl TurnSearch {
         // settled with its least cost.
         // The bound is taken to the circle (`centre`, `radius`) around the exits, as the forward
         // search takes it to the circle around its targets: one square root a move.
-        let scale = tables.metres_per_unit * cx.least_cost_per_m;
+        let scale = tables.metres_per_unit * least_cost_per_m;
         let from = &self.to_from;
         let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
         for q in from {
@@ -486,29 +383,28 @@ impl TurnSearch {
         for &q in from {
             radius = radius.max(distance(q, centre));
         }
-        // `e`: an inner index
         let lb = |e: u32| {
             if from.is_empty() {
                 f64::INFINITY // no source leaves its segment
             } else {
-                scale * (distance(start[e as usize], centre) - radius).max(0.0)
+                scale * (distance(tables.start[e as usize], centre) - radius).max(0.0)
             }
         };
         // a little wider than the forward search's bound: float sums in another order
         let cut = bound * (1.0 + 1e-9) + 1e-9;
         self.to_heap.clear();
         for &t in targets {
-            let ti = inner[t as usize];
-            let key = lb(ti);
-            if key <= cut && self.to_mark[ti as usize] != labelled {
-                self.to_mark[ti as usize] = labelled;
-                self.to_cost[ti as usize] = 0.0;
-                self.to_heap.push(Reverse((key.to_bits(), 0, t, ti)));
+            let key = lb(t);
+            if key <= cut && self.to_mark[t as usize] != labelled {
+                self.to_mark[t as usize] = labelled;
+                self.to_cost[t as usize] = 0.0;
+                self.to_heap.push(Reverse((key.to_bits(), 0, t)));
             }
         }
+        let lengths = g.length_m();
+        let (p_offsets, pred) = g.pred_csr();
         let mut settled = 0;
-        // ties by segment id (then the inner index, which never decides: one id, one index)
-        while let Some(Reverse((_, h, _, f))) = self.to_heap.pop() {
+        while let Some(Reverse((_, h, f))) = self.to_heap.pop() {
             let fi = f as usize;
             let hf = self.to_cost[fi];
             if self.to_mark[fi] == done || f64::from_bits(h) > hf {
@@ -517,13 +413,13 @@ impl TurnSearch {
             self.to_mark[fi] = done;
             settled += 1;
             let (lo, hi) = (p_offsets[fi] as usize, p_offsets[fi + 1] as usize);
-            for (&e, &a) in pred[lo..hi].iter().zip(&pred_angle[lo..hi]) {
+            for (&e, &a) in pred[lo..hi].iter().zip(&tables.pred_angle[lo..hi]) {
                 let ei = e as usize;
                 let mark = self.to_mark[ei];
                 if mark == done {
                     continue;
                 }
-                let w = cost_per_m.map_or(1.0, |c| c[outer[ei] as usize]);
+                let w = cost_per_m.map_or(1.0, |c| c[ei]);
                 let h = hf + turn_cost_m * a + lengths[ei] * w;
                 if mark == labelled && self.to_cost[ei] <= h {
                     continue;
@@ -535,12 +431,11 @@ impl TurnSearch {
                 self.to_mark[ei] = labelled;
                 self.to_cost[ei] = h;
                 let k = p_offsets[ei] as usize;
-                if let (Some(x), Some(y)) = (pred.get(k), pred_angle.get(k)) {
+                if let (Some(x), Some(y)) = (pred.get(k), tables.pred_angle.get(k)) {
                     prefetch(x);
                     prefetch(y);
                 }
-                self.to_heap
-                    .push(Reverse((key.to_bits(), h.to_bits(), outer[ei], e)));
+                self.to_heap.push(Reverse((key.to_bits(), h.to_bits(), e)));
             }
         }
         settled
@@ -590,11 +485,13 @@ impl TurnSearch {
         out: &mut TurnRows,
         mut stop: impl FnMut(u32, f64, f64) -> bool,
     ) {
-        let (cost_per_m, turn_cost_m) = (cx.cost_per_m, cx.turn_cost_m);
-        let tables = cx.tables;
-        let (inner, outer, lengths, start) =
-            (&tables.inner, &tables.outer, &tables.length, &tables.start);
-        let (offsets, succ, angle) = (&tables.offsets, &tables.succ, &tables.angle);
+        let &SearchCtx {
+            g,
+            tables,
+            cost_per_m,
+            least_cost_per_m,
+            turn_cost_m,
+        } = cx;
         let TurnRows {
             targets: left,
             rows: settled,
@@ -620,25 +517,22 @@ impl TurnSearch {
         let scale = if left.is_empty() || net {
             0.0
         } else {
-            tables.metres_per_unit * cx.least_cost_per_m
+            tables.metres_per_unit * least_cost_per_m
         };
         let (mut centre, mut radius) = ([0.0, 0.0], 0.0f64);
         if scale > 0.0 {
-            // in the order of the ids (the same float sums in any inner order)
             for &t in left.iter() {
-                let p = start[inner[t as usize] as usize];
+                let p = tables.start[t as usize];
                 centre[0] += p[0];
                 centre[1] += p[1];
             }
             centre[0] /= left.len() as f64;
             centre[1] /= left.len() as f64;
             for &t in left.iter() {
-                radius = radius.max(distance(start[inner[t as usize] as usize], centre));
+                radius = radius.max(distance(tables.start[t as usize], centre));
             }
         }
         let (to_cost, to_mark, to_done) = (&self.to_cost, &self.to_mark, 2 * self.to_epoch + 1);
-        // `e`: an inner index (as every index into the labels and tables below; the heap and
-        // the rows hold segment ids too, which break the ties)
         let h = |e: u32| {
             if net {
                 // +inf: no route to a target within the bound passes `e`
@@ -648,7 +542,7 @@ impl TurnSearch {
                     f64::INFINITY
                 }
             } else if scale > 0.0 {
-                scale * (distance(start[e as usize], centre) - radius).max(0.0)
+                scale * (distance(tables.start[e as usize], centre) - radius).max(0.0)
             } else {
                 0.0
             }
@@ -660,15 +554,15 @@ impl TurnSearch {
         }
         let epoch = self.epoch;
         self.heap.clear();
-        // `from`: inner index, `from_id`: its segment id
-        let (mut from, mut from_id) = (inner[source as usize], source);
-        let (mut from_cost, mut base, mut dist) = (f64::NEG_INFINITY, 0.0, 0.0);
+        let lengths = g.length_m();
+        let (offsets, succ) = g.succ_csr();
+        let (mut from, mut from_cost, mut base, mut dist) = (source, f64::NEG_INFINITY, 0.0, 0.0);
         let complete = loop {
             let (lo, hi) = (
                 offsets[from as usize] as usize,
                 offsets[from as usize + 1] as usize,
             );
-            for (&f, &a) in succ[lo..hi].iter().zip(&angle[lo..hi]) {
+            for (&f, &a) in succ[lo..hi].iter().zip(&tables.angle[lo..hi]) {
                 let c = base + turn_cost_m * a;
                 if c > bound {
                     continue;
@@ -683,7 +577,7 @@ impl TurnSearch {
                     }
                     self.stamp[fi] = epoch;
                     let k = offsets[fi] as usize;
-                    if let (Some(x), Some(y)) = (succ.get(k), angle.get(k)) {
+                    if let (Some(x), Some(y)) = (succ.get(k), tables.angle.get(k)) {
                         prefetch(x);
                         prefetch(y);
                     }
@@ -694,12 +588,9 @@ impl TurnSearch {
                         prev: from,
                         row: NO_ROW,
                     };
-                    self.heap
-                        .push(Reverse((key.to_bits(), c.to_bits(), outer[fi], f)));
+                    self.heap.push(Reverse((key.to_bits(), c.to_bits(), f)));
                 } else if l.row == NO_ROW
-                    && (c < l.cost
-                        || (c == l.cost
-                            && (from_cost, from_id) < (l.prev_cost, outer[l.prev as usize])))
+                    && (c < l.cost || (c == l.cost && (from_cost, from) < (l.prev_cost, l.prev)))
                 {
                     let pushed = c < l.cost;
                     *l = Label {
@@ -711,26 +602,25 @@ impl TurnSearch {
                     };
                     if pushed {
                         let key = c + h(f);
-                        self.heap
-                            .push(Reverse((key.to_bits(), c.to_bits(), outer[fi], f)));
+                        self.heap.push(Reverse((key.to_bits(), c.to_bits(), f)));
                     }
                 }
             }
             let next = loop {
-                let Some(Reverse((key, cost, seg, si))) = self.heap.pop() else {
+                let Some(Reverse((key, cost, seg))) = self.heap.pop() else {
                     break None;
                 };
-                let l = &mut self.label[si as usize];
+                let l = &mut self.label[seg as usize];
                 if l.row != NO_ROW || f64::from_bits(cost) > l.cost {
                     continue; // stale
                 }
                 l.row = settled.len() as u32;
-                break Some((seg, si, *l, f64::from_bits(key)));
+                break Some((seg, *l, f64::from_bits(key)));
             };
-            let Some((seg, si, l, key)) = next else {
+            let Some((seg, l, key)) = next else {
                 break true;
             };
-            settled.push((seg, l.cost, l.dist, outer[l.prev as usize]));
+            settled.push((seg, l.cost, l.dist, l.prev));
             // The segment before was settled earlier in this search, unless it is the source
             // (`prev_cost` -inf: the first moves).
             prev_at.push(if l.prev_cost == f64::NEG_INFINITY {
@@ -750,10 +640,9 @@ impl TurnSearch {
             if stop(seg, l.cost, key) || all_found {
                 break false;
             }
-            let len = lengths[si as usize];
+            let len = lengths[seg as usize];
             let w = cost_per_m.map_or(1.0, |cw| cw[seg as usize]);
-            (from, from_id) = (si, seg);
-            (from_cost, base, dist) = (l.cost, l.cost + len * w, l.dist + len);
+            (from, from_cost, base, dist) = (seg, l.cost, l.cost + len * w, l.dist + len);
         };
         out.bound = bound;
         out.complete = complete;
@@ -961,26 +850,8 @@ mod tests {
     /// Every segment the directed search settles has the oracle's entry, bit for bit, and
     /// every target within the bound is settled, with the oracle's route.
     fn check_against_the_oracle(g: &Graph, cost_per_m: Option<&[f64]>, tc: f64, rng: &mut Rng) {
-        // the graph's own tables (Hilbert order), and the order reversed: the ids the search
-        // gives must be the graph's whatever its inner order
-        let reversed = TurnTables::with_order(g, (0..g.n_segments() as u32).rev().collect());
-        for tables in [g.turn_tables(), &reversed] {
-            let cx = SearchCtx {
-                tables,
-                ..SearchCtx::of(g, cost_per_m, tc)
-            };
-            check_tables_against_the_oracle(g, &cx, cost_per_m, tc, rng);
-        }
-    }
-
-    fn check_tables_against_the_oracle(
-        g: &Graph,
-        cx: &SearchCtx,
-        cost_per_m: Option<&[f64]>,
-        tc: f64,
-        rng: &mut Rng,
-    ) {
         let n = g.n_segments() as u32;
+        let cx = SearchCtx::of(g, cost_per_m, tc);
         let mut s = TurnSearch::new(g.n_segments());
         let (mut targets_seen, mut settled_fast, mut settled_net, mut settled_plain) = (0, 0, 0, 0);
         for _ in 0..60 {
@@ -1010,10 +881,10 @@ mod tests {
             let mut n_settled = [0; 2];
             for net in [false, true] {
                 if net {
-                    s.prepare_bound(cx, &[other, source], &all_t, step_bound);
+                    s.prepare_bound(&cx, &[other, source], &all_t, step_bound);
                 }
                 let got = s.run(
-                    cx,
+                    &cx,
                     source,
                     bound,
                     &targets,
@@ -1088,98 +959,6 @@ mod tests {
                 check_against_the_oracle(&g, Some(&costs), tc, &mut rng);
             }
         }
-    }
-
-    #[test]
-    fn a_permuted_network_gives_the_same_rows_as_the_unpermuted_one() {
-        // The search's inner order (a Hilbert curve, a random shuffle, the ids reversed) changes
-        // nothing it gives: the rows (ids, costs bit for bit, the segment before, the order of
-        // settling), the routes and `complete`, with and without the network bound, on networks
-        // full of equal-cost ties (the lattice) and random ones, with per-metre costs.
-        let mut rng = Rng(0x0bde_7a11);
-        let mut nets = vec![(lattice(12, 12, 100.0), None)];
-        for seed in 1..3u64 {
-            let mut r = Rng(0x1234_5678 * seed);
-            let g = random_network(14, 14, 120.0, &mut r);
-            let costs: Vec<f64> = (0..g.n_segments()).map(|_| 1.0 + 2.0 * r.f()).collect();
-            nets.push((g.clone(), None));
-            nets.push((g, Some(costs)));
-        }
-        let (mut rows_seen, mut paths_seen) = (0, 0);
-        for (g, costs) in &nets {
-            let n = g.n_segments() as u32;
-            let mut shuffled: Vec<u32> = (0..n).collect();
-            for i in (1..shuffled.len()).rev() {
-                shuffled.swap(i, (rng.f() * (i + 1) as f64) as usize);
-            }
-            let hilbert = locality_order(g);
-            let moved = hilbert
-                .iter()
-                .enumerate()
-                .filter(|&(i, &e)| i as u32 != e)
-                .count();
-            assert!(
-                moved > g.n_segments() / 2,
-                "the Hilbert order moves {moved} ids"
-            );
-            let orders = [
-                TurnTables::unpermuted(g),
-                TurnTables::new(g),
-                TurnTables::with_order(g, shuffled),
-                TurnTables::with_order(g, (0..n).rev().collect()),
-            ];
-            for tc in [0.0, 100.0] {
-                for _ in 0..25 {
-                    let source = (rng.f() * n as f64) as u32 % n;
-                    let targets: Vec<u32> =
-                        (0..5).map(|_| (rng.f() * n as f64) as u32 % n).collect();
-                    let bound = 300.0 + 1500.0 * rng.f();
-                    let mut got = Vec::new();
-                    for tables in &orders {
-                        let cx = SearchCtx {
-                            tables,
-                            ..SearchCtx::of(g, costs.as_deref(), tc)
-                        };
-                        let mut s = TurnSearch::new(g.n_segments());
-                        let mut one = Vec::new();
-                        for net in [false, true] {
-                            if net {
-                                s.prepare_bound(&cx, &[source, targets[0]], &targets, bound);
-                            }
-                            let id = net.then(|| s.bound_id());
-                            let r = s.run(&cx, source, bound, &targets, id, |_, _, _| false);
-                            let rows: Vec<_> = r
-                                .rows
-                                .iter()
-                                .map(|r| (r.0, r.1.to_bits(), r.2.to_bits(), r.3))
-                                .collect();
-                            let paths: Vec<Option<Vec<u32>>> = targets
-                                .iter()
-                                .map(|&t| {
-                                    let mut p = Vec::new();
-                                    r.path(source, t, &mut p).then_some(p)
-                                })
-                                .collect();
-                            one.push((rows, paths, r.complete));
-                        }
-                        got.push(one);
-                    }
-                    for other in &got[1..] {
-                        assert_eq!(other, &got[0], "from {source} to {targets:?}");
-                    }
-                    rows_seen += got[0].iter().map(|o| o.0.len()).sum::<usize>();
-                    paths_seen += got[0]
-                        .iter()
-                        .flat_map(|o| &o.1)
-                        .filter(|p| p.as_ref().is_some_and(|p| !p.is_empty()))
-                        .count();
-                }
-            }
-        }
-        assert!(
-            rows_seen > 5000 && paths_seen > 50,
-            "a weak test: {rows_seen} rows, {paths_seen} routes"
-        );
     }
 
     #[test]
