@@ -143,11 +143,8 @@ def test_predict_batches_give_the_reference(kind: str, use_filter: bool) -> None
     assert top.shape == (src.shape[0], 5)
 
 
-@pytest.mark.parametrize("kind", NEURAL)
-def test_beam_search_steps_only_the_live_beams(kind: str) -> None:
-    g = _graph()
-    model, src = _model(kind, g), _src(g)
-    filt = SuccessorFilter(g)
+def _count_decoder_rows(model: Any) -> list[int]:
+    """Wrap ``model.decoder_step`` to record the rows of every call; the list it fills."""
     rows: list[int] = []
     step = model.decoder_step
 
@@ -155,7 +152,16 @@ def test_beam_search_steps_only_the_live_beams(kind: str) -> None:
         rows.append(len(token))
         return step(state, token)
 
-    model.decoder_step = counted  # type: ignore[method-assign]
+    model.decoder_step = counted
+    return rows
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+def test_beam_search_steps_only_the_live_beams(kind: str) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g)
+    filt = SuccessorFilter(g)
+    rows = _count_decoder_rows(model)
     with torch.no_grad():
         out = beam_search(model, src, l_out=4, beam=3, filt=filt)
     want = ref.beam_search(model, src, l_out=4, beam=3, filt=filt)
@@ -175,14 +181,7 @@ def test_best_only_beam_search_gives_the_best_of_the_full_search(
     g = _graph()
     model, src = _model(kind, g), _src(g)
     filt = SuccessorFilter(g) if use_filter else None
-    rows: list[int] = []
-    step = model.decoder_step
-
-    def counted(state: Any, token: torch.Tensor) -> Any:
-        rows.append(len(token))
-        return step(state, token)
-
-    model.decoder_step = counted  # type: ignore[method-assign]
+    rows = _count_decoder_rows(model)
     with torch.no_grad():
         full = beam_search(model, src, l_out=4, beam=3, filt=filt)
         n_full = list(rows)
