@@ -517,7 +517,7 @@ def run_kubicka(args: argparse.Namespace) -> None:
     )
     print("|---|---|---|---|---|---|---|---|")
     for name, r in cfgs:
-        sel = [x for x in rows if x["rate_s"] == r and x["variant"] == name]
+        sel = _rows_of(rows, name, r)
         w = np.array([x["true_m"] for x in sel])
         p = np.array([x["precision"] for x in sel])
         c = np.array([x["recall"] for x in sel])
@@ -539,6 +539,11 @@ def run_kubicka(args: argparse.Namespace) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
 
+def _rows_of(rows: list[dict[str, Any]], variant: str, rate: int) -> list[dict[str, Any]]:
+    """The per-track rows of one variant at one rate."""
+    return [x for x in rows if x["rate_s"] == rate and x["variant"] == variant]
+
+
 def _print_causes(rows: list[dict[str, Any]], keys: list[tuple[str, int]]) -> None:
     """The ``--diagnose`` table: wrongly matched km by cause, and the tracks that hold most."""
     print(
@@ -547,7 +552,7 @@ def _print_causes(rows: list[dict[str, Any]], keys: list[tuple[str, int]]) -> No
     )
     print("|---|---|---|" + "---|" * len(CAUSES) + "---|---|---|---|")
     for name, r in keys:
-        sel = [x for x in rows if x["rate_s"] == r and x["variant"] == name]
+        sel = _rows_of(rows, name, r)
         km = {c: sum(x[c] for x in sel) / 1000 for c in CAUSES}
         tot = sum(km.values())
         n = sum(x["fixes"] for x in sel)
@@ -566,7 +571,7 @@ def _print_causes(rows: list[dict[str, Any]], keys: list[tuple[str, int]]) -> No
     )
     print("|---|---|---|---|---|---|---|")
     for name, r in keys:
-        sel = [x for x in rows if x["rate_s"] == r and x["variant"] == name]
+        sel = _rows_of(rows, name, r)
         km = {c: sum(x[c] for x in sel) / 1000 for c in ENDS}
         cells = f"{km['start_m']:.1f} ({km['start_driven_m']:.1f}) | {km['end_m']:.1f} "
         cells += f"({km['end_driven_m']:.1f})"

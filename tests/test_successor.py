@@ -328,6 +328,26 @@ def test_ensemble_heads_average_probabilities(grid: FakeNetwork) -> None:
     assert not torch.allclose(heads[0][ok], heads[1][ok])  # different initialisations
 
 
+def _check_group_needs_its_columns(  # type: ignore[no-untyped-def]
+    model, src, tgt, m, net, mcfg, tmp_path: Path, *, width: int, column: str, **given
+) -> None:
+    """A group that reads a dataset's per-window ``column`` (the last ``width`` features):
+    zero without it, decodes with it (``given``), and a dataset built without the column
+    cannot train it: the error names the flag (``--fixes`` for ``fix``, ``--prefix``)."""
+    bare = model.features(src, model.counts)
+    assert (bare.feats[:, -width:] == 0).all()
+    got, _ = model.predict_fast(src, l_out=3, **given)
+    assert got.shape == tgt.shape
+    plain = dataset_build(
+        m, net, out_dir=tmp_path / "plain", config=DatasetConfig(l_in=5, l_out=3, split="trip")
+    )
+    assert np.isnan(getattr(plain, column)).all()
+    flag = {"fix": "--fixes", "prefix": "--prefix"}[column]
+    with pytest.raises(ConfigError, match=flag):
+        train(tmp_path / "plain", out_dir=tmp_path / "run2", model_config=mcfg,
+              config=TrainConfig(progress=False))  # fmt: skip
+
+
 def test_speed_group_uses_the_windows_fixes(tmp_path: Path) -> None:
     """The ``speed`` group: the speed between the window's last two fixes (dataset ``fix``),
     the metres past the last fix growing with the predicted steps; unknown without fixes."""
@@ -371,19 +391,10 @@ def test_speed_group_uses_the_windows_fixes(tmp_path: Path) -> None:
     np.testing.assert_allclose(
         f2.feats[:, -N_SPEED + 3], np.log1p(fix[f2.row, 3] + 100.0) / 7.0, rtol=1e-5
     )
-    # without fixes: the whole group is zero ("unknown")
-    bare = model.features(src, model.counts)  # type: ignore[operator]
-    assert (bare.feats[:, -N_SPEED:] == 0).all()
-    with_fix, _ = model.predict_fast(src, l_out=3, fix=fix)  # type: ignore[operator]
-    assert with_fix.shape == tgt.shape
-    # a dataset built without --fixes cannot train the group: the error names the flag
-    plain = dataset_build(
-        m, net, out_dir=tmp_path / "plain", config=DatasetConfig(l_in=5, l_out=3, split="trip")
+    # without fixes: the whole group is zero ("unknown"); a dataset without --fixes refuses it
+    _check_group_needs_its_columns(
+        model, src, tgt, m, net, mcfg, tmp_path, width=N_SPEED, column="fix", fix=fix
     )
-    assert np.isnan(plain.fix).all()
-    with pytest.raises(ConfigError, match="--fixes"):
-        train(tmp_path / "plain", out_dir=tmp_path / "run2", model_config=mcfg,
-              config=TrainConfig(progress=False))  # fmt: skip
 
 
 def test_route_group_finds_the_detour_of_a_hand_made_path(tmp_path: Path) -> None:
@@ -503,15 +514,7 @@ def test_prefix_group_uses_the_piece_so_far(tmp_path: Path) -> None:
     x2 = f2.feats[:, -N_PREFIX:].astype(np.float64)
     np.testing.assert_allclose(x2[:, 7], np.log1p(pre[f2.row, 4] + 100.0) / 10.0, rtol=1e-5)
     np.testing.assert_allclose(x2[:, 9], np.log1p(pre[f2.row, 3] + 1.0) / 5.0, rtol=1e-5)
-    # without the columns: the whole group is zero ("unknown")
-    bare = model.features(src, model.counts)  # type: ignore[operator]
-    assert (bare.feats[:, -N_PREFIX:] == 0).all()
-    got, _ = model.predict_fast(src, l_out=3, prefix=pre)  # type: ignore[operator]
-    assert got.shape == tgt.shape
-    plain = dataset_build(
-        m, net, out_dir=tmp_path / "plain", config=DatasetConfig(l_in=5, l_out=3, split="trip")
+    # without the columns: the whole group is zero ("unknown"); without --prefix: refused
+    _check_group_needs_its_columns(
+        model, src, tgt, m, net, mcfg, tmp_path, width=N_PREFIX, column="prefix", prefix=pre
     )
-    assert np.isnan(plain.prefix).all()
-    with pytest.raises(ConfigError, match="--prefix"):
-        train(tmp_path / "plain", out_dir=tmp_path / "run2", model_config=mcfg,
-              config=TrainConfig(progress=False))  # fmt: skip
