@@ -2,9 +2,11 @@
 
 * Kubicka et al. (``../shared/data/kubicka_mapmatching_worldwide``): 50 tracks worldwide, each
   with its own map and a true route (arc ids). Matched at the full ~1 Hz rate and subsampled to
-  30 s and 60 s. The maps have a node at every shape point, so chains of pass-through nodes are
-  first merged into segments (matching works on intersections; the UBODT would otherwise hold
-  every shape point); matched segments are expanded back to arcs for scoring.
+  one fix per 30, 60 or 180 s (``subsample``: the first fix of every window and the track's
+  last fix; ``--drop-last`` leaves the last fix out, the protocol before the ninth round).
+  The maps have a node at every shape point, so chains of pass-through nodes are first merged
+  into segments (matching works on intersections; the UBODT would otherwise hold every shape
+  point); matched segments are expanded back to arcs for scoring.
 * Beijing sparse taxi (``../shared/data/beijing_sparsetaxi_mapmatching_groundtruth``): 34 sparse
   trajectories (10-28 points, hundreds of metres apart) with their true edge paths. True edges
   off the drivable network are reported, and a case whose fixes run against its true path
@@ -17,7 +19,7 @@ and recall (matched length of the true arcs / true length), per track and overal
 
 Usage::
 
-    python benchmarks/bench_match_accuracy.py kubicka [--tracks 0-49] [--rates 1,30,60]
+    python benchmarks/bench_match_accuracy.py kubicka [--rates 1,30,60,180] [--drop-last]
     python benchmarks/bench_match_accuracy.py beijing [--times] [--driven-ends]
     python benchmarks/bench_match_accuracy.py sim
 """
@@ -308,19 +310,33 @@ def _unobserved(
     return float(sum(arc_len[e] for e in before)), float(sum(arc_len[e] for e in after))
 
 
+def subsample(t: np.ndarray, rate: int, *, keep_last: bool = True) -> np.ndarray:
+    """The benchmark's cut of a track to one fix per ``rate`` seconds: a mask over ``t`` (the
+    fixes' seconds, non-decreasing) that keeps the first fix of every ``rate``-second window
+    from the first fix, and, with ``keep_last`` (the protocol since the ninth round), the
+    track's last fix too: a real trace ends at its last GPS report, so the subsampled trace
+    ends where the recording does. ``keep_last=False`` is the old protocol (``--drop-last``),
+    under which up to ``rate`` seconds of the route after the last kept fix are in the truth
+    and in no fix. ``rate <= 1`` keeps every fix."""
+    t = np.asarray(t, dtype=np.float64)
+    if rate <= 1 or len(t) == 0:
+        return np.ones(len(t), bool)
+    bins = np.floor((t - t[0]) / rate)
+    keep = np.concatenate([[True], bins[1:] != bins[:-1]])
+    keep[-1] |= keep_last
+    return keep
+
+
 def kubicka_track(
     tid: str,
     cfgs: dict[tuple[str, int], MatchConfig],
     *,
     with_fastmm: bool = False,
-    keep_last: bool = False,
+    keep_last: bool = True,
     diagnose: bool = False,
 ) -> list[dict[str, Any]]:
-    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared).
-
-    Subsampling keeps the first fix of every ``rate``-second window; ``keep_last`` keeps the
-    track's last fix too, so the subsampled trace ends where the true route does (without it
-    up to ``rate`` seconds of the route after the last kept fix are never observed)."""
+    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared),
+    each rate's trace cut by ``subsample`` (``keep_last``: the track's last fix kept)."""
     d = KUBICKA / tid
     nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
     arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
@@ -352,14 +368,7 @@ def kubicka_track(
             )
         fmm_net.finalize()
     for (variant, rate), cfg in cfgs.items():
-        t = track[:, 2]
-        if rate > 1:
-            bins = np.floor((t - t[0]) / rate)
-            keep = np.concatenate([[True], bins[1:] != bins[:-1]])
-            keep[-1] |= keep_last
-        else:
-            keep = np.ones(len(t), bool)
-        pts = track[keep]
+        pts = track[subsample(track[:, 2], rate, keep_last=keep_last)]
         if cfg.delta_m not in ubodts:
             ubodts[cfg.delta_m] = build_ubodt(net, delta_m=cfg.delta_m)
         t0 = time.perf_counter()
@@ -511,6 +520,10 @@ def run_kubicka(args: argparse.Namespace) -> None:
                 flush=True,
             )
     print(f"\nconfigs: {[(r, c.__dict__) for r, c in cfgs.items()]}")
+    print(
+        "subsampled traces: "
+        + ("the track's last fix kept (the protocol)" if args.keep_last else "--drop-last")
+    )
     print(
         "| variant | rate | tracks | precision (mean) | recall (mean) | "
         "precision (length-weighted) | recall (length-weighted) | splits |"
@@ -810,10 +823,21 @@ def main() -> None:
     ap.add_argument("--fmm-exact", action="store_true", help="score exactly as FMM")
     ap.add_argument("--variants", default="", help="name:opt=v,opt=v ... (space-separated)")
     ap.add_argument("--json", default=None)
-    ap.add_argument(
+    last = ap.add_mutually_exclusive_group()
+    last.add_argument(
         "--keep-last",
+        dest="keep_last",
         action="store_true",
-        help="Kubicka: subsampled traces keep the track's last fix (they end where the route does)",
+        default=True,
+        help="Kubicka (the default): subsampled traces keep the track's last fix, so they end "
+        "where the recording does, as a real trace ends at its last GPS report",
+    )
+    last.add_argument(
+        "--drop-last",
+        dest="keep_last",
+        action="store_false",
+        help="Kubicka: the old protocol (before the ninth round): only the first fix of every "
+        "window, so up to one interval of the route after the last kept fix is never observed",
     )
     ap.add_argument("--threads", type=int, default=0, help="Beijing: matcher threads (0 = all)")
     ap.add_argument(

@@ -818,6 +818,26 @@ def test_kubicka_tracks_match_their_true_routes(track: str) -> None:
         assert row["precision"] >= min_p and row["recall"] >= min_r, (mode, row)
 
 
+def test_kubicka_subsample_keeps_each_window_s_first_fix_and_the_track_s_last() -> None:
+    from benchmarks.bench_match_accuracy import subsample
+
+    t = np.array([0.0, 10.0, 29.0, 30.0, 45.0, 61.0, 75.0])
+    # one fix per 30 s window: 0, 30, 61; the protocol keeps the last fix (75) too
+    assert subsample(t, 30).tolist() == [True, False, False, True, False, True, True]
+    assert subsample(t, 30, keep_last=False).tolist() == [
+        True, False, False, True, False, True, False,
+    ]  # fmt: skip
+    # a last fix that opens its own window is kept either way, and kept once
+    assert subsample(t[:6], 30).tolist() == subsample(t[:6], 30, keep_last=False).tolist()
+    assert subsample(t[:6], 30).sum() == 3
+    # windows count from the first fix, not from zero
+    assert subsample(t + 15.0, 30).tolist() == subsample(t, 30).tolist()
+    # at 1 Hz every fix stays; a one-fix track is its own first and last fix
+    assert subsample(t, 1).all() and subsample(t, 1, keep_last=False).all()
+    assert subsample(np.array([5.0]), 60).tolist() == [True]
+    assert subsample(np.array([]), 60).tolist() == []
+
+
 def test_kubicka_unobserved_route_is_cut_at_the_first_and_last_fix() -> None:
     from benchmarks.bench_match_accuracy import _unobserved
 
