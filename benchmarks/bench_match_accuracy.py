@@ -448,6 +448,7 @@ SCORING = (
     "transition_beta_per_s",
     "junction_penalty",
     "route_shape_weight",
+    "min_step_m",
 )
 
 

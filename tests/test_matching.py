@@ -237,6 +237,25 @@ def test_bad_points_are_skipped_and_reported() -> None:
     assert (one.trip_id, len(one.cpath)) == ("one", 1)
 
 
+def test_thinning_skips_fixes_near_the_previous_kept_one_and_fmm_exact_turns_it_off() -> None:
+    # The Rust test's case: the fix at 55 is 5 m behind the one at 60 (without a tolerance
+    # the path loops round the block to reach it); at 10 m it and the fix at 66 are thinned,
+    # the one at 72 (12 m from 60, the previous kept fix) is kept.
+    net = grid()
+    trips = {"trip_id": [1] * 6, "x": [20.0, 60.0, 55.0, 66.0, 72.0, 90.0], "y": [1.0] * 6}
+    base = {"k": 4, "radius_m": 40.0, "gps_error_m": 10.0, "reverse_tolerance_m": 0.0}
+    thin = match_trips(net, trips, MatchConfig(min_step_m=10.0, **base))
+    names = [POINT_STATUS[s] for s in thin.status]
+    assert names == ["matched", "matched", "thinned", "thinned", "matched", "matched"]
+    s = thin.summary()
+    assert (s["matched"], s["skipped"], s["skipped_by_reason"]["thinned"]) == (4, 2, 2)
+    (piece,) = list(thin)
+    assert piece.points.tolist() == [0, 1, 4, 5] and len(piece.cpath) == 1
+    for cfg in (MatchConfig(**base), MatchConfig(fmm_exact=True, min_step_m=10.0, **base)):
+        (every,) = list(match_trips(net, trips, cfg))
+        assert every.points.tolist() == list(range(6)) and len(every.cpath) > 1
+
+
 def test_empty_input_and_missing_columns() -> None:
     net = grid()
     empty = pd.DataFrame({"trip_id": [], "x": [], "y": []})
@@ -328,6 +347,7 @@ def test_speed_bound_splits() -> None:
         ("transition_beta_per_s", -1.0),
         ("junction_penalty", -0.5),
         ("route_shape_weight", float("nan")),
+        ("min_step_m", -1.0),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

@@ -150,6 +150,7 @@ class MatchOptions(TypedDict):
     emission_huber_m: float
     junction_penalty: float
     route_shape_weight: float
+    min_step_m: float
     road_speed_mps: npt.NDArray[np.float64] | None
 
 #: The keys of :class:`MatchOptions`, as the binding reads them.

@@ -55,7 +55,14 @@ __all__ = [
 ]
 
 #: Status code of each input point (``MatchResult.status``), as written by the Rust core.
-POINT_STATUS = ("matched", "no_candidate", "bad_coordinate", "bad_time", "duplicate_time")
+POINT_STATUS = (
+    "matched",
+    "no_candidate",
+    "bad_coordinate",
+    "bad_time",
+    "duplicate_time",
+    "thinned",
+)
 #: Why a matched piece ended (``piece_end`` / the ``status`` column of the output).
 PIECE_END = ("end", "unreachable", "too_fast")
 #: Values of :attr:`MatchConfig.ubodt_mode`.
@@ -250,6 +257,13 @@ class MatchConfig:
         "metre between the fixes, so the route that keeps to the line between far fixes scores "
         "higher; only between fixes at least route_time_min_gap_m apart. 0 = off.",
     )
+    min_step_m: float = option(
+        0.0,
+        "Thinning (Newson & Krumm 2009): a fix less than this far (m, straight line) from the "
+        "previous kept fix is not matched (status 'thinned', counted as skipped): at dense "
+        "rates it adds no route choice, only the chance that a standing or crawling car's GPS "
+        "noise reads as a backward move, a loop or a U-turn. 0 = every fix is matched.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -394,6 +408,7 @@ _SCORING = (
     "transition_beta_per_s",
     "junction_penalty",
     "route_shape_weight",
+    "min_step_m",
 )
 
 

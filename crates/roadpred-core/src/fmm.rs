@@ -157,13 +157,23 @@ pub struct Scoring {
     /// line between them scores higher, whatever their lengths. Only on the turn-priced and
     /// min-cost routes (fixes at least `route_time_min_gap_m` apart); 0 = off.
     pub route_shape_weight: f64,
+    /// Thinning (Newson & Krumm 2009 drop every fix within two GPS sigmas of the last one
+    /// kept): a fix less than this far (straight line) from the previous kept fix is not
+    /// matched (status [`PointStatus::Thinned`]). At dense rates such a fix adds no route
+    /// choice, only the chance that its noise reads as a backward move, a loop round the block
+    /// or a U-turn (a car standing or crawling among noisy fixes). The batch and the online
+    /// matcher thin alike (the reference is the previous *kept* fix, so a standing car keeps
+    /// one fix until it has moved this far). 0 = every fix is matched.
+    pub min_step_m: f64,
 }
 
 impl Scoring {
-    /// True when every term is off (whatever `route_time_min_gap_m`, and whatever the decoder:
-    /// `posterior_temperature`): the matcher then scores exactly as FMM.
+    /// True when every term is off (whatever `route_time_min_gap_m`, whatever the decoder:
+    /// `posterior_temperature`, and whatever the thinning: `min_step_m`, which chooses the
+    /// fixes, not their scores): the matcher then scores exactly as FMM.
     pub fn is_fmm(&self) -> bool {
         Self {
+            min_step_m: 0.0,
             route_time_min_gap_m: 0.0,
             heading_max_gap_m: 0.0,
             sparse_gap_m: 0.0,
@@ -356,6 +366,12 @@ impl MatchConfig {
                 true,
                 "must be >= 0 (0 = off)",
             ),
+            (
+                "min_step_m",
+                self.scoring.min_step_m,
+                true,
+                "must be >= 0 (0 = every fix)",
+            ),
         ];
         let w = self.scoring.route_time_weight;
         if !(0.0..=1.0).contains(&w) {
@@ -413,6 +429,8 @@ pub enum PointStatus {
     BadTime = 3,
     /// The timestamp equals the previous point's.
     DuplicateTime = 4,
+    /// Closer than [`Scoring::min_step_m`] to the previous kept point.
+    Thinned = 5,
 }
 
 /// Why a matched piece ended.
@@ -1319,6 +1337,13 @@ impl<'a> Matcher<'a> {
 
     /// The candidates of a fix at `p`, `prev` the previous kept fix (none for the first):
     /// `k` within `radius_m`, or more and wider beyond [`Scoring::sparse_gap_m`].
+    /// Whether the fix at `p` is thinned away: closer than [`Scoring::min_step_m`] to the
+    /// previous kept fix `prev` (the batch and the online matcher alike).
+    pub(crate) fn thinned(&self, prev: Option<[f64; 2]>, p: [f64; 2]) -> bool {
+        let min = self.cfg.scoring.min_step_m;
+        min > 0.0 && prev.is_some_and(|q| (p[0] - q[0]).hypot(p[1] - q[1]) < min)
+    }
+
     pub(crate) fn candidates(&self, prev: Option<[f64; 2]>, p: [f64; 2]) -> Vec<Candidate> {
         let (cfg, sc) = (&self.cfg, &self.cfg.scoring);
         let sparse = (sc.sparse_k > cfg.k || sc.sparse_radius_m > cfg.radius_m)
@@ -1640,6 +1665,10 @@ impl<'a> Matcher<'a> {
                 .kept
                 .last()
                 .map(|&q| [traj.x[q as usize], traj.y[q as usize]]);
+            if self.thinned(prev, p) {
+                status[i] = PointStatus::Thinned;
+                continue;
+            }
             let cands = self.candidates(prev, p);
             if cands.is_empty() {
                 status[i] = PointStatus::NoCandidate;
@@ -2337,6 +2366,63 @@ mod tests {
         let r = m.match_one(xy(&x, &y), &mut ws);
         assert_ne!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
         assert_connected(&f.g, &r);
+    }
+
+    #[test]
+    fn thinning_drops_fixes_near_the_previous_kept_one_batch_and_online_alike() {
+        use crate::online::{OnlineConfig, OnlineMatch};
+        let f = fix(1000.0);
+        // As the reverse-tolerance test: the fix at 55 is 5 m behind the one at 60, and without
+        // a tolerance the path loops round the block to reach it. Thinned at 10 m, it is not
+        // matched and the path stays on 0->1. The fix at 72 is 6 m from the one at 66 but 12 m
+        // from 60, the previous *kept* fix (66 is thinned too), so it is kept.
+        let x = [20.0, 60.0, 55.0, 66.0, 72.0, 90.0];
+        let y = [1.0; 6];
+        let thin = MatchConfig {
+            scoring: Scoring {
+                min_step_m: 10.0,
+                ..Scoring::default()
+            },
+            ..cfg()
+        };
+        let m = Matcher::new(&f.g, &f.idx, &f.ub, thin).unwrap();
+        let mut ws = Workspace::default();
+        let r = m.match_one(xy(&x, &y), &mut ws);
+        use PointStatus::{Matched as M, Thinned as T};
+        assert_eq!(r.status, vec![M, M, T, T, M, M]);
+        assert_eq!(r.pieces.len(), 1);
+        assert_eq!(r.pieces[0].points, vec![0, 1, 4, 5]);
+        assert_eq!(r.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
+        // The online matcher thins the same fixes and gives the same piece.
+        let mut o = OnlineMatch::new(OnlineConfig {
+            lag: 10,
+            keep_segments: 0,
+        })
+        .unwrap();
+        let online: Vec<PointStatus> = x.iter().map(|&xi| o.push(&m, xi, 1.0, None)).collect();
+        assert_eq!(online, r.status);
+        assert_eq!(format!("{:?}", o.finish(&m)), format!("{:?}", r.pieces));
+        // Off (0), every fix is matched and the backward fix costs a loop; FMM-exact scoring
+        // (every term off) still thins: the option chooses fixes, not scores.
+        let m0 = Matcher::new(&f.g, &f.idx, &f.ub, cfg()).unwrap();
+        let r0 = m0.match_one(xy(&x, &y), &mut ws);
+        assert!(r0.status.iter().all(|&s| s == M));
+        assert_ne!(r0.pieces[0].cpath, vec![edge(&f.g, 0, 1)]);
+        assert!(m.config().scoring.is_fmm());
+        // A first fix is never thinned, and a negative or NaN step is an error.
+        let r1 = m.match_one(xy(&x[..1], &y[..1]), &mut ws);
+        assert_eq!(r1.status, vec![M]);
+        for bad in [-1.0, f64::NAN] {
+            let c = MatchConfig {
+                scoring: Scoring {
+                    min_step_m: bad,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            };
+            let e = Matcher::new(&f.g, &f.idx, &f.ub, c).err().unwrap();
+            assert!(e.to_string().contains("min_step_m"), "{e}");
+        }
     }
 
     #[test]

@@ -190,7 +190,11 @@ impl OnlineMatch {
         if let Some(ti) = t {
             self.last_t = ti;
         }
-        let cands = m.candidates(self.prev_kept.map(|(q, _)| q), [x, y]);
+        let prev = self.prev_kept.map(|(q, _)| q);
+        if m.thinned(prev, [x, y]) {
+            return PointStatus::Thinned;
+        }
+        let cands = m.candidates(prev, [x, y]);
         if cands.is_empty() {
             return PointStatus::NoCandidate;
         }
@@ -712,6 +716,10 @@ mod tests {
                 ..Default::default()
             },
             Scoring {
+                min_step_m: 40.0,
+                ..Default::default()
+            },
+            Scoring {
                 transition_beta_m: 0.0,
                 heading_weight: 1.0,
                 uturn_penalty: 3.0,
@@ -732,6 +740,7 @@ mod tests {
                 emission_huber_m: 0.0,
                 junction_penalty: 0.3,
                 route_shape_weight: 2.0,
+                min_step_m: 20.0,
                 // A decoder of the whole trip, not a term: online sessions decode with Viterbi.
                 posterior_temperature: 0.0,
             },

@@ -58,6 +58,7 @@ match_options! {
     emission_huber_m: f64,
     junction_penalty: f64,
     route_shape_weight: f64,
+    min_step_m: f64,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
 }
 
@@ -115,6 +116,7 @@ impl<'py> MatchOptions<'py> {
                 emission_huber_m: self.emission_huber_m,
                 junction_penalty: self.junction_penalty,
                 route_shape_weight: self.route_shape_weight,
+                min_step_m: self.min_step_m,
             },
         }
     }
