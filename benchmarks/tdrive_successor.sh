@@ -9,6 +9,10 @@
 #        | data8 | vehicle8      (the eighth session: the vehicle-disjoint split as dataset format 5
 #                                 with data5_trip's flags, and the default model on it, seeds 0-2,
 #                                 the order-2 chain in seed 0's run)
+#        | signal9 | gate9         (the ninth session, no training: the vehicle's own history against
+#                                 the fleet's order-2 counts, tdrive_vehicle_signal.py, on
+#                                 data5_trip and data5_vehicle; the confidence gate between
+#                                 the saved default models and the chain, tdrive_gate.py)
 #        | main | orders3 | splits | vehicle | seeds | variant | ablation      (needs $R/data_{trip,vehicle,random}, $R/beijing)
 #        | new                   (the second session: +vehicle,smooth,gru and +vehicle on the trip split)
 #        | third                 (the third session's reference: trip, vehicle, random, seed 0, greedy + MBR)
@@ -165,6 +169,15 @@ step() {
                 # shellcheck disable=SC2086
                 run "succ5_vehicle_s$seed" "$R/data5_vehicle" --seed $seed $m --decoders greedy,mbr
               done ;;
+    signal9) for s in trip vehicle; do
+               nice -n 10 .venv/bin/python benchmarks/tdrive_vehicle_signal.py "$R/data5_$s" \
+                   > "$R/vsignal_$s.json"
+             done ;;
+    gate9)  # the models of steps fourth (succ_trip_s*) and vehicle8 (succ5_vehicle_s0)
+      for m in succ_trip_s0:trip succ_trip_s1:trip succ_trip_s2:trip succ5_vehicle_s0:vehicle; do
+        nice -n 10 .venv/bin/python benchmarks/tdrive_gate.py "$R/data5_${m#*:}" \
+            "$R/${m%:*}/model.pt" --threads 1 > "$R/gate_${m%:*}.json"
+      done ;;
     main) run succ_trip_s0 "$R/data_trip" --seed 0 ;;
     orders3) run succ3_trip_s0 "$R/data_trip" --seed 0 --orders 3 --no-skipgrams ;;
     splits) for s in vehicle random; do run "succ_${s}_s0" "$R/data_$s" --seed 0; done ;;
