@@ -100,10 +100,10 @@ def main() -> None:
         vg = vg.reshape(2, m, c)
         visits = np.zeros(m * c)
         vk = te_v[row] * n_seg + flat
-        pos = np.searchsorted(visit_key, vk)
-        pos = np.minimum(pos, len(visit_key) - 1)
-        hit = (visit_key[pos] == vk) & (te_v[row] >= 0)
-        visits[hit] = visit_count[pos[hit]]
+        if len(visit_key):  # a dataset without vehicles (-1 everywhere) has no history at all
+            pos = np.minimum(np.searchsorted(visit_key, vk), len(visit_key) - 1)
+            hit = (visit_key[pos] == vk) & (te_v[row] >= 0)
+            visits[hit] = visit_count[pos[hit]]
         visits = visits.reshape(m, c)
         # the vehicle's pick, backing off: last two (table 2), last one (table 1), visited
         v_pick = np.full(m, -1)
