@@ -69,7 +69,7 @@ def gate_features(part: dict[str, Any], dec: str, deg: npt.NDArray[np.int64]) ->
 
 
 def fit_logistic(x: Any, y: Any, ridge: float = 1e-3, steps: int = 25) -> Any:
-    """Weights of ``P(y) = sigmoid(x @ w)`` by Newton's method (features standardised)."""
+    """``P(y = 1 | x)`` of a logistic regression fitted by Newton's method (standardised x)."""
     mu, sd = x.mean(axis=0), x.std(axis=0)
     mu[0], sd[0] = 0.0, 1.0
     sd[sd == 0] = 1.0
