@@ -12,7 +12,8 @@
   off the drivable network are reported, and a case whose fixes run against its true path
   (case 6: its timestamps rise from the end of the hand-traced path to its start, which is
   mostly one-way the other way) is scored both with and without it (``beijing_truth``).
-* ``sim``: the simulator's own truth (``roadpred.simulate_eval``), fixes every 10 s.
+* ``sim``: the simulator's own truth (``roadpred.simulate_eval``), fixes every 10 s
+  (``--diagnose``: where on the true paths each variant loses segments the first one has).
 
 Scores are length-weighted route precision (true length of the matched arcs / matched length)
 and recall (matched length of the true arcs / true length), per track and overall.
@@ -21,7 +22,7 @@ Usage::
 
     python benchmarks/bench_match_accuracy.py kubicka [--rates 1,30,60,180] [--drop-last]
     python benchmarks/bench_match_accuracy.py beijing [--times] [--driven-ends]
-    python benchmarks/bench_match_accuracy.py sim
+    python benchmarks/bench_match_accuracy.py sim [--diagnose --variants "a: b:min_step_m=15"]
 """
 
 from __future__ import annotations
@@ -784,7 +785,7 @@ def run_sim(args: argparse.Namespace) -> None:
     from roadpred.cleaning import clean_trips
     from roadpred.network import default_network
     from roadpred.simulate import SimConfig, read_truth, simulate
-    from roadpred.simulate_eval import matching_accuracy
+    from roadpred.simulate_eval import lost_true_segments, matched_segments, matching_accuracy
 
     net = default_network()
     with tempfile.TemporaryDirectory() as tmp:
@@ -794,6 +795,7 @@ def run_sim(args: argparse.Namespace) -> None:
         paths, fixes = read_truth(sim)
     print("| variant | fix-segment accuracy % | route precision % | route recall % |")
     print("|---|---|---|---|")
+    matched = {}
     for name, kv in _variants(args):
         opts = {"radius_m": 150.0, "gps_error_m": 20.0, "threads": 1, **_scoring(args), **kv}
         res = match_trips(net, cleaned, MatchConfig(**opts))
@@ -803,6 +805,36 @@ def run_sim(args: argparse.Namespace) -> None:
             f"{acc['route_precision_pct']['overall']:.2f} | "
             f"{acc['route_recall_pct']['overall']:.2f} |",
             flush=True,
+        )
+        matched[name] = matched_segments(net, res, cleaned)
+    if not args.diagnose or len(matched) < 2:
+        return
+    # The true segments the first variant matched and each other one does not, by where they
+    # lie on the true path (``lost_true_segments``): a path that stops short loses them at the end.
+    length = np.asarray(net.length_m)
+    true_paths = dict(zip(paths["trip_id"].to_numpy(), paths["path"], strict=True))
+    base_name, *others = matched
+    print(
+        f"\n| variant | true segments lost against {base_name}: at the start | inside | at the end "
+        "| their length m (of the true paths') |"
+    )
+    print("|---|---|---|---|---|")
+    total = sum(
+        float(length[net.index_of(np.unique(np.asarray(p)))].sum()) for p in true_paths.values()
+    )
+    for name in others:
+        lost = {"start": [], "inside": [], "end": []}
+        for sid, tp in true_paths.items():
+            by = lost_true_segments(
+                tp, matched[base_name].get(sid, set()), matched[name].get(sid, set())
+            )
+            for w, segs in by.items():
+                lost[w] += segs
+        segs = [s for v in lost.values() for s in v]
+        m = float(length[net.index_of(np.asarray(segs, dtype=np.int64))].sum()) if segs else 0.0
+        print(
+            f"| {name} | {len(lost['start'])} | {len(lost['inside'])} | {len(lost['end'])} "
+            f"| {m:.0f} ({m / total:.2%}) |"
         )
 
 
@@ -855,7 +887,9 @@ def main() -> None:
         action="store_true",
         help="Kubicka and Beijing: wrongly matched length by cause (reverse, off radius, k, "
         "choice, route), the wrong length on the pieces' first / last segments, and (Kubicka) "
-        "the true length before the first / after the last kept fix (the recall reachable)",
+        "the true length before the first / after the last kept fix (the recall reachable); "
+        "sim: the true segments the first variant matched and each other one does not, at the "
+        "start, inside or at the end of the true paths",
     )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(

@@ -9,6 +9,7 @@ cleaned part of one simulated trip on one side.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,7 +27,7 @@ if TYPE_CHECKING:
     from roadpred.matching import MatchResult
     from roadpred.network import RoadNetwork
 
-__all__ = ["matching_accuracy", "write_matched"]
+__all__ = ["lost_true_segments", "matched_segments", "matching_accuracy", "write_matched"]
 
 
 def matching_accuracy(
@@ -71,16 +72,7 @@ def matching_accuracy(
     near = g.is_successor(o, t) | g.is_successor(t, o) | ((u[o] == v[t]) & (v[o] == u[t]))
     near_pct = 100.0 * float(near.mean()) if len(near) else math.nan
 
-    # routes: cleaned trip -> simulated trip
-    src_of = dict(
-        zip(cleaned["trip_id"].to_numpy(), cleaned["source_trip_id"].to_numpy(), strict=False)
-    )
-    co = raw["piece_cpath_offsets"].astype(np.int64)
-    cp = edge_id[raw["cpath"].astype(np.int64)]
-    matched: dict[int, set[int]] = {}
-    for i in range(len(piece_trip)):
-        sid = int(src_of[result.trip_ids[piece_trip[i]]])
-        matched.setdefault(sid, set()).update(cp[co[i] : co[i + 1]].tolist())
+    matched = matched_segments(net, result, cleaned)
     true_paths = dict(zip(paths["trip_id"].to_numpy(), paths["path"], strict=True))
     prec, rec, inter, n_m, n_t = [], [], 0, 0, 0
     for sid, segs in matched.items():
@@ -117,6 +109,43 @@ def matching_accuracy(
         "splits": summary["splits"],
         "match_seconds": summary["seconds"],
     }
+
+
+def matched_segments(
+    net: RoadNetwork, result: MatchResult, cleaned: pd.DataFrame
+) -> dict[int, set[int]]:
+    """The segment ids (``net.edge_id``) of the ``cpath``s of each simulated trip: all its
+    pieces and cleaned parts together, keyed by the simulated trip (``source_trip_id``)."""
+    raw = result.raw
+    edge_id = np.asarray(net.edge_id, dtype=np.int64)
+    src_of = dict(
+        zip(cleaned["trip_id"].to_numpy(), cleaned["source_trip_id"].to_numpy(), strict=False)
+    )
+    piece_trip = raw["piece_trip"].astype(np.int64)
+    co = raw["piece_cpath_offsets"].astype(np.int64)
+    cp = edge_id[raw["cpath"].astype(np.int64)]
+    matched: dict[int, set[int]] = {}
+    for i in range(len(piece_trip)):
+        sid = int(src_of[result.trip_ids[piece_trip[i]]])
+        matched.setdefault(sid, set()).update(cp[co[i] : co[i + 1]].tolist())
+    return matched
+
+
+def lost_true_segments(
+    true_path: Sequence[int], base: set[int], new: set[int]
+) -> dict[str, list[int]]:
+    """The segments of ``true_path`` that the ``base`` match has and the ``new`` one lacks, by
+    where they lie on the true path: ``start`` before the first true segment ``new`` matched,
+    ``end`` after its last (there the new path stops short), ``inside`` between (all ``end``
+    when ``new`` matched none). Each segment counts once, at its first place on the path."""
+    path = list(dict.fromkeys(int(s) for s in true_path))
+    hit = [j for j, s in enumerate(path) if s in new]
+    lo, hi = (min(hit), max(hit)) if hit else (len(path), -1)
+    out: dict[str, list[int]] = {"start": [], "inside": [], "end": []}
+    for j, s in enumerate(path):
+        if s in base and s not in new:
+            out["end" if j > hi else "start" if j < lo else "inside"].append(s)
+    return out
 
 
 def write_matched(result: MatchResult, cleaned: pd.DataFrame, path: Path) -> None:
