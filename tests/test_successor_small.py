@@ -16,7 +16,14 @@ from roadpred.candidates import SMALL_MAX_WINDOWS
 from roadpred.features import NgramCounts
 from roadpred.models.base import ModelConfig, build_model
 from roadpred.models.successor import Side
-from roadpred.models.successor_small import CountColumns, MergedCounts, SegmentColumns, caches
+from roadpred.models.successor_small import (
+    ContextRows,
+    CountColumns,
+    MergedCounts,
+    SegmentColumns,
+    caches,
+    context_rows,
+)
 from synth import random_walks
 from test_decode import _graph, _src, _walks
 from test_successor import _planar_grid, fit_on_grid
@@ -74,7 +81,10 @@ def test_small_requests_search_as_the_batch(grid_model: Any, decoder: str) -> No
     cold then warm, gets the batch search's top-1, top-k of step 1 and width-3 beams carried
     along (the service's one search), with the run's groups and with every group."""
     model, src, side = grid_model
-    counts, _ = caches(model)
+    # the run's groups: the rows per context; every group: the counts columns per context
+    rows = context_rows(model)
+    assert (rows is not None) == (model.groups == tuple(RUN_GROUPS.split(",")))
+    counts: Any = rows if rows is not None else caches(model)[0]
     model.clear_context_cache()  # cold
     assert len(counts) == 0
     seen = counts.hits + counts.misses
@@ -85,7 +95,7 @@ def test_small_requests_search_as_the_batch(grid_model: Any, decoder: str) -> No
     hits, misses = counts.hits, counts.misses
     for n in (1, SMALL_MAX_WINDOWS):  # cold, then warm
         _same(_searched_in_pieces(model, src, side, n, **kw), want)
-    assert caches(model)[0] is counts
+    assert (rows if rows is not None else caches(model)[0]) is counts
     if "smooth" in model.groups:  # its lookups are shared with counts: never cached
         assert len(counts) == 0 and counts.hits + counts.misses == seen
     else:
@@ -144,6 +154,53 @@ def test_cached_columns_are_the_features_columns(grid_model: Any) -> None:
             )
             for name in ("cand", "row", "col", "feats", "ctx", "path"):
                 np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
+
+
+def test_context_rows_are_the_features(grid_model: Any) -> None:
+    """`ContextRows` (rows kept per context, the per-path columns computed per path) gives
+    bit-identical features to `features`, after the input and after one to four predicted
+    segments, cold and warm, also for paths that share their context but not their beginning
+    (so a column that depends on more than the context, kept per context, would differ); a
+    model with a group it does not serve has none, and making one says which group."""
+    model, src, side = grid_model
+    rows = context_rows(model)
+    if rows is None:
+        assert not set(model.groups) <= {"counts", "geom", "road", "fourier", "context"}
+        with pytest.raises(ValueError, match="gru"):
+            ContextRows(model, *caches(model))
+        return
+    assert context_rows(model) is rows
+    model.clear_context_cache()
+    assert len(rows) == 0
+    hits, misses = rows.hits, rows.misses
+    rng = np.random.default_rng(0)
+    for t in range(5):
+        seq = np.concatenate([src, src[rng.permutation(len(src)), :t]], axis=1)
+        # the same last `span` segments after another beginning: only the per-path columns differ
+        other = seq.copy()
+        other[:, : max(seq.shape[1] - rows.span, 0)] = seq[::-1, : max(seq.shape[1] - rows.span, 0)]
+        both = np.concatenate([seq, other])
+        for pick in (
+            np.arange(len(both)),
+            np.arange(3),
+            np.array([0, 0, 5]),
+            np.array([1, len(seq) - 2]),
+        ):
+            for _ in range(2):  # cold, then warm
+                got = rows(both[pick])
+                want = model.features(both[pick], model.counts, side.take(pick % len(src)))
+                for name in ("cand", "row", "col", "feats", "ctx", "path"):
+                    a, b = getattr(got, name), getattr(want, name)
+                    assert a.dtype == b.dtype and a.shape == b.shape, name
+                    np.testing.assert_array_equal(a, b, name)
+    assert rows.hits > hits and rows.misses - misses == len(rows) > 0
+    with pytest.raises(ValueError, match="at least one path"):
+        rows(src[:0])
+    small = ContextRows(model, *caches(model), limit=2)
+    small(src[:2])
+    assert len(small) == 2
+    small(src[2:3])
+    assert len(small) == 1  # full before the call: started again empty
 
 
 def test_merged_counts_look_up_what_lookup_flat_does(grid_model: Any) -> None:
@@ -237,7 +294,8 @@ def test_served_successor_top1_is_what_evaluate_predicts(tmp_path: Path) -> None
     src = p.to_dense(np.stack(ev["input"].to_numpy()).ravel()).reshape(len(ev), -1)
     top1 = [p.edge_ids(p.forecast(w[None], top_k=3)[0][0].segments) for w in src]
     assert top1 == [list(x) for x in ev["prediction"]]
-    assert len(caches(p.model)[0]) > 0  # the small path served them
+    rows = context_rows(p.model)
+    assert rows is not None and len(rows) > 0  # the small path served them
 
 
 def _torch_rows(model: Any, f: Any) -> list[tuple[list[int], list[float]]]:

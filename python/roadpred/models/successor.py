@@ -301,7 +301,7 @@ class SuccessorModel(PredictionModel):
     def _n_features(self) -> int:
         n = self.config.l_out  # step one-hot
         if "counts" in self.groups:
-            n += 5 * (self.n_orders + len(self.skips)) + 2 + (self.n_orders + 1) + 1
+            n += self._count_width()
         if "geom" in self.groups:
             n += 10
         if "road" in self.groups:
@@ -323,6 +323,65 @@ class SuccessorModel(PredictionModel):
         if "prefix" in self.groups:
             n += N_PREFIX
         return n
+
+    def _count_width(self) -> int:
+        """The ``counts`` group's columns: five per table, the two back-off scores, the hit
+        level's one-hot, the order-2 probability (:meth:`count_columns`)."""
+        return 5 * (self.n_orders + len(self.skips)) + 2 + (self.n_orders + 1) + 1
+
+    def path_layout(self) -> dict[str, slice]:
+        """Where :meth:`features` puts the columns that depend on more of a path than its last
+        :data:`CTX_LAST` segments and the candidate (the small-request path computes only
+        these per path, :class:`roadpred.models.successor_small.ContextRows`): ``step`` (the
+        one-hot of the output step), and with ``geom`` ``bearing`` / ``along`` / ``on_path``
+        (:meth:`origin_columns`) in ``feats``; with ``context`` ``ctx_dist`` in ``ctx``."""
+        out = {"step": slice(0, self.config.l_out)}
+        g0 = self.config.l_out + (self._count_width() if "counts" in self.groups else 0)
+        if "geom" in self.groups:  # turn 2, bearing 2, last-four bearing 2, along 2, U-turn 1
+            out |= {
+                "bearing": slice(g0 + 2, g0 + 4),
+                "along": slice(g0 + 6, g0 + 8),
+                "on_path": slice(g0 + 9, g0 + 10),
+            }
+        if "context" in self.groups:
+            out["ctx_dist"] = slice(4 * CTX_LAST, 4 * CTX_LAST + 1)
+        return out
+
+    def origin(
+        self, seq: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Per path: the end point of its last segment, the vector from its first segment's
+        start to there and that vector's length."""
+        a = self.attrs
+        pe = a.end[seq[:, -1]]
+        dvec = pe - a.start[seq[:, 0]]
+        return pe, dvec, np.sqrt((dvec**2).sum(axis=1))
+
+    def origin_columns(
+        self,
+        seq: npt.NDArray[np.int64],
+        row: npt.NDArray[np.int64],
+        cf: npt.NDArray[np.int64],
+        pe: npt.NDArray[np.float32],
+        dvec: npt.NDArray[np.float32],
+        dist: npt.NDArray[np.float32],
+    ) -> list[npt.NDArray[np.float32]]:
+        """The ``geom`` columns of the candidates ``cf [P]`` (of the paths ``row``) that depend
+        on the path's origin or all of it (:meth:`path_layout`): the candidate's heading against
+        the overall bearing (cos, sin), its step along and across that bearing (/ 200 m,
+        clipped to +-5), whether it is on the path already."""
+        a = self.attrs
+        theta = np.arctan2(dvec[:, 1], dvec[:, 0])
+        ang = a.head[cf] - theta[row]
+        unit = (dvec / np.maximum(dist, 1.0)[:, None])[row]
+        step_vec = a.end[cf] - pe[row]
+        along = (step_vec * unit).sum(-1)
+        cross = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
+        return [
+            np.stack([np.cos(ang), np.sin(ang)], axis=1),
+            np.minimum(np.maximum(np.stack([along, cross], axis=1) / 200.0, -5), 5),
+            (seq[row] == cf[:, None]).any(axis=1).astype(np.float32).reshape(len(cf), 1),
+        ]
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
         q = a * self.graph.n_segments + b
@@ -388,10 +447,7 @@ class SuccessorModel(PredictionModel):
             if "counts" in self.groups:
                 parts += self.count_columns(counts, gram, ctxc, row, colix, cf, m, c)
 
-        origin = a.start[seq[:, 0]]
-        pe = a.end[prev]
-        dvec = pe - origin
-        dist = np.sqrt((dvec**2).sum(axis=1))
+        pe, dvec, dist = self.origin(seq)
         # the columns of (previous segment, candidate) pairs (segment_columns): geom's turn and
         # U-turn flag, then road and fourier
         n_pg = PAIR_GEOM if "geom" in self.groups else 0
@@ -402,22 +458,19 @@ class SuccessorModel(PredictionModel):
             pair = self.segment_columns(cf, pv)
             turn, uturn, static = pair[:2], pair[2:n_pg], pair[n_pg:]
         if "geom" in self.groups:
-            theta = np.arctan2(dvec[:, 1], dvec[:, 0])
             o3 = a.start[seq[:, -min(4, t_len)]]
             d3 = pe - o3
             th3 = np.arctan2(d3[:, 1], d3[:, 0])
-            # the candidate's heading against the overall bearing and the last four segments'
-            ang = a.head[cf][:, None] - np.stack([theta, th3], axis=1)[row]  # [P, 2]
-            unit = (dvec / np.maximum(dist, 1.0)[:, None])[row]
-            step_vec = a.end[cf] - pe[row]
-            along = (step_vec * unit).sum(-1)
-            cross = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
+            # the candidate's heading against the last four segments' bearing
+            ang3 = a.head[cf] - th3[row]
+            bearing, along, on_path = self.origin_columns(seq, row, cf, pe, dvec, dist)
             parts += [
                 *turn,  # the turn onto the candidate: cos, sin
-                np.stack([np.cos(ang), np.sin(ang)], axis=2).reshape(p, 4),
-                np.minimum(np.maximum(np.stack([along, cross], axis=1) / 200.0, -5), 5),
+                bearing,
+                np.stack([np.cos(ang3), np.sin(ang3)], axis=1),
+                along,
                 *uturn,  # the candidate leads straight back into the previous segment
-                (seq[row] == cf[:, None]).any(axis=1).astype(np.float32).reshape(p, 1),
+                on_path,
             ]
         parts += static
         if "vehicle" in self.groups:
@@ -1136,11 +1189,14 @@ class SuccessorModel(PredictionModel):
         )  # fmt: skip
 
     def clear_context_cache(self) -> None:
-        """Forget the small-request path's cached contexts (the ``counts`` columns per context,
-        :mod:`roadpred.models.successor_small`; its tables of the network stay)."""
+        """Forget the small-request path's cached contexts (the ``counts`` columns and the rows
+        per context, :mod:`roadpred.models.successor_small`; its tables of the network stay)."""
         got = getattr(self, "_small_caches", None)
         if got is not None:
             got[0].clear()
+        rows = getattr(self, "_context_rows", None)
+        if rows is not None:
+            rows.clear()
 
     def extra_repr(self) -> str:
         return (

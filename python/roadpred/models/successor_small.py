@@ -176,20 +176,28 @@ class CountColumns:
         self.misses += len(new)
         self.hits += len(keys) - len(new)
         if new:
-            m = self.model
             sub = tails[list(new.values())]
-            prev = sub[:, -1]
-            c = max(int(m._deg[prev].max()), 1)
-            cand = m._cand[prev, :c]
-            r, colix = np.nonzero(cand >= 0)
-            cn = cand[r, colix]
-            gram, ctxr = self.merged.lookup(sub, r, cn)
-            parts = m.count_columns(self.counts, gram, ctxr[:, r], r, colix, cn, len(sub), c)
-            block = np.concatenate(parts, axis=1).astype(np.float32, copy=False)
+            r = np.nonzero(self.model._cand[sub[:, -1]] >= 0)[0]
+            block = self.compute(sub, r)
             ends = np.cumsum(np.bincount(r, minlength=len(sub)))
             for k, b in zip(new, np.split(block, ends[:-1]), strict=True):
                 known[k] = b
         return np.concatenate([known[k] for k in keys])
+
+    def compute(
+        self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], *_: Any
+    ) -> npt.NDArray[np.float32]:
+        """The columns ``[P, W]`` of every candidate after the paths ``seq [M, T]`` (``row``:
+        each candidate's path, as ``features`` lays them out), looked up anew (not cached)."""
+        m = self.model
+        prev = seq[:, -1]
+        c = max(int(m._deg[prev].max()), 1)
+        cand = m._cand[prev, :c]
+        r, colix = np.nonzero(cand >= 0)
+        cn = cand[r, colix]
+        gram, ctxr = self.merged.lookup(seq, r, cn)
+        parts = m.count_columns(self.counts, gram, ctxr[:, r], r, colix, cn, len(seq), c)
+        return np.concatenate(parts, axis=1).astype(np.float32, copy=False)
 
 
 class SegmentColumns:
@@ -215,6 +223,111 @@ class SegmentColumns:
         return np.concatenate([t[o[p] : o[p + 1]] for p in prev.tolist()])
 
 
+#: the groups whose every column :class:`ContextRows` serves: each depends on the path's last
+#: :data:`~roadpred.models.successor.CTX_LAST` segments and the candidate, except those of
+#: :meth:`SuccessorModel.path_layout`, computed per path
+ROW_GROUPS = frozenset(("counts", "geom", "road", "fourier", "context"))
+
+
+class ContextRows:
+    """:meth:`SuccessorModel.features` of a few paths from rows kept per context (the last
+    ``span`` segments of a path, ``span`` the longest look-back of the model's groups; a shorter
+    path is its own context), for a model whose groups are all in :data:`ROW_GROUPS`.
+
+    A new context's rows are computed by ``features`` itself (the batch code, with the small
+    path's count lookups and pair table) over the contexts alone; a path's rows are its
+    context's, with the columns of :meth:`SuccessorModel.path_layout` (the step's one-hot, the
+    bearing from the path's origin, its step along and across it, whether the candidate is on
+    the path, the context MLP's distance input) computed per path by the batch's functions.
+    The same values bit for bit (tested). At most ``limit`` contexts are kept (then it starts
+    again empty); ``hits`` / ``misses`` count the contexts looked up."""
+
+    def __init__(
+        self,
+        model: SuccessorModel,
+        counts: CountColumns,
+        segments: SegmentColumns,
+        *,
+        limit: int = CACHE_LIMIT,
+    ) -> None:
+        from roadpred.models.successor import CTX_LAST
+
+        if limit < 1:
+            raise ValueError(f"limit = {limit} is invalid: must be >= 1")
+        if not set(model.groups) <= ROW_GROUPS:
+            raise ValueError(
+                f"ContextRows serves the groups {sorted(ROW_GROUPS)}, not "
+                f"{sorted(set(model.groups) - ROW_GROUPS)}"
+            )
+        self.model, self.limit, self.counts, self.segments = model, limit, counts, segments
+        self.layout = model.path_layout()
+        self.span = max(counts.span, CTX_LAST, 4)  # counts, context, geom's last four
+        self.geom, self.context = "geom" in model.groups, "context" in model.groups
+        self._rows: dict[tuple[int, ...], tuple[npt.NDArray[np.float32], Any]] = {}
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def clear(self) -> None:
+        self._rows.clear()
+
+    def _add(self, tails: npt.NDArray[np.int64], keys: list[tuple[int, ...]]) -> None:
+        from roadpred.models.successor import Side
+
+        m = self.model
+        f = m.features(
+            tails,
+            m.counts,
+            Side.unknown(len(tails)),
+            count_cache=self.counts.compute,
+            segment_cache=self.segments,
+        )
+        f.feats[:, self.layout["step"]] = 0.0  # set per path
+        ends = np.cumsum(np.bincount(f.row, minlength=len(tails)))[:-1].tolist()
+        for k, b, c in zip(keys, np.split(f.feats, ends), f.ctx, strict=True):
+            self._rows[k] = (b, c)
+
+    def __call__(self, seq: npt.NDArray[np.int64]) -> Features:
+        """``features(seq, model.counts)`` of the paths ``seq [M, T]`` (``T >= l_in``)."""
+        from roadpred.models.successor import GRU_IN, Features
+
+        m, lay = self.model, self.layout
+        n, t_len = seq.shape
+        if not n:
+            raise ValueError("ContextRows needs at least one path")
+        if len(self._rows) >= self.limit:
+            self._rows.clear()
+        tails = seq[:, -self.span :] if t_len >= self.span else seq
+        keys = [tuple(t) for t in tails.tolist()]
+        known = self._rows
+        new = {k: i for i, k in enumerate(keys) if k not in known}
+        self.misses += len(new)
+        self.hits += len(keys) - len(new)
+        if new:
+            self._add(tails[list(new.values())], list(new))
+        got = [known[k] for k in keys]
+        prev = seq[:, -1]
+        cand = m._cand[prev, : max(int(m._deg[prev].max()), 1)]
+        row, colix = np.nonzero(cand >= 0)
+        cf = cand[row, colix]
+        feats = np.concatenate([b for b, _ in got])
+        feats[:, lay["step"].start + min(t_len - m.config.l_in, m.config.l_out - 1)] = 1.0
+        if self.geom or self.context:
+            pe, dvec, dist = m.origin(seq)
+        if self.geom:
+            bearing, along, on_path = m.origin_columns(seq, row, cf, pe, dvec, dist)
+            feats[:, lay["bearing"]] = bearing
+            feats[:, lay["along"]] = along
+            feats[:, lay["on_path"]] = on_path
+        if self.context:
+            ctx = np.stack([c for _, c in got])
+            ctx[:, lay["ctx_dist"]] = (np.log1p(dist) / 10.0)[:, None]
+        else:
+            ctx = np.zeros((n, 0), np.float32)
+        return Features(cand, row, colix, feats, ctx, np.zeros((n, 0, GRU_IN), np.float32))
+
+
 def caches(model: SuccessorModel) -> tuple[CountColumns, SegmentColumns]:
     """The model's caches, made again when its counts or segment attributes were replaced
     (``fit``, a loaded checkpoint)."""
@@ -222,6 +335,20 @@ def caches(model: SuccessorModel) -> tuple[CountColumns, SegmentColumns]:
     if got is None or got[0].counts is not model.counts or got[1].attrs is not model.attrs:
         got = (CountColumns(model), SegmentColumns(model))
         model._small_caches = got  # type: ignore[assignment]
+        model._context_rows = None  # type: ignore[assignment]
+    return got
+
+
+def context_rows(model: SuccessorModel) -> ContextRows | None:
+    """The model's :class:`ContextRows` (made with :func:`caches`' tables, again when they
+    are), or None when a group of the model is not in :data:`ROW_GROUPS`."""
+    if not set(model.groups) <= ROW_GROUPS:
+        return None
+    counts, segments = caches(model)
+    got: ContextRows | None = getattr(model, "_context_rows", None)
+    if got is None or got.counts is not counts or got.segments is not segments:
+        got = ContextRows(model, counts, segments)
+        model._context_rows = got  # type: ignore[assignment]
     return got
 
 
@@ -400,11 +527,15 @@ class SmallStep(SmallRows):
         if not uniq:
             return []
         seq = np.array([p for p, _ in uniq], np.int64)
-        win = np.array([w for _, w in uniq], np.int64)
-        counts, segments = caches(m)
-        f = m.features(
-            seq, m.counts, self.side.take(win), count_cache=counts, segment_cache=segments
-        )
+        rows = context_rows(m)
+        if rows is not None:  # none of its groups reads the side
+            f = rows(seq)
+        else:
+            counts, segments = caches(m)
+            win = np.array([w for _, w in uniq], np.int64)
+            f = m.features(
+                seq, m.counts, self.side.take(win), count_cache=counts, segment_cache=segments
+            )
         scorer = NumpyScorer.of(m)
         if scorer is not None:
             out = scorer.rows(f)
@@ -419,12 +550,15 @@ class SmallStep(SmallRows):
 
 __all__ = [
     "CACHE_LIMIT",
+    "ROW_GROUPS",
     "SMALL_GROUPS",
+    "ContextRows",
     "CountColumns",
     "MergedCounts",
     "NumpyScorer",
     "SegmentColumns",
     "SmallStep",
     "caches",
+    "context_rows",
     "serves",
 ]
