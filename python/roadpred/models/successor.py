@@ -334,10 +334,12 @@ class SuccessorModel(PredictionModel):
         :data:`CTX_LAST` segments and the candidate (the small-request path computes only
         these per path, :class:`roadpred.models.successor_small.ContextRows`): ``step`` (the
         one-hot of the output step), and with ``geom`` ``bearing`` / ``along`` / ``on_path``
-        (:meth:`origin_columns`) in ``feats``; with ``context`` ``ctx_dist`` in ``ctx``."""
+        (:meth:`origin_columns`' columns 0-1, 2-3 and 4) in ``feats``; with ``context``
+        ``ctx_dist`` in ``ctx``."""
         out = {"step": slice(0, self.config.l_out)}
         g0 = self.config.l_out + (self._count_width() if "counts" in self.groups else 0)
         if "geom" in self.groups:  # turn 2, bearing 2, last-four bearing 2, along 2, U-turn 1
+            # the column slices of origin_columns' [P, 5] array
             out |= {
                 "bearing": slice(g0 + 2, g0 + 4),
                 "along": slice(g0 + 6, g0 + 8),
@@ -365,23 +367,24 @@ class SuccessorModel(PredictionModel):
         pe: npt.NDArray[np.float32],
         dvec: npt.NDArray[np.float32],
         dist: npt.NDArray[np.float32],
-    ) -> list[npt.NDArray[np.float32]]:
-        """The ``geom`` columns of the candidates ``cf [P]`` (of the paths ``row``) that depend
-        on the path's origin or all of it (:meth:`path_layout`): the candidate's heading against
-        the overall bearing (cos, sin), its step along and across that bearing (/ 200 m,
-        clipped to +-5), whether it is on the path already."""
+    ) -> npt.NDArray[np.float32]:
+        """The ``geom`` columns ``[P, 5]`` of the candidates ``cf [P]`` (of the paths ``row``)
+        that depend on the path's origin or all of it (:meth:`path_layout`): the candidate's
+        heading against the overall bearing (cos, sin), its step along and across that bearing
+        (/ 200 m, clipped to +-5), whether it is on the path already."""
         a = self.attrs
         theta = np.arctan2(dvec[:, 1], dvec[:, 0])
         ang = a.head[cf] - theta[row]
         unit = (dvec / np.maximum(dist, 1.0)[:, None])[row]
         step_vec = a.end[cf] - pe[row]
-        along = (step_vec * unit).sum(-1)
-        cross = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
-        return [
-            np.stack([np.cos(ang), np.sin(ang)], axis=1),
-            np.minimum(np.maximum(np.stack([along, cross], axis=1) / 200.0, -5), 5),
-            (seq[row] == cf[:, None]).any(axis=1).astype(np.float32).reshape(len(cf), 1),
-        ]
+        out = np.empty((len(cf), 5), np.float32)  # filled by column: no stack calls
+        out[:, 0] = np.cos(ang)
+        out[:, 1] = np.sin(ang)
+        out[:, 2] = (step_vec * unit).sum(-1)
+        out[:, 3] = step_vec[:, 0] * unit[:, 1] - step_vec[:, 1] * unit[:, 0]
+        out[:, 2:4] = np.minimum(np.maximum(out[:, 2:4] / 200.0, -5), 5)
+        out[:, 4] = (seq[row] == cf[:, None]).any(axis=1)
+        return out
 
     def _is_succ(self, a: npt.NDArray[np.int64], b: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
         q = a * self.graph.n_segments + b
@@ -463,14 +466,14 @@ class SuccessorModel(PredictionModel):
             th3 = np.arctan2(d3[:, 1], d3[:, 0])
             # the candidate's heading against the last four segments' bearing
             ang3 = a.head[cf] - th3[row]
-            bearing, along, on_path = self.origin_columns(seq, row, cf, pe, dvec, dist)
+            per = self.origin_columns(seq, row, cf, pe, dvec, dist)
             parts += [
                 *turn,  # the turn onto the candidate: cos, sin
-                bearing,
+                per[:, 0:2],  # against the overall bearing
                 np.stack([np.cos(ang3), np.sin(ang3)], axis=1),
-                along,
+                per[:, 2:4],  # along, across
                 *uturn,  # the candidate leads straight back into the previous segment
-                on_path,
+                per[:, 4:5],  # on the path already
             ]
         parts += static
         if "vehicle" in self.groups:

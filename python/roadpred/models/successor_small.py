@@ -285,8 +285,8 @@ class ContextRows:
         )
         f.feats[:, self.layout["step"]] = 0.0  # set per path
         ends = np.cumsum(np.bincount(f.row, minlength=len(tails)))[:-1].tolist()
-        for k, b, c in zip(keys, np.split(f.feats, ends), f.ctx, strict=True):
-            self._rows[k] = (b, c)
+        for k, b, c in zip(keys, np.split(f.feats, ends), np.split(f.ctx, len(keys)), strict=True):
+            self._rows[k] = (b, c)  # c: [1, Fc], for one concatenate per call
 
     def __call__(self, seq: npt.NDArray[np.int64]) -> Features:
         """``features(seq, model.counts)`` of the paths ``seq [M, T]`` (``T >= l_in``)."""
@@ -316,12 +316,12 @@ class ContextRows:
         if self.geom or self.context:
             pe, dvec, dist = m.origin(seq)
         if self.geom:
-            bearing, along, on_path = m.origin_columns(seq, row, cf, pe, dvec, dist)
-            feats[:, lay["bearing"]] = bearing
-            feats[:, lay["along"]] = along
-            feats[:, lay["on_path"]] = on_path
+            per = m.origin_columns(seq, row, cf, pe, dvec, dist)
+            feats[:, lay["bearing"]] = per[:, 0:2]
+            feats[:, lay["along"]] = per[:, 2:4]
+            feats[:, lay["on_path"]] = per[:, 4:5]
         if self.context:
-            ctx = np.stack([c for _, c in got])
+            ctx = np.concatenate([c for _, c in got])
             ctx[:, lay["ctx_dist"]] = (np.log1p(dist) / 10.0)[:, None]
         else:
             ctx = np.zeros((n, 0), np.float32)
