@@ -512,6 +512,9 @@ class SmallStep(SmallRows):
 
     def __init__(self, model: SuccessorModel, side: Side, batch: Any) -> None:
         self.model, self.side, self._batch = model, side, batch
+        # the scorer, looked up (and checked, NumpyScorer.valid) once per search: the model
+        # does not change between the steps of one search
+        self._scorer: NumpyScorer | bool | None = False
 
     def batch(self, *args: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         return self._batch(*args)
@@ -536,8 +539,10 @@ class SmallStep(SmallRows):
             f = m.features(
                 seq, m.counts, self.side.take(win), count_cache=counts, segment_cache=segments
             )
-        scorer = NumpyScorer.of(m)
-        if scorer is not None:
+        if self._scorer is False:
+            self._scorer = NumpyScorer.of(m)
+        scorer = self._scorer
+        if isinstance(scorer, NumpyScorer):
             out = scorer.rows(f)
         else:
             logp = m.score(f).cpu().tolist()  # float32 -> Python floats, as through float64
