@@ -6,9 +6,18 @@ rows. :class:`SmallStep` answers the same rows per path for
 :func:`roadpred.candidates._small_search` (the hypotheses in plain Python, one step call per
 position over the distinct paths of both searches, MBR's pick as the batch's):
 
-* every feature group is computed by :meth:`SuccessorModel.features`, the batch code, over the
-  distinct ``(path, window)`` pairs of the position (the top-1 search and the beams carried
-  along share most paths), so a group added there is served alike;
+* for a model whose groups are all in :data:`ROW_GROUPS` (the served Beijing run's:
+  ``counts,geom,road,fourier,context``), :class:`ContextRows` keeps each context's rows (the
+  last eight segments of a path: every column of those groups depends on them and the
+  candidate only, but for a few) as ``features`` computed them, and computes per path only the
+  columns of :meth:`SuccessorModel.path_layout` (the step's one-hot, the bearing from the
+  origin, the step along / across it, whether the candidate is on the path, the context MLP's
+  distance input) with the batch's own functions: bit-identical features, the forecast's CPU
+  x 0.75 of computing them through ``features`` (docs/benchmarks.md, branch serve9);
+* otherwise every feature group is computed by :meth:`SuccessorModel.features`, the batch
+  code, over the distinct ``(path, window)`` pairs of the position (the top-1 search and the
+  beams carried along share most paths), so a group added there is served alike, with the two
+  caches below;
 * except the ``counts`` group's columns, which depend only on the last segments of a path (the
   longest count pattern) and the candidate: :class:`CountColumns` keeps them per context
   (bounded), so a context once looked up costs a dict lookup afterwards, and looks a new one up
