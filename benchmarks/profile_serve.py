@@ -106,7 +106,9 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
     with ``features`` and ``score`` (the successor model) also ``forecast_steps``: those
     calls' CPU per forecast (inside ``forecast_ms_mean``, the rest is the search's own
     Python; ``score`` counts the small path's ``NumpyScorer.rows`` too, which scores its steps
-    in its place), how many calls per forecast and the paths and candidates per call."""
+    in its place, and ``features`` its ``ContextRows`` calls, which give its steps' features,
+    a ``features`` call inside one counted once), how many calls per forecast and the paths and
+    candidates per call."""
     try:
         from benchmarks.bench_serve import _traces
     except ImportError:  # run as a script: its folder is on the path
@@ -125,38 +127,45 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
     model = p.model
     timed = list(inner) if all(callable(getattr(model, n, None)) for n in inner) else []
 
-    def _wrap(name: str) -> Callable[..., Any]:
-        fn = getattr(model, name)
+    depth = dict.fromkeys(inner, 0)  # a features call inside ContextRows counts once
 
+    def _timed(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         def call(*a: Any, **k: Any) -> Any:
+            depth[name] += 1
             c = time.process_time()
-            r = fn(*a, **k)
-            inner[name].append(time.process_time() - c)
-            if name == "features":
-                sizes.append((len(r.cand), len(r.row)))
+            try:
+                r = fn(*a, **k)
+            finally:
+                depth[name] -= 1
+            if not depth[name]:
+                inner[name].append(time.process_time() - c)
+                if name == "features":
+                    sizes.append((len(r.cand), len(r.row)))
             return r
 
         return call
 
-    try:  # the small path's scorer, where the checkout has it
+    # the small path's scorer and its rows per context (features), where the checkout has them
+    try:
         from roadpred.models.successor_small import NumpyScorer
     except ImportError:
         NumpyScorer = None  # type: ignore[assignment,misc]
-    np_rows = getattr(NumpyScorer, "rows", None)
-
-    def _np_rows(self: Any, f: Any) -> Any:
-        c = time.process_time()
-        r = np_rows(self, f)  # type: ignore[misc]
-        inner["score"].append(time.process_time() - c)
-        return r
+    try:
+        from roadpred.models.successor_small import ContextRows
+    except ImportError:
+        ContextRows = None  # type: ignore[assignment,misc]
+    small = [(NumpyScorer, "rows", "score"), (ContextRows, "__call__", "features")]
+    small = [(cls, attr, name) for cls, attr, name in small if hasattr(cls, attr)]
+    saved = [getattr(cls, attr) for cls, attr, _ in small]
 
     try:
         for rnd in range(3):
             if rnd == 2:
                 for name in timed:
-                    setattr(model, name, _wrap(name))
-                if timed and np_rows is not None:
-                    NumpyScorer.rows = _np_rows  # type: ignore[method-assign]
+                    setattr(model, name, _timed(name, getattr(model, name)))
+                for (cls, attr, name), fn in zip(small, saved, strict=True):
+                    if timed:
+                        setattr(cls, attr, _timed(name, fn))
             for i, tr in enumerate(traces):
                 c0 = time.process_time()
                 ((cp, _),) = p.match([tr])
@@ -169,8 +178,8 @@ def _per_trace(p: Any, trips: pd.DataFrame, n: int) -> dict[str, Any]:
     finally:
         for name in timed:
             model.__dict__.pop(name, None)  # the instance's wrapper: the class's method again
-        if np_rows is not None:
-            NumpyScorer.rows = np_rows  # type: ignore[method-assign]
+        for (cls, attr, _), fn in zip(small, saved, strict=True):
+            setattr(cls, attr, fn)
     worst = sorted(rows, key=lambda r: -r[3])[:5]
     n_fc = max(sum(1 for r in rows if r[1]), 1)
     steps: dict[str, Any] = {}
