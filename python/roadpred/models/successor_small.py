@@ -12,8 +12,9 @@ position over the distinct paths of both searches, MBR's pick as the batch's):
   candidate only, but for a few) as ``features`` computed them, and computes per path only the
   columns of :meth:`SuccessorModel.path_layout` (the step's one-hot, the bearing from the
   origin, the step along / across it, whether the candidate is on the path, the context MLP's
-  distance input) with the batch's own functions: bit-identical features, the forecast's CPU
-  x 0.75 of computing them through ``features`` (docs/benchmarks.md, branch serve9);
+  distance input) with the batch's own functions: bit-identical features (with the scorer
+  checked once per search, the served forecast's CPU x 0.75 of the code before it:
+  docs/benchmarks.md, "Ninth session");
 * otherwise every feature group is computed by :meth:`SuccessorModel.features`, the batch
   code, over the distinct ``(path, window)`` pairs of the position (the top-1 search and the
   beams carried along share most paths), so a group added there is served alike, with the two
