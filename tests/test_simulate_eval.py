@@ -45,7 +45,9 @@ def test_matching_accuracy_on_a_small_fleet(helsinki, tmp_path: Path) -> None:  
     n_true = sum(len(true_paths[s]) for s in matched)
     assert acc["route_recall_pct"]["overall"] == pytest.approx(100.0 * hit / n_true)
     # Thinning (min_step_m) loses true segments inside the trips (a slow car's short segment,
-    # docs/benchmarks.md, tenth round), never at their ends: the path does not stop short.
+    # docs/benchmarks.md, tenth round): on this fleet none at a trip's start or end, so the
+    # matched path does not stop short (a larger fleet loses 2 of 32 at the end, where the
+    # trip's last fix is thinned).
     thin = match_trips(
         helsinki,
         cleaned,
