@@ -23,6 +23,37 @@ def test_version_and_help() -> None:
     assert r.returncode == 0 and "network" in r.stdout
 
 
+def test_help_names_every_option_whole_at_80_columns() -> None:
+    """A new user's terminal (or `--help | less`) is 80 columns: every option name of every
+    verb is printed whole (rich's table cut them: `--transition-beta-m…` for three options)."""
+    from typing import Any
+
+    import typer
+    from typer.testing import CliRunner
+
+    from roadpred.cli import app
+
+    def leaves(cmd: Any, path: list[str]) -> list[tuple[list[str], Any]]:
+        if hasattr(cmd, "commands"):
+            return [x for n, sub in cmd.commands.items() for x in leaves(sub, [*path, n])]
+        return [(path, cmd)]
+
+    runner = CliRunner()
+    checked = 0
+    for path, cmd in leaves(typer.main.get_command(app), []):
+        r = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "80"})
+        assert r.exit_code == 0, (path, r.output)
+        assert "…" not in r.output, (path, [x for x in r.output.splitlines() if "…" in x])
+        words = set(r.output.replace(",", " ").replace("/", " ").split())
+        for p in cmd.params:
+            if getattr(p, "param_type_name", "") != "option":
+                continue
+            for name in [*p.opts, *p.secondary_opts]:
+                assert name in words, (path, name)
+                checked += 1
+    assert checked > 300
+
+
 def test_network_build_info_export(tmp_path: Path) -> None:
     edges = shared("fmm_example_data", "toy_network", "edges.shp")
     r = run(

@@ -47,6 +47,9 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    # click's plain help: rich's option table cuts names to fit 80 columns
+    # ("--transition-beta-m…" for three different options); click wraps, never cuts
+    rich_markup_mode=None,
 )
 
 
@@ -102,7 +105,9 @@ def _here_or_dask(dask: str, here: Callable[[], _T], on: Callable[[Client], _T])
 
 
 # --------------------------------------------------------------------------- network
-network_app = typer.Typer(help="Build, inspect and export road networks.", no_args_is_help=True)
+network_app = typer.Typer(
+    help="Build, inspect and export road networks.", no_args_is_help=True, rich_markup_mode=None
+)
 app.add_typer(network_app, name="network")
 
 
@@ -383,7 +388,9 @@ def _warn_nothing_matched(network_dir: Path, trips: Path, radius_m: float) -> No
 
 # --------------------------------------------------------------------------- gps
 gps_app = typer.Typer(
-    help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
+    help="Import raw GPS datasets and clean them into trips.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
 )
 app.add_typer(gps_app, name="gps")
 
@@ -498,7 +505,9 @@ def simulate_cmd(
 # ----------------------------------------------------------------------- dataset, train, evaluate
 
 dataset_app = typer.Typer(
-    help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
+    help="Cut segment-sequence windows from matched paths.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
 )
 app.add_typer(dataset_app, name="dataset")
 
