@@ -420,6 +420,27 @@ def test_generic_csv_missing_header_or_column(tmp_path: Path) -> None:
     assert len(df) == 1
 
 
+def test_generic_csv_other_delimiter_blank_lines_and_a_mark_alone(tmp_path: Path) -> None:
+    """A ';' or tab file read with the default ',' names the fix; --delimiter '\\t' is a tab;
+    a file of blank lines or of a byte-order mark alone is an empty input, not a bad header."""
+    p = tmp_path / "g.csv"
+    p.write_bytes(b"\xef\xbb\xbfVEHICLE;LON;LAT;TIME\r\n\r\nv;1;2;1590000000000\r\n")
+    with pytest.raises(GPSError, match=r"header is one field with ';' in it: pass --delimiter ';'"):
+        read_gps(p, config=ImportConfig(format="csv"))
+    df, rep = read_gps(p, config=ImportConfig(format="csv", delimiter=";", id_col="vehicle"))
+    assert rep.points == 1 and df.t.iloc[0] == utc("2020-05-20 18:40:00")
+    p.write_text("id\tlon\tlat\ttime\nv\t1\t2\t1590000000\n")
+    with pytest.raises(GPSError, match=r"with '\\t' in it: pass --delimiter '\\t'"):
+        read_gps(p, config=ImportConfig(format="csv"))
+    df, _ = read_gps(p, config=ImportConfig(format="csv", delimiter="\\t"))
+    assert df.lon.tolist() == [1.0] and df.lat.tolist() == [2.0]
+    for empty in (b"\xef\xbb\xbf", b"\n  \n\r\n"):
+        p.write_bytes(empty)
+        with pytest.raises(GPSError, match="no GPS points could be read"):
+            gps_import(p, tmp_path / "x.parquet", config=ImportConfig(format="csv"))
+    assert not (tmp_path / "x.parquet").exists()
+
+
 def test_generic_parquet(tmp_path: Path) -> None:
     p = tmp_path / "g.parquet"
     t = pd.to_datetime(["2020-01-01 00:00:00", "2020-01-01 00:00:15", None])
@@ -441,6 +462,8 @@ def test_import_config_validation() -> None:
         ImportConfig(format="kml").validate()
     with pytest.raises(ConfigError, match="tz"):
         ImportConfig(tz="Mars/Olympus").validate()
+    with pytest.raises(ConfigError, match="delimiter"):
+        ImportConfig(delimiter=";;").validate()
 
 
 # --------------------------------------------------------------------------- real T-Drive

@@ -79,7 +79,7 @@ class ImportConfig:
     time_col: str = option("time", "csv/parquet: column with the time (epoch s/ms or ISO text)")
     trip_col: str = option("", "csv/parquet: column with a trip id ('' = one trip per vehicle)")
     occupied_col: str = option("", "csv/parquet: column with an occupied flag ('' = none)")
-    delimiter: str = option(",", "csv: field delimiter")
+    delimiter: str = option(",", "csv: field delimiter ('\\t' for a tab)")
     time_unit: str = option("auto", "unit of numeric times: auto|s|ms (auto: ms when > 1e11)")
     tz: str = option(
         "",
@@ -100,7 +100,12 @@ class ImportConfig:
     def validate(self) -> None:
         check(self.format in FORMATS, "format", self.format, f"one of {', '.join(FORMATS)}")
         check(self.time_unit in ("auto", "s", "ms"), "time_unit", self.time_unit, "auto, s or ms")
-        check(len(self.delimiter) == 1, "delimiter", self.delimiter, "a single character")
+        check(
+            len(self.delimiter) == 1 or self.delimiter == "\\t",
+            "delimiter",
+            self.delimiter,
+            "a single character (or \\t for a tab)",
+        )
         check(self.chunk_rows >= 1000, "chunk_rows", self.chunk_rows, ">= 1000")
         check(self.max_listed_errors >= 0, "max_listed_errors", self.max_listed_errors, ">= 0")
         check(
@@ -544,10 +549,18 @@ def _layout_from_header(fmt: str, fields: list[str], cfg: ImportConfig, source: 
             elif name.lower() in low:
                 roles[role] = low.index(name.lower())
             else:
+                # one field holding another delimiter: the file is split on the wrong one
+                other = [d for d in (";", "\t", "|", ",") if len(fields) == 1 and d in fields[0]]
+                hint = (
+                    f"; the header is one field with {other[0]!r} in it: pass --delimiter "
+                    + ("'\\t'" if other[0] == "\t" else repr(other[0]))
+                    if other
+                    else ""
+                )
                 raise GPSError(
                     f"{source}:1: no column {name!r} (for {role}) in the header {fields}; a "
                     "generic CSV needs a header line; map columns with --id-col / --lon-col / "
-                    "--lat-col / --time-col / --trip-col / --occupied-col"
+                    f"--lat-col / --time-col / --trip-col / --occupied-col{hint}"
                 )
     return _Layout(len(fields), roles, fields)
 
@@ -789,6 +802,8 @@ class _DelimitedReader:
         for first_line, data in _blocks(stream, _BLOCK_BYTES):
             if layout is None:
                 data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark
+                if not data.strip():  # blank lines (or a mark alone) before the header
+                    continue
                 # header: the first non-empty line (skipped for T-Drive / Chengdu if it is one)
                 text_start = data[:4096].decode("utf-8", errors="replace")
                 lines = text_start.split("\n")
