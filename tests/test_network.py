@@ -317,6 +317,25 @@ def test_graphml_like_osmnx(tmp_path: Path) -> None:
     assert net.length_m[2] == pytest.approx(111.3)
 
 
+def test_graphml_undirected_or_with_text_node_ids_is_one_clear_error(tmp_path: Path) -> None:
+    """An undirected GraphML gave one direction per road and then "no strongly connected road
+    segments"; a text node id gave an error without the file's name."""
+    g = nx.MultiDiGraph(crs="epsg:4326")
+    for n, (x, y) in {1: (25.0, 60.0), 2: (25.001, 60.0)}.items():
+        g.add_node(n, x=x, y=y)
+    g.add_edge(1, 2, highway="residential")
+    g.add_edge(2, 1, highway="residential")
+    p = tmp_path / "u.graphml"
+    nx.write_graphml(nx.MultiGraph(g), p)
+    with pytest.raises(NetworkError, match=r"u\.graphml: the graph is undirected"):
+        network_from_graphml(p)
+    nx.write_graphml(nx.relabel_nodes(g, {1: "a1", 2: "a2"}), p)
+    with pytest.raises(NetworkError, match=r"u\.graphml: node id 'a1' is not an integer"):
+        network_from_graphml(p)
+    nx.write_graphml(g, p)
+    assert network_from_graphml(p).n_segments == 2
+
+
 # --------------------------------------------------------------------------- properties
 @st.composite
 def random_graphs(draw: st.DrawFn) -> tuple[list[int], list[int], np.ndarray]:

@@ -829,6 +829,12 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
         raise NetworkError(f"{path}: cannot read GraphML ({e})") from e
     except Exception as e:  # xml.etree.ElementTree.ParseError and friends
         raise NetworkError(f"{path}: not a valid GraphML file ({e})") from e
+    if not g.is_directed():
+        raise NetworkError(
+            f'{path}: the graph is undirected (edgedefault="undirected"), so an edge does not '
+            "say which way it may be driven; save the directed graph (osmnx: ox.save_graphml of "
+            "the MultiDiGraph from ox.graph_from_*, not of its undirected copy)"
+        )
     import shapely
 
     pos: dict[Any, tuple[float, float]] = {}
@@ -837,8 +843,14 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
             pos[n] = (float(d["x"]), float(d["y"]))
         except (KeyError, ValueError) as e:
             raise NetworkError(f"{path}: node {n} has no numeric x/y attribute") from e
+    try:
+        node_id = {n: _as_int(n) for n in g.nodes}
+    except NetworkError as e:
+        raise NetworkError(
+            f"{path}: {e}; roadpred needs integer node ids (osmnx writes the OSM node ids)"
+        ) from None
     edges = sorted(
-        g.edges(keys=True, data=True), key=lambda e: (_as_int(e[0]), _as_int(e[1]), str(e[2]))
+        g.edges(keys=True, data=True), key=lambda e: (node_id[e[0]], node_id[e[1]], str(e[2]))
     )
     if not edges:
         raise NetworkError(f"{path}: the graph has no edges")
@@ -858,8 +870,8 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
             pts = [pos[a], pos[b]]
         segs.add(
             i,
-            _as_int(a),
-            _as_int(b),
+            node_id[a],
+            node_id[b],
             pts,
             highway=h or "",
             oneway=str(d.get("oneway", "False")).lower() in {"true", "1", "yes"},
