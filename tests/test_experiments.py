@@ -112,6 +112,30 @@ def test_ablation_experiment_end_to_end(inputs: Path, tmp_path: Path) -> None:
     assert (out / "convergence.png").read_bytes().startswith(PNG)
 
 
+def test_a_rerun_with_other_options_or_inputs_says_what_to_do(inputs: Path, tmp_path: Path) -> None:
+    """The runs of an earlier experiment in the output directory are resumed only when they
+    match; otherwise the error names the config's table and key (not a `train` flag) and the
+    fix. A missing input is an error before the output directory is made."""
+    cfg, out = inputs / "methods.toml", tmp_path / "out"
+    head = 'kind = "methods"\nmodels = ["markov"]\nmatched = "m.parquet"\nnetwork = "data"\n'
+    cfg.write_text(head + TINY)
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "markov epoch 1/1: val AMR" in r.output and "nan" not in r.output
+    cfg.write_text(head + TINY.replace("epochs = 1", "epochs = 2"))
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
+    assert isinstance(r.exception, ConfigError), r.output
+    msg = str(r.exception)
+    assert "[train] epochs = 2 (the run's: 1)" in msg and "--epochs" not in msg
+    assert f"delete {out / 'run_markov'} to train it again" in msg
+    cfg.write_text(head.replace("m.parquet", "gone.parquet") + TINY)
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(tmp_path / "new")])
+    assert isinstance(r.exception, ConfigError) and "gone.parquet': no such file" in str(
+        r.exception
+    )
+    assert not (tmp_path / "new").exists()
+
+
 def test_lengths_grid_cuts_windows_per_cell(inputs: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "lengths.json"
     cfg.write_text(

@@ -43,7 +43,7 @@ from roadpred.evaluate import EvalConfig, evaluate_run
 from roadpred.models.config import ModelConfig
 from roadpred.plots import plot_convergence, plot_dimension, plot_lengths
 from roadpred.report import MODEL_LABELS, experiment_report, label, write_csv
-from roadpred.train import TrainConfig, train
+from roadpred.train import RunMismatchError, TrainConfig, epoch_summary, train
 
 __all__ = [
     "KINDS",
@@ -202,14 +202,27 @@ def train_and_evaluate(
     model = model_config.kind
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
-    res = train(
-        data_dir,
-        out_dir=run_dir,
-        config=train_config,
-        model_config=model_config,
-        resume=(run_dir / "last.pt").exists(),
-        on_epoch_end=on_epoch_end,
-    )
+    try:
+        res = train(
+            data_dir,
+            out_dir=run_dir,
+            config=train_config,
+            model_config=model_config,
+            resume=(run_dir / "last.pt").exists(),
+            on_epoch_end=on_epoch_end,
+        )
+    except RunMismatchError as e:  # a run of an earlier experiment (or demo) is in its place
+        what = (
+            "another dataset (the windows were cut again: the input or [dataset] changed)"
+            if not e.options
+            else ", ".join(
+                f"[{t}] {k} = {new!r} (the run's: {old!r})" for t, k, new, old in e.options
+            )
+        )
+        raise ConfigError(
+            f"{run_dir} holds a run trained with {what}; write the experiment into another "
+            f"directory (-o) or delete {run_dir} to train it again"
+        ) from None
     wall = time.perf_counter() - t0
     train_s = sum(float(h["seconds"]) for h in res.history) or wall
     results = []
@@ -376,15 +389,28 @@ def load_experiment_config(path: str | Path) -> ExperimentConfig:
 # --------------------------------------------------------------------------- running
 
 
-def _prepare(cfg: ExperimentConfig, out: Path, *, l_in: int, l_out: int) -> Path:
-    """The dataset directory to train on (built and cached under ``out`` when needed)."""
+def _inputs(cfg: ExperimentConfig) -> Any:
+    """Check the experiment's inputs before anything is written: the network to cut windows on
+    (None when an existing dataset directory is used)."""
     if cfg.dataset_dir and cfg.kind != "lengths":
         dataset_load(cfg.dataset_dir)  # fails early with a clear error when it is not a dataset
+        return None
+    if not Path(cfg.matched).is_file():
+        raise ConfigError(
+            f"matched = {cfg.matched!r}: no such file (the Parquet `roadpred match` writes; "
+            "a relative path is taken from the config file's folder)"
+        )
+    return load_build_network(cfg.network)
+
+
+def _prepare(cfg: ExperimentConfig, network: Any, out: Path, *, l_in: int, l_out: int) -> Path:
+    """The dataset directory to train on (built and cached under ``out`` when needed)."""
+    if network is None:
         return Path(cfg.dataset_dir)
     data_dir = out / f"data_{cfg.dataset.split}_{l_in}x{l_out}"
     dataset_build(
         cfg.matched,
-        load_build_network(cfg.network),
+        network,
         out_dir=data_dir,
         config=dataclasses.replace(cfg.dataset, l_in=l_in, l_out=l_out),
     )
@@ -405,7 +431,10 @@ def run_experiment(
         ``{"kind", "rows", "paper", "split", "overlap_with_train_pct", ...}`` (also written as
         ``results.json``).
     """
+    from roadpred.models.base import model_trainable
+
     config.validate()
+    network = _inputs(config)
     out = Path(out)
     mark_dir(out)
     paper_key = KINDS[config.kind][0]
@@ -413,12 +442,11 @@ def run_experiment(
     runs: list[ModelRun] = []
     t_start = time.perf_counter()
 
-    def progress(name: str) -> Callable[[int, dict[str, Any]], None]:
+    def progress(name: str, model: str) -> Callable[[int, dict[str, Any]], None]:
+        epochs = config.train.epochs if model_trainable(model) else 1
+
         def cb(epoch: int, row: dict[str, Any]) -> None:
-            log(
-                f"  {name} epoch {epoch}/{config.train.epochs}: loss {row['loss']:.4f}  "
-                f"val AMR {row['val_amr']:.2f} %  ({row['seconds']:.1f} s)"
-            )
+            log(f"  {name} epoch {epoch}/{epochs}: {epoch_summary(row)}  ({row['seconds']:.1f} s)")
 
         return cb
 
@@ -448,7 +476,7 @@ def run_experiment(
                 else:
                     name, msg, tag = f"run_{model}", MODEL_LABELS[model], model
                 if (li, lo) not in data_dirs:
-                    data_dirs[(li, lo)] = _prepare(config, out, l_in=li, l_out=lo)
+                    data_dirs[(li, lo)] = _prepare(config, network, out, l_in=li, l_out=lo)
                 log(msg)
                 sizes: dict[str, Any] = {} if d is None else {"d_model": d, "d_ff": 4 * d}
                 run = train_and_evaluate(
@@ -458,7 +486,7 @@ def run_experiment(
                     model_config=dataclasses.replace(config.model, kind=model, **sizes),
                     filters=filters,
                     max_test_windows=config.max_test_windows,
-                    on_epoch_end=progress(tag),
+                    on_epoch_end=progress(tag, model),
                 )
                 runs.append(run)
                 rows += run.results

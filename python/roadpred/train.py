@@ -37,7 +37,7 @@ import math
 import os
 import pickle
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -243,29 +243,40 @@ def _set_rng_state(st: dict[str, Any], device: torch.device) -> None:
 _RESUME_FREE = ("progress", "tensorboard", "device", "threads", "eval_batch_size")
 
 
+class RunMismatchError(ConfigError):
+    """A run cannot be resumed with what it is given: its dataset was rebuilt since
+    (``options`` empty) or options differ (``options``: ``(table, key, given, the run's)``,
+    table ``train`` or ``model``), for callers that name them their own way (experiments)."""
+
+    def __init__(self, message: str, *, options: Sequence[tuple[str, str, Any, Any]] = ()) -> None:
+        super().__init__(message)
+        self.options = list(options)
+
+
 def _check_resumable(path: Path, old: dict[str, Any], new: dict[str, Any]) -> None:
     def strip(cfg: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in cfg.items() if k not in _RESUME_FREE}
 
     if old.get("dataset_key") != new.get("dataset_key"):
-        raise ConfigError(
+        raise RunMismatchError(
             f"{path}: cannot resume, the dataset_key differs from the run's "
             f"({str(old.get('dataset_key'))[:12]} != {str(new.get('dataset_key'))[:12]}): the "
             "dataset was rebuilt since; rebuild it as it was or train a new run"
         )
     pairs = {
-        "train_config": (strip(old["train_config"]), strip(new["train_config"])),
-        "model_config": (old["model_config"], new["model_config"]),
+        "train": (strip(old["train_config"]), strip(new["train_config"])),
+        "model": (old["model_config"], new["model_config"]),
     }
-    for a, b in pairs.values():
+    for table, (a, b) in pairs.items():
         diff = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
         if diff:
             what = ", ".join(
                 f"--{k.replace('_', '-')} {b.get(k)!r} (the run's: {a.get(k)!r})" for k in diff
             )
-            raise ConfigError(
+            raise RunMismatchError(
                 f"{path}: cannot resume with other options: {what}; resume with the run's "
-                "values, or train a new run into another directory"
+                "values, or train a new run into another directory",
+                options=[(table, k, b.get(k), a.get(k)) for k in diff],
             )
 
 
