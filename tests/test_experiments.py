@@ -185,3 +185,21 @@ def test_example_configs_parse() -> None:
     folder = Path(__file__).resolve().parents[1] / "experiments"
     kinds = {load_experiment_config(p).kind for p in sorted(folder.glob("*.toml"))}
     assert kinds == set(KINDS)  # one example per experiment of the paper
+
+
+def test_convergence_plot_has_whole_epochs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Two epochs were drawn on an axis of 1.0, 1.2, ... 2.0 (looked at on a 2-epoch run)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from roadpred import plots
+
+    figs: list[object] = []
+    monkeypatch.setattr(plots, "_save_fig", lambda fig, path: figs.append(fig))
+    hist = [{"epoch": e, "val_amr": 30.0 + e, "loss": 5.0 - e} for e in (1, 2)]
+    plots.plot_convergence([SimpleNamespace(model="lstm", history=hist)], tmp_path / "c.png")
+    for ax in figs[0].axes:  # type: ignore[attr-defined]
+        lo, hi = ax.get_xlim()
+        ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
+        assert ticks and np.allclose(ticks, np.round(ticks)), ticks

@@ -52,7 +52,10 @@ def plot_convergence(runs: Sequence[Any], path: str | Path, *, title: str = "") 
         ax2.plot(ep, [h["loss"] for h in run.history], marker="o", ms=3, label=name)
     ax1.set(xlabel="epoch", ylabel="validation AMR (%)", title="validation AMR")
     ax2.set(xlabel="epoch", ylabel="training loss (cross-entropy)", title="training loss")
+    from matplotlib.ticker import MaxNLocator
+
     for ax in (ax1, ax2):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs, not 1.2, 1.4, ...
         ax.grid(alpha=0.3)
         ax.legend()
     if title:
