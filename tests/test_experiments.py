@@ -134,6 +134,15 @@ def test_a_rerun_with_other_options_or_inputs_says_what_to_do(inputs: Path, tmp_
         r.exception
     )
     assert not (tmp_path / "new").exists()
+    # the config's inputs are inputs: no results or runs written into the network or a dataset
+    cfg.write_text(head + TINY)
+    for target in (inputs / "data", inputs / "m.parquet"):
+        before = sorted(p.name for p in inputs.joinpath("data").iterdir())
+        r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(target)])
+        assert r.exit_code != 0 and "of this command; choose another output path" in str(
+            r.exception
+        ), r.output
+        assert sorted(p.name for p in inputs.joinpath("data").iterdir()) == before
 
 
 def test_lengths_grid_cuts_windows_per_cell(inputs: Path, tmp_path: Path) -> None:

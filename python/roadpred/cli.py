@@ -257,7 +257,9 @@ def experiments_cmd(
 
     cfg = load_experiment_config(config_file)
     out = out or Path("runs") / config_file.stem
-    check_output(out, inputs=[config_file], kind="own", force=force)
+    # the config's own inputs too: results and runs never go into the network or a dataset
+    inputs = [config_file, *(Path(p) for p in (cfg.matched, cfg.network, cfg.dataset_dir) if p)]
+    check_output(out, inputs=inputs, kind="own", force=force)
     res = run_experiment(cfg, out, log=console.print)
     for r in res["rows"]:
         console.print(
