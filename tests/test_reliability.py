@@ -159,6 +159,25 @@ def test_predict_output_onto_its_inputs_is_refused(
     assert (tree(net), tree(run)) == before
 
 
+def test_evaluate_and_predict_never_replace_what_the_run_was_made_from(
+    pipeline: Path, roadpred, tmp_path: Path
+) -> None:
+    """``evaluate --predictions m.parquet`` replaced the matched file the run's windows were cut
+    from (a typo in a new user's audit9 session; ``--force`` did not matter)."""
+    (tmp_path / "trips.csv").write_text(TRIPS)
+    run, matched, data = pipeline / "run", pipeline / "m.parquet", pipeline / "data"
+    before = matched.read_bytes(), tree(data)
+    for force in ((), ("--force",)):
+        r = roadpred("evaluate", run, "--predictions", matched, *force)
+        r.one_line_error("is the input", "m.parquet")
+        r = roadpred("predict", run, tmp_path / "trips.csv", "--network", pipeline / "net",
+                     "-o", matched, *force)  # fmt: skip
+        r.one_line_error("is the input", "m.parquet")
+    r = roadpred("evaluate", run, "--predictions", data / "windows.npz")
+    r.one_line_error("would overwrite a file of the input", "--force")
+    assert (matched.read_bytes(), tree(data)) == before
+
+
 def test_predict_with_another_network_names_it(
     pipeline: Path, roadpred, tmp_path: Path, net_dir: Path
 ) -> None:

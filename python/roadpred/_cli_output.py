@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from roadpred._io import allow_replace, check_output
+from roadpred._io import allow_replace, check_output, read_json
 
 Force = Annotated[
     bool,
@@ -28,3 +28,15 @@ def output(
         return contextlib.nullcontext()
     check_output(out, inputs=inputs, force=force, kind=kind)
     return allow_replace(out) if force else contextlib.nullcontext()
+
+
+def run_inputs(run: Path) -> list[Path]:
+    """What a run was made from, for the output check of a command that reads the run: its
+    dataset directory and the matched file the windows were cut from (an ``-o`` onto that file
+    replaced it with predictions). Unreadable parts are left out: loading the run says why."""
+    found: list[Path] = []
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        data = Path(read_json(run / "config.json")["dataset_dir"])
+        found.append(data)
+        found.append(Path(read_json(data / "manifest.json")["input"]))
+    return found

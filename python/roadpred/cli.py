@@ -15,7 +15,7 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
-from roadpred._cli_output import Force
+from roadpred._cli_output import Force, run_inputs
 from roadpred._cli_output import output as _output
 from roadpred._errors import ConfigError, MatchError, RoadpredError
 from roadpred._io import check_output, dumps
@@ -613,7 +613,7 @@ def _evaluate(
     from roadpred.evaluate import evaluate_run
 
     pred = Path(config.predictions) if config.predictions else None
-    with _output(pred, run, kind="file", force=force):
+    with _output(pred, run, *run_inputs(run), kind="file", force=force):
         res = evaluate_run(run, config=config)
     if as_json:
         _print_json(res)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from roadpred._cli_output import Force, output
+from roadpred._cli_output import Force, output, run_inputs
 from roadpred.config import cli_options
 from roadpred.matching import MatchConfig
 from roadpred.online import OnlineConfig
@@ -87,7 +87,7 @@ def register(app: typer.Typer) -> None:
 
         from roadpred.serve.predictor import Predictor, predict_file
 
-        with output(out, run, trips, network, kind="file", force=force):
+        with output(out, run, *run_inputs(run), trips, network, kind="file", force=force):
             pred = Predictor(run, network=network, match=match, beam=beam)
             n = predict_file(pred, trips, out, top_k=top_k)
         Console(stderr=True).print(f"{n} trips -> {out}")
