@@ -212,3 +212,22 @@ def test_convergence_plot_has_whole_epochs(monkeypatch: pytest.MonkeyPatch, tmp_
         lo, hi = ax.get_xlim()
         ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
         assert ticks and np.allclose(ticks, np.round(ticks)), ticks
+
+
+def test_dimension_plot_labels_only_the_dimensions(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The log axis drew its minor labels (2x10^1, 3x10^1, 6x10^1) over 16, 32, 64."""
+    from roadpred import plots
+
+    figs: list[object] = []
+    monkeypatch.setattr(plots, "_save_fig", lambda fig, path: figs.append(fig))
+    rows = [{"d_model": d, "amr": 20.0 + d / 8, "de": 80.0 - d / 8, "seconds_per_epoch": d / 30}
+            for d in (16, 32, 64)]  # fmt: skip
+    plots.plot_dimension(rows, tmp_path / "d.png")
+    fig = figs[0]
+    fig.canvas.draw()  # type: ignore[attr-defined]
+    for ax in fig.axes:  # type: ignore[attr-defined]
+        major = [t.get_text() for t in ax.get_xticklabels()]
+        minor = [t.get_text() for t in ax.get_xticklabels(minor=True) if t.get_text()]
+        assert major == ["16", "32", "64"] and minor == [], (major, minor)

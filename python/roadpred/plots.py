@@ -68,6 +68,7 @@ def plot_dimension(rows: Sequence[dict[str, Any]], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullLocator
 
     dims = [r["d_model"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
@@ -80,6 +81,7 @@ def plot_dimension(rows: Sequence[dict[str, Any]], path: Path) -> None:
         ax.plot(dims, [r[key] for r in rows], marker="o")
         ax.set(xlabel="feature dimension M", ylabel=ylabel, xscale="log", xticks=dims)
         ax.set_xticklabels([str(d) for d in dims])
+        ax.xaxis.set_minor_locator(NullLocator())  # log-axis minor labels (3x10^1) over 32
         ax.grid(alpha=0.3)
     fig.suptitle("STATVTPred against the feature dimension (like the paper's fig:com)")
     _save_fig(fig, path)
