@@ -252,7 +252,15 @@ def experiments_cmd(
     ] = None,
     force: AddForce = False,
 ) -> None:
-    """Run one of the paper's experiments (Tables IV-VII, fig:com, fig:7): tables + plots."""
+    """Run one of the paper's experiments (Tables IV-VII, fig:com, fig:7): tables + plots.
+
+    The config's `kind` picks it: compare (Table IV), methods (V), lengths (VI), ablation
+    (VII), dimension (fig:com), convergence (fig:7); its input is `matched` + `network` or
+    `dataset_dir`, stage options go in [dataset], [model], [train] (experiments/*.toml). Writes
+    results.md (ours beside the paper's numbers), results.csv, results.json, paper.csv and PNG
+    plots into the output directory; runs already there are resumed, not trained again
+    (refused when their options or data differ from the config's).
+    """
     from roadpred.experiments import load_experiment_config, run_experiment
 
     cfg = load_experiment_config(config_file)
