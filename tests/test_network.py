@@ -319,7 +319,8 @@ def test_graphml_like_osmnx(tmp_path: Path) -> None:
 
 def test_graphml_undirected_or_with_text_node_ids_is_one_clear_error(tmp_path: Path) -> None:
     """An undirected GraphML gave one direction per road and then "no strongly connected road
-    segments"; a text node id gave an error without the file's name."""
+    segments"; a text node id gave an error without the file's name, a text length a
+    traceback."""
     g = nx.MultiDiGraph(crs="epsg:4326")
     for n, (x, y) in {1: (25.0, 60.0), 2: (25.001, 60.0)}.items():
         g.add_node(n, x=x, y=y)
@@ -334,6 +335,10 @@ def test_graphml_undirected_or_with_text_node_ids_is_one_clear_error(tmp_path: P
         network_from_graphml(p)
     nx.write_graphml(g, p)
     assert network_from_graphml(p).n_segments == 2
+    g.edges[1, 2, 0]["length"] = "abc"  # was a ValueError traceback
+    nx.write_graphml(g, p)
+    with pytest.raises(NetworkError, match=r"u\.graphml: edge \(1, 2\) has length = 'abc'"):
+        network_from_graphml(p)
 
 
 # --------------------------------------------------------------------------- properties

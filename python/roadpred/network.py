@@ -878,7 +878,14 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
             maxspeed_kmh=_parse_maxspeed(_first(d.get("maxspeed"))),
             name=_first(d.get("name")) or "",
         )
-        lens.append(float(d["length"]) if "length" in d else math.nan)
+        try:
+            lens.append(float(d["length"]) if "length" in d else math.nan)
+        except (TypeError, ValueError):
+            raise NetworkError(
+                f"{path}: edge ({a}, {b}) has length = {d['length']!r}, not a number of metres; "
+                "fix or remove that attribute (without `length` on every edge, lengths are "
+                "computed from the geometry)"
+            ) from None
     crs = g.graph.get("crs")
     lens_a = np.asarray(lens)
     return segs.build(
