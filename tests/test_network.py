@@ -478,6 +478,12 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
     t.write_text('id,source,target,wkt\nabc,1,2,"LINESTRING(0 0, 1 1)"\n')
     with pytest.raises(NetworkError, match=r"must hold integers; row 1 has 'abc'"):
         network_from_table(t, table=TableConfig(planar=True))
+    # an empty id cell said `row 2 has np.float64(nan)`
+    t.write_text(
+        'id,source,target,wkt\n1,1,2,"LINESTRING(0 0, 1 1)"\n,2,1,"LINESTRING(1 1, 0 0)"\n'
+    )
+    with pytest.raises(NetworkError, match=r"row 2 has nothing \(an empty cell\) \(1 such row"):
+        network_from_table(t, table=TableConfig(planar=True))
     t.write_text('id,source,target,wkt\n1,1,2,"LINESTRING(1000 0, 2000 1)"\n')
     with pytest.raises(NetworkError, match=r"outside lon/lat range.*--crs.*--planar"):
         network_from_table(t)

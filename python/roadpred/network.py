@@ -999,9 +999,15 @@ def _int_column(df: Any, col: str, path: Path, what: str) -> Int64:
     bad = s.isna() | ~np.isfinite(s.astype(np.float64)) | (s != s.round())
     if bad.any():
         row = int(np.flatnonzero(bad.to_numpy())[0])
+        cell = df[col].iloc[row]
+        has = (
+            "nothing (an empty cell)"
+            if pd.isna(cell)
+            else repr(cell.item() if hasattr(cell, "item") else cell)
+        )
         raise NetworkError(
-            f"{path}: column {col!r} ({what}) must hold integers; row {row + 1} has "
-            f"{df[col].iloc[row]!r}"
+            f"{path}: column {col!r} ({what}) must hold integers; row {row + 1} has {has} "
+            f"({int(bad.sum())} such row(s) in all)"
         )
     return s.to_numpy().astype(np.int64)
 
