@@ -153,6 +153,21 @@ def test_gps_clean_writes_output_and_report(tmp_path: Path) -> None:
     assert saved["counts"]["short_trips"] == 1 and saved["config"]["max_gap_s"] == 600.0
 
 
+def test_gps_clean_reads_epoch_numbers_as_gps_import_does(tmp_path: Path) -> None:
+    """A Parquet with ``t`` as epoch seconds (accepted as times) was read as nanoseconds: every
+    fix of a trip fell in one millisecond and all were dropped as duplicates, exit 0 (audit9)."""
+    df = trips(line(0, 10) + line(1, 8, t0=400.0))
+    ref, _ = clean_trips(df, CleanConfig())
+    ms = (df.t - pd.Timestamp(0, tz="UTC")) // pd.Timedelta(milliseconds=1)
+    for t in (ms // 1000, ms):  # seconds, milliseconds (a float column is refused by name)
+        src = tmp_path / "epoch.parquet"
+        pq.write_table(pa.Table.from_pandas(df.assign(t=t), preserve_index=False), src)
+        gps_clean(src, tmp_path / "clean.parquet", config=CleanConfig())
+        out = pq.read_table(tmp_path / "clean.parquet").to_pandas()
+        assert len(out) == len(ref) == 18
+        assert (out.t.to_numpy() == ref.t.to_numpy()).all()
+
+
 _fix = st.tuples(
     st.integers(0, 3),  # trip
     st.integers(0, 4000),  # seconds

@@ -24,7 +24,14 @@ from roadpred._geo import near_m
 from roadpred._io import atomic_path, write_json
 from roadpred._lazy import LazyModule
 from roadpred.config import check, option
-from roadpred.trips import NAT_MS, TRIPS_COLUMNS, read_trips, report_path, trips_schema
+from roadpred.trips import (
+    NAT_MS,
+    TRIPS_COLUMNS,
+    epoch_ms,
+    read_trips,
+    report_path,
+    trips_schema,
+)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -170,8 +177,14 @@ def clean_trips(
     counts: dict[str, int] = {"input_points": len(df), "input_trips": int(df["trip_id"].nunique())}
 
     trip = df["trip_id"].to_numpy(dtype=np.int64)
-    t_col = pd.to_datetime(df["t"], utc=True)
-    t = t_col.dt.tz_localize(None).to_numpy(dtype="datetime64[ms]").astype(np.int64)
+    epoch = pd.api.types.is_numeric_dtype(df["t"]) and not pd.api.types.is_bool_dtype(df["t"])
+    if epoch:
+        # epoch numbers, as `gps import` reads them (pd.to_datetime took them for ns: every
+        # fix of a trip fell in one ms, and all were dropped as duplicate times)
+        t = epoch_ms(df["t"].to_numpy(dtype=np.float64, na_value=np.nan))
+    else:
+        t_col = pd.to_datetime(df["t"], utc=True)
+        t = t_col.dt.tz_localize(None).to_numpy(dtype="datetime64[ms]").astype(np.int64)
     lon = df["lon"].to_numpy(dtype=np.float64)
     lat = df["lat"].to_numpy(dtype=np.float64)
     has_occ = "occupied" in df.columns
@@ -181,6 +194,7 @@ def clean_trips(
         if has_occ
         else np.zeros(len(df), np.int64)
     )
+    t_read = t  # per row of df, for the output of epoch numbers
     idx = np.arange(len(df))  # rows of df still kept
 
     def keep(mask: npt.NDArray[np.bool_], name: str) -> None:
@@ -296,6 +310,8 @@ def clean_trips(
         np.unique(new_trip, return_inverse=True)[1].astype(np.int64) if len(new_trip) else new_trip
     )
     out = df.iloc[idx].reset_index(drop=True).copy()
+    if epoch:  # written as the trips schema's timestamps, not as the numbers read
+        out["t"] = pd.to_datetime(t_read[idx], unit="ms", utc=True)
     out.insert(0, "trip_id_new", dense)
     out = out.drop(columns=["trip_id"]).rename(columns={"trip_id_new": "trip_id"})
     if "source_trip_id" not in out.columns:  # else keep the source's own key (Porto's TRIP_ID)

@@ -47,7 +47,7 @@ from roadpred._io import atomic_path, write_json
 from roadpred._lazy import LazyModule
 from roadpred._tables import find_column
 from roadpred.config import check, option
-from roadpred.trips import NAT_MS, crs_option, report_path, trips_schema, user_crs
+from roadpred.trips import NAT_MS, crs_option, epoch_ms, report_path, trips_schema, user_crs
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -318,17 +318,7 @@ def _parse_times(
     )
     is_num = np.isfinite(num)
     if is_num.any():
-        v = num[is_num]
-        scale = np.where(np.abs(v) > 1e11, 1.0, 1000.0) if unit == "auto" else None
-        if unit == "s":
-            scale = np.full(len(v), 1000.0)
-        elif unit == "ms":
-            scale = np.ones(len(v))
-        assert scale is not None
-        ms = v * scale
-        good = np.abs(ms) < 4e15  # within about +-125,000 years of 1970
-        idx = rest[is_num]
-        out[idx[good]] = np.round(ms[good]).astype(np.int64)
+        out[rest[is_num]] = epoch_ms(num[is_num], unit)
     # 3. other ISO 8601 forms ("2014/8/3 21:18:46", "T", fractions, offsets)
     others = np.flatnonzero(~is_num & (text != ""))
     if len(others):

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 
 from roadpred._errors import ConfigError, GPSError
@@ -39,6 +40,7 @@ __all__ = [
     "TRIPS_COLUMNS",
     "TRIP_ID_NAMES",
     "crs_option",
+    "epoch_ms",
     "read_trips",
     "report_path",
     "trips_schema",
@@ -53,6 +55,20 @@ TRIP_ID_NAMES = ("trip_id", "id", "traj_id", "tid", "trajectory_id")
 
 # ``t`` as int64 milliseconds: the value of a missing time.
 NAT_MS = np.iinfo(np.int64).min
+
+
+def epoch_ms(values: npt.ArrayLike, unit: str = "auto") -> npt.NDArray[np.int64]:
+    """Epoch numbers (``unit`` ``s``, ``ms``, or ``auto``: ms when ``|v| > 1e11``, i.e. after
+    1973 in ms or after 5138 in s) as int64 ms; NaN, infinite or beyond about +-125,000 years
+    of 1970 give :data:`NAT_MS`."""
+    v = np.asarray(values, dtype=np.float64)
+    if unit == "auto":
+        scale = np.where(np.abs(v) > 1e11, 1.0, 1000.0)
+    else:
+        scale = np.full(v.shape, 1000.0 if unit == "s" else 1.0)
+    ms = v * scale
+    good = np.isfinite(ms) & (np.abs(ms) < 4e15)
+    return np.where(good, np.round(np.where(good, ms, 0.0)), NAT_MS).astype(np.int64)
 
 
 def trips_schema(*, occupied: bool = False) -> pa.Schema:
