@@ -912,3 +912,19 @@ def test_datetime_times_are_read_as_seconds(unit: str) -> None:
     # 40 m in 2 s is 72 km/h: a 50 km/h bound cuts every step when the times are in seconds
     cut = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5, max_speed_kmh=50))
     assert len(cut) != 1 or len(cut.to_arrow().column("cpath").to_pylist()[0]) < 2
+
+
+def test_epoch_millisecond_numbers_are_read_as_gps_import_reads_them() -> None:
+    """Integer epoch ms were taken for seconds (10 s apart read as 10,000 s): on audit9's
+    Montevideo trips 10 of 61 pieces got another cpath. Above 1e11 they are ms, as in
+    `gps import` and `gps clean`; smaller numbers (FMM's, epoch seconds) stay seconds."""
+    net = grid()
+    first = pd.Timestamp("2008-02-02 16:00:00", tz="UTC").timestamp()
+    xy = {"trip_id": [1] * 3, "x": [20.0, 60.0, 100.0], "y": [1.0] * 3}
+    for t in ([first, first + 2, first + 4], [7.0, 9.0, 11.0]):
+        for scale, kind in ((1, "int64"), (1000, "int64"), (1000, "str")):
+            col = pd.Series(np.round(np.array(t) * scale)).astype("int64")
+            trips = pd.DataFrame({**xy, "t": col.astype(kind)})
+            tab = match_trips(net, trips, MatchConfig(radius_m=30, gps_error_m=5)).to_arrow()
+            want = t if t[0] > 1e8 or scale == 1 else [x * 1000 for x in t]
+            assert tab.column("t").to_pylist() == [want], (t, scale, kind)

@@ -29,7 +29,7 @@ from roadpred._errors import MatchError
 from roadpred._io import atomic_path
 from roadpred._tables import find_column
 from roadpred.config import check, option
-from roadpred.trips import TRIP_ID_NAMES, crs_option, user_crs
+from roadpred.trips import TRIP_ID_NAMES, crs_option, epoch_seconds, user_crs
 
 if TYPE_CHECKING:  # pandas and pyarrow are imported where used: the CLI starts faster
     import pandas as pd
@@ -792,12 +792,13 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
         secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
         return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
-        return col.to_numpy(dtype=np.float64, na_value=np.nan)
+        # seconds as they are; epoch ms as `gps import` reads them (they were taken for s)
+        return epoch_seconds(col.to_numpy(dtype=np.float64, na_value=np.nan))
     num = pd.to_numeric(col, errors="coerce")
     bad_num = num.isna() & col.notna()
     if num.notna().sum() > bad_num.sum():  # numbers written as text: one that is not is bad
         _skip_bad_cells(col, bad_num, "time", "bad_time")
-        return num.to_numpy(dtype=np.float64, na_value=np.nan)
+        return epoch_seconds(num.to_numpy(dtype=np.float64, na_value=np.nan))
     try:
         with warnings.catch_warnings():  # "could not infer format": the check below says more
             warnings.simplefilter("ignore", UserWarning)

@@ -37,10 +37,12 @@ if TYPE_CHECKING:
     import pyproj
 
 __all__ = [
+    "EPOCH_MS_ABOVE",
     "TRIPS_COLUMNS",
     "TRIP_ID_NAMES",
     "crs_option",
     "epoch_ms",
+    "epoch_seconds",
     "read_trips",
     "report_path",
     "trips_schema",
@@ -57,13 +59,16 @@ TRIP_ID_NAMES = ("trip_id", "id", "traj_id", "tid", "trajectory_id")
 NAT_MS = np.iinfo(np.int64).min
 
 
+#: Epoch numbers above this are milliseconds (after 1973 in ms; after 5138 in seconds).
+EPOCH_MS_ABOVE = 1e11
+
+
 def epoch_ms(values: npt.ArrayLike, unit: str = "auto") -> npt.NDArray[np.int64]:
-    """Epoch numbers (``unit`` ``s``, ``ms``, or ``auto``: ms when ``|v| > 1e11``, i.e. after
-    1973 in ms or after 5138 in s) as int64 ms; NaN, infinite or beyond about +-125,000 years
-    of 1970 give :data:`NAT_MS`."""
+    """Epoch numbers (``unit`` ``s``, ``ms``, or ``auto``: ms above :data:`EPOCH_MS_ABOVE`) as
+    int64 ms; NaN, infinite or beyond about +-125,000 years of 1970 give :data:`NAT_MS`."""
     v = np.asarray(values, dtype=np.float64)
     if unit == "auto":
-        scale = np.where(np.abs(v) > 1e11, 1.0, 1000.0)
+        scale = np.where(np.abs(v) > EPOCH_MS_ABOVE, 1.0, 1000.0)
     else:
         scale = np.full(v.shape, 1000.0 if unit == "s" else 1.0)
     ms = v * scale
@@ -166,3 +171,11 @@ def user_crs(crs: str) -> pyproj.CRS:
         raise ConfigError(
             f"unknown CRS {crs!r} (--crs); give an EPSG code such as EPSG:3006 or EPSG:4326"
         ) from None
+
+
+def epoch_seconds(values: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Numeric times as float seconds: as they are, but epoch milliseconds (above
+    :data:`EPOCH_MS_ABOVE`, as :func:`epoch_ms` reads them) divided by 1000."""
+    v = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.abs(v) > EPOCH_MS_ABOVE, v / 1000.0, v)
