@@ -782,7 +782,8 @@ _T_COLS = ("t", "time", "timestamp", "datetime", "ts")
 
 
 def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
-    """Timestamps as float seconds (numbers as they are; datetimes and ISO strings since 1970)."""
+    """Timestamps as float seconds (numbers as seconds, epoch ms above 1e11 as ms; datetimes and
+    ISO strings since 1970)."""
     import pandas as pd
 
     if pd.api.types.is_datetime64_any_dtype(col):
