@@ -112,6 +112,39 @@ def test_ablation_experiment_end_to_end(inputs: Path, tmp_path: Path) -> None:
     assert (out / "convergence.png").read_bytes().startswith(PNG)
 
 
+def test_a_rerun_with_other_options_or_inputs_says_what_to_do(inputs: Path, tmp_path: Path) -> None:
+    """The runs of an earlier experiment in the output directory are resumed only when they
+    match; otherwise the error names the config's table and key (not a `train` flag) and the
+    fix. A missing input is an error before the output directory is made."""
+    cfg, out = inputs / "methods.toml", tmp_path / "out"
+    head = 'kind = "methods"\nmodels = ["markov"]\nmatched = "m.parquet"\nnetwork = "data"\n'
+    cfg.write_text(head + TINY)
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "markov epoch 1/1: val AMR" in r.output and "nan" not in r.output
+    cfg.write_text(head + TINY.replace("epochs = 1", "epochs = 2"))
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(out)])
+    assert isinstance(r.exception, ConfigError), r.output
+    msg = str(r.exception)
+    assert "[train] epochs = 2 (the run's: 1)" in msg and "--epochs" not in msg
+    assert f"delete {out / 'run_markov'} to train it again" in msg
+    cfg.write_text(head.replace("m.parquet", "gone.parquet") + TINY)
+    r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(tmp_path / "new")])
+    assert isinstance(r.exception, ConfigError) and "gone.parquet': no such file" in str(
+        r.exception
+    )
+    assert not (tmp_path / "new").exists()
+    # the config's inputs are inputs: no results or runs written into the network or a dataset
+    cfg.write_text(head + TINY)
+    for target in (inputs / "data", inputs / "m.parquet"):
+        before = sorted(p.name for p in inputs.joinpath("data").iterdir())
+        r = CliRunner().invoke(app, ["experiments", str(cfg), "-o", str(target)])
+        assert r.exit_code != 0 and "of this command; choose another output path" in str(
+            r.exception
+        ), r.output
+        assert sorted(p.name for p in inputs.joinpath("data").iterdir()) == before
+
+
 def test_lengths_grid_cuts_windows_per_cell(inputs: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "lengths.json"
     cfg.write_text(
@@ -161,3 +194,40 @@ def test_example_configs_parse() -> None:
     folder = Path(__file__).resolve().parents[1] / "experiments"
     kinds = {load_experiment_config(p).kind for p in sorted(folder.glob("*.toml"))}
     assert kinds == set(KINDS)  # one example per experiment of the paper
+
+
+def test_convergence_plot_has_whole_epochs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Two epochs were drawn on an axis of 1.0, 1.2, ... 2.0 (looked at on a 2-epoch run)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from roadpred import plots
+
+    figs: list[object] = []
+    monkeypatch.setattr(plots, "_save_fig", lambda fig, path: figs.append(fig))
+    hist = [{"epoch": e, "val_amr": 30.0 + e, "loss": 5.0 - e} for e in (1, 2)]
+    plots.plot_convergence([SimpleNamespace(model="lstm", history=hist)], tmp_path / "c.png")
+    for ax in figs[0].axes:  # type: ignore[attr-defined]
+        lo, hi = ax.get_xlim()
+        ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
+        assert ticks and np.allclose(ticks, np.round(ticks)), ticks
+
+
+def test_dimension_plot_labels_only_the_dimensions(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The log axis drew its minor labels (2x10^1, 3x10^1, 6x10^1) over 16, 32, 64."""
+    from roadpred import plots
+
+    figs: list[object] = []
+    monkeypatch.setattr(plots, "_save_fig", lambda fig, path: figs.append(fig))
+    rows = [{"d_model": d, "amr": 20.0 + d / 8, "de": 80.0 - d / 8, "seconds_per_epoch": d / 30}
+            for d in (16, 32, 64)]  # fmt: skip
+    plots.plot_dimension(rows, tmp_path / "d.png")
+    fig = figs[0]
+    fig.canvas.draw()  # type: ignore[attr-defined]
+    for ax in fig.axes:  # type: ignore[attr-defined]
+        major = [t.get_text() for t in ax.get_xticklabels()]
+        minor = [t.get_text() for t in ax.get_xticklabels(minor=True) if t.get_text()]
+        assert major == ["16", "32", "64"] and minor == [], (major, minor)

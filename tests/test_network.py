@@ -317,6 +317,30 @@ def test_graphml_like_osmnx(tmp_path: Path) -> None:
     assert net.length_m[2] == pytest.approx(111.3)
 
 
+def test_graphml_undirected_or_with_text_node_ids_is_one_clear_error(tmp_path: Path) -> None:
+    """An undirected GraphML gave one direction per road and then "no strongly connected road
+    segments"; a text node id gave an error without the file's name, a text length a
+    traceback."""
+    g = nx.MultiDiGraph(crs="epsg:4326")
+    for n, (x, y) in {1: (25.0, 60.0), 2: (25.001, 60.0)}.items():
+        g.add_node(n, x=x, y=y)
+    g.add_edge(1, 2, highway="residential")
+    g.add_edge(2, 1, highway="residential")
+    p = tmp_path / "u.graphml"
+    nx.write_graphml(nx.MultiGraph(g), p)
+    with pytest.raises(NetworkError, match=r"u\.graphml: the graph is undirected"):
+        network_from_graphml(p)
+    nx.write_graphml(nx.relabel_nodes(g, {1: "a1", 2: "a2"}), p)
+    with pytest.raises(NetworkError, match=r"u\.graphml: node id 'a1' is not an integer"):
+        network_from_graphml(p)
+    nx.write_graphml(g, p)
+    assert network_from_graphml(p).n_segments == 2
+    g.edges[1, 2, 0]["length"] = "abc"  # was a ValueError traceback
+    nx.write_graphml(g, p)
+    with pytest.raises(NetworkError, match=r"u\.graphml: edge \(1, 2\) has length = 'abc'"):
+        network_from_graphml(p)
+
+
 # --------------------------------------------------------------------------- properties
 @st.composite
 def random_graphs(draw: st.DrawFn) -> tuple[list[int], list[int], np.ndarray]:
@@ -453,6 +477,12 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
         network_from_table(t, table=TableConfig(crs="EPSG:999999"))
     t.write_text('id,source,target,wkt\nabc,1,2,"LINESTRING(0 0, 1 1)"\n')
     with pytest.raises(NetworkError, match=r"must hold integers; row 1 has 'abc'"):
+        network_from_table(t, table=TableConfig(planar=True))
+    # an empty id cell said `row 2 has np.float64(nan)`
+    t.write_text(
+        'id,source,target,wkt\n1,1,2,"LINESTRING(0 0, 1 1)"\n,2,1,"LINESTRING(1 1, 0 0)"\n'
+    )
+    with pytest.raises(NetworkError, match=r"row 2 has nothing \(an empty cell\) \(1 such row"):
         network_from_table(t, table=TableConfig(planar=True))
     t.write_text('id,source,target,wkt\n1,1,2,"LINESTRING(1000 0, 2000 1)"\n')
     with pytest.raises(NetworkError, match=r"outside lon/lat range.*--crs.*--planar"):

@@ -15,7 +15,7 @@ import typer
 from rich.console import Console
 
 from roadpred import __version__
-from roadpred._cli_output import Force
+from roadpred._cli_output import Force, run_inputs
 from roadpred._cli_output import output as _output
 from roadpred._errors import ConfigError, MatchError, RoadpredError
 from roadpred._io import check_output, dumps
@@ -47,6 +47,9 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    # click's plain help: rich's option table cuts names to fit 80 columns
+    # ("--transition-beta-m…" for three different options); click wraps, never cuts
+    rich_markup_mode=None,
 )
 
 
@@ -102,7 +105,9 @@ def _here_or_dask(dask: str, here: Callable[[], _T], on: Callable[[Client], _T])
 
 
 # --------------------------------------------------------------------------- network
-network_app = typer.Typer(help="Build, inspect and export road networks.", no_args_is_help=True)
+network_app = typer.Typer(
+    help="Build, inspect and export road networks.", no_args_is_help=True, rich_markup_mode=None
+)
 app.add_typer(network_app, name="network")
 
 
@@ -247,12 +252,22 @@ def experiments_cmd(
     ] = None,
     force: AddForce = False,
 ) -> None:
-    """Run one of the paper's experiments (Tables IV-VII, fig:com, fig:7): tables + plots."""
+    """Run one of the paper's experiments (Tables IV-VII, fig:com, fig:7): tables + plots.
+
+    The config's `kind` picks it: compare (Table IV), methods (V), lengths (VI), ablation
+    (VII), dimension (fig:com), convergence (fig:7); its input is `matched` + `network` or
+    `dataset_dir`, stage options go in [dataset], [model], [train] (experiments/*.toml). Writes
+    results.md (ours beside the paper's numbers), results.csv, results.json, paper.csv and PNG
+    plots into the output directory; runs already there are resumed, not trained again
+    (refused when their options or data differ from the config's).
+    """
     from roadpred.experiments import load_experiment_config, run_experiment
 
     cfg = load_experiment_config(config_file)
     out = out or Path("runs") / config_file.stem
-    check_output(out, inputs=[config_file], kind="own", force=force)
+    # the config's own inputs too: results and runs never go into the network or a dataset
+    inputs = [config_file, *(Path(p) for p in (cfg.matched, cfg.network, cfg.dataset_dir) if p)]
+    check_output(out, inputs=inputs, kind="own", force=force)
     res = run_experiment(cfg, out, log=console.print)
     for r in res["rows"]:
         console.print(
@@ -383,7 +398,9 @@ def _warn_nothing_matched(network_dir: Path, trips: Path, radius_m: float) -> No
 
 # --------------------------------------------------------------------------- gps
 gps_app = typer.Typer(
-    help="Import raw GPS datasets and clean them into trips.", no_args_is_help=True
+    help="Import raw GPS datasets and clean them into trips.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
 )
 app.add_typer(gps_app, name="gps")
 
@@ -498,7 +515,9 @@ def simulate_cmd(
 # ----------------------------------------------------------------------- dataset, train, evaluate
 
 dataset_app = typer.Typer(
-    help="Cut segment-sequence windows from matched paths.", no_args_is_help=True
+    help="Cut segment-sequence windows from matched paths.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
 )
 app.add_typer(dataset_app, name="dataset")
 
@@ -602,7 +621,7 @@ def _evaluate(
     from roadpred.evaluate import evaluate_run
 
     pred = Path(config.predictions) if config.predictions else None
-    with _output(pred, run, kind="file", force=force):
+    with _output(pred, run, *run_inputs(run), kind="file", force=force):
         res = evaluate_run(run, config=config)
     if as_json:
         _print_json(res)

@@ -829,6 +829,12 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
         raise NetworkError(f"{path}: cannot read GraphML ({e})") from e
     except Exception as e:  # xml.etree.ElementTree.ParseError and friends
         raise NetworkError(f"{path}: not a valid GraphML file ({e})") from e
+    if not g.is_directed():
+        raise NetworkError(
+            f'{path}: the graph is undirected (edgedefault="undirected"), so an edge does not '
+            "say which way it may be driven; save the directed graph (osmnx: ox.save_graphml of "
+            "the MultiDiGraph from ox.graph_from_*, not of its undirected copy)"
+        )
     import shapely
 
     pos: dict[Any, tuple[float, float]] = {}
@@ -837,8 +843,14 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
             pos[n] = (float(d["x"]), float(d["y"]))
         except (KeyError, ValueError) as e:
             raise NetworkError(f"{path}: node {n} has no numeric x/y attribute") from e
+    try:
+        node_id = {n: _as_int(n) for n in g.nodes}
+    except NetworkError as e:
+        raise NetworkError(
+            f"{path}: {e}; roadpred needs integer node ids (osmnx writes the OSM node ids)"
+        ) from None
     edges = sorted(
-        g.edges(keys=True, data=True), key=lambda e: (_as_int(e[0]), _as_int(e[1]), str(e[2]))
+        g.edges(keys=True, data=True), key=lambda e: (node_id[e[0]], node_id[e[1]], str(e[2]))
     )
     if not edges:
         raise NetworkError(f"{path}: the graph has no edges")
@@ -858,15 +870,22 @@ def network_from_graphml(path: str | Path, *, config: NetworkConfig | None = Non
             pts = [pos[a], pos[b]]
         segs.add(
             i,
-            _as_int(a),
-            _as_int(b),
+            node_id[a],
+            node_id[b],
             pts,
             highway=h or "",
             oneway=str(d.get("oneway", "False")).lower() in {"true", "1", "yes"},
             maxspeed_kmh=_parse_maxspeed(_first(d.get("maxspeed"))),
             name=_first(d.get("name")) or "",
         )
-        lens.append(float(d["length"]) if "length" in d else math.nan)
+        try:
+            lens.append(float(d["length"]) if "length" in d else math.nan)
+        except (TypeError, ValueError):
+            raise NetworkError(
+                f"{path}: edge ({a}, {b}) has length = {d['length']!r}, not a number of metres; "
+                "fix or remove that attribute (without `length` on every edge, lengths are "
+                "computed from the geometry)"
+            ) from None
     crs = g.graph.get("crs")
     lens_a = np.asarray(lens)
     return segs.build(
@@ -980,9 +999,15 @@ def _int_column(df: Any, col: str, path: Path, what: str) -> Int64:
     bad = s.isna() | ~np.isfinite(s.astype(np.float64)) | (s != s.round())
     if bad.any():
         row = int(np.flatnonzero(bad.to_numpy())[0])
+        cell = df[col].iloc[row]
+        has = (
+            "nothing (an empty cell)"
+            if pd.isna(cell)
+            else repr(cell.item() if hasattr(cell, "item") else cell)
+        )
         raise NetworkError(
-            f"{path}: column {col!r} ({what}) must hold integers; row {row + 1} has "
-            f"{df[col].iloc[row]!r}"
+            f"{path}: column {col!r} ({what}) must hold integers; row {row + 1} has {has} "
+            f"({int(bad.sum())} such row(s) in all)"
         )
     return s.to_numpy().astype(np.int64)
 

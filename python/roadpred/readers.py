@@ -47,7 +47,7 @@ from roadpred._io import atomic_path, write_json
 from roadpred._lazy import LazyModule
 from roadpred._tables import find_column
 from roadpred.config import check, option
-from roadpred.trips import NAT_MS, crs_option, report_path, trips_schema, user_crs
+from roadpred.trips import NAT_MS, crs_option, epoch_ms, report_path, trips_schema, user_crs
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -79,7 +79,7 @@ class ImportConfig:
     time_col: str = option("time", "csv/parquet: column with the time (epoch s/ms or ISO text)")
     trip_col: str = option("", "csv/parquet: column with a trip id ('' = one trip per vehicle)")
     occupied_col: str = option("", "csv/parquet: column with an occupied flag ('' = none)")
-    delimiter: str = option(",", "csv: field delimiter")
+    delimiter: str = option(",", "csv: field delimiter ('\\t' for a tab)")
     time_unit: str = option("auto", "unit of numeric times: auto|s|ms (auto: ms when > 1e11)")
     tz: str = option(
         "",
@@ -100,7 +100,12 @@ class ImportConfig:
     def validate(self) -> None:
         check(self.format in FORMATS, "format", self.format, f"one of {', '.join(FORMATS)}")
         check(self.time_unit in ("auto", "s", "ms"), "time_unit", self.time_unit, "auto, s or ms")
-        check(len(self.delimiter) == 1, "delimiter", self.delimiter, "a single character")
+        check(
+            len(self.delimiter) == 1 or self.delimiter == "\\t",
+            "delimiter",
+            self.delimiter,
+            "a single character (or \\t for a tab)",
+        )
         check(self.chunk_rows >= 1000, "chunk_rows", self.chunk_rows, ">= 1000")
         check(self.max_listed_errors >= 0, "max_listed_errors", self.max_listed_errors, ">= 0")
         check(
@@ -313,17 +318,7 @@ def _parse_times(
     )
     is_num = np.isfinite(num)
     if is_num.any():
-        v = num[is_num]
-        scale = np.where(np.abs(v) > 1e11, 1.0, 1000.0) if unit == "auto" else None
-        if unit == "s":
-            scale = np.full(len(v), 1000.0)
-        elif unit == "ms":
-            scale = np.ones(len(v))
-        assert scale is not None
-        ms = v * scale
-        good = np.abs(ms) < 4e15  # within about +-125,000 years of 1970
-        idx = rest[is_num]
-        out[idx[good]] = np.round(ms[good]).astype(np.int64)
+        out[rest[is_num]] = epoch_ms(num[is_num], unit)
     # 3. other ISO 8601 forms ("2014/8/3 21:18:46", "T", fractions, offsets)
     others = np.flatnonzero(~is_num & (text != ""))
     if len(others):
@@ -544,10 +539,18 @@ def _layout_from_header(fmt: str, fields: list[str], cfg: ImportConfig, source: 
             elif name.lower() in low:
                 roles[role] = low.index(name.lower())
             else:
+                # one field holding another delimiter: the file is split on the wrong one
+                other = [d for d in (";", "\t", "|", ",") if len(fields) == 1 and d in fields[0]]
+                hint = (
+                    f"; the header is one field with {other[0]!r} in it: pass --delimiter "
+                    + ("'\\t'" if other[0] == "\t" else repr(other[0]))
+                    if other
+                    else ""
+                )
                 raise GPSError(
                     f"{source}:1: no column {name!r} (for {role}) in the header {fields}; a "
                     "generic CSV needs a header line; map columns with --id-col / --lon-col / "
-                    "--lat-col / --time-col / --trip-col / --occupied-col"
+                    f"--lat-col / --time-col / --trip-col / --occupied-col{hint}"
                 )
     return _Layout(len(fields), roles, fields)
 
@@ -789,6 +792,8 @@ class _DelimitedReader:
         for first_line, data in _blocks(stream, _BLOCK_BYTES):
             if layout is None:
                 data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark
+                if not data.strip():  # blank lines (or a mark alone) before the header
+                    continue
                 # header: the first non-empty line (skipped for T-Drive / Chengdu if it is one)
                 text_start = data[:4096].decode("utf-8", errors="replace")
                 lines = text_start.split("\n")
