@@ -155,7 +155,10 @@ def run_roadpred(
     from roadpred.matching import MatchConfig, core_match_options
 
     pairs = (kv.split("=") for kv in filter(None, options.split(",")))
-    over = {k: int(v) if k == "sparse_k" else float(v) for k, v in pairs}
+    over: dict[str, Any] = {
+        k: bool(int(v)) if k == "k_roads" else int(v) if k in ("k", "sparse_k") else float(v)
+        for k, v in pairs
+    }
     exact = MatchConfig(
         fmm_exact=True, fallback_delta_m=0.0, reverse_tolerance_m=PARAMS["reverse_tolerance_m"]
     )
@@ -169,7 +172,7 @@ def run_roadpred(
     t0 = time.perf_counter()
     ub = _core.Ubodt.build(net, delta_m=PARAMS["delta_m"], fingerprint="bench", threads=threads)
     t_ubodt = time.perf_counter() - t0
-    fixed = {n: PARAMS[n] for n in ("k", "radius_m", "gps_error_m")}
+    fixed = {n: PARAMS[n] for n in ("k", "radius_m", "gps_error_m") if n not in over}
     options = core_match_options(dataclasses.replace(cfg, **fixed, max_speed_kmh=0.0), None)
     options["road_speed_mps"] = speeds
     t_match = cpu_match = float("inf")

@@ -464,6 +464,8 @@ def _scoring(args: argparse.Namespace) -> dict[str, Any]:
 
 #: Options of ``--variants`` that are integers.
 INTS = ("k", "sparse_k")
+#: ... and those that are on (1) or off (0).
+BOOLS = ("fmm_exact", "k_roads")
 
 
 def _variants(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
@@ -477,7 +479,7 @@ def _variants(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
         kv: dict[str, Any] = {}
         for pair in filter(None, opts.split(",")):
             k, _, v = pair.partition("=")
-            kv[k] = bool(int(v)) if k == "fmm_exact" else int(v) if k in INTS else float(v)
+            kv[k] = bool(int(v)) if k in BOOLS else int(v) if k in INTS else float(v)
         out.append((name, kv))
     return out
 

@@ -256,6 +256,21 @@ def test_thinning_skips_fixes_near_the_previous_kept_one_and_fmm_exact_turns_it_
         assert every.points.tolist() == list(range(6)) and len(every.cpath) > 1
 
 
+def test_k_roads_keeps_both_directions_of_a_street_and_fmm_exact_turns_it_off() -> None:
+    # A car driving west along a two-way street. With k = 1 the nearest *segment* is the
+    # street's eastbound direction (the tie goes to the lower id) and the path loops to follow
+    # the fixes backwards; with k_roads the street takes the one slot with both directions,
+    # and the path is the westbound segment alone.
+    net = grid()
+    trips = {"trip_id": [1] * 4, "x": [290.0, 260.0, 230.0, 210.0], "y": [2.0] * 4}
+    base = {"k": 1, "radius_m": 40.0, "gps_error_m": 10.0}
+    (roads,) = list(match_trips(net, trips, MatchConfig(k_roads=True, **base)))
+    assert len(roads.cpath) == 1 and len(set(roads.opath.tolist())) == 1
+    for cfg in (MatchConfig(**base), MatchConfig(fmm_exact=True, k_roads=True, **base)):
+        (segments,) = list(match_trips(net, trips, cfg))
+        assert len(segments.cpath) > 1 and segments.opath[0] != roads.opath[0]
+
+
 def test_empty_input_and_missing_columns() -> None:
     net = grid()
     empty = pd.DataFrame({"trip_id": [], "x": [], "y": []})
@@ -348,6 +363,7 @@ def test_speed_bound_splits() -> None:
         ("junction_penalty", -0.5),
         ("route_shape_weight", float("nan")),
         ("min_step_m", -1.0),
+        ("k_roads", 2),
     ],
 )
 def test_config_validation(field: str, value: Any) -> None:

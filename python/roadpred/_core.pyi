@@ -151,6 +151,7 @@ class MatchOptions(TypedDict):
     junction_penalty: float
     route_shape_weight: float
     min_step_m: float
+    k_roads: bool
     road_speed_mps: npt.NDArray[np.float64] | None
 
 #: The keys of :class:`MatchOptions`, as the binding reads them.

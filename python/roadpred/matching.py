@@ -264,6 +264,13 @@ class MatchConfig:
         "rates it adds no route choice, only the chance that a standing or crawling car's GPS "
         "noise reads as a backward move, a loop or a U-turn. 0 = every fix is matched.",
     )
+    k_roads: bool = option(
+        False,
+        "Candidates as the k nearest roads: the two directions of a two-way street (each "
+        "other's reverse) take one of the k slots and both are kept (up to 2 k candidates), so "
+        "that two-way side streets do not crowd out a farther road; off = the k nearest "
+        "segments (FMM's).",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -334,6 +341,7 @@ class MatchConfig:
         check(b >= 0 and np.isfinite(b), "transition_beta_min_dt_s", b, ">= 0 (0 = no time gate)")
         h = self.heading_max_gap_m
         check(h >= 0 and np.isfinite(h), "heading_max_gap_m", h, ">= 0 (0 = every gap)")
+        check(isinstance(self.k_roads, bool), "k_roads", self.k_roads, "true or false")
         check(0 <= self.sparse_k <= 1024, "sparse_k", self.sparse_k, "between 0 (off) and 1024")
         g = self.sparse_gap_m
         check(g >= 0 and np.isfinite(g), "sparse_gap_m", g, ">= 0")
@@ -369,6 +377,11 @@ class MatchConfig:
         out = {n: 0.0 if self.fmm_exact else float(getattr(self, n)) for n in _SCORING}
         return out | {"sparse_k": 0 if self.fmm_exact else self.sparse_k}
 
+    @property
+    def max_candidates(self) -> int:
+        """The most candidates a fix can get at ``k`` (twice ``k`` with ``k_roads``)."""
+        return self.k * (2 if self.k_roads and not self.fmm_exact else 1)
+
 
 #: Bytes the matcher keeps per candidate of a trip's lattice (a Viterbi state: the candidate,
 #: its emission, score, back pointer and transition probability).
@@ -383,13 +396,13 @@ def check_lattice(
         return
     i = int(np.argmax(batch_sizes))
     n = int(batch_sizes[i])
-    gb = cfg.k * n * LATTICE_STATE_BYTES / 1e9
+    gb = cfg.max_candidates * n * LATTICE_STATE_BYTES / 1e9
     if gb > cfg.max_lattice_gb:
         raise MatchError(
-            f"trip {trip_ids[i]!r} has {n:,} points: its candidate lattice (k {cfg.k} x {n:,} "
-            f"points) would take about {gb:.1f} GB, above --max-lattice-gb "
-            f"{cfg.max_lattice_gb:g}; lower --k, split long trips (`roadpred gps clean`), or "
-            f"raise --max-lattice-gb to {math.ceil(gb)}"
+            f"trip {trip_ids[i]!r} has {n:,} points: its candidate lattice (up to "
+            f"{cfg.max_candidates} candidates x {n:,} points) would take about {gb:.1f} GB, "
+            f"above --max-lattice-gb {cfg.max_lattice_gb:g}; lower --k, split long trips "
+            f"(`roadpred gps clean`), or raise --max-lattice-gb to {math.ceil(gb)}"
         )
 
 
@@ -436,6 +449,7 @@ def core_match_options(cfg: MatchConfig, net: NetworkLike | None) -> _core.Match
         "transition_beta_max_gap_m": cfg.transition_beta_max_gap_m,
         "transition_beta_min_dt_s": cfg.transition_beta_min_dt_s,
         "sparse_gap_m": cfg.sparse_gap_m,
+        "k_roads": cfg.k_roads and not cfg.fmm_exact,
         "road_speed_mps": road_speeds_mps(net) if needs_speeds and net is not None else None,
     }
     return cast("_core.MatchOptions", options)
@@ -734,7 +748,7 @@ def _choose_ubodt(
     """
     n_nodes = net.core.n_nodes
     n_points = len(batch.x)
-    bound = n_points * cfg.k
+    bound = n_points * cfg.max_candidates
     mode = cfg.ubodt_mode
     t0 = time.perf_counter()
     cached = None if cache_dir is None else Path(cache_dir) / _ubodt_name(net, cfg.delta_m)
@@ -745,7 +759,9 @@ def _choose_ubodt(
             mode = "on_demand"
             reason = f"4 x points x k = {4 * bound:,} < {n_nodes:,} nodes"
         elif n_points <= 1_000_000:
-            _, edge, *_ = net.core.nearest(batch.x, batch.y, k=cfg.k, radius_m=cfg.radius_m)
+            _, edge, *_ = net.core.nearest(
+                batch.x, batch.y, k=cfg.max_candidates, radius_m=cfg.radius_m
+            )
             bound = len(np.unique(net.v_idx[edge]))
             rel = "<" if 4 * bound < n_nodes else ">="
             mode = "on_demand" if 4 * bound < n_nodes else "table"

@@ -165,6 +165,13 @@ pub struct Scoring {
     /// matcher thin alike (the reference is the previous *kept* fix, so a standing car keeps
     /// one fix until it has moved this far). 0 = every fix is matched.
     pub min_step_m: f64,
+    /// Candidates as the `k` nearest *roads* (and `sparse_k` beyond its gap): the two
+    /// directed segments of a two-way street (each other's reverse twin, as for the U-turn
+    /// penalty) take one slot and both are kept, so a fix beside two-way side streets still
+    /// gets the farther road `k` one-way segments would crowd out (Kubicka track 43 at 1 Hz:
+    /// four two-way roads took the eight slots, the motorway 18 m away was the ninth). A fix
+    /// then has up to `2 k` candidates. Off = the `k` nearest segments (FMM's).
+    pub k_roads: bool,
 }
 
 impl Scoring {
@@ -1348,12 +1355,31 @@ impl<'a> Matcher<'a> {
         let (cfg, sc) = (&self.cfg, &self.cfg.scoring);
         let sparse = (sc.sparse_k > cfg.k || sc.sparse_radius_m > cfg.radius_m)
             && prev.is_some_and(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= sc.sparse_gap_m);
-        if sparse {
-            let r = cfg.radius_m.max(sc.sparse_radius_m);
-            self.index.nearest(self.g, p, cfg.k.max(sc.sparse_k), r)
+        let (k, r) = if sparse {
+            (cfg.k.max(sc.sparse_k), cfg.radius_m.max(sc.sparse_radius_m))
         } else {
-            self.index.nearest(self.g, p, cfg.k, cfg.radius_m)
+            (cfg.k, cfg.radius_m)
+        };
+        if !sc.k_roads {
+            return self.index.nearest(self.g, p, k, r);
         }
+        // The k nearest roads have at most 2 k segments, all among the 2 k nearest segments
+        // (each road's nearer direction is nearer than the k-th road; the twins share it).
+        let mut out = self.index.nearest(self.g, p, 2 * k, r);
+        let mut roads = 0;
+        let mut keep = vec![false; out.len()];
+        for i in 0..out.len() {
+            let e = out[i].edge;
+            if (0..i).any(|j| keep[j] && self.is_reverse(out[j].edge, e)) {
+                keep[i] = true; // the twin of a road already taken: no new slot
+            } else if roads < k {
+                keep[i] = true;
+                roads += 1;
+            }
+        }
+        let mut it = keep.iter();
+        out.retain(|_| *it.next().unwrap_or(&false));
+        out
     }
 
     /// The lattice state of candidate `c` before any transition: its emission and road-class
@@ -2726,6 +2752,65 @@ mod tests {
                 assert_eq!(ra.pieces.len(), rb.pieces.len());
             }
         }
+    }
+
+    #[test]
+    fn k_roads_counts_a_two_way_street_once_and_keeps_both_directions() {
+        // Two two-way streets 2 and 4 m from the fix, a one-way road 10 m from it.
+        let xy = |y: f64| [[-50.0, y], [50.0, y]];
+        let (a, b, c) = (xy(2.0), xy(4.0), xy(10.0));
+        let g = Graph::new(GraphInput {
+            n_nodes: 6,
+            u: vec![0, 1, 2, 3, 4],
+            v: vec![1, 0, 3, 2, 5],
+            length_m: vec![100.0; 5],
+            geom_offsets: vec![0, 2, 4, 6, 8, 10],
+            xy: vec![a[0], a[1], a[1], a[0], b[0], b[1], b[1], b[0], c[0], c[1]],
+            drop_uturns: false,
+        })
+        .unwrap();
+        let idx = SegmentIndex::new(&g);
+        let ub = Ubodt::build(&g, 1000.0, "k_roads").unwrap();
+        let with = |k_roads: bool| {
+            let c = MatchConfig {
+                k: 3,
+                scoring: Scoring {
+                    k_roads,
+                    ..Scoring::default()
+                },
+                ..cfg()
+            };
+            let m = Matcher::new(&g, &idx, &ub, c).unwrap();
+            let mut e: Vec<u32> = m
+                .candidates(None, [0.0, 0.0])
+                .iter()
+                .map(|c| c.edge)
+                .collect();
+            e.sort_unstable();
+            e
+        };
+        // k = 3 segments: both directions of the nearer street and one of the other.
+        assert_eq!(with(false).len(), 3);
+        assert!(!with(false).contains(&4));
+        // k = 3 roads: both streets with both directions, and the one-way road.
+        assert_eq!(with(true), vec![0, 1, 2, 3, 4]);
+        // k = 2 roads: the two streets, each with both directions; the one-way road is out.
+        let c = MatchConfig {
+            k: 2,
+            scoring: Scoring {
+                k_roads: true,
+                ..Scoring::default()
+            },
+            ..cfg()
+        };
+        let m = Matcher::new(&g, &idx, &ub, c).unwrap();
+        assert_eq!(m.candidates(None, [0.0, 0.0]).len(), 4);
+        // A candidate set other than FMM's: not FMM-exact.
+        let on = Scoring {
+            k_roads: true,
+            ..Scoring::default()
+        };
+        assert!(!on.is_fmm());
     }
 
     #[test]

@@ -720,6 +720,10 @@ mod tests {
                 ..Default::default()
             },
             Scoring {
+                k_roads: true,
+                ..Default::default()
+            },
+            Scoring {
                 transition_beta_m: 0.0,
                 heading_weight: 1.0,
                 uturn_penalty: 3.0,
@@ -741,6 +745,7 @@ mod tests {
                 junction_penalty: 0.3,
                 route_shape_weight: 2.0,
                 min_step_m: 20.0,
+                k_roads: true,
                 // A decoder of the whole trip, not a term: online sessions decode with Viterbi.
                 posterior_temperature: 0.0,
             },

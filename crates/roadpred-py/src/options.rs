@@ -59,6 +59,7 @@ match_options! {
     junction_penalty: f64,
     route_shape_weight: f64,
     min_step_m: f64,
+    k_roads: bool,
     road_speed_mps: Option<PyReadonlyArray1<'py, f64>>,
 }
 
@@ -117,6 +118,7 @@ impl<'py> MatchOptions<'py> {
                 junction_penalty: self.junction_penalty,
                 route_shape_weight: self.route_shape_weight,
                 min_step_m: self.min_step_m,
+                k_roads: self.k_roads,
             },
         }
     }
