@@ -10,6 +10,7 @@ best entries per row; greedy must give exactly the same sequences, beam search t
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
@@ -17,7 +18,8 @@ import pytest
 import torch
 
 import decode_reference as ref
-from roadpred.decode import beam_search, predict
+from roadpred._errors import ConfigError
+from roadpred.decode import beam_search, decode_workers, predict
 from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, build_model
 from roadpred.nn.filter import SuccessorFilter
 
@@ -224,6 +226,43 @@ def test_predict_decodes_each_distinct_input_once(kind: str) -> None:
     want, want_top = ref.reference_predict(model, twice, l_out=4, filt=filt)
     assert np.array_equal(pred, want)
     assert np.array_equal(top[:, 0], want_top[:, 0])
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+@pytest.mark.parametrize("beam", [1, 3])
+def test_forked_workers_give_the_predictions_of_one_process(kind: str, beam: int) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g).numpy()
+    filt = SuccessorFilter(g)
+    src = np.concatenate([src, src[:30]])  # repeats too
+    want, want_top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7)
+    parent, encode = os.getpid(), model.encode
+
+    def in_a_worker(s: torch.Tensor) -> Any:  # every batch is decoded by a forked worker
+        assert os.getpid() != parent
+        return encode(s)
+
+    model.encode = in_a_worker  # type: ignore[method-assign]
+    pred, top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7, workers=2)
+    assert np.array_equal(pred, want) and np.array_equal(top, want_top)
+
+
+def test_decode_workers_are_one_per_thread_and_batch_on_cpu_only() -> None:
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert decode_workers(0, 10, "cpu") == 2  # one per torch thread
+        assert decode_workers(0, 1, "cpu") == 1  # one batch: no fork
+        assert decode_workers(0, 10, "meta") == 1  # off the CPU: this process
+        assert decode_workers(3, 2, "cpu") == 2 and decode_workers(1, 9, "cpu") == 1
+        torch.set_num_threads(1)
+        assert decode_workers(0, 10, "cpu") == 1
+    finally:
+        torch.set_num_threads(threads)
+    with pytest.raises(ConfigError, match="needs the CPU"):
+        decode_workers(2, 10, "meta")
+    with pytest.raises(ConfigError, match="workers"):
+        decode_workers(-1, 10, "cpu")
 
 
 def _walks(g: SegmentGraph, n: int, length: int, seed: int) -> np.ndarray:

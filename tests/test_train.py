@@ -74,6 +74,21 @@ def test_restricted_loss_trains_too(data: Path, tmp_path: Path) -> None:
     assert out["filter"] is True and out["connected_pct"] == 100.0 and out["amr"] > 90.0
 
 
+def test_evaluate_in_two_processes_gives_the_metrics_of_one(data: Path, tmp_path: Path) -> None:
+    train(
+        data,
+        out_dir=tmp_path / "run",
+        config=_cfg(epochs=2, filter=True),
+        model_config=dataclasses.replace(TINY, kind="transformer"),
+    )
+    got = {}
+    for workers in (1, 2):
+        cfg = EvalConfig(split="train", beam=2, batch_size=5, workers=workers)
+        got[workers] = evaluate_run(tmp_path / "run", config=cfg)
+        got[workers].pop("decode_seconds")
+    assert got[2] == got[1] and got[1]["n_windows"] > 2 * 5  # several batches
+
+
 class _Killed(Exception):
     pass
 

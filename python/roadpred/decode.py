@@ -30,6 +30,10 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import multiprocessing
+import os
+import warnings
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,6 +41,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from roadpred._errors import ConfigError
 from roadpred.models.base import Seq2SeqModel, SequenceModel, eval_mode
 from roadpred.nn.filter import SuccessorFilter
 
@@ -346,6 +351,7 @@ def predict(
     device: torch.device | str = "cpu",
     top_k: int = 5,
     side: dict[str, npt.NDArray[Any]] | None = None,
+    workers: int = 1,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Decode every row of ``src [N, L_in]``: ``(pred [N, L_out], topk_first [N, top_k])``.
 
@@ -355,6 +361,12 @@ def predict(
     Without a fast path each distinct row of ``src`` is decoded once (``batch_size`` distinct
     rows per batch) and its result copied to its repeats (a third of the T-Drive test windows
     repeat another one's input).
+
+    ``workers`` (models without a fast path, on CPU): the batches are decoded by that many
+    forked processes (:func:`decode_workers`; ``0``: its choice), each with
+    ``torch.get_num_threads() // workers`` torch threads (at least one), the results gathered
+    in order. Every batch holds the rows it holds in one process, so the predictions are the
+    same to the bit.
     """
     if isinstance(model, torch.nn.Module):
         model.eval()
@@ -375,20 +387,104 @@ def predict(
         return np.zeros((0, l_out), np.int64), np.zeros((0, top_k), np.int64)
     # a window's prediction depends on its input only: each distinct input is decoded once
     uniq, inverse = np.unique(np.asarray(src, np.int64), axis=0, return_inverse=True)
-    preds, tops = [], []
     every = torch.as_tensor(uniq, dtype=torch.int64, device=device)
+    batches = every.split(batch_size)
+    n_proc = decode_workers(workers, len(batches), device)
+    job = _Job(model, batches, {"l_out": l_out, "beam": beam, "filt": filt, "top_k": top_k})
     decoding = getattr(model, "decoding", None)
+    # (STATVTPred's spatial table is computed here, once: forked workers inherit it)
     with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
-        for s in every.split(batch_size):
-            out = decode(
-                model, s, l_out=l_out, beam=beam, filt=filt, top_k=top_k, scores=False,
-                best_only=True,
-            )  # fmt: skip
-            preds.append(out.pred.cpu().numpy())
-            tops.append(out.topk_first.cpu().numpy())
+        if n_proc == 1:
+            outs = [job.run(i) for i in range(len(batches))]
+        else:
+            outs = _run_forked(job, n_proc)
     inverse = inverse.reshape(-1)
-    pred, top = np.concatenate(preds).astype(np.int64), np.concatenate(tops).astype(np.int64)
+    pred = np.concatenate([p for p, _ in outs]).astype(np.int64)
+    top = np.concatenate([t for _, t in outs]).astype(np.int64)
     return pred[inverse], top[inverse]
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def decode_workers(requested: int, n_batches: int, device: torch.device | str) -> int:
+    """How many processes :func:`predict` decodes ``n_batches`` batches with.
+
+    ``requested = 0`` (the choice): as many as torch has threads (the CPU it is given, the
+    cores by default), spent as one-thread processes instead of intra-op threads (which wait
+    for each other), at most one per batch; 1 off the CPU, without ``fork`` or inside a
+    daemonic process. ``requested >= 1``: that many, at most one per batch (a
+    :class:`~roadpred._errors.ConfigError` for more than one off the CPU or without ``fork``).
+    """
+    if requested < 0:
+        raise ConfigError.invalid("workers", requested, ">= 0 (0: the choice)")
+    on_cpu = torch.device(device).type == "cpu"
+    can_fork = "fork" in multiprocessing.get_all_start_methods()
+    if requested == 0:
+        if not on_cpu or not can_fork or multiprocessing.current_process().daemon:
+            return 1
+        requested = torch.get_num_threads()
+    elif requested > 1 and not (on_cpu and can_fork):
+        where = f"device {device}" if not on_cpu else "this platform (no fork)"
+        raise ConfigError(
+            f"--workers {requested}: decoding in several processes needs the CPU and fork; "
+            f"not on {where} (use --workers 1)"
+        )
+    return max(1, min(requested, n_batches))
+
+
+@dataclass
+class _Job:
+    """The batches :func:`predict` decodes and how (what forked workers inherit)."""
+
+    model: SequenceModel
+    batches: tuple[torch.Tensor, ...]
+    kwargs: dict[str, Any]
+
+    def run(self, i: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """``(pred, topk_first)`` of batch ``i``."""
+        with torch.inference_mode():
+            out = decode(self.model, self.batches[i], scores=False, best_only=True, **self.kwargs)
+        return out.pred.cpu().numpy(), out.topk_first.cpu().numpy()
+
+
+#: the job of the forked decoding workers, set in the parent just before the fork (they
+#: inherit it: only batch numbers and results travel)
+_FORKED: _Job | None = None
+
+
+def _forked_batch(i: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    assert _FORKED is not None
+    return _FORKED.run(i)
+
+
+def _run_forked(
+    job: _Job, n_proc: int
+) -> list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]]:
+    """Every batch of ``job`` decoded by ``n_proc`` forked processes, taking the next batch
+    as they finish one (a process slowed by other jobs takes fewer), results in order."""
+    global _FORKED
+    threads = max(1, torch.get_num_threads() // n_proc)
+    _FORKED = job
+    try:
+        # a fork child runs only torch ops on one thread each (or the threads it is given),
+        # which is what torch's DataLoader workers do too; Python 3.12+ warns of fork in a
+        # process with threads (torch's own pool) whatever runs after it
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "This process .* is multi-threaded, use of fork")
+            with ProcessPoolExecutor(
+                n_proc,
+                mp_context=multiprocessing.get_context("fork"),
+                initializer=torch.set_num_threads,
+                initargs=(threads,),
+            ) as pool:
+                return list(pool.map(_forked_batch, range(len(job.batches))))
+    finally:
+        _FORKED = None
 
 
 def predict_topk(

@@ -69,6 +69,11 @@ class EvalConfig:
     batch_size: int = option(500, "windows per decoding batch")
     device: str = option("auto", "auto | cpu | cuda | cuda:N")
     threads: int = option(0, "torch CPU threads (0: leave torch's default)")
+    workers: int = option(
+        0,
+        "decoding processes for the neural models on CPU, sharing --threads "
+        "(0: one per thread, at most one per batch; 1: this process only)",
+    )
     max_windows: int = option(0, "evaluate at most this many windows (0: all), the first ones")
     checkpoint: str = option("best", "best (highest val AMR) | last")
     predictions: str = option(
@@ -84,6 +89,7 @@ class EvalConfig:
         check(self.filter in ("run", "on", "off"), "filter", self.filter, "run | on | off")
         check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
         check(self.threads >= 0, "threads", self.threads, "must be >= 0")
+        check(self.workers >= 0, "workers", self.workers, "must be >= 0")
         check(self.max_windows >= 0, "max_windows", self.max_windows, "must be >= 0")
         check(self.checkpoint in ("best", "last"), "checkpoint", self.checkpoint, "best | last")
         check(
@@ -178,6 +184,7 @@ def evaluate_run(run_dir: str | Path, *, config: EvalConfig | None = None) -> di
         batch_size=batch_size,
         device=run.device,
         side=side,
+        workers=config.workers,
     )
     seconds = time.perf_counter() - t0
     metrics = sequence_metrics(pred, tgt, src=src, graph=run.dataset.graph, topk_first=top)
