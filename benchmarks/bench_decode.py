@@ -19,7 +19,9 @@ successor model's baseline is its decoding before the third session's speed-ups
 (``tests/successor_reference.py``). The Markov chain's candidate path with the Filter was
 already the fast path before (no baseline row). ``--process-time`` times CPU seconds of this
 process instead of wall seconds (on a machine shared with other jobs, wall time mostly measures
-the load; the ratio to the baseline is then less noisy).
+the load; the ratio to the baseline is then less noisy), with the CPU of the forked decoding
+processes of ``--workers N`` (:func:`roadpred.decode.predict`'s ``workers``; each gets
+``threads // N`` torch threads, at least one) counted in.
 """
 
 from __future__ import annotations
@@ -66,7 +68,13 @@ def train_missing(work: Path, kinds: list[str], max_train: int, threads: int) ->
         print(f"trained {kind} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
 
-CLOCK = time.perf_counter  # or time.process_time (--process-time)
+def cpu_seconds() -> float:
+    """CPU seconds of this process and of its children that have ended (the decoding workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+CLOCK = time.perf_counter  # or cpu_seconds (--process-time)
 
 
 def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
@@ -76,7 +84,7 @@ def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
 
 
 def bench_model(
-    work: Path, kind: str, threads: list[int], n_base: int, max_windows: int
+    work: Path, kind: str, threads: list[int], n_base: int, max_windows: int, workers: int = 1
 ) -> list[dict[str, Any]]:
     import decode_reference as ref
     import successor_reference as succ_ref
@@ -111,10 +119,13 @@ def bench_model(
         else:
 
             def fast(s: np.ndarray, f: Any = f, beam: int = beam, bs: int = bs) -> Any:
-                return predict(run.model, s, l_out=l_out, filt=f, beam=beam, batch_size=bs)
+                return predict(
+                    run.model, s, l_out=l_out, filt=f, beam=beam, batch_size=bs, workers=workers
+                )
 
         row: dict[str, Any] = {"model": kind, "decoder": name, "filter": use_filter}
         row["windows"] = len(src)
+        row["workers"] = workers
         for t in threads:
             torch.set_num_threads(t)
             _, sec = timed(fast, src)
@@ -173,25 +184,30 @@ def main() -> None:
     ap.add_argument("--max-windows", type=int, default=0, help="test windows (0: all)")
     ap.add_argument("--max-train-windows", type=int, default=20000)
     ap.add_argument("--process-time", action="store_true", help="time CPU, not wall, seconds")
+    ap.add_argument(
+        "--workers", type=int, default=1, help="decoding processes of the neural models (predict)"
+    )
     args = ap.parse_args()
     global CLOCK
     if args.process_time:
-        CLOCK = time.process_time
+        CLOCK = cpu_seconds
     kinds = [k for k in args.models.split(",") if k]
     threads = [int(t) for t in args.threads.split(",")]
     train_missing(args.work, kinds, args.max_train_windows, threads[0])
     load0 = os.getloadavg()
     rows = []
     for kind in kinds:
-        rows += bench_model(args.work, kind, threads, args.baseline_windows, args.max_windows)
+        rows += bench_model(
+            args.work, kind, threads, args.baseline_windows, args.max_windows, args.workers
+        )
     load1 = os.getloadavg()
     out = {
         "rows": rows, "load_before": load0, "load_after": load1, "torch": torch.__version__,
-        "clock": "process_time" if args.process_time else "wall",
+        "clock": "process_time" if args.process_time else "wall", "workers": args.workers,
     }  # fmt: skip
     (args.work / "bench_decode.json").write_text(json.dumps(out, indent=1))
     print(table(rows, threads))
-    print(f"\nload average before {load0[0]:.1f}, after {load1[0]:.1f}")
+    print(f"\nload average before {load0[0]:.1f}, after {load1[0]:.1f}; --workers {args.workers}")
 
 
 if __name__ == "__main__":
