@@ -20,7 +20,7 @@ import torch
 import decode_reference as ref
 from roadpred._errors import ConfigError
 from roadpred.decode import beam_search, decode_workers, predict
-from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, build_model
+from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, build_model, select_batch
 from roadpred.nn.filter import SuccessorFilter
 
 NEURAL = ("lstm", "transformer", "statvtpred")
@@ -263,6 +263,16 @@ def test_decode_workers_are_one_per_thread_and_batch_on_cpu_only() -> None:
         decode_workers(2, 10, "meta")
     with pytest.raises(ConfigError, match="workers"):
         decode_workers(-1, 10, "cpu")
+
+
+def test_select_batch_copies_the_rows_of_any_layout() -> None:
+    x = torch.randn(6, 3, 4, 2)
+    idx = torch.tensor([5, 0, 0, 2])
+    for t in (x, x.transpose(1, 2), x[:, :, :0], x[:0], x[:, 0]):  # contiguous or not, empty
+        i = idx if len(t) else idx[:0]
+        got = select_batch({"a": [t], "n": 3}, i)
+        assert got["n"] == 3 and torch.equal(got["a"][0], t.index_select(0, i))
+        assert got["a"][0].shape == (len(i), *t.shape[1:])
 
 
 def _walks(g: SegmentGraph, n: int, length: int, seed: int) -> np.ndarray:

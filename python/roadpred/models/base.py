@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import math
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
@@ -186,6 +187,11 @@ def select_batch(memory: Any, index: torch.Tensor) -> Any:
     """``index_select`` along dim 0 of every tensor in a (nested) tuple / list / dict (a plain
     number or string in it has no batch dimension and is kept)."""
     if isinstance(memory, torch.Tensor):
+        if memory.dim() > 2 and memory.is_contiguous():
+            # as rows of a 2-d view: the same copy, faster than the n-d index_select (beam
+            # search reorders the Transformers' [B, H, T, d / H] caches so at every step)
+            rows = memory.view(memory.shape[0], math.prod(memory.shape[1:]))
+            return rows.index_select(0, index).view(len(index), *memory.shape[1:])
         return memory.index_select(0, index)
     if isinstance(memory, int | float | str):
         return memory
