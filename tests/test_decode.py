@@ -235,15 +235,22 @@ def test_forked_workers_give_the_predictions_of_one_process(kind: str, beam: int
     model, src = _model(kind, g), _src(g).numpy()
     filt = SuccessorFilter(g)
     src = np.concatenate([src, src[:30]])  # repeats too
-    want, want_top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7)
-    parent, encode = os.getpid(), model.encode
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # one process of one thread
+        want, want_top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7)
+        parent, encode = os.getpid(), model.encode
 
-    def in_a_worker(s: torch.Tensor) -> Any:  # every batch is decoded by a forked worker
-        assert os.getpid() != parent
-        return encode(s)
+        def in_a_worker(s: torch.Tensor) -> Any:  # every batch is decoded by a forked worker
+            assert os.getpid() != parent and torch.get_num_threads() == 1
+            return encode(s)
 
-    model.encode = in_a_worker  # type: ignore[method-assign]
-    pred, top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7, workers=2)
+        model.encode = in_a_worker  # type: ignore[method-assign]
+        torch.set_num_threads(2)  # two processes of one thread
+        pred, top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7, workers=2)
+        assert torch.get_num_threads() == 2  # given back
+    finally:
+        torch.set_num_threads(threads)
     assert np.array_equal(pred, want) and np.array_equal(top, want_top)
 
 

@@ -83,7 +83,8 @@ def test_evaluate_in_two_processes_gives_the_metrics_of_one(data: Path, tmp_path
     )
     got = {}
     for workers in (1, 2):
-        cfg = EvalConfig(split="train", beam=2, batch_size=5, workers=workers)
+        # one process of one torch thread, two of one thread each
+        cfg = EvalConfig(split="train", beam=2, batch_size=5, workers=workers, threads=workers)
         got[workers] = evaluate_run(tmp_path / "run", config=cfg)
         got[workers].pop("decode_seconds")
     assert got[2] == got[1] and got[1]["n_windows"] > 2 * 5  # several batches

@@ -364,9 +364,10 @@ def predict(
 
     ``workers`` (models without a fast path, on CPU): the batches are decoded by that many
     forked processes (:func:`decode_workers`; ``0``: its choice), each with
-    ``torch.get_num_threads() // workers`` torch threads (at least one), the results gathered
-    in order. Every batch holds the rows it holds in one process, so the predictions are the
-    same to the bit.
+    ``torch.get_num_threads() // workers`` torch threads (at least one; this process too, for
+    what it computes before the fork), the results gathered in order. Every batch holds the
+    rows it holds in one process, so the predictions are those of one process with that many
+    threads, to the bit.
     """
     if isinstance(model, torch.nn.Module):
         model.eval()
@@ -392,12 +393,20 @@ def predict(
     n_proc = decode_workers(workers, len(batches), device)
     job = _Job(model, batches, {"l_out": l_out, "beam": beam, "filt": filt, "top_k": top_k})
     decoding = getattr(model, "decoding", None)
-    # (STATVTPred's spatial table is computed here, once: forked workers inherit it)
-    with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
-        if n_proc == 1:
-            outs = [job.run(i) for i in range(len(batches))]
-        else:
-            outs = _run_forked(job, n_proc)
+    threads = torch.get_num_threads()
+    per_proc = max(1, threads // n_proc)
+    try:
+        # with workers, this process too computes on their share of the threads (a second
+        # intra-op thread on a busy machine mostly waits): the same as one process with it
+        torch.set_num_threads(per_proc)
+        # (STATVTPred's spatial table is computed here, once: forked workers inherit it)
+        with torch.inference_mode(), decoding(every) if decoding else contextlib.nullcontext():
+            if n_proc == 1:
+                outs = [job.run(i) for i in range(len(batches))]
+            else:
+                outs = _run_forked(job, n_proc, per_proc)
+    finally:
+        torch.set_num_threads(threads)
     inverse = inverse.reshape(-1)
     pred = np.concatenate([p for p, _ in outs]).astype(np.int64)
     top = np.concatenate([t for _, t in outs]).astype(np.int64)
@@ -463,12 +472,12 @@ def _forked_batch(i: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]
 
 
 def _run_forked(
-    job: _Job, n_proc: int
+    job: _Job, n_proc: int, threads: int
 ) -> list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]]:
-    """Every batch of ``job`` decoded by ``n_proc`` forked processes, taking the next batch
-    as they finish one (a process slowed by other jobs takes fewer), results in order."""
+    """Every batch of ``job`` decoded by ``n_proc`` forked processes of ``threads`` torch
+    threads, each taking the next batch as it finishes one (a process slowed by other jobs
+    takes fewer), results in order."""
     global _FORKED
-    threads = max(1, torch.get_num_threads() // n_proc)
     _FORKED = job
     try:
         # a fork child runs only torch ops on one thread each (or the threads it is given),
