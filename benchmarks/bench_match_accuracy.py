@@ -2,24 +2,27 @@
 
 * Kubicka et al. (``../shared/data/kubicka_mapmatching_worldwide``): 50 tracks worldwide, each
   with its own map and a true route (arc ids). Matched at the full ~1 Hz rate and subsampled to
-  30 s and 60 s. The maps have a node at every shape point, so chains of pass-through nodes are
-  first merged into segments (matching works on intersections; the UBODT would otherwise hold
-  every shape point); matched segments are expanded back to arcs for scoring.
+  one fix per 30, 60 or 180 s (``subsample``: the first fix of every window and the track's
+  last fix; ``--drop-last`` leaves the last fix out, the protocol before the ninth round).
+  The maps have a node at every shape point, so chains of pass-through nodes are first merged
+  into segments (matching works on intersections; the UBODT would otherwise hold every shape
+  point); matched segments are expanded back to arcs for scoring.
 * Beijing sparse taxi (``../shared/data/beijing_sparsetaxi_mapmatching_groundtruth``): 34 sparse
   trajectories (10-28 points, hundreds of metres apart) with their true edge paths. True edges
   off the drivable network are reported, and a case whose fixes run against its true path
   (case 6: its timestamps rise from the end of the hand-traced path to its start, which is
   mostly one-way the other way) is scored both with and without it (``beijing_truth``).
-* ``sim``: the simulator's own truth (``roadpred.simulate_eval``), fixes every 10 s.
+* ``sim``: the simulator's own truth (``roadpred.simulate_eval``), fixes every 10 s
+  (``--diagnose``: where on the true paths each variant loses segments the first one has).
 
 Scores are length-weighted route precision (true length of the matched arcs / matched length)
 and recall (matched length of the true arcs / true length), per track and overall.
 
 Usage::
 
-    python benchmarks/bench_match_accuracy.py kubicka [--tracks 0-49] [--rates 1,30,60]
+    python benchmarks/bench_match_accuracy.py kubicka [--rates 1,30,60,180] [--drop-last]
     python benchmarks/bench_match_accuracy.py beijing [--times] [--driven-ends]
-    python benchmarks/bench_match_accuracy.py sim
+    python benchmarks/bench_match_accuracy.py sim [--diagnose --variants "a: b:min_step_m=15"]
 """
 
 from __future__ import annotations
@@ -308,19 +311,33 @@ def _unobserved(
     return float(sum(arc_len[e] for e in before)), float(sum(arc_len[e] for e in after))
 
 
+def subsample(t: np.ndarray, rate: int, *, keep_last: bool = True) -> np.ndarray:
+    """The benchmark's cut of a track to one fix per ``rate`` seconds: a mask over ``t`` (the
+    fixes' seconds, non-decreasing) that keeps the first fix of every ``rate``-second window
+    from the first fix, and, with ``keep_last`` (the protocol since the ninth round), the
+    track's last fix too: a real trace ends at its last GPS report, so the subsampled trace
+    ends where the recording does. ``keep_last=False`` is the old protocol (``--drop-last``),
+    under which up to ``rate`` seconds of the route after the last kept fix are in the truth
+    and in no fix. ``rate <= 1`` keeps every fix."""
+    t = np.asarray(t, dtype=np.float64)
+    if rate <= 1 or len(t) == 0:
+        return np.ones(len(t), bool)
+    bins = np.floor((t - t[0]) / rate)
+    keep = np.concatenate([[True], bins[1:] != bins[:-1]])
+    keep[-1] |= keep_last
+    return keep
+
+
 def kubicka_track(
     tid: str,
     cfgs: dict[tuple[str, int], MatchConfig],
     *,
     with_fastmm: bool = False,
-    keep_last: bool = False,
+    keep_last: bool = True,
     diagnose: bool = False,
 ) -> list[dict[str, Any]]:
-    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared).
-
-    Subsampling keeps the first fix of every ``rate``-second window; ``keep_last`` keeps the
-    track's last fix too, so the subsampled trace ends where the true route does (without it
-    up to ``rate`` seconds of the route after the last kept fix are never observed)."""
+    """Match one track at every (variant, rate) of ``cfgs`` (one network, UBODTs shared),
+    each rate's trace cut by ``subsample`` (``keep_last``: the track's last fix kept)."""
     d = KUBICKA / tid
     nodes = np.array(_read(d / f"{tid}.nodes.gz"), dtype=np.float64)
     arcs = np.array(_read(d / f"{tid}.arcs.gz"), dtype=np.int64)
@@ -352,14 +369,7 @@ def kubicka_track(
             )
         fmm_net.finalize()
     for (variant, rate), cfg in cfgs.items():
-        t = track[:, 2]
-        if rate > 1:
-            bins = np.floor((t - t[0]) / rate)
-            keep = np.concatenate([[True], bins[1:] != bins[:-1]])
-            keep[-1] |= keep_last
-        else:
-            keep = np.ones(len(t), bool)
-        pts = track[keep]
+        pts = track[subsample(track[:, 2], rate, keep_last=keep_last)]
         if cfg.delta_m not in ubodts:
             ubodts[cfg.delta_m] = build_ubodt(net, delta_m=cfg.delta_m)
         t0 = time.perf_counter()
@@ -439,6 +449,7 @@ SCORING = (
     "transition_beta_per_s",
     "junction_penalty",
     "route_shape_weight",
+    "min_step_m",
 )
 
 
@@ -511,6 +522,10 @@ def run_kubicka(args: argparse.Namespace) -> None:
                 flush=True,
             )
     print(f"\nconfigs: {[(r, c.__dict__) for r, c in cfgs.items()]}")
+    print(
+        "subsampled traces: "
+        + ("the track's last fix kept (the protocol)" if args.keep_last else "--drop-last")
+    )
     print(
         "| variant | rate | tracks | precision (mean) | recall (mean) | "
         "precision (length-weighted) | recall (length-weighted) | splits |"
@@ -770,7 +785,7 @@ def run_sim(args: argparse.Namespace) -> None:
     from roadpred.cleaning import clean_trips
     from roadpred.network import default_network
     from roadpred.simulate import SimConfig, read_truth, simulate
-    from roadpred.simulate_eval import matching_accuracy
+    from roadpred.simulate_eval import lost_true_segments, matched_segments, matching_accuracy
 
     net = default_network()
     with tempfile.TemporaryDirectory() as tmp:
@@ -780,6 +795,7 @@ def run_sim(args: argparse.Namespace) -> None:
         paths, fixes = read_truth(sim)
     print("| variant | fix-segment accuracy % | route precision % | route recall % |")
     print("|---|---|---|---|")
+    matched = {}
     for name, kv in _variants(args):
         opts = {"radius_m": 150.0, "gps_error_m": 20.0, "threads": 1, **_scoring(args), **kv}
         res = match_trips(net, cleaned, MatchConfig(**opts))
@@ -789,6 +805,36 @@ def run_sim(args: argparse.Namespace) -> None:
             f"{acc['route_precision_pct']['overall']:.2f} | "
             f"{acc['route_recall_pct']['overall']:.2f} |",
             flush=True,
+        )
+        matched[name] = matched_segments(net, res, cleaned)
+    if not args.diagnose or len(matched) < 2:
+        return
+    # The true segments the first variant matched and each other one does not, by where they
+    # lie on the true path (``lost_true_segments``): a path that stops short loses them at the end.
+    length = np.asarray(net.length_m)
+    true_paths = dict(zip(paths["trip_id"].to_numpy(), paths["path"], strict=True))
+    base_name, *others = matched
+    print(
+        f"\n| variant | true segments lost against {base_name}: at the start | inside | at the end "
+        "| their length m (of the true paths') |"
+    )
+    print("|---|---|---|---|---|")
+    total = sum(
+        float(length[net.index_of(np.unique(np.asarray(p)))].sum()) for p in true_paths.values()
+    )
+    for name in others:
+        lost = {"start": [], "inside": [], "end": []}
+        for sid, tp in true_paths.items():
+            by = lost_true_segments(
+                tp, matched[base_name].get(sid, set()), matched[name].get(sid, set())
+            )
+            for w, segs in by.items():
+                lost[w] += segs
+        segs = [s for v in lost.values() for s in v]
+        m = float(length[net.index_of(np.asarray(segs, dtype=np.int64))].sum()) if segs else 0.0
+        print(
+            f"| {name} | {len(lost['start'])} | {len(lost['inside'])} | {len(lost['end'])} "
+            f"| {m:.0f} ({m / total:.2%}) |"
         )
 
 
@@ -810,10 +856,21 @@ def main() -> None:
     ap.add_argument("--fmm-exact", action="store_true", help="score exactly as FMM")
     ap.add_argument("--variants", default="", help="name:opt=v,opt=v ... (space-separated)")
     ap.add_argument("--json", default=None)
-    ap.add_argument(
+    last = ap.add_mutually_exclusive_group()
+    last.add_argument(
         "--keep-last",
+        dest="keep_last",
         action="store_true",
-        help="Kubicka: subsampled traces keep the track's last fix (they end where the route does)",
+        default=True,
+        help="Kubicka (the default): subsampled traces keep the track's last fix, so they end "
+        "where the recording does, as a real trace ends at its last GPS report",
+    )
+    last.add_argument(
+        "--drop-last",
+        dest="keep_last",
+        action="store_false",
+        help="Kubicka: the old protocol (before the ninth round): only the first fix of every "
+        "window, so up to one interval of the route after the last kept fix is never observed",
     )
     ap.add_argument("--threads", type=int, default=0, help="Beijing: matcher threads (0 = all)")
     ap.add_argument(
@@ -830,7 +887,9 @@ def main() -> None:
         action="store_true",
         help="Kubicka and Beijing: wrongly matched length by cause (reverse, off radius, k, "
         "choice, route), the wrong length on the pieces' first / last segments, and (Kubicka) "
-        "the true length before the first / after the last kept fix (the recall reachable)",
+        "the true length before the first / after the last kept fix (the recall reachable); "
+        "sim: the true segments the first variant matched and each other one does not, at the "
+        "start, inside or at the end of the true paths",
     )
     ap.add_argument("--max-nodes", type=int, default=0, help="Kubicka: skip maps with more nodes")
     ap.add_argument(

@@ -29,7 +29,7 @@ from roadpred._errors import MatchError
 from roadpred._io import atomic_path
 from roadpred._tables import find_column
 from roadpred.config import check, option
-from roadpred.trips import TRIP_ID_NAMES, crs_option, user_crs
+from roadpred.trips import TRIP_ID_NAMES, crs_option, epoch_seconds, user_crs
 
 if TYPE_CHECKING:  # pandas and pyarrow are imported where used: the CLI starts faster
     import pandas as pd
@@ -55,7 +55,14 @@ __all__ = [
 ]
 
 #: Status code of each input point (``MatchResult.status``), as written by the Rust core.
-POINT_STATUS = ("matched", "no_candidate", "bad_coordinate", "bad_time", "duplicate_time")
+POINT_STATUS = (
+    "matched",
+    "no_candidate",
+    "bad_coordinate",
+    "bad_time",
+    "duplicate_time",
+    "thinned",
+)
 #: Why a matched piece ended (``piece_end`` / the ``status`` column of the output).
 PIECE_END = ("end", "unreachable", "too_fast")
 #: Values of :attr:`MatchConfig.ubodt_mode`.
@@ -250,6 +257,13 @@ class MatchConfig:
         "metre between the fixes, so the route that keeps to the line between far fixes scores "
         "higher; only between fixes at least route_time_min_gap_m apart. 0 = off.",
     )
+    min_step_m: float = option(
+        0.0,
+        "Thinning (Newson & Krumm 2009): a fix less than this far (m, straight line) from the "
+        "previous kept fix is not matched (status 'thinned', counted as skipped): at dense "
+        "rates it adds no route choice, only the chance that a standing or crawling car's GPS "
+        "noise reads as a backward move, a loop or a U-turn. 0 = every fix is matched.",
+    )
     ubodt_mode: str = option(
         "auto",
         "Shortest paths: 'table' (the UBODT, built once and cached in the network directory), "
@@ -394,6 +408,7 @@ _SCORING = (
     "transition_beta_per_s",
     "junction_penalty",
     "route_shape_weight",
+    "min_step_m",
 )
 
 
@@ -767,7 +782,8 @@ _T_COLS = ("t", "time", "timestamp", "datetime", "ts")
 
 
 def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
-    """Timestamps as float seconds (numbers as they are; datetimes and ISO strings since 1970)."""
+    """Timestamps as float seconds (numbers as seconds, epoch ms above 1e11 as ms; datetimes and
+    ISO strings since 1970)."""
     import pandas as pd
 
     if pd.api.types.is_datetime64_any_dtype(col):
@@ -777,12 +793,13 @@ def _seconds(col: pd.Series) -> npt.NDArray[np.float64]:
         secs = (ts - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
         return np.asarray(secs.to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
     if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
-        return col.to_numpy(dtype=np.float64, na_value=np.nan)
+        # seconds as they are; epoch ms as `gps import` reads them (they were taken for s)
+        return epoch_seconds(col.to_numpy(dtype=np.float64, na_value=np.nan))
     num = pd.to_numeric(col, errors="coerce")
     bad_num = num.isna() & col.notna()
     if num.notna().sum() > bad_num.sum():  # numbers written as text: one that is not is bad
         _skip_bad_cells(col, bad_num, "time", "bad_time")
-        return num.to_numpy(dtype=np.float64, na_value=np.nan)
+        return epoch_seconds(num.to_numpy(dtype=np.float64, na_value=np.nan))
     try:
         with warnings.catch_warnings():  # "could not infer format": the check below says more
             warnings.simplefilter("ignore", UserWarning)
