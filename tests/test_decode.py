@@ -10,6 +10,7 @@ best entries per row; greedy must give exactly the same sequences, beam search t
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
@@ -17,8 +18,9 @@ import pytest
 import torch
 
 import decode_reference as ref
-from roadpred.decode import beam_search, predict
-from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, build_model
+from roadpred._errors import ConfigError
+from roadpred.decode import beam_search, decode_workers, predict
+from roadpred.models.base import ModelConfig, SegmentGraph, Seq2SeqModel, build_model, select_batch
 from roadpred.nn.filter import SuccessorFilter
 
 NEURAL = ("lstm", "transformer", "statvtpred")
@@ -224,6 +226,60 @@ def test_predict_decodes_each_distinct_input_once(kind: str) -> None:
     want, want_top = ref.reference_predict(model, twice, l_out=4, filt=filt)
     assert np.array_equal(pred, want)
     assert np.array_equal(top[:, 0], want_top[:, 0])
+
+
+@pytest.mark.parametrize("kind", NEURAL)
+@pytest.mark.parametrize("beam", [1, 3])
+def test_forked_workers_give_the_predictions_of_one_process(kind: str, beam: int) -> None:
+    g = _graph()
+    model, src = _model(kind, g), _src(g).numpy()
+    filt = SuccessorFilter(g)
+    src = np.concatenate([src, src[:30]])  # repeats too
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # one process of one thread
+        want, want_top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7)
+        parent, encode = os.getpid(), model.encode
+
+        def in_a_worker(s: torch.Tensor) -> Any:  # every batch is decoded by a forked worker
+            assert os.getpid() != parent and torch.get_num_threads() == 1
+            return encode(s)
+
+        model.encode = in_a_worker  # type: ignore[method-assign]
+        torch.set_num_threads(2)  # two processes of one thread
+        pred, top = predict(model, src, l_out=4, filt=filt, beam=beam, batch_size=7, workers=2)
+        assert torch.get_num_threads() == 2  # given back
+    finally:
+        torch.set_num_threads(threads)
+    assert np.array_equal(pred, want) and np.array_equal(top, want_top)
+
+
+def test_decode_workers_are_one_per_thread_and_batch_on_cpu_only() -> None:
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert decode_workers(0, 10, "cpu") == 2  # one per torch thread
+        assert decode_workers(0, 1, "cpu") == 1  # one batch: no fork
+        assert decode_workers(0, 10, "meta") == 1  # off the CPU: this process
+        assert decode_workers(3, 2, "cpu") == 2 and decode_workers(1, 9, "cpu") == 1
+        torch.set_num_threads(1)
+        assert decode_workers(0, 10, "cpu") == 1
+    finally:
+        torch.set_num_threads(threads)
+    with pytest.raises(ConfigError, match="needs the CPU"):
+        decode_workers(2, 10, "meta")
+    with pytest.raises(ConfigError, match="workers"):
+        decode_workers(-1, 10, "cpu")
+
+
+def test_select_batch_copies_the_rows_of_any_layout() -> None:
+    x = torch.randn(6, 3, 4, 2)
+    idx = torch.tensor([5, 0, 0, 2])
+    for t in (x, x.transpose(1, 2), x[:, :, :0], x[:0], x[:, 0]):  # contiguous or not, empty
+        i = idx if len(t) else idx[:0]
+        got = select_batch({"a": [t], "n": 3}, i)
+        assert got["n"] == 3 and torch.equal(got["a"][0], t.index_select(0, i))
+        assert got["a"][0].shape == (len(i), *t.shape[1:])
 
 
 def _walks(g: SegmentGraph, n: int, length: int, seed: int) -> np.ndarray:
