@@ -295,8 +295,8 @@ class MatchConfig:
     )
     max_lattice_gb: float = option(
         4.0,
-        "Refuse a trip whose candidate lattice (k x its points, ~80 bytes each) would exceed "
-        "this many GB; 0 = no limit.",
+        "Refuse a trip whose candidate lattice (k, 2 k with k_roads, x its points, ~80 bytes "
+        "each) would exceed this many GB; 0 = no limit.",
     )
 
     def validate(self) -> None:
@@ -398,9 +398,12 @@ def check_lattice(
     n = int(batch_sizes[i])
     gb = cfg.max_candidates * n * LATTICE_STATE_BYTES / 1e9
     if gb > cfg.max_lattice_gb:
+        k = f"k {cfg.k}"
+        if cfg.max_candidates > cfg.k:
+            k += f" roads, up to {cfg.max_candidates} candidates"
         raise MatchError(
-            f"trip {trip_ids[i]!r} has {n:,} points: its candidate lattice (up to "
-            f"{cfg.max_candidates} candidates x {n:,} points) would take about {gb:.1f} GB, "
+            f"trip {trip_ids[i]!r} has {n:,} points: its candidate lattice ({k} x {n:,} "
+            f"points) would take about {gb:.1f} GB, "
             f"above --max-lattice-gb {cfg.max_lattice_gb:g}; lower --k, split long trips "
             f"(`roadpred gps clean`), or raise --max-lattice-gb to {math.ceil(gb)}"
         )
