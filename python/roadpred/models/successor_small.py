@@ -149,26 +149,52 @@ class MergedCounts:
         return gram, ctxc
 
 
-class CountColumns:
+class _PerContext:
+    """What :class:`CountColumns` and :class:`ContextRows` share: values kept per context (the
+    last ``span`` segments of a path; a shorter path is its own context), at most ``limit`` of
+    them (then it starts again empty); ``hits`` / ``misses`` count the contexts looked up."""
+
+    span: int
+
+    def __init__(self, limit: int) -> None:
+        if limit < 1:
+            raise ValueError(f"limit = {limit} is invalid: must be >= 1")
+        self.limit = limit
+        self._kept: dict[tuple[int, ...], Any] = {}
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._kept)
+
+    def clear(self) -> None:
+        self._kept.clear()
+
+    def _contexts(
+        self, seq: npt.NDArray[np.int64]
+    ) -> tuple[list[tuple[int, ...]], npt.NDArray[np.int64], list[tuple[int, ...]]]:
+        """The context of each path of ``seq [M, T]``, and the tails and keys of the contexts
+        not kept yet (each once, in first-seen order), counted as hits and misses."""
+        if len(self._kept) >= self.limit:
+            self._kept.clear()
+        tails = seq[:, -self.span :] if seq.shape[1] >= self.span else seq
+        keys = [tuple(t) for t in tails.tolist()]
+        new = {k: i for i, k in enumerate(keys) if k not in self._kept}
+        self.misses += len(new)
+        self.hits += len(keys) - len(new)
+        return keys, tails[list(new.values())], list(new)
+
+
+class CountColumns(_PerContext):
     """The columns of :meth:`SuccessorModel.count_columns` per context (the last ``span``
     segments of a path, ``span`` the longest count pattern; a shorter path is its own context),
     for ``features(..., count_cache=...)``. At most ``limit`` contexts are kept (then it starts
     again empty); ``hits`` / ``misses`` count the contexts looked up."""
 
     def __init__(self, model: SuccessorModel, *, limit: int = CACHE_LIMIT) -> None:
-        if limit < 1:
-            raise ValueError(f"limit = {limit} is invalid: must be >= 1")
-        self.model, self.limit, self.counts = model, limit, model.counts
+        super().__init__(limit)
+        self.model, self.counts = model, model.counts
         self.merged = MergedCounts(model.counts)
         self.span = max(max(p) for p in model.counts.patterns)
-        self._blocks: dict[tuple[int, ...], npt.NDArray[np.float32]] = {}
-        self.hits = self.misses = 0
-
-    def __len__(self) -> int:
-        return len(self._blocks)
-
-    def clear(self) -> None:
-        self._blocks.clear()
 
     def __call__(
         self, seq: npt.NDArray[np.int64], row: npt.NDArray[np.int64], cf: npt.NDArray[np.int64]
@@ -177,16 +203,9 @@ class CountColumns:
         (``row``: each candidate's path, as ``features`` lays them out)."""
         if not len(seq):
             raise ValueError("CountColumns needs at least one path")
-        if len(self._blocks) >= self.limit:
-            self._blocks.clear()
-        tails = seq[:, -self.span :] if seq.shape[1] >= self.span else seq
-        keys = [tuple(t) for t in tails.tolist()]
-        known = self._blocks
-        new = {k: i for i, k in enumerate(keys) if k not in known}
-        self.misses += len(new)
-        self.hits += len(keys) - len(new)
+        keys, sub, new = self._contexts(seq)
+        known = self._kept
         if new:
-            sub = tails[list(new.values())]
             r = np.nonzero(self.model._cand[sub[:, -1]] >= 0)[0]
             block = self.compute(sub, r)
             ends = np.cumsum(np.bincount(r, minlength=len(sub)))
@@ -239,7 +258,7 @@ class SegmentColumns:
 ROW_GROUPS = frozenset(("counts", "geom", "road", "fourier", "context"))
 
 
-class ContextRows:
+class ContextRows(_PerContext):
     """:meth:`SuccessorModel.features` of a few paths from rows kept per context (the last
     ``span`` segments of a path, ``span`` the longest look-back of the model's groups; a shorter
     path is its own context), for a model whose groups are all in :data:`ROW_GROUPS`.
@@ -262,25 +281,16 @@ class ContextRows:
     ) -> None:
         from roadpred.models.successor import CTX_LAST
 
-        if limit < 1:
-            raise ValueError(f"limit = {limit} is invalid: must be >= 1")
+        super().__init__(limit)
         if not set(model.groups) <= ROW_GROUPS:
             raise ValueError(
                 f"ContextRows serves the groups {sorted(ROW_GROUPS)}, not "
                 f"{sorted(set(model.groups) - ROW_GROUPS)}"
             )
-        self.model, self.limit, self.counts, self.segments = model, limit, counts, segments
+        self.model, self.counts, self.segments = model, counts, segments
         self.layout = model.path_layout()
         self.span = max(counts.span, CTX_LAST, 4)  # counts, context, geom's last four
         self.geom, self.context = "geom" in model.groups, "context" in model.groups
-        self._rows: dict[tuple[int, ...], tuple[npt.NDArray[np.float32], Any]] = {}
-        self.hits = self.misses = 0
-
-    def __len__(self) -> int:
-        return len(self._rows)
-
-    def clear(self) -> None:
-        self._rows.clear()
 
     def _add(self, tails: npt.NDArray[np.int64], keys: list[tuple[int, ...]]) -> None:
         from roadpred.models.successor import Side
@@ -296,7 +306,7 @@ class ContextRows:
         f.feats[:, self.layout["step"]] = 0.0  # set per path
         ends = np.cumsum(np.bincount(f.row, minlength=len(tails)))[:-1].tolist()
         for k, b, c in zip(keys, np.split(f.feats, ends), np.split(f.ctx, len(keys)), strict=True):
-            self._rows[k] = (b, c)  # c: [1, Fc], for one concatenate per call
+            self._kept[k] = (b, c)  # c: [1, Fc], for one concatenate per call
 
     def __call__(self, seq: npt.NDArray[np.int64]) -> Features:
         """``features(seq, model.counts)`` of the paths ``seq [M, T]`` (``T >= l_in``)."""
@@ -306,17 +316,10 @@ class ContextRows:
         n, t_len = seq.shape
         if not n:
             raise ValueError("ContextRows needs at least one path")
-        if len(self._rows) >= self.limit:
-            self._rows.clear()
-        tails = seq[:, -self.span :] if t_len >= self.span else seq
-        keys = [tuple(t) for t in tails.tolist()]
-        known = self._rows
-        new = {k: i for i, k in enumerate(keys) if k not in known}
-        self.misses += len(new)
-        self.hits += len(keys) - len(new)
+        keys, sub, new = self._contexts(seq)
         if new:
-            self._add(tails[list(new.values())], list(new))
-        got = [known[k] for k in keys]
+            self._add(sub, new)
+        got = [self._kept[k] for k in keys]
         prev = seq[:, -1]
         cand = m._cand[prev, : max(int(m._deg[prev].max()), 1)]
         row, colix = np.nonzero(cand >= 0)
