@@ -1342,8 +1342,6 @@ impl<'a> Matcher<'a> {
         w * (cos - 1.0)
     }
 
-    /// The candidates of a fix at `p`, `prev` the previous kept fix (none for the first):
-    /// `k` within `radius_m`, or more and wider beyond [`Scoring::sparse_gap_m`].
     /// Whether the fix at `p` is thinned away: closer than [`Scoring::min_step_m`] to the
     /// previous kept fix `prev` (the batch and the online matcher alike).
     pub(crate) fn thinned(&self, prev: Option<[f64; 2]>, p: [f64; 2]) -> bool {
@@ -1351,6 +1349,9 @@ impl<'a> Matcher<'a> {
         min > 0.0 && prev.is_some_and(|q| (p[0] - q[0]).hypot(p[1] - q[1]) < min)
     }
 
+    /// The candidates of a fix at `p`, `prev` the previous kept fix (none for the first):
+    /// `k` within `radius_m`, or more and wider beyond [`Scoring::sparse_gap_m`]; with
+    /// [`Scoring::k_roads`] `k` roads, a two-way street's two directions taking one slot.
     pub(crate) fn candidates(&self, prev: Option<[f64; 2]>, p: [f64; 2]) -> Vec<Candidate> {
         let (cfg, sc) = (&self.cfg, &self.cfg.scoring);
         let sparse = (sc.sparse_k > cfg.k || sc.sparse_radius_m > cfg.radius_m)
