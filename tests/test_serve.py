@@ -19,6 +19,7 @@ from roadpred.serve.app import ServeConfig, create_app
 from roadpred.serve.predictor import Predictor
 from roadpred.serve.sample import SampleRun
 from roadpred.serve.state import VehicleStore
+from roadpred.serve.workers import Dealer
 
 
 @pytest.fixture(scope="module")
@@ -414,6 +415,17 @@ def test_workers_keep_each_vehicle_in_one_state(sample: SampleRun, trip: pd.Data
     assert proc.returncode == 0
 
 
+def _dealt(dealer: Dealer, want: list[int], timeout_s: float = 5.0) -> bool:
+    """Whether the dealer's counts reach ``want`` within ``timeout_s``: it counts a connection
+    after handing it over, so a worker can hold the socket a moment before the count moves."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while dealer.dealt != want and time.monotonic() < end:
+        time.sleep(0.01)
+    return bool(dealer.dealt == want)
+
+
 def test_the_dealer_hands_connections_round_robin_and_a_taken_port_is_refused() -> None:
     """`serve --workers N`: the parent accepts and hands each connection to the next worker in
     turn, so 8 clients are 4 / 4 on two workers whatever their ports (the kernel's hash over
@@ -437,7 +449,7 @@ def test_the_dealer_hands_connections_round_robin_and_a_taken_port_is_refused() 
             _, fds, _, _ = socket.recv_fds(pairs[i % 2][1], 16, 4)  # worker i % 2 gets it
             assert len(fds) == 1
             got[i % 2].append(socket.socket(fileno=fds[0]))
-        assert dealer.dealt == [4, 4]
+        assert _dealt(dealer, [4, 4])
         for w in (0, 1):  # each handed socket is that client's connection
             for j, conn in enumerate(got[w]):
                 assert conn.recv(64) == b"client %d" % (2 * j + w)
@@ -488,7 +500,7 @@ def test_the_dealer_waits_when_out_of_descriptors() -> None:
         assert 1 <= Starved.calls <= 10  # ~0.1 s apart, not a busy loop
         Starved.fail = False
         _, fds, _, _ = socket.recv_fds(b, 16, 4)
-        assert len(fds) == 1 and dealer.dealt == [1]
+        assert len(fds) == 1 and _dealt(dealer, [1])
         socket.socket(fileno=fds[0]).close()
     finally:
         dealer.stop()
